@@ -1,0 +1,35 @@
+"""Episode bags: the one writer and reader of the project, labels and the dataset catalog.
+
+One rosbag2 directory (metadata.yaml version 9, one MCAP file) per episode under
+``<bag_root>/<dataset>/<episode_id>/`` (DESIGN.md section 5). No rclpy.
+"""
+
+from athena_ros.episodes.errors import EpisodeError
+from athena_ros.episodes.ids import InvalidNameError, episode_dir, new_episode_id, validate_name
+from athena_ros.episodes.labels import set_label
+from athena_ros.episodes.reader import (
+    OBS_DIM,
+    Episode,
+    EpisodeInfo,
+    list_episodes,
+    load_episodes,
+    read_episode,
+)
+from athena_ros.episodes.writer import EpisodeWriter, write_episode
+
+__all__ = [
+    "OBS_DIM",
+    "Episode",
+    "EpisodeError",
+    "EpisodeInfo",
+    "EpisodeWriter",
+    "InvalidNameError",
+    "episode_dir",
+    "list_episodes",
+    "load_episodes",
+    "new_episode_id",
+    "read_episode",
+    "set_label",
+    "validate_name",
+    "write_episode",
+]

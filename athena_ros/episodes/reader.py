@@ -1,0 +1,269 @@
+"""The one episode bag reader of the project, and the dataset catalog.
+
+An episode is a sequence of samples, one per ``/action`` message. Observations are aligned to
+the action clock by sample-and-hold: step t uses the latest joint states and object pose with a
+bag timestamp at or before the t-th action (the first message when none precedes it). Bags
+written from the simulator stamp observation and action of a step identically.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rosbags.rosbag2 import Reader
+
+from athena_ros.episodes import facts as F
+from athena_ros.episodes.errors import EpisodeError
+from athena_ros.episodes.ids import NAME_RE
+from athena_ros.episodes.labels import read_metadata
+from athena_ros.episodes.topics import (
+    ACTION,
+    JOINT_NAMES,
+    LEFT_JOINT_NAMES,
+    LEFT_JOINT_STATES,
+    OBJECT_POSE,
+    REQUIRED_TOPICS,
+    RIGHT_JOINT_NAMES,
+    RIGHT_JOINT_STATES,
+)
+from athena_ros.episodes.writer import TYPESTORE
+
+log = logging.getLogger(__name__)
+
+#: Observation layout of :meth:`Episode.observations`: qpos (14), qvel (14), object pose (7).
+OBS_DIM = 35
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode read from its bag. Arrays have one row per sample (``/action`` message)."""
+
+    path: Path
+    episode_id: str
+    dataset: str
+    kind: str
+    task: str
+    timestamps_ns: np.ndarray  # (T,) int64, bag time of each action
+    qpos: np.ndarray  # (T, 14) ALOHA order, grippers normalized (0 closed, 1 open)
+    qvel: np.ndarray  # (T, 14) zeros where the joint states carry no velocity
+    actions: np.ndarray  # (T, 14) joint-position targets
+    object_pose: np.ndarray | None  # (T, 7) xyz + quaternion wxyz, None without the topic
+    custom_data: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        """Number of samples T."""
+        return int(len(self.actions))
+
+    @property
+    def label(self) -> str | None:
+        """``success`` / ``failure`` for a labeled rollout, else None."""
+        return self.custom_data.get(F.KEY_LABEL)
+
+    @property
+    def success(self) -> bool | None:
+        """The label as a bool (None when unlabeled)."""
+        return None if self.label is None else self.label == F.LABEL_SUCCESS
+
+    @property
+    def ground_truth(self) -> dict[str, Any]:
+        """Simulator ground truth (defects); for evaluating curation, never for curating."""
+        return json.loads(self.custom_data.get(F.KEY_SIM_GROUND_TRUTH, "{}"))
+
+    def observations(self) -> np.ndarray:
+        """(T, 35) state observations: concat(qpos, qvel, object_pose) as the simulator's."""
+        if self.object_pose is None:
+            raise EpisodeError(f"{self.path}: no {OBJECT_POSE} topic, no 35-D observation")
+        return np.concatenate([self.qpos, self.qvel, self.object_pose], axis=1)
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    """A catalog row: facts from metadata.yaml, or why the episode is unreadable."""
+
+    episode_id: str
+    path: Path
+    kind: str | None = None
+    task: str | None = None
+    length: int | None = None
+    label: str | None = None
+    error: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        """True when the episode could be read (as far as it was checked)."""
+        return self.error is None
+
+
+def _joint_rows(
+    msgs: list[Any], names: tuple[str, ...], path: Path, topic: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and velocities of ``names`` (in that order) from JointState messages."""
+    pos = np.zeros((len(msgs), len(names)))
+    vel = np.zeros((len(msgs), len(names)))
+    for i, msg in enumerate(msgs):
+        index = {n: k for k, n in enumerate(msg.name)}
+        try:
+            cols = [index[n] for n in names]
+        except KeyError as exc:
+            raise EpisodeError(f"{path}: {topic} message {i} lacks joint {exc.args[0]!r}") from None
+        pos[i] = np.asarray(msg.position)[cols]
+        if len(msg.velocity):
+            vel[i] = np.asarray(msg.velocity)[cols]
+    return pos, vel
+
+
+def _hold(stamps: np.ndarray, clock: np.ndarray) -> np.ndarray:
+    """Index of the latest message at or before each clock time (0 when none precedes it)."""
+    return np.clip(np.searchsorted(stamps, clock, side="right") - 1, 0, None)
+
+
+def read_episode(path: Path | str) -> Episode:
+    """Read the episode bag directory ``path``.
+
+    Raises :class:`EpisodeError` naming the file for an unreadable or truncated bag, a missing
+    required topic (:data:`REQUIRED_TOPICS`) or an episode without samples.
+    """
+    path = Path(path)
+    meta = read_metadata(path)
+    custom = dict(meta.get("custom_data") or {})
+    files = ", ".join(str(path / f) for f in meta.get("relative_file_paths") or []) or str(path)
+    stamps: dict[str, list[int]] = {}
+    msgs: dict[str, list[Any]] = {}
+    try:
+        with Reader(path) as reader:
+            topics = {c.topic for c in reader.connections}
+            if missing := [t for t in REQUIRED_TOPICS if t not in topics]:
+                raise EpisodeError(f"{path}: missing topic(s) {', '.join(missing)}")
+            wanted = [c for c in reader.connections if c.topic in (*REQUIRED_TOPICS, OBJECT_POSE)]
+            for conn, ts, raw in reader.messages(connections=wanted):
+                stamps.setdefault(conn.topic, []).append(ts)
+                msgs.setdefault(conn.topic, []).append(TYPESTORE.deserialize_cdr(raw, conn.msgtype))
+    except EpisodeError:
+        raise
+    except Exception as exc:  # rosbags and struct raise many kinds on damaged files
+        raise EpisodeError(f"{files}: unreadable bag ({type(exc).__name__}: {exc})") from exc
+    if not msgs.get(ACTION):
+        raise EpisodeError(f"{path}: episode of length zero (no {ACTION} messages)")
+    for topic in REQUIRED_TOPICS:
+        if not msgs.get(topic):
+            raise EpisodeError(f"{path}: topic {topic} has no messages")
+
+    clock = np.asarray(stamps[ACTION], dtype=np.int64)
+    actions, _ = _joint_rows(msgs[ACTION], JOINT_NAMES, path, ACTION)
+    qpos = np.zeros((len(clock), 14))
+    qvel = np.zeros((len(clock), 14))
+    for topic, names, sl in (
+        (LEFT_JOINT_STATES, LEFT_JOINT_NAMES, slice(0, 7)),
+        (RIGHT_JOINT_STATES, RIGHT_JOINT_NAMES, slice(7, 14)),
+    ):
+        pos, vel = _joint_rows(msgs[topic], names, path, topic)
+        idx = _hold(np.asarray(stamps[topic]), clock)
+        qpos[:, sl], qvel[:, sl] = pos[idx], vel[idx]
+    object_pose = None
+    if msgs.get(OBJECT_POSE):
+        poses = np.array(
+            [
+                [
+                    p.position.x,
+                    p.position.y,
+                    p.position.z,
+                    p.orientation.w,
+                    p.orientation.x,
+                    p.orientation.y,
+                    p.orientation.z,
+                ]
+                for p in (m.pose for m in msgs[OBJECT_POSE])
+            ]
+        )
+        object_pose = poses[_hold(np.asarray(stamps[OBJECT_POSE]), clock)]
+    return Episode(
+        path=path,
+        episode_id=custom.get(F.KEY_EPISODE_ID, path.name),
+        dataset=custom.get(F.KEY_DATASET, path.parent.name),
+        kind=custom.get(F.KEY_KIND, F.KIND_DEMO),
+        task=custom.get(F.KEY_TASK, ""),
+        timestamps_ns=clock,
+        qpos=qpos,
+        qvel=qvel,
+        actions=actions,
+        object_pose=object_pose,
+        custom_data=custom,
+    )
+
+
+def _info(path: Path, verify: bool) -> EpisodeInfo:
+    name = path.name
+    if not NAME_RE.fullmatch(name) or ".." in name:
+        return EpisodeInfo(name, path, error=f"{path}: not a valid episode id")
+    try:
+        custom = read_metadata(path).get("custom_data") or {}
+        length = int(custom[F.KEY_LENGTH]) if F.KEY_LENGTH in custom else None
+        if verify:
+            length = read_episode(path).length
+        elif length == 0:
+            raise EpisodeError(f"{path}: episode of length zero")
+    except (EpisodeError, ValueError) as exc:
+        return EpisodeInfo(name, path, error=str(exc))
+    return EpisodeInfo(
+        episode_id=custom.get(F.KEY_EPISODE_ID, name),
+        path=path,
+        kind=custom.get(F.KEY_KIND),
+        task=custom.get(F.KEY_TASK),
+        length=length,
+        label=custom.get(F.KEY_LABEL),
+    )
+
+
+def list_episodes(dataset_dir: Path | str, verify: bool = False) -> list[EpisodeInfo]:
+    """Catalog of the episode bags in ``dataset_dir``, sorted by id; bad ones carry ``error``.
+
+    Without ``verify`` only metadata.yaml is read (fast); with it every bag is fully read.
+    """
+    root = Path(dataset_dir)
+    if not root.is_dir():
+        raise EpisodeError(f"{root}: dataset directory does not exist")
+    infos = [_info(p, verify) for p in sorted(root.iterdir()) if p.is_dir()]
+    for info in infos:
+        if not info.ok:
+            log.warning("bad episode: %s", info.error)
+    return infos
+
+
+def load_episodes(
+    dataset_dir: Path | str,
+    episode_ids: Iterable[str] | None = None,
+    kind: str | None = None,
+) -> tuple[list[Episode], list[EpisodeInfo]]:
+    """Read the good episodes of a dataset (optionally only ``episode_ids`` / one ``kind``).
+
+    Returns ``(episodes, bad)``: unreadable bags are reported in ``bad`` and skipped. An id in
+    ``episode_ids`` that is not in the dataset is reported as bad too.
+    """
+    catalog = {info.episode_id: info for info in list_episodes(dataset_dir)}
+    wanted = list(catalog) if episode_ids is None else list(dict.fromkeys(episode_ids))
+    episodes: list[Episode] = []
+    bad: list[EpisodeInfo] = []
+    root = Path(dataset_dir)
+    for eid in wanted:
+        info = catalog.get(eid)
+        if info is None:
+            bad.append(EpisodeInfo(eid, root / eid, error=f"{root / eid}: no such episode"))
+            continue
+        if not info.ok:
+            bad.append(info)
+            continue
+        if kind is not None and info.kind != kind:
+            continue
+        try:
+            episodes.append(read_episode(info.path))
+        except EpisodeError as exc:
+            log.warning("bad episode: %s", exc)
+            bad.append(EpisodeInfo(eid, info.path, info.kind, info.task, error=str(exc)))
+    return episodes, bad
