@@ -1,0 +1,24 @@
+"""Test-session environment: a localhost-only DDS graph on a domain of its own.
+
+Set before anything imports rclpy (DESIGN.md section 6): ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+keeps discovery on loopback, ROS_DOMAIN_ID is unique per test session (derived from the pid, so
+two sessions on one machine do not see each other), ROS_LOG_DIR lives in the build tree, and the
+venv is the ament prefix.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+VENV = Path(sys.prefix)
+
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+os.environ["ROS_LOG_DIR"] = str(REPO / "build" / "ros_log")
+os.environ.setdefault("AMENT_PREFIX_PATH", str(VENV))
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+Path(os.environ["ROS_LOG_DIR"]).mkdir(parents=True, exist_ok=True)
