@@ -1,0 +1,158 @@
+"""Expert episodes and datasets of a defect mix (config/sim_tasks.yaml)."""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+import sys
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import yaml
+
+from athena_ros.sim import defects
+from athena_ros.sim.env import AlohaSim, Observation
+from athena_ros.sim.experts import build_plan, interpolate
+from athena_ros.sim.tasks import TASKS
+
+log = logging.getLogger(__name__)
+
+CONFIG_NAME = "sim_tasks.yaml"
+# Demo seeds start here, so evaluation on seeds below it never replays a demo's cube pose.
+DEMO_SEED_BASE = 1_000_000
+
+
+@dataclass
+class ExpertEpisode:
+    """One scripted demonstration: observation before each action, and the actions."""
+
+    task: str
+    seed: int
+    defect: str  # "clean" | "jitter" | "hesitation" | "sloppy" | "mode_mix"
+    observations: list[Observation]
+    actions: np.ndarray  # (T, 14) commanded targets
+    success: bool  # success predicate after the last action
+    ground_truth: dict = field(default_factory=dict)  # defect details, JSON-serializable
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+
+def default_config_path() -> str:
+    """config/sim_tasks.yaml of the source tree, else the installed share/athena_ros/config."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    candidates = [
+        os.path.join(here, "..", "..", "config", CONFIG_NAME),
+        os.path.join(sys.prefix, "share", "athena_ros", "config", CONFIG_NAME),
+    ]
+    for path in candidates:
+        if os.path.isfile(path):
+            return os.path.normpath(path)
+    raise FileNotFoundError(f"{CONFIG_NAME} not found in {candidates}")
+
+
+@functools.lru_cache(maxsize=8)
+def _load_config(path: str) -> dict[str, Any]:
+    with open(path) as f:
+        config = yaml.safe_load(f)
+    if not isinstance(config, dict) or "tasks" not in config:
+        raise ValueError(f"{path}: expected a mapping with a 'tasks' section")
+    return config
+
+
+def load_task_mix(path: str | None = None) -> dict[str, dict[str, float]]:
+    """task -> defect -> fraction, validated (known names, fractions summing to 1)."""
+    path = path or default_config_path()
+    mix: dict[str, dict[str, float]] = {}
+    for task, fractions in _load_config(path)["tasks"].items():
+        if task not in TASKS:
+            raise ValueError(f"{path}: unknown task {task!r}")
+        for defect in fractions:
+            defects.check_defect(defect)
+        total = sum(float(v) for v in fractions.values())
+        if abs(total - 1.0) > 1e-6 or min(fractions.values()) < 0:
+            raise ValueError(f"{path}: {task} fractions must be >= 0 and sum to 1, got {total}")
+        mix[task] = {d: float(fractions.get(d, 0.0)) for d in defects.DEFECTS}
+    return mix
+
+
+def load_defect_params(path: str | None = None) -> dict[str, dict[str, Any]]:
+    """defect -> strength parameters (the ``defect_params`` section)."""
+    path = path or default_config_path()
+    params = _load_config(path).get("defect_params") or {}
+    for defect in params:
+        defects.check_defect(defect)
+    return {d: dict(params.get(d) or {}) for d in defects.DEFECTS}
+
+
+def run_expert(
+    task: str,
+    seed: int,
+    defect: str = "clean",
+    sim: AlohaSim | None = None,
+    defect_params: dict | None = None,
+) -> ExpertEpisode:
+    """Reset ``task`` at ``seed``, run its scripted expert with ``defect``, record it.
+
+    ``defect_params`` are that defect's strengths; None reads them from the default config.
+    The defect's random draws depend only on (task, seed, defect).
+    """
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
+    defects.check_defect(defect)
+    params = load_defect_params()[defect] if defect_params is None else defect_params
+    sim = sim or AlohaSim()
+    obs = sim.reset(task, seed)
+    rng = np.random.default_rng([int(seed), TASKS[task].seed_salt, defects.DEFECTS.index(defect)])
+    options, truth = defects.plan_options(defect, params, rng)
+    segments = build_plan(task, sim, options)
+    segments, more = defects.edit_segments(defect, segments, params, rng, TASKS[task].max_steps)
+    truth.update(more)
+    actions = interpolate(obs.qpos, segments)
+    actions, more = defects.edit_actions(defect, actions, params, rng)
+    truth.update(more)
+    observations = []
+    for a in actions:
+        observations.append(obs)
+        obs = sim.step(a)
+    success = sim.success()
+    truth = {"defect": defect, "params": params, **truth}
+    log.debug("%s seed %d %s: %d steps, success %s", task, seed, defect, len(actions), success)
+    return ExpertEpisode(task, int(seed), defect, observations, actions, success, truth)
+
+
+def plan_dataset(
+    tasks: Sequence[str], episodes_per_task: int, mix: dict, seed: int
+) -> list[tuple[str, int, str]]:
+    """(task, seed, defect) for every episode: each task's defect counts follow its fractions
+    (largest remainder), order shuffled, deterministic for ``seed``. Episode seeds are
+    ``DEMO_SEED_BASE + 10_000 * seed + i``, distinct per task index i."""
+    rng = np.random.default_rng(int(seed))
+    plan: list[tuple[str, int, str]] = []
+    for task in tasks:
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
+        if task not in mix:
+            raise ValueError(f"no defect mix for task {task!r}")
+        names = [d for d in defects.DEFECTS if mix[task].get(d, 0.0) > 0]
+        exact = np.array([mix[task][d] for d in names]) * episodes_per_task
+        counts = np.floor(exact).astype(int)
+        for i in np.argsort(-(exact - counts), kind="stable")[: episodes_per_task - counts.sum()]:
+            counts[i] += 1
+        labels = [d for d, c in zip(names, counts, strict=True) for _ in range(c)]
+        rng.shuffle(labels)
+        base = DEMO_SEED_BASE + 10_000 * int(seed)
+        plan.extend((task, base + i, d) for i, d in enumerate(labels))
+    return plan
+
+
+def generate(plan: Sequence[tuple[str, int, str]], sim: AlohaSim | None = None,
+             defect_params: dict[str, dict[str, Any]] | None = None) -> Iterator[ExpertEpisode]:
+    """Run the planned episodes one by one (one shared sim)."""
+    sim = sim or AlohaSim()
+    params = defect_params or load_defect_params()
+    for task, episode_seed, defect in plan:
+        yield run_expert(task, episode_seed, defect, sim, params[defect])

@@ -1,0 +1,95 @@
+"""Defect injectors that make scripted demonstrations look like a real operator's.
+
+Each defect edits one stage of the expert and records what it did as ground truth:
+
+- ``jitter``: hand tremor, AR(1)-correlated Gaussian noise on every commanded arm joint and
+  gripper (the recorded actions are the noisy ones).
+- ``hesitation``: the operator stops mid-motion a few times and moves some segments slowly;
+  the task still succeeds, the episode is just longer.
+- ``sloppy``: a careless grasp, the gripper closes off the cube (horizontal offset) and/or
+  too high, then the motion goes on as if the cube were held. Sometimes it still works.
+- ``mode_mix``: the task's other valid strategy (grasp rotated 90 degrees with a higher
+  approach; for the handover, another meeting point), the multi-peak case.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from athena_ros.sim.experts import PlanOptions, Segment
+
+DEFECTS = ("clean", "jitter", "hesitation", "sloppy", "mode_mix")
+
+
+def check_defect(defect: str) -> None:
+    if defect not in DEFECTS:
+        raise ValueError(f"unknown defect {defect!r}; known: {list(DEFECTS)}")
+
+
+def plan_options(
+    defect: str, params: dict[str, Any], rng: np.random.Generator
+) -> tuple[PlanOptions, dict[str, Any]]:
+    """Planner options for ``defect`` and the ground truth they imply."""
+    check_defect(defect)
+    if defect == "sloppy":
+        radius = rng.uniform(*params["offset"])
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        height = rng.uniform(*params["height"])
+        offset = np.array([radius * np.cos(angle), radius * np.sin(angle), height])
+        return PlanOptions(grasp_offset=offset), {"grasp_offset": offset.round(5).tolist()}
+    if defect == "mode_mix":
+        return PlanOptions(mode=1), {"mode": 1}
+    return PlanOptions(), {}
+
+
+def edit_segments(
+    defect: str,
+    segments: list[Segment],
+    params: dict[str, Any],
+    rng: np.random.Generator,
+    max_steps: int,
+) -> tuple[list[Segment], dict[str, Any]]:
+    """Hesitation: pauses after random segments and slowed segments, within ``max_steps``."""
+    if defect != "hesitation":
+        return segments, {}
+    out = [Segment(s.phase, s.steps, s.target) for s in segments]
+    slowed = sorted(
+        int(i) for i in rng.choice(len(out), size=int(params["slowed_segments"]), replace=False)
+    )
+    for i in slowed:
+        out[i].steps = round(out[i].steps * float(params["slow_factor"]))
+    n_pauses = int(rng.integers(params["pauses"][0], params["pauses"][1] + 1))
+    where = sorted(int(i) for i in rng.choice(len(out) - 1, size=n_pauses, replace=False))
+    budget = max_steps - sum(s.steps for s in out)
+    pauses = []
+    for i in reversed(where):
+        steps = min(int(rng.integers(params["pause_steps"][0], params["pause_steps"][1] + 1)),
+                    budget)
+        if steps <= 0:
+            break
+        budget -= steps
+        out.insert(i + 1, Segment("pause", steps, out[i].target.copy()))
+        pauses.append({"after_phase": segments[i].phase, "steps": steps})
+    return out, {"pauses": pauses[::-1], "slowed_phases": [segments[i].phase for i in slowed]}
+
+
+def edit_actions(
+    defect: str, actions: np.ndarray, params: dict[str, Any], rng: np.random.Generator
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Jitter: ``a_t + n_t`` with ``n_t = c n_{t-1} + sqrt(1 - c^2) sigma w_t`` (stationary
+    std sigma per joint; grippers use ``gripper_std`` and stay in [0, 1])."""
+    if defect != "jitter":
+        return actions, {}
+    c = float(params["correlation"])
+    sigma = np.full(14, float(params["std"]))
+    sigma[[6, 13]] = float(params["gripper_std"])
+    white = rng.standard_normal(actions.shape) * sigma
+    noise = np.empty_like(actions)
+    noise[0] = white[0]
+    for t in range(1, len(actions)):
+        noise[t] = c * noise[t - 1] + np.sqrt(1.0 - c * c) * white[t]
+    out = actions + noise
+    out[:, [6, 13]] = np.clip(out[:, [6, 13]], 0.0, 1.0)
+    return out, {"noise_rms": float(np.sqrt(np.mean(noise[:, :6] ** 2)))}
