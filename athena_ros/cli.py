@@ -11,7 +11,9 @@ import importlib
 import sys
 
 # verb -> (module, one-line help). Add a verb by adding a line here.
-VERBS: dict[str, tuple[str, str]] = {}
+VERBS: dict[str, tuple[str, str]] = {
+    "experts": ("athena_ros.sim.cli", "success of the scripted sim experts per task"),
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
