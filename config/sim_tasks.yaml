@@ -8,15 +8,20 @@ tasks:
 
 defect_params:
   jitter:
-    std: 0.06            # rad, stationary std of the noise on each arm joint target
+    std: 0.03            # rad, stationary std of the noise on each arm joint target
     gripper_std: 0.15    # normalized gripper units
-    correlation: 0.8     # AR(1) coefficient per 20 ms step (tremor, not white noise)
+    correlation: 0.9     # AR(1) coefficient per 20 ms step (tremor, not white noise)
   hesitation:
     pauses: [1, 3]       # number of stops (inclusive range)
     pause_steps: [10, 30]  # length of each stop in 50 Hz steps
     slowed_segments: 2   # segments moved slowly
     slow_factor: 1.6     # their duration multiplier
   sloppy:
-    offset: [0.02, 0.04]   # m, horizontal distance of the closing point from the grasp point
+    offset: [0.015, 0.04] # m, horizontal distance of the closing point from the grasp point
     height: [0.0, 0.03]    # m, how much too high the gripper closes
   mode_mix: {}
+
+# Per-task updates of defect_params (the handover is more sensitive to tremor).
+task_defect_params:
+  transfer_cube:
+    jitter: {std: 0.015}

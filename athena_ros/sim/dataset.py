@@ -79,13 +79,19 @@ def load_task_mix(path: str | None = None) -> dict[str, dict[str, float]]:
     return mix
 
 
-def load_defect_params(path: str | None = None) -> dict[str, dict[str, Any]]:
-    """defect -> strength parameters (the ``defect_params`` section)."""
+def load_defect_params(path: str | None = None, task: str | None = None) -> dict[str, dict]:
+    """defect -> strength parameters: ``defect_params``, updated for ``task`` by its entry
+    in ``task_defect_params`` when there is one."""
     path = path or default_config_path()
-    params = _load_config(path).get("defect_params") or {}
-    for defect in params:
+    config = _load_config(path)
+    base = config.get("defect_params") or {}
+    overrides = ((config.get("task_defect_params") or {}).get(task) or {}) if task else {}
+    for defect in [*base, *overrides]:
         defects.check_defect(defect)
-    return {d: dict(params.get(d) or {}) for d in defects.DEFECTS}
+    params = {d: dict(base.get(d) or {}) for d in defects.DEFECTS}
+    for defect, values in overrides.items():
+        params[defect].update(values or {})
+    return params
 
 
 def run_expert(
@@ -97,13 +103,14 @@ def run_expert(
 ) -> ExpertEpisode:
     """Reset ``task`` at ``seed``, run its scripted expert with ``defect``, record it.
 
-    ``defect_params`` are that defect's strengths; None reads them from the default config.
+    ``defect_params`` are that defect's strengths; None reads the task's from the default
+    config.
     The defect's random draws depend only on (task, seed, defect).
     """
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
     defects.check_defect(defect)
-    params = load_defect_params()[defect] if defect_params is None else defect_params
+    params = load_defect_params(task=task)[defect] if defect_params is None else defect_params
     sim = sim or AlohaSim()
     obs = sim.reset(task, seed)
     rng = np.random.default_rng([int(seed), TASKS[task].seed_salt, defects.DEFECTS.index(defect)])
@@ -149,10 +156,11 @@ def plan_dataset(
     return plan
 
 
-def generate(plan: Sequence[tuple[str, int, str]], sim: AlohaSim | None = None,
-             defect_params: dict[str, dict[str, Any]] | None = None) -> Iterator[ExpertEpisode]:
-    """Run the planned episodes one by one (one shared sim)."""
+def generate(
+    plan: Sequence[tuple[str, int, str]], sim: AlohaSim | None = None, path: str | None = None
+) -> Iterator[ExpertEpisode]:
+    """Run the planned episodes one by one on one shared sim, strengths from ``path``."""
     sim = sim or AlohaSim()
-    params = defect_params or load_defect_params()
     for task, episode_seed, defect in plan:
-        yield run_expert(task, episode_seed, defect, sim, params[defect])
+        params = load_defect_params(path, task)[defect]
+        yield run_expert(task, episode_seed, defect, sim, params)

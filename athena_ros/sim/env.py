@@ -18,7 +18,9 @@ from athena_ros.sim.tasks import TASKS, TaskSpec
 
 log = logging.getLogger(__name__)
 
-ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")
+ARM_JOINTS = (
+    "waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper",
+)
 JOINT_NAMES: tuple[str, ...] = tuple(f"{arm}_{j}" for arm in assets.ARMS for j in ARM_JOINTS)
 CONTROL_HZ = 50
 GRIPPER_CLOSED = 0.01844  # finger position (m) at normalized 0

@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 OPEN, CLOSED = 1.0, 0.0
 GRASP_Z = 0.012  # grasp site above the cube centre: fingertips 1 cm above the table
 MEET = np.array([0.0, 0.5, 0.25])  # handover point of the transfer task (ACT's meet_xyz)
-MEET_ALT = np.array([0.02, 0.44, 0.20])  # the alternate strategy's handover point
+MEET_ALT = np.array([0.03, 0.5, 0.33])  # the alternate strategy: a higher handover
 HANDOVER_HOLD = 0.03  # the right arm grips the cube this far along +x from its centre
 
 
@@ -143,9 +143,15 @@ class Planner:
 
     def pick(self, arm: str, cube: np.ndarray) -> np.ndarray:
         """Open, approach above the cube, descend, close: returns the grasp frame."""
-        rot = top_down(arm, self.opt.mode if self.sim.task != "transfer_cube" else 0)
+        mode = self.opt.mode if self.sim.task != "transfer_cube" else 0
+        rot = top_down(arm, mode)
         grasp = cube + np.array([0.0, 0.0, GRASP_Z]) + self.opt.grasp_offset
-        above = 0.09 if self.opt.mode == 0 else 0.13
+        above = 0.09 if mode == 0 else 0.13
+        if mode == 1:  # seed the IK with the unrotated grasp: the wrist turns from there
+            k = assets.ARMS.index(arm)
+            self.q[7 * k : 7 * k + 6] = self.ik.solve(
+                arm, self.q[7 * k : 7 * k + 6], grasp + [0, 0, above], top_down(arm, 0)
+            )
         self.grip("open", 10, **{arm: OPEN})
         self.move("approach", 35, **{arm: (grasp + [0, 0, above], rot)})
         self.move("descend", 25, **{arm: (grasp, rot)})
