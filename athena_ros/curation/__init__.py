@@ -1,0 +1,1 @@
+"""Demo selection at a filtering ratio and the trajectory baselines of App. B.3."""

@@ -1,0 +1,183 @@
+"""Configuration of every influence stage: one dataclass per stage, each field self-documenting.
+
+Fields carry ``metadata={"help": ...}`` (Kronfluence style) so a CLI or a node can print them.
+``InfluenceConfig.from_yaml`` loads ``config/influence.yaml``; unknown keys are an error.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+def _help(text: str) -> dict[str, str]:
+    return {"help": text}
+
+
+@dataclass
+class ProjectionConfig:
+    """Kronecker projection of Eq. 5: one seeded Gaussian pair (P_in, P_out) per projected layer."""
+
+    k_in: int = field(default=32, metadata=_help("Columns of P_in (projected input activations)."))
+    k_out: int = field(default=32, metadata=_help("Columns of P_out (projected output errors)."))
+    layers: list[str] = field(
+        default_factory=lambda: ["*"],
+        metadata=_help(
+            "fnmatch patterns over module names (model.named_modules()) selecting the nn.Linear "
+            "layers to project; '*' selects every nn.Linear."
+        ),
+    )
+    exclude: list[str] = field(
+        default_factory=list, metadata=_help("fnmatch patterns removed from the selection.")
+    )
+    seed: int = field(default=0, metadata=_help("Seed of the projection matrices."))
+
+    def feature_dim(self, n_layers: int) -> int:
+        """P = n_layers * k_in * k_out."""
+        return n_layers * self.k_in * self.k_out
+
+
+@dataclass
+class FeaturizeConfig:
+    """Per-sample gradient featurization (Eq. 5) over both objectives of App. A.1."""
+
+    num_draws: int = field(
+        default=4, metadata=_help("M: (tau, eps) Monte-Carlo draws per sample (App. A.1).")
+    )
+    batch_size: int = field(
+        default=64, metadata=_help("Samples per backward pass (batches never cross episodes).")
+    )
+    seed: int = field(
+        default=0,
+        metadata=_help("Noise seed; a sample's draws are seeded by (seed, crc32(sample_id))."),
+    )
+    dtype: str = field(
+        default="float32", metadata=_help("Storage dtype of features: float32 or float64.")
+    )
+
+
+@dataclass
+class StoreConfig:
+    """On-disk feature store (resumable; features streamed in row blocks)."""
+
+    root: str = field(
+        default="build/influence/features", metadata=_help("Directory of the feature store.")
+    )
+    block_rows: int = field(
+        default=8192, metadata=_help("Rows of G per streamed block (bounds memory).")
+    )
+
+
+@dataclass
+class HessianConfig:
+    """Damped Gauss-Newton inverse: RTA (Eq. 6) or the dense reference (Eq. 3)."""
+
+    method: str = field(
+        default="rta", metadata=_help("'rta' (Eq. 6, randomized truncation) or 'dense' (Eq. 3).")
+    )
+    rank: int = field(default=128, metadata=_help("r: retained spectral components of G."))
+    oversampling: int = field(
+        default=16, metadata=_help("Extra random directions of the range finder (r + p).")
+    )
+    power_iters: int = field(
+        default=1, metadata=_help("Power (subspace) iterations on G^T G, one pass over G each.")
+    )
+    damping: float | None = field(
+        default=None,
+        metadata=_help("lambda; null applies the rule damping_scale * trace(G^T G) / P."),
+    )
+    damping_scale: float = field(
+        default=0.1,
+        metadata=_help("Rule for lambda: this fraction of the mean eigenvalue of G^T G."),
+    )
+    complement: bool = field(
+        default=False,
+        metadata=_help(
+            "Add the exact inverse on the complement of span(V_r): "
+            "(1/lambda)(phi_te.phi_tr - phi~_te.phi~_tr)."
+        ),
+    )
+    seed: int = field(default=0, metadata=_help("Seed of the range finder's test matrix."))
+    dtype: str = field(
+        default="float32",
+        metadata=_help("Dtype of the streamed products G_b^T (G_b Q); small matrices use float64."),
+    )
+
+
+@dataclass
+class MIIConfig:
+    """Scores of Sec. 4.2: MII (Prop. 4.1, Alg. 1), Global (Eq. 2) or local only."""
+
+    method: str = field(
+        default="mii",
+        metadata=_help("'mii' (Prop. 4.1), 'global' (Eq. 2, one ranking) or 'local' (own task)."),
+    )
+    epsilon: float = field(
+        default=1e-3, metadata=_help("Utility floor eps in u = max(eps, 1 - rank / n).")
+    )
+
+
+@dataclass
+class CurationConfig:
+    """Selection at a filtering ratio and the baselines of App. B.3."""
+
+    rho: float = field(
+        default=0.1, metadata=_help("Filtering ratio: fraction of demos REMOVED (paper).")
+    )
+    seed: int = field(default=0, metadata=_help("Seed of the Random baseline."))
+    tss_gamma: float = field(default=1.0, metadata=_help("TSS gripper weight gamma (App. B.3)."))
+    tss_aggregate: str = field(
+        default="mean", metadata=_help("TSS frame-to-demo aggregation: 'mean' or 'sum'.")
+    )
+    resample_length: int = field(
+        default=100, metadata=_help("Distillation: frames each demo is resampled to.")
+    )
+
+
+@dataclass
+class InfluenceConfig:
+    """All stages together, as in ``config/influence.yaml``."""
+
+    projection: ProjectionConfig = field(
+        default_factory=ProjectionConfig, metadata=_help("Kronecker projection (Eq. 5).")
+    )
+    featurize: FeaturizeConfig = field(
+        default_factory=FeaturizeConfig, metadata=_help("Per-sample featurization.")
+    )
+    store: StoreConfig = field(default_factory=StoreConfig, metadata=_help("Feature store."))
+    hessian: HessianConfig = field(
+        default_factory=HessianConfig, metadata=_help("Inverse-Hessian stage (Eq. 3 / 6).")
+    )
+    mii: MIIConfig = field(default_factory=MIIConfig, metadata=_help("Scoring (Sec. 4.2)."))
+    curation: CurationConfig = field(
+        default_factory=CurationConfig, metadata=_help("Selection and baselines.")
+    )
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> InfluenceConfig:
+        """Build from a nested dict; unknown sections or keys raise ``ValueError``."""
+        kwargs: dict[str, Any] = {}
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        for section, values in (data or {}).items():
+            if section not in fields:
+                raise ValueError(f"unknown config section {section!r}; known: {sorted(fields)}")
+            kwargs[section] = _build(fields[section].default_factory, values or {}, section)
+        return cls(**kwargs)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> InfluenceConfig:
+        """Load ``path`` (YAML mapping section -> field -> value)."""
+        with open(path, encoding="utf-8") as fh:
+            return cls.from_dict(yaml.safe_load(fh) or {})
+
+
+def _build(factory: Any, values: dict[str, Any], section: str) -> Any:
+    known = {f.name for f in dataclasses.fields(factory)}
+    unknown = set(values) - known
+    if unknown:
+        raise ValueError(f"unknown key(s) {sorted(unknown)} in config section {section!r}")
+    return factory(**values)

@@ -1,0 +1,268 @@
+"""Kronecker-compressed per-sample gradient featurization (Eq. 5, App. A.2, after LoGRA).
+
+For a projected ``nn.Linear`` layer with input activations x (d_in, augmented by a constant 1
+when the layer has a bias, so the bias gradient is covered too) and back-propagated errors
+delta (d_out), the per-sample weight gradient is ``sum_t delta_t x_t^T`` over tokens t and the
+M (tau, eps) draws. Its projection with ``Omega = P_in ⊗ P_out`` is computed from projected
+factors only::
+
+    phi^l = vec( P_out^T (sum_t delta_t x_t^T) P_in ) = sum_t (P_in^T x_t) ⊗ (P_out^T delta_t)
+
+and the layer blocks are concatenated into ``phi in R^P``, ``P = L * k_in * k_out``. Feature
+index ``a * k_out + c`` pairs column a of P_in with column c of P_out (the column-major
+``vec`` of App. A.2). The D-dimensional gradient is never formed: a forward hook projects x,
+and ``torch.autograd.grad`` of the summed per-sample objective with respect to the layer
+outputs yields delta (weight gradients are not computed at all).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import logging
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .adapter import InfluenceAdapter, Sample, draw_noise, keyed_rng, objective_fn
+from .config import FeaturizeConfig, ProjectionConfig
+from .store import FeatureStore
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ProjectedLayer:
+    """One projected layer and its seeded Gaussian factors (entries N(0, 1/k))."""
+
+    name: str
+    module: torch.nn.Linear
+    p_in: torch.Tensor  # (d_in + has_bias, k_in); the last row multiplies the bias input 1
+    p_out: torch.Tensor  # (d_out, k_out)
+
+    @property
+    def has_bias(self) -> bool:
+        return self.module.bias is not None
+
+    @property
+    def feature_dim(self) -> int:
+        return self.p_in.shape[1] * self.p_out.shape[1]
+
+    def project_input(self, x: torch.Tensor, batch: int) -> torch.Tensor:
+        """(B, T, k_in): P_in^T [x; 1] for every token of every sample."""
+        x = _per_sample(x, batch, self.name, "input")
+        d_in = self.module.in_features
+        xp = x @ self.p_in[:d_in]
+        return xp + self.p_in[d_in] if self.has_bias else xp
+
+
+def _per_sample(t: torch.Tensor, batch: int, name: str, what: str) -> torch.Tensor:
+    if t.dim() == 0 or t.shape[0] % batch:
+        raise ValueError(
+            f"layer {name!r}: {what} of shape {tuple(t.shape)} does not have the batch of "
+            f"{batch} samples on its leading dimension (see influence.adapter contract)"
+        )
+    return t.reshape(batch, -1, t.shape[-1])
+
+
+def select_layers(
+    model: torch.nn.Module, cfg: ProjectionConfig
+) -> list[tuple[str, torch.nn.Linear]]:
+    """The ``nn.Linear`` modules whose names match ``cfg.layers`` and not ``cfg.exclude``."""
+    chosen = [
+        (name, mod)
+        for name, mod in model.named_modules()
+        if isinstance(mod, torch.nn.Linear)
+        and any(fnmatch.fnmatchcase(name, p) for p in cfg.layers)
+        and not any(fnmatch.fnmatchcase(name, p) for p in cfg.exclude)
+    ]
+    if not chosen:
+        linears = [n for n, m in model.named_modules() if isinstance(m, torch.nn.Linear)]
+        raise ValueError(
+            f"no projectable layer: patterns {cfg.layers} (exclude {cfg.exclude}) match no "
+            f"nn.Linear of {type(model).__name__}; its nn.Linear modules are {linears or 'none'}"
+        )
+    return chosen
+
+
+def make_projections(model: torch.nn.Module, cfg: ProjectionConfig) -> list[ProjectedLayer]:
+    """Seeded (P_in, P_out) per selected layer; seeds depend on (cfg.seed, layer name) only."""
+    layers = []
+    for name, mod in select_layers(model, cfg):
+        rng = keyed_rng(cfg.seed, name)
+        d_in = mod.in_features + (mod.bias is not None)
+        p_in = torch.from_numpy(rng.standard_normal((d_in, cfg.k_in)) / cfg.k_in**0.5)
+        p_out = torch.from_numpy(rng.standard_normal((mod.out_features, cfg.k_out)))
+        p_out /= cfg.k_out**0.5
+        w = mod.weight
+        layers.append(
+            ProjectedLayer(
+                name,
+                mod,
+                p_in.to(device=w.device, dtype=w.dtype),
+                p_out.to(device=w.device, dtype=w.dtype),
+            )
+        )
+    return layers
+
+
+def coverage(model: torch.nn.Module, layers: Sequence[ProjectedLayer]) -> tuple[int, int]:
+    """(parameters in projected layers, all trainable parameters) of ``model``."""
+    covered = sum(p.numel() for layer in layers for p in layer.module.parameters(recurse=False))
+    total = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    return covered, max(total, covered)
+
+
+class KroneckerFeaturizer:
+    """Per-sample projected gradients phi (Eq. 5) of an adapter's objectives."""
+
+    def __init__(self, model: torch.nn.Module, cfg: ProjectionConfig) -> None:
+        self.model = model
+        self.cfg = cfg
+        self.layers = make_projections(model, cfg)
+        self.feature_dim = sum(layer.feature_dim for layer in self.layers)
+        covered, total = coverage(model, self.layers)
+        uncovered = [
+            n
+            for n, m in model.named_modules()
+            if any(p.requires_grad for p in m.parameters(recurse=False))
+            and all(m is not layer.module for layer in self.layers)
+        ]
+        logger.info(
+            "projecting %d layers, P=%d; projected layers hold %d of %d parameters (%.2f%%)%s",
+            len(self.layers),
+            self.feature_dim,
+            covered,
+            total,
+            100.0 * covered / total,
+            f"; not projected: {', '.join(uncovered)}" if uncovered else "",
+        )
+
+    def features(
+        self,
+        adapter: InfluenceAdapter,
+        samples: Sequence[Sample],
+        objective: str,
+        num_draws: int,
+        seed: int,
+    ) -> torch.Tensor:
+        """(B, P) features of ``samples`` for ``objective``, noise drawn by ``draw_noise``."""
+        fn = objective_fn(adapter, objective)
+        batch = adapter.collate(samples)
+        w = self.layers[0].module.weight
+        tau, eps = draw_noise(
+            [s.sample_id for s in samples], num_draws, tuple(adapter.noise_shape), seed,
+            dtype=w.dtype, device=w.device,
+        )
+        b = len(samples)
+        records: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in self.layers]
+
+        def hook(idx: int):
+            def fwd(module: torch.nn.Module, inputs: tuple[Any, ...], output: torch.Tensor):
+                records[idx].append((self.layers[idx].project_input(inputs[0], b), output))
+
+            return fwd
+
+        was_training = self.model.training
+        frozen = [p for layer in self.layers for p in layer.module.parameters(recurse=False)
+                  if not p.requires_grad]
+        handles = [
+            layer.module.register_forward_hook(hook(i)) for i, layer in enumerate(self.layers)
+        ]
+        try:
+            self.model.eval()
+            for p in frozen:
+                p.requires_grad_(True)
+            with torch.enable_grad():
+                values = fn(batch, tau, eps)
+                if values.shape != (b,):
+                    raise ValueError(
+                        f"{objective} returned shape {tuple(values.shape)}; expected ({b},)"
+                    )
+                silent = [self.layers[i].name for i, r in enumerate(records) if not r]
+                if silent:
+                    raise ValueError(
+                        f"projected layer(s) {silent} were not called as modules during "
+                        f"{objective} (e.g. weights used functionally); exclude them"
+                    )
+                outputs = [out for rec in records for _, out in rec]
+                grads = torch.autograd.grad(values.sum(), outputs, allow_unused=True)
+        finally:
+            for h in handles:
+                h.remove()
+            for p in frozen:
+                p.requires_grad_(False)
+            self.model.train(was_training)
+        feats = []
+        it = iter(grads)
+        for layer, rec in zip(self.layers, records, strict=True):
+            acc = torch.zeros(b, layer.p_in.shape[1], layer.p_out.shape[1], dtype=w.dtype,
+                              device=w.device)
+            for xp, _ in rec:
+                g = next(it)
+                if g is not None:
+                    dp = _per_sample(g, b, layer.name, "output error") @ layer.p_out
+                    acc += torch.einsum("bti,bto->bio", xp.detach(), dp)
+            feats.append(acc.reshape(b, -1))
+        out = torch.cat(feats, dim=1)
+        if not torch.isfinite(out).all():
+            bad = [s.sample_id for s, ok in zip(samples, torch.isfinite(out).all(1), strict=True)
+                   if not ok]
+            raise FloatingPointError(f"non-finite {objective} features for samples {bad[:5]}")
+        return out
+
+
+EpisodeSource = Mapping[str, Any] | Iterable[tuple[str, Sequence[Sample]]]
+
+
+def _episode_stream(adapter: InfluenceAdapter, episodes: EpisodeSource):
+    if isinstance(episodes, Mapping):
+        for eid, ep in episodes.items():
+            yield str(eid), lambda ep=ep: adapter.episode_samples(ep)
+    else:
+        for eid, samples in episodes:
+            yield str(eid), lambda samples=samples: list(samples)
+
+
+def featurize_episodes(
+    adapter: InfluenceAdapter,
+    episodes: EpisodeSource,
+    objective: str,
+    store: FeatureStore,
+    featurizer: KroneckerFeaturizer,
+    cfg: FeaturizeConfig,
+) -> list[str]:
+    """Featurize every episode not yet in ``store``; returns all episode ids, in order.
+
+    ``episodes`` maps episode_id -> episode (samples from ``adapter.episode_samples``) or is an
+    iterable of (episode_id, samples). Batches of ``cfg.batch_size`` never cross episodes, so
+    a resumed run forms the same batches and writes identical features.
+    """
+    ids: list[str] = []
+    done = skipped = 0
+    dtype = np.dtype(cfg.dtype)
+    total = len(episodes) if isinstance(episodes, Mapping) else None
+    stream = _episode_stream(adapter, episodes)
+    for eid, get_samples in tqdm(stream, total=total, desc=f"featurize {objective}", unit="ep"):
+        ids.append(eid)
+        if store.has(eid):
+            skipped += 1
+            continue
+        samples = get_samples()
+        if not samples:
+            raise ValueError(f"episode {eid!r} has no samples")
+        rows = []
+        for start in range(0, len(samples), cfg.batch_size):
+            chunk = samples[start : start + cfg.batch_size]
+            rows.append(
+                featurizer.features(adapter, chunk, objective, cfg.num_draws, cfg.seed)
+                .detach().cpu().numpy().astype(dtype, copy=False)
+            )
+        store.put(eid, [s.sample_id for s in samples], np.concatenate(rows))
+        done += 1
+    logger.info("featurized %d episodes (%s), %d already in the store %s",
+                done, objective, skipped, store.path)
+    return ids

@@ -1,0 +1,79 @@
+"""End to end: demos and labeled rollouts -> features -> Hessian stage -> S[j, i] -> scores.
+
+The one call the curator node and ``athena-ros curate`` need (DESIGN.md section 1).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from .adapter import InfluenceAdapter
+from .config import InfluenceConfig
+from .featurize import EpisodeSource, KroneckerFeaturizer, featurize_episodes
+from .mii import DemoScores, demo_scores
+from .rta import RTA, DenseInverse, fit_hessian
+from .score import episode_scores_from_stores
+from .store import FeatureStore, checkpoint_hash
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass
+class InfluenceResult:
+    demo_ids: list[str]
+    rollout_ids: list[str]
+    s: np.ndarray  # (m, n) S[j, i], rollouts x demos
+    lengths: np.ndarray  # (n,) H_i
+    scores: DemoScores
+    hessian: RTA | DenseInverse
+
+
+def compute_influence(
+    adapter: InfluenceAdapter,
+    demos: EpisodeSource,
+    rollouts: EpisodeSource,
+    demo_tasks: Mapping[str, str],
+    rollout_tasks: Mapping[str, str],
+    returns: Mapping[str, int],
+    cfg: InfluenceConfig,
+    checkpoint: str | None = None,
+) -> InfluenceResult:
+    """Score every demo against the labeled rollouts (Eq. 2 / Prop. 4.1 per ``cfg.mii``).
+
+    ``returns`` maps rollout id -> +1 (success) / -1 (failure). ``checkpoint`` keys the
+    feature store (default: ``checkpoint_hash(adapter.model)``).
+    """
+    featurizer = KroneckerFeaturizer(adapter.model, cfg.projection)
+    ckpt = checkpoint or checkpoint_hash(adapter.model)
+
+    def store(objective: str) -> FeatureStore:
+        return FeatureStore(cfg.store.root, ckpt, objective, cfg.projection, cfg.featurize,
+                            featurizer.feature_dim)
+
+    train, test = store("training_loss"), store("test_quantity")
+    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer, cfg.featurize)
+    rollout_ids = featurize_episodes(adapter, rollouts, "test_quantity", test, featurizer,
+                                     cfg.featurize)
+    missing = [e for e in rollout_ids if e not in returns] + [
+        e for e in demo_ids if e not in demo_tasks] + [
+        e for e in rollout_ids if e not in rollout_tasks]
+    if missing:
+        raise ValueError(f"episodes without a task or return label: {missing[:5]}")
+    hessian = fit_hessian(lambda: train.iter_blocks(demo_ids, cfg.store.block_rows), cfg.hessian)
+    s = episode_scores_from_stores(hessian, test, rollout_ids, train, demo_ids)
+    lengths = np.array([train.rows(e).shape[0] for e in demo_ids], dtype=np.float64)
+    scores = demo_scores(
+        s,
+        np.array([returns[e] for e in rollout_ids], dtype=np.float64),
+        lengths,
+        [demo_tasks[e] for e in demo_ids],
+        [rollout_tasks[e] for e in rollout_ids],
+        cfg.mii,
+    )
+    logger.info("scored %d demos against %d rollouts (%s)", len(demo_ids), len(rollout_ids),
+                cfg.mii.method)
+    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian)

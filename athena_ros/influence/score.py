@@ -1,0 +1,64 @@
+"""Episode-level influence ``S[j, i]`` and performance influence (Eq. 2).
+
+The RTA/dense score is bilinear in (phi_te, phi_tr), so the sum over timestep pairs of
+rollout j and demo i collapses onto per-episode summed features (DESIGN.md section 2)::
+
+    S[j, i] = sum_{z^ in tau_j} sum_{z in xi_i} psi(z^, z) = Phi_j^T M Phi_i,
+
+with ``M`` the damped inverse of Eq. 3 or its rank-r truncation of Eq. 6, costing
+O((m + n) P r) instead of O(N_te N_tr). Sign convention as Eq. 3/6 (no minus sign).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .rta import RTA, DenseInverse
+from .store import FeatureStore
+
+
+def episode_scores(
+    hessian: RTA | DenseInverse, phi_rollouts: np.ndarray, phi_demos: np.ndarray
+) -> np.ndarray:
+    """(m, n) ``S[j, i]`` from summed rollout (test quantity) and demo (training loss) features."""
+    for name, a in (("rollout", phi_rollouts), ("demo", phi_demos)):
+        if not np.isfinite(a).all():
+            raise FloatingPointError(f"non-finite (NaN/Inf) values in the {name} features")
+    return hessian.score(phi_rollouts, phi_demos)
+
+
+def episode_scores_from_stores(
+    hessian: RTA | DenseInverse,
+    rollout_store: FeatureStore,
+    rollout_ids: Sequence[str],
+    demo_store: FeatureStore,
+    demo_ids: Sequence[str],
+) -> np.ndarray:
+    """``episode_scores`` over the summed features held in two feature stores."""
+    return episode_scores(hessian, rollout_store.summed(rollout_ids), demo_store.summed(demo_ids))
+
+
+def check_returns(returns: np.ndarray) -> np.ndarray:
+    """Rollout returns R(tau_j) as float array; each must be +1 (success) or -1 (failure)."""
+    r = np.asarray(returns, dtype=np.float64)
+    if r.ndim != 1 or not np.isin(r, (-1.0, 1.0)).all():
+        raise ValueError(f"rollout returns must be a 1-D array of +1/-1, got {returns!r}")
+    return r
+
+
+def check_lengths(lengths: np.ndarray, n: int) -> np.ndarray:
+    h = np.asarray(lengths, dtype=np.float64)
+    if h.shape != (n,) or (h <= 0).any():
+        raise ValueError(f"demo lengths H_i must be {n} positive numbers, got {lengths!r}")
+    return h
+
+
+def performance_influence(s: np.ndarray, returns: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Eq. 2: ``(1/m) sum_j R(tau_j) S[j, i] / H_i`` for every demo i; s is (m, n)."""
+    r = check_returns(returns)
+    if s.ndim != 2 or s.shape[0] != r.shape[0] or s.shape[0] == 0:
+        raise ValueError(f"S has shape {s.shape}; expected ({r.shape[0]} rollouts, n demos)")
+    h = check_lengths(lengths, s.shape[1])
+    return (r @ s) / (s.shape[0] * h)

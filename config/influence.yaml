@@ -1,0 +1,36 @@
+# ATHENA influence engine: every stage's configuration (athena_ros.influence.config).
+# Load with InfluenceConfig.from_yaml("config/influence.yaml"); each key is documented in the
+# dataclass field's help text.
+projection:          # Kronecker projection, Eq. 5
+  k_in: 32           # columns of P_in per layer
+  k_out: 32          # columns of P_out per layer; P = layers * k_in * k_out
+  layers: ["*"]      # fnmatch patterns over module names selecting nn.Linear layers
+  exclude: []
+  seed: 0
+featurize:
+  num_draws: 4       # M (tau, eps) draws per sample, App. A.1
+  batch_size: 64     # samples per backward pass (never crossing episodes)
+  seed: 0            # per-sample noise from (seed, crc32(sample_id))
+  dtype: float32     # storage dtype of features
+store:
+  root: build/influence/features
+  block_rows: 8192   # rows of G per streamed block
+hessian:
+  method: rta        # rta (Eq. 6) or dense (Eq. 3)
+  rank: 128          # r
+  oversampling: 16   # p
+  power_iters: 1     # q
+  damping: null      # null -> damping_scale * trace(G^T G) / P
+  damping_scale: 0.1
+  complement: false  # add (1/lambda)(phi_te.phi_tr - phi~_te.phi~_tr)
+  seed: 0
+  dtype: float32
+mii:
+  method: mii        # mii (Prop. 4.1), global (Eq. 2) or local
+  epsilon: 0.001     # utility floor
+curation:
+  rho: 0.1           # fraction of demos removed
+  seed: 0            # Random baseline
+  tss_gamma: 1.0
+  tss_aggregate: mean
+  resample_length: 100

@@ -1,0 +1,107 @@
+"""Feature store: resume after an interruption, invalidation on a changed checkpoint, blocks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from test_influence_adapters import make_setup
+
+from athena_ros.influence.config import FeaturizeConfig, ProjectionConfig
+from athena_ros.influence.featurize import KroneckerFeaturizer, featurize_episodes
+from athena_ros.influence.store import FeatureStore, checkpoint_hash
+
+PROJ = ProjectionConfig(k_in=3, k_out=2, seed=4)
+FEAT = FeaturizeConfig(num_draws=2, batch_size=2, seed=3, dtype="float64")
+
+
+class _Crash(RuntimeError):
+    pass
+
+
+class _CrashingAdapter:
+    """Delegates to an adapter and raises on the n-th collate call (a simulated kill)."""
+
+    def __init__(self, inner, crash_at: int) -> None:
+        self.inner, self.calls, self.crash_at = inner, 0, crash_at
+        self.model, self.noise_shape = inner.model, inner.noise_shape
+
+    def episode_samples(self, ep):
+        return self.inner.episode_samples(ep)
+
+    def collate(self, samples):
+        self.calls += 1
+        if self.calls == self.crash_at:
+            raise _Crash("killed")
+        return self.inner.collate(samples)
+
+    def training_loss(self, *a):
+        return self.inner.training_loss(*a)
+
+    def test_quantity(self, *a):
+        return self.inner.test_quantity(*a)
+
+
+def _store(root, model, feat):
+    return FeatureStore(root, checkpoint_hash(model), "training_loss", PROJ, FEAT,
+                        feat.feature_dim)
+
+
+def test_interrupted_run_resumes_with_identical_results(tmp_path):
+    adapter, episodes = make_setup("seq")
+    feat = KroneckerFeaturizer(adapter.model, PROJ)
+    ref = _store(tmp_path / "ref", adapter.model, feat)
+    featurize_episodes(adapter, episodes, "training_loss", ref, feat, FEAT)
+
+    store = _store(tmp_path / "run", adapter.model, feat)
+    crashing = _CrashingAdapter(adapter, crash_at=4)  # ep0: 2 batches, ep1: 2 batches
+    with pytest.raises(_Crash):
+        featurize_episodes(crashing, episodes, "training_loss", store, feat, FEAT)
+    assert store.episode_ids() == ["ep0"]
+    counting = _CrashingAdapter(adapter, crash_at=-1)
+    ids = featurize_episodes(counting, episodes, "training_loss", store, feat, FEAT)
+    assert ids == ["ep0", "ep1", "ep2"] and store.episode_ids() == ids
+    assert counting.calls == 2 + 3  # ep1 (4 samples) and ep2 (5 samples) only
+    for eid in ids:
+        assert np.array_equal(store.rows(eid), ref.rows(eid))
+        assert store.sample_ids(eid) == ref.sample_ids(eid)
+
+
+def test_changed_checkpoint_invalidates(tmp_path):
+    adapter, episodes = make_setup("mlp")
+    feat = KroneckerFeaturizer(adapter.model, PROJ)
+    old = _store(tmp_path, adapter.model, feat)
+    featurize_episodes(adapter, episodes, "training_loss", old, feat, FEAT)
+    with torch.no_grad():
+        adapter.model.fc1.weight.add_(0.1)
+    new = _store(tmp_path, adapter.model, feat)
+    assert new.path != old.path and new.episode_ids() == []
+    featurize_episodes(adapter, episodes, "training_loss", new, feat, FEAT)
+    assert not np.allclose(new.rows("ep0"), old.rows("ep0"))
+    reopened = _store(tmp_path, adapter.model, feat)
+    assert reopened.path == new.path and reopened.episode_ids() == ["ep0", "ep1", "ep2"]
+
+
+def test_row_blocks_and_summed_features(tmp_path):
+    adapter, episodes = make_setup("mlp")
+    feat = KroneckerFeaturizer(adapter.model, PROJ)
+    store = _store(tmp_path, adapter.model, feat)
+    ids = featurize_episodes(adapter, episodes, "training_loss", store, feat, FEAT)
+    blocks = list(store.iter_blocks(ids, block_rows=5))
+    assert [b.shape[0] for b in blocks] == [5, 5, 2]  # 3 + 4 + 5 rows
+    np.testing.assert_array_equal(np.concatenate(blocks),
+                                  np.concatenate([store.rows(e) for e in ids]))
+    np.testing.assert_allclose(store.summed(ids)[1], store.rows("ep1").sum(axis=0))
+    assert store.num_rows(ids) == 12
+
+
+def test_non_finite_rows_are_rejected_with_the_episode(tmp_path):
+    store = FeatureStore(tmp_path, "abc", "training_loss", PROJ, FEAT, 4)
+    rows = np.ones((2, 4))
+    rows[1, 2] = np.nan
+    with pytest.raises(FloatingPointError, match="episode 'bad'"):
+        store.put("bad", ["bad:0", "bad:1"], rows)
+    with pytest.raises(ValueError, match="expected"):
+        store.put("short", ["s:0"], np.ones((1, 3)))
+    with pytest.raises(KeyError, match="not in feature store"):
+        store.rows("missing")
