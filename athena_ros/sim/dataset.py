@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import logging
 import os
 import sys
@@ -54,7 +53,6 @@ def default_config_path() -> str:
     raise FileNotFoundError(f"{CONFIG_NAME} not found in {candidates}")
 
 
-@functools.lru_cache(maxsize=8)
 def _load_config(path: str) -> dict[str, Any]:
     with open(path) as f:
         config = yaml.safe_load(f)

@@ -1,0 +1,124 @@
+"""Scripted experts, defects, task mix and dataset plans, and the `experts` verb."""
+
+from __future__ import annotations
+
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
+
+import numpy as np
+import pytest
+
+from athena_ros.cli import main
+from athena_ros.sim import (
+    DEFECTS,
+    TASKS,
+    AlohaSim,
+    load_defect_params,
+    load_task_mix,
+    plan_dataset,
+    run_expert,
+)
+
+
+@pytest.fixture(scope="module")
+def sim() -> AlohaSim:
+    return AlohaSim()
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_clean_expert_succeeds(sim, task):
+    for seed in (0, 1, 2):
+        episode = run_expert(task, seed, sim=sim)
+        assert episode.success, f"{task} seed {seed}"
+        assert len(episode.observations) == len(episode.actions) <= TASKS[task].max_steps
+        assert episode.actions.shape[1] == 14
+        assert episode.ground_truth["defect"] == "clean"
+        # success is checkable in closed loop: the sim says so after the last step
+        assert sim.success()
+
+
+def test_same_seed_same_arrays(sim):
+    a = run_expert("lift_left", 11, "jitter", sim)
+    b = run_expert("lift_left", 11, "jitter", AlohaSim())
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(
+        np.stack([o.vector() for o in a.observations]),
+        np.stack([o.vector() for o in b.observations]),
+    )
+    assert a.ground_truth == b.ground_truth
+
+
+def test_defects(sim):
+    clean = run_expert("lift_right", 5, "clean", sim)
+    jitter = run_expert("lift_right", 5, "jitter", sim)
+    assert jitter.actions.shape == clean.actions.shape
+    assert 0.005 < np.sqrt(np.mean((jitter.actions - clean.actions)[:, 7:13] ** 2)) < 0.1
+    assert jitter.ground_truth["noise_rms"] > 0
+
+    slow = run_expert("lift_right", 5, "hesitation", sim)
+    assert slow.success and len(slow) > len(clean)
+    assert slow.ground_truth["pauses"]
+
+    sloppy = run_expert("lift_right", 5, "sloppy", sim)
+    offset = np.array(sloppy.ground_truth["grasp_offset"])
+    lo, hi = load_defect_params()["sloppy"]["offset"]
+    assert lo <= np.linalg.norm(offset[:2]) <= hi
+
+    mode = run_expert("lift_right", 5, "mode_mix", sim)
+    assert mode.success and mode.ground_truth["mode"] == 1
+    # the other strategy turns the wrist by a quarter turn at the grasp
+    assert abs(abs(mode.actions[70, 12] - clean.actions[70, 12]) - np.pi / 2) < 0.3
+
+
+def test_sloppy_grasps_often_fail(sim):
+    results = [run_expert("lift_right", s, "sloppy", sim).success for s in range(8)]
+    assert 0 < sum(results) < len(results)
+
+
+def test_bad_input(sim):
+    with pytest.raises(ValueError, match="unknown task"):
+        run_expert("juggle", 0, sim=sim)
+    with pytest.raises(ValueError, match="unknown defect"):
+        run_expert("lift_right", 0, "tired", sim=sim)
+
+
+def test_task_mix_and_plan(tmp_path):
+    mix = load_task_mix()
+    assert set(mix) == set(TASKS)
+    for fractions in mix.values():
+        assert set(fractions) == set(DEFECTS) and sum(fractions.values()) == pytest.approx(1)
+    plan = plan_dataset(["lift_right", "transfer_cube"], 10, mix, seed=3)
+    assert plan == plan_dataset(["lift_right", "transfer_cube"], 10, mix, seed=3)
+    assert plan != plan_dataset(["lift_right", "transfer_cube"], 10, mix, seed=4)
+    assert len(plan) == 20 and len({(t, s) for t, s, _ in plan}) == 20
+    lift = [d for t, _, d in plan if t == "lift_right"]
+    for defect, fraction in mix["lift_right"].items():
+        assert lift.count(defect) == round(fraction * 10)
+    with pytest.raises(ValueError, match="unknown task"):
+        plan_dataset(["juggle"], 1, mix, 0)
+
+    bad = tmp_path / "mix.yaml"
+    bad.write_text("tasks:\n  lift_right: {clean: 0.5, jitter: 0.2}\n")
+    with pytest.raises(ValueError, match="sum to 1"):
+        load_task_mix(str(bad))
+    bad.write_text("tasks:\n  lift_right: {clean: 0.5, wobble: 0.5}\n")
+    with pytest.raises(ValueError, match="unknown defect"):
+        load_task_mix(str(bad))
+
+
+def test_task_specific_strengths():
+    assert (
+        load_defect_params(task="transfer_cube")["jitter"]["std"]
+        < load_defect_params()["jitter"]["std"]
+    )
+
+
+def test_experts_verb(tmp_path, capsys):
+    out = tmp_path / "experts.json"
+    assert main(["experts", "--tasks", "lift_left", "--seeds", "2", "--json", str(out)]) == 0
+    assert "lift_left" in capsys.readouterr().out
+    result = json.loads(out.read_text())
+    assert result["tasks"]["lift_left"]["success"] == 2
+    assert main(["experts", "--tasks", "juggle", "--seeds", "1"]) == 2
