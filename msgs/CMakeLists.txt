@@ -13,10 +13,12 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/TaskCount.msg"
   "msg/CurationResult.msg"
   "msg/PolicyUpdate.msg"
+  "msg/SimStatus.msg"
   "srv/StartEpisode.srv"
   "srv/StopEpisode.srv"
   "srv/DiscardEpisode.srv"
   "srv/Curate.srv"
+  "srv/ResetSim.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

@@ -1,0 +1,169 @@
+"""What every athena_ros node shares: QoS presets, diagnostics, message conversion, main()."""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import signal
+import sys
+from collections.abc import Callable
+
+import numpy as np
+import rclpy
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from sensor_msgs.msg import JointState
+
+from athena_ros.episodes.topics import JOINT_NAMES, LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
+
+#: /athena/episodes and /athena/retained_demos: late joiners get the latest state.
+LATCHED = QoSProfile(
+    depth=1,
+    history=HistoryPolicy.KEEP_LAST,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+#: Control topics (joint states, actions): reliable so lockstep simulation loses nothing.
+CONTROL = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def events_qos(depth: int = 50) -> QoSProfile:
+    """QoS of /athena/episodes: reliable, transient_local, the last ``depth`` events."""
+    return QoSProfile(
+        depth=depth,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+
+
+def qos_by_name(name: str) -> QoSProfile:
+    """``reliable`` (CONTROL) or ``sensor_data`` (best effort) for topic QoS parameters."""
+    if name == "reliable":
+        return CONTROL
+    if name == "sensor_data":
+        return qos_profile_sensor_data
+    raise ValueError(f"unknown QoS preset {name!r}: expected reliable or sensor_data")
+
+
+def message_type(type_name: str) -> type:
+    """The rclpy class of ``pkg/msg/Name``; ValueError naming the type if it cannot load."""
+    try:
+        package, kind, name = type_name.split("/")
+        return getattr(importlib.import_module(f"{package}.{kind}"), name)
+    except (ValueError, ImportError, AttributeError) as exc:
+        raise ValueError(f"unknown message type {type_name!r}: {exc}") from None
+
+
+def to_time(stamp_ns: int) -> Time:
+    return Time(sec=int(stamp_ns // 1_000_000_000), nanosec=int(stamp_ns % 1_000_000_000))
+
+
+def to_ns(stamp: Time) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def action_from_msg(msg: JointState) -> np.ndarray:
+    """14-D action in ALOHA order from a ``/action`` JointState; ValueError if malformed.
+
+    Named joints are reordered into ALOHA order; an unnamed message must have 14 positions.
+    """
+    position = np.asarray(msg.position, dtype=np.float64)
+    if msg.name:
+        if sorted(msg.name) != sorted(JOINT_NAMES) or len(position) != len(msg.name):
+            raise ValueError(
+                f"action must name the 14 ALOHA joints once each with one position each, got "
+                f"{len(msg.name)} names and {len(position)} positions"
+            )
+        order = {n: i for i, n in enumerate(msg.name)}
+        position = position[[order[n] for n in JOINT_NAMES]]
+    elif len(position) != len(JOINT_NAMES):
+        raise ValueError(f"action must have 14 positions, got {len(position)}")
+    if not np.all(np.isfinite(position)):
+        raise ValueError("action has NaN or Inf positions")
+    return position
+
+
+def action_msg(action: np.ndarray, stamp_ns: int) -> JointState:
+    msg = JointState(name=list(JOINT_NAMES), position=[float(x) for x in action])
+    msg.header.stamp = to_time(stamp_ns)
+    return msg
+
+
+def arm_msgs(qpos: np.ndarray, qvel: np.ndarray, stamp_ns: int) -> tuple[JointState, JointState]:
+    """Left and right follower JointStates (ALOHA names) of a 14-D state."""
+    out = []
+    for names, sl in ((LEFT_JOINT_NAMES, slice(0, 7)), (RIGHT_JOINT_NAMES, slice(7, 14))):
+        msg = JointState(
+            name=list(names),
+            position=[float(x) for x in qpos[sl]],
+            velocity=[float(x) for x in qvel[sl]],
+        )
+        msg.header.stamp = to_time(stamp_ns)
+        out.append(msg)
+    return out[0], out[1]
+
+
+class Diagnostics:
+    """Periodic ``/diagnostics`` status of one node plus counted, logged rejections."""
+
+    def __init__(self, node: Node, period_s: float = 1.0) -> None:
+        self._node = node
+        self._pub = node.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.values: dict[str, object] = {}
+        self.level = DiagnosticStatus.OK
+        self.message = "ok"
+        self.rejected = 0
+        self.last_rejection = ""
+        node.create_timer(period_s, self.publish)
+
+    def reject(self, reason: str) -> None:
+        """Log a rejected input with its reason and report it at once."""
+        self.rejected += 1
+        self.last_rejection = reason
+        self._node.get_logger().warning(f"rejected: {reason}")
+        self.publish(level=DiagnosticStatus.WARN, message=f"rejected: {reason}")
+
+    def publish(self, level: bytes | None = None, message: str | None = None) -> None:
+        values = {**self.values, "rejected": self.rejected, "last_rejection": self.last_rejection}
+        status = DiagnosticStatus(
+            level=self.level if level is None else level,
+            name=f"athena_ros: {self._node.get_fully_qualified_name()}",
+            message=self.message if message is None else message,
+            hardware_id="athena_ros",
+            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()],
+        )
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self._node.get_clock().now().to_msg()
+        self._pub.publish(array)
+
+
+def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
+    """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
+    spin on a multi-threaded executor, shut down cleanly on SIGINT or SIGTERM."""
+    logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
+    rclpy.init(args=sys.argv)
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    node = node_factory()
+    executor = MultiThreadedExecutor(num_threads=threads)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        close = getattr(node, "close", None)
+        if close is not None:
+            close()
+        executor.shutdown(timeout_sec=1.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+

@@ -1,0 +1,178 @@
+"""sim_robot: the MuJoCo ALOHA behind the robot's topics.
+
+Publishes ``/follower_left/joint_states`` and ``/follower_right/joint_states`` (ALOHA names,
+grippers 0 closed .. 1 open), the cube pose on ``/sim/object_pose``, ``/sim/status`` and
+optionally camera images; takes 14-D targets on ``/action``. The simulation is in lockstep with
+its controller: each ``/action`` message advances physics by one 1/50 s control step and the
+new state is published, so the control rate is whoever drives it (the scripted teleop publishes
+at ``control_hz * real_time_factor``). ``~/reset`` picks task and seed; with ``teleop`` the
+scripted expert's actions are published on ``/action``, the topic a teleoperator would use, so
+demonstrations are recorded through the real topic path. ``~/check_success`` reports the task's
+physics success check.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+from athena_msgs.msg import SimStatus
+from athena_msgs.srv import ResetSim
+from geometry_msgs.msg import PoseStamped
+from rclpy.node import Node
+from sensor_msgs.msg import Image, JointState
+from std_srvs.srv import Trigger
+
+from athena_ros.nodes.common import (
+    CONTROL,
+    Diagnostics,
+    action_from_msg,
+    action_msg,
+    arm_msgs,
+    run,
+    to_time,
+)
+from athena_ros.sim import TASKS, AlohaSim, Observation
+from athena_ros.sim.dataset import run_expert
+
+CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+
+
+class SimRobot(Node):
+    def __init__(self) -> None:
+        super().__init__("sim_robot")
+        self.control_hz = float(self.declare_parameter("control_hz", 50.0).value)
+        self.real_time_factor = float(self.declare_parameter("real_time_factor", 1.0).value)
+        task = self.declare_parameter("task", "transfer_cube").value
+        seed = int(self.declare_parameter("seed", 0).value)
+        self.publish_images = bool(self.declare_parameter("publish_images", False).value)
+        left = self.declare_parameter("left_joint_states", "/follower_left/joint_states").value
+        right = self.declare_parameter("right_joint_states", "/follower_right/joint_states").value
+        action = self.declare_parameter("action_topic", "/action").value
+        pose = self.declare_parameter("object_pose_topic", "/sim/object_pose").value
+        if self.real_time_factor <= 0:
+            raise ValueError("real_time_factor must be positive")
+
+        self.sim = AlohaSim(render=self.publish_images)
+        self.diagnostics = Diagnostics(self)
+        self._lock = threading.Lock()
+        self.pub_left = self.create_publisher(JointState, left, CONTROL)
+        self.pub_right = self.create_publisher(JointState, right, CONTROL)
+        self.pub_pose = self.create_publisher(PoseStamped, pose, CONTROL)
+        self.pub_action = self.create_publisher(JointState, action, CONTROL)
+        self.pub_status = self.create_publisher(SimStatus, "/sim/status", CONTROL)
+        self.pub_images = {
+            cam: self.create_publisher(Image, f"/{cam}/camera/color/image_rect_raw", 5)
+            for cam in (CAMERAS if self.publish_images else ())
+        }
+        self.create_subscription(JointState, action, self._on_action, CONTROL)
+        self.create_service(ResetSim, "~/reset", self._reset)
+        self.create_service(Trigger, "~/check_success", self._check_success)
+        self.teleop_actions: np.ndarray | None = None
+        self.teleop_next = 0
+        self.seed = seed
+        self._reset_to(task, seed, None)
+        self.create_timer(1.0 / (self.control_hz * self.real_time_factor), self._teleop_tick)
+        self.get_logger().info(f"simulating {task} (seed {seed}); lockstep on /action")
+
+    # ---- services --------------------------------------------------------------------
+    def _reset(self, request: ResetSim.Request, response: ResetSim.Response):
+        if request.task not in TASKS:
+            reason = f"unknown task {request.task!r}; known: {sorted(TASKS)}"
+            self.diagnostics.reject(f"reset: {reason}")
+            response.success, response.message = False, reason
+            return response
+        actions = None
+        if request.teleop:
+            try:
+                expert = run_expert(request.task, int(request.seed), request.defect or "clean")
+            except ValueError as exc:
+                self.diagnostics.reject(f"reset: {exc}")
+                response.success, response.message = False, str(exc)
+                return response
+            actions = expert.actions
+        self._reset_to(request.task, int(request.seed), actions)
+        response.success = True
+        response.steps = 0 if actions is None else len(actions)
+        response.message = f"reset to {request.task} seed {request.seed}"
+        return response
+
+    def _check_success(self, request: Trigger.Request, response: Trigger.Response):
+        with self._lock:
+            response.success = bool(self.sim.success())
+            response.message = f"{self.sim.task} after {self.sim.steps} steps"
+        return response
+
+    # ---- stepping --------------------------------------------------------------------
+    def _reset_to(self, task: str, seed: int, teleop_actions: np.ndarray | None) -> None:
+        with self._lock:
+            self.seed = seed
+            obs = self.sim.reset(task, seed)
+            self.teleop_actions = teleop_actions
+            self.teleop_next = 0
+            self._publish(obs)
+
+    def _on_action(self, msg: JointState) -> None:
+        try:
+            action = action_from_msg(msg)
+        except ValueError as exc:
+            self.diagnostics.reject(f"/action: {exc}")
+            return
+        with self._lock:
+            obs = self.sim.step(action)
+            self._publish(obs)
+
+    def _teleop_tick(self) -> None:
+        with self._lock:
+            actions = self.teleop_actions
+            # Publish the next expert action only once the previous one has been applied.
+            if actions is None or self.teleop_next >= len(actions):
+                return
+            if self.sim.steps != self.teleop_next:
+                return
+            stamp = self._stamp_ns()
+            action = actions[self.teleop_next]
+            self.teleop_next += 1
+        self.pub_action.publish(action_msg(action, stamp))
+
+    def _stamp_ns(self) -> int:
+        return round(self.sim.steps * 1e9 / self.control_hz)
+
+    def _publish(self, obs: Observation) -> None:
+        stamp = self._stamp_ns()
+        left, right = arm_msgs(obs.qpos, obs.qvel, stamp)
+        pose = PoseStamped()
+        pose.header.stamp, pose.header.frame_id = to_time(stamp), "world"
+        p = obs.object_pose
+        pose.pose.position.x, pose.pose.position.y, pose.pose.position.z = map(float, p[:3])
+        o = pose.pose.orientation
+        o.w, o.x, o.y, o.z = map(float, p[3:7])
+        self.pub_left.publish(left)
+        self.pub_right.publish(right)
+        self.pub_pose.publish(pose)
+        actions = self.teleop_actions
+        active = actions is not None and self.sim.steps < len(actions)
+        self.pub_status.publish(
+            SimStatus(
+                stamp=to_time(stamp), task=self.sim.task, seed=self.seed, step=self.sim.steps,
+                teleop_active=active, teleop_steps=0 if actions is None else len(actions),
+                success=bool(self.sim.success()),
+            )
+        )
+        for cam, pub in self.pub_images.items():
+            pixels = self.sim.render(cam)
+            image = Image(
+                height=pixels.shape[0], width=pixels.shape[1], encoding="rgb8",
+                step=pixels.shape[1] * 3, data=pixels.tobytes(),
+            )
+            image.header.stamp, image.header.frame_id = to_time(stamp), cam
+            pub.publish(image)
+        self.diagnostics.values = {"task": self.sim.task, "seed": self.seed, "step": self.sim.steps}
+
+
+def main() -> None:
+    run(SimRobot)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,98 @@
+"""Run athena_ros node executables as their own processes, found the way `ros2 run` finds them
+(ament index -> <prefix>/lib/athena_ros/<name>), and talk to them from a client node."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from ament_index_python.packages import get_package_prefix
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+from tests.rosgraph import spin_until
+
+
+def executable(name: str) -> Path:
+    """What `ros2 run athena_ros NAME` would execute."""
+    return Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / name
+
+
+class NodeProcess:
+    """One node executable with ``-p name:=value`` parameters, its output in ``log_path``."""
+
+    def __init__(self, name: str, log_dir: Path, params: dict[str, Any] | None = None,
+                 params_file: Path | None = None, cwd: Path | None = None) -> None:
+        args = [str(executable(name)), "--ros-args"]
+        if params_file is not None:
+            args += ["--params-file", str(params_file)]
+        for key, value in (params or {}).items():
+            args += ["-p", f"{key}:={_param(value)}"]
+        self.name = name
+        self.log_path = log_dir / f"{name}.log"
+        self._log = open(self.log_path, "w")  # noqa: SIM115
+        self.proc = subprocess.Popen(
+            args, stdout=self._log, stderr=subprocess.STDOUT, cwd=cwd, env=dict(os.environ),
+            start_new_session=True,
+        )
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def output(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text()
+
+    def kill(self, sig: int = signal.SIGKILL) -> None:
+        if self.alive():
+            os.killpg(self.proc.pid, sig)
+        self.proc.wait(timeout=20)
+
+    def stop(self) -> None:
+        if self.alive():
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self._log.close()
+
+
+def _param(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(f"'{v}'" if isinstance(v, str) else str(v) for v in value) + "]"
+    return str(value)
+
+
+def call(node: Node, executor: SingleThreadedExecutor, srv_type, name: str, request,
+         timeout: float = 60.0):
+    """Call service ``name`` and return the response (waits for the service to appear)."""
+    client = node.create_client(srv_type, name)
+    try:
+        assert spin_until(executor, client.service_is_ready, timeout), f"{name} never appeared"
+        future = client.call_async(request)
+        assert spin_until(executor, future.done, timeout), f"{name} did not answer"
+        return future.result()
+    finally:
+        node.destroy_client(client)
+
+
+def wait_for(executor: SingleThreadedExecutor, condition: Callable[[], bool], what: str,
+             timeout: float = 60.0, procs: list[NodeProcess] = ()) -> None:
+    """Spin until ``condition``; on timeout fail with the nodes' output."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        executor.spin_once(timeout_sec=0.05)
+        for p in procs:
+            assert p.alive(), f"{p.name} died:\n{p.output()[-4000:]}"
+    logs = "\n".join(f"--- {p.name}\n{p.output()[-3000:]}" for p in procs)
+    raise AssertionError(f"timed out waiting for {what}\n{logs}")

@@ -1,0 +1,185 @@
+"""Issue 5: sim_robot, recorder and labeler as separate processes on a localhost-only graph —
+demos recorded through the real topic path, labels, bad input, and a SIGKILL mid-episode."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+
+import rclpy  # noqa: E402
+from athena_msgs.msg import EpisodeEvent, RolloutLabel, SimStatus  # noqa: E402
+from athena_msgs.srv import ResetSim, StartEpisode, StopEpisode  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from athena_ros.episodes import facts as F  # noqa: E402
+from athena_ros.episodes.labels import read_metadata  # noqa: E402
+from athena_ros.episodes.reader import list_episodes, read_episode  # noqa: E402
+from athena_ros.episodes.recording import KEY_INCOMPLETE  # noqa: E402
+from athena_ros.nodes.common import CONTROL, events_qos  # noqa: E402
+from tests.nodes_harness import NodeProcess, call, wait_for  # noqa: E402
+from tests.rosgraph import ros_context  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+DATASET = "graph_test"
+
+
+@pytest.fixture
+def graph(tmp_path: Path):
+    """sim_robot, recorder and labeler processes plus a client node in this process."""
+    bags = tmp_path / "bags"
+    common = {"bag_root": str(bags), "dataset": DATASET}
+    procs = {
+        "sim_robot": NodeProcess("sim_robot", tmp_path, {"real_time_factor": 4.0}),
+        "recorder": NodeProcess("recorder", tmp_path, common),
+        "labeler": NodeProcess("labeler", tmp_path, common),
+    }
+    with ros_context() as context:
+        node = rclpy.create_node("test_client", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        state = {"status": None, "events": [], "diagnostics": []}
+        node.create_subscription(SimStatus, "/sim/status", lambda m: state.update(status=m), 50)
+        node.create_subscription(
+            EpisodeEvent, "/athena/episodes", state["events"].append, events_qos()
+        )
+        node.create_subscription(DiagnosticArray, "/diagnostics", state["diagnostics"].append, 50)
+        try:
+            yield node, executor, procs, state, bags
+        finally:
+            executor.shutdown()
+            for p in procs.values():
+                p.stop()
+
+
+def record(node, executor, procs, state, task: str, kind: str, seed: int) -> tuple[str, int]:
+    """Record one scripted-teleop episode through the topics; return (episode_id, length)."""
+    started = call(node, executor, StartEpisode, "/recorder/start_episode",
+                   StartEpisode.Request(task=task, kind=kind))
+    assert started.success, started.message
+    reset = call(node, executor, ResetSim, "/sim_robot/reset",
+                 ResetSim.Request(task=task, seed=seed, teleop=True, defect="clean"))
+    assert reset.success and reset.steps > 0, reset.message
+
+    def done() -> bool:
+        s = state["status"]
+        return s is not None and s.seed == seed and s.step == reset.steps and not s.teleop_active
+
+    wait_for(executor, done, f"teleop of {task}", 120, list(procs.values()))
+    stopped = call(node, executor, StopEpisode, "/recorder/stop_episode",
+                   StopEpisode.Request(episode_id=started.episode_id))
+    assert stopped.success, stopped.message
+    return started.episode_id, reset.steps
+
+
+def rejections(state) -> list[str]:
+    statuses = [s for array in state["diagnostics"] for s in array.status]
+    return [s.message for s in statuses if s.message.startswith("rejected")]
+
+
+def test_demo_and_rollout_recorded_and_labeled(graph) -> None:
+    node, executor, procs, state, bags = graph
+    demo_id, steps = record(node, executor, procs, state, "lift_right", "demo", seed=3)
+    rollout_id, _ = record(node, executor, procs, state, "lift_right", "rollout", seed=4)
+
+    demo = read_episode(bags / DATASET / demo_id)
+    assert demo.kind == "demo" and demo.task == "lift_right"
+    assert demo.length == steps  # every teleop action crossed the graph and was recorded
+    saved = [e.episode_id for e in state["events"] if e.event == EpisodeEvent.EVENT_SAVED]
+    assert saved == [demo_id, rollout_id]
+
+    labels = node.create_publisher(RolloutLabel, "/athena/rollout_labels", 10)
+    wait_for(executor, lambda: labels.get_subscription_count() > 0, "labeler subscription")
+    labels.publish(RolloutLabel(episode_id=rollout_id, success=True, source="auto"))
+    labels.publish(RolloutLabel(episode_id=rollout_id, success=False, source="operator",
+                                note="dropped the cube"))
+    labels.publish(RolloutLabel(episode_id=rollout_id, success=True, source="auto"))
+
+    def history() -> list:
+        custom = read_metadata(bags / DATASET / rollout_id).get("custom_data") or {}
+        return json.loads(custom.get(F.KEY_LABEL_HISTORY, "[]"))
+
+    wait_for(executor, lambda: len(history()) == 3, "three labels", 30, list(procs.values()))
+    rollout = read_episode(bags / DATASET / rollout_id)
+    assert rollout.label == "failure"  # the operator's label overrides the automatic ones
+    assert [h["source"] for h in history()] == ["auto", "operator", "auto"]
+    wait_for(executor, lambda: sum(e.event == EpisodeEvent.EVENT_LABELED
+                                   for e in state["events"]) == 3, "three labeled events")
+
+    # Labels live in the bag: a restarted labeler and a fresh read still see them.
+    procs["labeler"].stop()
+    assert read_episode(bags / DATASET / rollout_id).label == "failure"
+
+
+def test_bad_input_is_rejected_and_nodes_keep_running(graph) -> None:
+    node, executor, procs, state, bags = graph
+    demo_id, _ = record(node, executor, procs, state, "lift_left", "demo", seed=1)
+    before = sorted(p.relative_to(bags.parent) for p in bags.parent.rglob("*"))
+
+    labels = node.create_publisher(RolloutLabel, "/athena/rollout_labels", 10)
+    wait_for(executor, lambda: labels.get_subscription_count() > 0, "labeler subscription")
+    for episode_id in ("no_such_episode", demo_id, "../x", "../../etc/passwd"):
+        labels.publish(RolloutLabel(episode_id=episode_id, success=True, source="operator"))
+    labels.publish(RolloutLabel(episode_id=demo_id, success=True, source="someone"))
+    actions = node.create_publisher(JointState, "/action", CONTROL)
+    wait_for(executor, lambda: actions.get_subscription_count() > 0, "sim /action subscription")
+    actions.publish(JointState(position=[0.0] * 13))
+    actions.publish(JointState(name=["left_waist"] * 14, position=[0.0] * 14))
+    bad_kind = call(node, executor, StartEpisode, "/recorder/start_episode",
+                    StartEpisode.Request(task="lift_left", kind="movie"))
+    bad_task = call(node, executor, StartEpisode, "/recorder/start_episode",
+                    StartEpisode.Request(task="../escape", kind="demo"))
+    assert not bad_kind.success and "kind" in bad_kind.message
+    assert not bad_task.success and "task" in bad_task.message
+    bad_reset = call(node, executor, ResetSim, "/sim_robot/reset", ResetSim.Request(task="fly"))
+    assert not bad_reset.success
+
+    wait_for(executor, lambda: len(rejections(state)) >= 10, "ten rejections", 30,
+             list(procs.values()))
+    reasons = "\n".join(rejections(state))
+    for expected in ("unknown episode", "only rollouts", "invalid episode id", "source",
+                     "14 positions", "14 ALOHA joints", "unknown task"):
+        assert expected in reasons, f"no rejection mentions {expected!r}:\n{reasons}"
+    assert all(p.alive() for p in procs.values())
+    # Still working after all that, and nothing was written anywhere.
+    after = sorted(p.relative_to(bags.parent) for p in bags.parent.rglob("*"))
+    assert after == before
+    record(node, executor, procs, state, "lift_left", "demo", seed=2)
+
+
+def test_sigkill_mid_episode_keeps_saved_episodes_and_recovers_the_interrupted_one(
+    graph, tmp_path: Path
+) -> None:
+    node, executor, procs, state, bags = graph
+    saved_id, saved_steps = record(node, executor, procs, state, "lift_right", "demo", seed=5)
+    started = call(node, executor, StartEpisode, "/recorder/start_episode",
+                   StartEpisode.Request(task="lift_right", kind="demo"))
+    reset = call(node, executor, ResetSim, "/sim_robot/reset",
+                 ResetSim.Request(task="lift_right", seed=6, teleop=True))
+    wait_for(executor, lambda: state["status"] is not None and state["status"].seed == 6
+             and state["status"].step >= 40, "40 teleop steps", 60, list(procs.values()))
+    procs["recorder"].kill()  # SIGKILL: no handler runs, the MCAP has no footer
+
+    assert read_episode(bags / DATASET / saved_id).length == saved_steps
+    interrupted = bags / DATASET / started.episode_id
+    assert not (interrupted / "metadata.yaml").exists()
+
+    procs["recorder"].stop()
+    procs["recorder"] = NodeProcess("recorder", tmp_path, {"bag_root": str(bags),
+                                                           "dataset": DATASET})
+    wait_for(executor, lambda: (interrupted / "metadata.yaml").exists()
+             or (bags / DATASET / ".incomplete" / started.episode_id).exists(),
+             "recovery on restart", 60, list(procs.values()))
+    infos = {i.episode_id: i for i in list_episodes(bags / DATASET)}
+    assert infos[saved_id].ok
+    if (interrupted / "metadata.yaml").exists():
+        recovered = read_episode(interrupted)
+        assert 0 < recovered.length < reset.steps
+        assert recovered.custom_data[KEY_INCOMPLETE] == "true"
+    else:
+        assert started.episode_id not in infos
