@@ -20,6 +20,7 @@ from athena_ros.sim import (
     plan_dataset,
     run_expert,
 )
+from athena_ros.sim.dataset import generate
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +71,8 @@ def test_defects(sim):
     assert mode.success and mode.ground_truth["mode"] == 1
     # the other strategy turns the wrist by a quarter turn at the grasp
     assert abs(abs(mode.actions[70, 12] - clean.actions[70, 12]) - np.pi / 2) < 0.3
+    for episode in (clean, jitter, slow, sloppy, mode):  # goes into bag metadata
+        assert json.loads(json.dumps(episode.ground_truth)) == episode.ground_truth
 
 
 def test_sloppy_grasps_often_fail(sim):
@@ -106,6 +109,13 @@ def test_task_mix_and_plan(tmp_path):
     bad.write_text("tasks:\n  lift_right: {clean: 0.5, wobble: 0.5}\n")
     with pytest.raises(ValueError, match="unknown defect"):
         load_task_mix(str(bad))
+
+
+def test_generate_runs_a_plan(sim):
+    plan = [("lift_right", 1_000_001, "hesitation"), ("lift_left", 1_000_002, "clean")]
+    episodes = list(generate(plan, sim))
+    assert [(e.task, e.seed, e.defect) for e in episodes] == plan
+    assert all(e.success for e in episodes)
 
 
 def test_task_specific_strengths():

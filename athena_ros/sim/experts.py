@@ -43,7 +43,6 @@ class PlanOptions:
     mode: int = 0  # 0: fingers close along world y; 1: along world x (wrist rotated 90 deg)
     grasp_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # sloppy grasps
     close_lead: int = 0  # steps the gripper closes before the descent ends (sloppy)
-    speed: float = 1.0  # >1 is faster
 
 
 class Kinematics:
@@ -122,24 +121,21 @@ class Planner:
         self.q = sim.observe().qpos.copy()  # the running 14-D target
         self.segments: list[Segment] = []
 
-    def _steps(self, n: int) -> int:
-        return max(1, round(n / self.opt.speed))
-
     def move(self, phase: str, steps: int, **arms: tuple[np.ndarray, np.ndarray]) -> None:
         """Move arms (``right=(pos, rot)``) to grasp-site poses; other joints hold."""
         for arm, (pos, rot) in arms.items():
             k = assets.ARMS.index(arm)
             self.q[7 * k : 7 * k + 6] = self.ik.solve(arm, self.q[7 * k : 7 * k + 6], pos, rot)
-        self.segments.append(Segment(phase, self._steps(steps), self.q.copy()))
+        self.segments.append(Segment(phase, steps, self.q.copy()))
 
     def grip(self, phase: str, steps: int, **arms: float) -> None:
         """Set gripper openings (``right=0.0``)."""
         for arm, g in arms.items():
             self.q[7 * assets.ARMS.index(arm) + 6] = g
-        self.segments.append(Segment(phase, self._steps(steps), self.q.copy()))
+        self.segments.append(Segment(phase, steps, self.q.copy()))
 
     def pause(self, phase: str, steps: int) -> None:
-        self.segments.append(Segment(phase, self._steps(steps), self.q.copy()))
+        self.segments.append(Segment(phase, steps, self.q.copy()))
 
     def pick(self, arm: str, cube: np.ndarray) -> np.ndarray:
         """Open, approach above the cube, descend, close: returns the grasp frame."""
