@@ -13,6 +13,9 @@ import sys
 # verb -> (module, one-line help). Add a verb by adding a line here.
 VERBS: dict[str, tuple[str, str]] = {
     "experts": ("athena_ros.sim.cli", "success of the scripted sim experts per task"),
+    "record-sim": ("athena_ros.episodes.record_sim", "record scripted sim demos as episode bags"),
+    "train": ("athena_ros.policy.train_cli", "train the flow-matching policy on demo bags"),
+    "eval": ("athena_ros.policy.eval_cli", "success per task of a checkpoint in the simulator"),
 }
 
 

@@ -15,6 +15,7 @@ from types import TracebackType
 from typing import Any, Self
 
 import numpy as np
+from numpy.typing import ArrayLike
 from rosbags.interfaces import Connection, Qos
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
@@ -274,11 +275,11 @@ def write_episode(
     *,
     kind: str,
     task: str,
-    qpos: np.ndarray,
-    actions: np.ndarray,
-    qvel: np.ndarray | None = None,
-    object_pose: np.ndarray | None = None,
-    timestamps_ns: np.ndarray | None = None,
+    qpos: ArrayLike,
+    actions: ArrayLike,
+    qvel: ArrayLike | None = None,
+    object_pose: ArrayLike | None = None,
+    timestamps_ns: ArrayLike | None = None,
     control_hz: float = 50.0,
     ground_truth: Mapping[str, Any] | None = None,
     success: bool | None = None,
@@ -290,6 +291,8 @@ def write_episode(
     """
     actions = np.asarray(actions, dtype=np.float64)
     qpos = np.asarray(qpos, dtype=np.float64)
+    qvel = None if qvel is None else np.asarray(qvel, dtype=np.float64)
+    object_pose = None if object_pose is None else np.asarray(object_pose, dtype=np.float64)
     n_obs, n_act = len(qpos), len(actions)
     if n_act == 0:
         raise EpisodeError(f"episode {episode_id} has no actions")
@@ -299,7 +302,8 @@ def write_episode(
         if arr is not None and len(arr) != n_obs:
             raise ValueError(f"{name} has {len(arr)} rows, qpos has {n_obs}")
     if timestamps_ns is None:
-        timestamps_ns = np.round(np.arange(n_obs) * (1e9 / control_hz)).astype(np.int64)
+        timestamps_ns = np.round(np.arange(n_obs) * (1e9 / control_hz))
+    timestamps_ns = np.asarray(timestamps_ns, dtype=np.int64)
     writer = EpisodeWriter(
         bag_root, dataset, episode_id, kind=kind, task=task, ground_truth=ground_truth
     )

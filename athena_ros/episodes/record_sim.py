@@ -1,0 +1,77 @@
+"""``athena-ros record-sim``: scripted simulator demonstrations written as episode bags.
+
+Episode ``i`` of a task is ``demo-<task>-<i:04d>``; its defect and seed go into the bag's
+simulator ground truth only. Re-running into the same directory skips complete episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+from pathlib import Path
+
+ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="task names")
+    parser.add_argument("--episodes", type=int, required=True, help="episodes per task")
+    parser.add_argument("--out", type=Path, required=True, help="dataset directory bags/<name>")
+    parser.add_argument(
+        "--mix", default=None, help="defect mix YAML (e.g. config/sim_tasks.yaml); default clean"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="dataset seed (episode seeds, order)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from athena_ros.episodes import list_episodes, write_episode
+    from athena_ros.episodes.facts import KIND_DEMO
+    from athena_ros.sim import AlohaSim, load_defect_params, load_task_mix, plan_dataset, run_expert
+
+    logging.basicConfig(level=logging.WARNING)
+    if args.mix is None:
+        mix = {t: {"clean": 1.0} for t in args.tasks}
+        params = load_defect_params()
+    else:
+        mix, params = load_task_mix(args.mix), load_defect_params(args.mix)
+    plan = plan_dataset(args.tasks, args.episodes, mix, args.seed)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    done = {i.episode_id for i in list_episodes(out) if i.ok}
+    sim = AlohaSim(render=False)
+    counts: dict[str, int] = {}
+    summary: dict[str, dict[str, int]] = {}
+    for task, seed, defect in tqdm(plan, desc=f"record {out.name}", dynamic_ncols=True):
+        index = counts.get(task, 0)
+        counts[task] = index + 1
+        episode_id = f"demo-{task}-{index:04d}"
+        row = summary.setdefault(task, {"episodes": 0, "expert_success": 0})
+        if episode_id in done:
+            continue
+        shutil.rmtree(out / episode_id, ignore_errors=True)  # an incomplete earlier attempt
+        ep = run_expert(task, seed, defect, sim, params[defect])
+        row["episodes"] += 1
+        row["expert_success"] += int(ep.success)
+        obs = ep.observations
+        write_episode(
+            out.parent,
+            out.name,
+            episode_id,
+            kind=KIND_DEMO,
+            task=task,
+            qpos=[o.qpos for o in obs],
+            qvel=[o.qvel for o in obs],
+            object_pose=[o.object_pose for o in obs],
+            actions=ep.actions,
+            timestamps_ns=[round(o.time * 1e9) for o in obs],
+            ground_truth={**ep.ground_truth, "seed": ep.seed, "expert_success": ep.success},
+        )
+    sim.close()
+    print(json.dumps({"dataset": str(out), "written": summary, "skipped": len(done)}, indent=2))
+    return 0

@@ -1,0 +1,67 @@
+"""Policy and training configurations: dataclasses whose fields document themselves."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Shape of the action expert; stored as JSON beside the weights."""
+
+    tasks: tuple[str, ...] = ()  # task vocabulary, the one-hot order of the task embedding
+    obs_dim: int = 35  # state observation: qpos (14), qvel (14), object pose (7)
+    action_dim: int = 14  # ALOHA joint-position targets
+    horizon: int = 20  # H: action chunk length predicted per sample
+    execute: int = 10  # actions executed from each sampled chunk before re-planning
+    hidden: int = 384  # width of the residual MLP
+    blocks: int = 3  # residual FiLM blocks
+    task_dim: int = 32  # task embedding width (a Linear over the one-hot)
+    time_dim: int = 64  # sinusoidal features of tau
+    sample_steps: int = 10  # Euler steps from tau = 1 (noise) to tau = 0 (action)
+    std_floor: float = 1e-2  # lower bound of normalization std (near-constant dims)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.execute <= self.horizon:
+            raise ValueError(f"execute must be in [1, horizon={self.horizon}], got {self.execute}")
+        if self.sample_steps < 1 or self.blocks < 1 or self.hidden < 1:
+            raise ValueError("sample_steps, blocks and hidden must be positive")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "tasks": list(self.tasks)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        known = {f.name for f in fields(cls)}
+        if unknown := set(data) - known:
+            raise ValueError(f"unknown policy config keys {sorted(unknown)}")
+        return cls(**{**data, "tasks": tuple(data.get("tasks", ()))})
+
+
+#: Sizes: ``small`` trains on a 2-core CPU in minutes; ``large`` (>20M parameters) is for
+#: benchmarking the influence engine.
+PRESETS: dict[str, dict[str, int]] = {
+    "tiny": {"hidden": 32, "blocks": 1, "task_dim": 4, "time_dim": 8},
+    "small": {"hidden": 384, "blocks": 3},
+    "large": {"hidden": 1024, "blocks": 6, "task_dim": 64, "time_dim": 128},
+}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimization settings (Adam, linear warm-up then cosine decay)."""
+
+    steps: int = 6000
+    batch_size: int = 256
+    lr: float = 3e-4
+    min_lr_ratio: float = 0.05  # final lr = lr * min_lr_ratio
+    warmup_steps: int = 200
+    weight_decay: float = 0.0
+    grad_clip: float = 10.0  # clip of the global gradient norm
+    seed: int = 0
+    checkpoint_every: int = 1000  # also written at the end
+    threads: int = 2  # torch intra-op threads
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -1,0 +1,93 @@
+"""Samples ``z = (s_t, a_{t:t+H})`` from episodes, and the batched training set.
+
+Chunks that run past the end of an episode are padded by repeating the episode's last action
+(the robot holds its final target), so every step t of an episode yields one sample.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from athena_ros.episodes import Episode
+from athena_ros.policy.model import FlowMatchingPolicy
+
+
+@dataclass(frozen=True)
+class PolicySample:
+    """One training or rollout sample; ``sample_id`` is ``f"{episode_id}:{t}"``."""
+
+    sample_id: str
+    task: str
+    obs: np.ndarray  # (D,) raw state observation s_t
+    actions: np.ndarray  # (H, A) raw action chunk a_{t:t+H}
+
+
+def action_chunks(actions: np.ndarray, horizon: int) -> np.ndarray:
+    """(T, A) -> (T, H, A): row t is ``a_{t:t+H}``, padded with the last action."""
+    t = len(actions)
+    idx = np.minimum(np.arange(t)[:, None] + np.arange(horizon)[None, :], t - 1)
+    return actions[idx]
+
+
+def episode_samples(episode: Episode, horizon: int) -> list[PolicySample]:
+    """All samples of one episode, in time order."""
+    obs = episode.observations()
+    chunks = action_chunks(episode.actions, horizon)
+    return [
+        PolicySample(f"{episode.episode_id}:{t}", episode.task, obs[t], chunks[t])
+        for t in range(episode.length)
+    ]
+
+
+def collate(model: FlowMatchingPolicy, samples: Sequence[PolicySample]) -> dict[str, torch.Tensor]:
+    """Normalized batch tensors ``obs`` (B, D), ``task`` (B, K), ``actions`` (B, H, A)."""
+    dtype = model.obs_mean.dtype
+    obs = torch.as_tensor(np.stack([s.obs for s in samples]), dtype=dtype)
+    actions = torch.as_tensor(np.stack([s.actions for s in samples]), dtype=dtype)
+    return {
+        "obs": model.normalize_obs(obs),
+        "task": model.task_onehot([s.task for s in samples]),
+        "actions": model.normalize_actions(actions),
+    }
+
+
+@dataclass
+class TrainingSet:
+    """All samples of a set of episodes as raw tensors (N, D), (N, H, A) and task names."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    tasks: list[str]
+
+    @classmethod
+    def from_episodes(cls, episodes: Sequence[Episode], horizon: int) -> TrainingSet:
+        if not episodes:
+            raise ValueError("no episodes to train on")
+        obs = np.concatenate([e.observations() for e in episodes])
+        chunks = np.concatenate([action_chunks(e.actions, horizon) for e in episodes])
+        tasks = [e.task for e in episodes for _ in range(e.length)]
+        return cls(
+            torch.as_tensor(obs, dtype=torch.float32),
+            torch.as_tensor(chunks, dtype=torch.float32),
+            tasks,
+        )
+
+    def __len__(self) -> int:
+        return len(self.tasks)
+
+    def statistics(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Mean and std of observations and of actions (each recorded action counted once)."""
+        first = self.actions[:, 0]
+        return self.obs.mean(0), self.obs.std(0), first.mean(0), first.std(0)
+
+    def normalized(self, model: FlowMatchingPolicy) -> dict[str, torch.Tensor]:
+        """The whole set as one normalized batch (index it to draw minibatches)."""
+        return {
+            "obs": model.normalize_obs(self.obs),
+            "task": model.task_onehot(self.tasks),
+            "actions": model.normalize_actions(self.actions),
+        }

@@ -1,0 +1,52 @@
+"""``athena-ros eval``: success per task of a checkpoint in the simulator (95% Wilson CI)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint directory")
+    parser.add_argument("--tasks", nargs="+", default=list(ALL_TASKS))
+    parser.add_argument("--episodes", type=int, required=True, help="rollouts per task")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="episode i starts from seed + i (demo seeds start at 1,000,000)",
+    )
+    parser.add_argument("--workers", type=int, default=2, help="rollout processes")
+    parser.add_argument(
+        "--save-rollouts",
+        type=Path,
+        default=None,
+        help="dataset directory for the rollouts as labeled episode bags (kind rollout)",
+    )
+    parser.add_argument("--json", type=Path, default=None, help="also write the result here")
+    parser.add_argument("--no-progress", action="store_true")
+
+
+def run(args: argparse.Namespace) -> int:
+    from athena_ros.policy.evaluate import evaluate
+
+    logging.basicConfig(level=logging.WARNING)
+    result = evaluate(
+        args.checkpoint,
+        args.tasks,
+        args.episodes,
+        seed=args.seed,
+        workers=args.workers,
+        save_rollouts=args.save_rollouts,
+        progress=not args.no_progress,
+    )
+    text = json.dumps(result, indent=2)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    print(text)
+    return 0

@@ -1,0 +1,133 @@
+"""Success rates of a checkpoint in the simulator, with 95% Wilson intervals.
+
+Episode i of a task starts from ``sim.reset(task, seed + i)``; the default seed base is far
+from the seeds demonstrations are recorded with. Episodes run in a process pool.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import multiprocessing as mp
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+log = logging.getLogger(__name__)
+
+EVAL_SEED = 0  # demo seeds start at athena_ros.sim.dataset.DEMO_SEED_BASE
+
+_worker: dict[str, Any] = {}
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95% for the default z)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def _init_worker(checkpoint: str, save_dir: str | None, threads: int) -> None:
+    import torch
+
+    from athena_ros.policy.checkpoint import load_policy
+    from athena_ros.sim import AlohaSim
+
+    torch.set_num_threads(threads)
+    _worker.update(
+        policy=load_policy(checkpoint),
+        sim=AlohaSim(render=False),
+        save_dir=save_dir,
+        checkpoint=checkpoint,
+    )
+
+
+def _run_one(task: str, seed: int, index: int) -> dict[str, Any]:
+    from athena_ros.episodes import write_episode
+    from athena_ros.episodes.facts import KIND_ROLLOUT
+    from athena_ros.policy.rollout import run_rollout
+
+    r = run_rollout(_worker["policy"], _worker["sim"], task, seed)
+    result = {"task": task, "seed": seed, "success": r.success, "ever_succeeded": r.ever_succeeded}
+    if _worker["save_dir"] is not None:
+        save = Path(_worker["save_dir"])
+        obs = r.observations
+        path = write_episode(
+            save.parent,
+            save.name,
+            f"rollout-{task}-{index:04d}",
+            kind=KIND_ROLLOUT,
+            task=task,
+            qpos=[o.qpos for o in obs],
+            qvel=[o.qvel for o in obs],
+            object_pose=[o.object_pose for o in obs],
+            actions=r.actions,
+            timestamps_ns=[round(o.time * 1e9) for o in obs],
+            ground_truth={
+                "seed": seed,
+                "checkpoint": _worker["checkpoint"],
+                "ever_succeeded": r.ever_succeeded,
+            },
+            success=r.success,
+        )
+        result["episode"] = str(path)
+    return result
+
+
+def evaluate(
+    checkpoint: Path | str,
+    tasks: Sequence[str],
+    episodes: int,
+    seed: int = EVAL_SEED,
+    workers: int = 2,
+    save_rollouts: Path | str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run ``episodes`` rollouts per task; return per-task and mean success as a JSON dict."""
+    jobs = [(task, seed + i, i) for task in tasks for i in range(episodes)]
+    init = (str(checkpoint), None if save_rollouts is None else str(save_rollouts), 1)
+    results: list[dict[str, Any]] = []
+    bar = tqdm(total=len(jobs), desc="eval", disable=not progress, dynamic_ncols=True)
+    if workers <= 1:
+        _init_worker(*init)
+        for job in jobs:
+            results.append(_run_one(*job))
+            bar.update()
+    else:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(
+            workers, mp_context=ctx, initializer=_init_worker, initargs=init
+        ) as pool:
+            for fut in as_completed([pool.submit(_run_one, *job) for job in jobs]):
+                results.append(fut.result())
+                bar.update()
+    bar.close()
+    per_task: dict[str, Any] = {}
+    for task in tasks:
+        rows = sorted((r for r in results if r["task"] == task), key=lambda r: r["seed"])
+        k = sum(r["success"] for r in rows)
+        lo, hi = wilson_interval(k, len(rows))
+        per_task[task] = {
+            "episodes": len(rows),
+            "successes": k,
+            "success_rate": k / len(rows) if rows else 0.0,
+            "wilson95": [lo, hi],
+            "ever_succeeded": sum(r["ever_succeeded"] for r in rows),
+            "failed_seeds": [r["seed"] for r in rows if not r["success"]],
+        }
+    rates = [v["success_rate"] for v in per_task.values()]
+    return {
+        "checkpoint": str(checkpoint),
+        "episodes_per_task": episodes,
+        "seed": seed,
+        "tasks": per_task,
+        "mean_success": sum(rates) / len(rates) if rates else 0.0,
+        "rollouts": None if save_rollouts is None else str(save_rollouts),
+    }

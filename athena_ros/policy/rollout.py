@@ -1,0 +1,67 @@
+"""Closed-loop execution: sample a chunk, execute its first ``execute`` actions, re-plan."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from athena_ros.policy.model import FlowMatchingPolicy
+
+
+class ChunkExecutor:
+    """Receding-horizon control for one task: ``act(obs)`` returns the next 14-D action.
+
+    A new chunk is sampled from the current observation every ``execute`` steps (default the
+    policy's ``config.execute``); noise comes from a generator seeded by ``seed``.
+    """
+
+    def __init__(
+        self, policy: FlowMatchingPolicy, task: str, seed: int = 0, execute: int | None = None
+    ) -> None:
+        self.policy = policy.eval()
+        self.task = policy.task_onehot([task])
+        self.execute = execute or policy.config.execute
+        if not 1 <= self.execute <= policy.config.horizon:
+            raise ValueError(f"execute must be in [1, {policy.config.horizon}]")
+        self.generator = torch.Generator().manual_seed(seed)
+        self._chunk: np.ndarray | None = None
+        self._k = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self._chunk is None or self._k >= self.execute:
+            s = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+            self._chunk = self.policy.sample(s, self.task, self.generator)[0].numpy()
+            self._k = 0
+        action = self._chunk[self._k].astype(np.float64)
+        self._k += 1
+        return action
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """One closed-loop episode in the simulator."""
+
+    task: str
+    seed: int
+    observations: list  # list[athena_ros.sim.Observation], T + 1 entries
+    actions: np.ndarray  # (T, 14)
+    success: bool  # the task predicate after the last step (the simulator's definition)
+    ever_succeeded: bool
+
+
+def run_rollout(policy: FlowMatchingPolicy, sim, task: str, seed: int) -> Rollout:
+    """Run ``policy`` on ``task`` from ``sim.reset(task, seed)`` for the task's ``max_steps``."""
+    from athena_ros.sim import TASKS
+
+    executor = ChunkExecutor(policy, task, seed=seed)
+    obs = sim.reset(task, seed)
+    observations, actions = [obs], []
+    with torch.inference_mode():
+        for _ in range(TASKS[task].max_steps):
+            action = executor.act(obs.vector())
+            obs = sim.step(action)
+            observations.append(obs)
+            actions.append(action)
+    return Rollout(task, seed, observations, np.array(actions), sim.success(), sim.ever_succeeded)

@@ -1,0 +1,141 @@
+"""Training the policy on demonstration episodes: seeded, resumable, with a progress bar.
+
+Objective: ``flow_matching_loss`` (App. A.1) with one (tau, eps) draw per sample, averaged over
+the batch and divided by ``H * A`` (a constant, so the gradient clip is per element).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from athena_ros.episodes import Episode
+from athena_ros.policy.checkpoint import load_train_state, load_weights, save_checkpoint
+from athena_ros.policy.config import PolicyConfig, TrainConfig
+from athena_ros.policy.data import TrainingSet
+from athena_ros.policy.flow import flow_matching_loss
+from athena_ros.policy.model import FlowMatchingPolicy
+
+log = logging.getLogger(__name__)
+
+
+def learning_rate(step: int, cfg: TrainConfig) -> float:
+    """Linear warm-up to ``cfg.lr``, then cosine decay to ``cfg.lr * cfg.min_lr_ratio``."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    span = max(1, cfg.steps - cfg.warmup_steps)
+    progress = min(1.0, (step - cfg.warmup_steps) / span)
+    floor = cfg.lr * cfg.min_lr_ratio
+    return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def train_policy(
+    episodes: Sequence[Episode],
+    out: Path | str,
+    policy_cfg: PolicyConfig,
+    train_cfg: TrainConfig,
+    resume: bool = False,
+    progress: bool = True,
+) -> FlowMatchingPolicy:
+    """Train on ``episodes`` and write the checkpoint directory ``out``.
+
+    With ``resume`` and a ``train_state.pt`` in ``out``, training continues from its step with
+    the saved optimizer and random-generator state: the result equals an uninterrupted run.
+    The policy's task vocabulary is ``policy_cfg.tasks`` or, when empty, the episodes' tasks.
+    """
+    out = Path(out)
+    torch.set_num_threads(train_cfg.threads)
+    if not policy_cfg.tasks:
+        policy_cfg = PolicyConfig(
+            **{**policy_cfg.to_dict(), "tasks": sorted({e.task for e in episodes})}
+        )
+    data = TrainingSet.from_episodes(episodes, policy_cfg.horizon)
+    torch.manual_seed(train_cfg.seed)
+    model = FlowMatchingPolicy(policy_cfg)
+    model.set_normalization(*data.statistics())
+    optimizer = torch.optim.Adam(
+        model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
+    )
+    generator = torch.Generator().manual_seed(train_cfg.seed)
+    start, prior_seconds = 0, 0.0
+    state = load_train_state(out) if resume else None
+    if state is None and (out / "weights.pt").exists():
+        raise FileExistsError(f"{out} already holds a checkpoint; resume it or choose another")
+    if state is not None:
+        load_weights(model, out / "weights.pt")
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+        start = int(state["step"])
+        prior_seconds = float(state["train_seconds"])
+        log.info("resuming %s at step %d of %d", out, start, train_cfg.steps)
+    full = data.normalized(model)
+    n, (h, a) = len(data), (policy_cfg.horizon, policy_cfg.action_dim)
+    meta = {
+        "train": train_cfg.to_dict(),
+        "episodes": [e.episode_id for e in episodes],
+        "datasets": sorted({str(e.path.parent) for e in episodes}),
+        "num_samples": n,
+        "num_parameters": sum(p.numel() for p in model.parameters()),
+    }
+    log.info(
+        "training on %d samples from %d episodes, %d parameters",
+        n,
+        len(episodes),
+        meta["num_parameters"],
+    )
+
+    def save(step: int, loss: float) -> None:
+        seconds = prior_seconds + time.monotonic() - t0
+        train_state = {
+            "optimizer": optimizer.state_dict(),
+            "generator": generator.get_state(),
+            "step": step,
+            "train_seconds": seconds,
+        }
+        save_checkpoint(
+            out,
+            model,
+            {**meta, "step": step, "loss_ema": loss, "train_seconds": seconds},
+            train_state,
+        )
+
+    model.train()
+    t0 = time.monotonic()
+    ema = float("nan")
+    bar = tqdm(
+        range(start, train_cfg.steps),
+        initial=start,
+        total=train_cfg.steps,
+        desc="train",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    for step in bar:
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(step, train_cfg)
+        idx = torch.randint(n, (train_cfg.batch_size,), generator=generator)
+        batch = {k: v[idx] for k, v in full.items()}
+        tau = torch.rand(train_cfg.batch_size, 1, generator=generator)
+        eps = torch.randn(train_cfg.batch_size, 1, h, a, generator=generator)
+        loss = flow_matching_loss(model, batch, tau, eps).mean() / (h * a)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if train_cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
+        optimizer.step()
+        value = loss.detach().item()
+        ema = value if math.isnan(ema) else 0.98 * ema + 0.02 * value
+        bar.set_postfix(loss=f"{ema:.4f}", refresh=False)
+        done = step + 1
+        if done % train_cfg.checkpoint_every == 0 or done == train_cfg.steps:
+            save(done, ema)
+    bar.close()
+    if start >= train_cfg.steps:
+        log.info("%s already trained for %d steps", out, start)
+    return model.eval()
