@@ -12,6 +12,7 @@ import sys
 
 # verb -> (module, one-line help). Add a verb by adding a line here.
 VERBS: dict[str, tuple[str, str]] = {
+    "bench": ("athena_ros.bench.cli", "Benchmarks (results as JSON and a markdown table in RESULTS.md)."),  # noqa: E501
     "experts": ("athena_ros.sim.cli", "success of the scripted sim experts per task"),
     "record-sim": ("athena_ros.episodes.record_sim", "record scripted sim demos as episode bags"),
     "train": ("athena_ros.policy.train_cli", "train the flow-matching policy on demo bags"),

@@ -1,0 +1,1 @@
+"""Benchmarks behind ``athena-ros bench``: JSON results plus a section of RESULTS.md."""

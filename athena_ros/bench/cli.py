@@ -1,0 +1,34 @@
+"""``athena-ros bench BENCH``: run one benchmark; each writes JSON and its RESULTS.md table.
+
+Benchmarks register in ``BENCHES`` (name -> (module, help)); a module exposes
+``add_arguments(parser)`` and ``run(args) -> int`` and is imported lazily, like the verbs of
+``athena_ros.cli``, so it must not import torch at module level.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+BENCHES: dict[str, tuple[str, str]] = {
+    "featurize": (
+        "athena_ros.bench.featurize",
+        "Eq. 5 Kronecker featurization vs dense per-sample gradients x projection.",
+    ),
+    "hessian": (
+        "athena_ros.bench.hessian",
+        "RTA (Eq. 6) vs the dense damped inverse (Eq. 3): time, memory, selection agreement.",
+    ),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="bench", metavar="BENCH", required=True)
+    for name, (module_name, help_text) in BENCHES.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.set_defaults(_bench_module=module_name)
+        importlib.import_module(module_name).add_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    return int(importlib.import_module(args._bench_module).run(args) or 0)

@@ -1,0 +1,225 @@
+"""``athena-ros bench featurize``: ATHENA's Eq. 5 featurizer vs the dense reference.
+
+Same samples, same (tau, eps) draws, same projection (dense ``Omega = P_in ⊗ P_out``): per-sample
+time, peak memory and their ratio, plus ATHENA against a plain forward+backward of the training
+loss over the same batch (the floor it cannot beat). Model: a residual MLP velocity field over
+the flattened action chunk (like the project's flow-matching policy) with 4 projected
+``width x width`` blocks; P = 4 * k^2. Each (method, model, P) runs in a fresh process
+(``common.run_worker``) so its peak RSS is its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import statistics
+import sys
+import time
+from typing import Any
+
+from . import common
+
+logger = logging.getLogger(__name__)
+
+OBS_DIM, HORIZON, ACT_DIM, BLOCKS = 14, 16, 14, 4
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    common.add_common_arguments(parser, "featurize")
+    parser.add_argument("--widths", type=int, nargs="+", default=[512, 1024, 2304],
+                        help="Block widths; parameters ~ 4 * width^2 (1M, 4M, 21M).")
+    parser.add_argument("--dims", type=int, nargs="+", default=[1024, 4096],
+                        help="Feature dimensions P (4 layers x k x k, k = sqrt(P / 4)).")
+    parser.add_argument("--batch", type=int, default=32, help="ATHENA / fwd+bwd batch size.")
+    parser.add_argument("--dense-batch", type=int, default=4,
+                        help="Samples timed for the dense reference (one vmap batch).")
+    parser.add_argument("--draws", type=int, default=1, help="(tau, eps) draws per sample.")
+    parser.add_argument("--reps", type=int, default=5, help="Timed repetitions (median).")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.quick:
+        args.widths, args.dims, args.batch, args.dense_batch, args.reps = [64], [64], 4, 2, 2
+    module = "athena_ros.bench.featurize"
+    rows: list[dict[str, Any]] = []
+    for width in args.widths:
+        base = {"width": width, "draws": args.draws}
+        fb = common.run_worker(module, {**base, "method": "fwdbwd", "batch": args.batch,
+                                        "reps": args.reps, "dim": None})
+        rows.append(fb)
+        for dim in args.dims:
+            k = round((dim / BLOCKS) ** 0.5)
+            if BLOCKS * k * k != dim:
+                raise ValueError(f"P={dim} is not 4 * k^2")
+            for method, batch, reps in (("athena", args.batch, args.reps),
+                                        ("dense", args.dense_batch, 1)):
+                res = common.run_worker(module, {**base, "method": method, "batch": batch,
+                                                 "reps": reps, "dim": dim, "k": k})
+                rows.append(res)
+                logger.info("%s", res)
+    summary = _summary(rows)
+    payload = {**common.header(common.command_line()), "args": {
+        k: v for k, v in vars(args).items() if not k.startswith("_") and k != "func"},
+        "results": rows, "summary": summary}
+    common.write_json(args.out, payload)
+    if args.results:
+        common.update_section(args.results, "Featurization: ATHENA vs dense", _markdown(payload))
+    return 0
+
+
+def _summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    out = []
+    for r in rows:
+        if r["method"] != "athena":
+            continue
+        dense = next(d for d in rows if d["method"] == "dense" and d["width"] == r["width"]
+                     and d["dim"] == r["dim"])
+        fb = next(d for d in rows if d["method"] == "fwdbwd" and d["width"] == r["width"])
+        out.append({
+            "width": r["width"], "params": r["params"], "params_projected": r["params_projected"],
+            "dim": r["dim"],
+            "athena_ms": 1e3 * r["time_per_sample_s"], "dense_ms": 1e3 * dense["time_per_sample_s"],
+            "fwdbwd_ms": 1e3 * fb["time_per_sample_s"],
+            "speedup_vs_dense": dense["time_per_sample_s"] / r["time_per_sample_s"],
+            "athena_over_fwdbwd": r["time_per_sample_s"] / fb["time_per_sample_s"],
+            "athena_peak_mb": r["peak_rss_mb"], "dense_peak_mb": dense["peak_rss_mb"],
+            "athena_incr_mb": r["incremental_rss_mb"], "dense_incr_mb": dense["incremental_rss_mb"],
+            "fwdbwd_incr_mb": fb["incremental_rss_mb"],
+        })
+    return out
+
+
+def _markdown(p: dict[str, Any]) -> str:
+    a = p["args"]
+    table = common.markdown_table(
+        ["params (projected)", "P", "ATHENA ms/sample", "dense ms/sample", "speedup",
+         "fwd+bwd ms/sample", "ATHENA / fwd+bwd", "peak RSS MB ATHENA / dense",
+         "incremental MB ATHENA / dense / fwd+bwd"],
+        [[f"{s['params'] / 1e6:.2f}M ({s['params_projected'] / 1e6:.2f}M)", s["dim"],
+          f"{s['athena_ms']:.3f}", f"{s['dense_ms']:.0f}", f"{s['speedup_vs_dense']:.0f}x",
+          f"{s['fwdbwd_ms']:.3f}", f"{s['athena_over_fwdbwd']:.2f}x",
+          f"{s['athena_peak_mb']:.0f} / {s['dense_peak_mb']:.0f}",
+          f"{s['athena_incr_mb']:.0f} / {s['dense_incr_mb']:.0f} / {s['fwdbwd_incr_mb']:.0f}"]
+         for s in p["summary"]],
+    )
+    return (
+        f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}\n\n"
+        f"Residual-MLP velocity field over the flattened chunk (obs {OBS_DIM}, H={HORIZON}, "
+        f"A={ACT_DIM}), {BLOCKS} projected width x width blocks (embed/head not projected), "
+        f"{a['draws']} (tau, eps) draw(s) per sample, float32. ATHENA and fwd+bwd: median of "
+        f"{a['reps']} batches of {a['batch']} samples; dense (torch.func vmap(grad) then "
+        f"Omega = P_in ⊗ P_out generated in 256 MB row blocks): one batch of "
+        f"{a['dense_batch']} samples. Peak memory: ru_maxrss of a fresh process per row; "
+        f"incremental = peak minus RSS after set-up.\n\n{table}\n"
+    )
+
+
+# --- worker (runs in its own process) -------------------------------------------------------
+
+
+def _worker(spec: dict[str, Any]) -> dict[str, Any]:
+    import torch
+    from torch import nn
+
+    from athena_ros.influence.config import ProjectionConfig
+    from athena_ros.influence.dense import dense_features, per_sample_grads
+    from athena_ros.influence.featurize import KroneckerFeaturizer, coverage
+
+    torch.manual_seed(0)
+    width = spec["width"]
+
+    class Block(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.fc = nn.Linear(width, width)
+
+        def forward(self, h):
+            return h + torch.nn.functional.silu(self.fc(h))
+
+    class Velocity(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.embed = nn.Linear(OBS_DIM + HORIZON * ACT_DIM + 1, width)
+            self.blocks = nn.Sequential(*[Block() for _ in range(BLOCKS)])
+            self.head = nn.Linear(width, HORIZON * ACT_DIM)
+
+        def forward(self, obs, x, tau):
+            h = self.embed(torch.cat([obs, x.flatten(1), tau[:, None]], dim=1))
+            return self.head(self.blocks(h)).reshape(x.shape)
+
+    class Sample:
+        def __init__(self, i: int) -> None:
+            g = torch.Generator().manual_seed(i)
+            self.sample_id = f"bench:{i}"
+            self.obs = torch.randn(OBS_DIM, generator=g)
+            self.actions = torch.randn(HORIZON, ACT_DIM, generator=g)
+
+    class Adapter:
+        noise_shape = (HORIZON, ACT_DIM)
+
+        def __init__(self, model) -> None:
+            self.model = model
+
+        def collate(self, samples):
+            return {"obs": torch.stack([s.obs for s in samples]),
+                    "actions": torch.stack([s.actions for s in samples])}
+
+        def training_loss(self, batch, tau, eps):
+            a = batch["actions"][:, None]
+            b, m = tau.shape
+            t = tau[..., None, None]
+            x = t * eps + (1 - t) * a
+            obs = batch["obs"][:, None].expand(b, m, -1).reshape(b * m, -1)
+            v = self.model(obs, x.reshape(b * m, HORIZON, ACT_DIM), tau.reshape(b * m))
+            return ((v.reshape(x.shape) - (eps - a)) ** 2).sum(dim=(-1, -2)).mean(dim=1)
+
+    model = Velocity()
+    adapter = Adapter(model)
+    samples = [Sample(i) for i in range(spec["batch"])]
+    method, draws = spec["method"], spec["draws"]
+    k = spec.get("k") or 1
+    cfg = ProjectionConfig(k_in=k, k_out=k, layers=["blocks.*.fc"])
+    logging.disable(logging.INFO)
+    feat = KroneckerFeaturizer(model, cfg)
+    covered, total = coverage(model, feat.layers)
+
+    if method == "athena":
+        def step():
+            feat.features(adapter, samples, "training_loss", draws, 0)
+    elif method == "dense":
+        def step():
+            dense_features(adapter, feat.layers, samples, "training_loss", draws, 0)
+    else:
+        from athena_ros.influence.adapter import draw_noise
+
+        def step():
+            batch = adapter.collate(samples)
+            tau, eps = draw_noise([s.sample_id for s in samples], draws, adapter.noise_shape, 0)
+            model.zero_grad(set_to_none=True)
+            adapter.training_loss(batch, tau, eps).sum().backward()
+
+    base = common.current_rss_kb()
+    if method == "dense":  # warm up torch.func on one sample: its first-call cost is not timed
+        per_sample_grads(adapter, feat.layers, samples[:1], "training_loss", draws, 0)
+    else:
+        step()  # warm-up
+    times = []
+    for _ in range(spec["reps"]):
+        t0 = time.perf_counter()
+        step()
+        times.append(time.perf_counter() - t0)
+    peak = common.peak_rss_kb()
+    return {
+        "method": method, "width": width, "dim": spec.get("dim"), "batch": spec["batch"],
+        "draws": draws, "params": total, "params_projected": covered,
+        "reps": spec["reps"], "time_per_sample_s": statistics.median(times) / spec["batch"],
+        "times_s": times, "peak_rss_mb": peak / 1024, "incremental_rss_mb": (peak - base) / 1024,
+        "threads": torch.get_num_threads(),
+    }
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--worker":
+        print(json.dumps(_worker(json.loads(sys.argv[2]))))

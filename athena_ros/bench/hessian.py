@@ -1,0 +1,212 @@
+"""``athena-ros bench hessian``: RTA (Eq. 6) vs the dense damped inverse (Eq. 3).
+
+Synthetic G (N x P) with a power-law spectrum ``s_i = i^-decay`` (i <= min(P, 1024)) in a random
+orthonormal basis, grouped into demos of ``--episode-len`` rows; rollout features are summed
+rows of the same distribution with random +/-1 returns. Both methods stream G from a raw
+float32 file in row blocks (read into one reusable buffer, so RSS reflects the method and not
+a memory map), then score ``S[j, i]`` on summed features and rank demos by Eq. 2. Reported:
+median time of fit + scoring, peak RSS (fresh process per row, ``common``), and the agreement
+of the top-50% selection with the dense one (|kept_rta ∩ kept_dense| / |kept_dense|).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import statistics
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from . import common
+
+logger = logging.getLogger(__name__)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    common.add_common_arguments(parser, "hessian")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[20000, 50000, 200000],
+                        help="N: rows of G (training timesteps).")
+    parser.add_argument("--dims", type=int, nargs="+", default=[1024, 4096], help="P values.")
+    parser.add_argument("--rank", type=int, default=32, help="RTA rank r.")
+    parser.add_argument("--oversampling", type=int, default=8, help="RTA oversampling p.")
+    parser.add_argument("--power-iters", type=int, default=0, help="RTA power iterations q.")
+    parser.add_argument("--decay", type=float, default=1.5, help="Spectrum s_i = i^-decay.")
+    parser.add_argument("--episode-len", type=int, default=200, help="Rows per demo.")
+    parser.add_argument("--rollouts", type=int, default=100, help="Rollouts (50 rows each).")
+    parser.add_argument("--block-rows", type=int, default=8192, help="Rows per streamed block.")
+    parser.add_argument("--reps", type=int, default=3, help="Timed repetitions (median).")
+    parser.add_argument("--data-dir", default="build/bench/hessian_data",
+                        help="Where the synthetic G files are cached.")
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.quick:
+        args.sizes, args.dims, args.rank, args.episode_len = [2000], [64], 8, 20
+        args.rollouts, args.reps, args.block_rows = 10, 1, 512
+        args.data_dir = str(Path(args.out).parent / "hessian_quick_data")
+    module = "athena_ros.bench.hessian"
+    rows: list[dict[str, Any]] = []
+    summary = []
+    for dim in args.dims:
+        for n in args.sizes:
+            data = _make_data(Path(args.data_dir), n, dim, args)
+            spec = {"data": str(data), "n": n, "dim": dim, "rank": args.rank,
+                    "oversampling": args.oversampling, "power_iters": args.power_iters,
+                    "block_rows": args.block_rows, "reps": args.reps}
+            res = {m: common.run_worker(module, {**spec, "method": m})
+                   for m in ("dense", "rta", "rta+complement")}
+            half = (n // args.episode_len) // 2
+            keep = {m: set(np.argsort(-np.asarray(r.pop("influence")), kind="stable")[:half])
+                    for m, r in res.items()}
+            for m, r in res.items():
+                r["agreement_top50"] = len(keep[m] & keep["dense"]) / len(keep["dense"])
+                r["speedup_vs_dense"] = res["dense"]["time_s"] / r["time_s"]
+                rows.append(r)
+                logger.info("%s", r)
+            summary.append({"n": n, "dim": dim, **{
+                f"{m}_{k}": res[m][k] for m in res for k in
+                ("time_s", "peak_rss_mb", "incremental_rss_mb", "agreement_top50",
+                 "speedup_vs_dense")}})
+    payload = {**common.header(common.command_line()),
+               "args": {k: v for k, v in vars(args).items() if not k.startswith("_")},
+               "results": rows, "summary": summary}
+    common.write_json(args.out, payload)
+    if args.results:
+        common.update_section(args.results, "Hessian stage: RTA vs dense", _markdown(payload))
+    return 0
+
+
+def _make_data(root: Path, n: int, dim: int, args: argparse.Namespace) -> Path:
+    """Write (once) G as raw float32, demo sums, rollout sums and returns under ``root``."""
+    import numpy as np
+
+    if n % args.episode_len:
+        raise ValueError(f"N={n} is not a multiple of --episode-len {args.episode_len}")
+    path = root / f"n{n}_p{dim}_d{args.decay}_h{args.episode_len}_m{args.rollouts}"
+    if (path / "done").exists():
+        return path
+    path.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(0)
+    k0 = min(dim, 1024)
+    basis, _ = np.linalg.qr(rng.standard_normal((dim, k0)))
+    spec = np.arange(1, k0 + 1, dtype=np.float64) ** -args.decay
+    mix = (spec[:, None] * basis.T).astype(np.float32)  # (k0, P)
+
+    def rows(count: int) -> np.ndarray:
+        return rng.standard_normal((count, k0), dtype=np.float32) @ mix
+
+    demo_sums = np.zeros((n // args.episode_len, dim))
+    per_block = args.episode_len * max(1, 8192 // args.episode_len)
+    with open(path / "G.f32", "wb") as fh:
+        for start in range(0, n, per_block):
+            block = rows(min(per_block, n - start))
+            block.tofile(fh)
+            sums = block.reshape(-1, args.episode_len, dim).sum(axis=1, dtype=np.float64)
+            first = start // args.episode_len
+            demo_sums[first : first + sums.shape[0]] = sums
+    rollout_sums = rows(args.rollouts * 50).reshape(args.rollouts, 50, dim).sum(axis=1)
+    np.save(path / "demo_sums.npy", demo_sums)
+    np.save(path / "rollout_sums.npy", rollout_sums.astype(np.float64))
+    np.save(path / "returns.npy", rng.choice([-1.0, 1.0], size=args.rollouts))
+    (path / "done").write_text("ok\n")
+    return path
+
+
+def _markdown(p: dict[str, Any]) -> str:
+    a = p["args"]
+    table = common.markdown_table(
+        ["N", "P", "dense s", "RTA s (speedup)", "RTA+compl. s (speedup)",
+         "agreement RTA / +compl.", "peak RSS MB dense / RTA / +compl.",
+         "incremental MB dense / RTA / +compl."],
+        [[s["n"], s["dim"], f"{s['dense_time_s']:.2f}",
+          f"{s['rta_time_s']:.2f} ({s['rta_speedup_vs_dense']:.1f}x)",
+          f"{s['rta+complement_time_s']:.2f} ({s['rta+complement_speedup_vs_dense']:.1f}x)",
+          f"{100 * s['rta_agreement_top50']:.1f}% / "
+          f"{100 * s['rta+complement_agreement_top50']:.1f}%",
+          f"{s['dense_peak_rss_mb']:.0f} / {s['rta_peak_rss_mb']:.0f} / "
+          f"{s['rta+complement_peak_rss_mb']:.0f}",
+          f"{s['dense_incremental_rss_mb']:.0f} / {s['rta_incremental_rss_mb']:.0f} / "
+          f"{s['rta+complement_incremental_rss_mb']:.0f}"]
+         for s in p["summary"]],
+    )
+    return (
+        f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}\n\n"
+        f"Synthetic G, singular values i^-{a['decay']} over min(P, 1024) random orthonormal "
+        f"directions, float32, streamed from disk in blocks of {a['block_rows']} rows; demos of "
+        f"{a['episode_len']} rows, {a['rollouts']} rollouts with random +/-1 returns. RTA: "
+        f"r={a['rank']}, p={a['oversampling']}, q={a['power_iters']}; damping rule "
+        f"0.1 * trace(G^T G) / P for both. Time = fit + S[j, i] + Eq. 2, median of {a['reps']}. "
+        f"Agreement = overlap of the top-50% demo selections (Eq. 2 ranking) with dense. Peak "
+        f"memory: ru_maxrss of a fresh process per method; incremental = peak minus RSS after "
+        f"loading the summed features.\n\n{table}\n"
+    )
+
+
+# --- worker (runs in its own process) -------------------------------------------------------
+
+
+def _file_blocks(path: Path, n: int, dim: int, block_rows: int):
+    """BlockSource over a raw float32 file, read into one reusable buffer."""
+    import numpy as np
+
+    def blocks():
+        buf = np.empty((block_rows, dim), dtype=np.float32)
+        with open(path, "rb", buffering=0) as fh:
+            done = 0
+            while done < n:
+                view = buf[: min(block_rows, n - done)]
+                raw = memoryview(view).cast("B")
+                got = 0
+                while got < raw.nbytes:
+                    step = fh.readinto(raw[got:])
+                    if not step:
+                        raise EOFError(f"{path} ends after {done} rows; expected {n}")
+                    got += step
+                done += view.shape[0]
+                yield view
+
+    return blocks
+
+
+def _worker(spec: dict[str, Any]) -> dict[str, Any]:
+    import numpy as np
+
+    from athena_ros.influence.config import HessianConfig
+    from athena_ros.influence.rta import fit_hessian
+    from athena_ros.influence.score import episode_scores, performance_influence
+
+    data = Path(spec["data"])
+    demo_sums = np.load(data / "demo_sums.npy")
+    rollout_sums = np.load(data / "rollout_sums.npy")
+    returns = np.load(data / "returns.npy")
+    lengths = np.full(demo_sums.shape[0], spec["n"] / demo_sums.shape[0])
+    method = spec["method"]
+    cfg = HessianConfig(method="dense" if method == "dense" else "rta", rank=spec["rank"],
+                        oversampling=spec["oversampling"], power_iters=spec["power_iters"],
+                        complement=method == "rta+complement", dtype="float32")
+    blocks = _file_blocks(data / "G.f32", spec["n"], spec["dim"], spec["block_rows"])
+    logging.disable(logging.INFO)
+    base = common.current_rss_kb()
+    times = []
+    for _ in range(spec["reps"]):
+        t0 = time.perf_counter()
+        hess = fit_hessian(blocks, cfg)
+        s = episode_scores(hess, rollout_sums, demo_sums)
+        influence = performance_influence(s, returns, lengths)
+        times.append(time.perf_counter() - t0)
+    peak = common.peak_rss_kb()
+    return {"method": method, "n": spec["n"], "dim": spec["dim"], "n_demos": len(influence),
+            "damping": hess.damping, "time_s": statistics.median(times), "times_s": times,
+            "peak_rss_mb": peak / 1024, "incremental_rss_mb": (peak - base) / 1024,
+            "influence": influence.tolist()}
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--worker":
+        print(json.dumps(_worker(json.loads(sys.argv[2]))))
