@@ -1,0 +1,232 @@
+"""``athena-ros loop``: one round of the on-robot curation loop in simulation.
+
+Starts sim_robot, recorder, labeler, curator, finetuner and policy_runner as separate processes
+(what a launch file does on a full ROS install), found through the ament index, and drives
+them from a client node: demos by scripted teleop -> initial policy -> rollouts with automatic
+labels -> curate -> fine-tune on the retained demos -> rollouts of the curated policy.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import rclpy
+from ament_index_python.packages import get_package_prefix
+from athena_msgs.msg import CurationResult, EpisodeEvent, PolicyUpdate, SimStatus
+from athena_msgs.srv import Curate, ResetSim, StartEpisode, StopEpisode
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from std_srvs.srv import Trigger
+
+from athena_ros.nodes.common import CONTROL, LATCHED, events_qos
+
+
+@dataclass
+class LoopConfig:
+    bag_root: Path = Path("bags")
+    dataset: str = "sim_demo"
+    tasks: tuple[str, ...] = ("lift_right", "lift_left")
+    demos_per_task: int = 6
+    rollouts_per_task: int = 4
+    method: str = "athena"
+    ratio: float = 0.25
+    preset: str = "small"
+    train_steps: int = 1500
+    finetune_steps: int = 1500
+    real_time_factor: float = 20.0
+    seed: int = 0
+    log_dir: Path = Path("build/loop_logs")
+
+
+class CurationLoop:
+    """The node processes and a client node that drives one round through them."""
+
+    def __init__(self, cfg: LoopConfig, say=print) -> None:
+        self.cfg = cfg
+        self.say = say
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.context = Context()
+        self.state: dict = {"status": None, "events": [], "results": [], "updates": []}
+        self.checkpoint = cfg.bag_root / f"{cfg.dataset}_policy"
+
+    # ---- processes -------------------------------------------------------------------
+    def start(self, name: str, **params) -> None:
+        exe = Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / name
+        args = [str(exe), "--ros-args"]
+        for key, value in params.items():
+            text = ("true" if value else "false") if isinstance(value, bool) else (
+                "[" + ",".join(f"'{v}'" for v in value) + "]" if isinstance(value, list | tuple)
+                else str(value))
+            args += ["-p", f"{key}:={text}"]
+        self.cfg.log_dir.mkdir(parents=True, exist_ok=True)
+        log = open(self.cfg.log_dir / f"{name}.log", "w")  # noqa: SIM115
+        self.procs[name] = subprocess.Popen(
+            args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
+
+    def __enter__(self) -> CurationLoop:
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node("athena_loop", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        n, s = self.node, self.state
+        n.create_subscription(SimStatus, "/sim/status", lambda m: s.update(status=m), CONTROL)
+        n.create_subscription(EpisodeEvent, "/athena/episodes", s["events"].append, events_qos())
+        n.create_subscription(CurationResult, "/athena/retained_demos", s["results"].append,
+                              LATCHED)
+        n.create_subscription(PolicyUpdate, "/athena/policy_updates", s["updates"].append,
+                              LATCHED)
+        common = {"bag_root": str(self.cfg.bag_root), "dataset": self.cfg.dataset}
+        self.start("sim_robot", real_time_factor=self.cfg.real_time_factor)
+        self.start("recorder", **common)
+        self.start("labeler", **common)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+    # ---- helpers ---------------------------------------------------------------------
+    def wait(self, condition, what: str, timeout: float = 600.0) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"timed out waiting for {what}; logs in {self.cfg.log_dir}")
+            for name, proc in self.procs.items():
+                if proc.poll() is not None:
+                    raise RuntimeError(f"{name} exited ({proc.returncode}); see "
+                                       f"{self.cfg.log_dir / (name + '.log')}")
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def call(self, srv_type, name: str, request, timeout: float = 60.0):
+        client = self.node.create_client(srv_type, name)
+        try:
+            self.wait(client.service_is_ready, f"service {name}", timeout)
+            future = client.call_async(request)
+            self.wait(future.done, f"answer of {name}", timeout)
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def labeled(self) -> list[EpisodeEvent]:
+        return [e for e in self.state["events"] if e.event == EpisodeEvent.EVENT_LABELED]
+
+    # ---- the round -------------------------------------------------------------------
+    def record_demos(self) -> list[str]:
+        """Scripted teleop through /action, recorded by the recorder; the defect mix of
+        config/sim_tasks.yaml decides each demo's quality."""
+        from athena_ros.sim.dataset import load_task_mix, plan_dataset
+
+        plan = plan_dataset(self.cfg.tasks, self.cfg.demos_per_task, load_task_mix(),
+                            self.cfg.seed)
+        ids = []
+        for k, (task, seed, defect) in enumerate(plan, 1):
+            started = self.call(StartEpisode, "/recorder/start_episode",
+                                StartEpisode.Request(task=task, kind="demo"))
+            if not started.success:
+                raise RuntimeError(started.message)
+            reset = self.call(ResetSim, "/sim_robot/reset",
+                              ResetSim.Request(task=task, seed=seed, teleop=True, defect=defect))
+            if not reset.success:
+                raise RuntimeError(reset.message)
+            self.wait(lambda s=seed, n=reset.steps: self._teleop_done(s, n), "teleop demo")
+            stopped = self.call(StopEpisode, "/recorder/stop_episode",
+                                StopEpisode.Request(episode_id=started.episode_id))
+            if not stopped.success:
+                raise RuntimeError(stopped.message)
+            ids.append(started.episode_id)
+            self.say(f"[loop] demo {k}/{len(plan)}: {task} ({defect}), {stopped.length} steps")
+        return ids
+
+    def _teleop_done(self, seed: int, steps: int) -> bool:
+        s = self.state["status"]
+        return s is not None and s.seed == seed and s.step == steps and not s.teleop_active
+
+    def train_initial(self) -> Path:
+        from athena_ros.episodes import load_episodes
+        from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
+        from athena_ros.policy.train import train_policy
+
+        episodes, _ = load_episodes(self.cfg.bag_root / self.cfg.dataset, kind="demo")
+        self.say(f"[loop] training the initial policy on all {len(episodes)} demos "
+                 f"({self.cfg.train_steps} steps)")
+        shutil.rmtree(self.checkpoint, ignore_errors=True)
+        train_policy(episodes, self.checkpoint, PolicyConfig(**PRESETS[self.cfg.preset]),
+                     TrainConfig(steps=self.cfg.train_steps, seed=self.cfg.seed))
+        return self.checkpoint
+
+    def start_curation_nodes(self) -> None:
+        common = {"bag_root": str(self.cfg.bag_root)}
+        self.start("curator", dataset=self.cfg.dataset, checkpoint=str(self.checkpoint),
+                   method=self.cfg.method, ratio=self.cfg.ratio, curate_on_start=False, **common)
+        self.start("finetuner", checkpoint_root=str(self.cfg.bag_root / "checkpoints"),
+                   preset=self.cfg.preset, steps=self.cfg.finetune_steps, seed=self.cfg.seed,
+                   **common)
+        self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
+                   rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed)
+
+    def run_rollouts(self) -> dict[str, float]:
+        """One round of policy_runner rollouts; returns the success rate per task."""
+        before = len(self.labeled())
+        answer = self.call(Trigger, "/policy_runner/run_rollouts", Trigger.Request())
+        if not answer.success:
+            raise RuntimeError(answer.message)
+        n = len(self.cfg.tasks) * self.cfg.rollouts_per_task
+        self.wait(lambda: len(self.labeled()) >= before + n, f"{n} labeled rollouts", 1800)
+        from athena_ros.episodes.reader import read_episode
+
+        outcomes: dict[str, list[bool]] = {}
+        for event in self.labeled()[before:before + n]:
+            episode = read_episode(event.path)
+            outcomes.setdefault(episode.task, []).append(bool(episode.success))
+        return {t: sum(v) / len(v) for t, v in sorted(outcomes.items())}
+
+    def curate_and_finetune(self) -> tuple[CurationResult, PolicyUpdate]:
+        answer = self.call(Curate, "/curator/curate", Curate.Request(
+            dataset=self.cfg.dataset, method=self.cfg.method, ratio=self.cfg.ratio))
+        if not answer.success:
+            raise RuntimeError(answer.message)
+        self.say(f"[loop] {answer.message}")
+        self.wait(lambda: bool(self.state["results"]), "CurationResult", 1800)
+        self.say("[loop] curation published; fine-tuning on the retained demos")
+        self.wait(lambda: bool(self.state["updates"]), "PolicyUpdate", 1800)
+        return self.state["results"][-1], self.state["updates"][-1]
+
+
+def run_loop(cfg: LoopConfig) -> dict:
+    """The whole round; returns the summary (also printed)."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_LOG_DIR", str(Path("build/ros_log").resolve()))
+    with CurationLoop(cfg) as loop:
+        loop.record_demos()
+        loop.train_initial()
+        loop.start_curation_nodes()
+        before = loop.run_rollouts()
+        result, update = loop.curate_and_finetune()
+        after = loop.run_rollouts()
+    summary = {
+        "dataset": str(cfg.bag_root / cfg.dataset),
+        "method": result.method, "ratio": result.ratio,
+        "kept_per_task": {t.task: f"{t.kept}/{t.total}" for t in result.tasks},
+        "success_before": before, "success_after": after,
+        "initial_checkpoint": str(loop.checkpoint), "curated_checkpoint": update.checkpoint_path,
+        "report": str(cfg.bag_root / f"{cfg.dataset}_report"), "logs": str(cfg.log_dir),
+    }
+    print(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,196 @@
+"""policy_runner: drives the robot with the newest policy checkpoint and records rollouts.
+
+For each task, ``rollouts_per_task`` times: open a rollout episode (``recorder/start_episode``),
+reset the simulator to a fresh seed, then in closed loop take the robot's state from its topics
+(both follower joint states and the object pose, matched by stamp), act with receding-horizon
+chunks (:class:`athena_ros.policy.rollout.ChunkExecutor`), publish ``/action``; after the
+task's step budget close the episode and send the simulator's success check as an automatic
+label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round; a ``PolicyUpdate``
+switches the checkpoint for the next rollout.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+from athena_msgs.msg import PolicyUpdate, RolloutLabel
+from athena_msgs.srv import ResetSim, StartEpisode, StopEpisode
+from geometry_msgs.msg import PoseStamped
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_srvs.srv import Trigger
+
+from athena_ros.episodes.topics import LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
+from athena_ros.nodes.common import CONTROL, LATCHED, Diagnostics, action_msg, run, to_ns
+
+
+def _arm(msg: JointState, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    index = {n: i for i, n in enumerate(msg.name)}
+    if sorted(index) != sorted(names) or len(msg.position) != len(names):
+        raise ValueError(f"joint state must name {names} with one position each")
+    order = [index[n] for n in names]
+    velocity = np.asarray(msg.velocity) if len(msg.velocity) == len(names) else np.zeros(7)
+    return np.asarray(msg.position)[order], velocity[order]
+
+
+class PolicyRunner(Node):
+    def __init__(self) -> None:
+        super().__init__("policy_runner")
+        self.checkpoint = self.declare_parameter("checkpoint", "bags/sim_demo_policy").value
+        self.tasks = list(self.declare_parameter("tasks", ["lift_right", "lift_left"]).value)
+        self.rollouts_per_task = int(self.declare_parameter("rollouts_per_task", 5).value)
+        self.seed = int(self.declare_parameter("seed", 500).value)
+        self.max_steps = int(self.declare_parameter("max_steps", 0).value)  # 0: the task's
+        self.state_timeout = float(self.declare_parameter("state_timeout_s", 5.0).value)
+        self.run_on_start = bool(self.declare_parameter("run_on_start", False).value)
+        labels = self.declare_parameter("labels_topic", "/athena/rollout_labels").value
+        updates = self.declare_parameter("update_topic", "/athena/policy_updates").value
+        self.diagnostics = Diagnostics(self)
+        clients = ReentrantCallbackGroup()
+        topics = MutuallyExclusiveCallbackGroup()
+        self.start_client = self.create_client(
+            StartEpisode, "/recorder/start_episode", callback_group=clients)
+        self.stop_client = self.create_client(
+            StopEpisode, "/recorder/stop_episode", callback_group=clients)
+        self.reset_client = self.create_client(
+            ResetSim, "/sim_robot/reset", callback_group=clients)
+        self.success_client = self.create_client(
+            Trigger, "/sim_robot/check_success", callback_group=clients)
+        self.actions = self.create_publisher(JointState, "/action", CONTROL)
+        self.labels = self.create_publisher(RolloutLabel, labels, 50)
+        self._parts: dict[int, dict[str, object]] = {}
+        self._state: tuple[int, np.ndarray] | None = None
+        self._new_state = threading.Condition()
+        for topic, kind, key in (
+            ("/follower_left/joint_states", JointState, "left"),
+            ("/follower_right/joint_states", JointState, "right"),
+            ("/sim/object_pose", PoseStamped, "pose"),
+        ):
+            self.create_subscription(
+                kind, topic, lambda m, k=key: self._on_state(k, m), CONTROL, callback_group=topics
+            )
+        self.create_subscription(PolicyUpdate, updates, self._on_update, LATCHED)
+        self.create_service(Trigger, "~/run_rollouts", self._on_run, callback_group=clients)
+        self._worker: threading.Thread | None = None
+        self.policy = None
+        self.completed = 0
+        if self.run_on_start:
+            self._start_round()
+
+    # ---- inputs ----------------------------------------------------------------------
+    def _on_state(self, key: str, msg) -> None:
+        stamp = to_ns(msg.header.stamp)
+        parts = self._parts.setdefault(stamp, {})
+        parts[key] = msg
+        if len(parts) < 3:
+            return
+        del self._parts[stamp]
+        for old in [s for s in self._parts if s < stamp]:
+            del self._parts[old]
+        try:
+            ql, vl = _arm(parts["left"], LEFT_JOINT_NAMES)
+            qr, vr = _arm(parts["right"], RIGHT_JOINT_NAMES)
+        except ValueError as exc:
+            self.diagnostics.reject(f"joint states: {exc}")
+            return
+        p = parts["pose"].pose
+        pose = [p.position.x, p.position.y, p.position.z,
+                p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z]
+        obs = np.concatenate([ql, qr, vl, vr, pose])
+        with self._new_state:
+            self._state = (stamp, obs)
+            self._new_state.notify_all()
+
+    def _on_update(self, msg: PolicyUpdate) -> None:
+        self.get_logger().info(f"switching to checkpoint {msg.checkpoint_path}")
+        self.checkpoint = msg.checkpoint_path
+        self.policy = None  # loaded before the next rollout
+
+    def _on_run(self, request: Trigger.Request, response: Trigger.Response):
+        response.success = self._start_round()
+        response.message = (
+            f"running {self.rollouts_per_task} rollouts of {self.tasks}"
+            if response.success else "a round of rollouts is already running"
+        )
+        return response
+
+    # ---- rollouts --------------------------------------------------------------------
+    def _start_round(self) -> bool:
+        if self._worker is not None and self._worker.is_alive():
+            return False
+        self._worker = threading.Thread(target=self._round, daemon=True)
+        self._worker.start()
+        return True
+
+    def _round(self) -> None:
+        try:
+            for task in self.tasks:
+                for k in range(self.rollouts_per_task):
+                    self._rollout(task, self.seed + k)
+        except (RuntimeError, ValueError, OSError) as exc:
+            self.diagnostics.reject(f"rollouts stopped: {exc}")
+            self.get_logger().error(f"rollouts stopped: {exc}")
+
+    def _call(self, client, request):
+        if not client.wait_for_service(timeout_sec=10.0):
+            raise RuntimeError(f"service {client.srv_name} is not available")
+        return client.call(request, timeout_sec=30.0)
+
+    def _wait_state(self, after: int) -> tuple[int, np.ndarray]:
+        with self._new_state:
+            ok = self._new_state.wait_for(
+                lambda: self._state is not None and self._state[0] > after, self.state_timeout
+            )
+            if not ok:
+                raise RuntimeError(f"no robot state newer than {after} ns")
+            return self._state
+
+    def _rollout(self, task: str, seed: int) -> None:
+        from athena_ros.policy.checkpoint import load_policy
+        from athena_ros.policy.rollout import ChunkExecutor
+        from athena_ros.sim import TASKS
+
+        if self.policy is None:
+            self.policy = load_policy(Path(self.checkpoint))
+            self.get_logger().info(f"loaded policy {self.checkpoint}")
+        started = self._call(self.start_client, StartEpisode.Request(task=task, kind="rollout"))
+        if not started.success:
+            raise RuntimeError(f"recorder refused the rollout: {started.message}")
+        with self._new_state:
+            self._state = None
+        reset = self._call(self.reset_client, ResetSim.Request(task=task, seed=seed))
+        if not reset.success:
+            raise RuntimeError(f"sim refused the reset: {reset.message}")
+        executor = ChunkExecutor(self.policy, task, seed=seed)
+        steps = self.max_steps or TASKS[task].max_steps
+        stamp = -1
+        for _ in range(steps):
+            stamp, obs = self._wait_state(stamp)
+            self.actions.publish(action_msg(executor.act(obs), stamp))
+        self._wait_state(stamp)  # the state after the last action
+        stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id))
+        if not stopped.success:
+            raise RuntimeError(f"recorder could not save {started.episode_id}: {stopped.message}")
+        success = self._call(self.success_client, Trigger.Request()).success
+        label = RolloutLabel(
+            episode_id=started.episode_id, success=success, source=RolloutLabel.SOURCE_AUTO,
+            stamp=self.get_clock().now().to_msg(), note="simulator success check",
+        )
+        self.labels.publish(label)
+        self.completed += 1
+        self.diagnostics.values = {"rollouts_completed": self.completed}
+        self.get_logger().info(
+            f"rollout {started.episode_id} ({task}, seed {seed}): "
+            + ("success" if success else "failure")
+        )
+
+
+def main() -> None:
+    run(PolicyRunner)
+
+
+if __name__ == "__main__":
+    main()

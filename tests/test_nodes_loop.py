@@ -1,0 +1,93 @@
+"""Issue 5: the whole loop with every node as its own process on a localhost-only graph, and
+the curator found and started the way `ros2 run athena_ros curator` does."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+
+import rclpy  # noqa: E402
+from athena_msgs.msg import RolloutLabel  # noqa: E402
+from athena_msgs.srv import Curate  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+
+from athena_ros.episodes import facts as F  # noqa: E402
+from athena_ros.episodes.reader import list_episodes, read_episode  # noqa: E402
+from athena_ros.nodes.loop import CurationLoop, LoopConfig  # noqa: E402
+from athena_ros.policy.checkpoint import read_config  # noqa: E402
+from tests.nodes_harness import NodeProcess, call, executable, wait_for  # noqa: E402
+from tests.rosgraph import ros_context  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+
+def test_curator_comes_up_like_ros2_run_and_rejects_bad_requests(tmp_path: Path) -> None:
+    exe = executable("curator")
+    assert exe.parent.parts[-2:] == ("lib", "athena_ros") and exe.is_file()
+    curator = NodeProcess("curator", tmp_path, {"bag_root": str(tmp_path / "bags")})
+    try:
+        with ros_context() as context:
+            node = rclpy.create_node("probe", context=context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            wait_for(executor, lambda: "curator" in node.get_node_names(), "curator on the graph",
+                     60, [curator])
+            for request, expected in (
+                (Curate.Request(dataset="sim_demo", method="athena", ratio=1.0), "ratio"),
+                (Curate.Request(dataset="sim_demo", method="vibes", ratio=0.5), "unknown method"),
+                (Curate.Request(dataset="../etc", method="athena", ratio=0.5), "invalid dataset"),
+                (Curate.Request(dataset="absent", method="athena", ratio=0.5), "no dataset"),
+            ):
+                response = call(node, executor, Curate, "/curator/curate", request)
+                assert not response.success and expected in response.message, response.message
+            assert curator.alive()
+            executor.shutdown()
+    finally:
+        curator.stop()
+
+
+def test_whole_loop_on_a_real_graph(tmp_path: Path) -> None:
+    cfg = LoopConfig(
+        bag_root=tmp_path / "bags", dataset="loop_test", tasks=("lift_right", "lift_left"),
+        demos_per_task=3, rollouts_per_task=2, ratio=0.5, preset="tiny", train_steps=60,
+        finetune_steps=40, real_time_factor=50.0, log_dir=tmp_path / "logs",
+    )
+    dataset = cfg.bag_root / cfg.dataset
+    with CurationLoop(cfg, say=lambda _: None) as loop:
+        demo_ids = loop.record_demos()
+        loop.train_initial()
+        loop.start_curation_nodes()
+        loop.run_rollouts()
+        rollouts = loop.labeled()
+        assert len(rollouts) == 4
+        # The operator overrides the automatic label of the first rollout.
+        first = read_episode(rollouts[0].path)
+        labels = loop.node.create_publisher(RolloutLabel, "/athena/rollout_labels", 10)
+        loop.wait(lambda: labels.get_subscription_count() > 0, "labeler")
+        labels.publish(RolloutLabel(episode_id=first.episode_id, success=not first.success,
+                                    source=RolloutLabel.SOURCE_OPERATOR, note="operator"))
+        loop.wait(lambda: len(loop.labeled()) == 5, "operator label applied")
+        result, update = loop.curate_and_finetune()
+
+    catalog = {i.episode_id: i for i in list_episodes(dataset)}
+    demos = {e for e, i in catalog.items() if i.kind == F.KIND_DEMO}
+    assert demos == set(demo_ids) and len(demos) == 6
+    relabeled = read_episode(first.path)
+    assert relabeled.success is (not first.success)
+    assert relabeled.custom_data[F.KEY_LABEL_SOURCE] == "operator"
+
+    assert result.dataset == cfg.dataset and result.method == "athena"
+    assert {d.episode_id for d in result.demos} == demos
+    kept = {d.episode_id for d in result.demos if d.kept}
+    assert len(kept) == 3  # ratio 0.5 of 6 demos removed
+    assert result.rollouts_used == 4
+    assert {t.task: t.total for t in result.tasks} == {"lift_left": 3, "lift_right": 3}
+    assert sum(t.kept for t in result.tasks) == 3
+
+    assert not update.trained_on_all and set(update.retained_ids) == kept
+    trained = read_config(update.checkpoint_path)
+    assert set(trained["episodes"]) == kept  # the checkpoint saw exactly the kept demos
+    assert (cfg.bag_root / f"{cfg.dataset}_report" / "curation_athena.json").is_file()
