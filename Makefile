@@ -89,7 +89,7 @@ test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 demo: setup
-	$(VENV)/bin/athena-ros demo
+	$(VENV)/bin/athena-ros loop --fresh
 
 lint: setup
 	$(VENV)/bin/ruff check athena_ros tests

@@ -1,0 +1,59 @@
+"""``athena-ros curate``: bag-replay curation offline, the same core as the curator node."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+from athena_ros.curation.job import METHODS
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bags", type=Path, required=True,
+                        help="dataset directory: one rosbag2 episode directory per episode")
+    parser.add_argument("--checkpoint", type=Path,
+                        help="policy checkpoint directory (needed by athena and global)")
+    parser.add_argument("--ratio", type=float, default=0.25,
+                        help="filtering ratio rho: fraction of demos REMOVED, in [0, 1)")
+    parser.add_argument("--method", choices=METHODS, default="athena",
+                        help="athena (MII), global (no MII) or an App. B.3 baseline")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="influence config YAML (default: config/influence.yaml if present)")
+    parser.add_argument("--min-rollouts", type=int, default=2,
+                        help="refuse influence curation with fewer labeled rollouts")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="result JSON (default: <bags>_report/curation_<method>.json)")
+    parser.add_argument("--publish", action="store_true",
+                        help="also publish the result on /athena/retained_demos (live graph)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from athena_ros.curation.job import CurationError, curate, write_report
+    from athena_ros.influence.config import InfluenceConfig
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    config_path = args.config or (Path("config/influence.yaml")
+                                  if Path("config/influence.yaml").is_file() else None)
+    config = InfluenceConfig.from_yaml(config_path) if config_path else InfluenceConfig()
+    try:
+        outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
+                         args.min_rollouts)
+    except CurationError as exc:
+        print(f"athena-ros curate: {exc}")
+        return 1
+    report = write_report(outcome, args.bags.parent / f"{args.bags.name}_report")
+    out = args.out or report["json"]
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(outcome.to_dict(), indent=2), encoding="utf8")
+    for task, counts in outcome.tasks.items():
+        print(f"{task}: kept {counts['kept']} of {counts['total']}")
+    print(f"result: {out}\nplots: {report['scores_png']}, {report['kept_png']}")
+    if args.publish:
+        from athena_ros.nodes.publish import publish_result
+
+        publish_result(outcome)
+        print("published on /athena/retained_demos")
+    return 0

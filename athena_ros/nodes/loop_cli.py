@@ -1,0 +1,45 @@
+"""``athena-ros loop`` (``make demo``): one round of the curation loop in simulation."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bags", type=Path, default=Path("bags"), help="bag root")
+    parser.add_argument("--dataset", default="sim_demo", help="dataset name under the bag root")
+    parser.add_argument("--tasks", nargs="+", default=["lift_right", "lift_left"])
+    parser.add_argument("--demos", type=int, default=8, help="demos per task (scripted teleop)")
+    parser.add_argument("--rollouts", type=int, default=6, help="rollouts per task and round")
+    parser.add_argument("--method", default="athena")
+    parser.add_argument("--ratio", type=float, default=0.25, help="fraction of demos removed")
+    parser.add_argument("--preset", default="small", help="policy size: tiny, small, large")
+    parser.add_argument("--train-steps", type=int, default=1500)
+    parser.add_argument("--finetune-steps", type=int, default=1500)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--fresh", action="store_true",
+                        help="delete the dataset first (the demo always starts fresh)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import shutil
+
+    from athena_ros.nodes.loop import LoopConfig, run_loop
+
+    dataset = args.bags / args.dataset
+    if args.fresh:
+        shutil.rmtree(dataset, ignore_errors=True)
+        shutil.rmtree(args.bags / f"{args.dataset}_report", ignore_errors=True)
+        shutil.rmtree(args.bags / "checkpoints", ignore_errors=True)
+    elif dataset.exists() and any(dataset.iterdir()):
+        print(f"{dataset} already holds episodes; pass --fresh to start over")
+        return 1
+    run_loop(LoopConfig(
+        bag_root=args.bags, dataset=args.dataset, tasks=tuple(args.tasks),
+        demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
+        ratio=args.ratio, preset=args.preset, train_steps=args.train_steps,
+        finetune_steps=args.finetune_steps, seed=args.seed,
+        log_dir=Path("build/loop_logs"),
+    ))
+    return 0
