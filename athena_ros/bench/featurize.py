@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import statistics
 import sys
 import time
@@ -35,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--dense-batch", type=int, default=4,
                         help="Samples timed for the dense reference (one vmap batch).")
     parser.add_argument("--draws", type=int, default=1, help="(tau, eps) draws per sample.")
-    parser.add_argument("--reps", type=int, default=5, help="Timed repetitions (median).")
+    parser.add_argument("--reps", type=int, default=9, help="Timed repetitions (median).")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -77,13 +78,15 @@ def _summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
         dense = next(d for d in rows if d["method"] == "dense" and d["width"] == r["width"]
                      and d["dim"] == r["dim"])
         fb = next(d for d in rows if d["method"] == "fwdbwd" and d["width"] == r["width"])
+        floor = r["fwdbwd_interleaved_time_per_sample_s"]
         out.append({
             "width": r["width"], "params": r["params"], "params_projected": r["params_projected"],
             "dim": r["dim"],
             "athena_ms": 1e3 * r["time_per_sample_s"], "dense_ms": 1e3 * dense["time_per_sample_s"],
-            "fwdbwd_ms": 1e3 * fb["time_per_sample_s"],
+            "fwdbwd_ms": 1e3 * floor,
             "speedup_vs_dense": dense["time_per_sample_s"] / r["time_per_sample_s"],
-            "athena_over_fwdbwd": r["time_per_sample_s"] / fb["time_per_sample_s"],
+            "athena_over_fwdbwd": r["time_per_sample_s"] / floor,
+            "load_athena": r["loadavg_1min"], "load_dense": dense["loadavg_1min"],
             "athena_peak_mb": r["peak_rss_mb"], "dense_peak_mb": dense["peak_rss_mb"],
             "athena_incr_mb": r["incremental_rss_mb"], "dense_incr_mb": dense["incremental_rss_mb"],
             "fwdbwd_incr_mb": fb["incremental_rss_mb"],
@@ -96,23 +99,26 @@ def _markdown(p: dict[str, Any]) -> str:
     table = common.markdown_table(
         ["params (projected)", "P", "ATHENA ms/sample", "dense ms/sample", "speedup",
          "fwd+bwd ms/sample", "ATHENA / fwd+bwd", "peak RSS MB ATHENA / dense",
-         "incremental MB ATHENA / dense / fwd+bwd"],
+         "incremental MB ATHENA / dense / fwd+bwd", "load avg ATHENA / dense"],
         [[f"{s['params'] / 1e6:.2f}M ({s['params_projected'] / 1e6:.2f}M)", s["dim"],
           f"{s['athena_ms']:.3f}", f"{s['dense_ms']:.0f}", f"{s['speedup_vs_dense']:.0f}x",
           f"{s['fwdbwd_ms']:.3f}", f"{s['athena_over_fwdbwd']:.2f}x",
           f"{s['athena_peak_mb']:.0f} / {s['dense_peak_mb']:.0f}",
-          f"{s['athena_incr_mb']:.0f} / {s['dense_incr_mb']:.0f} / {s['fwdbwd_incr_mb']:.0f}"]
+          f"{s['athena_incr_mb']:.0f} / {s['dense_incr_mb']:.0f} / {s['fwdbwd_incr_mb']:.0f}",
+          f"{s['load_athena']:.1f} / {s['load_dense']:.1f}"]
          for s in p["summary"]],
     )
     return (
         f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}\n\n"
         f"Residual-MLP velocity field over the flattened chunk (obs {OBS_DIM}, H={HORIZON}, "
         f"A={ACT_DIM}), {BLOCKS} projected width x width blocks (embed/head not projected), "
-        f"{a['draws']} (tau, eps) draw(s) per sample, float32. ATHENA and fwd+bwd: median of "
-        f"{a['reps']} batches of {a['batch']} samples; dense (torch.func vmap(grad) then "
-        f"Omega = P_in ⊗ P_out generated in 256 MB row blocks): one batch of "
+        f"{a['draws']} (tau, eps) draw(s) per sample, float32. ATHENA and fwd+bwd (backward of "
+        f"the summed loss with all parameter gradients): median of {a['reps']} batches of "
+        f"{a['batch']} samples, timed interleaved in one process; dense (torch.func "
+        f"vmap(grad), then Omega = P_in ⊗ P_out generated in 256 MB row blocks): one batch of "
         f"{a['dense_batch']} samples. Peak memory: ru_maxrss of a fresh process per row; "
-        f"incremental = peak minus RSS after set-up.\n\n{table}\n"
+        f"incremental = peak minus RSS after set-up. The 2 cores are shared with other jobs; "
+        f"the 1-minute load average during each measurement is listed.\n\n{table}\n"
     )
 
 
@@ -185,38 +191,45 @@ def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     feat = KroneckerFeaturizer(model, cfg)
     covered, total = coverage(model, feat.layers)
 
-    if method == "athena":
-        def step():
-            feat.features(adapter, samples, "training_loss", draws, 0)
-    elif method == "dense":
-        def step():
-            dense_features(adapter, feat.layers, samples, "training_loss", draws, 0)
-    else:
-        from athena_ros.influence.adapter import draw_noise
+    from athena_ros.influence.adapter import draw_noise
 
-        def step():
-            batch = adapter.collate(samples)
-            tau, eps = draw_noise([s.sample_id for s in samples], draws, adapter.noise_shape, 0)
-            model.zero_grad(set_to_none=True)
-            adapter.training_loss(batch, tau, eps).sum().backward()
+    def athena():
+        feat.features(adapter, samples, "training_loss", draws, 0)
 
+    def dense():
+        dense_features(adapter, feat.layers, samples, "training_loss", draws, 0)
+
+    def fwdbwd():
+        batch = adapter.collate(samples)
+        tau, eps = draw_noise([s.sample_id for s in samples], draws, adapter.noise_shape, 0)
+        model.zero_grad(set_to_none=True)
+        adapter.training_loss(batch, tau, eps).sum().backward()
+
+    # ATHENA is timed interleaved with fwd+bwd, rep by rep, so that load from other jobs on
+    # the shared cores affects both sides of their ratio alike.
+    steps = {"athena": {"athena": athena, "fwdbwd": fwdbwd}, "dense": {"dense": dense},
+             "fwdbwd": {"fwdbwd": fwdbwd}}[method]
     base = common.current_rss_kb()
     if method == "dense":  # warm up torch.func on one sample: its first-call cost is not timed
         per_sample_grads(adapter, feat.layers, samples[:1], "training_loss", draws, 0)
     else:
-        step()  # warm-up
-    times = []
+        for step in steps.values():
+            step()  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in steps}
     for _ in range(spec["reps"]):
-        t0 = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t0)
+        for name, step in steps.items():
+            t0 = time.perf_counter()
+            step()
+            times[name].append(time.perf_counter() - t0)
     peak = common.peak_rss_kb()
+    per_sample = {n: statistics.median(t) / spec["batch"] for n, t in times.items()}
     return {
         "method": method, "width": width, "dim": spec.get("dim"), "batch": spec["batch"],
-        "draws": draws, "params": total, "params_projected": covered,
-        "reps": spec["reps"], "time_per_sample_s": statistics.median(times) / spec["batch"],
-        "times_s": times, "peak_rss_mb": peak / 1024, "incremental_rss_mb": (peak - base) / 1024,
-        "threads": torch.get_num_threads(),
+        "draws": draws, "params": total, "params_projected": covered, "reps": spec["reps"],
+        "time_per_sample_s": per_sample[method], "times_s": times[method],
+        "fwdbwd_interleaved_time_per_sample_s": per_sample.get("fwdbwd"),
+        "peak_rss_mb": peak / 1024, "incremental_rss_mb": (peak - base) / 1024,
+        "threads": torch.get_num_threads(), "loadavg_1min": os.getloadavg()[0],
     }
 
 

@@ -162,7 +162,8 @@ class KroneckerFeaturizer:
 
         def hook(idx: int):
             def fwd(module: torch.nn.Module, inputs: tuple[Any, ...], output: torch.Tensor):
-                records[idx].append((self.layers[idx].project_input(inputs[0], b), output))
+                xp = self.layers[idx].project_input(inputs[0].detach(), b)
+                records[idx].append((xp, output))
 
             return fwd
 
@@ -205,7 +206,7 @@ class KroneckerFeaturizer:
                 g = next(it)
                 if g is not None:
                     dp = _per_sample(g, b, layer.name, "output error") @ layer.p_out
-                    acc += torch.einsum("bti,bto->bio", xp.detach(), dp)
+                    acc += torch.einsum("bti,bto->bio", xp, dp)
             feats.append(acc.reshape(b, -1))
         out = torch.cat(feats, dim=1)
         if not torch.isfinite(out).all():

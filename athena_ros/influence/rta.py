@@ -46,16 +46,29 @@ def array_blocks(g: np.ndarray, block_rows: int) -> BlockSource:
     return blocks
 
 
-def _checked(blocks: BlockSource) -> Iterator[tuple[int, np.ndarray]]:
+def _rows(blocks: BlockSource) -> Iterator[tuple[int, np.ndarray]]:
+    """(first row index, block) over a pass; checks the block shape."""
     row = 0
     for block in blocks():
         if block.ndim != 2:
             raise ValueError(f"row block of G has shape {block.shape}; expected (rows, P)")
-        if not np.isfinite(block).all():
-            bad = int(np.argwhere(~np.isfinite(block))[0][0])
-            raise FloatingPointError(f"non-finite value (NaN/Inf) in row {row + bad} of G")
         yield row, block
         row += block.shape[0]
+
+
+def _raise_non_finite(block: np.ndarray, row: int) -> None:
+    bad = np.argwhere(~np.isfinite(block))
+    if len(bad):
+        raise FloatingPointError(f"non-finite value (NaN/Inf) in row {row + int(bad[0][0])} of G")
+
+
+def _sum_squares(block: np.ndarray, row: int) -> float:
+    """``||block||_F^2``; a NaN/Inf entry (which makes it non-finite) is located and named."""
+    total = float(np.vdot(block, block))
+    if not np.isfinite(total):
+        _raise_non_finite(block, row)
+        total = float(np.sum(np.square(block, dtype=np.float64)))  # float32 overflow only
+    return total
 
 
 def damping_value(trace: float, dim: int, cfg: HessianConfig) -> float:
@@ -109,9 +122,11 @@ def fit_dense(blocks: BlockSource, cfg: HessianConfig) -> DenseInverse:
     dtype = np.dtype(cfg.dtype)
     gram: np.ndarray | None = None
     n = 0
-    for _, block in _checked(blocks):
+    for row, block in _rows(blocks):
         b = block.astype(dtype, copy=False)
         prod = b.T @ b
+        if not np.isfinite(np.diagonal(prod)).all():  # diag = column sums of squares
+            _raise_non_finite(b, row)
         gram = prod.astype(np.float64) if gram is None else gram + prod
         n += b.shape[0]
     if gram is None:
@@ -123,25 +138,26 @@ def fit_dense(blocks: BlockSource, cfg: HessianConfig) -> DenseInverse:
 
 
 def _gram_times(
-    blocks: BlockSource, q: np.ndarray, dtype: np.dtype
+    blocks: BlockSource, q: np.ndarray, dtype: np.dtype, check: bool
 ) -> tuple[np.ndarray, float, int]:
-    """One pass over G: ``(G^T G q, trace(G^T G), N)``."""
+    """One pass over G: ``(G^T G q, N)``; with ``check``, also ``trace(G^T G)`` (NaN/Inf named)."""
     out = np.zeros_like(q)
     qd = q.astype(dtype)
     trace = 0.0
     n = 0
-    for _, block in _checked(blocks):
+    for row, block in _rows(blocks):
         if block.shape[1] != q.shape[0]:
             raise ValueError(f"row block of G has {block.shape[1]} columns; expected {q.shape[0]}")
         b = block.astype(dtype, copy=False)
+        if check:
+            trace += _sum_squares(b, row)
         out += b.T @ (b @ qd)
-        trace += float(np.einsum("ij,ij->", b, b, dtype=np.float64))
         n += b.shape[0]
     return out, trace, n
 
 
 def _first_width(blocks: BlockSource) -> int:
-    for _, block in _checked(blocks):
+    for _, block in _rows(blocks):
         return int(block.shape[1])
     raise ValueError("G has no rows")
 
@@ -155,7 +171,7 @@ def fit_rta(blocks: BlockSource, cfg: HessianConfig) -> RTA:
     rng = np.random.default_rng(cfg.seed)
     q, _ = np.linalg.qr(rng.standard_normal((dim, width)))
     dtype = np.dtype(cfg.dtype)
-    y, trace, n = _gram_times(blocks, q, dtype)
+    y, trace, n = _gram_times(blocks, q, dtype, check=True)
     if cfg.rank > n:
         raise ValueError(
             f"rank r={cfg.rank} is larger than the data allows: G has N={n} rows (P={dim}), "
@@ -163,7 +179,7 @@ def fit_rta(blocks: BlockSource, cfg: HessianConfig) -> RTA:
         )
     for _ in range(cfg.power_iters):
         q, _ = np.linalg.qr(y)
-        y, _, _ = _gram_times(blocks, q, dtype)
+        y, _, _ = _gram_times(blocks, q, dtype, check=False)
     # Stabilized Nystrom: G^T G ~ Y (Q^T Y)^+ Y^T with Y = G^T G Q, shifted by nu for safety.
     nu = np.sqrt(dim) * np.finfo(dtype).eps * np.linalg.norm(y)
     y_nu = y + nu * q
