@@ -24,6 +24,7 @@ from athena_ros.curation import baselines
 from athena_ros.curation.select import select
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
+from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.influence.config import InfluenceConfig
 
@@ -98,18 +99,21 @@ def curate(
     checkpoint: Path | str | None = None,
     config: InfluenceConfig | None = None,
     min_rollouts: int = 2,
+    mapping: TopicMapping = ATHENA,
+    task: str | None = None,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
-    rollouts are needed by the influence methods only.
+    rollouts are needed by the influence methods only. Bags recorded by other tools are read
+    through ``mapping``; ``task`` names the task of bags that carry none.
     """
     t0 = time.monotonic()
     check_request(method, ratio)
     bags = Path(bags)
     cfg = config or InfluenceConfig()
     try:
-        episodes, bad = load_episodes(bags)
+        episodes, bad = load_episodes(bags, mapping=mapping, task=task)
     except EpisodeError as exc:
         raise CurationError(str(exc)) from None
     skipped = [str(b.error) for b in bad]
@@ -121,7 +125,12 @@ def curate(
             f"{bags}: no readable demo episodes ({len(episodes)} episodes, {len(bad)} unreadable);"
             " record some with `athena-ros record-sim` or the recorder node"
         )
-    _check_joint_layout(demos)
+    untasked = [d.path.name for d in demos if not d.task]
+    if untasked:
+        raise CurationError(
+            f"{bags}: {len(untasked)} demos name no task (e.g. {untasked[0]}); bags recorded by "
+            "other tools need --task TASK"
+        )
     if method in INFLUENCE_METHODS:
         if checkpoint is None:
             raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
@@ -168,12 +177,6 @@ def curate(
         outcome.seconds,
     )
     return outcome
-
-
-def _check_joint_layout(demos: list[Episode]) -> None:
-    widths = {d.actions.shape[1] for d in demos}
-    if len(widths) != 1:
-        raise CurationError(f"demos have different action widths {sorted(widths)}")
 
 
 def _influence_scores(

@@ -16,22 +16,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rosbags.rosbag2 import Reader
+from rosbags.highlevel import AnyReader
 
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import NAME_RE
 from athena_ros.episodes.labels import read_metadata
-from athena_ros.episodes.topics import (
-    ACTION,
-    JOINT_NAMES,
-    LEFT_JOINT_NAMES,
-    LEFT_JOINT_STATES,
-    OBJECT_POSE,
-    REQUIRED_TOPICS,
-    RIGHT_JOINT_NAMES,
-    RIGHT_JOINT_STATES,
-)
+from athena_ros.episodes.mapping import ATHENA, TopicMapping, episode_arrays
+from athena_ros.episodes.topics import OBJECT_POSE
 from athena_ros.episodes.writer import TYPESTORE
 
 log = logging.getLogger(__name__)
@@ -101,34 +93,14 @@ class EpisodeInfo:
         return self.error is None
 
 
-def _joint_rows(
-    msgs: list[Any], names: tuple[str, ...], path: Path, topic: str
-) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and velocities of ``names`` (in that order) from JointState messages."""
-    pos = np.zeros((len(msgs), len(names)))
-    vel = np.zeros((len(msgs), len(names)))
-    for i, msg in enumerate(msgs):
-        index = {n: k for k, n in enumerate(msg.name)}
-        try:
-            cols = [index[n] for n in names]
-        except KeyError as exc:
-            raise EpisodeError(f"{path}: {topic} message {i} lacks joint {exc.args[0]!r}") from None
-        pos[i] = np.asarray(msg.position)[cols]
-        if len(msg.velocity):
-            vel[i] = np.asarray(msg.velocity)[cols]
-    return pos, vel
+def read_episode(
+    path: Path | str, mapping: TopicMapping = ATHENA, task: str | None = None
+) -> Episode:
+    """Read the episode bag directory ``path``; topics and joints as ``mapping`` says.
 
-
-def _hold(stamps: np.ndarray, clock: np.ndarray) -> np.ndarray:
-    """Index of the latest message at or before each clock time (0 when none precedes it)."""
-    return np.clip(np.searchsorted(stamps, clock, side="right") - 1, 0, None)
-
-
-def read_episode(path: Path | str) -> Episode:
-    """Read the episode bag directory ``path``.
-
-    Raises :class:`EpisodeError` naming the file for an unreadable or truncated bag, a missing
-    required topic (:data:`REQUIRED_TOPICS`) or an episode without samples.
+    Facts come from ``custom_data``; a bag without them (recorded by another tool) is a demo
+    named after its directory, of ``task``. Raises :class:`EpisodeError` naming the file for
+    an unreadable or truncated bag, a missing topic or an episode without samples.
     """
     path = Path(path)
     meta = read_metadata(path)
@@ -136,59 +108,33 @@ def read_episode(path: Path | str) -> Episode:
     files = ", ".join(str(path / f) for f in meta.get("relative_file_paths") or []) or str(path)
     stamps: dict[str, list[int]] = {}
     msgs: dict[str, list[Any]] = {}
+    wanted_topics = {*mapping.topics, mapping.object_pose}
     try:
-        with Reader(path) as reader:
+        with AnyReader([path], default_typestore=TYPESTORE) as reader:
             topics = {c.topic for c in reader.connections}
-            if missing := [t for t in REQUIRED_TOPICS if t not in topics]:
-                raise EpisodeError(f"{path}: missing topic(s) {', '.join(missing)}")
-            wanted = [c for c in reader.connections if c.topic in (*REQUIRED_TOPICS, OBJECT_POSE)]
+            if missing := [t for t in mapping.topics if t not in topics]:
+                raise EpisodeError(
+                    f"{path}: missing topic(s) {', '.join(missing)} (mapping {mapping.name}; "
+                    f"the bag has {sorted(topics)})"
+                )
+            wanted = [c for c in reader.connections if c.topic in wanted_topics]
             for conn, ts, raw in reader.messages(connections=wanted):
                 stamps.setdefault(conn.topic, []).append(ts)
-                msgs.setdefault(conn.topic, []).append(TYPESTORE.deserialize_cdr(raw, conn.msgtype))
+                msgs.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
     except EpisodeError:
         raise
     except Exception as exc:  # rosbags and struct raise many kinds on damaged files
         raise EpisodeError(f"{files}: unreadable bag ({type(exc).__name__}: {exc})") from exc
-    if not msgs.get(ACTION):
-        raise EpisodeError(f"{path}: episode of length zero (no {ACTION} messages)")
-    for topic in REQUIRED_TOPICS:
-        if not msgs.get(topic):
-            raise EpisodeError(f"{path}: topic {topic} has no messages")
-
-    clock = np.asarray(stamps[ACTION], dtype=np.int64)
-    actions, _ = _joint_rows(msgs[ACTION], JOINT_NAMES, path, ACTION)
-    qpos = np.zeros((len(clock), 14))
-    qvel = np.zeros((len(clock), 14))
-    for topic, names, sl in (
-        (LEFT_JOINT_STATES, LEFT_JOINT_NAMES, slice(0, 7)),
-        (RIGHT_JOINT_STATES, RIGHT_JOINT_NAMES, slice(7, 14)),
-    ):
-        pos, vel = _joint_rows(msgs[topic], names, path, topic)
-        idx = _hold(np.asarray(stamps[topic]), clock)
-        qpos[:, sl], qvel[:, sl] = pos[idx], vel[idx]
-    object_pose = None
-    if msgs.get(OBJECT_POSE):
-        poses = np.array(
-            [
-                [
-                    p.position.x,
-                    p.position.y,
-                    p.position.z,
-                    p.orientation.w,
-                    p.orientation.x,
-                    p.orientation.y,
-                    p.orientation.z,
-                ]
-                for p in (m.pose for m in msgs[OBJECT_POSE])
-            ]
-        )
-        object_pose = poses[_hold(np.asarray(stamps[OBJECT_POSE]), clock)]
+    clock_topic = mapping.action[0].topic
+    if not msgs.get(clock_topic):
+        raise EpisodeError(f"{path}: episode of length zero (no {clock_topic} messages)")
+    clock, qpos, qvel, actions, object_pose = episode_arrays(mapping, stamps, msgs, str(path))
     return Episode(
         path=path,
         episode_id=custom.get(F.KEY_EPISODE_ID, path.name),
         dataset=custom.get(F.KEY_DATASET, path.parent.name),
         kind=custom.get(F.KEY_KIND, F.KIND_DEMO),
-        task=custom.get(F.KEY_TASK, ""),
+        task=custom.get(F.KEY_TASK, task or ""),
         timestamps_ns=clock,
         qpos=qpos,
         qvel=qvel,
@@ -214,7 +160,7 @@ def _info(path: Path, verify: bool) -> EpisodeInfo:
     return EpisodeInfo(
         episode_id=custom.get(F.KEY_EPISODE_ID, name),
         path=path,
-        kind=custom.get(F.KEY_KIND),
+        kind=custom.get(F.KEY_KIND, F.KIND_DEMO),
         task=custom.get(F.KEY_TASK),
         length=length,
         label=custom.get(F.KEY_LABEL),
@@ -229,7 +175,11 @@ def list_episodes(dataset_dir: Path | str, verify: bool = False) -> list[Episode
     root = Path(dataset_dir)
     if not root.is_dir():
         raise EpisodeError(f"{root}: dataset directory does not exist")
-    infos = [_info(p, verify) for p in sorted(root.iterdir()) if p.is_dir()]
+    # Hidden directories (``.incomplete/`` of the recorder's crash recovery) are not episodes.
+    infos = [
+        _info(p, verify) for p in sorted(root.iterdir())
+        if p.is_dir() and not p.name.startswith(".")
+    ]
     for info in infos:
         if not info.ok:
             log.warning("bad episode: %s", info.error)
@@ -240,8 +190,11 @@ def load_episodes(
     dataset_dir: Path | str,
     episode_ids: Iterable[str] | None = None,
     kind: str | None = None,
+    mapping: TopicMapping = ATHENA,
+    task: str | None = None,
 ) -> tuple[list[Episode], list[EpisodeInfo]]:
-    """Read the good episodes of a dataset (optionally only ``episode_ids`` / one ``kind``).
+    """Read the good episodes of a dataset (optionally only ``episode_ids`` / one ``kind``),
+    through ``mapping``; ``task`` for bags that do not name theirs (see :func:`read_episode`).
 
     Returns ``(episodes, bad)``: unreadable bags are reported in ``bad`` and skipped. An id in
     ``episode_ids`` that is not in the dataset is reported as bad too.
@@ -262,7 +215,7 @@ def load_episodes(
         if kind is not None and info.kind != kind:
             continue
         try:
-            episodes.append(read_episode(info.path))
+            episodes.append(read_episode(info.path, mapping, task))
         except EpisodeError as exc:
             log.warning("bad episode: %s", exc)
             bad.append(EpisodeInfo(eid, info.path, info.kind, info.task, error=str(exc)))

@@ -1,0 +1,170 @@
+"""Topic mappings: how a bag's topics and joint names become our 14-D ALOHA arrays.
+
+A mapping lists the state groups and the action groups of a bag; each group is one
+``sensor_msgs/JointState`` topic and the joint names to take from it, in ALOHA order
+(left waist ... left gripper, right waist ... right gripper). Concatenated, the groups of each
+side give the 14 columns. A joint listed under ``normalize`` with ``[closed, open]`` is mapped
+linearly to 0 (closed) .. 1 (open), as ALOHA normalizes grippers. Joints are found by name,
+so bags that store the joints in another order read the same. The first action group's
+message times are the sample clock; the latest state at or before each is the observation.
+
+Our own layout is :data:`ATHENA`; ``config/mappings/`` has the YAML files (the interbotix
+ALOHA layout among them), loaded with :meth:`TopicMapping.from_yaml`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from athena_ros.episodes.errors import EpisodeError
+from athena_ros.episodes.topics import (
+    ACTION,
+    JOINT_NAMES,
+    LEFT_JOINT_NAMES,
+    LEFT_JOINT_STATES,
+    OBJECT_POSE,
+    RIGHT_JOINT_NAMES,
+    RIGHT_JOINT_STATES,
+)
+
+
+@dataclass(frozen=True)
+class JointGroup:
+    """Consecutive ALOHA columns taken from one JointState topic."""
+
+    topic: str
+    joints: tuple[str, ...]
+    normalize: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+
+    def rows(self, msgs: Sequence[Any], where: str) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and velocities of :attr:`joints` from each message, normalized."""
+        pos = np.zeros((len(msgs), len(self.joints)))
+        vel = np.zeros((len(msgs), len(self.joints)))
+        for i, msg in enumerate(msgs):
+            index = {n: k for k, n in enumerate(msg.name)}
+            try:
+                cols = [index[n] for n in self.joints]
+            except KeyError as exc:
+                raise EpisodeError(
+                    f"{where}: {self.topic} message {i} lacks joint {exc.args[0]!r} "
+                    f"(it has {list(msg.name)}); check the topic mapping"
+                ) from None
+            pos[i] = np.asarray(msg.position)[cols]
+            if len(msg.velocity):
+                vel[i] = np.asarray(msg.velocity)[cols]
+        for k, name in enumerate(self.joints):
+            if name in self.normalize:
+                closed, opened = self.normalize[name]
+                pos[:, k] = (pos[:, k] - closed) / (opened - closed)
+                vel[:, k] = vel[:, k] / (opened - closed)
+        return pos, vel
+
+
+@dataclass(frozen=True)
+class TopicMapping:
+    """State and action groups (14 columns each) plus the optional object-pose topic."""
+
+    name: str
+    state: tuple[JointGroup, ...]
+    action: tuple[JointGroup, ...]
+    object_pose: str | None = None
+    cameras: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        for side, groups in (("state", self.state), ("action", self.action)):
+            width = sum(len(g.joints) for g in groups)
+            if width != len(JOINT_NAMES):
+                raise ValueError(f"mapping {self.name!r}: {side} has {width} joints, expected 14")
+
+    @property
+    def topics(self) -> tuple[str, ...]:
+        """Topics a bag must contain."""
+        return tuple(dict.fromkeys(g.topic for g in self.state + self.action))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> TopicMapping:
+        def groups(items: Sequence[Mapping[str, Any]]) -> tuple[JointGroup, ...]:
+            return tuple(
+                JointGroup(
+                    topic=str(g["topic"]),
+                    joints=tuple(str(j) for j in g["joints"]),
+                    normalize={str(k): (float(v[0]), float(v[1]))
+                               for k, v in (g.get("normalize") or {}).items()},
+                )
+                for g in items
+            )
+
+        try:
+            return cls(
+                name=str(data.get("name", "unnamed")),
+                state=groups(data["state"]),
+                action=groups(data["action"]),
+                object_pose=data.get("object_pose"),
+                cameras=tuple(data.get("cameras") or ()),
+            )
+        except (KeyError, TypeError, IndexError) as exc:
+            raise ValueError(f"invalid topic mapping: {exc!r}") from None
+
+    @classmethod
+    def from_yaml(cls, path: Path | str) -> TopicMapping:
+        try:
+            data = yaml.safe_load(Path(path).read_text(encoding="utf8"))
+            return cls.from_dict(data or {})
+        except (OSError, yaml.YAMLError, ValueError) as exc:
+            raise ValueError(f"{path}: {exc}") from None
+
+
+#: The layout our recorder and writer produce (DESIGN.md section 4).
+ATHENA = TopicMapping(
+    name="athena",
+    state=(JointGroup(LEFT_JOINT_STATES, LEFT_JOINT_NAMES),
+           JointGroup(RIGHT_JOINT_STATES, RIGHT_JOINT_NAMES)),
+    action=(JointGroup(ACTION, JOINT_NAMES),),
+    object_pose=OBJECT_POSE,
+)
+
+
+def hold(stamps: np.ndarray, clock: np.ndarray) -> np.ndarray:
+    """Index of the latest message at or before each clock time (0 when none precedes it)."""
+    return np.clip(np.searchsorted(stamps, clock, side="right") - 1, 0, None)
+
+
+def episode_arrays(
+    mapping: TopicMapping,
+    stamps: Mapping[str, Sequence[int]],
+    msgs: Mapping[str, Sequence[Any]],
+    where: str,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(clock, qpos, qvel, actions, object_pose)`` from deserialized messages by topic."""
+    for topic in mapping.topics:
+        if not msgs.get(topic):
+            raise EpisodeError(f"{where}: topic {topic} has no messages (mapping {mapping.name})")
+    clock = np.asarray(stamps[mapping.action[0].topic], dtype=np.int64)
+
+    def side(groups: tuple[JointGroup, ...]) -> tuple[np.ndarray, np.ndarray]:
+        pos, vel, col = np.zeros((len(clock), 14)), np.zeros((len(clock), 14)), 0
+        for g in groups:
+            p, v = g.rows(msgs[g.topic], where)
+            idx = hold(np.asarray(stamps[g.topic]), clock)
+            pos[:, col : col + len(g.joints)] = p[idx]
+            vel[:, col : col + len(g.joints)] = v[idx]
+            col += len(g.joints)
+        return pos, vel
+
+    qpos, qvel = side(mapping.state)
+    actions, _ = side(mapping.action)
+    object_pose = None
+    if mapping.object_pose and msgs.get(mapping.object_pose):
+        poses = np.array([
+            [p.position.x, p.position.y, p.position.z,
+             p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z]
+            for p in (m.pose for m in msgs[mapping.object_pose])
+        ])
+        object_pose = poses[hold(np.asarray(stamps[mapping.object_pose]), clock)]
+    return clock, qpos, qvel, actions, object_pose
