@@ -27,7 +27,9 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 def test_curator_comes_up_like_ros2_run_and_rejects_bad_requests(tmp_path: Path) -> None:
     exe = executable("curator")
     assert exe.parent.parts[-2:] == ("lib", "athena_ros") and exe.is_file()
-    curator = NodeProcess("curator", tmp_path, {"bag_root": str(tmp_path / "bags")})
+    params = Path(__file__).resolve().parents[1] / "config" / "curator.yaml"
+    curator = NodeProcess("curator", tmp_path, {"bag_root": str(tmp_path / "bags")},
+                          params_file=params)
     try:
         with ros_context() as context:
             node = rclpy.create_node("probe", context=context)
@@ -91,3 +93,30 @@ def test_whole_loop_on_a_real_graph(tmp_path: Path) -> None:
     trained = read_config(update.checkpoint_path)
     assert set(trained["episodes"]) == kept  # the checkpoint saw exactly the kept demos
     assert (cfg.bag_root / f"{cfg.dataset}_report" / "curation_athena.json").is_file()
+
+
+def test_every_node_starts_from_its_parameter_file(tmp_path: Path) -> None:
+    config = Path(__file__).resolve().parents[1] / "config"
+    names = ["sim_robot", "recorder", "labeler", "curator", "finetuner", "policy_runner"]
+    bag_root = {"bag_root": str(tmp_path / "bags")}
+    procs = [
+        NodeProcess(name, tmp_path, {} if name in ("sim_robot", "policy_runner") else bag_root,
+                    params_file=config / f"{name}.yaml")
+        for name in names
+    ]
+    try:
+        with ros_context() as context:
+            node = rclpy.create_node("probe", context=context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            wait_for(executor, lambda: set(names) <= set(node.get_node_names()),
+                     "all six nodes on the graph", 90, procs)
+            services = {name for name, _ in node.get_service_names_and_types()}
+            for service in ("/recorder/start_episode", "/recorder/stop_episode",
+                            "/recorder/discard_episode", "/curator/curate", "/sim_robot/reset",
+                            "/policy_runner/run_rollouts"):
+                assert service in services, service
+            executor.shutdown()
+    finally:
+        for p in procs:
+            p.stop()

@@ -1,0 +1,15 @@
+# finetuner: trains on the retained demos of each CurationResult.
+# ros2 run athena_ros finetuner --ros-args --params-file config/finetuner.yaml
+finetuner:
+  ros__parameters:
+    bag_root: bags
+    checkpoint_root: bags/checkpoints
+    init: scratch                        # scratch | warm_start (from base_checkpoint)
+    base_checkpoint: ""
+    preset: small                        # policy size when training from scratch
+    steps: 6000
+    batch_size: 256
+    seed: 0
+    threads: 2
+    result_topic: /athena/retained_demos
+    update_topic: /athena/policy_updates

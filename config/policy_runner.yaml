@@ -1,0 +1,13 @@
+# policy_runner: closed-loop rollouts with the newest checkpoint, recorded and auto-labeled.
+# ros2 run athena_ros policy_runner --ros-args --params-file config/policy_runner.yaml
+policy_runner:
+  ros__parameters:
+    checkpoint: bags/sim_demo_policy
+    tasks: [lift_right, lift_left]
+    rollouts_per_task: 5
+    seed: 500                            # rollout k of a task starts from seed + k
+    max_steps: 0                         # 0: the task's step budget
+    state_timeout_s: 5.0
+    run_on_start: false                  # else wait for ~/run_rollouts
+    labels_topic: /athena/rollout_labels
+    update_topic: /athena/policy_updates
