@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import statistics
 import sys
 import time
@@ -23,6 +24,8 @@ from typing import Any
 from . import common
 
 logger = logging.getLogger(__name__)
+
+METHODS = ("dense", "rta", "rta+complement")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,20 +62,25 @@ def run(args: argparse.Namespace) -> int:
             spec = {"data": str(data), "n": n, "dim": dim, "rank": args.rank,
                     "oversampling": args.oversampling, "power_iters": args.power_iters,
                     "block_rows": args.block_rows, "reps": args.reps}
-            res = {m: common.run_worker(module, {**spec, "method": m})
-                   for m in ("dense", "rta", "rta+complement")}
+            # Memory and selections: one fresh process per method. Times: all methods in one
+            # process, interleaved rep by rep, so load from other jobs hits them alike.
+            res = {m: common.run_worker(module, {**spec, "methods": [m], "reps": 1})[m]
+                   for m in METHODS}
+            timed = common.run_worker(module, {**spec, "methods": list(METHODS)})
             half = (n // args.episode_len) // 2
             keep = {m: set(np.argsort(-np.asarray(r.pop("influence")), kind="stable")[:half])
                     for m, r in res.items()}
             for m, r in res.items():
+                r.update(time_s=timed[m]["time_s"], times_s=timed[m]["times_s"],
+                         loadavg_1min=timed[m]["loadavg_1min"], n=n, dim=dim)
                 r["agreement_top50"] = len(keep[m] & keep["dense"]) / len(keep["dense"])
-                r["speedup_vs_dense"] = res["dense"]["time_s"] / r["time_s"]
+                r["speedup_vs_dense"] = timed["dense"]["time_s"] / timed[m]["time_s"]
                 rows.append(r)
                 logger.info("%s", r)
-            summary.append({"n": n, "dim": dim, **{
-                f"{m}_{k}": res[m][k] for m in res for k in
-                ("time_s", "peak_rss_mb", "incremental_rss_mb", "agreement_top50",
-                 "speedup_vs_dense")}})
+            summary.append({"n": n, "dim": dim, "loadavg_1min": timed["dense"]["loadavg_1min"],
+                            **{f"{m}_{k}": res[m][k] for m in res for k in
+                               ("time_s", "peak_rss_mb", "incremental_rss_mb", "agreement_top50",
+                                "speedup_vs_dense")}})
     payload = {**common.header(common.command_line()),
                "args": {k: v for k, v in vars(args).items() if not k.startswith("_")},
                "results": rows, "summary": summary}
@@ -123,7 +131,7 @@ def _markdown(p: dict[str, Any]) -> str:
     table = common.markdown_table(
         ["N", "P", "dense s", "RTA s (speedup)", "RTA+compl. s (speedup)",
          "agreement RTA / +compl.", "peak RSS MB dense / RTA / +compl.",
-         "incremental MB dense / RTA / +compl."],
+         "incremental MB dense / RTA / +compl.", "load avg"],
         [[s["n"], s["dim"], f"{s['dense_time_s']:.2f}",
           f"{s['rta_time_s']:.2f} ({s['rta_speedup_vs_dense']:.1f}x)",
           f"{s['rta+complement_time_s']:.2f} ({s['rta+complement_speedup_vs_dense']:.1f}x)",
@@ -132,7 +140,7 @@ def _markdown(p: dict[str, Any]) -> str:
           f"{s['dense_peak_rss_mb']:.0f} / {s['rta_peak_rss_mb']:.0f} / "
           f"{s['rta+complement_peak_rss_mb']:.0f}",
           f"{s['dense_incremental_rss_mb']:.0f} / {s['rta_incremental_rss_mb']:.0f} / "
-          f"{s['rta+complement_incremental_rss_mb']:.0f}"]
+          f"{s['rta+complement_incremental_rss_mb']:.0f}", f"{s['loadavg_1min']:.1f}"]
          for s in p["summary"]],
     )
     return (
@@ -141,9 +149,12 @@ def _markdown(p: dict[str, Any]) -> str:
         f"directions, float32, streamed from disk in blocks of {a['block_rows']} rows; demos of "
         f"{a['episode_len']} rows, {a['rollouts']} rollouts with random +/-1 returns. RTA: "
         f"r={a['rank']}, p={a['oversampling']}, q={a['power_iters']}; damping rule "
-        f"0.1 * trace(G^T G) / P for both. Time = fit + S[j, i] + Eq. 2, median of {a['reps']}. "
+        f"0.1 * trace(G^T G) / P for both. Time = fit + S[j, i] + Eq. 2, median of {a['reps']} "
+        f"reps timed interleaved in one process (1-minute load average listed; the 2 cores are "
+        f"shared with other jobs). "
         f"Agreement = overlap of the top-50% demo selections (Eq. 2 ranking) with dense. Peak "
-        f"memory: ru_maxrss of a fresh process per method; incremental = peak minus RSS after "
+        f"memory: ru_maxrss of a fresh process per method (one rep); incremental = peak minus RSS "
+        f"after "
         f"loading the summed features.\n\n{table}\n"
     )
 
@@ -186,25 +197,28 @@ def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     rollout_sums = np.load(data / "rollout_sums.npy")
     returns = np.load(data / "returns.npy")
     lengths = np.full(demo_sums.shape[0], spec["n"] / demo_sums.shape[0])
-    method = spec["method"]
-    cfg = HessianConfig(method="dense" if method == "dense" else "rta", rank=spec["rank"],
-                        oversampling=spec["oversampling"], power_iters=spec["power_iters"],
-                        complement=method == "rta+complement", dtype="float32")
     blocks = _file_blocks(data / "G.f32", spec["n"], spec["dim"], spec["block_rows"])
+    cfgs = {m: HessianConfig(method="dense" if m == "dense" else "rta", rank=spec["rank"],
+                             oversampling=spec["oversampling"], power_iters=spec["power_iters"],
+                             complement=m == "rta+complement", dtype="float32")
+            for m in spec["methods"]}
     logging.disable(logging.INFO)
     base = common.current_rss_kb()
-    times = []
+    out: dict[str, dict[str, Any]] = {m: {"times_s": []} for m in cfgs}
     for _ in range(spec["reps"]):
-        t0 = time.perf_counter()
-        hess = fit_hessian(blocks, cfg)
-        s = episode_scores(hess, rollout_sums, demo_sums)
-        influence = performance_influence(s, returns, lengths)
-        times.append(time.perf_counter() - t0)
+        for m, cfg in cfgs.items():
+            t0 = time.perf_counter()
+            hess = fit_hessian(blocks, cfg)
+            s = episode_scores(hess, rollout_sums, demo_sums)
+            influence = performance_influence(s, returns, lengths)
+            out[m]["times_s"].append(time.perf_counter() - t0)
+            out[m].update(method=m, damping=hess.damping, influence=influence.tolist(),
+                          loadavg_1min=os.getloadavg()[0])
     peak = common.peak_rss_kb()
-    return {"method": method, "n": spec["n"], "dim": spec["dim"], "n_demos": len(influence),
-            "damping": hess.damping, "time_s": statistics.median(times), "times_s": times,
-            "peak_rss_mb": peak / 1024, "incremental_rss_mb": (peak - base) / 1024,
-            "influence": influence.tolist()}
+    for r in out.values():
+        r.update(time_s=statistics.median(r["times_s"]), peak_rss_mb=peak / 1024,
+                 incremental_rss_mb=(peak - base) / 1024)
+    return out
 
 
 if __name__ == "__main__":
