@@ -1,0 +1,76 @@
+"""Issue 6: `athena-ros label` and `athena-ros curate --publish` reach a live graph."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+
+import rclpy  # noqa: E402
+from athena_msgs.msg import CurationResult, RolloutLabel  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+
+from athena_ros.curation.job import CurationOutcome, DemoResult  # noqa: E402
+from athena_ros.nodes.common import LATCHED  # noqa: E402
+from tests.rosgraph import ros_context, spin_until  # noqa: E402
+
+pytestmark = pytest.mark.ros
+
+
+def _run_cli(args: list[str]) -> subprocess.Popen:
+    code = "import sys; from athena_ros.cli import main; sys.exit(main(sys.argv[1:]))"
+    return subprocess.Popen([sys.executable, "-c", code, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True,
+                            cwd=Path(__file__).resolve().parents[1])
+
+
+def test_label_cli_publishes_an_operator_label() -> None:
+    received: list[RolloutLabel] = []
+    with ros_context() as context:
+        node = rclpy.create_node("labeler_stand_in", context=context)
+        node.create_subscription(RolloutLabel, "/athena/rollout_labels", received.append, 10)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        proc = _run_cli(["label", "rollout-lift_right-1", "--failure", "--note", "slipped"])
+        assert spin_until(executor, lambda: bool(received), 30), proc.communicate()[0]
+        out, _ = proc.communicate(timeout=30)
+        executor.shutdown()
+    assert proc.returncode == 0, out
+    label = received[0]
+    assert (label.episode_id, label.success, label.source, label.note) == (
+        "rollout-lift_right-1", False, "operator", "slipped")
+
+
+def test_label_cli_rejects_a_path_like_id() -> None:
+    out, _ = _run_cli(["label", "../escape", "--success"]).communicate(timeout=30)
+    assert "invalid episode id" in out
+
+
+def test_publish_result_reaches_a_subscriber() -> None:
+    outcome = CurationOutcome(
+        dataset="d", method="tss", ratio=0.5, checkpoint_id="", rollouts_used=0,
+        demos=[DemoResult("a", "t", 1.0, True), DemoResult("b", "t", 0.0, False)],
+        tasks={"t": {"total": 2, "kept": 1}},
+    )
+    code = (
+        "import json, sys; from athena_ros.curation.job import CurationOutcome;"
+        "from athena_ros.nodes.publish import publish_result;"
+        "publish_result(CurationOutcome.from_dict(json.loads(sys.argv[1])))"
+    )
+    received: list[CurationResult] = []
+    with ros_context() as context:
+        node = rclpy.create_node("finetuner_stand_in", context=context)
+        node.create_subscription(CurationResult, "/athena/retained_demos", received.append,
+                                 LATCHED)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        proc = subprocess.Popen([sys.executable, "-c", code, json.dumps(outcome.to_dict())])
+        assert spin_until(executor, lambda: bool(received), 30)
+        proc.wait(timeout=30)
+        executor.shutdown()
+    assert [(d.episode_id, d.kept) for d in received[0].demos] == [("a", True), ("b", False)]
