@@ -21,6 +21,7 @@ class PolicyConfig:
     time_dim: int = 64  # sinusoidal features of tau
     sample_steps: int = 10  # Euler steps from tau = 1 (noise) to tau = 0 (action)
     std_floor: float = 1e-2  # lower bound of normalization std (near-constant dims)
+    relative_actions: bool = True  # model chunks as a_{t+k} - qpos_t (joint-space deltas)
 
     def __post_init__(self) -> None:
         if not 1 <= self.execute <= self.horizon:
@@ -54,7 +55,7 @@ class TrainConfig:
 
     steps: int = 6000
     batch_size: int = 256
-    lr: float = 3e-4
+    lr: float = 1e-3
     min_lr_ratio: float = 0.05  # final lr = lr * min_lr_ratio
     warmup_steps: int = 200
     weight_decay: float = 0.0

@@ -51,7 +51,7 @@ def collate(model: FlowMatchingPolicy, samples: Sequence[PolicySample]) -> dict[
     return {
         "obs": model.normalize_obs(obs),
         "task": model.task_onehot([s.task for s in samples]),
-        "actions": model.normalize_actions(actions),
+        "actions": model.normalize_actions(model.relative(actions, obs)),
     }
 
 
@@ -79,15 +79,17 @@ class TrainingSet:
     def __len__(self) -> int:
         return len(self.tasks)
 
-    def statistics(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Mean and std of observations and of actions (each recorded action counted once)."""
-        first = self.actions[:, 0]
-        return self.obs.mean(0), self.obs.std(0), first.mean(0), first.std(0)
+    def statistics(
+        self, model: FlowMatchingPolicy
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Mean and std of observations and of the modelled chunks (over samples and steps)."""
+        chunks = model.relative(self.actions, self.obs).reshape(-1, self.actions.shape[-1])
+        return self.obs.mean(0), self.obs.std(0), chunks.mean(0), chunks.std(0)
 
     def normalized(self, model: FlowMatchingPolicy) -> dict[str, torch.Tensor]:
         """The whole set as one normalized batch (index it to draw minibatches)."""
         return {
             "obs": model.normalize_obs(self.obs),
             "task": model.task_onehot(self.tasks),
-            "actions": model.normalize_actions(self.actions),
+            "actions": model.normalize_actions(model.relative(self.actions, self.obs)),
         }

@@ -22,6 +22,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--workers", type=int, default=2, help="rollout processes")
     parser.add_argument(
+        "--execute", type=int, default=None, help="override the checkpoint's execution horizon"
+    )
+    parser.add_argument(
         "--save-rollouts",
         type=Path,
         default=None,
@@ -43,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         save_rollouts=args.save_rollouts,
         progress=not args.no_progress,
+        execute=args.execute,
     )
     text = json.dumps(result, indent=2)
     if args.json is not None:

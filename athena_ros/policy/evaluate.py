@@ -34,7 +34,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def _init_worker(checkpoint: str, save_dir: str | None, threads: int) -> None:
+def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: int | None) -> None:
     import torch
 
     from athena_ros.policy.checkpoint import load_policy
@@ -46,6 +46,7 @@ def _init_worker(checkpoint: str, save_dir: str | None, threads: int) -> None:
         sim=AlohaSim(render=False),
         save_dir=save_dir,
         checkpoint=checkpoint,
+        execute=execute,
     )
 
 
@@ -54,7 +55,7 @@ def _run_one(task: str, seed: int, index: int) -> dict[str, Any]:
     from athena_ros.episodes.facts import KIND_ROLLOUT
     from athena_ros.policy.rollout import run_rollout
 
-    r = run_rollout(_worker["policy"], _worker["sim"], task, seed)
+    r = run_rollout(_worker["policy"], _worker["sim"], task, seed, _worker["execute"])
     result = {"task": task, "seed": seed, "success": r.success, "ever_succeeded": r.ever_succeeded}
     if _worker["save_dir"] is not None:
         save = Path(_worker["save_dir"])
@@ -81,6 +82,13 @@ def _run_one(task: str, seed: int, index: int) -> dict[str, Any]:
     return result
 
 
+def _checkpoint_execute(checkpoint: Path | str) -> int:
+    """The execution horizon stored in the checkpoint's config."""
+    from athena_ros.policy.checkpoint import read_config
+
+    return int(read_config(checkpoint)["policy"]["execute"])
+
+
 def evaluate(
     checkpoint: Path | str,
     tasks: Sequence[str],
@@ -89,10 +97,14 @@ def evaluate(
     workers: int = 2,
     save_rollouts: Path | str | None = None,
     progress: bool = True,
+    execute: int | None = None,
 ) -> dict[str, Any]:
-    """Run ``episodes`` rollouts per task; return per-task and mean success as a JSON dict."""
+    """Run ``episodes`` rollouts per task; return per-task and mean success as a JSON dict.
+
+    ``execute`` overrides the checkpoint's execution horizon.
+    """
     jobs = [(task, seed + i, i) for task in tasks for i in range(episodes)]
-    init = (str(checkpoint), None if save_rollouts is None else str(save_rollouts), 1)
+    init = (str(checkpoint), None if save_rollouts is None else str(save_rollouts), 1, execute)
     results: list[dict[str, Any]] = []
     bar = tqdm(total=len(jobs), desc="eval", disable=not progress, dynamic_ncols=True)
     if workers <= 1:
@@ -127,6 +139,7 @@ def evaluate(
         "checkpoint": str(checkpoint),
         "episodes_per_task": episodes,
         "seed": seed,
+        "execute": execute or _checkpoint_execute(checkpoint),
         "tasks": per_task,
         "mean_success": sum(rates) / len(rates) if rates else 0.0,
         "rollouts": None if save_rollouts is None else str(save_rollouts),

@@ -4,7 +4,8 @@ pi0-style conditioning on (state, task, tau): the noisy chunk is the main input;
 conditioning vector ``c = SiLU(Linear([s, task_emb, time_feat]))`` modulates every block (FiLM).
 LayerNorms carry no parameters, so all parameters sit in ``nn.Linear`` layers, the layers the
 influence featurizer projects. Inputs and outputs are in normalized units; the normalization
-statistics are buffers saved with the weights.
+statistics are buffers saved with the weights. With ``relative_actions`` the chunk is modelled
+as joint-space offsets ``a_{t+k} - qpos_t`` from the current joint positions.
 """
 
 from __future__ import annotations
@@ -91,6 +92,18 @@ class FlowMatchingPolicy(nn.Module):
     def denormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
         return actions * self.act_std + self.act_mean
 
+    def relative(self, chunks: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Raw chunks (B, H, A) -> the modelled quantity: minus ``qpos_t`` when relative."""
+        if not self.config.relative_actions:
+            return chunks
+        return chunks - obs[:, None, : self.config.action_dim]
+
+    def absolute(self, chunks: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`relative`."""
+        if not self.config.relative_actions:
+            return chunks
+        return chunks + obs[:, None, : self.config.action_dim]
+
     def task_onehot(self, tasks: list[str]) -> torch.Tensor:
         """(B, n_tasks) one-hot rows; raises for a task outside the vocabulary."""
         index = {t: i for i, t in enumerate(self.config.tasks)}
@@ -136,7 +149,7 @@ class FlowMatchingPolicy(nn.Module):
         for k in range(steps):
             tau = torch.full((b,), 1.0 - k * dt, dtype=obs.dtype)
             x = x - dt * self(x, s, task, tau)
-        return self.denormalize_actions(x)
+        return self.absolute(self.denormalize_actions(x), obs)
 
 
 def linear_fraction(model: nn.Module) -> float:

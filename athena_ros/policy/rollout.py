@@ -51,11 +51,13 @@ class Rollout:
     ever_succeeded: bool
 
 
-def run_rollout(policy: FlowMatchingPolicy, sim, task: str, seed: int) -> Rollout:
+def run_rollout(
+    policy: FlowMatchingPolicy, sim, task: str, seed: int, execute: int | None = None
+) -> Rollout:
     """Run ``policy`` on ``task`` from ``sim.reset(task, seed)`` for the task's ``max_steps``."""
     from athena_ros.sim import TASKS
 
-    executor = ChunkExecutor(policy, task, seed=seed)
+    executor = ChunkExecutor(policy, task, seed=seed, execute=execute)
     obs = sim.reset(task, seed)
     observations, actions = [obs], []
     with torch.inference_mode():

@@ -58,7 +58,7 @@ def train_policy(
     data = TrainingSet.from_episodes(episodes, policy_cfg.horizon)
     torch.manual_seed(train_cfg.seed)
     model = FlowMatchingPolicy(policy_cfg)
-    model.set_normalization(*data.statistics())
+    model.set_normalization(*data.statistics(model))
     optimizer = torch.optim.Adam(
         model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
     )
