@@ -119,6 +119,22 @@ def _markdown(p: dict[str, Any]) -> str:
         f"{a['dense_batch']} samples. Peak memory: ru_maxrss of a fresh process per row; "
         f"incremental = peak minus RSS after set-up. The 2 cores are shared with other jobs; "
         f"the 1-minute load average during each measurement is listed.\n\n{table}\n"
+        f"{_verdict(p['summary'])}"
+    )
+
+
+def _verdict(summary: list[dict[str, Any]]) -> str:
+    """Targets of issue 3: >= 300x vs dense at ~20M params and P = 4096; <= 1.5x fwd+bwd."""
+    big = max(summary, key=lambda s: (s["params"], s["dim"]))
+    worst = max(summary, key=lambda s: s["athena_over_fwdbwd"])
+    ok_speed = big["speedup_vs_dense"] >= 300
+    ok_floor = worst["athena_over_fwdbwd"] <= 1.5
+    return (
+        f"\nTarget >= 300x vs dense at the largest model ({big['params'] / 1e6:.1f}M params, "
+        f"P={big['dim']}): {big['speedup_vs_dense']:.0f}x, {'met' if ok_speed else 'MISSED'}. "
+        f"Target ATHENA <= 1.5x fwd+bwd: worst {worst['athena_over_fwdbwd']:.2f}x "
+        f"({worst['params'] / 1e6:.1f}M params, P={worst['dim']}), "
+        f"{'met' if ok_floor else 'MISSED'}.\n"
     )
 
 

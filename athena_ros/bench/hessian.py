@@ -3,15 +3,17 @@
 Synthetic G (N x P) with a power-law spectrum ``s_i = i^-decay`` (i <= min(P, 1024)) in a random
 orthonormal basis, grouped into demos of ``--episode-len`` rows; rollout features are summed
 rows of the same distribution with random +/-1 returns. Both methods stream G from a raw
-float32 file in row blocks (read into one reusable buffer, so RSS reflects the method and not
-a memory map), then score ``S[j, i]`` on summed features and rank demos by Eq. 2. Reported:
-median time of fit + scoring, peak RSS (fresh process per row, ``common``), and the agreement
-of the top-50% selection with the dense one (|kept_rta ∩ kept_dense| / |kept_dense|).
+float32 file in row blocks (read ahead by a thread into 3 reusable buffers, so RSS reflects
+the method and not a memory map), then score ``S[j, i]`` on summed features and rank demos by
+Eq. 2. Reported: median time of fit + scoring, peak RSS (fresh process per row, ``common``),
+and the agreement of the top-50% selection with the dense one
+(|kept_rta ∩ kept_dense| / |kept_dense|).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -25,7 +27,6 @@ from . import common
 
 logger = logging.getLogger(__name__)
 
-METHODS = ("dense", "rta", "rta+complement")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -33,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[20000, 50000, 200000],
                         help="N: rows of G (training timesteps).")
     parser.add_argument("--dims", type=int, nargs="+", default=[1024, 4096], help="P values.")
-    parser.add_argument("--rank", type=int, default=32, help="RTA rank r.")
+    parser.add_argument("--ranks", type=int, nargs="+", default=[32, 64], help="RTA ranks r.")
     parser.add_argument("--oversampling", type=int, default=8, help="RTA oversampling p.")
     parser.add_argument("--power-iters", type=int, default=0, help="RTA power iterations q.")
     parser.add_argument("--decay", type=float, default=1.5, help="Spectrum s_i = i^-decay.")
@@ -50,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.quick:
-        args.sizes, args.dims, args.rank, args.episode_len = [2000], [64], 8, 20
+        args.sizes, args.dims, args.ranks, args.episode_len = [2000], [64], [8], 20
         args.rollouts, args.reps, args.block_rows = 10, 1, 512
         args.data_dir = str(Path(args.out).parent / "hessian_quick_data")
     module = "athena_ros.bench.hessian"
@@ -59,14 +60,15 @@ def run(args: argparse.Namespace) -> int:
     for dim in args.dims:
         for n in args.sizes:
             data = _make_data(Path(args.data_dir), n, dim, args)
-            spec = {"data": str(data), "n": n, "dim": dim, "rank": args.rank,
-                    "oversampling": args.oversampling, "power_iters": args.power_iters,
-                    "block_rows": args.block_rows, "reps": args.reps}
+            spec = {"data": str(data), "n": n, "dim": dim, "oversampling": args.oversampling,
+                    "power_iters": args.power_iters, "block_rows": args.block_rows,
+                    "reps": args.reps}
+            methods = ["dense"] + [f"{v}@{r}" for r in args.ranks for v in ("rta", "rta+compl")]
             # Memory and selections: one fresh process per method. Times: all methods in one
             # process, interleaved rep by rep, so load from other jobs hits them alike.
             res = {m: common.run_worker(module, {**spec, "methods": [m], "reps": 1})[m]
-                   for m in METHODS}
-            timed = common.run_worker(module, {**spec, "methods": list(METHODS)})
+                   for m in methods}
+            timed = common.run_worker(module, {**spec, "methods": methods})
             half = (n // args.episode_len) // 2
             keep = {m: set(np.argsort(-np.asarray(r.pop("influence")), kind="stable")[:half])
                     for m, r in res.items()}
@@ -77,10 +79,15 @@ def run(args: argparse.Namespace) -> int:
                 r["speedup_vs_dense"] = timed["dense"]["time_s"] / timed[m]["time_s"]
                 rows.append(r)
                 logger.info("%s", r)
-            summary.append({"n": n, "dim": dim, "loadavg_1min": timed["dense"]["loadavg_1min"],
-                            **{f"{m}_{k}": res[m][k] for m in res for k in
-                               ("time_s", "peak_rss_mb", "incremental_rss_mb", "agreement_top50",
-                                "speedup_vs_dense")}})
+            for rank in args.ranks:
+                entry = {"n": n, "dim": dim, "rank": rank,
+                         "loadavg_1min": timed["dense"]["loadavg_1min"]}
+                for key, m in (("dense", "dense"), ("rta", f"rta@{rank}"),
+                               ("compl", f"rta+compl@{rank}")):
+                    entry.update({f"{key}_{k}": res[m][k] for k in (
+                        "time_s", "peak_rss_mb", "incremental_rss_mb", "agreement_top50",
+                        "speedup_vs_dense")})
+                summary.append(entry)
     payload = {**common.header(common.command_line()),
                "args": {k: v for k, v in vars(args).items() if not k.startswith("_")},
                "results": rows, "summary": summary}
@@ -129,67 +136,126 @@ def _make_data(root: Path, n: int, dim: int, args: argparse.Namespace) -> Path:
 def _markdown(p: dict[str, Any]) -> str:
     a = p["args"]
     table = common.markdown_table(
-        ["N", "P", "dense s", "RTA s (speedup)", "RTA+compl. s (speedup)",
+        ["N", "P", "r", "dense s", "RTA s (speedup)", "RTA+compl. s (speedup)",
          "agreement RTA / +compl.", "peak RSS MB dense / RTA / +compl.",
          "incremental MB dense / RTA / +compl.", "load avg"],
-        [[s["n"], s["dim"], f"{s['dense_time_s']:.2f}",
+        [[s["n"], s["dim"], s["rank"], f"{s['dense_time_s']:.2f}",
           f"{s['rta_time_s']:.2f} ({s['rta_speedup_vs_dense']:.1f}x)",
-          f"{s['rta+complement_time_s']:.2f} ({s['rta+complement_speedup_vs_dense']:.1f}x)",
-          f"{100 * s['rta_agreement_top50']:.1f}% / "
-          f"{100 * s['rta+complement_agreement_top50']:.1f}%",
+          f"{s['compl_time_s']:.2f} ({s['compl_speedup_vs_dense']:.1f}x)",
+          f"{100 * s['rta_agreement_top50']:.1f}% / {100 * s['compl_agreement_top50']:.1f}%",
           f"{s['dense_peak_rss_mb']:.0f} / {s['rta_peak_rss_mb']:.0f} / "
-          f"{s['rta+complement_peak_rss_mb']:.0f}",
+          f"{s['compl_peak_rss_mb']:.0f}",
           f"{s['dense_incremental_rss_mb']:.0f} / {s['rta_incremental_rss_mb']:.0f} / "
-          f"{s['rta+complement_incremental_rss_mb']:.0f}", f"{s['loadavg_1min']:.1f}"]
+          f"{s['compl_incremental_rss_mb']:.0f}", f"{s['loadavg_1min']:.1f}"]
          for s in p["summary"]],
     )
     return (
         f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}\n\n"
         f"Synthetic G, singular values i^-{a['decay']} over min(P, 1024) random orthonormal "
-        f"directions, float32, streamed from disk in blocks of {a['block_rows']} rows; demos of "
+        f"directions, float32, streamed from disk in blocks of {a['block_rows']} rows (read ahead "
+        f"by a thread, 3 buffers); demos of "
         f"{a['episode_len']} rows, {a['rollouts']} rollouts with random +/-1 returns. RTA: "
-        f"r={a['rank']}, p={a['oversampling']}, q={a['power_iters']}; damping rule "
+        f"p={a['oversampling']}, q={a['power_iters']}; damping rule "
         f"0.1 * trace(G^T G) / P for both. Time = fit + S[j, i] + Eq. 2, median of {a['reps']} "
         f"reps timed interleaved in one process (1-minute load average listed; the 2 cores are "
         f"shared with other jobs). "
         f"Agreement = overlap of the top-50% demo selections (Eq. 2 ranking) with dense. Peak "
         f"memory: ru_maxrss of a fresh process per method (one rep); incremental = peak minus RSS "
         f"after "
-        f"loading the summed features.\n\n{table}\n"
+        f"loading the summed features.\n\n{table}\n{_verdict(p['summary'])}"
     )
+
+
+def _verdict(summary: list[dict[str, Any]]) -> str:
+    """Target of issue 3: >= 10x faster with >= 95% top-50% agreement at the largest N, P."""
+    n, dim = max((s["n"], s["dim"]) for s in summary)
+    lines = []
+    for s in (s for s in summary if (s["n"], s["dim"]) == (n, dim)):
+        for key, name in (("rta", "RTA"), ("compl", "RTA+compl.")):
+            ok = s[f"{key}_speedup_vs_dense"] >= 10 and s[f"{key}_agreement_top50"] >= 0.95
+            lines.append(
+                f"- N={n}, P={dim}, r={s['rank']}, {name}: {s[f'{key}_speedup_vs_dense']:.1f}x, "
+                f"{100 * s[f'{key}_agreement_top50']:.1f}% agreement: "
+                f"{'met' if ok else 'MISSED'}"
+            )
+    return "\nTarget >= 10x faster with >= 95% selection agreement:\n" + "\n".join(lines) + "\n"
 
 
 # --- worker (runs in its own process) -------------------------------------------------------
 
 
 def _file_blocks(path: Path, n: int, dim: int, block_rows: int):
-    """BlockSource over a raw float32 file, read into one reusable buffer."""
+    """BlockSource over a raw float32 file; a reader thread fills 3 rotating buffers ahead.
+
+    Reading overlaps the consumer's products (both methods get the same reader). With a
+    queue of one, a buffer is refilled only after the consumer has asked for the next block.
+    """
+    import queue
+    import threading
+
     import numpy as np
 
+    def fill(fh, view) -> None:
+        raw = memoryview(view).cast("B")
+        got = 0
+        while got < raw.nbytes:
+            step = fh.readinto(raw[got:])
+            if not step:
+                raise EOFError(f"{path} is shorter than {n} rows of {dim} float32")
+            got += step
+
     def blocks():
-        buf = np.empty((block_rows, dim), dtype=np.float32)
-        with open(path, "rb", buffering=0) as fh:
-            done = 0
-            while done < n:
-                view = buf[: min(block_rows, n - done)]
-                raw = memoryview(view).cast("B")
-                got = 0
-                while got < raw.nbytes:
-                    step = fh.readinto(raw[got:])
-                    if not step:
-                        raise EOFError(f"{path} ends after {done} rows; expected {n}")
-                    got += step
-                done += view.shape[0]
-                yield view
+        bufs = [np.empty((block_rows, dim), dtype=np.float32) for _ in range(3)]
+        ready: queue.Queue = queue.Queue(maxsize=1)
+        stop = threading.Event()
+
+        def reader() -> None:
+            try:
+                with open(path, "rb", buffering=0) as fh:
+                    done = k = 0
+                    while done < n and not stop.is_set():
+                        view = bufs[k % 3][: min(block_rows, n - done)]
+                        fill(fh, view)
+                        ready.put(view)
+                        done, k = done + view.shape[0], k + 1
+                ready.put(None)
+            except BaseException as exc:  # handed to the consumer
+                ready.put(exc)
+
+        thread = threading.Thread(target=reader, daemon=True)
+        thread.start()
+        try:
+            while (item := ready.get()) is not None:
+                if isinstance(item, BaseException):
+                    raise item
+                yield item
+        finally:
+            stop.set()
+            while thread.is_alive():
+                try:
+                    ready.get(timeout=0.05)
+                except queue.Empty:
+                    pass
 
     return blocks
+
+
+def _method_config(method: str, spec: dict[str, Any]):
+    """'dense', 'rta@R' or 'rta+compl@R' -> HessianConfig."""
+    from athena_ros.influence.config import HessianConfig
+
+    if method == "dense":
+        return HessianConfig(method="dense", dtype="float32")
+    variant, rank = method.split("@")
+    return HessianConfig(method="rta", rank=int(rank), oversampling=spec["oversampling"],
+                         power_iters=spec["power_iters"], complement=variant == "rta+compl",
+                         dtype="float32")
 
 
 def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
 
-    from athena_ros.influence.config import HessianConfig
-    from athena_ros.influence.rta import fit_hessian
+    from athena_ros.influence.rta import array_blocks, fit_hessian
     from athena_ros.influence.score import episode_scores, performance_influence
 
     data = Path(spec["data"])
@@ -198,11 +264,11 @@ def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     returns = np.load(data / "returns.npy")
     lengths = np.full(demo_sums.shape[0], spec["n"] / demo_sums.shape[0])
     blocks = _file_blocks(data / "G.f32", spec["n"], spec["dim"], spec["block_rows"])
-    cfgs = {m: HessianConfig(method="dense" if m == "dense" else "rta", rank=spec["rank"],
-                             oversampling=spec["oversampling"], power_iters=spec["power_iters"],
-                             complement=m == "rta+complement", dtype="float32")
-            for m in spec["methods"]}
+    cfgs = {m: _method_config(m, spec) for m in spec["methods"]}
     logging.disable(logging.INFO)
+    warm = np.random.default_rng(0).standard_normal((256, spec["dim"])).astype(np.float32)
+    for cfg in cfgs.values():  # first-call set-up of BLAS / torch thread pools, not timed
+        fit_hessian(array_blocks(warm, 128), dataclasses.replace(cfg, rank=min(cfg.rank, 64)))
     base = common.current_rss_kb()
     out: dict[str, dict[str, Any]] = {m: {"times_s": []} for m in cfgs}
     for _ in range(spec["reps"]):

@@ -12,7 +12,9 @@ O(P^2) for the dense reference and O(P (r + p)) for RTA, never O(N P).
   pass; q + 1 passes, O(N P (r + p)) each. Scores ``phi~_te^T (S_r^2 + lambda I)^-1 phi~_tr``
   with ``phi~ = V_r^T phi``. Optionally the exact inverse on the complement of span(V_r) is
   added, ``(1/lambda)(phi_te.phi_tr - phi~_te.phi~_tr)``, which makes the result exact when
-  G has rank <= r.
+  G has rank <= r. It replaces ``(s_i^2 + lambda)^-1`` by ``1/lambda`` on the discarded
+  directions, so it helps once r reaches the eigenvalues below lambda; with r too small it
+  overweights the tail (then the plain truncation is closer).
 
 Damping rule (both methods, unless ``HessianConfig.damping`` is set):
 ``lambda = damping_scale * trace(G^T G) / P``, a fixed fraction (default 0.1) of the mean
@@ -127,7 +129,10 @@ def fit_dense(blocks: BlockSource, cfg: HessianConfig) -> DenseInverse:
         prod = b.T @ b
         if not np.isfinite(np.diagonal(prod)).all():  # diag = column sums of squares
             _raise_non_finite(b, row)
-        gram = prod.astype(np.float64) if gram is None else gram + prod
+        if gram is None:
+            gram = prod.astype(np.float64)
+        else:
+            gram += prod
         n += b.shape[0]
     if gram is None:
         raise ValueError("G has no rows")
@@ -137,41 +142,42 @@ def fit_dense(blocks: BlockSource, cfg: HessianConfig) -> DenseInverse:
     return DenseInverse(scipy.linalg.cho_factor(gram, lower=True), lam, n)
 
 
-def _gram_times(
-    blocks: BlockSource, q: np.ndarray, dtype: np.dtype, check: bool
-) -> tuple[np.ndarray, float, int]:
-    """One pass over G: ``(G^T G q, N)``; with ``check``, also ``trace(G^T G)`` (NaN/Inf named)."""
+def _gram_times(blocks: BlockSource, q: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """One pass over G: ``G^T G q``, accumulated block by block."""
     out = np.zeros_like(q)
     qd = q.astype(dtype)
-    trace = 0.0
-    n = 0
-    for row, block in _rows(blocks):
-        if block.shape[1] != q.shape[0]:
-            raise ValueError(f"row block of G has {block.shape[1]} columns; expected {q.shape[0]}")
-        b = block.astype(dtype, copy=False)
-        if check:
-            trace += _sum_squares(b, row)
-        out += b.T @ (b @ qd)
-        n += b.shape[0]
-    return out, trace, n
-
-
-def _first_width(blocks: BlockSource) -> int:
     for _, block in _rows(blocks):
-        return int(block.shape[1])
-    raise ValueError("G has no rows")
+        b = block.astype(dtype, copy=False)
+        out += b.T @ (b @ qd)
+    return out
 
 
 def fit_rta(blocks: BlockSource, cfg: HessianConfig) -> RTA:
-    """Randomized truncated SVD of G streamed in row blocks (Eq. 6); q + 1 passes over G."""
-    dim = _first_width(blocks)
-    if cfg.rank < 1 or cfg.rank > dim:
-        raise ValueError(f"rank r={cfg.rank} must be in [1, P={dim}]")
-    width = min(cfg.rank + max(cfg.oversampling, 0), dim)
-    rng = np.random.default_rng(cfg.seed)
-    q, _ = np.linalg.qr(rng.standard_normal((dim, width)))
+    """Randomized truncated SVD of G streamed in row blocks (Eq. 6); q + 1 passes over G.
+
+    The first pass also sums ``trace(G^T G)`` for the damping rule and checks for NaN/Inf.
+    """
     dtype = np.dtype(cfg.dtype)
-    y, trace, n = _gram_times(blocks, q, dtype, check=True)
+    q = y = qd = None
+    trace = 0.0
+    n = dim = 0
+    for row, block in _rows(blocks):
+        if q is None:
+            dim = int(block.shape[1])
+            if cfg.rank < 1 or cfg.rank > dim:
+                raise ValueError(f"rank r={cfg.rank} must be in [1, P={dim}]")
+            width = min(cfg.rank + max(cfg.oversampling, 0), dim)
+            q, _ = np.linalg.qr(np.random.default_rng(cfg.seed).standard_normal((dim, width)))
+            y = np.zeros_like(q)
+            qd = q.astype(dtype)
+        if block.shape[1] != dim:
+            raise ValueError(f"row block of G has {block.shape[1]} columns; expected {dim}")
+        b = block.astype(dtype, copy=False)
+        trace += _sum_squares(b, row)
+        y += b.T @ (b @ qd)
+        n += b.shape[0]
+    if q is None or y is None:
+        raise ValueError("G has no rows")
     if cfg.rank > n:
         raise ValueError(
             f"rank r={cfg.rank} is larger than the data allows: G has N={n} rows (P={dim}), "
@@ -179,7 +185,7 @@ def fit_rta(blocks: BlockSource, cfg: HessianConfig) -> RTA:
         )
     for _ in range(cfg.power_iters):
         q, _ = np.linalg.qr(y)
-        y, _, _ = _gram_times(blocks, q, dtype, check=False)
+        y = _gram_times(blocks, q, dtype)
     # Stabilized Nystrom: G^T G ~ Y (Q^T Y)^+ Y^T with Y = G^T G Q, shifted by nu for safety.
     nu = np.sqrt(dim) * np.finfo(dtype).eps * np.linalg.norm(y)
     y_nu = y + nu * q
@@ -193,7 +199,7 @@ def fit_rta(blocks: BlockSource, cfg: HessianConfig) -> RTA:
     logger.info(
         "RTA: N=%d, P=%d, r=%d (+%d oversampling), q=%d, lambda=%.4g, "
         "top-r energy %.1f%% of trace(G^T G)",
-        n, dim, cfg.rank, width - cfg.rank, cfg.power_iters, lam, 100 * captured,
+        n, dim, cfg.rank, q.shape[1] - cfg.rank, cfg.power_iters, lam, 100 * captured,
     )
     return RTA(u[:, : cfg.rank], np.sqrt(eig), lam, cfg.complement, n)
 
