@@ -47,10 +47,9 @@ help:
 setup: $(STAMPS)/athena_ros
 
 $(STAMPS)/venv:
-	@mkdir -p $(BUILD)
-	@test -x $(PY) || { echo "[setup] venv"; $(PYTHON_SYSTEM) -m venv $(VENV); }
-	@mkdir -p $(STAMPS)
-	$(call step,venv,$(PIP) install --upgrade pip setuptools wheel)
+	@mkdir -p $(BUILD) $(STAMPS)
+	$(call step,venv,(test -x $(PY) || $(PYTHON_SYSTEM) -m venv $(VENV)) \
+		&& $(PIP) install --upgrade pip setuptools wheel)
 	@touch $@
 
 $(STAMPS)/torch: $(STAMPS)/venv
