@@ -15,6 +15,7 @@ from ament_index_python.packages import get_package_prefix
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
+from athena_ros.nodes.common import param_args
 from tests.rosgraph import spin_until
 
 
@@ -31,8 +32,7 @@ class NodeProcess:
         args = [str(executable(name)), "--ros-args"]
         if params_file is not None:
             args += ["--params-file", str(params_file)]
-        for key, value in (params or {}).items():
-            args += ["-p", f"{key}:={_param(value)}"]
+        args += param_args(params or {})
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log = open(self.log_path, "w")  # noqa: SIM115
@@ -61,14 +61,6 @@ class NodeProcess:
             except subprocess.TimeoutExpired:
                 self.kill()
         self._log.close()
-
-
-def _param(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, list | tuple):
-        return "[" + ",".join(f"'{v}'" if isinstance(v, str) else str(v) for v in value) + "]"
-    return str(value)
 
 
 def call(node: Node, executor: SingleThreadedExecutor, srv_type, name: str, request,

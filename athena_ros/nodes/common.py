@@ -32,8 +32,9 @@ LATCHED = QoSProfile(
     reliability=ReliabilityPolicy.RELIABLE,
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
-#: Control topics (joint states, actions): reliable so lockstep simulation loses nothing.
-CONTROL = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+#: Control topics (joint states, actions): reliable, and a history deep enough that a busy
+#: subscriber (the recorder on a loaded machine) catches up instead of losing messages.
+CONTROL = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def events_qos(depth: int = 50) -> QoSProfile:
@@ -52,6 +53,20 @@ def qos_by_name(name: str) -> QoSProfile:
     if name == "sensor_data":
         return qos_profile_sensor_data
     raise ValueError(f"unknown QoS preset {name!r}: expected reliable or sensor_data")
+
+
+def param_args(params: dict[str, object]) -> list[str]:
+    """``-p name:=value`` command-line arguments (after ``--ros-args``) for ``params``."""
+    args = []
+    for key, value in params.items():
+        if isinstance(value, bool):
+            text = "true" if value else "false"
+        elif isinstance(value, list | tuple):
+            text = "[" + ",".join(f"'{v}'" if isinstance(v, str) else str(v) for v in value) + "]"
+        else:
+            text = str(value)
+        args += ["-p", f"{key}:={text}"]
+    return args
 
 
 def message_type(type_name: str) -> type:

@@ -25,7 +25,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
 
-from athena_ros.nodes.common import CONTROL, LATCHED, events_qos
+from athena_ros.nodes.common import CONTROL, LATCHED, events_qos, param_args
 
 
 @dataclass
@@ -59,12 +59,7 @@ class CurationLoop:
     # ---- processes -------------------------------------------------------------------
     def start(self, name: str, **params) -> None:
         exe = Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / name
-        args = [str(exe), "--ros-args"]
-        for key, value in params.items():
-            text = ("true" if value else "false") if isinstance(value, bool) else (
-                "[" + ",".join(f"'{v}'" for v in value) + "]" if isinstance(value, list | tuple)
-                else str(value))
-            args += ["-p", f"{key}:={text}"]
+        args = [str(exe), "--ros-args", *param_args(params)]
         self.cfg.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.cfg.log_dir / f"{name}.log", "w")  # noqa: SIM115
         self.procs[name] = subprocess.Popen(

@@ -15,6 +15,7 @@ from athena_msgs.msg import EpisodeEvent
 from athena_msgs.srv import DiscardEpisode, StartEpisode, StopEpisode
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 
 from athena_ros.episodes import facts as F
@@ -59,6 +60,7 @@ class Recorder(Node):
         self._lock = threading.Lock()
         self.session: RecordingSession | None = None
         self._last_message = time.monotonic()
+        self.lost = 0
         messages = MutuallyExclusiveCallbackGroup()  # apart from the services, so both run
         self.qos = dict(zip(topics, qos, strict=True))
         for topic, type_name, qos_name in zip(topics, types, qos, strict=True):
@@ -69,6 +71,7 @@ class Recorder(Node):
                 qos_by_name(qos_name),
                 raw=True,
                 callback_group=messages,
+                event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_lost),
             )
         self.create_service(StartEpisode, "~/start_episode", self._start)
         self.create_service(StopEpisode, "~/stop_episode", self._stop)
@@ -80,6 +83,13 @@ class Recorder(Node):
         self.get_logger().info(
             f"recording {len(topics)} topics into {self.bag_root}/{self.dataset}/<episode_id>"
         )
+
+    def _on_lost(self, status) -> None:
+        """Messages the middleware dropped before they reached us count as dropped too."""
+        self.lost += status.total_count_change
+        if self.session is not None:
+            self.session.stats.dropped += status.total_count_change
+        self.get_logger().warning(f"{status.total_count_change} message(s) lost by the middleware")
 
     def _on_message(self, topic: str, msgtype: str, data: bytes) -> None:
         self._last_message = time.monotonic()
@@ -113,7 +123,9 @@ class Recorder(Node):
 
     def _take(self, episode_id: str) -> RecordingSession:
         deadline = time.monotonic() + self.stop_timeout_s
-        while time.monotonic() - self._last_message < self.settle_s < deadline - time.monotonic():
+        while time.monotonic() < deadline:
+            if time.monotonic() - self._last_message >= self.settle_s:
+                break
             time.sleep(0.02)
         with self._lock:
             session = self.session
@@ -171,13 +183,14 @@ class Recorder(Node):
         session = self.session
         d = self.diagnostics
         if session is None:
-            d.values = {"recording": "none"}
+            d.values = {"recording": "none", "lost_by_middleware": self.lost}
             d.message, d.level = "idle", DiagnosticStatus.OK
             return
         s = session.stats
         d.values = {
             "recording": session.episode_id, "samples": session.length, "written": s.written,
             "dropped": s.dropped, "write_errors": s.write_errors, "last_error": s.last_error,
+            "lost_by_middleware": self.lost,
         }
         bad = s.dropped or s.write_errors
         d.level = DiagnosticStatus.WARN if bad else DiagnosticStatus.OK
