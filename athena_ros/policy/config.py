@@ -53,7 +53,7 @@ PRESETS: dict[str, dict[str, int]] = {
 class TrainConfig:
     """Optimization settings (Adam, linear warm-up then cosine decay)."""
 
-    steps: int = 6000
+    steps: int = 8000
     batch_size: int = 256
     lr: float = 1e-3
     min_lr_ratio: float = 0.05  # final lr = lr * min_lr_ratio
