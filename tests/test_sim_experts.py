@@ -57,6 +57,15 @@ def test_defects(sim):
     assert jitter.actions.shape == clean.actions.shape
     assert 0.005 < np.sqrt(np.mean((jitter.actions - clean.actions)[:, 7:13] ** 2)) < 0.1
     assert jitter.ground_truth["noise_rms"] > 0
+    # the labels are wrong, the robot executed the clean targets: same states, success
+    np.testing.assert_array_equal(jitter.executed, clean.actions)
+    np.testing.assert_array_equal(
+        np.stack([o.vector() for o in jitter.observations]),
+        np.stack([o.vector() for o in clean.observations]),
+    )
+    assert jitter.success and clean.executed is None
+    offset = np.array(jitter.ground_truth["label_offset"])
+    assert offset.shape == (14,) and np.abs(offset[7:13]).max() > 0.02
 
     slow = run_expert("lift_right", 5, "hesitation", sim)
     assert slow.success and len(slow) > len(clean)
@@ -80,6 +89,25 @@ def test_sloppy_grasps_often_fail(sim):
     assert 0 < sum(results) < len(results)
 
 
+def test_harmful_defects_are_systematic(sim):
+    """Sloppy offsets point the same way in every demo (an operator's consistent error), and
+    jitter labels carry the same station offset, so they teach a bias rather than average out."""
+    params = load_defect_params()
+    offsets = [
+        np.array(run_expert("lift_right", s, "sloppy", sim).ground_truth["grasp_offset"][:2])
+        for s in range(4)
+    ]
+    centre = np.deg2rad(params["sloppy"]["direction_deg"])
+    for o in offsets:
+        angle = np.arctan2(o[1], o[0]) - centre
+        assert abs(np.angle(np.exp(1j * angle))) <= np.deg2rad(
+            params["sloppy"]["direction_spread_deg"]
+        ) + 1e-9
+    labels = [run_expert("lift_left", s, "jitter", sim) for s in (0, 1)]
+    signs = [np.sign(np.array(e.ground_truth["label_offset"])) for e in labels]
+    np.testing.assert_array_equal(signs[0], signs[1])
+
+
 def test_bad_input(sim):
     with pytest.raises(ValueError, match="unknown task"):
         run_expert("juggle", 0, sim=sim)
@@ -98,7 +126,7 @@ def test_task_mix_and_plan(tmp_path):
     assert len(plan) == 20 and len({(t, s) for t, s, _ in plan}) == 20
     lift = [d for t, _, d in plan if t == "lift_right"]
     for defect, fraction in mix["lift_right"].items():
-        assert lift.count(defect) == round(fraction * 10)
+        assert abs(lift.count(defect) - fraction * 10) < 1  # largest remainder
     with pytest.raises(ValueError, match="unknown task"):
         plan_dataset(["juggle"], 1, mix, 0)
 

@@ -39,6 +39,8 @@ def run(args: argparse.Namespace) -> int:
         start = time.perf_counter()
         episodes = [run_expert(task, s, args.defect, sim, params) for s in range(args.seeds)]
         ok = sum(e.success for e in episodes)
+        relabelled = [e for e in episodes if e.executed is not None]
+        replay_ok = sum(_replay_labels(sim, e) for e in relabelled)
         results[task] = {
             "success": ok,
             "episodes": len(episodes),
@@ -46,10 +48,13 @@ def run(args: argparse.Namespace) -> int:
             "mean_steps": sum(len(e) for e in episodes) / len(episodes),
             "failed_seeds": [e.seed for e in episodes if not e.success],
         }
+        if relabelled:  # labels differ from what the robot executed: would they work?
+            results[task]["labels_replayed_success"] = replay_ok
         print(
             f"{task:16s} {args.defect:10s} {ok:3d}/{len(episodes)} = {ok / len(episodes):6.1%}"
             f"  mean {results[task]['mean_steps']:.0f} steps"
-            f"  ({time.perf_counter() - start:.1f} s)",
+            + (f"  labels replayed {replay_ok}/{len(relabelled)}" if relabelled else "")
+            + f"  ({time.perf_counter() - start:.1f} s)",
             flush=True,
         )
     mean = sum(r["rate"] for r in results.values()) / len(results)
@@ -59,3 +64,11 @@ def run(args: argparse.Namespace) -> int:
             json.dump({"defect": args.defect, "seeds": args.seeds, "tasks": results,
                        "mean_rate": mean}, f, indent=2)
     return 0
+
+
+def _replay_labels(sim, episode) -> bool:
+    """Success of executing an episode's recorded labels open loop from its reset."""
+    sim.reset(episode.task, episode.seed)
+    for action in episode.actions:
+        sim.step(action)
+    return bool(sim.success())

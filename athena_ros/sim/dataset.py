@@ -32,9 +32,12 @@ class ExpertEpisode:
     seed: int
     defect: str  # "clean" | "jitter" | "hesitation" | "sloppy" | "mode_mix"
     observations: list[Observation]
-    actions: np.ndarray  # (T, 14) commanded targets
+    actions: np.ndarray  # (T, 14) recorded action labels (the leader arm's readings)
     success: bool  # success predicate after the last action
     ground_truth: dict = field(default_factory=dict)  # defect details, JSON-serializable
+    # (T, 14) targets the follower executed, when they differ from the labels (jitter);
+    # None: the labels were executed. Replays of the demo should execute these.
+    executed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -119,6 +122,8 @@ def run_expert(
     actions = interpolate(obs.qpos, segments)
     actions, more = defects.edit_actions(defect, actions, params, rng)
     truth.update(more)
+    labels, more = defects.edit_labels(defect, actions, params, rng)
+    truth.update(more)
     observations = []
     for a in actions:
         observations.append(obs)
@@ -126,7 +131,8 @@ def run_expert(
     success = sim.success()
     truth = {"defect": defect, "params": params, **truth}
     log.debug("%s seed %d %s: %d steps, success %s", task, seed, defect, len(actions), success)
-    return ExpertEpisode(task, int(seed), defect, observations, actions, success, truth)
+    executed = None if labels is actions else actions
+    return ExpertEpisode(task, int(seed), defect, observations, labels, success, truth, executed)
 
 
 def plan_dataset(

@@ -2,12 +2,18 @@
 
 Each defect edits one stage of the expert and records what it did as ground truth:
 
-- ``jitter``: hand tremor, AR(1)-correlated Gaussian noise on every commanded arm joint and
-  gripper (the recorded actions are the noisy ones).
+- ``jitter``: a badly calibrated, noisy leader arm. The recorded action labels are the leader's
+  joint readings: the executed targets plus a constant calibration offset of the station (the
+  same joint offsets, up to a per-episode scale, in every jitter demo of a task, so they do not
+  average out) plus AR(1) encoder/tremor noise. The operator steers the follower by eye, so the
+  follower executes the clean targets: states are clean, the episode succeeds, and only the
+  labels are wrong (a policy that imitates them misses its grasps).
 - ``hesitation``: the operator stops mid-motion a few times and moves some segments slowly;
   the task still succeeds, the episode is just longer.
-- ``sloppy``: a careless grasp, the gripper closes off the cube (horizontal offset) and/or
-  too high, then the motion goes on as if the cube were held. Sometimes it still works.
+- ``sloppy``: a careless grasp from a consistent depth misjudgment: the gripper closes off the
+  cube, 2-4 cm along the same horizontal direction of the task's camera view in every sloppy
+  demo (a small per-episode spread) and somewhat too high, then the motion goes on as if the
+  cube were held. Sometimes it still works.
 - ``mode_mix``: the task's other valid strategy (grasp rotated 90 degrees with a higher
   approach; for the handover, another meeting point), the multi-peak case.
 """
@@ -35,7 +41,8 @@ def plan_options(
     check_defect(defect)
     if defect == "sloppy":
         radius = rng.uniform(*params["offset"])
-        angle = rng.uniform(0.0, 2.0 * np.pi)
+        spread = np.deg2rad(float(params.get("direction_spread_deg", 180.0)))
+        angle = np.deg2rad(float(params.get("direction_deg", 0.0))) + rng.uniform(-spread, spread)
         height = rng.uniform(*params["height"])
         offset = np.array([radius * np.cos(angle), radius * np.sin(angle), height])
         return PlanOptions(grasp_offset=offset), {"grasp_offset": offset.round(5).tolist()}
@@ -78,8 +85,21 @@ def edit_segments(
 def edit_actions(
     defect: str, actions: np.ndarray, params: dict[str, Any], rng: np.random.Generator
 ) -> tuple[np.ndarray, dict[str, Any]]:
-    """Jitter: ``a_t + n_t`` with ``n_t = c n_{t-1} + sqrt(1 - c^2) sigma w_t`` (stationary
-    std sigma per joint; grippers use ``gripper_std`` and stay in [0, 1])."""
+    """The targets the robot executes. No defect perturbs them at present (jitter is in the
+    recorded labels only, :func:`edit_labels`); kept as the hook for executed perturbations."""
+    return actions, {}
+
+
+def edit_labels(
+    defect: str, actions: np.ndarray, params: dict[str, Any], rng: np.random.Generator
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The recorded action labels for executed targets ``actions``.
+
+    Jitter: ``a_t + s b + n_t``: ``b`` the station's calibration offset (``offset``, rad per
+    arm joint, both arms; ``s`` uniform in ``offset_scale``), ``n_t = c n_{t-1} +
+    sqrt(1 - c^2) sigma w_t`` (stationary std sigma per joint; grippers use ``gripper_std`` and
+    stay in [0, 1]).
+    """
     if defect != "jitter":
         return actions, {}
     c = float(params["correlation"])
@@ -90,6 +110,13 @@ def edit_actions(
     noise[0] = white[0]
     for t in range(1, len(actions)):
         noise[t] = c * noise[t - 1] + np.sqrt(1.0 - c * c) * white[t]
-    out = actions + noise
+    arm_offset = np.asarray(params.get("offset", [0.0] * 6), dtype=np.float64)
+    scale = float(rng.uniform(*params.get("offset_scale", [1.0, 1.0])))
+    offset = np.concatenate([arm_offset, [0.0], arm_offset, [0.0]]) * scale
+    out = actions + offset + noise
     out[:, [6, 13]] = np.clip(out[:, [6, 13]], 0.0, 1.0)
-    return out, {"noise_rms": float(np.sqrt(np.mean(noise[:, :6] ** 2)))}
+    return out, {
+        "noise_rms": float(np.sqrt(np.mean(noise[:, :6] ** 2))),
+        "label_offset": offset.round(5).tolist(),
+        "labels_executed": False,
+    }
