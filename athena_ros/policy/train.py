@@ -35,6 +35,28 @@ def learning_rate(step: int, cfg: TrainConfig) -> float:
     return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
+ARM_DIMS = [*range(0, 6), *range(7, 13)]  # ALOHA order: left arm, left gripper, right arm, ...
+
+
+def noisy_batch(
+    model: FlowMatchingPolicy,
+    data: TrainingSet,
+    full: dict[str, torch.Tensor],
+    idx: torch.Tensor,
+    std: float,
+    generator: torch.Generator,
+) -> dict[str, torch.Tensor]:
+    """Samples ``idx`` with N(0, std^2) added to the observed arm joint positions; the
+    absolute target chunk is unchanged, so a relative label points back to the demo."""
+    obs = data.obs[idx].clone()
+    obs[:, ARM_DIMS] += std * torch.randn(len(idx), len(ARM_DIMS), generator=generator)
+    return {
+        "obs": model.normalize_obs(obs),
+        "task": full["task"][idx],
+        "actions": model.normalize_actions(model.relative(data.actions[idx], obs)),
+    }
+
+
 def train_policy(
     episodes: Sequence[Episode],
     out: Path | str,
@@ -63,7 +85,7 @@ def train_policy(
         model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
     )
     generator = torch.Generator().manual_seed(train_cfg.seed)
-    start, prior_seconds = 0, 0.0
+    start, prior_seconds, prior_cpu = 0, 0.0, 0.0
     state = load_train_state(out) if resume else None
     if state is None and (out / "weights.pt").exists():
         raise FileExistsError(f"{out} already holds a checkpoint; resume it or choose another")
@@ -73,6 +95,7 @@ def train_policy(
         generator.set_state(state["generator"])
         start = int(state["step"])
         prior_seconds = float(state["train_seconds"])
+        prior_cpu = float(state.get("train_cpu_seconds", 0.0))
         log.info("resuming %s at step %d of %d", out, start, train_cfg.steps)
     full = data.normalized(model)
     n, (h, a) = len(data), (policy_cfg.horizon, policy_cfg.action_dim)
@@ -92,21 +115,29 @@ def train_policy(
 
     def save(step: int, loss: float) -> None:
         seconds = prior_seconds + time.monotonic() - t0
+        cpu = prior_cpu + time.process_time() - c0  # this process's CPU time (all threads)
         train_state = {
             "optimizer": optimizer.state_dict(),
             "generator": generator.get_state(),
             "step": step,
             "train_seconds": seconds,
+            "train_cpu_seconds": cpu,
         }
         save_checkpoint(
             out,
             model,
-            {**meta, "step": step, "loss_ema": loss, "train_seconds": seconds},
+            {
+                **meta,
+                "step": step,
+                "loss_ema": loss,
+                "train_seconds": seconds,
+                "train_cpu_seconds": cpu,
+            },
             train_state,
         )
 
     model.train()
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     ema = float("nan")
     bar = tqdm(
         range(start, train_cfg.steps),
@@ -120,7 +151,10 @@ def train_policy(
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(step, train_cfg)
         idx = torch.randint(n, (train_cfg.batch_size,), generator=generator)
-        batch = {k: v[idx] for k, v in full.items()}
+        if train_cfg.state_noise > 0:
+            batch = noisy_batch(model, data, full, idx, train_cfg.state_noise, generator)
+        else:
+            batch = {k: v[idx] for k, v in full.items()}
         tau = torch.rand(train_cfg.batch_size, 1, generator=generator)
         eps = torch.randn(train_cfg.batch_size, 1, h, a, generator=generator)
         loss = flow_matching_loss(model, batch, tau, eps).mean() / (h * a)

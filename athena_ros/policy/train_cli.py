@@ -21,6 +21,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None, help="optimizer steps")
     parser.add_argument("--batch-size", type=int, default=None)
     parser.add_argument("--lr", type=float, default=None)
+    parser.add_argument(
+        "--state-noise", type=float, default=None, help="std (rad) of arm-state noise"
+    )
     parser.add_argument("--horizon", type=int, default=None, help="action chunk length H")
     parser.add_argument("--execute", type=int, default=None, help="actions executed per chunk")
     parser.add_argument("--hidden", type=int, default=None, help="override the preset's width")
@@ -67,7 +70,12 @@ def run(args: argparse.Namespace) -> int:
     policy_cfg = PolicyConfig(**{**PRESETS[args.preset], **overrides})
     train = {
         k: v
-        for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr))
+        for k, v in (
+            ("steps", args.steps),
+            ("batch_size", args.batch_size),
+            ("lr", args.lr),
+            ("state_noise", args.state_noise),
+        )
         if v is not None
     }
     train_cfg = TrainConfig(seed=args.seed, threads=args.threads, **train)
@@ -79,7 +87,14 @@ def run(args: argparse.Namespace) -> int:
         json.dumps(
             {
                 k: config[k]
-                for k in ("step", "loss_ema", "train_seconds", "num_samples", "num_parameters")
+                for k in (
+                    "step",
+                    "loss_ema",
+                    "train_seconds",
+                    "train_cpu_seconds",
+                    "num_samples",
+                    "num_parameters",
+                )
             }
             | {"checkpoint": str(args.out), "episodes": len(episodes), "bad_episodes": len(bad)},
             indent=2,
