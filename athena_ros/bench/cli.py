@@ -19,6 +19,8 @@ BENCHES: dict[str, tuple[str, str]] = {
         "athena_ros.bench.hessian",
         "RTA (Eq. 6) vs the dense damped inverse (Eq. 3): time, memory, selection agreement.",
     ),
+    "quality": ("athena_ros.bench.quality", "Curated subsets vs full data in sim (Fig. 4, 9)."),
+    "speed": ("athena_ros.bench.speed", "Table 1: unaccelerated vs ATHENA, time and memory."),
 }
 
 
