@@ -24,7 +24,8 @@ def test_quick_benchmarks_write_json_and_tables(tmp_path):
         for row in payload["results"]:
             assert row["peak_rss_mb"] > 0 and row["incremental_rss_mb"] >= 0
         for s in payload["summary"]:
-            assert all(math.isfinite(v) and v >= 0 for v in s.values())
+            numbers = [v for v in s.values() if isinstance(v, int | float)]
+            assert numbers and all(math.isfinite(v) and v >= 0 for v in numbers)
     text = results.read_text()
     assert "## Other section\n\nkept as is" in text
     for heading in ("## Featurization: ATHENA vs dense", "## Hessian stage: RTA vs dense"):

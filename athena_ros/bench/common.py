@@ -96,6 +96,21 @@ def update_section(path: str | Path, heading: str, body: str) -> None:
     logger.info("updated section %r of %s", heading, path)
 
 
+def update_subsection(path: str | Path, heading: str, subheading: str, body: str) -> None:
+    """Replace (or append) the ``### subheading`` part of the ``## heading`` section."""
+    path = Path(path)
+    text = path.read_text() if path.exists() else ""
+    found = re.search(rf"^## {re.escape(heading)}\n(.*?)(?=^## |\Z)", text, re.S | re.M)
+    current = found.group(1) if found else ""
+    sub = f"### {subheading}\n\n{body.strip()}\n"
+    pattern = re.compile(rf"^### {re.escape(subheading)}\n.*?(?=^### |\Z)", re.S | re.M)
+    if pattern.search(current):
+        current = pattern.sub(lambda _: sub + "\n", current, count=1)
+    else:
+        current = current.rstrip() + "\n\n" + sub
+    update_section(path, heading, current)
+
+
 def markdown_table(headers: list[str], rows: list[list[Any]]) -> str:
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]

@@ -64,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
                     "power_iters": args.power_iters, "block_rows": args.block_rows,
                     "reps": args.reps}
             methods = ["dense"] + [f"{v}@{r}" for r in args.ranks for v in ("rta", "rta+compl")]
+            methods.append(f"rta+compl@{max(args.ranks)}:float64")
             # Memory and selections: one fresh process per method. Times: all methods in one
             # process, interleaved rep by rep, so load from other jobs hits them alike.
             res = {m: common.run_worker(module, {**spec, "methods": [m], "reps": 1})[m]
@@ -79,11 +80,15 @@ def run(args: argparse.Namespace) -> int:
                 r["speedup_vs_dense"] = timed["dense"]["time_s"] / timed[m]["time_s"]
                 rows.append(r)
                 logger.info("%s", r)
-            for rank in args.ranks:
-                entry = {"n": n, "dim": dim, "rank": rank,
+            variants = [(r, "float32") for r in args.ranks] + [(max(args.ranks), "float64")]
+            for rank, dtype in variants:
+                suffix = "" if dtype == "float32" else ":float64"
+                pairs = [("dense", "dense"), ("compl", f"rta+compl@{rank}{suffix}")]
+                if not suffix:
+                    pairs.append(("rta", f"rta@{rank}"))
+                entry = {"n": n, "dim": dim, "rank": rank, "rta_dtype": dtype,
                          "loadavg_1min": timed["dense"]["loadavg_1min"]}
-                for key, m in (("dense", "dense"), ("rta", f"rta@{rank}"),
-                               ("compl", f"rta+compl@{rank}")):
+                for key, m in pairs:
                     entry.update({f"{key}_{k}": res[m][k] for k in (
                         "time_s", "peak_rss_mb", "incremental_rss_mb", "agreement_top50",
                         "speedup_vs_dense")})
@@ -93,7 +98,10 @@ def run(args: argparse.Namespace) -> int:
                "results": rows, "summary": summary}
     common.write_json(args.out, payload)
     if args.results:
-        common.update_section(args.results, "Hessian stage: RTA vs dense", _markdown(payload))
+        sub = (f"Spectrum s_i = i^-{args.decay}; N in {args.sizes}; P in {args.dims}; "
+               f"r in {args.ranks}")
+        common.update_subsection(args.results, "Hessian stage: RTA vs dense", sub,
+                                 _markdown(payload))
     return 0
 
 
@@ -136,17 +144,16 @@ def _make_data(root: Path, n: int, dim: int, args: argparse.Namespace) -> Path:
 def _markdown(p: dict[str, Any]) -> str:
     a = p["args"]
     table = common.markdown_table(
-        ["N", "P", "r", "dense s", "RTA s (speedup)", "RTA+compl. s (speedup)",
+        ["N", "P", "r", "RTA dtype", "dense s", "RTA s (speedup)", "RTA+compl. s (speedup)",
          "agreement RTA / +compl.", "peak RSS MB dense / RTA / +compl.",
          "incremental MB dense / RTA / +compl.", "load avg"],
-        [[s["n"], s["dim"], s["rank"], f"{s['dense_time_s']:.2f}",
-          f"{s['rta_time_s']:.2f} ({s['rta_speedup_vs_dense']:.1f}x)",
-          f"{s['compl_time_s']:.2f} ({s['compl_speedup_vs_dense']:.1f}x)",
-          f"{100 * s['rta_agreement_top50']:.1f}% / {100 * s['compl_agreement_top50']:.1f}%",
-          f"{s['dense_peak_rss_mb']:.0f} / {s['rta_peak_rss_mb']:.0f} / "
-          f"{s['compl_peak_rss_mb']:.0f}",
-          f"{s['dense_incremental_rss_mb']:.0f} / {s['rta_incremental_rss_mb']:.0f} / "
-          f"{s['compl_incremental_rss_mb']:.0f}", f"{s['loadavg_1min']:.1f}"]
+        [[s["n"], s["dim"], s["rank"], s.get("rta_dtype", "float32"), f"{s['dense_time_s']:.2f}",
+          _cell(s, "rta", "{t:.2f} ({x:.1f}x)"), _cell(s, "compl", "{t:.2f} ({x:.1f}x)"),
+          f"{_cell(s, 'rta', '{a:.1f}%')} / {_cell(s, 'compl', '{a:.1f}%')}",
+          f"{s['dense_peak_rss_mb']:.0f} / {_cell(s, 'rta', '{m:.0f}')} / "
+          f"{_cell(s, 'compl', '{m:.0f}')}",
+          f"{s['dense_incremental_rss_mb']:.0f} / {_cell(s, 'rta', '{i:.0f}')} / "
+          f"{_cell(s, 'compl', '{i:.0f}')}", f"{s['loadavg_1min']:.1f}"]
          for s in p["summary"]],
     )
     return (
@@ -166,12 +173,23 @@ def _markdown(p: dict[str, Any]) -> str:
     )
 
 
+def _cell(s: dict[str, Any], key: str, fmt: str) -> str:
+    if f"{key}_time_s" not in s:
+        return "-"
+    return fmt.format(t=s[f"{key}_time_s"], x=s[f"{key}_speedup_vs_dense"],
+                      a=100 * s[f"{key}_agreement_top50"], m=s[f"{key}_peak_rss_mb"],
+                      i=s[f"{key}_incremental_rss_mb"])
+
+
 def _verdict(summary: list[dict[str, Any]]) -> str:
     """Target of issue 3: >= 10x faster with >= 95% top-50% agreement at the largest N, P."""
     n, dim = max((s["n"], s["dim"]) for s in summary)
     lines = []
     for s in (s for s in summary if (s["n"], s["dim"]) == (n, dim)):
         for key, name in (("rta", "RTA"), ("compl", "RTA+compl.")):
+            if f"{key}_time_s" not in s:
+                continue
+            name += f" ({s.get('rta_dtype', 'float32')})"
             ok = s[f"{key}_speedup_vs_dense"] >= 10 and s[f"{key}_agreement_top50"] >= 0.95
             lines.append(
                 f"- N={n}, P={dim}, r={s['rank']}, {name}: {s[f'{key}_speedup_vs_dense']:.1f}x, "
@@ -246,10 +264,11 @@ def _method_config(method: str, spec: dict[str, Any]):
 
     if method == "dense":
         return HessianConfig(method="dense", dtype="float32")
-    variant, rank = method.split("@")
+    variant, rest = method.split("@")
+    rank, _, dtype = rest.partition(":")
     return HessianConfig(method="rta", rank=int(rank), oversampling=spec["oversampling"],
                          power_iters=spec["power_iters"], complement=variant == "rta+compl",
-                         dtype="float32")
+                         dtype=dtype or "float32")
 
 
 def _worker(spec: dict[str, Any]) -> dict[str, Any]:

@@ -9,7 +9,7 @@ the equivalence tests and by ``athena-ros bench featurize``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch.func import functional_call, grad, vmap
@@ -19,12 +19,16 @@ from .featurize import ProjectedLayer
 
 
 class _Objective(torch.nn.Module):
-    def __init__(self, model: torch.nn.Module, fn) -> None:
+    """Wraps an adapter objective so ``functional_call`` can swap ``model``'s parameters."""
+
+    def __init__(self, model: torch.nn.Module, fn: Callable[..., torch.Tensor]) -> None:
         super().__init__()
         self.model = model
         self._fn = fn
 
-    def forward(self, batch, tau, eps):
+    def forward(
+        self, batch: dict[str, torch.Tensor], tau: torch.Tensor, eps: torch.Tensor
+    ) -> torch.Tensor:
         return self._fn(batch, tau, eps)
 
 
@@ -58,7 +62,8 @@ def per_sample_grads(
     tau, eps = draw_noise([s.sample_id for s in samples], num_draws, tuple(adapter.noise_shape),
                           seed, dtype=w.dtype, device=w.device)
 
-    def single(params, sample, tau1, eps1):
+    def single(params: dict[str, torch.Tensor], sample: dict[str, torch.Tensor],
+               tau1: torch.Tensor, eps1: torch.Tensor) -> torch.Tensor:
         one = {k: v.unsqueeze(0) for k, v in sample.items()}
         out = functional_call(wrapper, {**fixed, **params}, (one, tau1[None], eps1[None]))
         return out[0]

@@ -187,7 +187,7 @@ def fit_rta(blocks: BlockSource, cfg: HessianConfig) -> RTA:
         q, _ = np.linalg.qr(y)
         y = _gram_times(blocks, q, dtype)
     # Stabilized Nystrom: G^T G ~ Y (Q^T Y)^+ Y^T with Y = G^T G Q, shifted by nu for safety.
-    nu = np.sqrt(dim) * np.finfo(dtype).eps * np.linalg.norm(y)
+    nu = np.sqrt(dim) * np.finfo(np.float64).eps * np.linalg.norm(y)
     y_nu = y + nu * q
     core = q.T @ y_nu
     chol = np.linalg.cholesky((core + core.T) / 2)
