@@ -21,6 +21,7 @@ import rclpy
 from ament_index_python.packages import get_package_prefix
 from athena_msgs.msg import CurationResult, EpisodeEvent, PolicyUpdate, SimStatus
 from athena_msgs.srv import Curate, ResetSim, StartEpisode, StopEpisode
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from std_srvs.srv import Trigger
@@ -54,6 +55,7 @@ class CurationLoop:
         self.procs: dict[str, subprocess.Popen] = {}
         self.context = Context()
         self.state: dict = {"status": None, "events": [], "results": [], "updates": []}
+        self.health: dict[str, str] = {}  # node -> latest /diagnostics message
         self.checkpoint = cfg.bag_root / f"{cfg.dataset}_policy"
 
     # ---- processes -------------------------------------------------------------------
@@ -78,6 +80,7 @@ class CurationLoop:
                               LATCHED)
         n.create_subscription(PolicyUpdate, "/athena/policy_updates", s["updates"].append,
                               LATCHED)
+        n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         common = {"bag_root": str(self.cfg.bag_root), "dataset": self.cfg.dataset}
         self.start("sim_robot", real_time_factor=self.cfg.real_time_factor)
         self.start("recorder", **common)
@@ -98,10 +101,22 @@ class CurationLoop:
         rclpy.shutdown(context=self.context)
 
     # ---- helpers ---------------------------------------------------------------------
-    def wait(self, condition, what: str, timeout: float = 600.0) -> None:
-        deadline = time.monotonic() + timeout
+    def _on_diagnostics(self, array: DiagnosticArray) -> None:
+        for status in array.status:
+            self.health[status.name.removeprefix("athena_ros: /")] = status.message
+
+    def wait(self, condition, what: str, timeout: float = 600.0, report_s: float = 30.0) -> None:
+        """Spin until ``condition``; every ``report_s`` say what the nodes are doing."""
+        start = time.monotonic()
+        deadline, next_report = start + timeout, start + report_s
         while not condition():
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > next_report:
+                busy = {n: m for n, m in self.health.items() if m not in ("ok", "idle")}
+                self.say(f"[loop] waiting for {what} ({now - start:.0f} s): "
+                         + ("; ".join(f"{n}: {m}" for n, m in sorted(busy.items())) or "..."))
+                next_report = now + report_s
+            if now > deadline:
                 raise TimeoutError(f"timed out waiting for {what}; logs in {self.cfg.log_dir}")
             for name, proc in self.procs.items():
                 if proc.poll() is not None:

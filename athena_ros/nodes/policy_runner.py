@@ -127,9 +127,13 @@ class PolicyRunner(Node):
 
     def _round(self) -> None:
         try:
-            for task in self.tasks:
+            total = len(self.tasks) * self.rollouts_per_task
+            for i, task in enumerate(self.tasks):
                 for k in range(self.rollouts_per_task):
+                    done = i * self.rollouts_per_task + k
+                    self.diagnostics.message = f"rollout {done + 1}/{total}: {task}"
                     self._rollout(task, self.seed + k)
+            self.diagnostics.message = f"{total} rollouts done"
         except (RuntimeError, ValueError, OSError) as exc:
             self.diagnostics.reject(f"rollouts stopped: {exc}")
             self.get_logger().error(f"rollouts stopped: {exc}")
