@@ -152,6 +152,27 @@ def _gram_times(blocks: BlockSource, q: np.ndarray, dtype: np.dtype) -> np.ndarr
     return out
 
 
+def _nystrom(y: np.ndarray, q: np.ndarray, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenpairs of ``G^T G ~ Y (Q^T Y)^-1 Y^T`` (Y = G^T G Q), stabilized by a shift nu.
+
+    nu starts at float64 round-off (a shift at the products' float32 round-off distorts the
+    eigenvalues near lambda) and grows to the products' round-off only if the core is not
+    numerically positive definite.
+    """
+    for eps in (np.finfo(np.float64).eps, np.finfo(dtype).eps):
+        nu = np.sqrt(q.shape[0]) * eps * np.linalg.norm(y)
+        y_nu = y + nu * q
+        core = q.T @ y_nu
+        try:
+            chol = np.linalg.cholesky((core + core.T) / 2)
+        except np.linalg.LinAlgError:
+            continue
+        b = scipy.linalg.solve_triangular(chol, y_nu.T, lower=True).T
+        u, sv, _ = np.linalg.svd(b, full_matrices=False)
+        return u, np.maximum(sv**2 - nu, 0.0)
+    raise np.linalg.LinAlgError("Nystrom core of G^T G is not positive definite")
+
+
 def fit_rta(blocks: BlockSource, cfg: HessianConfig) -> RTA:
     """Randomized truncated SVD of G streamed in row blocks (Eq. 6); q + 1 passes over G.
 
@@ -186,14 +207,8 @@ def fit_rta(blocks: BlockSource, cfg: HessianConfig) -> RTA:
     for _ in range(cfg.power_iters):
         q, _ = np.linalg.qr(y)
         y = _gram_times(blocks, q, dtype)
-    # Stabilized Nystrom: G^T G ~ Y (Q^T Y)^+ Y^T with Y = G^T G Q, shifted by nu for safety.
-    nu = np.sqrt(dim) * np.finfo(np.float64).eps * np.linalg.norm(y)
-    y_nu = y + nu * q
-    core = q.T @ y_nu
-    chol = np.linalg.cholesky((core + core.T) / 2)
-    b = scipy.linalg.solve_triangular(chol, y_nu.T, lower=True).T
-    u, sv, _ = np.linalg.svd(b, full_matrices=False)
-    eig = np.maximum(sv**2 - nu, 0.0)[: cfg.rank]
+    u, eig = _nystrom(y, q, dtype)
+    eig = eig[: cfg.rank]
     lam = damping_value(trace, dim, cfg)
     captured = float(eig.sum() / trace) if trace > 0 else 0.0
     logger.info(
