@@ -4,6 +4,7 @@ their RESULTS.md sections."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -12,6 +13,15 @@ import pytest
 
 from athena_ros.bench import quality
 from athena_ros.cli import main
+from athena_ros.curation.job import CurationOutcome, curate
+from athena_ros.influence.config import InfluenceConfig
+
+
+def first_config(tmp_path: Path) -> InfluenceConfig:
+    """The influence config the benchmark curated with (its feature store, seed 0)."""
+    cfg = InfluenceConfig.from_yaml("config/influence.yaml")
+    return dataclasses.replace(
+        cfg, store=dataclasses.replace(cfg.store, root=str(tmp_path / "q" / "seed0" / "features")))
 
 
 def _rate(x: float) -> bool:
@@ -60,6 +70,15 @@ def test_tiny_quality_and_speed_benchmarks(tmp_path):
     assert sum(q["defect_counts"]["0"].values()) == n_demos
     assert all(isinstance(t["met"], bool) for t in q["targets"])
     assert q["plots"] and all(Path(p).stat().st_size > 0 for p in q["plots"])
+
+    # Other ratios reuse one curation's scores: the same kept set as curate() at that ratio.
+    data = tmp_path / "q" / "seed0" / "data"
+    for method in ("tss", "athena"):
+        ckpt = tmp_path / "q" / "seed0" / "ckpt" / "full"
+        first = CurationOutcome.from_dict(json.loads(
+            (tmp_path / "q" / "seed0" / "curation" / f"{method}_0.5.json").read_text()))
+        direct = curate(data, method, 0.25, checkpoint=ckpt, config=first_config(tmp_path))
+        assert quality.reselect(first, 0.25).kept_ids == direct.kept_ids
 
     sp = json.loads(s_out.read_text())
     summary = sp["summary"]

@@ -26,9 +26,12 @@ import shutil
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from . import common
+
+if TYPE_CHECKING:
+    from athena_ros.curation.job import CurationOutcome
 
 logger = logging.getLogger(__name__)
 
@@ -100,7 +103,7 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
     s = dict(MODES[mode])
     s.update({k: getattr(args, k) for k in _FLAGS if getattr(args, k) is not None})
     s.update(mode=mode, methods=list(args.methods), jobs=args.jobs,
-             mix=str(args.mix or default_config_path()), influence=str(args.influence),
+             mix=os.path.relpath(args.mix or default_config_path()), influence=str(args.influence),
              work=str(args.work or f"build/bench/quality{'' if mode == 'full' else '_' + mode}"))
     return s
 
@@ -113,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
         args.out = f"build/bench/quality_{s['mode']}.json"
     work = Path(s["work"])
     work.mkdir(parents=True, exist_ok=True)
+    check_work(work, s)
     (work / "settings.json").write_text(json.dumps(s, indent=1) + "\n")
     t0 = time.monotonic()
     failures = 0 if args.report_only else _run_jobs(s)
@@ -124,6 +128,28 @@ def run(args: argparse.Namespace) -> int:
     if args.results:
         common.update_section(args.results, HEADING, markdown(payload))
     return 1 if failures else 0
+
+
+#: Settings that shape the stored datasets, checkpoints and evaluations of a work directory.
+_STORED = ("tasks", "demos", "rollouts", "eval_episodes", "preset", "steps", "batch_size", "mix",
+           "influence")
+
+
+def check_work(work: Path, s: dict[str, Any]) -> None:
+    """Refuse to resume a work directory made with other settings (seeds, rhos and methods
+    may change: their outputs are separate)."""
+    path = work / "settings.json"
+    if not path.exists():
+        return
+    old = json.loads(path.read_text())
+
+    def norm(key: str, value: Any) -> Any:
+        return os.path.realpath(value) if key in ("mix", "influence") and value else value
+
+    diff = {k: (old.get(k), s[k]) for k in _STORED if norm(k, old.get(k)) != norm(k, s[k])}
+    if diff:
+        raise SystemExit(f"{work} holds a run with other settings {diff} (stored, requested); "
+                         "choose another --work or delete it")
 
 
 # --- jobs ----------------------------------------------------------------------------------
@@ -148,12 +174,23 @@ def _run_jobs(s: dict[str, Any]) -> int:
             bar.total = (bar.total or 0) + len(_subset_specs(work, s, seed))
             bar.refresh()
 
+        # Seeds finish in order: a seed's subsets are queued when its preparation is done,
+        # before the preparation of the next seed that is not yet started.
+        queue = []
         for seed in s["seeds"]:
             if _prepared(work / f"seed{seed}", s):
                 submit_subsets(seed)
             else:
-                pending[pool.submit(_prep_job, {**s, "seed": seed})] = f"prep seed {seed}"
+                queue.append(seed)
                 bar.total = (bar.total or 0) + 1
+
+        def submit_prep() -> None:
+            if queue:
+                seed = queue.pop(0)
+                pending[pool.submit(_prep_job, {**s, "seed": seed})] = f"prep seed {seed}"
+
+        for _ in range(min(s["jobs"], len(queue))):
+            submit_prep()
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
@@ -164,10 +201,13 @@ def _run_jobs(s: dict[str, Any]) -> int:
                 except Exception:
                     failures += 1
                     logger.exception("job %s failed", name)
+                    if name.startswith("prep seed "):
+                        submit_prep()
                     continue
                 logger.info("done %s: %s", name, json.dumps(result))
                 if name.startswith("prep seed "):
                     submit_subsets(int(name.rsplit(" ", 1)[1]))
+                    submit_prep()
     bar.close()
     return failures
 
@@ -255,15 +295,34 @@ def _prep_job(s: dict[str, Any]) -> dict[str, Any]:
         cfg, store=dataclasses.replace(cfg.store, root=str(seed_dir / "features")),
         curation=dataclasses.replace(cfg.curation, seed=seed))
     for method in s["methods"]:
-        for rho in s["rhos"]:
-            path = seed_dir / "curation" / f"{_tag(method, rho)}.json"
-            if not path.exists():
-                outcome = curate(data, method, rho, checkpoint=full, config=cfg)
-                _write_json(path, outcome.to_dict())
+        paths = {rho: seed_dir / "curation" / f"{_tag(method, rho)}.json" for rho in s["rhos"]}
+        missing = [rho for rho, path in paths.items() if not path.exists()]
+        if missing:
+            outcome = curate(data, method, missing[0], checkpoint=full, config=cfg)
+            for rho in missing:
+                _write_json(paths[rho], reselect(outcome, rho).to_dict())
     demos, _ = load_episodes(data, kind=KIND_DEMO)
     _write_json(seed_dir / "truth.json", {d.episode_id: d.ground_truth.get("defect")
                                           for d in demos})
     return {"seed": seed, "train_seconds": train_seconds, "seconds": time.monotonic() - t0}
+
+
+def reselect(outcome: CurationOutcome, rho: float) -> CurationOutcome:
+    """The outcome at another ratio: scores do not depend on rho, so ``curate``'s own
+    ``select`` over the same scores gives what ``curate(..., rho)`` would."""
+    import numpy as np
+
+    from athena_ros.curation.select import select
+
+    sel = select([d.episode_id for d in outcome.demos],
+                 np.array([d.score for d in outcome.demos]),
+                 [d.task for d in outcome.demos], rho)
+    kept = set(sel.kept)
+    return dataclasses.replace(
+        outcome, ratio=float(rho),
+        demos=[dataclasses.replace(d, kept=d.episode_id in kept) for d in outcome.demos],
+        tasks={t: {"total": sel.per_task_total[t], "kept": sel.per_task_kept[t]}
+               for t in sel.per_task_total})
 
 
 def _subset_job(s: dict[str, Any]) -> dict[str, Any]:

@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out == "build/bench/speed.json" and mode != "full":
         args.out = f"build/bench/speed_{mode}.json"
     s.update(mode=mode, work=str(work), influence=str(args.influence), threads=args.threads,
-             mix=str(args.mix or default_config_path()), train_steps=args.train_steps)
+             mix=os.path.relpath(args.mix or default_config_path()), train_steps=args.train_steps)
     tasks = list(ALL_TASKS[: max(s["task_counts"])])
     data, ckpt = work / "data", work / f"ckpt_{s['preset']}"
     record_sim.run(argparse.Namespace(tasks=tasks, episodes=s["demos"], out=data, mix=s["mix"],
