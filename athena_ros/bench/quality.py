@@ -28,7 +28,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from . import common
+from . import common, sections
 
 if TYPE_CHECKING:
     from athena_ros.curation.job import CurationOutcome
@@ -46,8 +46,8 @@ ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
 #: Mode -> settings; the CLI flags override the full mode's values.
 MODES: dict[str, dict[str, Any]] = {
     "full": {"tasks": list(ALL_TASKS), "demos": 50, "rollouts": 20, "eval_episodes": 50,
-             "seeds": [0, 1, 2], "rhos": [0.1, 0.25, 0.5], "preset": "small", "steps": 2000,
-             "batch_size": 256},
+             "seeds": [0, 1, 2], "rhos": [0.1, 0.25, 0.5], "preset": "small", "steps": None,
+             "batch_size": None},  # None: TrainConfig's defaults (the measured policy setting)
     "quick": {"tasks": list(ALL_TASKS), "demos": 10, "rollouts": 5, "eval_episodes": 10,
               "seeds": [0], "rhos": [0.1, 0.25, 0.5], "preset": "tiny", "steps": 300,
               "batch_size": 128},
@@ -97,11 +97,15 @@ def _mode(args: argparse.Namespace) -> str:
 
 def settings(args: argparse.Namespace) -> dict[str, Any]:
     """The effective configuration: the mode's defaults, updated by explicit flags."""
+    from athena_ros.policy.config import TrainConfig
     from athena_ros.sim.dataset import default_config_path
 
     mode = _mode(args)
     s = dict(MODES[mode])
     s.update({k: getattr(args, k) for k in _FLAGS if getattr(args, k) is not None})
+    for key in ("steps", "batch_size"):
+        if s[key] is None:
+            s[key] = getattr(TrainConfig(), key)
     s.update(mode=mode, methods=list(args.methods), jobs=args.jobs,
              mix=os.path.relpath(args.mix or default_config_path()), influence=str(args.influence),
              work=str(args.work or f"build/bench/quality{'' if mode == 'full' else '_' + mode}"))
@@ -126,7 +130,10 @@ def run(args: argparse.Namespace) -> int:
     payload["plots"] = plots(payload, Path(args.out).with_suffix(""))
     common.write_json(args.out, payload)
     if args.results:
-        common.update_section(args.results, HEADING, markdown(payload))
+        sections.update_mode_sections(
+            args.results, HEADING, args.out,
+            {"full": "build/bench/quality.json", "quick": "build/bench/quality_quick.json"},
+            markdown, payload)
     return 1 if failures else 0
 
 

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from . import common
+from . import common, sections
 
 logger = logging.getLogger(__name__)
 
@@ -122,7 +122,10 @@ def run(args: argparse.Namespace) -> int:
                "summary": summary}
     common.write_json(args.out, payload)
     if args.results:
-        common.update_section(args.results, HEADING, markdown(payload))
+        sections.update_mode_sections(
+            args.results, HEADING, args.out,
+            {"full": "build/bench/speed.json", "quick": "build/bench/speed_quick.json"},
+            markdown, payload)
     return 0
 
 
