@@ -55,7 +55,8 @@ def test_whole_loop_on_a_real_graph(tmp_path: Path) -> None:
     cfg = LoopConfig(
         bag_root=tmp_path / "bags", dataset="loop_test", tasks=("lift_right", "lift_left"),
         demos_per_task=3, rollouts_per_task=2, ratio=0.5, preset="tiny", train_steps=60,
-        finetune_steps=40, real_time_factor=50.0, log_dir=tmp_path / "logs",
+        finetune_steps=40, finetune_init="warm_start", real_time_factor=50.0,
+        log_dir=tmp_path / "logs",
     )
     dataset = cfg.bag_root / cfg.dataset
     with CurationLoop(cfg, say=lambda _: None) as loop:
@@ -92,6 +93,7 @@ def test_whole_loop_on_a_real_graph(tmp_path: Path) -> None:
     assert not update.trained_on_all and set(update.retained_ids) == kept
     trained = read_config(update.checkpoint_path)
     assert set(trained["episodes"]) == kept  # the checkpoint saw exactly the kept demos
+    assert update.steps == 60 + 40  # warm start: the initial 60 steps, then 40 on the kept
     assert (cfg.bag_root / f"{cfg.dataset}_report" / "curation_athena.json").is_file()
 
 

@@ -62,13 +62,15 @@ def record(node, executor, procs, state, task: str, kind: str, seed: int) -> tup
     started = call(node, executor, StartEpisode, "/recorder/start_episode",
                    StartEpisode.Request(task=task, kind=kind))
     assert started.success, started.message
+    state["status"] = None
     reset = call(node, executor, ResetSim, "/sim_robot/reset",
                  ResetSim.Request(task=task, seed=seed, teleop=True, defect="clean"))
     assert reset.success and reset.steps > 0, reset.message
 
     def done() -> bool:
         s = state["status"]
-        return s is not None and s.seed == seed and s.step == reset.steps and not s.teleop_active
+        return (s is not None and (s.task, s.seed, s.step) == (task, seed, reset.steps)
+                and not s.teleop_active)
 
     wait_for(executor, done, f"teleop of {task}", 120, list(procs.values()))
     stopped = call(node, executor, StopEpisode, "/recorder/stop_episode",

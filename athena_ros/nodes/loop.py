@@ -41,6 +41,7 @@ class LoopConfig:
     preset: str = "small"
     train_steps: int = 1500
     finetune_steps: int = 1500
+    finetune_init: str = "scratch"  # or warm_start: continue from the initial checkpoint
     real_time_factor: float = 20.0
     seed: int = 0
     log_dir: Path = Path("build/loop_logs")
@@ -151,11 +152,13 @@ class CurationLoop:
                                 StartEpisode.Request(task=task, kind="demo"))
             if not started.success:
                 raise RuntimeError(started.message)
+            self.state["status"] = None  # a status of an earlier demo must not end this one
             reset = self.call(ResetSim, "/sim_robot/reset",
                               ResetSim.Request(task=task, seed=seed, teleop=True, defect=defect))
             if not reset.success:
                 raise RuntimeError(reset.message)
-            self.wait(lambda s=seed, n=reset.steps: self._teleop_done(s, n), "teleop demo")
+            self.wait(lambda t=task, s=seed, n=reset.steps: self._teleop_done(t, s, n),
+                      "teleop demo")
             stopped = self.call(StopEpisode, "/recorder/stop_episode",
                                 StopEpisode.Request(episode_id=started.episode_id))
             if not stopped.success:
@@ -164,9 +167,10 @@ class CurationLoop:
             self.say(f"[loop] demo {k}/{len(plan)}: {task} ({defect}), {stopped.length} steps")
         return ids
 
-    def _teleop_done(self, seed: int, steps: int) -> bool:
+    def _teleop_done(self, task: str, seed: int, steps: int) -> bool:
         s = self.state["status"]
-        return s is not None and s.seed == seed and s.step == steps and not s.teleop_active
+        return (s is not None and (s.task, s.seed, s.step) == (task, seed, steps)
+                and not s.teleop_active)
 
     def train_initial(self) -> Path:
         from athena_ros.episodes import load_episodes
@@ -187,7 +191,7 @@ class CurationLoop:
                    method=self.cfg.method, ratio=self.cfg.ratio, curate_on_start=False, **common)
         self.start("finetuner", checkpoint_root=str(self.cfg.bag_root / "checkpoints"),
                    preset=self.cfg.preset, steps=self.cfg.finetune_steps, seed=self.cfg.seed,
-                   **common)
+                   init=self.cfg.finetune_init, base_checkpoint=str(self.checkpoint), **common)
         self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
                    rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed)
 
