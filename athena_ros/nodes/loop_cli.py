@@ -10,13 +10,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bags", type=Path, default=Path("bags"), help="bag root")
     parser.add_argument("--dataset", default="sim_demo", help="dataset name under the bag root")
     parser.add_argument("--tasks", nargs="+", default=["lift_right", "lift_left"])
-    parser.add_argument("--demos", type=int, default=8, help="demos per task (scripted teleop)")
+    parser.add_argument("--demos", type=int, default=10, help="demos per task (scripted teleop)")
     parser.add_argument("--rollouts", type=int, default=6, help="rollouts per task and round")
     parser.add_argument("--method", default="athena")
     parser.add_argument("--ratio", type=float, default=0.25, help="fraction of demos removed")
     parser.add_argument("--preset", default="small", help="policy size: tiny, small, large")
-    parser.add_argument("--train-steps", type=int, default=1500)
-    parser.add_argument("--finetune-steps", type=int, default=1500)
+    parser.add_argument("--train-steps", type=int, default=3000)
+    parser.add_argument("--finetune-steps", type=int, default=3000,
+                        help="steps of the curated policy, from scratch: the same budget")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--fresh", action="store_true",
                         help="delete the dataset first (the demo always starts fresh)")
