@@ -12,7 +12,7 @@ pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`"
 
 import rclpy  # noqa: E402
 from athena_msgs.msg import EpisodeEvent, RolloutLabel, SimStatus  # noqa: E402
-from athena_msgs.srv import ResetSim, StartEpisode, StopEpisode  # noqa: E402
+from athena_msgs.srv import DiscardEpisode, ResetSim, StartEpisode, StopEpisode  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
@@ -152,6 +152,25 @@ def test_bad_input_is_rejected_and_nodes_keep_running(graph) -> None:
     after = sorted(p.relative_to(bags.parent) for p in bags.parent.rglob("*"))
     assert after == before
     record(node, executor, procs, state, "lift_left", "demo", seed=2)
+
+
+def test_discarded_episode_leaves_nothing(graph) -> None:
+    node, executor, procs, state, bags = graph
+    started = call(node, executor, StartEpisode, "/recorder/start_episode",
+                   StartEpisode.Request(task="lift_right", kind="demo"))
+    call(node, executor, ResetSim, "/sim_robot/reset",
+         ResetSim.Request(task="lift_right", seed=9, teleop=True))
+    wait_for(executor, lambda: state["status"] is not None and state["status"].seed == 9
+             and state["status"].step >= 20, "20 teleop steps", 60, list(procs.values()))
+    discarded = call(node, executor, DiscardEpisode, "/recorder/discard_episode",
+                     DiscardEpisode.Request(episode_id=started.episode_id))
+    assert discarded.success, discarded.message
+    assert not (bags / DATASET / started.episode_id).exists()
+    wait_for(executor, lambda: any(e.event == EpisodeEvent.EVENT_DISCARDED
+                                   and e.episode_id == started.episode_id
+                                   for e in state["events"]), "discarded event")
+    again = call(node, executor, StopEpisode, "/recorder/stop_episode", StopEpisode.Request())
+    assert not again.success and "no episode is recording" in again.message
 
 
 def test_sigkill_mid_episode_keeps_saved_episodes_and_recovers_the_interrupted_one(
