@@ -63,7 +63,7 @@ class TrainConfig:
     # std (rad) of Gaussian noise added to the arm joint positions of each training
     # observation, the chunk label staying the same absolute targets: the policy learns to
     # steer back to the demonstrated path from states near it (DART-like, without new data)
-    state_noise: float = 0.0
+    state_noise: float = 0.02
     seed: int = 0
     checkpoint_every: int = 1000  # also written at the end
     threads: int = 2  # torch intra-op threads
