@@ -204,3 +204,28 @@ def test_sigkill_mid_episode_keeps_saved_episodes_and_recovers_the_interrupted_o
         assert recovered.custom_data[KEY_INCOMPLETE] == "true"
     else:
         assert started.episode_id not in infos
+
+
+def test_sim_robot_publishes_camera_images(tmp_path: Path) -> None:
+    from sensor_msgs.msg import Image
+
+    sim = NodeProcess("sim_robot", tmp_path, {"publish_images": True})
+    images: dict[str, Image] = {}
+    try:
+        with ros_context() as context:
+            node = rclpy.create_node("viewer", context=context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            for cam in ("cam_high", "cam_left_wrist", "cam_right_wrist"):
+                node.create_subscription(Image, f"/{cam}/camera/color/image_rect_raw",
+                                         lambda m, c=cam: images.setdefault(c, m), 5)
+            reset = call(node, executor, ResetSim, "/sim_robot/reset",
+                         ResetSim.Request(task="lift_right", seed=1))
+            assert reset.success
+            wait_for(executor, lambda: len(images) == 3, "three camera images", 60, [sim])
+            executor.shutdown()
+    finally:
+        sim.stop()
+    for image in images.values():
+        assert (image.height, image.width, image.encoding) == (240, 320, "rgb8")
+        assert len(image.data) == 240 * 320 * 3 and len(set(bytes(image.data))) > 16

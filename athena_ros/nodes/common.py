@@ -12,7 +12,11 @@ import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import (
+    ExternalShutdownException,
+    MultiThreadedExecutor,
+    SingleThreadedExecutor,
+)
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -163,12 +167,15 @@ class Diagnostics:
 
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
-    spin on a multi-threaded executor, shut down cleanly on SIGINT or SIGTERM."""
+    spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
+    shut down cleanly on SIGINT or SIGTERM."""
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
     rclpy.init(args=sys.argv)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     node = node_factory()
-    executor = MultiThreadedExecutor(num_threads=threads)
+    executor = (
+        MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+    )
     executor.add_node(node)
     try:
         executor.spin()

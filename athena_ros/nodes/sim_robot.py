@@ -171,7 +171,8 @@ class SimRobot(Node):
 
 
 def main() -> None:
-    run(SimRobot)
+    # One thread: the EGL context of the renderer is current in the thread that made it.
+    run(SimRobot, threads=1)
 
 
 if __name__ == "__main__":
