@@ -172,20 +172,23 @@ def markdown(p: dict[str, Any]) -> str:
     stage_rows = []
     for r in summ:
         f, h = r["featurize"], r["hessian"]
-        mem, inc = r["peak_rss_mb"], r["incremental_rss_mb"]
+        mem, inc, load = r["peak_rss_mb"], r["incremental_rss_mb"], r["loadavg_1min"]
         stage_rows.append([
             r["K"], r["N"], "featurization",
             _fmt_s(f["dense_s"]) + ("†" if f["dense_extrapolated"] else ""),
             _fmt_s(f["athena_s"]), f"{f['speedup']:.0f}x",
             f"{mem['dense_feat']:.0f} / {mem['athena_feat']:.0f}",
-            f"{inc['dense_feat']:.0f} / {inc['athena_feat']:.0f}"])
+            f"{inc['dense_feat']:.0f} / {inc['athena_feat']:.0f}",
+            f"{load['dense_feat']:.1f} / {load['athena_feat']:.1f}"])
         stage_rows.append([
             r["K"], r["N"], "Hessian (fit + S)", _fmt_s(h["dense_s"]), _fmt_s(h["athena_s"]),
             f"{h['speedup']:.1f}x", f"{mem['dense_hess']:.0f} / {mem['athena_hess']:.0f}",
-            f"{inc['dense_hess']:.0f} / {inc['athena_hess']:.0f}"])
+            f"{inc['dense_hess']:.0f} / {inc['athena_hess']:.0f}",
+            f"{load['dense_hess']:.1f} / {load['athena_hess']:.1f}"])
     table2 = common.markdown_table(
         ["K", "N", "stage", "w/o acceleration", "ATHENA", "speedup",
-         "peak RSS MB dense / ATHENA", "incremental MB dense / ATHENA"], stage_rows)
+         "peak RSS MB dense / ATHENA", "incremental MB dense / ATHENA",
+         "load avg dense / ATHENA"], stage_rows)
     big = max(summ, key=lambda r: r["N"])
     verdict = (f"Target >= 100x on the largest setting (K={big['K']}, N={big['N']}): "
                f"{big['total']['speedup']:.0f}x, "
@@ -199,7 +202,9 @@ def markdown(p: dict[str, Any]) -> str:
         f"(tau, eps) draws per sample, RTA rank r = {first['rank']} (config "
         f"`{s['influence']}`); {s['demos']} simulated demos per task (defect mix `{s['mix']}`); "
         f"the first K of {', '.join(ALL_TASKS)}; float32, {s['threads']} thread(s) per "
-        f"process, each (K, method, stage) in a fresh process. Featurization: the N training "
+        f"process, each (K, method, stage) in a fresh process, niced, on 2 cores shared with "
+        f"other jobs (the 1-minute load average at the end of each measurement is listed). "
+        f"Featurization: the N training "
         f"samples' features (ATHENA: Eq. 5, batches of the config's batch size within "
         f"episodes; w/o acceleration: torch.func per-sample gradients in batches of "
         f"{s['dense_batch']}, then Omega = P_in ⊗ P_out in 256 MB row blocks). Hessian: fit "
