@@ -33,8 +33,8 @@ def test_tiny_quality_and_speed_benchmarks(tmp_path):
     results = tmp_path / "RESULTS.md"
     results.write_text("# results\n\n## Other section\n\nkept as is\n")
     q_out, s_out = tmp_path / "quality.json", tmp_path / "speed.json"
-    assert main(["bench", "quality", "--tiny", "--work", str(tmp_path / "q"), "--out",
-                 str(q_out), "--results", str(results)]) == 0
+    assert main(["bench", "quality", "--tiny", "--jobs", "1", "--work", str(tmp_path / "q"),
+                 "--out", str(q_out), "--results", str(results)]) == 0
     assert main(["bench", "speed", "--tiny", "--work", str(tmp_path / "s"), "--out",
                  str(s_out), "--results", str(results)]) == 0
 

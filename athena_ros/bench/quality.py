@@ -648,10 +648,14 @@ def markdown(p: dict[str, Any]) -> str:
                                  *[_frac(c["removed_fraction_by_defect"].get(d))
                                    for d in DEFECT_ORDER]])
     rollouts = [r for r in p["runs"] if r["method"] == "rollouts"]
+    evaluated = sum(1 for r in p["runs"] if r["method"] != "rollouts" and "mean_success" in r)
+    planned = len(s["seeds"]) * (1 + len(s["methods"]) * len(s["rhos"]))
+    curated = sorted({r["seed"] for r in p["runs"] if r["method"] in METHODS})
     lines = [
         f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}  \n"
         f"Mode: {s['mode']}; wall time of this invocation {p['wall_seconds'] / 60:.1f} min; "
-        f"seeds finished (full-data evaluation): {done_seeds} of {len(s['seeds'])}"
+        f"policies evaluated: {evaluated} of {planned} (full-data: {done_seeds} of "
+        f"{len(s['seeds'])} seeds); seeds curated: {curated or 'none yet'}"
         f"{'; failed jobs: ' + str(p['failed_jobs']) if p['failed_jobs'] else ''}.",
         "",
         f"Setup: tasks {', '.join(s['tasks'])}; {s['demos']} demos per task from the defect mix "
