@@ -47,15 +47,16 @@ ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
 MODES: dict[str, dict[str, Any]] = {
     "full": {"tasks": list(ALL_TASKS), "demos": 50, "rollouts": 20, "eval_episodes": 50,
              "seeds": [0, 1, 2], "rhos": [0.1, 0.25, 0.5], "preset": "small", "steps": None,
-             "batch_size": None},  # None: TrainConfig's defaults (the measured policy setting)
+             "batch_size": None, "state_noise": None},  # None: TrainConfig's (measured) default
     "quick": {"tasks": list(ALL_TASKS), "demos": 10, "rollouts": 5, "eval_episodes": 10,
               "seeds": [0], "rhos": [0.1, 0.25, 0.5], "preset": "tiny", "steps": 300,
-              "batch_size": 128},
+              "batch_size": 128, "state_noise": None},
     "tiny": {"tasks": ["lift_right", "lift_left"], "demos": 4, "rollouts": 2, "eval_episodes": 2,
-             "seeds": [0], "rhos": [0.5], "preset": "tiny", "steps": 30, "batch_size": 32},
+             "seeds": [0], "rhos": [0.5], "preset": "tiny", "steps": 30, "batch_size": 32,
+             "state_noise": None},
 }
 _FLAGS = ("tasks", "demos", "rollouts", "eval_episodes", "seeds", "rhos", "preset", "steps",
-          "batch_size")
+          "batch_size", "state_noise")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -80,6 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None,
                         help="Training steps of every policy (the same budget for all).")
     parser.add_argument("--batch-size", type=int, default=None, help="Training batch size.")
+    parser.add_argument("--state-noise", type=float, default=None,
+                        help="Training arm-state noise (rad); default TrainConfig's.")
     parser.add_argument("--mix", default=None,
                         help="Defect mix YAML (default config/sim_tasks.yaml).")
     parser.add_argument("--influence", default="config/influence.yaml",
@@ -103,7 +106,7 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
     mode = _mode(args)
     s = dict(MODES[mode])
     s.update({k: getattr(args, k) for k in _FLAGS if getattr(args, k) is not None})
-    for key in ("steps", "batch_size"):
+    for key in ("steps", "batch_size", "state_noise"):
         if s[key] is None:
             s[key] = getattr(TrainConfig(), key)
     s.update(mode=mode, methods=list(args.methods), jobs=args.jobs,
@@ -138,8 +141,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 #: Settings that shape the stored datasets, checkpoints and evaluations of a work directory.
-_STORED = ("tasks", "demos", "rollouts", "eval_episodes", "preset", "steps", "batch_size", "mix",
-           "influence")
+_STORED = ("tasks", "demos", "rollouts", "eval_episodes", "preset", "steps", "batch_size",
+           "state_noise", "mix", "influence")
 
 
 def check_work(work: Path, s: dict[str, Any]) -> None:
@@ -270,7 +273,7 @@ def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any]) -> f
     # The full task vocabulary for every subset, so a subset that lost a task still has it.
     policy_cfg = PolicyConfig(**PRESETS[s["preset"]], tasks=tuple(s["tasks"]))
     train_cfg = TrainConfig(steps=s["steps"], batch_size=s["batch_size"], seed=s["seed"],
-                            threads=1)
+                            state_noise=s["state_noise"], threads=1)
     train_policy(episodes, out, policy_cfg, train_cfg, resume=True, progress=False)
     return float(read_config(out)["train_seconds"])
 
@@ -660,7 +663,8 @@ def markdown(p: dict[str, Any]) -> str:
         "",
         f"Setup: tasks {', '.join(s['tasks'])}; {s['demos']} demos per task from the defect mix "
         f"`{s['mix']}` (dataset seed = repetition seed); policy preset `{s['preset']}`, "
-        f"{s['steps']} steps, batch {s['batch_size']}, training seed = repetition seed, the "
+        f"{s['steps']} steps, batch {s['batch_size']}, arm-state noise "
+        f"{s.get('state_noise', 0.0)} rad, training seed = repetition seed, the "
         f"same for every subset; {s['rollouts']} labeled rollouts per task of the full-data "
         f"policy for ATHENA / Global (influence config `{s['influence']}`); every policy "
         f"evaluated on {s['eval_episodes']} episodes per task (seeds {EVAL_SEED}.."
