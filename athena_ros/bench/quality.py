@@ -532,8 +532,8 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None) -> list[dict[s
         g_min = min(c["min_kept_fraction"] for c in methods["global"].values())
         out.append({"target": "MII keeps every task represented where Global does not",
                     "figures": f"smallest kept fraction of a task over rho and seeds: "
-                               f"ATHENA {a_min:.2f}, Global {g_min:.2f}",
-                    "met": a_min > 0 and g_min < a_min})
+                               f"ATHENA {a_min:.2f}, Global {g_min:.2f} (0 = a task dropped)",
+                    "met": a_min > 0 and g_min == 0})
     return out
 
 
