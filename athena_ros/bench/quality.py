@@ -600,12 +600,18 @@ def plots(p: dict[str, Any], stem: Path) -> list[str]:
         xs = [float(r) for r in cells]
         axes[0].plot(xs, [c["precision"] for c in cells.values()], marker="o", label=method)
         axes[1].plot(xs, [c["recall"] for c in cells.values()], marker="o", label=method)
+    counts = list(p["defect_counts"].values())
+    total = sum(sum(c.values()) for c in counts)
+    if total:  # what a random removal's precision is expected to be
+        share = sum(c.get(d, 0) for c in counts for d in HARMFUL) / total
+        axes[0].axhline(share, ls="--", c="gray", label="harmful share (random)")
     for ax, what in zip(axes, ("precision", "recall"), strict=True):
         ax.set_xlabel("rho")
         ax.set_ylabel(what)
         ax.set_ylim(0, 1)
         ax.set_xticks(rhos)
         ax.set_title(f"{what} of removing harmful demos ({', '.join(HARMFUL)})")
+    axes[0].legend(fontsize=7)
     axes[1].legend(fontsize=8)
     fig.tight_layout()
     paths.append(str(stem) + "_removal.png")
