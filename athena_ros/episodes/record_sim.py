@@ -35,11 +35,8 @@ def run(args: argparse.Namespace) -> int:
     from athena_ros.sim import AlohaSim, load_defect_params, load_task_mix, plan_dataset, run_expert
 
     logging.basicConfig(level=logging.WARNING)
-    if args.mix is None:
-        mix = {t: {"clean": 1.0} for t in args.tasks}
-        params = load_defect_params()
-    else:
-        mix, params = load_task_mix(args.mix), load_defect_params(args.mix)
+    mix = {t: {"clean": 1.0} for t in args.tasks} if args.mix is None else load_task_mix(args.mix)
+    params = {t: load_defect_params(args.mix, t) for t in args.tasks}  # per-task strengths
     plan = plan_dataset(args.tasks, args.episodes, mix, args.seed)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -55,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         if episode_id in done:
             continue
         shutil.rmtree(out / episode_id, ignore_errors=True)  # an incomplete earlier attempt
-        ep = run_expert(task, seed, defect, sim, params[defect])
+        ep = run_expert(task, seed, defect, sim, params[task][defect])
         row["episodes"] += 1
         row["expert_success"] += int(ep.success)
         obs = ep.observations

@@ -69,6 +69,7 @@ class SimRobot(Node):
         self.create_service(ResetSim, "~/reset", self._reset)
         self.create_service(Trigger, "~/check_success", self._check_success)
         self.teleop_actions: np.ndarray | None = None
+        self.teleop_executed: np.ndarray | None = None
         self.teleop_next = 0
         self.seed = seed
         self._reset_to(task, seed, None)
@@ -82,7 +83,7 @@ class SimRobot(Node):
             self.diagnostics.reject(f"reset: {reason}")
             response.success, response.message = False, reason
             return response
-        actions = None
+        actions = executed = None
         if request.teleop:
             try:
                 expert = run_expert(request.task, int(request.seed), request.defect or "clean")
@@ -90,8 +91,8 @@ class SimRobot(Node):
                 self.diagnostics.reject(f"reset: {exc}")
                 response.success, response.message = False, str(exc)
                 return response
-            actions = expert.actions
-        self._reset_to(request.task, int(request.seed), actions)
+            actions, executed = expert.actions, expert.executed
+        self._reset_to(request.task, int(request.seed), actions, executed)
         response.success = True
         response.steps = 0 if actions is None else len(actions)
         response.message = f"reset to {request.task} seed {request.seed}"
@@ -104,11 +105,13 @@ class SimRobot(Node):
         return response
 
     # ---- stepping --------------------------------------------------------------------
-    def _reset_to(self, task: str, seed: int, teleop_actions: np.ndarray | None) -> None:
+    def _reset_to(self, task: str, seed: int, teleop_actions: np.ndarray | None,
+                  executed: np.ndarray | None = None) -> None:
         with self._lock:
             self.seed = seed
             obs = self.sim.reset(task, seed)
             self.teleop_actions = teleop_actions
+            self.teleop_executed = executed
             self.teleop_next = 0
             self._publish(obs)
 
@@ -119,6 +122,11 @@ class SimRobot(Node):
             self.diagnostics.reject(f"/action: {exc}")
             return
         with self._lock:
+            executed = self.teleop_executed
+            if executed is not None and self.sim.steps < len(executed):
+                # A miscalibrated leader arm (the jitter defect): /action carries its reading,
+                # the follower tracks the true leader pose.
+                action = executed[self.sim.steps]
             obs = self.sim.step(action)
             self._publish(obs)
 
