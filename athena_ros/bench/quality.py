@@ -700,7 +700,7 @@ def markdown(p: dict[str, Any]) -> str:
         "",
     ]
     lines += [f"- {t['target']}: {t['figures']}: {'met' if t['met'] else 'MISSED'}"
-              for t in p["targets"]] or ["- not measured yet"]
+              for t in targets(methods, full)] or ["- not measured yet"]
     lines += ["", "Plots: " + ", ".join(f"`{x}`" for x in p["plots"]) + "; JSON: every "
               "per-seed run under `runs`."]
     return "\n".join(lines)
