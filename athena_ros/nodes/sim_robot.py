@@ -72,8 +72,8 @@ class SimRobot(Node):
         self.teleop_executed: np.ndarray | None = None
         self.teleop_next = 0
         self.seed = seed
+        self._teleop_timer = None  # runs only while a scripted teleop replay is active
         self._reset_to(task, seed, None)
-        self.create_timer(1.0 / (self.control_hz * self.real_time_factor), self._teleop_tick)
         self.get_logger().info(f"simulating {task} (seed {seed}); lockstep on /action")
 
     # ---- services --------------------------------------------------------------------
@@ -114,6 +114,12 @@ class SimRobot(Node):
             self.teleop_executed = executed
             self.teleop_next = 0
             self._publish(obs)
+            if teleop_actions is not None:
+                if self._teleop_timer is None:
+                    period = 1.0 / (self.control_hz * self.real_time_factor)
+                    self._teleop_timer = self.create_timer(period, self._teleop_tick)
+                else:
+                    self._teleop_timer.reset()
 
     def _on_action(self, msg: JointState) -> None:
         try:
@@ -133,9 +139,10 @@ class SimRobot(Node):
     def _teleop_tick(self) -> None:
         with self._lock:
             actions = self.teleop_actions
-            # Publish the next expert action only once the previous one has been applied.
             if actions is None or self.teleop_next >= len(actions):
+                self._teleop_timer.cancel()
                 return
+            # Publish the next expert action only once the previous one has been applied.
             if self.sim.steps != self.teleop_next:
                 return
             stamp = self._stamp_ns()
