@@ -36,6 +36,12 @@ def _arm(msg: JointState, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarra
     return np.asarray(msg.position)[order], velocity[order]
 
 
+def _inference():
+    import torch
+
+    return torch.inference_mode()
+
+
 class PolicyRunner(Node):
     def __init__(self) -> None:
         super().__init__("policy_runner")
@@ -158,6 +164,10 @@ class PolicyRunner(Node):
         from athena_ros.sim import TASKS
 
         if self.policy is None:
+            import torch
+
+            # One intra-op thread: more only contend with the executor's threads here.
+            torch.set_num_threads(1)
             self.policy = load_policy(Path(self.checkpoint))
             self.get_logger().info(f"loaded policy {self.checkpoint}")
         started = self._call(self.start_client, StartEpisode.Request(task=task, kind="rollout"))
@@ -173,7 +183,9 @@ class PolicyRunner(Node):
         stamp = -1
         for _ in range(steps):
             stamp, obs = self._wait_state(stamp)
-            self.actions.publish(action_msg(executor.act(obs), stamp))
+            with _inference():
+                action = executor.act(obs)
+            self.actions.publish(action_msg(action, stamp))
         self._wait_state(stamp)  # the state after the last action
         stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id))
         if not stopped.success:
