@@ -205,7 +205,9 @@ class PolicyRunner(Node):
 
 
 def main() -> None:
-    run(PolicyRunner)
+    # One executor thread besides the rollout worker: more threads only take the GIL from
+    # the worker between its torch calls and slow the control loop.
+    run(PolicyRunner, threads=1)
 
 
 if __name__ == "__main__":

@@ -136,12 +136,18 @@ class Recorder(Node):
             self.session = None
             return session
 
-    def _stop(self, request: StopEpisode.Request, response: StopEpisode.Response):
+    def _take_or_reject(self, service: str, episode_id: str, response) -> RecordingSession | None:
+        """The session to stop or discard; None (response filled, rejection logged) if none."""
         try:
-            session = self._take(request.episode_id)
+            return self._take(episode_id)
         except ValueError as exc:
-            self.diagnostics.reject(f"stop_episode: {exc}")
+            self.diagnostics.reject(f"{service}: {exc}")
             response.success, response.message = False, str(exc)
+            return None
+
+    def _stop(self, request: StopEpisode.Request, response: StopEpisode.Response):
+        session = self._take_or_reject("stop_episode", request.episode_id, response)
+        if session is None:
             return response
         try:
             path = session.stop()
@@ -160,11 +166,8 @@ class Recorder(Node):
         return response
 
     def _discard(self, request: DiscardEpisode.Request, response: DiscardEpisode.Response):
-        try:
-            session = self._take(request.episode_id)
-        except ValueError as exc:
-            self.diagnostics.reject(f"discard_episode: {exc}")
-            response.success, response.message = False, str(exc)
+        session = self._take_or_reject("discard_episode", request.episode_id, response)
+        if session is None:
             return response
         session.discard()
         self._announce(session, EpisodeEvent.EVENT_DISCARDED, str(session.path))
