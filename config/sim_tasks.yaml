@@ -1,11 +1,13 @@
 # Simulated ALOHA demonstrations (athena_ros.sim): per-task defect mix and defect strengths.
 # Fractions per task sum to 1; plan_dataset rounds them to whole episodes (largest remainder).
-# Harmful defects (jitter: wrong labels, sloppy: failed grasps taught) are half of the mix.
+# Harmful defects (jitter: wrong labels, sloppy: failed grasps taught) are 30% of the mix. The
+# earlier mix (25% jitter, 25% sloppy) left a full-data policy no success for curation to
+# learn from (1.5%, RESULTS.md); 10% jitter still costs most of the success (RESULTS.md).
 tasks:
-  lift_right:      {clean: 0.3, jitter: 0.25, hesitation: 0.1, sloppy: 0.25, mode_mix: 0.1}
-  lift_left:       {clean: 0.3, jitter: 0.25, hesitation: 0.1, sloppy: 0.25, mode_mix: 0.1}
-  transfer_cube:   {clean: 0.3, jitter: 0.25, hesitation: 0.1, sloppy: 0.25, mode_mix: 0.1}
-  place_on_target: {clean: 0.3, jitter: 0.25, hesitation: 0.1, sloppy: 0.25, mode_mix: 0.1}
+  lift_right:      {clean: 0.5, jitter: 0.1, hesitation: 0.1, sloppy: 0.2, mode_mix: 0.1}
+  lift_left:       {clean: 0.5, jitter: 0.1, hesitation: 0.1, sloppy: 0.2, mode_mix: 0.1}
+  transfer_cube:   {clean: 0.5, jitter: 0.1, hesitation: 0.1, sloppy: 0.2, mode_mix: 0.1}
+  place_on_target: {clean: 0.5, jitter: 0.1, hesitation: 0.1, sloppy: 0.2, mode_mix: 0.1}
 
 defect_params:
   jitter:                # a miscalibrated, noisy leader arm: labels only, the follower is clean

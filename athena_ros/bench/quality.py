@@ -41,13 +41,16 @@ HARMFUL = ("jitter", "sloppy")  # hesitation is harmless (longer), mode_mix a va
 DEFECT_ORDER = ("clean", "jitter", "hesitation", "sloppy", "mode_mix")
 ROLLOUT_SEED_BASE = 500_000  # curation rollouts: far from eval seeds 0.. and demo seeds 1e6..
 EVAL_SEED = 0  # every policy is evaluated on the same episodes (paired comparison)
+EVAL_BATCH = 25  # evaluation episodes of a task run in lockstep, chunks sampled in one batch
 ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
 
 #: Mode -> settings; the CLI flags override the full mode's values.
 MODES: dict[str, dict[str, Any]] = {
     "full": {"tasks": list(ALL_TASKS), "demos": 50, "rollouts": 20, "eval_episodes": 50,
-             "seeds": [0, 1, 2], "rhos": [0.1, 0.25, 0.5], "preset": "small", "steps": None,
-             "batch_size": None, "state_noise": None},  # None: TrainConfig's (measured) default
+             "seeds": [0, 1, 2], "rhos": [0.1, 0.25, 0.5], "preset": "small", "steps": 6000,
+             "batch_size": 128, "state_noise": None},  # None: TrainConfig's default
+    # full: 57 trainings + 11,400 evaluation episodes in <= 2 h on 2 cores; 6000 x 128 is 3/8
+    # of TrainConfig's budget (RESULTS.md: what it costs in success)
     "quick": {"tasks": list(ALL_TASKS), "demos": 10, "rollouts": 5, "eval_episodes": 10,
               "seeds": [0], "rhos": [0.1, 0.25, 0.5], "preset": "tiny", "steps": 300,
               "batch_size": 128, "state_noise": None},
@@ -350,7 +353,7 @@ def _subset_job(s: dict[str, Any]) -> dict[str, Any]:
         train_seconds = _train(seed_dir / "data", ids, ckpt, s)
     t1 = time.monotonic()
     result = evaluate(ckpt, s["tasks"], s["eval_episodes"], seed=EVAL_SEED, workers=1,
-                      progress=False)
+                      progress=False, batch=EVAL_BATCH)
     result.update(train_seconds=train_seconds, eval_seconds=time.monotonic() - t1)
     _write_json(seed_dir / "eval" / f"{s['tag']}.json", result)
     return {"name": s["name"], "mean_success": result["mean_success"],

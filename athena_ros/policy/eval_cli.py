@@ -30,6 +30,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="dataset directory for the rollouts as labeled episode bags (kind rollout)",
     )
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=1,
+        help="episodes of a task run in lockstep, chunks sampled in one batch (faster on CPU; "
+        "not with --save-rollouts)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the result here")
     parser.add_argument("--no-progress", action="store_true")
 
@@ -47,6 +54,7 @@ def run(args: argparse.Namespace) -> int:
         save_rollouts=args.save_rollouts,
         progress=not args.no_progress,
         execute=args.execute,
+        batch=args.batch,
     )
     text = json.dumps(result, indent=2)
     if args.json is not None:

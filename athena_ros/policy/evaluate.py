@@ -1,7 +1,8 @@
 """Success rates of a checkpoint in the simulator, with 95% Wilson intervals.
 
 Episode i of a task starts from ``sim.reset(task, seed + i)``; the default seed base is far
-from the seeds demonstrations are recorded with. Episodes run in a process pool.
+from the seeds demonstrations are recorded with. Episodes run in a process pool; without saved
+rollouts, ``batch`` episodes of a task run in lockstep with their chunks sampled in one batch.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: i
     _worker.update(
         policy=load_policy(checkpoint),
         sim=AlohaSim(render=False),
+        sims=[],
         save_dir=save_dir,
         checkpoint=checkpoint,
         execute=execute,
@@ -82,6 +84,17 @@ def _run_one(task: str, seed: int, index: int) -> dict[str, Any]:
     return result
 
 
+def _run_batch(task: str, seeds: list[int]) -> list[dict[str, Any]]:
+    from athena_ros.policy.rollout import run_rollouts_batched
+    from athena_ros.sim import AlohaSim
+
+    sims = _worker["sims"]
+    sims.extend(AlohaSim(render=False) for _ in range(len(seeds) - len(sims)))
+    outcomes = run_rollouts_batched(_worker["policy"], sims, task, seeds, _worker["execute"])
+    return [{"task": task, "seed": s, "success": ok, "ever_succeeded": ever}
+            for s, (ok, ever) in zip(seeds, outcomes, strict=True)]
+
+
 def _checkpoint_execute(checkpoint: Path | str) -> int:
     """The execution horizon stored in the checkpoint's config."""
     from athena_ros.policy.checkpoint import read_config
@@ -98,28 +111,41 @@ def evaluate(
     save_rollouts: Path | str | None = None,
     progress: bool = True,
     execute: int | None = None,
+    batch: int = 1,
 ) -> dict[str, Any]:
     """Run ``episodes`` rollouts per task; return per-task and mean success as a JSON dict.
 
-    ``execute`` overrides the checkpoint's execution horizon.
+    ``execute`` overrides the checkpoint's execution horizon. ``batch`` > 1 runs that many
+    episodes of a task in lockstep (not with ``save_rollouts``).
     """
-    jobs = [(task, seed + i, i) for task in tasks for i in range(episodes)]
+    if batch > 1 and save_rollouts is not None:
+        raise ValueError("batched evaluation does not save rollouts; use batch=1")
+    if batch > 1:
+        jobs = [(_run_batch, task, [seed + i for i in range(k, min(k + batch, episodes))])
+                for task in tasks for k in range(0, episodes, batch)]
+    else:
+        jobs = [(_run_one, task, seed + i, i) for task in tasks for i in range(episodes)]
     init = (str(checkpoint), None if save_rollouts is None else str(save_rollouts), 1, execute)
     results: list[dict[str, Any]] = []
-    bar = tqdm(total=len(jobs), desc="eval", disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=len(tasks) * episodes, desc="eval", disable=not progress,
+               dynamic_ncols=True)
+
+    def collect(result: dict[str, Any] | list[dict[str, Any]]) -> None:
+        rows = result if isinstance(result, list) else [result]
+        results.extend(rows)
+        bar.update(len(rows))
+
     if workers <= 1:
         _init_worker(*init)
-        for job in jobs:
-            results.append(_run_one(*job))
-            bar.update()
+        for fn, *job in jobs:
+            collect(fn(*job))
     else:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(
             workers, mp_context=ctx, initializer=_init_worker, initargs=init
         ) as pool:
-            for fut in as_completed([pool.submit(_run_one, *job) for job in jobs]):
-                results.append(fut.result())
-                bar.update()
+            for fut in as_completed([pool.submit(*job) for job in jobs]):
+                collect(fut.result())
     bar.close()
     per_task: dict[str, Any] = {}
     for task in tasks:

@@ -138,12 +138,22 @@ class FlowMatchingPolicy(nn.Module):
         task: torch.Tensor,
         generator: torch.Generator | None = None,
         steps: int | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Action chunks (B, H, A) in physical units for raw ``obs`` (B, D), one-hot ``task``."""
+        """Action chunks (B, H, A) in physical units for raw ``obs`` (B, D), one-hot ``task``.
+
+        The Euler integration starts from ``noise`` (B, H, A) when given, else from a draw of
+        ``generator``.
+        """
         steps = steps or self.config.sample_steps
         b = obs.shape[0]
         shape = (b, self.config.horizon, self.config.action_dim)
-        x = torch.randn(shape, generator=generator, dtype=obs.dtype)
+        if noise is None:
+            x = torch.randn(shape, generator=generator, dtype=obs.dtype)
+        else:
+            if tuple(noise.shape) != shape:
+                raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
+            x = noise.to(obs.dtype)
         s = self.normalize_obs(obs)
         dt = 1.0 / steps
         for k in range(steps):

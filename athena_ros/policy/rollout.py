@@ -52,18 +52,58 @@ class Rollout:
 
 
 def run_rollout(
-    policy: FlowMatchingPolicy, sim, task: str, seed: int, execute: int | None = None
+    policy: FlowMatchingPolicy, sim, task: str, seed: int, execute: int | None = None,
+    steps: int | None = None,
 ) -> Rollout:
-    """Run ``policy`` on ``task`` from ``sim.reset(task, seed)`` for the task's ``max_steps``."""
+    """Run ``policy`` on ``task`` from ``sim.reset(task, seed)`` for ``steps`` (default the
+    task's ``max_steps``)."""
     from athena_ros.sim import TASKS
 
     executor = ChunkExecutor(policy, task, seed=seed, execute=execute)
     obs = sim.reset(task, seed)
     observations, actions = [obs], []
     with torch.inference_mode():
-        for _ in range(TASKS[task].max_steps):
+        for _ in range(steps or TASKS[task].max_steps):
             action = executor.act(obs.vector())
             obs = sim.step(action)
             observations.append(obs)
             actions.append(action)
     return Rollout(task, seed, observations, np.array(actions), sim.success(), sim.ever_succeeded)
+
+
+def run_rollouts_batched(
+    policy: FlowMatchingPolicy, sims: list, task: str, seeds: list[int],
+    execute: int | None = None, steps: int | None = None,
+) -> list[tuple[bool, bool]]:
+    """``run_rollout`` for several seeds at once, one simulator each, chunks sampled in one
+    batch: ``(success, ever_succeeded)`` per seed.
+
+    Every episode re-plans at the same steps and draws its noise from its own generator
+    seeded like :class:`ChunkExecutor`'s, so each episode sees the noise of its sequential
+    run; only the batched matrix products' rounding differs.
+    """
+    from athena_ros.sim import TASKS
+
+    if len(sims) < len(seeds):
+        raise ValueError(f"{len(seeds)} seeds need as many simulators, got {len(sims)}")
+    policy = policy.eval()
+    c = policy.config
+    execute = execute or c.execute
+    if not 1 <= execute <= c.horizon:
+        raise ValueError(f"execute must be in [1, {c.horizon}]")
+    sims = sims[: len(seeds)]
+    generators = [torch.Generator().manual_seed(s) for s in seeds]
+    onehot = policy.task_onehot([task] * len(seeds))
+    obs = np.stack([sim.reset(task, s).vector() for sim, s in zip(sims, seeds, strict=True)])
+    chunks = None
+    with torch.inference_mode():
+        for t in range(steps or TASKS[task].max_steps):
+            if t % execute == 0:
+                noise = torch.cat([
+                    torch.randn((1, c.horizon, c.action_dim), generator=g) for g in generators
+                ])
+                states = torch.as_tensor(obs.astype(np.float32))
+                chunks = policy.sample(states, onehot, noise=noise).numpy()
+            for i, sim in enumerate(sims):
+                obs[i] = sim.step(chunks[i, t % execute].astype(np.float64)).vector()
+    return [(bool(sim.success()), bool(sim.ever_succeeded)) for sim in sims]
