@@ -58,6 +58,7 @@ class CurationLoop:
         self.state: dict = {"status": None, "events": [], "results": [], "updates": []}
         self.health: dict[str, str] = {}  # node -> latest /diagnostics message
         self.checkpoint = cfg.bag_root / f"{cfg.dataset}_policy"
+        self.defects: dict[str, str] = {}  # demo id -> scripted defect (ground truth)
 
     # ---- processes -------------------------------------------------------------------
     def start(self, name: str, **params) -> None:
@@ -164,6 +165,7 @@ class CurationLoop:
             if not stopped.success:
                 raise RuntimeError(stopped.message)
             ids.append(started.episode_id)
+            self.defects[started.episode_id] = defect
             self.say(f"[loop] demo {k}/{len(plan)}: {task} ({defect}), {stopped.length} steps")
         return ids
 
@@ -195,8 +197,8 @@ class CurationLoop:
         self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
                    rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed)
 
-    def run_rollouts(self) -> dict[str, float]:
-        """One round of policy_runner rollouts; returns the success rate per task."""
+    def run_rollouts(self) -> dict[str, str]:
+        """One round of policy_runner rollouts; returns ``"successes/rollouts"`` per task."""
         before = len(self.labeled())
         answer = self.call(Trigger, "/policy_runner/run_rollouts", Trigger.Request())
         if not answer.success:
@@ -209,7 +211,7 @@ class CurationLoop:
         for event in self.labeled()[before:before + n]:
             episode = read_episode(event.path)
             outcomes.setdefault(episode.task, []).append(bool(episode.success))
-        return {t: sum(v) / len(v) for t, v in sorted(outcomes.items())}
+        return {t: f"{sum(v)}/{len(v)}" for t, v in sorted(outcomes.items())}
 
     def curate_and_finetune(self) -> tuple[CurationResult, PolicyUpdate]:
         answer = self.call(Curate, "/curator/curate", Curate.Request(
@@ -234,13 +236,27 @@ def run_loop(cfg: LoopConfig) -> dict:
         before = loop.run_rollouts()
         result, update = loop.curate_and_finetune()
         after = loop.run_rollouts()
-    summary = {
+    out = summary(cfg, loop.defects, loop.checkpoint, result, update, before, after)
+    print(json.dumps(out, indent=2))
+    return out
+
+
+def summary(cfg: LoopConfig, defects: dict[str, str], checkpoint: Path, result: CurationResult,
+            update: PolicyUpdate, before: dict[str, str], after: dict[str, str]) -> dict:
+    """What the round did: demos kept per task, the scripted defects of the removed demos
+    (ground truth the curator never sees), success before and after, where things are."""
+    removed = {d.episode_id for d in result.demos if not d.kept}
+    by_defect: dict[str, list[int]] = {}
+    for episode_id, defect in defects.items():
+        counts = by_defect.setdefault(defect, [0, 0])
+        counts[0] += episode_id in removed
+        counts[1] += 1
+    return {
         "dataset": str(cfg.bag_root / cfg.dataset),
         "method": result.method, "ratio": result.ratio,
         "kept_per_task": {t.task: f"{t.kept}/{t.total}" for t in result.tasks},
+        "removed_per_defect": {d: f"{r}/{n}" for d, (r, n) in sorted(by_defect.items())},
         "success_before": before, "success_after": after,
-        "initial_checkpoint": str(loop.checkpoint), "curated_checkpoint": update.checkpoint_path,
+        "initial_checkpoint": str(checkpoint), "curated_checkpoint": update.checkpoint_path,
         "report": str(cfg.bag_root / f"{cfg.dataset}_report"), "logs": str(cfg.log_dir),
     }
-    print(json.dumps(summary, indent=2))
-    return summary
