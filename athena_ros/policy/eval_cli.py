@@ -45,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
     from athena_ros.policy.evaluate import evaluate
 
     logging.basicConfig(level=logging.WARNING)
+    if args.batch > 1 and args.save_rollouts is not None:
+        raise SystemExit("eval: --batch > 1 does not save rollouts; drop --save-rollouts or "
+                         "use --batch 1")
     result = evaluate(
         args.checkpoint,
         args.tasks,
