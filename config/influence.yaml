@@ -13,7 +13,7 @@ featurize:
   seed: 0            # per-sample noise from (seed, crc32(sample_id))
   dtype: float32     # storage dtype of features
 store:
-  root: build/influence/features
+  root: ""           # feature cache; "" -> <bags>_report/features (or beside --out)
   block_rows: 8192   # rows of G per streamed block
 hessian:
   method: rta        # rta (Eq. 6) or dense (Eq. 3)

@@ -29,13 +29,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
     parser.add_argument("--out", type=Path, default=None,
-                        help="result JSON (default: <bags>_report/curation_<method>.json)")
+                        help="where every output goes: a report directory, or a result JSON "
+                        "FILE.json with the plots and the feature cache beside it (default: "
+                        "<bags>_report/, i.e. <bags>_report/curation_<method>.json)")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="feature cache directory (default: the config's store.root, else "
+                        "features/ in the report directory); reused while episodes, checkpoint "
+                        "and config are unchanged")
     parser.add_argument("--publish", action="store_true",
                         help="also publish the result on /athena/retained_demos (live graph)")
 
 
 def run(args: argparse.Namespace) -> int:
     from athena_ros.curation.job import CurationError, curate, write_report
+    from athena_ros.curation.job import report_dir as default_report_dir
     from athena_ros.episodes.mapping import ATHENA, TopicMapping
     from athena_ros.influence.config import InfluenceConfig
 
@@ -43,20 +50,24 @@ def run(args: argparse.Namespace) -> int:
     config_path = args.config or (Path("config/influence.yaml")
                                   if Path("config/influence.yaml").is_file() else None)
     config = InfluenceConfig.from_yaml(config_path) if config_path else InfluenceConfig()
+    as_file = args.out is not None and args.out.suffix == ".json"
+    report_dir = (args.out.parent if as_file else args.out) or default_report_dir(args.bags)
     try:
         mapping = TopicMapping.from_yaml(args.mapping) if args.mapping else ATHENA
         outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
-                         args.min_rollouts, mapping, args.task)
+                         args.min_rollouts, mapping, args.task, report_dir, args.cache_dir)
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1
-    report = write_report(outcome, args.bags.parent / f"{args.bags.name}_report")
-    out = args.out or report["json"]
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(outcome.to_dict(), indent=2), encoding="utf8")
+    report = write_report(outcome, report_dir)
+    out = report["json"]
+    if as_file:
+        out = args.out
+        out.write_text(json.dumps(outcome.to_dict(), indent=2), encoding="utf8")
     for task, counts in outcome.tasks.items():
         print(f"{task}: kept {counts['kept']} of {counts['total']}")
+    for reason in outcome.skipped:
+        print(f"skipped {reason}")
     print(f"result: {out}\nplots: {report['scores_png']}, {report['kept_png']}")
     if args.publish:
         from athena_ros.nodes.publish import publish_result

@@ -5,6 +5,11 @@ Demos and labeled rollouts are read from ``<bags>``; ``athena`` (MII, Prop. 4.1)
 ``global`` (Eq. 2, no MII) score demos with the influence engine against the rollouts' labels
 (R = +1 success, -1 failure); ``random``, ``oracle``, ``tss`` and ``distillation`` are the
 App. B.3 baselines on the demos' actions. The top ``(1 - ratio)`` demos are kept.
+
+One bad episode never aborts a job: an episode that cannot be read or scored is listed in
+``skipped`` with its path and the reason, and the job fails only when too little is left.
+Features are cached under the report directory (``<bags>_report/features`` unless told
+otherwise), keyed by each episode's content, so a changed episode is featurized again.
 """
 
 from __future__ import annotations
@@ -58,7 +63,9 @@ class CurationOutcome:
     tasks: dict[str, dict[str, int]]  # task -> {"total": n, "kept": k}
     rollouts_used: int
     seconds: float = 0.0
-    skipped: list[str] = field(default_factory=list)  # unreadable episodes, with the reason
+    skipped: list[str] = field(default_factory=list)  # unusable episodes: path and reason
+    warnings: list[str] = field(default_factory=list)  # e.g. values outside calibrated ranges
+    featurized: int = 0  # episodes featurized by this job (the others came from the cache)
 
     @property
     def kept_ids(self) -> list[str]:
@@ -92,6 +99,22 @@ def check_request(method: str, ratio: float) -> None:
         raise CurationError(f"ratio (fraction of demos removed) must be in [0, 1), got {ratio}")
 
 
+def report_dir(bags: Path | str) -> Path:
+    """Default report directory of a dataset: ``<bags>_report`` beside it."""
+    bags = Path(bags)
+    return bags.parent / f"{bags.name}_report"
+
+
+def feature_cache(cfg: InfluenceConfig, report: Path, cache_dir: Path | str | None) -> Path:
+    """Where features are cached: ``cache_dir``, else the config's ``store.root`` (relative to
+    the report directory), else ``<report>/features``; never the working directory."""
+    if cache_dir is not None:
+        return Path(cache_dir)
+    if cfg.store.root:
+        return report / cfg.store.root
+    return report / "features"
+
+
 def curate(
     bags: Path | str,
     method: str,
@@ -101,17 +124,22 @@ def curate(
     min_rollouts: int = 2,
     mapping: TopicMapping = ATHENA,
     task: str | None = None,
+    report: Path | str | None = None,
+    cache_dir: Path | str | None = None,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
     rollouts are needed by the influence methods only. Bags recorded by other tools are read
-    through ``mapping``; ``task`` names the task of bags that carry none.
+    through ``mapping``; ``task`` names the task of bags that carry none. Features are cached
+    in :func:`feature_cache` of ``report`` (default :func:`report_dir`) and ``cache_dir``.
     """
     t0 = time.monotonic()
     check_request(method, ratio)
     bags = Path(bags)
     cfg = config or InfluenceConfig()
+    cache = feature_cache(cfg, Path(report) if report else report_dir(bags), cache_dir)
+    cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, root=str(cache)))
     try:
         episodes, bad = load_episodes(bags, mapping=mapping, task=task)
     except EpisodeError as exc:
@@ -119,11 +147,13 @@ def curate(
     skipped = [str(b.error) for b in bad]
     for reason in skipped:
         log.warning("skipping %s", reason)
+    warnings = [w for e in episodes for w in e.warnings]
     demos = [e for e in episodes if e.kind == F.KIND_DEMO]
     if not demos:
         raise CurationError(
-            f"{bags}: no readable demo episodes ({len(episodes)} episodes, {len(bad)} unreadable);"
-            " record some with `athena-ros record-sim` or the recorder node"
+            f"{bags}: no readable demo episodes ({len(episodes)} episodes, {len(bad)} unreadable"
+            f"{': ' + '; '.join(skipped[:3]) if skipped else ''}); record some with "
+            "`athena-ros record-sim` or the recorder node"
         )
     untasked = [d.path.name for d in demos if not d.task]
     if untasked:
@@ -138,16 +168,18 @@ def curate(
         rollouts = [e for e in episodes if e.kind == F.KIND_ROLLOUT]
         labeled = [e for e in rollouts if e.success is not None]
         log.info("%d of %d rollouts are labeled", len(labeled), len(rollouts))
-        if len(labeled) < min_rollouts:
-            raise CurationError(
-                f"{bags}: {len(labeled)} of {len(rollouts)} rollouts are labeled, at least "
-                f"{min_rollouts} needed; label them with `athena-ros label EPISODE_ID --success` "
-                "(or --failure) or on /athena/rollout_labels"
-            )
-        scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg)
+        _enough_rollouts(bags, labeled, rollouts, min_rollouts)
+        policy = _load_policy(Path(checkpoint))
+        demos, labeled = (_usable(policy, Path(checkpoint), group, skipped)
+                          for group in (demos, labeled))
+        if not demos:
+            raise CurationError(f"{bags}: no usable demos left: {'; '.join(skipped[-3:])}")
+        _enough_rollouts(bags, labeled, rollouts, min_rollouts, skipped)
+        scores, demos, labeled, featurized = _influence_scores(
+            policy, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
-        labeled = []
+        labeled, featurized = [], 0
         scores = _baseline_scores(demos, method, cfg)
     ids = [d.episode_id for d in demos]
     tasks = [d.task for d in demos]
@@ -169,6 +201,8 @@ def curate(
         rollouts_used=len(labeled),
         seconds=time.monotonic() - t0,
         skipped=skipped,
+        warnings=warnings,
+        featurized=featurized,
     )
     log.info(
         "%s at ratio %.2f kept %d of %d demos (%s) in %.1f s",
@@ -179,46 +213,92 @@ def curate(
     return outcome
 
 
-def _influence_scores(
-    checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
-    cfg: InfluenceConfig,
-) -> np.ndarray:
-    from athena_ros.influence.pipeline import compute_influence
-    from athena_ros.policy.adapter import FlowMatchingAdapter
+def _enough_rollouts(bags: Path, labeled: list[Episode], rollouts: list[Episode],
+                     min_rollouts: int, skipped: list[str] | None = None) -> None:
+    if len(labeled) < min_rollouts:
+        why = f" usable ({len(skipped)} episodes skipped: {skipped[-1]})" if skipped else ""
+        raise CurationError(
+            f"{bags}: {len(labeled)} of {len(rollouts)} rollouts are labeled{why}, at least "
+            f"{min_rollouts} needed; label them with `athena-ros label EPISODE_ID --success` "
+            "(or --failure) or on /athena/rollout_labels"
+        )
+
+
+def _load_policy(checkpoint: Path):
     from athena_ros.policy.checkpoint import CheckpointError, load_policy
 
     try:
-        policy = load_policy(checkpoint)
+        return load_policy(checkpoint)
     except (CheckpointError, OSError) as exc:
         raise CurationError(f"checkpoint {checkpoint}: {exc}") from None
+
+
+def _usable(policy, checkpoint: Path, episodes: list[Episode], skipped: list[str]
+            ) -> list[Episode]:
+    """The episodes the policy can score; the others are added to ``skipped`` with why.
+
+    All episodes of a task the checkpoint was not trained on refuse the job (wrong checkpoint).
+    """
     known = set(policy.config.tasks)
-    unknown = sorted({e.task for e in demos + rollouts} - known)
-    if unknown:
+    unknown = sorted({e.task for e in episodes} - known)
+    if unknown and not any(e.task in known for e in episodes):
         raise CurationError(
             f"checkpoint {checkpoint} was trained on tasks {sorted(known)}, the bags have "
             f"{unknown}; train a checkpoint on this dataset (`athena-ros train --bags ...`)"
         )
-    for episode in demos[:1] + rollouts[:1]:
-        obs = episode.observations()
-        if obs.shape[1] != policy.config.obs_dim:
-            raise CurationError(
-                f"checkpoint {checkpoint} expects {policy.config.obs_dim}-D observations, "
-                f"{episode.path} has {obs.shape[1]}"
-            )
+    out = []
+    for e in episodes:
+        try:
+            if e.task not in known:
+                raise ValueError(f"task {e.task!r} is not one of the checkpoint's {sorted(known)}")
+            dim = e.observations().shape[1]
+            if dim != policy.config.obs_dim:
+                raise ValueError(f"{dim}-D observations, the checkpoint expects "
+                                 f"{policy.config.obs_dim}")
+        except (EpisodeError, ValueError) as exc:
+            reason = f"{e.path}: {exc}" if str(e.path) not in str(exc) else str(exc)
+            log.warning("skipping %s", reason)
+            skipped.append(reason)
+            continue
+        out.append(e)
+    return out
+
+
+def _influence_scores(
+    policy, checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
+    cfg: InfluenceConfig, skipped: list[str], min_rollouts: int,
+) -> tuple[np.ndarray, list[Episode], list[Episode], int]:
+    """Scores of the demos that could be featurized, those demos and rollouts, and how many
+    episodes were featurized (not found in the feature cache)."""
+    from athena_ros.influence.pipeline import compute_influence
+    from athena_ros.policy.adapter import FlowMatchingAdapter
+
     mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
     cfg = dataclasses.replace(cfg, mii=mii)
-    result = compute_influence(
-        FlowMatchingAdapter(policy),
-        {e.episode_id: e for e in demos},
-        {e.episode_id: e for e in rollouts},
-        {e.episode_id: e.task for e in demos},
-        {e.episode_id: e.task for e in rollouts},
-        {e.episode_id: 1 if e.success else -1 for e in rollouts},
-        cfg,
-        checkpoint=checkpoint_id(checkpoint),
-    )
+    try:
+        result = compute_influence(
+            FlowMatchingAdapter(policy),
+            {e.episode_id: e for e in demos},
+            {e.episode_id: e for e in rollouts},
+            {e.episode_id: e.task for e in demos},
+            {e.episode_id: e.task for e in rollouts},
+            {e.episode_id: 1 if e.success else -1 for e in rollouts},
+            cfg,
+            checkpoint=checkpoint_id(checkpoint),
+            min_rollouts=min_rollouts,
+        )
+    except ValueError as exc:  # nothing usable left after per-episode failures
+        raise CurationError(f"{checkpoint}: {exc}") from None
+    paths = {e.episode_id: e.path for e in demos + rollouts}
+    for eid, reason in result.skipped.items():
+        skipped.append(f"{paths[eid]}: {reason}")
+        log.warning("skipping %s", skipped[-1])
     order = {eid: k for k, eid in enumerate(result.demo_ids)}
-    return np.array([result.scores.score[order[d.episode_id]] for d in demos])
+    demos = [d for d in demos if d.episode_id in order]
+    used = set(result.rollout_ids)
+    rollouts = [r for r in rollouts if r.episode_id in used]
+    scores = np.array([result.scores.score[order[d.episode_id]] for d in demos])
+    return scores, demos, rollouts, result.featurized
 
 
 def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) -> np.ndarray:

@@ -31,3 +31,28 @@ LABEL_SUCCESS = "success"
 LABEL_FAILURE = "failure"
 SOURCE_OPERATOR = "operator"
 SOURCE_AUTO = "auto"
+LABELS: frozenset[str] = frozenset({LABEL_SUCCESS, LABEL_FAILURE})
+
+
+def check_facts(custom: object, where: str) -> dict[str, str]:
+    """``custom_data`` as a str -> str dict, refused (``ValueError`` naming the key) when a
+    value is not a string, or kind, label or length is not one this project writes."""
+    if custom is None:
+        return {}
+    if not isinstance(custom, dict):
+        raise ValueError(f"{where}: custom_data is a {type(custom).__name__}, expected a mapping")
+    for key, value in custom.items():
+        if not isinstance(key, str) or not isinstance(value, str):
+            raise ValueError(
+                f"{where}: custom_data {key!r} is a {type(value).__name__} ({value!r:.60}), "
+                "rosbag2 custom_data values are strings"
+            )
+    checks = ((KEY_KIND, KINDS), (KEY_LABEL, LABELS))
+    for key, allowed in checks:
+        if key in custom and custom[key] not in allowed:
+            raise ValueError(
+                f"{where}: unknown {key} {custom[key]!r}; expected one of {sorted(allowed)}"
+            )
+    if KEY_LENGTH in custom and not custom[KEY_LENGTH].isdigit():
+        raise ValueError(f"{where}: {KEY_LENGTH} {custom[KEY_LENGTH]!r} is not a sample count")
+    return dict(custom)

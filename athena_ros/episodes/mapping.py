@@ -6,7 +6,9 @@ A mapping lists the state groups and the action groups of a bag; each group is o
 side give the 14 columns. A joint listed under ``normalize`` with ``[closed, open]`` is mapped
 linearly to 0 (closed) .. 1 (open), as ALOHA normalizes grippers. Joints are found by name,
 so bags that store the joints in another order read the same. The first action group's
-message times are the sample clock; the latest state at or before each is the observation.
+message times are the sample clock; every topic is matched to it by nearest stamp inside the
+window where all topics have data (:mod:`athena_ros.episodes.align`). ``ranges`` (and the
+``[0, 1]`` of a normalized joint) are the calibrated ranges: values far outside are warned about.
 
 Our own layout is :data:`ATHENA`; ``config/mappings/`` has the YAML files (the interbotix
 ALOHA layout among them), loaded with :meth:`TopicMapping.from_yaml`.
@@ -22,6 +24,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from athena_ros.episodes.align import NS, Alignment, Stream, align, check_stamps
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.topics import (
     ACTION,
@@ -41,12 +44,28 @@ class JointGroup:
     topic: str
     joints: tuple[str, ...]
     normalize: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    ranges: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+
+    def calibrated(self) -> dict[int, tuple[float, float]]:
+        """Column -> expected (low, high) after normalization: ``ranges``, else [0, 1]."""
+        return {k: self.ranges.get(n, (0.0, 1.0)) for k, n in enumerate(self.joints)
+                if n in self.ranges or n in self.normalize}
 
     def rows(self, msgs: Sequence[Any], where: str) -> tuple[np.ndarray, np.ndarray]:
-        """Positions and velocities of :attr:`joints` from each message, normalized."""
+        """Positions and velocities of :attr:`joints` from each message, normalized.
+
+        A message whose position (or non-empty velocity) list is not as long as its name list
+        is refused, naming the topic and the message index.
+        """
         pos = np.zeros((len(msgs), len(self.joints)))
         vel = np.zeros((len(msgs), len(self.joints)))
         for i, msg in enumerate(msgs):
+            for what, values in (("positions", msg.position), ("velocities", msg.velocity)):
+                if len(values) != len(msg.name) and (what == "positions" or len(values)):
+                    raise EpisodeError(
+                        f"{where}: {self.topic} message {i} has {len(values)} {what} for "
+                        f"{len(msg.name)} joint names"
+                    )
             index = {n: k for k, n in enumerate(msg.name)}
             try:
                 cols = [index[n] for n in self.joints]
@@ -75,6 +94,7 @@ class TopicMapping:
     action: tuple[JointGroup, ...]
     object_pose: str | None = None
     cameras: tuple[str, ...] = ()
+    max_gap_s: float = 10.0
 
     def __post_init__(self) -> None:
         for side, groups in (("state", self.state), ("action", self.action)):
@@ -96,6 +116,8 @@ class TopicMapping:
                     joints=tuple(str(j) for j in g["joints"]),
                     normalize={str(k): (float(v[0]), float(v[1]))
                                for k, v in (g.get("normalize") or {}).items()},
+                    ranges={str(k): (float(v[0]), float(v[1]))
+                            for k, v in (g.get("ranges") or {}).items()},
                 )
                 for g in items
             )
@@ -107,6 +129,7 @@ class TopicMapping:
                 action=groups(data["action"]),
                 object_pose=data.get("object_pose"),
                 cameras=tuple(data.get("cameras") or ()),
+                max_gap_s=float(data.get("max_gap_s", 10.0)),
             )
         except (KeyError, TypeError, IndexError) as exc:
             raise ValueError(f"invalid topic mapping: {exc!r}") from None
@@ -120,19 +143,64 @@ class TopicMapping:
             raise ValueError(f"{path}: {exc}") from None
 
 
+#: Calibrated range of a normalized gripper: 0 closed .. 1 open.
+_GRIPPERS = {n: (0.0, 1.0) for n in JOINT_NAMES if n.endswith("_gripper")}
+
 #: The layout our recorder and writer produce (DESIGN.md section 4).
 ATHENA = TopicMapping(
     name="athena",
-    state=(JointGroup(LEFT_JOINT_STATES, LEFT_JOINT_NAMES),
-           JointGroup(RIGHT_JOINT_STATES, RIGHT_JOINT_NAMES)),
-    action=(JointGroup(ACTION, JOINT_NAMES),),
+    state=(JointGroup(LEFT_JOINT_STATES, LEFT_JOINT_NAMES, ranges=_GRIPPERS),
+           JointGroup(RIGHT_JOINT_STATES, RIGHT_JOINT_NAMES, ranges=_GRIPPERS)),
+    action=(JointGroup(ACTION, JOINT_NAMES, ranges=_GRIPPERS),),
     object_pose=OBJECT_POSE,
 )
 
+#: A value is warned about when it lies this fraction of its range outside the range.
+RANGE_MARGIN = 0.1
 
-def hold(stamps: np.ndarray, clock: np.ndarray) -> np.ndarray:
-    """Index of the latest message at or before each clock time (0 when none precedes it)."""
-    return np.clip(np.searchsorted(stamps, clock, side="right") - 1, 0, None)
+
+@dataclass(frozen=True)
+class EpisodeArrays:
+    """The arrays of one episode on its sample clock, and what reading them found."""
+
+    clock: np.ndarray  # (T,) int64 ns
+    qpos: np.ndarray  # (T, 14)
+    qvel: np.ndarray  # (T, 14)
+    actions: np.ndarray  # (T, 14)
+    object_pose: np.ndarray | None  # (T, 7)
+    warnings: tuple[str, ...] = ()
+
+
+def streams(
+    mapping: TopicMapping, stamps: Mapping[str, Sequence[int]], where: str
+) -> tuple[Stream, list[Stream]]:
+    """The clock stream and the other streams of ``mapping``, their stamps checked."""
+    topics = list(mapping.topics)
+    if mapping.object_pose and stamps.get(mapping.object_pose):
+        topics.append(mapping.object_pose)
+    out = {t: Stream(t, np.asarray(stamps[t], dtype=np.int64)) for t in topics}
+    for s in out.values():
+        check_stamps(s, where, int(mapping.max_gap_s * NS))
+    clock = out.pop(mapping.action[0].topic)
+    return clock, list(out.values())
+
+
+def _range_warnings(groups: tuple[JointGroup, ...], arr: np.ndarray, side: str,
+                    where: str) -> list[str]:
+    out, col = [], 0
+    for g in groups:
+        for k, (low, high) in g.calibrated().items():
+            values = arr[:, col + k]
+            margin = RANGE_MARGIN * (high - low)
+            bad = np.flatnonzero((values < low - margin) | (values > high + margin))
+            if bad.size:
+                out.append(
+                    f"{where}: {side} {g.joints[k]} ({g.topic}) is outside its calibrated range "
+                    f"[{low:g}, {high:g}] at {bad.size} samples (e.g. {values[bad[0]]:.3g} at "
+                    f"sample {bad[0]}); check the mapping's calibration"
+                )
+        col += len(g.joints)
+    return out
 
 
 def episode_arrays(
@@ -140,18 +208,33 @@ def episode_arrays(
     stamps: Mapping[str, Sequence[int]],
     msgs: Mapping[str, Sequence[Any]],
     where: str,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
-    """``(clock, qpos, qvel, actions, object_pose)`` from deserialized messages by topic."""
+) -> EpisodeArrays:
+    """The episode's arrays from deserialized messages by topic (stamps in recording order).
+
+    Refuses bad stamps and gaps (:mod:`~athena_ros.episodes.align`), trims the clock to the
+    window where every topic has data (a warning says how much) and warns about values far
+    outside the calibrated ranges.
+    """
     for topic in mapping.topics:
         if not msgs.get(topic):
             raise EpisodeError(f"{where}: topic {topic} has no messages (mapping {mapping.name})")
-    clock = np.asarray(stamps[mapping.action[0].topic], dtype=np.int64)
+    clock, others = streams(mapping, stamps, where)
+    al: Alignment = align(clock, others, where, max_offset_ns=int(mapping.max_gap_s * NS) // 2)
+    al.index[clock.topic] = np.flatnonzero(al.keep)
+    warnings = []
+    if al.trimmed:
+        warnings.append(
+            f"{where}: used {int(al.keep.sum())} of {len(al.keep)} samples, where every topic "
+            f"has data: trimmed {al.trimmed_ns[0] / NS:.3f} s at the start and "
+            f"{al.trimmed_ns[1] / NS:.3f} s at the end"
+        )
 
     def side(groups: tuple[JointGroup, ...]) -> tuple[np.ndarray, np.ndarray]:
-        pos, vel, col = np.zeros((len(clock), 14)), np.zeros((len(clock), 14)), 0
+        n = int(al.keep.sum())
+        pos, vel, col = np.zeros((n, 14)), np.zeros((n, 14)), 0
         for g in groups:
             p, v = g.rows(msgs[g.topic], where)
-            idx = hold(np.asarray(stamps[g.topic]), clock)
+            idx = al.index[g.topic]
             pos[:, col : col + len(g.joints)] = p[idx]
             vel[:, col : col + len(g.joints)] = v[idx]
             col += len(g.joints)
@@ -159,12 +242,15 @@ def episode_arrays(
 
     qpos, qvel = side(mapping.state)
     actions, _ = side(mapping.action)
+    warnings += _range_warnings(mapping.state, qpos, "state", where)
+    warnings += _range_warnings(mapping.action, actions, "action", where)
     object_pose = None
-    if mapping.object_pose and msgs.get(mapping.object_pose):
+    if mapping.object_pose in al.index:
         poses = np.array([
             [p.position.x, p.position.y, p.position.z,
              p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z]
             for p in (m.pose for m in msgs[mapping.object_pose])
         ])
-        object_pose = poses[hold(np.asarray(stamps[mapping.object_pose]), clock)]
-    return clock, qpos, qvel, actions, object_pose
+        object_pose = poses[al.index[mapping.object_pose]]
+    return EpisodeArrays(clock.stamps[al.keep], qpos, qvel, actions, object_pose,
+                         tuple(warnings))

@@ -1,17 +1,23 @@
 """The one episode bag reader of the project, and the dataset catalog.
 
 An episode is a sequence of samples, one per ``/action`` message. Observations are aligned to
-the action clock by sample-and-hold: step t uses the latest joint states and object pose with a
-bag timestamp at or before the t-th action (the first message when none precedes it). Bags
-written from the simulator stamp observation and action of a step identically.
+the action clock by nearest stamp inside the window where every topic has data
+(:mod:`athena_ros.episodes.align`); bags written from the simulator stamp observation and action
+of a step identically. What is read is validated: facts of the wrong type or value, joint
+states whose positions do not match their names, non-finite values and stamps that go
+backwards, repeat or jump are refused with the reason (:class:`EpisodeError`), values outside
+the mapping's calibrated ranges are warned about, and a dataset in which two directories claim
+one episode id is refused as a whole.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +26,7 @@ from rosbags.highlevel import AnyReader
 
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
-from athena_ros.episodes.ids import NAME_RE
+from athena_ros.episodes.ids import NAME_RE, validate_name
 from athena_ros.episodes.labels import read_metadata
 from athena_ros.episodes.mapping import ATHENA, TopicMapping, episode_arrays
 from athena_ros.episodes.topics import OBJECT_POSE
@@ -47,6 +53,23 @@ class Episode:
     actions: np.ndarray  # (T, 14) joint-position targets
     object_pose: np.ndarray | None  # (T, 7) xyz + quaternion wxyz, None without the topic
     custom_data: dict[str, str] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()  # what reading found suspicious (e.g. out-of-range values)
+
+    @cached_property
+    def content_digest(self) -> str:
+        """SHA-256 of everything a curation reads from the episode: id, dataset, kind, task,
+        label and the arrays; it changes whenever the episode's data does."""
+        h = hashlib.sha256()
+        for text in (self.episode_id, self.dataset, self.kind, self.task, self.label or ""):
+            h.update(text.encode() + b"\0")
+        for a in (self.timestamps_ns, self.qpos, self.qvel, self.actions, self.object_pose):
+            if a is None:
+                h.update(b"none\0")
+                continue
+            a = np.ascontiguousarray(a)
+            h.update(f"{a.dtype}{a.shape}".encode())
+            h.update(a.tobytes())
+        return h.hexdigest()
 
     @property
     def length(self) -> int:
@@ -104,8 +127,10 @@ def read_episode(
     """
     path = Path(path)
     meta = read_metadata(path)
-    custom = dict(meta.get("custom_data") or {})
-    files = ", ".join(str(path / f) for f in meta.get("relative_file_paths") or []) or str(path)
+    custom = _facts(meta, path)
+    episode_id = custom.get(F.KEY_EPISODE_ID, path.name)
+    rel_files = [str(f) for f in meta.get("relative_file_paths") or []]
+    files = ", ".join(str(path / f) for f in rel_files) or str(path)
     stamps: dict[str, list[int]] = {}
     msgs: dict[str, list[Any]] = {}
     wanted_topics = {*mapping.topics, mapping.object_pose}
@@ -121,6 +146,7 @@ def read_episode(
             for conn, ts, raw in reader.messages(connections=wanted):
                 stamps.setdefault(conn.topic, []).append(ts)
                 msgs.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
+        recorded = _recorded_stamps(path, rel_files, wanted_topics)
     except EpisodeError:
         raise
     except Exception as exc:  # rosbags and struct raise many kinds on damaged files
@@ -128,19 +154,68 @@ def read_episode(
     clock_topic = mapping.action[0].topic
     if not msgs.get(clock_topic):
         raise EpisodeError(f"{path}: episode of length zero (no {clock_topic} messages)")
-    clock, qpos, qvel, actions, object_pose = episode_arrays(mapping, stamps, msgs, str(path))
+    # Stamps are checked in recording order: the reader yields messages sorted by time.
+    order = {t: recorded[t] if len(recorded.get(t, ())) == len(v) else v
+             for t, v in stamps.items()}
+    arrays = episode_arrays(mapping, order, msgs, f"{path} (episode {episode_id})")
+    for name in ("qpos", "qvel", "actions", "object_pose"):
+        _check_finite(getattr(arrays, name), name, episode_id, path)
+    for warning in arrays.warnings:
+        log.warning("%s", warning)
     return Episode(
         path=path,
-        episode_id=custom.get(F.KEY_EPISODE_ID, path.name),
+        episode_id=episode_id,
         dataset=custom.get(F.KEY_DATASET, path.parent.name),
         kind=custom.get(F.KEY_KIND, F.KIND_DEMO),
         task=custom.get(F.KEY_TASK, task or ""),
-        timestamps_ns=clock,
-        qpos=qpos,
-        qvel=qvel,
-        actions=actions,
-        object_pose=object_pose,
+        timestamps_ns=arrays.clock,
+        qpos=arrays.qpos,
+        qvel=arrays.qvel,
+        actions=arrays.actions,
+        object_pose=arrays.object_pose,
         custom_data=custom,
+        warnings=arrays.warnings,
+    )
+
+
+def _facts(meta: dict[str, Any], path: Path) -> dict[str, str]:
+    """The checked ``custom_data`` of a bag (:func:`facts.check_facts`), its id a safe name."""
+    try:
+        custom = F.check_facts(meta.get("custom_data"), f"{path / 'metadata.yaml'}")
+        if F.KEY_EPISODE_ID in custom:
+            validate_name(custom[F.KEY_EPISODE_ID])
+    except ValueError as exc:
+        raise EpisodeError(f"{path}: {exc}" if str(path) not in str(exc) else str(exc)) from None
+    return custom
+
+
+def _recorded_stamps(path: Path, files: list[str], topics: set[str | None]) -> dict[str, list]:
+    """Message times per topic in the order the MCAP files hold them (empty for other
+    storage): rosbags yields messages sorted by time, which hides stamps that go backwards."""
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    out: dict[str, list[int]] = {}
+    for name in files:
+        if not name.endswith(".mcap"):
+            return {}
+        channels: dict[int, str] = {}
+        with open(path / name, "rb") as fh:
+            for record in StreamReader(fh).records:
+                if isinstance(record, Channel):
+                    channels[record.id] = record.topic
+                elif isinstance(record, Message) and channels.get(record.channel_id) in topics:
+                    out.setdefault(channels[record.channel_id], []).append(record.log_time)
+    return out
+
+
+def _check_finite(a: np.ndarray | None, name: str, episode_id: str, path: Path) -> None:
+    if a is None or np.isfinite(a).all():
+        return
+    bad = np.argwhere(~np.isfinite(a))
+    raise EpisodeError(
+        f"episode {episode_id} ({path}): non-finite {name} values (NaN/Inf), {len(bad)} entries, "
+        f"first at sample {bad[0][0]}, column {bad[0][1]}"
     )
 
 
@@ -149,7 +224,7 @@ def _info(path: Path, verify: bool) -> EpisodeInfo:
     if not NAME_RE.fullmatch(name) or ".." in name:
         return EpisodeInfo(name, path, error=f"{path}: not a valid episode id")
     try:
-        custom = read_metadata(path).get("custom_data") or {}
+        custom = _facts(read_metadata(path), path)
         length = int(custom[F.KEY_LENGTH]) if F.KEY_LENGTH in custom else None
         if verify:
             length = read_episode(path).length
@@ -171,6 +246,7 @@ def list_episodes(dataset_dir: Path | str, verify: bool = False) -> list[Episode
     """Catalog of the episode bags in ``dataset_dir``, sorted by id; bad ones carry ``error``.
 
     Without ``verify`` only metadata.yaml is read (fast); with it every bag is fully read.
+    Two directories that claim one episode id refuse the dataset (:class:`EpisodeError`).
     """
     root = Path(dataset_dir)
     if not root.is_dir():
@@ -180,7 +256,14 @@ def list_episodes(dataset_dir: Path | str, verify: bool = False) -> list[Episode
         _info(p, verify) for p in sorted(root.iterdir())
         if p.is_dir() and not p.name.startswith(".")
     ]
+    seen: dict[str, Path] = {}
     for info in infos:
+        if info.episode_id in seen:
+            raise EpisodeError(
+                f"{root}: episode id {info.episode_id!r} is claimed by both {seen[info.episode_id]}"
+                f" and {info.path}; ids must be unique in a dataset (rename or remove one)"
+            )
+        seen[info.episode_id] = info.path
         if not info.ok:
             log.warning("bad episode: %s", info.error)
     return infos

@@ -65,7 +65,11 @@ class StoreConfig:
     """On-disk feature store (resumable; features streamed in row blocks)."""
 
     root: str = field(
-        default="build/influence/features", metadata=_help("Directory of the feature store.")
+        default="",
+        metadata=_help(
+            "Directory of the feature store; empty: <report dir>/features (curation), a relative "
+            "path is taken from the report directory, never from the working directory."
+        ),
     )
     block_rows: int = field(
         default=8192, metadata=_help("Rows of G per streamed block (bounds memory).")

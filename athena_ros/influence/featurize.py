@@ -235,35 +235,54 @@ def featurize_episodes(
     store: FeatureStore,
     featurizer: KroneckerFeaturizer,
     cfg: FeaturizeConfig,
+    skipped: dict[str, str] | None = None,
+    featurized: list[str] | None = None,
 ) -> list[str]:
     """Featurize every episode not yet in ``store``; returns all episode ids, in order.
 
     ``episodes`` maps episode_id -> episode (samples from ``adapter.episode_samples``) or is an
     iterable of (episode_id, samples). Batches of ``cfg.batch_size`` never cross episodes, so
-    a resumed run forms the same batches and writes identical features.
+    a resumed run forms the same batches and writes identical features. With ``skipped``, an
+    episode that fails (no samples, non-finite features, a bad shape) is recorded there with
+    the reason and left out instead of aborting the run; ``featurized`` collects the ids that
+    were computed (not found in the store).
     """
     ids: list[str] = []
-    done = skipped = 0
+    done = cached = 0
     dtype = np.dtype(cfg.dtype)
     total = len(episodes) if isinstance(episodes, Mapping) else None
     stream = _episode_stream(adapter, episodes)
     for eid, get_samples in tqdm(stream, total=total, desc=f"featurize {objective}", unit="ep"):
-        ids.append(eid)
         if store.has(eid):
-            skipped += 1
+            ids.append(eid)
+            cached += 1
             continue
-        samples = get_samples()
-        if not samples:
-            raise ValueError(f"episode {eid!r} has no samples")
-        rows = []
-        for start in range(0, len(samples), cfg.batch_size):
-            chunk = samples[start : start + cfg.batch_size]
-            rows.append(
-                featurizer.features(adapter, chunk, objective, cfg.num_draws, cfg.seed)
-                .detach().cpu().numpy().astype(dtype, copy=False)
-            )
-        store.put(eid, [s.sample_id for s in samples], np.concatenate(rows))
+        try:
+            _featurize_one(adapter, eid, get_samples, objective, store, featurizer, cfg, dtype)
+        except (ValueError, TypeError, IndexError, KeyError, ArithmeticError, RuntimeError) as exc:
+            if skipped is None:
+                raise
+            skipped[eid] = f"{objective} featurization failed: {type(exc).__name__}: {exc}"
+            logger.warning("episode %s: %s", eid, skipped[eid])
+            continue
+        ids.append(eid)
+        if featurized is not None:
+            featurized.append(eid)
         done += 1
     logger.info("featurized %d episodes (%s), %d already in the store %s",
-                done, objective, skipped, store.path)
+                done, objective, cached, store.path)
     return ids
+
+
+def _featurize_one(adapter, eid, get_samples, objective, store, featurizer, cfg, dtype) -> None:
+    samples = get_samples()
+    if not samples:
+        raise ValueError(f"episode {eid!r} has no samples")
+    rows = []
+    for start in range(0, len(samples), cfg.batch_size):
+        chunk = samples[start : start + cfg.batch_size]
+        rows.append(
+            featurizer.features(adapter, chunk, objective, cfg.num_draws, cfg.seed)
+            .detach().cpu().numpy().astype(dtype, copy=False)
+        )
+    store.put(eid, [s.sample_id for s in samples], np.concatenate(rows))

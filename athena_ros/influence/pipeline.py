@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,6 +30,8 @@ class InfluenceResult:
     lengths: np.ndarray  # (n,) H_i
     scores: DemoScores
     hessian: RTA | DenseInverse
+    skipped: dict[str, str] = field(default_factory=dict)  # episode id -> why it was left out
+    featurized: int = 0  # episodes featurized by this call (the others came from the store)
 
 
 def compute_influence(
@@ -41,23 +43,37 @@ def compute_influence(
     returns: Mapping[str, int],
     cfg: InfluenceConfig,
     checkpoint: str | None = None,
+    min_rollouts: int = 1,
 ) -> InfluenceResult:
     """Score every demo against the labeled rollouts (Eq. 2 / Prop. 4.1 per ``cfg.mii``).
 
     ``returns`` maps rollout id -> +1 (success) / -1 (failure). ``checkpoint`` keys the
-    feature store (default: ``checkpoint_hash(adapter.model)``).
+    feature store (default: ``checkpoint_hash(adapter.model)``), each episode's
+    ``content_digest`` (when it has one) its entry. An episode that cannot be featurized is
+    left out and named in ``skipped``; ``ValueError`` when no demo or fewer than
+    ``min_rollouts`` rollouts are left.
     """
     featurizer = KroneckerFeaturizer(adapter.model, cfg.projection)
     ckpt = checkpoint or checkpoint_hash(adapter.model)
 
-    def store(objective: str) -> FeatureStore:
+    def store(objective: str, episodes: EpisodeSource) -> FeatureStore:
+        versions = ({str(k): v.content_digest for k, v in episodes.items()
+                     if hasattr(v, "content_digest")} if isinstance(episodes, Mapping) else None)
         return FeatureStore(cfg.store.root, ckpt, objective, cfg.projection, cfg.featurize,
-                            featurizer.feature_dim)
+                            featurizer.feature_dim, versions)
 
-    train, test = store("training_loss"), store("test_quantity")
-    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer, cfg.featurize)
+    train, test = store("training_loss", demos), store("test_quantity", rollouts)
+    skipped: dict[str, str] = {}
+    done: list[str] = []
+    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer,
+                                  cfg.featurize, skipped, done)
     rollout_ids = featurize_episodes(adapter, rollouts, "test_quantity", test, featurizer,
-                                     cfg.featurize)
+                                     cfg.featurize, skipped, done)
+    if not demo_ids or len(rollout_ids) < min_rollouts:
+        raise ValueError(
+            f"{len(demo_ids)} demos and {len(rollout_ids)} rollouts could be featurized "
+            f"(at least 1 and {min_rollouts} needed): {list(skipped.values())[:3]}"
+        )
     missing = [e for e in rollout_ids if e not in returns] + [
         e for e in demo_ids if e not in demo_tasks] + [
         e for e in rollout_ids if e not in rollout_tasks]
@@ -76,4 +92,4 @@ def compute_influence(
     )
     logger.info("scored %d demos against %d rollouts (%s)", len(demo_ids), len(rollout_ids),
                 cfg.mii.method)
-    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian)
+    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian, skipped, len(done))

@@ -1,7 +1,9 @@
 """On-disk feature store: per-episode, per-sample projected gradients (rows of G).
 
 Layout: ``<root>/<key digest>/manifest.json`` plus, per finished episode, ``<h>.npy``
-(H_i x P rows) and ``<h>.json`` (episode id, sample ids), ``h`` a hash of the episode id. The
+(H_i x P rows) and ``<h>.json`` (episode id, sample ids), ``h`` a hash of the episode id and
+its content version (e.g. :attr:`athena_ros.episodes.Episode.content_digest`, which covers the
+dataset and the data): a changed episode gets other files and is featurized again. The
 key is (checkpoint hash, objective, projection config, noise config, P): a changed checkpoint
 or config lands in a different directory, so stale features are never reused. Files are
 written to a temporary name and renamed, the ``.json`` last, so an interrupted run leaves only
@@ -16,7 +18,7 @@ import hashlib
 import json
 import logging
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +54,9 @@ class FeatureStore:
         projection: ProjectionConfig,
         featurize: FeaturizeConfig,
         feature_dim: int,
+        versions: Mapping[str, str] | None = None,
     ) -> None:
+        self.versions = dict(versions or {})  # episode id -> content version
         self.key = {
             "checkpoint": checkpoint,
             "objective": objective,
@@ -73,7 +77,9 @@ class FeatureStore:
             _atomic_write(manifest, json.dumps(self.key, indent=1, sort_keys=True).encode())
 
     def _file(self, episode_id: str, ext: str) -> Path:
-        return self.path / f"{_digest(episode_id, 24)}{ext}"
+        version = self.versions.get(episode_id)
+        name = episode_id if version is None else f"{episode_id}\0{version}"
+        return self.path / f"{_digest(name, 24)}{ext}"
 
     def has(self, episode_id: str) -> bool:
         """True when the episode was completely written."""
@@ -92,7 +98,8 @@ class FeatureStore:
         with open(tmp, "wb") as fh:
             np.save(fh, rows)
         os.replace(tmp, npy)
-        meta = {"episode_id": episode_id, "sample_ids": list(sample_ids)}
+        meta = {"episode_id": episode_id, "version": self.versions.get(episode_id),
+                "sample_ids": list(sample_ids)}
         _atomic_write(self._file(episode_id, ".json"), json.dumps(meta).encode())
 
     def rows(self, episode_id: str) -> np.ndarray:
@@ -105,7 +112,7 @@ class FeatureStore:
         return json.loads(self._file(episode_id, ".json").read_text())["sample_ids"]
 
     def episode_ids(self) -> list[str]:
-        """Ids of all complete episodes, sorted."""
+        """Ids of all complete episodes (of any version), sorted."""
         return sorted(json.loads(p.read_text())["episode_id"] for p in self.path.glob("*.json")
                       if p.name != "manifest.json")
 

@@ -38,6 +38,7 @@ def result_msg(outcome: CurationOutcome, stamp) -> CurationResult:
                for d in outcome.demos],
         tasks=[TaskCount(task=t, total=c["total"], kept=c["kept"])
                for t, c in sorted(outcome.tasks.items())],
+        skipped=list(outcome.skipped),
     )
     msg.header.stamp = stamp
     msg.header.frame_id = "curator"
@@ -110,17 +111,20 @@ class Curator(Node):
         d.publish()
         self.get_logger().info(d.message)
         try:
+            report_dir = self.bag_root / f"{dataset}_report"
             outcome = curate(
                 self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
-                self.min_rollouts,
+                self.min_rollouts, report=report_dir,
             )
-            report = write_report(outcome, self.bag_root / f"{dataset}_report")
+            report = write_report(outcome, report_dir)
         except (CurationError, ValueError, OSError, RuntimeError) as exc:
             d.level, d.message = DiagnosticStatus.ERROR, f"curation failed: {exc}"
             d.values = {"state": "failed", "dataset": dataset, "method": method}
             self.get_logger().error(d.message)
             d.publish()
             return
+        for reason in outcome.skipped:
+            self.get_logger().warning(f"skipped {reason}")
         self.publisher.publish(result_msg(outcome, self.get_clock().now().to_msg()))
         d.level, d.message = DiagnosticStatus.OK, (
             f"kept {len(outcome.kept_ids)} of {len(outcome.demos)} demos of {dataset}"

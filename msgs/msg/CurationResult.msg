@@ -9,3 +9,4 @@ string checkpoint_id              # id (content hash) of the policy checkpoint u
 DemoScore[] demos                 # every demo of the dataset, kept or not
 TaskCount[] tasks                 # per-task totals and kept counts
 uint32 rollouts_used              # labeled rollouts that entered the influence scores
+string[] skipped                  # episodes left out (unreadable or unusable): path and reason
