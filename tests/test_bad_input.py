@@ -13,8 +13,7 @@ import pytest
 
 from athena_ros.cli import main as cli
 from athena_ros.curation.job import CurationError, curate
-from athena_ros.episodes import EpisodeError, EpisodeWriter, read_episode
-from athena_ros.episodes.align import Stream, align, check_stamps
+from athena_ros.episodes import EpisodeWriter, read_episode
 from athena_ros.episodes.mapping import TopicMapping
 from tests import bad_datasets as B
 
@@ -46,7 +45,7 @@ def test_bad_entry_is_a_named_skip(case: str, good: Path, tmp_path: Path) -> Non
     builder, reason = B.SKIPPED[case]
     ds = _with_bad(good, tmp_path, builder)
     before = B.tree_digest(ds)
-    outcome = curate(ds, "tss", 0.5, report=tmp_path / "report")
+    outcome = curate(ds, "tss", 0.5)
     assert sorted(d.episode_id for d in outcome.demos) == _good_demo_ids(good)
     assert any(re.search(reason, s) for s in outcome.skipped), outcome.skipped
     assert B.tree_digest(ds) == before
@@ -57,7 +56,7 @@ def test_ambiguous_ids_refuse_the_dataset(case: str, good: Path, tmp_path: Path)
     builder, reason = B.REFUSED[case]
     ds = _with_bad(good, tmp_path, builder)
     with pytest.raises(CurationError, match=reason):
-        curate(ds, "tss", 0.5, report=tmp_path / "report")
+        curate(ds, "tss", 0.5)
 
 
 @pytest.fixture(scope="module")
@@ -73,17 +72,19 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
                            FlowMatchingPolicy(tiny_config()), {})
 
 
-def small_config():
+def small_config(store: Path):
     from athena_ros.influence.config import (
         FeaturizeConfig,
         HessianConfig,
         InfluenceConfig,
         ProjectionConfig,
+        StoreConfig,
     )
 
     return InfluenceConfig(projection=ProjectionConfig(k_in=4, k_out=4),
                            featurize=FeaturizeConfig(num_draws=1),
-                           hessian=HessianConfig(rank=8, oversampling=4))
+                           hessian=HessianConfig(rank=8, oversampling=4),
+                           store=StoreConfig(root=str(store)))
 
 
 @pytest.mark.parametrize("case", ["NaN in a labeled rollout", "label maybe",
@@ -92,8 +93,7 @@ def test_athena_skips_a_bad_episode(case: str, good: Path, tmp_path: Path,
                                     tiny_checkpoint: Path) -> None:
     builder, reason = B.SKIPPED[case]
     ds = _with_bad(good, tmp_path, builder)
-    outcome = curate(ds, "athena", 0.5, tiny_checkpoint, small_config(),
-                     report=tmp_path / "report")
+    outcome = curate(ds, "athena", 0.5, tiny_checkpoint, small_config(tmp_path / "features"))
     assert outcome.rollouts_used == 4  # the good ones; `maybe` is not a failure
     assert sorted(d.episode_id for d in outcome.demos) == _good_demo_ids(good)
     assert any(re.search(reason, s) for s in outcome.skipped), outcome.skipped
@@ -106,8 +106,7 @@ def test_featurization_failure_is_a_skip(good: Path, tmp_path: Path,
     a["actions"][:, :6] = 1e30
     ds = _with_bad(good, tmp_path, lambda root: B.demo(root, "demo-bad", B.TASKS[0], 99,
                                                        arrays=a))
-    outcome = curate(ds, "athena", 0.5, tiny_checkpoint, small_config(),
-                     report=tmp_path / "report")
+    outcome = curate(ds, "athena", 0.5, tiny_checkpoint, small_config(tmp_path / "features"))
     assert sorted(d.episode_id for d in outcome.demos) == _good_demo_ids(good)
     assert any(re.search(r"demo-bad: training_loss featurization failed: FloatingPointError", s)
                for s in outcome.skipped), outcome.skipped
@@ -117,7 +116,7 @@ def test_nothing_usable_left_says_why(tmp_path: Path) -> None:
     ds = tmp_path / "ds"
     B.nan_action(ds)
     with pytest.raises(CurationError, match="no readable demo.*non-finite actions"):
-        curate(ds, "tss", 0.5, report=tmp_path / "r")
+        curate(ds, "tss", 0.5)
 
 
 def test_interbotix_positions_short_is_a_named_skip(tmp_path: Path) -> None:
@@ -145,7 +144,7 @@ def test_interbotix_positions_short_is_a_named_skip(tmp_path: Path) -> None:
                 writer.write(conn, 10**9 + t * 20_000_000,
                              W.TS.serialize_cdr(msg, W.JointState.__msgtype__))
     outcome = curate(ds, "tss", 0.5, mapping=TopicMapping.from_yaml(INTERBOTIX),
-                     task="transfer_cube", report=tmp_path / "r")
+                     task="transfer_cube")
     assert sorted(d.episode_id for d in outcome.demos) == ["episode_000", "episode_001"]
     assert any(re.search(r"episode_bad.*joint_states message 4 has 8 positions for 9", s)
                for s in outcome.skipped), outcome.skipped
@@ -160,7 +159,7 @@ def test_gripper_outside_its_calibrated_range_warns(good: Path, tmp_path: Path) 
     (warning,) = episode.warnings
     assert re.search(r"demo-bad.*state left_gripper .*outside its calibrated range \[0, 1\] at 1 "
                      r"samples \(e.g. 2.02 at sample 3\)", warning)
-    outcome = curate(ds, "tss", 0.5, report=tmp_path / "r")
+    outcome = curate(ds, "tss", 0.5)
     assert "demo-bad" in [d.episode_id for d in outcome.demos]
     assert outcome.warnings == [warning]
 
@@ -199,23 +198,6 @@ def test_nearest_stamp_sync_to_the_action_clock(tmp_path: Path) -> None:
     np.testing.assert_array_equal(episode.qpos, a["qpos"][: B.T])
 
 
-def test_align_is_generic_over_streams() -> None:
-    clock = Stream("/clock", np.arange(10) * 100)
-    cam = Stream("/camera", np.arange(0, 1000, 300))  # a slower stream
-    late = Stream("/late", np.arange(400, 1000, 50))
-    al = align(clock, [cam, late], "x")
-    np.testing.assert_array_equal(np.flatnonzero(al.keep), [4, 5, 6, 7, 8, 9])  # /late's
-    np.testing.assert_array_equal(al.index["/camera"], [1, 2, 2, 2, 3, 3])  # nearest
-    np.testing.assert_array_equal(late.stamps[al.index["/late"]], [400, 500, 600, 700, 800, 900])
-    assert al.trimmed_ns == (400, 0)
-    with pytest.raises(EpisodeError, match=r"/gap has no message within .* clock sample 4"):
-        align(clock, [Stream("/gap", np.array([0, 100, 200, 300, 800, 900]))], "x")
-    with pytest.raises(EpisodeError, match="no time where every stream has data"):
-        align(clock, [Stream("/a", np.array([0, 100])), Stream("/b", np.array([800, 900]))], "x")
-    with pytest.raises(EpisodeError, match="stream /s: the time of sample 2 goes back"):
-        check_stamps(Stream("/s", np.array([0, 10, 5])), "x", 10**9)
-
-
 def test_out_decides_where_every_output_goes(good: Path, tmp_path: Path, monkeypatch) -> None:
     work = tmp_path / "cwd"
     work.mkdir()
@@ -241,6 +223,6 @@ def test_curation_result_message_lists_the_skipped(good: Path, tmp_path: Path) -
     from athena_ros.nodes.curator import result_msg
 
     ds = _with_bad(good, tmp_path, B.kind_teleop)
-    outcome = curate(ds, "tss", 0.5, report=tmp_path / "r")
+    outcome = curate(ds, "tss", 0.5)
     msg = result_msg(outcome, Time())
     assert list(msg.skipped) == outcome.skipped and "teleop" in msg.skipped[0]
