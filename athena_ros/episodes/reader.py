@@ -15,6 +15,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import mmap
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -126,7 +127,7 @@ def read_episode(
     an unreadable or truncated bag, a missing topic or an episode without samples.
     """
     path = Path(path)
-    meta = read_metadata(path)
+    meta = _metadata(path)
     custom = _facts(meta, path)
     episode_id = custom.get(F.KEY_EPISODE_ID, path.name)
     rel_files = [str(f) for f in meta.get("relative_file_paths") or []]
@@ -178,6 +179,14 @@ def read_episode(
     )
 
 
+def _metadata(path: Path) -> dict[str, Any]:
+    """metadata.yaml's mapping; undecodable bytes are an :class:`EpisodeError` too."""
+    try:
+        return read_metadata(path)
+    except ValueError as exc:  # UnicodeDecodeError
+        raise EpisodeError(f"{path / 'metadata.yaml'}: unreadable bag metadata: {exc}") from None
+
+
 def _facts(meta: dict[str, Any], path: Path) -> dict[str, str]:
     """The checked ``custom_data`` of a bag (:func:`facts.check_facts`), its id a safe name."""
     try:
@@ -200,8 +209,10 @@ def _recorded_stamps(path: Path, files: list[str], topics: set[str | None]) -> d
         if not name.endswith(".mcap"):
             return {}
         channels: dict[int, str] = {}
-        with open(path / name, "rb") as fh:
-            for record in StreamReader(fh).records:
+        # Memory-mapped: a damaged length field reads to the end of the file, never allocates it.
+        with open(path / name, "rb") as fh, mmap.mmap(fh.fileno(), 0,
+                                                      access=mmap.ACCESS_READ) as mm:
+            for record in StreamReader(mm).records:
                 if isinstance(record, Channel):
                     channels[record.id] = record.topic
                 elif isinstance(record, Message) and channels.get(record.channel_id) in topics:
@@ -224,14 +235,15 @@ def _info(path: Path, verify: bool) -> EpisodeInfo:
     if not NAME_RE.fullmatch(name) or ".." in name:
         return EpisodeInfo(name, path, error=f"{path}: not a valid episode id")
     try:
-        custom = _facts(read_metadata(path), path)
+        custom = _facts(_metadata(path), path)
         length = int(custom[F.KEY_LENGTH]) if F.KEY_LENGTH in custom else None
         if verify:
             length = read_episode(path).length
         elif length == 0:
             raise EpisodeError(f"{path}: episode of length zero")
     except (EpisodeError, ValueError) as exc:
-        return EpisodeInfo(name, path, error=str(exc))
+        reason = str(exc) if str(path) in str(exc) else f"{path}: {exc}"
+        return EpisodeInfo(name, path, error=reason)
     return EpisodeInfo(
         episode_id=custom.get(F.KEY_EPISODE_ID, name),
         path=path,
