@@ -12,6 +12,8 @@ featurize:
   batch_size: 64     # samples per backward pass (never crossing episodes)
   seed: 0            # per-sample noise from (seed, crc32(sample_id))
   dtype: float32     # storage dtype of features
+  test_quantity: square_flow  # rollout objective: square_flow (paper, App. A.1) or
+                              # rollout_loss (flow-matching loss of the executed chunks)
 store:
   root: build/influence/features
   block_rows: 8192   # rows of G per streamed block
@@ -28,9 +30,16 @@ hessian:
 mii:
   method: mii        # mii (Prop. 4.1), global (Eq. 2) or local
   epsilon: 0.001     # utility floor
+  returns: paper     # paper (R = +-1 over all rollouts, Eq. 2) or balanced (mean over
+                     # successes minus mean over failures)
 curation:
   rho: 0.1           # fraction of demos removed
   seed: 0            # Random baseline
   tss_gamma: 1.0
   tss_aggregate: mean
   resample_length: 100
+  demo_score_hidden: 32      # Demo-SCORE classifier: MLP width (0: logistic regression)
+  demo_score_epochs: 30      # most epochs; k-fold cross-validation over rollouts picks how many
+  demo_score_folds: 3
+  demo_score_lr: 0.003
+  demo_score_weight_decay: 0.001

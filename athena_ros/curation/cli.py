@@ -14,11 +14,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bags", type=Path, required=True,
                         help="dataset directory: one rosbag2 episode directory per episode")
     parser.add_argument("--checkpoint", type=Path,
-                        help="policy checkpoint directory (needed by athena and global)")
+                        help="policy checkpoint directory (needed by athena, global, cupid and "
+                        "demo_score)")
     parser.add_argument("--ratio", type=float, default=0.25,
                         help="filtering ratio rho: fraction of demos REMOVED, in [0, 1)")
     parser.add_argument("--method", choices=METHODS, default="athena",
-                        help="athena (MII), global (no MII) or an App. B.3 baseline")
+                        help="athena (MII), global (no MII), cupid (per-task influence), "
+                        "demo_score (rollout-state classifier) or an App. B.3 baseline")
     parser.add_argument("--config", type=Path, default=None,
                         help="influence config YAML (default: config/influence.yaml if present)")
     parser.add_argument("--min-rollouts", type=int, default=2,

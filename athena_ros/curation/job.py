@@ -3,8 +3,11 @@
 
 Demos and labeled rollouts are read from ``<bags>``; ``athena`` (MII, Prop. 4.1) and
 ``global`` (Eq. 2, no MII) score demos with the influence engine against the rollouts' labels
-(R = +1 success, -1 failure); ``random``, ``oracle``, ``tss`` and ``distillation`` are the
-App. B.3 baselines on the demos' actions. The top ``(1 - ratio)`` demos are kept.
+(R = +1 success, -1 failure); ``cupid`` is CUPID-style per-task influence (own task's rollouts
+only, no rank normalization, the rollouts' loss on their executed chunks as test quantity);
+``demo_score`` is Demo-SCORE's rollout-state classifier (``curation.demo_score``); ``random``,
+``oracle``, ``tss`` and ``distillation`` are the App. B.3 baselines on the demos' actions. The
+top ``(1 - ratio)`` demos are kept.
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ from athena_ros.influence.config import InfluenceConfig
 
 log = logging.getLogger(__name__)
 
-INFLUENCE_METHODS = {"athena": "mii", "global": "global"}
-METHODS = ("athena", "global", "random", "oracle", "tss", "distillation")
+INFLUENCE_METHODS = {"athena": "mii", "global": "global", "cupid": "local"}
+ROLLOUT_METHODS = (*INFLUENCE_METHODS, "demo_score")  # need a checkpoint's labeled rollouts
+METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation")
 
 
 class CurationError(ValueError):
@@ -101,19 +105,21 @@ def curate(
     min_rollouts: int = 2,
     mapping: TopicMapping = ATHENA,
     task: str | None = None,
+    loaded: tuple[list[Episode], list[Any]] | None = None,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
     rollouts are needed by the influence methods only. Bags recorded by other tools are read
-    through ``mapping``; ``task`` names the task of bags that carry none.
+    through ``mapping``; ``task`` names the task of bags that carry none. ``loaded``: the
+    ``load_episodes(bags, ...)`` result when the caller already read it (several methods).
     """
     t0 = time.monotonic()
     check_request(method, ratio)
     bags = Path(bags)
     cfg = config or InfluenceConfig()
     try:
-        episodes, bad = load_episodes(bags, mapping=mapping, task=task)
+        episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task)
     except EpisodeError as exc:
         raise CurationError(str(exc)) from None
     skipped = [str(b.error) for b in bad]
@@ -131,10 +137,10 @@ def curate(
             f"{bags}: {len(untasked)} demos name no task (e.g. {untasked[0]}); bags recorded by "
             "other tools need --task TASK"
         )
-    if method in INFLUENCE_METHODS:
-        if checkpoint is None:
+    if method in ROLLOUT_METHODS:
+        if checkpoint is None and method in INFLUENCE_METHODS:
             raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
-        ckpt_id = checkpoint_id(Path(checkpoint))
+        ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         rollouts = [e for e in episodes if e.kind == F.KIND_ROLLOUT]
         labeled = [e for e in rollouts if e.success is not None]
         log.info("%d of %d rollouts are labeled", len(labeled), len(rollouts))
@@ -144,7 +150,10 @@ def curate(
                 f"{min_rollouts} needed; label them with `athena-ros label EPISODE_ID --success` "
                 "(or --failure) or on /athena/rollout_labels"
             )
-        scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg)
+        if method == "demo_score":
+            scores = _demo_score(demos, labeled, cfg)
+        else:
+            scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled = []
@@ -207,6 +216,9 @@ def _influence_scores(
             )
     mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
     cfg = dataclasses.replace(cfg, mii=mii)
+    if method == "cupid":
+        cfg = dataclasses.replace(
+            cfg, featurize=dataclasses.replace(cfg.featurize, test_quantity="rollout_loss"))
     result = compute_influence(
         FlowMatchingAdapter(policy),
         {e.episode_id: e for e in demos},
@@ -219,6 +231,34 @@ def _influence_scores(
     )
     order = {eid: k for k, eid in enumerate(result.demo_ids)}
     return np.array([result.scores.score[order[d.episode_id]] for d in demos])
+
+
+def _demo_score(demos: list[Episode], rollouts: list[Episode], cfg: InfluenceConfig
+                ) -> np.ndarray:
+    """Demo-SCORE over states ``[observation, task one-hot]`` of the labeled rollouts."""
+    from athena_ros.curation.demo_score import DemoScoreSettings, demo_score
+
+    tasks = sorted({e.task for e in demos + rollouts})
+
+    def states(e: Episode) -> np.ndarray:
+        obs = e.observations()
+        onehot = np.zeros((len(obs), len(tasks)))
+        onehot[:, tasks.index(e.task)] = 1.0
+        return np.concatenate([obs, onehot], axis=1)
+
+    c = cfg.curation
+    settings = DemoScoreSettings(hidden=c.demo_score_hidden, epochs=c.demo_score_epochs,
+                                 folds=c.demo_score_folds, lr=c.demo_score_lr,
+                                 weight_decay=c.demo_score_weight_decay, seed=c.seed)
+    result = demo_score([states(e) for e in rollouts], [bool(e.success) for e in rollouts],
+                        [states(d) for d in demos], settings)
+    if result.epochs == 0:
+        log.warning("demo_score: the rollouts are all %s; every demo scores the same",
+                    "successes" if rollouts[0].success else "failures")
+    else:
+        log.info("demo_score: classifier trained for %d epochs (chosen by %d-fold CV)",
+                 result.epochs, c.demo_score_folds)
+    return result.scores
 
 
 def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) -> np.ndarray:

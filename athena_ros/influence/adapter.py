@@ -4,6 +4,10 @@ A policy plugs in by implementing ``InfluenceAdapter``. The engine draws the Mon
 noise of App. A.1 itself (``draw_noise``): ``tau ~ U(0, 1)`` and ``eps ~ N(0, I)``, seeded per
 sample from ``(seed, crc32(sample_id))``, so a sample's feature never depends on its batch.
 
+Test quantity of the rollouts (``FeaturizeConfig.test_quantity``): ``square_flow`` uses
+``test_quantity``; ``rollout_loss`` uses ``training_loss`` on the rollout's own samples, whose
+chunks are the actions the policy executed (CUPID's loss on the actions taken).
+
 Contract for the featurizer's hooks (``featurize.KroneckerFeaturizer``):
 
 * ``training_loss`` / ``test_quantity`` return one value per sample, NOT scaled by the batch

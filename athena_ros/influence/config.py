@@ -13,6 +13,9 @@ from typing import Any
 
 import yaml
 
+TEST_QUANTITIES = ("square_flow", "rollout_loss")
+RETURN_WEIGHTINGS = ("paper", "balanced")
+
 
 def _help(text: str) -> dict[str, str]:
     return {"help": text}
@@ -58,6 +61,18 @@ class FeaturizeConfig:
     dtype: str = field(
         default="float32", metadata=_help("Storage dtype of features: float32 or float64.")
     )
+    test_quantity: str = field(
+        default="square_flow",
+        metadata=_help(
+            "Rollout objective: 'square_flow' (the paper's f_sf, App. A.1) or 'rollout_loss' "
+            "(flow-matching loss of the rollout's executed chunks, CUPID-style)."
+        ),
+    )
+
+    def __post_init__(self) -> None:
+        if self.test_quantity not in TEST_QUANTITIES:
+            raise ValueError(f"featurize.test_quantity must be one of {TEST_QUANTITIES}, "
+                             f"got {self.test_quantity!r}")
 
 
 @dataclass
@@ -119,6 +134,18 @@ class MIIConfig:
     epsilon: float = field(
         default=1e-3, metadata=_help("Utility floor eps in u = max(eps, 1 - rank / n).")
     )
+    returns: str = field(
+        default="paper",
+        metadata=_help(
+            "Return weighting: 'paper' (R = +-1 over all rollouts, Eq. 2) or 'balanced' "
+            "(mean over successes minus mean over failures)."
+        ),
+    )
+
+    def __post_init__(self) -> None:
+        if self.returns not in RETURN_WEIGHTINGS:
+            raise ValueError(f"mii.returns must be one of {RETURN_WEIGHTINGS}, "
+                             f"got {self.returns!r}")
 
 
 @dataclass
@@ -135,6 +162,19 @@ class CurationConfig:
     )
     resample_length: int = field(
         default=100, metadata=_help("Distillation: frames each demo is resampled to.")
+    )
+    demo_score_hidden: int = field(
+        default=32, metadata=_help("Demo-SCORE: hidden width of its MLP (0: logistic regression).")
+    )
+    demo_score_epochs: int = field(
+        default=30, metadata=_help("Demo-SCORE: most epochs; cross-validation picks how many.")
+    )
+    demo_score_folds: int = field(
+        default=3, metadata=_help("Demo-SCORE: folds over rollouts for picking the epoch.")
+    )
+    demo_score_lr: float = field(default=3e-3, metadata=_help("Demo-SCORE: Adam learning rate."))
+    demo_score_weight_decay: float = field(
+        default=1e-3, metadata=_help("Demo-SCORE: Adam weight decay.")
     )
 
 

@@ -11,7 +11,9 @@ For demo i of task c(i), with returns R_j and episode scores S[j, i]:
 * ``f_MII = u^c * u^all-c``. With K = 1 there are no other tasks and ``f = u^c``, which orders
   demos exactly as local influence.
 
-Global (the no-MII ablation): one ranking by Eq. 2 over all rollouts.
+Global (the no-MII ablation): one ranking by Eq. 2 over all rollouts. Local (CUPID-style):
+``Psi^c`` alone, no rank normalization. ``MIIConfig.returns`` picks the paper's ``R = +-1`` sums
+or the class-balanced form (``score.return_weights``).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 import scipy.stats
 
 from .config import MIIConfig
-from .score import check_lengths, check_returns, performance_influence
+from .score import check_lengths, check_returns, performance_influence, return_weights
 
 
 @dataclass
@@ -43,8 +45,13 @@ def split_influence(
     lengths: np.ndarray,
     demo_tasks: Sequence[str],
     rollout_tasks: Sequence[str],
+    weighting: str = "paper",
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(local, cross) influence of every demo (Alg. 1, lines 4-5); s is (m, n)."""
+    """(local, cross) influence of every demo (Alg. 1, lines 4-5); s is (m, n).
+
+    ``weighting='balanced'``: within each set (own task's / other tasks' rollouts) the mean
+    over successes minus the mean over failures (``score.return_weights``) replaces the sum.
+    """
     r = check_returns(returns)
     dt = np.asarray(demo_tasks, dtype=object)
     rt = np.asarray(rollout_tasks, dtype=object)
@@ -64,14 +71,17 @@ def split_influence(
             raise ValueError(
                 f"task {task!r} has {k} demos but no rollouts: its local influence is undefined"
             )
-    same = rt[:, None] == dt[None, :]  # (m, n): rollout j is of demo i's task
-    weighted = r[:, None] * s
-    local = (weighted * same).sum(axis=0) / h
-    cross = (weighted * ~same).sum(axis=0) / h
     if len(tasks) > 1:
         for task in tasks:
             if not (rt != task).any():
                 raise ValueError(f"task {task!r}: no rollouts of other tasks for cross influence")
+    local, cross = np.empty(n), np.empty(n)
+    for task in tasks:
+        idx = dt == task
+        w_local = return_weights(r, weighting, rt == task, mean=False)
+        w_cross = return_weights(r, weighting, rt != task, mean=False)
+        local[idx] = (w_local @ s[:, idx]) / h[idx]
+        cross[idx] = (w_cross @ s[:, idx]) / h[idx]
     return local, cross
 
 
@@ -109,12 +119,14 @@ def demo_scores(
     rollout_tasks: Sequence[str],
     cfg: MIIConfig,
 ) -> DemoScores:
-    """Scores by ``cfg.method``: 'mii' (Prop. 4.1), 'global' (Eq. 2) or 'local' (own task)."""
-    local, cross = split_influence(s, returns, lengths, demo_tasks, rollout_tasks)
+    """Scores by ``cfg.method``: 'mii' (Prop. 4.1), 'global' (Eq. 2) or 'local' (own task,
+    CUPID-style: no rank normalization); returns weighted by ``cfg.returns``."""
+    local, cross = split_influence(s, returns, lengths, demo_tasks, rollout_tasks, cfg.returns)
     if cfg.method == "mii":
         return mii_scores(local, cross, demo_tasks, cfg.epsilon)
     if cfg.method == "global":
-        return DemoScores(performance_influence(s, returns, lengths), local, cross, None, None)
+        return DemoScores(performance_influence(s, returns, lengths, cfg.returns), local, cross,
+                          None, None)
     if cfg.method == "local":
         return DemoScores(local.copy(), local, cross, None, None)
     raise ValueError(f"unknown scoring method {cfg.method!r}; expected 'mii', 'global', 'local'")

@@ -54,10 +54,15 @@ def compute_influence(
         return FeatureStore(cfg.store.root, ckpt, objective, cfg.projection, cfg.featurize,
                             featurizer.feature_dim)
 
-    train, test = store("training_loss"), store("test_quantity")
+    # rollout_loss: the rollouts' own flow-matching loss on the chunks they executed, i.e. the
+    # training objective evaluated on rollout samples (its own store key).
+    rollout_loss = cfg.featurize.test_quantity == "rollout_loss"
+    train = store("training_loss")
+    test = store("rollout_loss" if rollout_loss else "test_quantity")
     demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer, cfg.featurize)
-    rollout_ids = featurize_episodes(adapter, rollouts, "test_quantity", test, featurizer,
-                                     cfg.featurize)
+    rollout_ids = featurize_episodes(adapter, rollouts,
+                                     "training_loss" if rollout_loss else "test_quantity", test,
+                                     featurizer, cfg.featurize)
     missing = [e for e in rollout_ids if e not in returns] + [
         e for e in demo_ids if e not in demo_tasks] + [
         e for e in rollout_ids if e not in rollout_tasks]

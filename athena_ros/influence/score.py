@@ -55,10 +55,42 @@ def check_lengths(lengths: np.ndarray, n: int) -> np.ndarray:
     return h
 
 
-def performance_influence(s: np.ndarray, returns: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """Eq. 2: ``(1/m) sum_j R(tau_j) S[j, i] / H_i`` for every demo i; s is (m, n)."""
+WEIGHTINGS = ("paper", "balanced")
+
+
+def return_weights(
+    returns: np.ndarray, weighting: str = "paper", mask: np.ndarray | None = None,
+    mean: bool = True,
+) -> np.ndarray:
+    """Weights w_j of the rollouts in ``mask`` (others 0) so that a demo's influence is
+    ``sum_j w_j S[j, i] / H_i``.
+
+    * ``paper`` (Eq. 2): ``w_j = R_j / m`` over the m rollouts in ``mask`` (``R_j`` itself
+      when ``mean`` is False: Alg. 1's local / cross sums).
+    * ``balanced``: successes and failures each averaged, then differenced,
+      ``w_j = +1/m_+`` for a success and ``-1/m_-`` for a failure; a class with no rollout in
+      ``mask`` contributes nothing. With few successes Eq. 2 is nearly "minus the mean
+      influence on failures"; this keeps the successes' half of the signal.
+    """
+    r = check_returns(returns)
+    keep = np.ones(r.shape, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+    if weighting == "paper":
+        return np.where(keep, r, 0.0) / (max(int(keep.sum()), 1) if mean else 1)
+    if weighting == "balanced":
+        succ, fail = keep & (r > 0), keep & (r < 0)
+        return (succ / max(int(succ.sum()), 1)) - (fail / max(int(fail.sum()), 1))
+    raise ValueError(f"unknown return weighting {weighting!r}; expected one of {WEIGHTINGS}")
+
+
+def performance_influence(
+    s: np.ndarray, returns: np.ndarray, lengths: np.ndarray, weighting: str = "paper"
+) -> np.ndarray:
+    """Eq. 2: ``(1/m) sum_j R(tau_j) S[j, i] / H_i`` for every demo i; s is (m, n).
+
+    ``weighting='balanced'`` replaces ``R_j / m`` by :func:`return_weights`' class means.
+    """
     r = check_returns(returns)
     if s.ndim != 2 or s.shape[0] != r.shape[0] or s.shape[0] == 0:
         raise ValueError(f"S has shape {s.shape}; expected ({r.shape[0]} rollouts, n demos)")
     h = check_lengths(lengths, s.shape[1])
-    return (r @ s) / (s.shape[0] * h)
+    return (return_weights(r, weighting) @ s) / h

@@ -64,6 +64,9 @@ class TrainConfig:
     # observation, the chunk label staying the same absolute targets: the policy learns to
     # steer back to the demonstrated path from states near it (DART-like, without new data)
     state_noise: float = 0.02
+    # decay of an exponential moving average of the weights; the checkpoint's weights (used
+    # for rollouts and influence) are the average, 0 disables it (standard for flow policies)
+    ema: float = 0.0
     seed: int = 0
     checkpoint_every: int = 1000  # also written at the end
     threads: int = 2  # torch intra-op threads

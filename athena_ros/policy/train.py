@@ -1,11 +1,15 @@
 """Training the policy on demonstration episodes: seeded, resumable, with a progress bar.
 
 Objective: ``flow_matching_loss`` (App. A.1) with one (tau, eps) draw per sample, averaged over
-the batch and divided by ``H * A`` (a constant, so the gradient clip is per element).
+the batch and divided by ``H * A`` (a constant, so the gradient clip is per element). With
+``TrainConfig.ema`` > 0 the checkpoint's weights are an exponential moving average of the
+trained ones (decay ``min(ema, (1 + k) / (10 + k))`` at step k); the trained weights travel in
+``train_state.pt`` so a resumed run continues both.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -33,6 +37,14 @@ def learning_rate(step: int, cfg: TrainConfig) -> float:
     progress = min(1.0, (step - cfg.warmup_steps) / span)
     floor = cfg.lr * cfg.min_lr_ratio
     return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+@torch.no_grad()
+def update_ema(average: torch.nn.Module, model: torch.nn.Module, decay: float, step: int) -> None:
+    """``average <- d * average + (1 - d) * model`` with ``d = min(decay, (1+step)/(10+step))``."""
+    d = min(decay, (1.0 + step) / (10.0 + step))
+    for pa, pm in zip(average.parameters(), model.parameters(), strict=True):
+        pa.lerp_(pm, 1.0 - d)
 
 
 ARM_DIMS = [*range(0, 6), *range(7, 13)]  # ALOHA order: left arm, left gripper, right arm, ...
@@ -89,8 +101,11 @@ def train_policy(
     state = load_train_state(out) if resume else None
     if state is None and (out / "weights.pt").exists():
         raise FileExistsError(f"{out} already holds a checkpoint; resume it or choose another")
+    average = copy.deepcopy(model) if train_cfg.ema > 0 else None
     if state is not None:
-        load_weights(model, out / "weights.pt")
+        load_weights(average or model, out / "weights.pt")
+        if average is not None:
+            model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         generator.set_state(state["generator"])
         start = int(state["step"])
@@ -123,9 +138,11 @@ def train_policy(
             "train_seconds": seconds,
             "train_cpu_seconds": cpu,
         }
+        if average is not None:
+            train_state["model"] = model.state_dict()
         save_checkpoint(
             out,
-            model,
+            average or model,
             {
                 **meta,
                 "step": step,
@@ -163,6 +180,8 @@ def train_policy(
         if train_cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
         optimizer.step()
+        if average is not None:
+            update_ema(average, model, train_cfg.ema, step)
         value = loss.detach().item()
         ema = value if math.isnan(ema) else 0.98 * ema + 0.02 * value
         bar.set_postfix(loss=f"{ema:.4f}", refresh=False)
@@ -172,4 +191,4 @@ def train_policy(
     bar.close()
     if start >= train_cfg.steps:
         log.info("%s already trained for %d steps", out, start)
-    return model.eval()
+    return (average or model).eval()

@@ -24,6 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--state-noise", type=float, default=None, help="std (rad) of arm-state noise"
     )
+    parser.add_argument("--ema", type=float, default=None,
+                        help="decay of the weights' moving average used for rollouts (0: off)")
     parser.add_argument("--horizon", type=int, default=None, help="action chunk length H")
     parser.add_argument("--execute", type=int, default=None, help="actions executed per chunk")
     parser.add_argument("--hidden", type=int, default=None, help="override the preset's width")
@@ -75,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
             ("batch_size", args.batch_size),
             ("lr", args.lr),
             ("state_noise", args.state_noise),
+            ("ema", args.ema),
         )
         if v is not None
     }

@@ -1,0 +1,18 @@
+"""Names shared by the ``bench quality`` modules: methods, defects, seeds and file tags."""
+
+from __future__ import annotations
+
+HEADING = "Curation quality in simulation"
+METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation")
+HARMFUL = ("jitter", "sloppy")  # hesitation is harmless (longer), mode_mix a valid strategy
+DEFECT_ORDER = ("clean", "jitter", "hesitation", "sloppy", "mode_mix")
+ROLLOUT_SEED_BASE = 500_000  # curation rollouts: far from eval seeds 0.. and demo seeds 1e6..
+EVAL_SEED = 0  # every policy is evaluated on the same episodes (paired comparison)
+EVAL_BATCH = 25  # evaluation episodes of a task run in lockstep, chunks sampled in one batch
+ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
+DEV_SEEDS = (100, 101, 102)  # for choosing settings; evaluation seeds are 0..4
+
+
+def tag(method: str, rho: float) -> str:
+    """File stem of one curated subset, e.g. ``athena_0.5``."""
+    return f"{method}_{rho:g}"

@@ -1,0 +1,245 @@
+"""The jobs of ``bench quality``: per-seed preparation (dataset, full-data policy, labeled
+rollouts, every method's curation) and per-subset retraining + evaluation, in a process pool.
+
+Every output is written atomically into the work directory and a job whose output exists is
+skipped, so an interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import os
+import shutil
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from .quality_defs import EVAL_BATCH, EVAL_SEED, ROLLOUT_SEED_BASE, tag
+
+if TYPE_CHECKING:
+    from athena_ros.curation.job import CurationOutcome
+
+logger = logging.getLogger(__name__)
+
+
+def run_jobs(s: dict[str, Any]) -> int:
+    """Per-seed preparation, then every subset's train + eval, in one process pool."""
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    work = Path(s["work"])
+    failures = 0
+    bar = tqdm(desc="quality jobs", unit="job", dynamic_ncols=True)
+    with ProcessPoolExecutor(s["jobs"], mp_context=mp.get_context("spawn"),
+                             initializer=_init_pool) as pool:
+        pending: dict[Future, str] = {}
+
+        def submit_subsets(seed: int) -> None:
+            specs = subset_specs(work, s, seed)
+            for spec in specs:
+                pending[pool.submit(subset_job, spec)] = spec["name"]
+            bar.total = (bar.total or 0) + len(specs)
+            bar.refresh()
+
+        # Seeds finish in order: a seed's subsets are queued when its preparation is done,
+        # before the preparation of the next seed that is not yet started.
+        queue = []
+        for seed in s["seeds"]:
+            if prepared(work / f"seed{seed}", s):
+                submit_subsets(seed)
+            else:
+                queue.append(seed)
+                bar.total = (bar.total or 0) + 1
+
+        def submit_prep() -> None:
+            if queue:
+                seed = queue.pop(0)
+                pending[pool.submit(prep_job, {**s, "seed": seed})] = f"prep seed {seed}"
+
+        for _ in range(min(s["jobs"], len(queue))):
+            submit_prep()
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                name = pending.pop(fut)
+                bar.update()
+                try:
+                    result = fut.result()
+                except Exception:
+                    failures += 1
+                    logger.exception("job %s failed", name)
+                    if name.startswith("prep seed "):
+                        submit_prep()
+                    continue
+                logger.info("done %s: %s", name, json.dumps(result))
+                if name.startswith("prep seed "):
+                    submit_subsets(int(name.rsplit(" ", 1)[1]))
+                    submit_prep()
+    bar.close()
+    return failures
+
+
+def _init_pool() -> None:
+    import torch
+
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: "
+                        "%(message)s", datefmt="%H:%M:%S")
+    torch.set_num_threads(1)
+
+
+def prepared(seed_dir: Path, s: dict[str, Any]) -> bool:
+    return (seed_dir / "demos.json").exists() and all(
+        (seed_dir / "curation" / f"{tag(m, r)}.json").exists()
+        for m in s["methods"] for r in s["rhos"])
+
+
+def subset_specs(work: Path, s: dict[str, Any], seed: int) -> list[dict[str, Any]]:
+    """The retraining jobs of one seed not yet done (none in a signal-only run)."""
+    if not s.get("retrain", True):
+        return []
+    seed_dir = work / f"seed{seed}"
+    names = ["full"] + [tag(m, r) for r in s["rhos"] for m in s["methods"]]
+    return [{**s, "seed": seed, "name": f"seed{seed}/{n}", "tag": n,
+             "seed_dir": str(seed_dir)}
+            for n in names if not (seed_dir / "eval" / f"{n}.json").exists()]
+
+
+def write_json(path: Path, data: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any]) -> float:
+    """Train (or finish training) one policy with the shared budget; returns train seconds."""
+    from athena_ros.episodes import load_episodes
+    from athena_ros.episodes.facts import KIND_DEMO
+    from athena_ros.policy.checkpoint import read_config
+    from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
+    from athena_ros.policy.train import train_policy
+
+    if (out / "config.json").exists():
+        config = read_config(out)
+        if config.get("step") == s["steps"]:
+            return float(config["train_seconds"])
+    episodes, bad = load_episodes(data, ids, kind=KIND_DEMO)
+    if bad:
+        raise RuntimeError(f"{data}: unreadable demos {[b.error for b in bad][:3]}")
+    # The full task vocabulary for every subset, so a subset that lost a task still has it.
+    policy_cfg = PolicyConfig(**PRESETS[s["preset"]], tasks=tuple(s["tasks"]))
+    train_cfg = TrainConfig(steps=s["steps"], batch_size=s["batch_size"], seed=s["seed"],
+                            state_noise=s["state_noise"], ema=s["ema"], threads=1)
+    train_policy(episodes, out, policy_cfg, train_cfg, resume=True, progress=False)
+    return float(read_config(out)["train_seconds"])
+
+
+def _dataset(s: dict[str, Any], data: Path) -> None:
+    """The seed's demos: recorded from the defect mix, or copied from ``--dataset`` (the
+    rollouts are written next to them, never into the user's dataset)."""
+    from athena_ros.episodes import load_episodes, record_sim
+    from athena_ros.episodes.facts import KIND_DEMO
+
+    if not s.get("dataset"):
+        record_sim.run(argparse.Namespace(tasks=s["tasks"], episodes=s["demos"], out=data,
+                                          mix=s["mix"], seed=s["seed"]))
+        return
+    demos, _ = load_episodes(s["dataset"], kind=KIND_DEMO)
+    data.mkdir(parents=True, exist_ok=True)
+    for d in demos:
+        if not (data / d.path.name).exists():
+            tmp = data / f".{d.path.name}.tmp"
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(d.path, tmp)
+            os.replace(tmp, data / d.path.name)
+
+
+def prep_job(s: dict[str, Any]) -> dict[str, Any]:
+    """Get the seed's dataset, train on all of it, label rollouts, curate with every method."""
+    from athena_ros.curation.job import curate
+    from athena_ros.episodes import load_episodes
+    from athena_ros.episodes.facts import KIND_DEMO
+    from athena_ros.influence.config import InfluenceConfig
+    from athena_ros.policy.evaluate import evaluate
+
+    seed = s["seed"]
+    seed_dir = Path(s["work"]) / f"seed{seed}"
+    data, full = seed_dir / "data", seed_dir / "ckpt" / "full"
+    t0 = time.monotonic()
+    _dataset(s, data)
+    train_seconds = _train(data, None, full, s)
+    marker = seed_dir / "rollouts.json"
+    if not marker.exists():
+        for old in data.glob("rollout-*"):  # an interrupted earlier attempt
+            shutil.rmtree(old)
+        result = evaluate(full, s["tasks"], s["rollouts"], seed=ROLLOUT_SEED_BASE + 1000 * seed,
+                          workers=1, save_rollouts=data, progress=False)
+        write_json(marker, result)
+    cfg = InfluenceConfig.from_yaml(s["influence"])
+    cfg = dataclasses.replace(
+        cfg, store=dataclasses.replace(cfg.store, root=str(seed_dir / "features")),
+        curation=dataclasses.replace(cfg.curation, seed=seed))
+    loaded = load_episodes(data)  # read once for every method
+    timings = {}
+    for method in s["methods"]:
+        paths = {rho: seed_dir / "curation" / f"{tag(method, rho)}.json" for rho in s["rhos"]}
+        missing = [rho for rho, path in paths.items() if not path.exists()]
+        if missing:
+            outcome = curate(data, method, missing[0], checkpoint=full, config=cfg, loaded=loaded)
+            timings[method] = outcome.seconds
+            for rho in missing:
+                write_json(paths[rho], reselect(outcome, rho).to_dict())
+    demos = [e for e in loaded[0] if e.kind == KIND_DEMO]
+    truth = (json.loads(Path(s["truth"]).read_text()) if s.get("truth")
+             else {d.episode_id: d.ground_truth.get("defect") for d in demos})
+    write_json(seed_dir / "truth.json", {d.episode_id: truth[d.episode_id] for d in demos})
+    write_json(seed_dir / "demos.json", {d.episode_id: {"task": d.task, "length": d.length,
+                                                        "defect": truth[d.episode_id]}
+                                         for d in demos})
+    return {"seed": seed, "train_seconds": train_seconds, "curation_seconds": timings,
+            "seconds": time.monotonic() - t0}
+
+
+def reselect(outcome: CurationOutcome, rho: float) -> CurationOutcome:
+    """The outcome at another ratio: scores do not depend on rho, so ``curate``'s own
+    ``select`` over the same scores gives what ``curate(..., rho)`` would."""
+    import numpy as np
+
+    from athena_ros.curation.select import select
+
+    sel = select([d.episode_id for d in outcome.demos],
+                 np.array([d.score for d in outcome.demos]),
+                 [d.task for d in outcome.demos], rho)
+    kept = set(sel.kept)
+    return dataclasses.replace(
+        outcome, ratio=float(rho),
+        demos=[dataclasses.replace(d, kept=d.episode_id in kept) for d in outcome.demos],
+        tasks={t: {"total": sel.per_task_total[t], "kept": sel.per_task_kept[t]}
+               for t in sel.per_task_total})
+
+
+def subset_job(s: dict[str, Any]) -> dict[str, Any]:
+    """Train the subset a curation kept (the full checkpoint for ``full``) and evaluate it."""
+    from athena_ros.policy.evaluate import evaluate
+
+    seed_dir = Path(s["seed_dir"])
+    ckpt = seed_dir / "ckpt" / s["tag"]
+    t0 = time.monotonic()
+    if s["tag"] == "full":
+        train_seconds = _train(seed_dir / "data", None, ckpt, s)
+    else:
+        outcome = json.loads((seed_dir / "curation" / f"{s['tag']}.json").read_text())
+        ids = [d["episode_id"] for d in outcome["demos"] if d["kept"]]
+        train_seconds = _train(seed_dir / "data", ids, ckpt, s)
+    t1 = time.monotonic()
+    result = evaluate(ckpt, s["tasks"], s["eval_episodes"], seed=EVAL_SEED, workers=1,
+                      progress=False, batch=EVAL_BATCH)
+    result.update(train_seconds=train_seconds, eval_seconds=time.monotonic() - t1)
+    write_json(seed_dir / "eval" / f"{s['tag']}.json", result)
+    return {"name": s["name"], "mean_success": result["mean_success"],
+            "seconds": time.monotonic() - t0}

@@ -1,0 +1,232 @@
+"""Aggregation of a ``bench quality`` work directory: success with pooled Wilson and seed
+t-intervals, paired differences to ATHENA over seeds, removal precision / recall against the
+simulator's ground truth, and the issue's targets."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from . import signal
+from .quality_defs import DEFECT_ORDER, HARMFUL, tag
+
+
+def wilson(successes: int, n: int) -> list[float]:
+    from athena_ros.policy.evaluate import wilson_interval
+
+    return list(wilson_interval(successes, n))
+
+
+def seed_interval(values: list[float]) -> list[float] | None:
+    """95% Student-t interval of the mean over seeds (None for fewer than 2 seeds)."""
+    import numpy as np
+    from scipy import stats
+
+    if len(values) < 2:
+        return None
+    m, sd = float(np.mean(values)), float(np.std(values, ddof=1))
+    half = float(stats.t.ppf(0.975, len(values) - 1)) * sd / math.sqrt(len(values))
+    return [m - half, m + half]
+
+
+def _success_cell(evals: dict[int, dict[str, Any]], tasks: list[str]) -> dict[str, Any]:
+    """Mean success over seeds (each seed: mean over tasks), pooled Wilson and seed intervals."""
+    per_seed = [e["mean_success"] for e in evals.values()]
+    k = sum(e["tasks"][t]["successes"] for e in evals.values() for t in tasks)
+    n = sum(e["tasks"][t]["episodes"] for e in evals.values() for t in tasks)
+    return {
+        "seeds": len(evals), "mean": sum(per_seed) / len(per_seed), "per_seed": per_seed,
+        "by_seed": {str(s): e["mean_success"] for s, e in evals.items()},
+        "successes": k, "trials": n, "wilson95": wilson(k, n),
+        "seed_t95": seed_interval(per_seed),
+        "per_task": {t: sum(e["tasks"][t]["success_rate"] for e in evals.values()) / len(evals)
+                     for t in tasks},
+    }
+
+
+def paired_difference(a: dict[str, float], b: dict[str, float]) -> dict[str, Any] | None:
+    """``a - b`` over the seeds both have: mean and 95% t-interval of the paired differences."""
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return None
+    diffs = [a[s] - b[s] for s in seeds]
+    return {"seeds": len(seeds), "mean": sum(diffs) / len(diffs), "t95": seed_interval(diffs)}
+
+
+def removal_stats(outcome: dict[str, Any], truth: dict[str, str]) -> dict[str, Any]:
+    """Precision / recall of the removed set against the harmful demos (ground truth)."""
+    removed = {d["episode_id"] for d in outcome["demos"] if not d["kept"]}
+    harmful = {e for e, d in truth.items() if d in HARMFUL}
+    hit = len(removed & harmful)
+    by_defect = {}
+    for defect in DEFECT_ORDER:
+        ids = {e for e, d in truth.items() if d == defect}
+        if ids:
+            by_defect[defect] = len(removed & ids) / len(ids)
+    return {
+        "removed": len(removed), "harmful": len(harmful), "removed_harmful": hit,
+        "precision": hit / len(removed) if removed else 0.0,
+        "recall": hit / len(harmful) if harmful else 0.0,
+        "removed_fraction_by_defect": by_defect,
+    }
+
+
+def _read(path: Path) -> Any:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def aggregate(work: Path, s: dict[str, Any]) -> dict[str, Any]:
+    """Summaries over whatever seeds / subsets have finished in ``work``."""
+    tasks = s["tasks"]
+    runs: list[dict[str, Any]] = []
+    evals: dict[str, dict[int, dict[str, Any]]] = {}
+    truth_counts: dict[str, dict[str, int]] = {}
+    for seed in s["seeds"]:
+        seed_dir = work / f"seed{seed}"
+        truth = _read(seed_dir / "truth.json") or {}
+        for d in truth.values():
+            truth_counts.setdefault(str(seed), {}).setdefault(d, 0)
+            truth_counts[str(seed)][d] += 1
+        e = _read(seed_dir / "eval" / "full.json")
+        if e:
+            evals.setdefault("full", {})[seed] = e
+            runs.append({"seed": seed, "method": "full", "rho": 0.0,
+                         "mean_success": e["mean_success"],
+                         "train_seconds": e.get("train_seconds")})
+        for method in s["methods"]:
+            for rho in s["rhos"]:
+                outcome = _read(seed_dir / "curation" / f"{tag(method, rho)}.json")
+                if not outcome or not truth:
+                    continue
+                row: dict[str, Any] = {
+                    "seed": seed, "method": method, "rho": rho,
+                    "kept_per_task": {t: c["kept"] for t, c in outcome["tasks"].items()},
+                    "total_per_task": {t: c["total"] for t, c in outcome["tasks"].items()},
+                    "curation_seconds": outcome["seconds"],
+                    **removal_stats(outcome, truth),
+                }
+                e = _read(seed_dir / "eval" / f"{tag(method, rho)}.json")
+                if e:
+                    evals.setdefault(tag(method, rho), {})[seed] = e
+                    row.update(mean_success=e["mean_success"],
+                               success_per_task={t: e["tasks"][t]["success_rate"]
+                                                 for t in tasks},
+                               train_seconds=e.get("train_seconds"))
+                runs.append(row)
+        r = _read(seed_dir / "rollouts.json")
+        if r:
+            runs.append({"seed": seed, "method": "rollouts", "rho": 0.0,
+                         "mean_success": r["mean_success"],
+                         "successes_per_task": {t: r["tasks"][t]["successes"] for t in tasks},
+                         "episodes_per_task": r["episodes_per_task"]})
+    full = _success_cell(evals["full"], tasks) if "full" in evals else None
+    methods: dict[str, dict[str, Any]] = {}
+    for method in s["methods"]:
+        for rho in s["rhos"]:
+            rows = [r for r in runs if r["method"] == method and r["rho"] == rho]
+            if not rows:
+                continue
+            cell: dict[str, Any] = {
+                "curated_seeds": len(rows),
+                "precision": _mean([r["precision"] for r in rows]),
+                "recall": _mean([r["recall"] for r in rows]),
+                "removed_fraction_by_defect": {
+                    d: _mean([r["removed_fraction_by_defect"][d] for r in rows
+                              if d in r["removed_fraction_by_defect"]])
+                    for d in DEFECT_ORDER
+                    if any(d in r["removed_fraction_by_defect"] for r in rows)},
+                "kept_per_task": {t: _mean([r["kept_per_task"].get(t, 0) for r in rows])
+                                  for t in tasks},
+                "total_per_task": {t: _mean([r["total_per_task"].get(t, 0) for r in rows])
+                                   for t in tasks},
+                "min_kept_fraction": min(
+                    r["kept_per_task"].get(t, 0) / r["total_per_task"][t]
+                    for r in rows for t in tasks if r["total_per_task"].get(t)),
+            }
+            if tag(method, rho) in evals:
+                cell["success"] = _success_cell(evals[tag(method, rho)], tasks)
+            methods.setdefault(method, {})[f"{rho:g}"] = cell
+    _add_paired(methods, full)
+    rollouts = [r for r in runs if r["method"] == "rollouts"]
+    study = signal.study(work, s)
+    return {
+        "runs": runs,
+        "defect_counts": truth_counts,
+        "full": full,
+        "rollout_success": _mean([r["mean_success"] for r in rollouts]) if rollouts else None,
+        "methods": methods,
+        "signal": study,
+        "targets": targets(methods, full, study, rollouts),
+    }
+
+
+def _add_paired(methods: dict[str, Any], full: dict[str, Any] | None) -> None:
+    """Per method and rho: the paired difference of its success to ATHENA's over seeds."""
+    for cells in methods.values():
+        for rho, cell in cells.items():
+            athena = methods.get("athena", {}).get(rho, {}).get("success")
+            if "success" in cell and athena:
+                cell["minus_athena"] = paired_difference(cell["success"]["by_seed"],
+                                                         athena["by_seed"])
+            if full and athena and cell is methods.get("athena", {}).get(rho):
+                cell["full_minus_athena"] = paired_difference(full["by_seed"],
+                                                              athena["by_seed"])
+
+
+def _mean(values: list[float]) -> float:
+    return sum(values) / len(values) if values else float("nan")
+
+
+def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[str, Any],
+            rollouts: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Issue 12's targets, each with its figures and met / missed (absent: not measured)."""
+    out: list[dict[str, Any]] = []
+
+    def success(method: str, rho: float = 0.5) -> dict[str, Any] | None:
+        return methods.get(method, {}).get(f"{rho:g}", {}).get("success")
+
+    if rollouts:
+        rates = [r["mean_success"] for r in rollouts]
+        out.append({"target": "full-data policy success on its curation rollouts in [30%, 70%]",
+                    "figures": ", ".join(f"seed {r['seed']}: {100 * r['mean_success']:.0f}%"
+                                         for r in rollouts),
+                    "met": all(0.3 <= x <= 0.7 for x in rates)})
+    a5 = success("athena")
+    if a5 and full:
+        out.append({"target": "ATHENA at rho=0.5 >= full data + 5 points",
+                    "figures": f"{100 * a5['mean']:.1f}% vs {100 * full['mean']:.1f}%",
+                    "met": a5["mean"] >= full["mean"] + 0.05})
+    r5 = success("random")
+    if a5 and r5:
+        d = paired_difference(a5["by_seed"], r5["by_seed"])
+        ci = d["t95"] if d else None
+        out.append({"target": "ATHENA at rho=0.5 >= Random + 5 points, paired 95% interval "
+                              "of ATHENA - Random excluding 0",
+                    "figures": f"{100 * a5['mean']:.1f}% vs {100 * r5['mean']:.1f}%, paired "
+                               + (f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]" if ci else "-"),
+                    "met": a5["mean"] >= r5["mean"] + 0.05 and bool(ci) and ci[0] > 0})
+    others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation")
+              if success(m)]
+    if a5 and others:
+        out.append({"target": "ATHENA >= " + ", ".join(others) + " at rho=0.5 (mean over seeds)",
+                    "figures": ", ".join(f"{m} {100 * success(m)['mean']:.1f}%" for m in others)
+                               + f" vs ATHENA {100 * a5['mean']:.1f}%",
+                    "met": all(a5["mean"] >= success(m)["mean"] for m in others)})
+    athena_auc = study.get("methods", {}).get("athena", {})
+    if athena_auc.get("auc_strata") is not None:
+        out.append({"target": "harmful-demo ROC-AUC of ATHENA >= 0.75 with length controlled",
+                    "figures": f"within length strata {athena_auc['auc_strata']:.2f}, length "
+                               f"regressed out {athena_auc['auc_resid']:.2f}, raw "
+                               f"{athena_auc['auc']:.2f}",
+                    "met": athena_auc["auc_strata"] >= 0.75})
+    a_cell = methods.get("athena", {}).get("0.5")
+    if a_cell:
+        g_cell = methods.get("global", {}).get("0.5")
+        out.append({"target": "MII keeps every task at >= 30% of its demos at rho=0.5",
+                    "figures": f"smallest kept fraction: ATHENA {a_cell['min_kept_fraction']:.2f}"
+                               + (f", Global {g_cell['min_kept_fraction']:.2f}"
+                                  if g_cell else ""),
+                    "met": a_cell["min_kept_fraction"] >= 0.3})
+    return out
