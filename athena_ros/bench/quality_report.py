@@ -40,7 +40,8 @@ def plots(p: dict[str, Any], stem: Path) -> list[str]:
     ax.set_ylabel("mean success over tasks (%)")
     ax.set_xticks(rhos)
     ax.set_title("Curated subsets vs full data (95% Wilson, pooled)")
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(str(stem) + "_success.png")
     fig.savefig(paths[-1], dpi=110)

@@ -59,6 +59,8 @@ def length_residuals(scores: Sequence[float], lengths: Sequence[float],
         x = np.stack([np.ones(len(idx)), length[idx]], axis=1)
         coef, *_ = np.linalg.lstsq(x, s[idx], rcond=None)
         out[idx] = s[idx] - x @ coef
+    # rounding noise of an exact fit is no ranking signal
+    out[np.abs(out) <= 1e-9 * max(1.0, float(np.abs(s).max(initial=0.0)))] = 0.0
     return out
 
 

@@ -1,0 +1,40 @@
+"""The signal study's ranking figures against hand-computed values (``bench.signal``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from athena_ros.bench import signal
+
+LENGTHS = [10, 10, 20, 20, 30, 30]
+TASKS = ["a"] * 6
+HARMFUL = np.array([True, False, True, False, True, False])
+SCORES = np.array([1.0, 2.0, 5.0, 3.0, 0.0, 9.0])
+
+
+def test_auc_by_hand():
+    # harmful scores 1, 5, 0 vs benign 2, 3, 9: 1 is below all 3, 5 below 9 only, 0 below all 3
+    assert signal.auc(SCORES, HARMFUL) == pytest.approx(7 / 9)
+    assert signal.auc(np.array([1.0, 1.0]), np.array([True, False])) == 0.5  # a tie is 1/2
+    assert signal.auc(SCORES, np.zeros(6, dtype=bool)) is None  # no pair to compare
+
+
+def test_length_strata_only_compare_demos_of_similar_length():
+    st = signal.strata(LENGTHS, TASKS)
+    assert list(st) == ["a:0", "a:0", "a:1", "a:1", "a:2", "a:2"]
+    # pairs within strata: (1 < 2) yes, (5 < 3) no, (0 < 9) yes
+    assert signal.auc(SCORES, HARMFUL, st[:, None] == st[None, :]) == pytest.approx(2 / 3)
+    two_tasks = signal.strata([1, 2, 3, 1, 2, 3], ["a", "a", "a", "b", "b", "b"])
+    assert len(set(two_tasks)) == 6  # strata never mix tasks
+
+
+def test_a_pure_length_score_has_no_signal_once_length_is_controlled():
+    lengths = np.array([10, 30, 12, 28, 11, 31, 40, 5], dtype=float)
+    harmful = lengths > 20  # the harmful demos are the long ones
+    tasks = ["a"] * 4 + ["b"] * 4
+    scores = 3.0 - 0.1 * lengths + np.array([0, 0, 0, 0, 1, 1, 1, 1])  # Oracle-like: -length
+    q = signal.ranking_quality(scores, np.where(harmful, "jitter", "clean"), lengths, tasks)
+    assert q["auc"] > 0.8
+    assert q["auc_resid"] == pytest.approx(0.5)  # residuals all 0: every pair ties
+    np.testing.assert_allclose(signal.length_residuals(scores, lengths, tasks), 0, atol=1e-12)
