@@ -26,7 +26,8 @@ def dataset(tmp_path_factory) -> tuple[Path, Path]:
 
 
 @pytest.mark.slow
-def test_curate_cli_json_matches_the_curator_node(dataset, tmp_path: Path) -> None:
+@pytest.mark.parametrize("method", ["athena", "cupid", "demo_score"])
+def test_curate_cli_json_matches_the_curator_node(dataset, tmp_path: Path, method: str) -> None:
     pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
     import rclpy
     from athena_msgs.msg import CurationResult
@@ -39,7 +40,7 @@ def test_curate_cli_json_matches_the_curator_node(dataset, tmp_path: Path) -> No
     bags, ckpt = dataset
     out = tmp_path / "result.json"
     assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--ratio", "0.5",
-                "--method", "athena", "--out", str(out)]) == 0
+                "--method", method, "--out", str(out)]) == 0
     offline = json.loads(out.read_text())
     assert len(offline["demos"]) == 6 and offline["rollouts_used"] == 4
     offline_kept = sorted(d["episode_id"] for d in offline["demos"] if d["kept"])
@@ -47,7 +48,7 @@ def test_curate_cli_json_matches_the_curator_node(dataset, tmp_path: Path) -> No
 
     curator = NodeProcess("curator", tmp_path, {
         "bag_root": str(bags.parent), "dataset": bags.name, "checkpoint": str(ckpt),
-        "method": "athena", "ratio": 0.5, "influence_config": "config/influence.yaml",
+        "method": method, "ratio": 0.5, "influence_config": "config/influence.yaml",
     })
     try:
         with ros_context() as context:
