@@ -19,6 +19,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "eval": ("athena_ros.policy.eval_cli", "success per task of a checkpoint in the simulator"),
     "curate": ("athena_ros.curation.cli", "curate a dataset of episode bags offline"),
     "label": ("athena_ros.nodes.label_cli", "label a rollout success or failure (operator)"),
+    "tag": ("athena_ros.episodes.tag", "write episode facts (task, kind, label) into bags"),
     "loop": ("athena_ros.nodes.loop_cli", "one round of the curation loop in simulation"),
 }
 

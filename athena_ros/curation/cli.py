@@ -23,9 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="influence config YAML (default: config/influence.yaml if present)")
     parser.add_argument("--min-rollouts", type=int, default=2,
                         help="refuse influence curation with fewer labeled rollouts")
-    parser.add_argument("--mapping", type=Path, default=None,
-                        help="topic mapping YAML for bags recorded by other tools, e.g. "
-                        "config/mappings/interbotix_aloha.yaml (default: our own topics)")
+    parser.add_argument("--mapping", default=None,
+                        help="topic mapping for bags recorded by other tools: an installed "
+                        "mapping's name (interbotix_aloha) or a YAML file (default: our topics)")
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
     parser.add_argument("--out", type=Path, default=None,
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from athena_ros.curation.job import CurationError, curate, write_report
-    from athena_ros.episodes.mapping import ATHENA, TopicMapping
+    from athena_ros.episodes.mapping import load_mapping
     from athena_ros.influence.config import InfluenceConfig
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
                                   if Path("config/influence.yaml").is_file() else None)
     config = InfluenceConfig.from_yaml(config_path) if config_path else InfluenceConfig()
     try:
-        mapping = TopicMapping.from_yaml(args.mapping) if args.mapping else ATHENA
+        mapping = load_mapping(args.mapping)
         outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
                          args.min_rollouts, mapping, args.task)
     except (CurationError, ValueError) as exc:

@@ -12,7 +12,7 @@ import logging
 import os
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +72,45 @@ def read_metadata(bag_dir: Path) -> dict[str, Any]:
     return info
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """Replace ``path`` by ``text`` through a temporary file in its directory, fsync and
+    ``os.replace``: readers see the old or the new file, never a partial one."""
+    path = Path(path)
+    mode = path.stat().st_mode & 0o7777 if path.exists() else 0o644
+    with tempfile.NamedTemporaryFile(
+        "w", encoding="utf8", dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp",
+        delete=False,
+    ) as tmp:
+        try:
+            tmp.write(text)
+            tmp.flush()
+            os.fsync(tmp.fileno())
+        except BaseException:
+            os.unlink(tmp.name)
+            raise
+    os.chmod(tmp.name, mode)
+    os.replace(tmp.name, path)
+
+
+def update_custom_data(
+    bag_dir: Path | str, update: Callable[[dict[str, str]], dict[str, str]]
+) -> dict[str, str]:
+    """Rewrite ``custom_data`` of ``bag_dir/metadata.yaml`` as ``update(custom_data)`` under an
+    exclusive lock on the bag directory, atomically (:func:`write_atomic`); return it. An
+    exception from ``update`` leaves the file untouched."""
+    bag_dir = Path(bag_dir)
+    fd = os.open(bag_dir, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        info = read_metadata(bag_dir)
+        info["custom_data"] = update(dict(info.get("custom_data") or {}))
+        text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False)
+        write_atomic(bag_dir / "metadata.yaml", text)
+    finally:
+        os.close(fd)
+    return info["custom_data"]
+
+
 def set_label(
     bag_dir: Path | str,
     success: bool,
@@ -81,31 +120,22 @@ def set_label(
 ) -> bool:
     """Label the rollout bag at ``bag_dir``; return whether the label became current.
 
-    metadata.yaml is rewritten through a temporary file and ``os.replace`` under an exclusive
-    lock on the bag directory, so readers see the old or the new file, never a partial one.
+    metadata.yaml is rewritten by :func:`update_custom_data` (locked, atomic).
     """
     bag_dir = Path(bag_dir)
-    fd = os.open(bag_dir, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)
-        meta_path = bag_dir / "metadata.yaml"
-        info = read_metadata(bag_dir)
-        custom = info.get("custom_data") or {}
+    result: dict[str, bool] = {}
+
+    def apply(custom: dict[str, str]) -> dict[str, str]:
         kind = custom.get(F.KEY_KIND)
         if kind != F.KIND_ROLLOUT:
-            raise EpisodeError(f"{meta_path}: only rollouts are labeled, this is kind {kind!r}")
-        info["custom_data"], applied = label_facts(custom, success, source, note, stamp_ns)
-        text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False)
-        with tempfile.NamedTemporaryFile(
-            "w", encoding="utf8", dir=bag_dir, prefix=".metadata.", suffix=".tmp", delete=False
-        ) as tmp:
-            tmp.write(text)
-            tmp.flush()
-            os.fsync(tmp.fileno())
-        os.chmod(tmp.name, meta_path.stat().st_mode & 0o7777)
-        os.replace(tmp.name, meta_path)
-    finally:
-        os.close(fd)
+            raise EpisodeError(
+                f"{bag_dir / 'metadata.yaml'}: only rollouts are labeled, this is kind {kind!r}"
+            )
+        out, result["applied"] = label_facts(custom, success, source, note, stamp_ns)
+        return out
+
+    update_custom_data(bag_dir, apply)
+    applied = result["applied"]
     log.info(
         "label %s (%s) %s for %s",
         F.LABEL_SUCCESS if success else F.LABEL_FAILURE,

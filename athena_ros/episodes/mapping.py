@@ -9,11 +9,15 @@ so bags that store the joints in another order read the same. The first action g
 message times are the sample clock; the latest state at or before each is the observation.
 
 Our own layout is :data:`ATHENA`; ``config/mappings/`` has the YAML files (the interbotix
-ALOHA layout among them), loaded with :meth:`TopicMapping.from_yaml`.
+ALOHA layout among them). They are installed with the package in
+``<prefix>/share/athena_ros/config/mappings/``; :func:`load_mapping` finds one by name
+(``interbotix_aloha``) or path from any directory.
 """
 
 from __future__ import annotations
 
+import site
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -120,7 +124,7 @@ class TopicMapping:
             raise ValueError(f"{path}: {exc}") from None
 
 
-#: The layout our recorder and writer produce (DESIGN.md section 4).
+#: The layout our recorder and writer produce (topic names in athena_ros.episodes.topics).
 ATHENA = TopicMapping(
     name="athena",
     state=(JointGroup(LEFT_JOINT_STATES, LEFT_JOINT_NAMES),
@@ -168,3 +172,52 @@ def episode_arrays(
         ])
         object_pose = poses[hold(np.asarray(stamps[mapping.object_pose]), clock)]
     return clock, qpos, qvel, actions, object_pose
+
+
+def mapping_dirs() -> list[Path]:
+    """Where named mappings are looked for, in order: the ament share directory of athena_ros
+    (a colcon or ROS install), ``<prefix>/share/athena_ros/config/mappings`` of this Python
+    (``pip install``, also ``--user``), and the source tree's ``config/mappings``."""
+    dirs: list[Path] = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        dirs.append(Path(get_package_share_directory("athena_ros")) / "config" / "mappings")
+    except (ImportError, LookupError, OSError, ValueError):  # no ament index, or not in it
+        pass
+    for prefix in (sys.prefix, site.getuserbase()):
+        dirs.append(Path(prefix) / "share" / "athena_ros" / "config" / "mappings")
+    dirs.append(Path(__file__).resolve().parents[2] / "config" / "mappings")
+    return list(dict.fromkeys(dirs))
+
+
+def mapping_names() -> list[str]:
+    """Names of the installed mappings (``name`` of ``name.yaml`` in :func:`mapping_dirs`)."""
+    return sorted({p.stem for d in mapping_dirs() if d.is_dir() for p in d.glob("*.yaml")})
+
+
+def mapping_file(spec: str | Path) -> Path:
+    """The YAML file of mapping ``spec``: ``spec`` itself when it is a file, else
+    ``<name>.yaml`` in the first of :func:`mapping_dirs` that has it (``spec`` a bare name,
+    with or without ``.yaml``). Raises ValueError naming the places searched and the names."""
+    path = Path(spec).expanduser()
+    if path.is_file():
+        return path
+    name = path.name.removesuffix(".yaml")
+    if path.name == str(spec) and name and ".." not in name:
+        for directory in mapping_dirs():
+            if (directory / f"{name}.yaml").is_file():
+                return directory / f"{name}.yaml"
+    raise ValueError(
+        f"topic mapping {str(spec)!r}: no such file, and no installed mapping of that name "
+        f"(known: {', '.join([ATHENA.name, *mapping_names()])}; searched "
+        f"{', '.join(str(d) for d in mapping_dirs())})"
+    )
+
+
+def load_mapping(spec: str | Path | None) -> TopicMapping:
+    """The topic mapping ``spec`` names (a file or an installed name, :func:`mapping_file`);
+    None, ``""`` or ``athena`` is :data:`ATHENA`. Raises ValueError."""
+    if spec is None or str(spec) in ("", ATHENA.name):
+        return ATHENA
+    return TopicMapping.from_yaml(mapping_file(spec))

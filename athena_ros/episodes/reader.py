@@ -19,6 +19,7 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 
 from athena_ros.episodes import facts as F
+from athena_ros.episodes import hdf5
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import NAME_RE
 from athena_ros.episodes.labels import read_metadata
@@ -47,6 +48,7 @@ class Episode:
     actions: np.ndarray  # (T, 14) joint-position targets
     object_pose: np.ndarray | None  # (T, 7) xyz + quaternion wxyz, None without the topic
     custom_data: dict[str, str] = field(default_factory=dict)
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (T, H, W, 3) uint8
 
     @property
     def length(self) -> int:
@@ -103,6 +105,8 @@ def read_episode(
     an unreadable or truncated bag, a missing topic or an episode without samples.
     """
     path = Path(path)
+    if hdf5.is_hdf5_episode(path):
+        return Episode(**hdf5.read_hdf5(path, task))
     meta = read_metadata(path)
     custom = dict(meta.get("custom_data") or {})
     files = ", ".join(str(path / f) for f in meta.get("relative_file_paths") or []) or str(path)
@@ -145,11 +149,14 @@ def read_episode(
 
 
 def _info(path: Path, verify: bool) -> EpisodeInfo:
-    name = path.name
+    name = path.stem if hdf5.is_hdf5_episode(path) else path.name
     if not NAME_RE.fullmatch(name) or ".." in name:
         return EpisodeInfo(name, path, error=f"{path}: not a valid episode id")
     try:
-        custom = read_metadata(path).get("custom_data") or {}
+        if hdf5.is_hdf5_episode(path):
+            custom = {F.KEY_LENGTH: str(hdf5.hdf5_length(path)), **hdf5.read_sidecar(path)}
+        else:
+            custom = read_metadata(path).get("custom_data") or {}
         length = int(custom[F.KEY_LENGTH]) if F.KEY_LENGTH in custom else None
         if verify:
             length = read_episode(path).length
@@ -176,9 +183,10 @@ def list_episodes(dataset_dir: Path | str, verify: bool = False) -> list[Episode
     if not root.is_dir():
         raise EpisodeError(f"{root}: dataset directory does not exist")
     # Hidden directories (``.incomplete/`` of the recorder's crash recovery) are not episodes.
+    # ALOHA/ACT ``episode_N.hdf5`` files are episodes too (athena_ros.episodes.hdf5).
     infos = [
         _info(p, verify) for p in sorted(root.iterdir())
-        if p.is_dir() and not p.name.startswith(".")
+        if (p.is_dir() or hdf5.is_hdf5_episode(p)) and not p.name.startswith(".")
     ]
     for info in infos:
         if not info.ok:

@@ -1,5 +1,6 @@
 # Bags recorded by the Interbotix ALOHA ROS 2 stack -> athena_ros (athena_ros.episodes.mapping).
-# Use: athena-ros curate --bags DIR --mapping config/mappings/interbotix_aloha.yaml --task TASK
+# Use: athena-ros curate --bags DIR --mapping interbotix_aloha --task TASK  (installed with the
+# package in share/athena_ros/config/mappings/; found by name from any directory)
 #
 # State: the follower arms' joint states (xs_sdk names, no left_/right_ prefix). The gripper
 # column is the follower's left_finger position in metres, normalized 0 closed .. 1 open with
