@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from . import common, sections
+from . import ablate, common, sections
 from .quality_defs import (
     DEFECT_ORDER,
     DEV_SEEDS,
@@ -103,6 +103,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"demo of --dataset; known names: {', '.join(DEFECT_ORDER)}.")
     parser.add_argument("--signal-only", action="store_true",
                         help="Stop after the signal study: no retraining (as --quick).")
+    parser.add_argument("--ablations", action="store_true",
+                        help="Also score ATHENA under each influence option (bench.ablate) on "
+                             "the prepared seeds: the signal study's ablation table.")
     parser.add_argument("--influence", default="config/influence.yaml",
                         help="Influence engine config (projection, draws, RTA, MII, options).")
     parser.add_argument("--jobs", type=int, default=2,
@@ -201,6 +204,11 @@ def run(args: argparse.Namespace) -> int:
     payload = {**common.header(common.command_line()), "settings": s,
                "wall_seconds": time.monotonic() - t0, "failed_jobs": failures,
                **aggregate(work, s)}
+    abl_path = work / "ablations.json"
+    if args.ablations and not args.report_only:
+        abl_path.write_text(json.dumps(ablate.run(work, s), indent=1) + "\n")
+    if abl_path.exists():
+        payload["ablations"] = json.loads(abl_path.read_text())
     payload["plots"] = plots(payload, Path(args.out).with_suffix(""))
     common.write_json(args.out, payload)
     if args.results:

@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from . import common, signal
+from . import ablate, common, signal
 from .quality_defs import DEFECT_ORDER, EVAL_SEED, HARMFUL, METHODS
 
 
@@ -179,6 +179,10 @@ def markdown(p: dict[str, Any]) -> str:
         signal.markdown(p["signal"], s["rhos"]),
         "",
     ]
+    if p.get("ablations"):
+        lines += ["Influence ablations (`--ablations`; ATHENA's ranking under each option of "
+                  "the influence config, the same prepared seeds):", "",
+                  ablate.markdown(p["ablations"]), ""]
     if planned:
         lines += [
             "Mean success over tasks, % (mean over seeds) [pooled 95% Wilson interval over all "

@@ -1,0 +1,89 @@
+"""Influence ablations for the signal study (``bench quality --ablations``): ATHENA's ranking
+under each documented option of ``config/influence.yaml``, scored against the ground truth on
+the seeds already prepared in the work directory (features are reused where their key allows).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from .quality_defs import HARMFUL
+from .signal import ranking_quality
+
+logger = logging.getLogger(__name__)
+
+#: name -> (section -> field overrides, fraction of each task's curation rollouts used)
+VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
+    "config as given": ({}, 1.0),
+    "returns: balanced": ({"mii": {"returns": "balanced"}}, 1.0),
+    "test quantity: rollout_loss": ({"featurize": {"test_quantity": "rollout_loss"}}, 1.0),
+    "balanced + rollout_loss": ({"mii": {"returns": "balanced"},
+                                 "featurize": {"test_quantity": "rollout_loss"}}, 1.0),
+    "RTA rank r = 32": ({"hessian": {"rank": 32}}, 1.0),
+    "damping scale x10": ({"hessian": {"damping_scale": 1.0}}, 1.0),
+    "half the rollouts per task": ({}, 0.5),
+}
+
+
+def _config(base: Any, overrides: dict[str, dict[str, Any]]) -> Any:
+    return dataclasses.replace(base, **{
+        section: dataclasses.replace(getattr(base, section), **fields)
+        for section, fields in overrides.items()})
+
+
+def run(work: Path, s: dict[str, Any], methods: tuple[str, ...] = ("athena",)) -> dict[str, Any]:
+    """Per variant and method: ranking quality averaged over the prepared seeds."""
+    from athena_ros.curation.job import curate
+    from athena_ros.episodes import load_episodes
+    from athena_ros.episodes.facts import KIND_ROLLOUT
+    from athena_ros.influence.config import InfluenceConfig
+
+    out: dict[str, Any] = {}
+    for seed in s["seeds"]:
+        seed_dir = work / f"seed{seed}"
+        if not (seed_dir / "demos.json").exists():
+            continue
+        info = json.loads((seed_dir / "demos.json").read_text())
+        base = InfluenceConfig.from_yaml(s["influence"])
+        base = dataclasses.replace(
+            base, store=dataclasses.replace(base.store, root=str(seed_dir / "features")),
+            curation=dataclasses.replace(base.curation, seed=seed))
+        episodes, bad = load_episodes(seed_dir / "data")
+        for name, (overrides, fraction) in VARIANTS.items():
+            per_task = max(2, int(s["rollouts"] * fraction))  # rollout-<task>-<index>
+            eps = [e for e in episodes if e.kind != KIND_ROLLOUT
+                   or int(e.episode_id.rsplit("-", 1)[1]) < per_task]
+            for method in methods:
+                outcome = curate(seed_dir / "data", method, 0.5, seed_dir / "ckpt" / "full",
+                                 _config(base, overrides), loaded=(eps, bad))
+                ids = [d.episode_id for d in outcome.demos]
+                row = ranking_quality([d.score for d in outcome.demos],
+                                      [info[i]["defect"] for i in ids],
+                                      [info[i]["length"] for i in ids],
+                                      [info[i]["task"] for i in ids])
+                removed = [d.episode_id for d in outcome.demos if not d.kept]
+                row["precision_0.5"] = (sum(info[i]["defect"] in HARMFUL for i in removed)
+                                        / max(1, len(removed)))
+                row["rollouts"] = outcome.rollouts_used
+                out.setdefault(name, {}).setdefault(method, {})[str(seed)] = row
+                logger.info("ablation %s / %s seed %d: %s", name, method, seed, row)
+    return out
+
+
+def markdown(ablations: dict[str, Any]) -> str:
+    from .common import markdown_table
+
+    def mean(rows: dict[str, Any], key: str) -> str:
+        vals = [r[key] for r in rows.values() if r.get(key) is not None]
+        return f"{sum(vals) / len(vals):.2f}" if vals else "-"
+
+    rows = [[name, method, str(len(seeds)), mean(seeds, "auc"), mean(seeds, "auc_strata"),
+             mean(seeds, "auc_resid"), mean(seeds, "precision_0.5")]
+            for name, methods in ablations.items() for method, seeds in methods.items()]
+    return markdown_table(["influence variant", "method", "seeds", "harmful ROC-AUC",
+                           "AUC within length strata", "AUC, length regressed out",
+                           "precision @ rho=0.5"], rows)
