@@ -9,5 +9,7 @@ curator:
     ratio: 0.25                          # fraction of demos removed
     min_rollouts: 2                      # refuse influence curation with fewer labeled rollouts
     influence_config: config/influence.yaml
+    adapter: ""                          # your policy: package.module:factory or an entry point
+                                         # of athena_ros.adapters ("" = our flow-matching policy)
     curate_on_start: true                # curate the default dataset once at start-up
     result_topic: /athena/retained_demos

@@ -26,6 +26,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mapping", default=None,
                         help="topic mapping for bags recorded by other tools: an installed "
                         "mapping's name (interbotix_aloha) or a YAML file (default: our topics)")
+    parser.add_argument("--adapter", default=None, metavar="MODULE:FACTORY",
+                        help="your own policy: a plug-in `package.module:factory` or the name "
+                        "of an `athena_ros.adapters` entry point; factory(checkpoint, config) "
+                        "returns the InfluenceAdapter for --checkpoint (default: our policy)")
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
     parser.add_argument("--out", type=Path, default=None,
@@ -46,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         mapping = load_mapping(args.mapping)
         outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
-                         args.min_rollouts, mapping, args.task)
+                         args.min_rollouts, mapping, args.task, args.adapter)
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1

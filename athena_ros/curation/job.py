@@ -73,9 +73,20 @@ class CurationOutcome:
 
 
 def checkpoint_id(checkpoint: Path) -> str:
-    """Content hash of a checkpoint directory's weights (first 16 hex digits of SHA-256)."""
-    weights = Path(checkpoint) / "weights.pt"
+    """Content hash of a checkpoint (first 16 hex digits of SHA-256): of ``weights.pt`` in our
+    checkpoint directories; of the file itself, or of every file of a directory without
+    ``weights.pt`` (names and bytes, sorted), for a plug-in's checkpoint."""
+    checkpoint = Path(checkpoint)
+    weights = checkpoint / "weights.pt"
     try:
+        if checkpoint.is_file():
+            return hashlib.sha256(checkpoint.read_bytes()).hexdigest()[:16]
+        if checkpoint.is_dir() and not weights.exists():
+            digest = hashlib.sha256()
+            for f in sorted(p for p in checkpoint.rglob("*") if p.is_file()):
+                digest.update(str(f.relative_to(checkpoint)).encode() + b"\0")
+                digest.update(hashlib.sha256(f.read_bytes()).digest())
+            return digest.hexdigest()[:16]
         return hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
     except OSError as exc:
         raise CurationError(
@@ -101,12 +112,16 @@ def curate(
     min_rollouts: int = 2,
     mapping: TopicMapping = ATHENA,
     task: str | None = None,
+    adapter: str | None = None,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
     rollouts are needed by the influence methods only. Bags recorded by other tools are read
-    through ``mapping``; ``task`` names the task of bags that carry none.
+    through ``mapping``; ``task`` names the task of bags that carry none. ``adapter`` names a
+    plug-in (``package.module:factory`` or an ``athena_ros.adapters`` entry point,
+    :mod:`athena_ros.influence.plugins`) that makes the influence adapter for ``checkpoint``;
+    without it the checkpoint is our flow-matching policy.
     """
     t0 = time.monotonic()
     check_request(method, ratio)
@@ -144,7 +159,7 @@ def curate(
                 f"{min_rollouts} needed; label them with `athena-ros label EPISODE_ID --success` "
                 "(or --failure) or on /athena/rollout_labels"
             )
-        scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg)
+        scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg, adapter)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled = []
@@ -181,9 +196,39 @@ def curate(
 
 def _influence_scores(
     checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
-    cfg: InfluenceConfig,
+    cfg: InfluenceConfig, plugin: str | None = None,
 ) -> np.ndarray:
     from athena_ros.influence.pipeline import compute_influence
+
+    adapter = _adapter(checkpoint, demos, rollouts, cfg, plugin)
+    mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
+    cfg = dataclasses.replace(cfg, mii=mii)
+    result = compute_influence(
+        adapter,
+        {e.episode_id: e for e in demos},
+        {e.episode_id: e for e in rollouts},
+        {e.episode_id: e.task for e in demos},
+        {e.episode_id: e.task for e in rollouts},
+        {e.episode_id: 1 if e.success else -1 for e in rollouts},
+        cfg,
+        checkpoint=checkpoint_id(checkpoint),
+    )
+    order = {eid: k for k, eid in enumerate(result.demo_ids)}
+    return np.array([result.scores.score[order[d.episode_id]] for d in demos])
+
+
+def _adapter(
+    checkpoint: Path, demos: list[Episode], rollouts: list[Episode], cfg: InfluenceConfig,
+    plugin: str | None,
+):
+    """The plug-in's adapter for ``checkpoint``, or ours after checking tasks and inputs."""
+    if plugin:
+        from athena_ros.influence.plugins import PluginError, load_adapter
+
+        try:
+            return load_adapter(plugin, checkpoint, cfg)
+        except PluginError as exc:
+            raise CurationError(str(exc)) from None
     from athena_ros.policy.adapter import FlowMatchingAdapter
     from athena_ros.policy.checkpoint import CheckpointError, load_policy
 
@@ -205,20 +250,7 @@ def _influence_scores(
                 f"checkpoint {checkpoint} expects {policy.config.obs_dim}-D observations, "
                 f"{episode.path} has {obs.shape[1]}"
             )
-    mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
-    cfg = dataclasses.replace(cfg, mii=mii)
-    result = compute_influence(
-        FlowMatchingAdapter(policy),
-        {e.episode_id: e for e in demos},
-        {e.episode_id: e for e in rollouts},
-        {e.episode_id: e.task for e in demos},
-        {e.episode_id: e.task for e in rollouts},
-        {e.episode_id: 1 if e.success else -1 for e in rollouts},
-        cfg,
-        checkpoint=checkpoint_id(checkpoint),
-    )
-    order = {eid: k for k, eid in enumerate(result.demo_ids)}
-    return np.array([result.scores.score[order[d.episode_id]] for d in demos])
+    return FlowMatchingAdapter(policy)
 
 
 def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) -> np.ndarray:

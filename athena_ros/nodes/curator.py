@@ -26,6 +26,7 @@ from athena_ros.curation.job import (
 )
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.plugins import PluginError, resolve_factory
 from athena_ros.nodes.common import LATCHED, Diagnostics, run
 
 
@@ -54,6 +55,13 @@ class Curator(Node):
         self.ratio = float(self.declare_parameter("ratio", 0.25).value)
         self.min_rollouts = int(self.declare_parameter("min_rollouts", 2).value)
         influence_config = self.declare_parameter("influence_config", "").value
+        self.adapter = self.declare_parameter("adapter", "").value or None
+        if self.adapter:  # a plug-in that cannot be found stops the node here, not at curation
+            try:
+                resolve_factory(self.adapter)
+            except PluginError as exc:
+                self.get_logger().fatal(f"parameter adapter: {exc}")
+                raise SystemExit(2) from None
         self.curate_on_start = bool(self.declare_parameter("curate_on_start", True).value)
         topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         self.config = (
@@ -68,6 +76,7 @@ class Curator(Node):
         self.get_logger().info(
             f"curator ready: dataset {self.bag_root / self.dataset}, checkpoint "
             f"{self.checkpoint}, method {self.method}, ratio {self.ratio}"
+            + (f", adapter {self.adapter}" if self.adapter else "")
         )
         if self.curate_on_start:
             if (self.bag_root / self.dataset).is_dir():
@@ -112,7 +121,7 @@ class Curator(Node):
         try:
             outcome = curate(
                 self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
-                self.min_rollouts,
+                self.min_rollouts, adapter=self.adapter,
             )
             report = write_report(outcome, self.bag_root / f"{dataset}_report")
         except (CurationError, ValueError, OSError, RuntimeError) as exc:

@@ -1,0 +1,217 @@
+"""Issue 13 item 7: bring your own policy. A diffusion policy with a Conv1d U-Net, written in
+the test suite (tests/plugins/diffusion_unet.py), is curated end to end through `--adapter`,
+an `athena_ros.adapters` entry point and the curator node's `adapter` parameter."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from athena_ros.cli import main as cli
+from athena_ros.episodes.mapping import load_mapping
+from athena_ros.episodes.reader import load_episodes
+from athena_ros.influence.plugins import GROUP, PluginError, load_adapter, registered
+from tests.plugins import diffusion_unet
+
+REPO = Path(__file__).resolve().parents[1]
+PLUGIN = "tests.plugins.diffusion_unet:make_adapter"
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> dict[str, Path]:
+    """Interbotix-layout bags from another tool, tagged; a U-Net trained on the demos by the
+    user's own script; a small influence config."""
+    root = tmp_path_factory.mktemp("byo")
+    bags = root / "lab_day4"
+    bags.mkdir()
+    script = REPO / "tests" / "scripts" / "write_interbotix_bags.py"
+    subprocess.run([sys.executable, str(script), str(bags), "7"], check=True, timeout=120)
+    eps = sorted(p for p in bags.iterdir() if p.is_dir())
+    assert cli(["tag", *map(str, eps[:4]), "--task", "transfer_cube"]) == 0
+    for path, label in zip(eps[4:], ("success", "failure", "success"), strict=True):
+        assert cli(["tag", str(path), "--task", "transfer_cube", "--kind", "rollout",
+                    "--label", label]) == 0
+    demos, bad = load_episodes(bags, kind="demo", mapping=load_mapping("interbotix_aloha"))
+    assert not bad and len(demos) == 4
+    ckpt = diffusion_unet.train(demos, root / "unet_ckpt", steps=40)
+    config = root / "influence.yaml"
+    config.write_text(yaml.safe_dump({
+        "projection": {"k_in": 6, "k_out": 6},
+        "featurize": {"num_draws": 2, "batch_size": 32},
+        "store": {"root": str(root / "features")},
+        "hessian": {"rank": 16, "oversampling": 4},
+    }))
+    return {"bags": bags, "ckpt": ckpt, "config": config, "root": root}
+
+
+def _curate(lab: dict[str, Path], adapter: str, out: Path, *extra: str) -> int:
+    return cli(["curate", "--bags", str(lab["bags"]), "--mapping", "interbotix_aloha",
+                "--checkpoint", str(lab["ckpt"]), "--adapter", adapter, "--method", "athena",
+                "--ratio", "0.25", "--config", str(lab["config"]), "--out", str(out), *extra])
+
+
+def test_plugin_policy_is_curated_end_to_end(lab, tmp_path: Path) -> None:
+    out = tmp_path / "athena.json"
+    assert _curate(lab, PLUGIN, out) == 0
+    result = json.loads(out.read_text())
+    assert result["rollouts_used"] == 3 and not result["skipped"]
+    assert result["tasks"] == {"transfer_cube": {"total": 4, "kept": 3}}
+    scores = np.array([d["score"] for d in result["demos"]])
+    assert np.isfinite(scores).all() and np.ptp(scores) > 0
+    # Deterministic: a second run with a fresh feature store gives the same scores.
+    cfg = yaml.safe_load(lab["config"].read_text())
+    cfg["store"]["root"] = str(tmp_path / "fresh_features")
+    fresh = tmp_path / "fresh.yaml"
+    fresh.write_text(yaml.safe_dump(cfg))
+    again = tmp_path / "again.json"
+    assert cli(["curate", "--bags", str(lab["bags"]), "--mapping", "interbotix_aloha",
+                "--checkpoint", str(lab["ckpt"]), "--adapter", PLUGIN, "--method", "athena",
+                "--ratio", "0.25", "--config", str(fresh), "--out", str(again)]) == 0
+    assert json.loads(again.read_text())["demos"] == result["demos"]
+    # The checkpoint id is the plug-in checkpoint's content hash (it has no weights.pt).
+    assert len(result["checkpoint_id"]) == 16
+
+
+def test_scores_are_the_plugin_models_influence(lab) -> None:
+    """The plug-in's scores change when its weights change: they come from its gradients."""
+    from athena_ros.curation.job import curate
+    from athena_ros.influence.config import InfluenceConfig
+
+    cfg = InfluenceConfig.from_yaml(lab["config"])
+    mapping = load_mapping("interbotix_aloha")
+    base = curate(lab["bags"], "athena", 0.25, lab["ckpt"], cfg, 2, mapping, adapter=PLUGIN)
+    other = diffusion_unet.train(
+        load_episodes(lab["bags"], kind="demo", mapping=mapping)[0],
+        lab["root"] / "unet_other", steps=40, seed=1)
+    moved = curate(lab["bags"], "athena", 0.25, other, cfg, 2, mapping, adapter=PLUGIN)
+    assert base.checkpoint_id != moved.checkpoint_id
+    assert [d.score for d in base.demos] != [d.score for d in moved.demos]
+
+
+def test_entry_point_names_the_plugin(lab, tmp_path: Path, monkeypatch) -> None:
+    """An installed distribution registers its factory in the athena_ros.adapters group."""
+    dist = tmp_path / "site" / "my_lab_policy-1.0.dist-info"
+    dist.mkdir(parents=True)
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: my-lab-policy\nVersion: 1.0\n")
+    (dist / "entry_points.txt").write_text(f"[{GROUP}]\ndiffusion_unet = {PLUGIN}\n")
+    monkeypatch.syspath_prepend(str(tmp_path / "site"))
+    assert registered()["diffusion_unet"] == PLUGIN
+    by_name, by_path = tmp_path / "name.json", tmp_path / "path.json"
+    assert _curate(lab, "diffusion_unet", by_name) == 0
+    assert _curate(lab, PLUGIN, by_path) == 0
+    assert json.loads(by_name.read_text())["demos"] == json.loads(by_path.read_text())["demos"]
+
+
+class NotAnAdapter:
+    model = None
+
+
+def no_model(checkpoint, config):
+    return NotAnAdapter()
+
+
+def broken_factory(checkpoint, config):
+    raise RuntimeError("weights do not fit this architecture")
+
+
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ("no_such_plugin", f"no entry point of that name in group {GROUP}"),
+        ("no_such_module.x:make", "cannot import no_such_module.x"),
+        ("tests.plugins.diffusion_unet:nothing", "has no attribute nothing"),
+        ("tests.plugins.diffusion_unet:WEIGHTS", "WEIGHTS is not callable"),
+        ("tests.test_adapter_plugins:no_model",
+         "lacks episode_samples, collate, training_loss, test_quantity, model"),
+        ("tests.test_adapter_plugins:broken_factory",
+         "could not load checkpoint .*RuntimeError: weights do not fit"),
+    ],
+)
+def test_bad_plugins_are_refused_naming_the_fix(lab, spec: str, message: str, tmp_path: Path,
+                                                capsys) -> None:
+    with pytest.raises(PluginError, match=message):
+        load_adapter(spec, lab["ckpt"], None)
+    assert _curate(lab, spec, tmp_path / "x.json") == 1
+    assert "athena-ros curate: adapter" in capsys.readouterr().out
+
+
+def test_plugin_checkpoint_that_is_not_there(lab, tmp_path: Path, capsys) -> None:
+    assert cli(["curate", "--bags", str(lab["bags"]), "--mapping", "interbotix_aloha",
+                "--checkpoint", str(tmp_path / "missing"), "--adapter", PLUGIN,
+                "--config", str(lab["config"])]) == 1
+    assert "cannot read" in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def own_layout(tmp_path_factory) -> dict[str, Path]:
+    """Demos and labeled rollouts in our own bag layout (the curator node's default)."""
+    from athena_ros.episodes import write_episode
+
+    root = tmp_path_factory.mktemp("byo_node")
+    rng = np.random.default_rng(3)
+    for k in range(6):
+        kind = "demo" if k < 4 else "rollout"
+        qpos = np.cumsum(rng.normal(scale=0.02, size=(31 + 4 * k, 14)), axis=0)
+        write_episode(root / "bags", "lab", f"{kind}-{k}", kind=kind, task="transfer_cube",
+                      qpos=qpos, qvel=np.gradient(qpos, axis=0), actions=qpos[1:],
+                      success=None if kind == "demo" else bool(k % 2))
+    demos, _ = load_episodes(root / "bags" / "lab", kind="demo")
+    ckpt = diffusion_unet.train(demos, root / "unet_ckpt", steps=30)
+    config = root / "influence.yaml"
+    config.write_text(yaml.safe_dump({
+        "projection": {"k_in": 6, "k_out": 6}, "featurize": {"num_draws": 2},
+        "store": {"root": str(root / "features")}, "hessian": {"rank": 8, "oversampling": 4},
+    }))
+    return {"bags": root / "bags" / "lab", "ckpt": ckpt, "config": config}
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_curator_node_adapter_parameter_matches_the_cli(own_layout, tmp_path: Path,
+                                                        monkeypatch) -> None:
+    pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+    import rclpy
+    from athena_msgs.msg import CurationResult
+    from rclpy.executors import SingleThreadedExecutor
+
+    from athena_ros.nodes.common import LATCHED
+    from tests.nodes_harness import NodeProcess, wait_for
+    from tests.rosgraph import ros_context
+
+    bags, ckpt, config = own_layout["bags"], own_layout["ckpt"], own_layout["config"]
+    out = tmp_path / "offline.json"
+    assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--adapter", PLUGIN,
+                "--ratio", "0.25", "--config", str(config), "--out", str(out)]) == 0
+    offline = json.loads(out.read_text())
+    monkeypatch.setenv("PYTHONPATH", str(REPO))  # where the user's plug-in module lives
+    params = {"bag_root": str(bags.parent), "dataset": bags.name, "checkpoint": str(ckpt),
+              "method": "athena", "ratio": 0.25, "influence_config": str(config)}
+    bad = NodeProcess("curator", tmp_path, {**params, "adapter": "no_such_plugin"})
+    assert bad.proc.wait(timeout=60) != 0
+    assert "parameter adapter: adapter 'no_such_plugin'" in bad.output()
+    bad.stop()
+    curator = NodeProcess("curator", tmp_path, {**params, "adapter": PLUGIN})
+    try:
+        with ros_context() as context:
+            node = rclpy.create_node("listener", context=context)
+            received: list[CurationResult] = []
+            node.create_subscription(CurationResult, "/athena/retained_demos", received.append,
+                                     LATCHED)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            wait_for(executor, lambda: bool(received), "CurationResult", 300, [curator])
+            executor.shutdown()
+    finally:
+        curator.stop()
+    live = received[0]
+    assert live.checkpoint_id == offline["checkpoint_id"] and live.rollouts_used == 2
+    by_id = {d["episode_id"]: d["score"] for d in offline["demos"]}
+    assert sorted(by_id) == sorted(d.episode_id for d in live.demos)
+    for d in live.demos:
+        assert d.score == pytest.approx(by_id[d.episode_id], rel=1e-6)
