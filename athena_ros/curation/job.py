@@ -1,5 +1,5 @@
 """One curation job over a dataset of episode bags: the core that the curator node and
-``athena-ros curate`` share (DESIGN.md section 1).
+``athena-ros curate`` share.
 
 Demos and labeled rollouts are read from ``<bags>``; ``athena`` (MII, Prop. 4.1) and
 ``global`` (Eq. 2, no MII) score demos with the influence engine against the rollouts' labels

@@ -1,4 +1,4 @@
-"""Episode facts stored in the bag's ``custom_data`` (DESIGN.md section 5).
+"""Episode facts stored in the bag's ``custom_data`` (README "Curating your own robot's bags").
 
 rosbag2 ``custom_data`` is a string -> string map, so every value is a string; structured
 values (label history, simulator ground truth) are JSON. Keys:

@@ -1,4 +1,7 @@
-"""Topic names, message types, joint names and QoS of an episode bag (DESIGN.md section 4)."""
+"""Topic names, message types, joint names and QoS of an episode bag (README "The loop").
+
+Every name here is a default; the nodes take each topic as a parameter.
+"""
 
 from __future__ import annotations
 

@@ -1,4 +1,7 @@
-"""The policy-agnostic view the influence engine has of a policy (DESIGN.md section 3).
+"""The policy-agnostic view the influence engine has of a policy.
+
+Our flow-matching policy is one adapter (``athena_ros.policy.adapter``); a team's own torch
+policy plugs in beside it through :mod:`athena_ros.influence.plugins` (``--adapter``).
 
 A policy plugs in by implementing ``InfluenceAdapter``. The engine draws the Monte-Carlo
 noise of App. A.1 itself (``draw_noise``): ``tau ~ U(0, 1)`` and ``eps ~ N(0, I)``, seeded per

@@ -1,6 +1,8 @@
 """End to end: demos and labeled rollouts -> features -> Hessian stage -> S[j, i] -> scores.
 
-The one call the curator node and ``athena-ros curate`` need (DESIGN.md section 1).
+The one call the curator node and ``athena-ros curate`` need: per-sample Kronecker features
+(Eq. 5), the Hessian stage (Eq. 3 dense or Eq. 6 RTA), episode scores ``S[j, i]`` and the
+performance influence or MII (Eq. 2, Prop. 4.1).
 """
 
 from __future__ import annotations

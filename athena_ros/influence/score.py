@@ -1,7 +1,7 @@
 """Episode-level influence ``S[j, i]`` and performance influence (Eq. 2).
 
 The RTA/dense score is bilinear in (phi_te, phi_tr), so the sum over timestep pairs of
-rollout j and demo i collapses onto per-episode summed features (DESIGN.md section 2)::
+rollout j and demo i collapses onto per-episode summed features::
 
     S[j, i] = sum_{z^ in tau_j} sum_{z in xi_i} psi(z^, z) = Phi_j^T M Phi_i,
 

@@ -4,7 +4,7 @@ The PyPI ``ros-jazzy-*`` message wheels ship ``share/*/cmake/*__rosidl_generator
 files that name the wheel builder's include directories
 (``/opt/python/cp311-cp311/include/python3.11`` and its numpy include). Building any interface
 package against them (athena_msgs) fails until they name this interpreter's ``sysconfig``
-include and ``numpy.get_include()`` (DESIGN.md section 6). Idempotent; run again after any
+include and ``numpy.get_include()`` (README "Stack notes"). Idempotent; run again after any
 reinstall of message wheels.
 
 Usage: python fix_cmake_exports.py PREFIX
