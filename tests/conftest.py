@@ -1,9 +1,9 @@
 """Test-session environment: a localhost-only DDS graph on a domain of its own.
 
 Set before anything imports rclpy (README "Stack notes": DDS discovery multicasts on the
-network by default): ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST keeps discovery on loopback, ROS_DOMAIN_ID is unique per test session (derived from the pid, so
-two sessions on one machine do not see each other), ROS_LOG_DIR lives in the build tree, and the
-venv is the ament prefix.
+network by default): ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST keeps discovery on loopback,
+ROS_DOMAIN_ID is unique per test session (derived from the pid, so two sessions on one machine
+do not see each other), ROS_LOG_DIR lives in the build tree, and the venv is the ament prefix.
 """
 
 from __future__ import annotations
