@@ -14,18 +14,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bags", type=Path, required=True,
                         help="dataset directory: one rosbag2 episode directory per episode")
     parser.add_argument("--checkpoint", type=Path,
-                        help="policy checkpoint directory (needed by athena and global)")
+                        help="policy checkpoint directory (needed by athena, global, cupid and "
+                        "demo_score)")
     parser.add_argument("--ratio", type=float, default=0.25,
                         help="filtering ratio rho: fraction of demos REMOVED, in [0, 1)")
     parser.add_argument("--method", choices=METHODS, default="athena",
-                        help="athena (MII), global (no MII) or an App. B.3 baseline")
+                        help="athena (MII), global (no MII), cupid (per-task influence), "
+                        "demo_score (rollout-state classifier) or an App. B.3 baseline")
     parser.add_argument("--config", type=Path, default=None,
                         help="influence config YAML (default: config/influence.yaml if present)")
     parser.add_argument("--min-rollouts", type=int, default=2,
                         help="refuse influence curation with fewer labeled rollouts")
-    parser.add_argument("--mapping", type=Path, default=None,
-                        help="topic mapping YAML for bags recorded by other tools, e.g. "
-                        "config/mappings/interbotix_aloha.yaml (default: our own topics)")
+    parser.add_argument("--mapping", default=None,
+                        help="topic mapping for bags recorded by other tools: an installed "
+                        "mapping's name (interbotix_aloha) or a YAML file (default: our topics)")
+    parser.add_argument("--adapter", default=None, metavar="MODULE:FACTORY",
+                        help="your own policy: a plug-in `package.module:factory` or the name "
+                        "of an `athena_ros.adapters` entry point; factory(checkpoint, config) "
+                        "returns the InfluenceAdapter for --checkpoint (default: our policy)")
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
     parser.add_argument("--out", type=Path, default=None,
@@ -43,7 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from athena_ros.curation.job import CurationError, curate, write_report
     from athena_ros.curation.job import report_dir as default_report_dir
-    from athena_ros.episodes.mapping import ATHENA, TopicMapping
+    from athena_ros.episodes.mapping import load_mapping
     from athena_ros.influence.config import InfluenceConfig
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -53,9 +59,10 @@ def run(args: argparse.Namespace) -> int:
     as_file = args.out is not None and args.out.suffix == ".json"
     report_dir = (args.out.parent if as_file else args.out) or default_report_dir(args.bags)
     try:
-        mapping = TopicMapping.from_yaml(args.mapping) if args.mapping else ATHENA
+        mapping = load_mapping(args.mapping)
         outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
-                         args.min_rollouts, mapping, args.task, report_dir, args.cache_dir)
+                         args.min_rollouts, mapping, args.task, args.adapter,
+                         report=report_dir, cache_dir=args.cache_dir)
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1

@@ -1,15 +1,19 @@
 """One curation job over a dataset of episode bags: the core that the curator node and
-``athena-ros curate`` share (DESIGN.md section 1).
+``athena-ros curate`` share.
 
 Demos and labeled rollouts are read from ``<bags>``; ``athena`` (MII, Prop. 4.1) and
 ``global`` (Eq. 2, no MII) score demos with the influence engine against the rollouts' labels
-(R = +1 success, -1 failure); ``random``, ``oracle``, ``tss`` and ``distillation`` are the
-App. B.3 baselines on the demos' actions. The top ``(1 - ratio)`` demos are kept.
+(R = +1 success, -1 failure); ``cupid`` is CUPID-style per-task influence (own task's rollouts
+only, no rank normalization, the rollouts' loss on their executed chunks as test quantity);
+``demo_score`` is Demo-SCORE's rollout-state classifier (``curation.demo_score``); ``random``,
+``oracle``, ``tss`` and ``distillation`` are the App. B.3 baselines on the demos' actions. The
+top ``(1 - ratio)`` demos are kept.
 
 One bad episode never aborts a job: an episode that cannot be read or scored is listed in
-``skipped`` with its path and the reason, and the job fails only when too little is left.
-Features are cached under the report directory (``<bags>_report/features`` unless told
-otherwise), keyed by each episode's content, so a changed episode is featurized again.
+``skipped`` with its path and the reason (``curation.usable``), and the job fails only when too
+little is left. Features are cached under the report directory (``<bags>_report/features``
+unless told otherwise), keyed by each episode's content, so a changed episode is featurized
+again.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import numpy as np
 
 from athena_ros.curation import baselines
 from athena_ros.curation.select import select
+from athena_ros.curation.usable import CurationError, enough_rollouts, observable, usable
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
@@ -35,12 +40,9 @@ from athena_ros.influence.config import InfluenceConfig
 
 log = logging.getLogger(__name__)
 
-INFLUENCE_METHODS = {"athena": "mii", "global": "global"}
-METHODS = ("athena", "global", "random", "oracle", "tss", "distillation")
-
-
-class CurationError(ValueError):
-    """A curation request that cannot run; the message names the file and the fix."""
+INFLUENCE_METHODS = {"athena": "mii", "global": "global", "cupid": "local"}
+ROLLOUT_METHODS = (*INFLUENCE_METHODS, "demo_score")  # need a checkpoint's labeled rollouts
+METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation")
 
 
 @dataclass
@@ -80,9 +82,20 @@ class CurationOutcome:
 
 
 def checkpoint_id(checkpoint: Path) -> str:
-    """Content hash of a checkpoint directory's weights (first 16 hex digits of SHA-256)."""
-    weights = Path(checkpoint) / "weights.pt"
+    """Content hash of a checkpoint (first 16 hex digits of SHA-256): of ``weights.pt`` in our
+    checkpoint directories; of the file itself, or of every file of a directory without
+    ``weights.pt`` (names and bytes, sorted), for a plug-in's checkpoint."""
+    checkpoint = Path(checkpoint)
+    weights = checkpoint / "weights.pt"
     try:
+        if checkpoint.is_file():
+            return hashlib.sha256(checkpoint.read_bytes()).hexdigest()[:16]
+        if checkpoint.is_dir() and not weights.exists():
+            digest = hashlib.sha256()
+            for f in sorted(p for p in checkpoint.rglob("*") if p.is_file()):
+                digest.update(str(f.relative_to(checkpoint)).encode() + b"\0")
+                digest.update(hashlib.sha256(f.read_bytes()).digest())
+            return digest.hexdigest()[:16]
         return hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
     except OSError as exc:
         raise CurationError(
@@ -110,9 +123,7 @@ def feature_cache(cfg: InfluenceConfig, report: Path, cache_dir: Path | str | No
     the report directory), else ``<report>/features``; never the working directory."""
     if cache_dir is not None:
         return Path(cache_dir)
-    if cfg.store.root:
-        return report / cfg.store.root
-    return report / "features"
+    return report / (cfg.store.root or "features")
 
 
 def curate(
@@ -124,6 +135,8 @@ def curate(
     min_rollouts: int = 2,
     mapping: TopicMapping = ATHENA,
     task: str | None = None,
+    adapter: str | None = None,
+    loaded: tuple[list[Episode], list[Any]] | None = None,
     report: Path | str | None = None,
     cache_dir: Path | str | None = None,
 ) -> CurationOutcome:
@@ -131,8 +144,13 @@ def curate(
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
     rollouts are needed by the influence methods only. Bags recorded by other tools are read
-    through ``mapping``; ``task`` names the task of bags that carry none. Features are cached
-    in :func:`feature_cache` of ``report`` (default :func:`report_dir`) and ``cache_dir``.
+    through ``mapping``; ``task`` names the task of bags that carry none. ``adapter`` names a
+    plug-in (``package.module:factory`` or an ``athena_ros.adapters`` entry point,
+    :mod:`athena_ros.influence.plugins`) that makes the influence adapter for ``checkpoint``;
+    without it the checkpoint is our flow-matching policy. ``loaded``: the
+    ``load_episodes(bags, ...)`` result when the caller already read it (several methods).
+    Features are cached in :func:`feature_cache` of ``report`` (default :func:`report_dir`)
+    and ``cache_dir``.
     """
     t0 = time.monotonic()
     check_request(method, ratio)
@@ -141,7 +159,7 @@ def curate(
     cache = feature_cache(cfg, Path(report) if report else report_dir(bags), cache_dir)
     cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, root=str(cache)))
     try:
-        episodes, bad = load_episodes(bags, mapping=mapping, task=task)
+        episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task)
     except EpisodeError as exc:
         raise CurationError(str(exc)) from None
     skipped = [str(b.error) for b in bad]
@@ -161,22 +179,28 @@ def curate(
             f"{bags}: {len(untasked)} demos name no task (e.g. {untasked[0]}); bags recorded by "
             "other tools need --task TASK"
         )
-    if method in INFLUENCE_METHODS:
-        if checkpoint is None:
+    if method in ROLLOUT_METHODS:
+        if checkpoint is None and method in INFLUENCE_METHODS:
             raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
-        ckpt_id = checkpoint_id(Path(checkpoint))
+        ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         rollouts = [e for e in episodes if e.kind == F.KIND_ROLLOUT]
         labeled = [e for e in rollouts if e.success is not None]
         log.info("%d of %d rollouts are labeled", len(labeled), len(rollouts))
-        _enough_rollouts(bags, labeled, rollouts, min_rollouts)
-        policy = _load_policy(Path(checkpoint))
-        demos, labeled = (_usable(policy, Path(checkpoint), group, skipped)
-                          for group in (demos, labeled))
+        enough_rollouts(bags, labeled, rollouts, min_rollouts)
+        featurized = 0
+        if method == "demo_score":
+            demos, labeled = observable(demos, skipped), observable(labeled, skipped)
+        else:
+            model, demos, labeled = _adapter(Path(checkpoint), demos, labeled, cfg, adapter,
+                                             skipped)
         if not demos:
             raise CurationError(f"{bags}: no usable demos left: {'; '.join(skipped[-3:])}")
-        _enough_rollouts(bags, labeled, rollouts, min_rollouts, skipped)
-        scores, demos, labeled, featurized = _influence_scores(
-            policy, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts)
+        enough_rollouts(bags, labeled, rollouts, min_rollouts, skipped)
+        if method == "demo_score":
+            scores = _demo_score(demos, labeled, cfg)
+        else:
+            scores, demos, labeled, featurized = _influence_scores(
+                model, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled, featurized = [], 0
@@ -213,71 +237,22 @@ def curate(
     return outcome
 
 
-def _enough_rollouts(bags: Path, labeled: list[Episode], rollouts: list[Episode],
-                     min_rollouts: int, skipped: list[str] | None = None) -> None:
-    if len(labeled) < min_rollouts:
-        why = f" usable ({len(skipped)} episodes skipped: {skipped[-1]})" if skipped else ""
-        raise CurationError(
-            f"{bags}: {len(labeled)} of {len(rollouts)} rollouts are labeled{why}, at least "
-            f"{min_rollouts} needed; label them with `athena-ros label EPISODE_ID --success` "
-            "(or --failure) or on /athena/rollout_labels"
-        )
-
-
-def _load_policy(checkpoint: Path):
-    from athena_ros.policy.checkpoint import CheckpointError, load_policy
-
-    try:
-        return load_policy(checkpoint)
-    except (CheckpointError, OSError) as exc:
-        raise CurationError(f"checkpoint {checkpoint}: {exc}") from None
-
-
-def _usable(policy, checkpoint: Path, episodes: list[Episode], skipped: list[str]
-            ) -> list[Episode]:
-    """The episodes the policy can score; the others are added to ``skipped`` with why.
-
-    All episodes of a task the checkpoint was not trained on refuse the job (wrong checkpoint).
-    """
-    known = set(policy.config.tasks)
-    unknown = sorted({e.task for e in episodes} - known)
-    if unknown and not any(e.task in known for e in episodes):
-        raise CurationError(
-            f"checkpoint {checkpoint} was trained on tasks {sorted(known)}, the bags have "
-            f"{unknown}; train a checkpoint on this dataset (`athena-ros train --bags ...`)"
-        )
-    out = []
-    for e in episodes:
-        try:
-            if e.task not in known:
-                raise ValueError(f"task {e.task!r} is not one of the checkpoint's {sorted(known)}")
-            dim = e.observations().shape[1]
-            if dim != policy.config.obs_dim:
-                raise ValueError(f"{dim}-D observations, the checkpoint expects "
-                                 f"{policy.config.obs_dim}")
-        except (EpisodeError, ValueError) as exc:
-            reason = f"{e.path}: {exc}" if str(e.path) not in str(exc) else str(exc)
-            log.warning("skipping %s", reason)
-            skipped.append(reason)
-            continue
-        out.append(e)
-    return out
-
-
 def _influence_scores(
-    policy, checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
+    adapter: Any, checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
     cfg: InfluenceConfig, skipped: list[str], min_rollouts: int,
 ) -> tuple[np.ndarray, list[Episode], list[Episode], int]:
     """Scores of the demos that could be featurized, those demos and rollouts, and how many
     episodes were featurized (not found in the feature cache)."""
     from athena_ros.influence.pipeline import compute_influence
-    from athena_ros.policy.adapter import FlowMatchingAdapter
 
     mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
     cfg = dataclasses.replace(cfg, mii=mii)
+    if method == "cupid":
+        cfg = dataclasses.replace(
+            cfg, featurize=dataclasses.replace(cfg.featurize, test_quantity="rollout_loss"))
     try:
         result = compute_influence(
-            FlowMatchingAdapter(policy),
+            adapter,
             {e.episode_id: e for e in demos},
             {e.episode_id: e for e in rollouts},
             {e.episode_id: e.task for e in demos},
@@ -294,11 +269,64 @@ def _influence_scores(
         skipped.append(f"{paths[eid]}: {reason}")
         log.warning("skipping %s", skipped[-1])
     order = {eid: k for k, eid in enumerate(result.demo_ids)}
-    demos = [d for d in demos if d.episode_id in order]
     used = set(result.rollout_ids)
+    demos = [d for d in demos if d.episode_id in order]
     rollouts = [r for r in rollouts if r.episode_id in used]
     scores = np.array([result.scores.score[order[d.episode_id]] for d in demos])
     return scores, demos, rollouts, result.featurized
+
+
+def _adapter(
+    checkpoint: Path, demos: list[Episode], rollouts: list[Episode], cfg: InfluenceConfig,
+    plugin: str | None, skipped: list[str],
+) -> tuple[Any, list[Episode], list[Episode]]:
+    """The plug-in's adapter for ``checkpoint``, or ours, with the demos and rollouts it can
+    score (:func:`usable`; a plug-in's failures are skipped at featurization)."""
+    if plugin:
+        from athena_ros.influence.plugins import PluginError, load_adapter
+
+        try:
+            return load_adapter(plugin, checkpoint, cfg), demos, rollouts
+        except PluginError as exc:
+            raise CurationError(str(exc)) from None
+    from athena_ros.policy.adapter import FlowMatchingAdapter
+    from athena_ros.policy.checkpoint import CheckpointError, load_policy
+
+    try:
+        policy = load_policy(checkpoint)
+    except (CheckpointError, OSError) as exc:
+        raise CurationError(f"checkpoint {checkpoint}: {exc}") from None
+    demos = usable(policy, checkpoint, demos, skipped)
+    rollouts = usable(policy, checkpoint, rollouts, skipped)
+    return FlowMatchingAdapter(policy), demos, rollouts
+
+
+def _demo_score(demos: list[Episode], rollouts: list[Episode], cfg: InfluenceConfig
+                ) -> np.ndarray:
+    """Demo-SCORE over states ``[observation, task one-hot]`` of the labeled rollouts."""
+    from athena_ros.curation.demo_score import DemoScoreSettings, demo_score
+
+    tasks = sorted({e.task for e in demos + rollouts})
+
+    def states(e: Episode) -> np.ndarray:
+        obs = e.observations()
+        onehot = np.zeros((len(obs), len(tasks)))
+        onehot[:, tasks.index(e.task)] = 1.0
+        return np.concatenate([obs, onehot], axis=1)
+
+    c = cfg.curation
+    settings = DemoScoreSettings(hidden=c.demo_score_hidden, epochs=c.demo_score_epochs,
+                                 folds=c.demo_score_folds, lr=c.demo_score_lr,
+                                 weight_decay=c.demo_score_weight_decay, seed=c.seed)
+    result = demo_score([states(e) for e in rollouts], [bool(e.success) for e in rollouts],
+                        [states(d) for d in demos], settings)
+    if result.epochs == 0:
+        log.warning("demo_score: the rollouts are all %s; every demo scores the same",
+                    "successes" if rollouts[0].success else "failures")
+    else:
+        log.info("demo_score: classifier trained for %d epochs (chosen by %d-fold CV)",
+                 result.epochs, c.demo_score_folds)
+    return result.scores
 
 
 def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) -> np.ndarray:

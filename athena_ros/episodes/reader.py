@@ -26,6 +26,7 @@ import numpy as np
 from rosbags.highlevel import AnyReader
 
 from athena_ros.episodes import facts as F
+from athena_ros.episodes import hdf5
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import NAME_RE, validate_name
 from athena_ros.episodes.labels import read_metadata
@@ -71,6 +72,7 @@ class Episode:
             h.update(f"{a.dtype}{a.shape}".encode())
             h.update(a.tobytes())
         return h.hexdigest()
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (T, H, W, 3) uint8
 
     @property
     def length(self) -> int:
@@ -127,6 +129,11 @@ def read_episode(
     an unreadable or truncated bag, a missing topic or an episode without samples.
     """
     path = Path(path)
+    if hdf5.is_hdf5_episode(path):
+        episode = Episode(**hdf5.read_hdf5(path, task))
+        for name in ("qpos", "qvel", "actions", "object_pose"):
+            _check_finite(getattr(episode, name), name, episode.episode_id, path)
+        return episode
     meta = _metadata(path)
     custom = _facts(meta, path)
     episode_id = custom.get(F.KEY_EPISODE_ID, path.name)
@@ -231,11 +238,15 @@ def _check_finite(a: np.ndarray | None, name: str, episode_id: str, path: Path) 
 
 
 def _info(path: Path, verify: bool) -> EpisodeInfo:
-    name = path.name
+    name = path.stem if hdf5.is_hdf5_episode(path) else path.name
     if not NAME_RE.fullmatch(name) or ".." in name:
         return EpisodeInfo(name, path, error=f"{path}: not a valid episode id")
     try:
-        custom = _facts(_metadata(path), path)
+        if hdf5.is_hdf5_episode(path):
+            custom = {F.KEY_LENGTH: str(hdf5.hdf5_length(path)),
+                      **F.check_facts(hdf5.read_sidecar(path), str(path))}
+        else:
+            custom = _facts(_metadata(path), path)
         length = int(custom[F.KEY_LENGTH]) if F.KEY_LENGTH in custom else None
         if verify:
             length = read_episode(path).length
@@ -264,9 +275,10 @@ def list_episodes(dataset_dir: Path | str, verify: bool = False) -> list[Episode
     if not root.is_dir():
         raise EpisodeError(f"{root}: dataset directory does not exist")
     # Hidden directories (``.incomplete/`` of the recorder's crash recovery) are not episodes.
+    # ALOHA/ACT ``episode_N.hdf5`` files are episodes too (athena_ros.episodes.hdf5).
     infos = [
         _info(p, verify) for p in sorted(root.iterdir())
-        if p.is_dir() and not p.name.startswith(".")
+        if (p.is_dir() or hdf5.is_hdf5_episode(p)) and not p.name.startswith(".")
     ]
     seen: dict[str, Path] = {}
     for info in infos:

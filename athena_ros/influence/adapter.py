@@ -1,8 +1,15 @@
-"""The policy-agnostic view the influence engine has of a policy (DESIGN.md section 3).
+"""The policy-agnostic view the influence engine has of a policy.
+
+Our flow-matching policy is one adapter (``athena_ros.policy.adapter``); a team's own torch
+policy plugs in beside it through :mod:`athena_ros.influence.plugins` (``--adapter``).
 
 A policy plugs in by implementing ``InfluenceAdapter``. The engine draws the Monte-Carlo
 noise of App. A.1 itself (``draw_noise``): ``tau ~ U(0, 1)`` and ``eps ~ N(0, I)``, seeded per
 sample from ``(seed, crc32(sample_id))``, so a sample's feature never depends on its batch.
+
+Test quantity of the rollouts (``FeaturizeConfig.test_quantity``): ``square_flow`` uses
+``test_quantity``; ``rollout_loss`` uses ``training_loss`` on the rollout's own samples, whose
+chunks are the actions the policy executed (CUPID's loss on the actions taken).
 
 Contract for the featurizer's hooks (``featurize.KroneckerFeaturizer``):
 

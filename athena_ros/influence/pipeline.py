@@ -1,6 +1,8 @@
 """End to end: demos and labeled rollouts -> features -> Hessian stage -> S[j, i] -> scores.
 
-The one call the curator node and ``athena-ros curate`` need (DESIGN.md section 1).
+The one call the curator node and ``athena-ros curate`` need: per-sample Kronecker features
+(Eq. 5), the Hessian stage (Eq. 3 dense or Eq. 6 RTA), episode scores ``S[j, i]`` and the
+performance influence or MII (Eq. 2, Prop. 4.1).
 """
 
 from __future__ import annotations
@@ -62,13 +64,18 @@ def compute_influence(
         return FeatureStore(cfg.store.root, ckpt, objective, cfg.projection, cfg.featurize,
                             featurizer.feature_dim, versions)
 
-    train, test = store("training_loss", demos), store("test_quantity", rollouts)
+    # rollout_loss: the rollouts' own flow-matching loss on the chunks they executed, i.e. the
+    # training objective evaluated on rollout samples (its own store key).
+    rollout_loss = cfg.featurize.test_quantity == "rollout_loss"
+    train = store("training_loss", demos)
+    test = store("rollout_loss" if rollout_loss else "test_quantity", rollouts)
     skipped: dict[str, str] = {}
     done: list[str] = []
     demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer,
                                   cfg.featurize, skipped, done)
-    rollout_ids = featurize_episodes(adapter, rollouts, "test_quantity", test, featurizer,
-                                     cfg.featurize, skipped, done)
+    rollout_ids = featurize_episodes(adapter, rollouts,
+                                     "training_loss" if rollout_loss else "test_quantity", test,
+                                     featurizer, cfg.featurize, skipped, done)
     if not demo_ids or len(rollout_ids) < min_rollouts:
         raise ValueError(
             f"{len(demo_ids)} demos and {len(rollout_ids)} rollouts could be featurized "

@@ -1,0 +1,74 @@
+"""Which episodes a curation can use: the others become named skips, never an abort."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+from athena_ros.episodes.errors import EpisodeError
+from athena_ros.episodes.reader import Episode
+
+log = logging.getLogger(__name__)
+
+
+class CurationError(ValueError):
+    """A curation request that cannot run; the message names the file and the fix."""
+
+
+def skip(episode: Episode, exc: Exception, skipped: list[str]) -> None:
+    """Record (and log) why ``episode`` is left out: its path and the reason."""
+    reason = str(exc) if str(episode.path) in str(exc) else f"{episode.path}: {exc}"
+    log.warning("skipping %s", reason)
+    skipped.append(reason)
+
+
+def enough_rollouts(bags: Path, labeled: list[Episode], rollouts: list[Episode],
+                    min_rollouts: int, skipped: list[str] | None = None) -> None:
+    """Refuse fewer than ``min_rollouts`` labeled rollouts, saying why and how to fix it."""
+    if len(labeled) < min_rollouts:
+        why = f" usable ({len(skipped)} episodes skipped: {skipped[-1]})" if skipped else ""
+        raise CurationError(
+            f"{bags}: {len(labeled)} of {len(rollouts)} rollouts are labeled{why}, at least "
+            f"{min_rollouts} needed; label them with `athena-ros label EPISODE_ID --success` "
+            "(or --failure) or on /athena/rollout_labels"
+        )
+
+
+def observable(episodes: list[Episode], skipped: list[str]) -> list[Episode]:
+    """The episodes with a state observation (:meth:`Episode.observations`)."""
+    out = []
+    for e in episodes:
+        try:
+            e.observations()
+        except EpisodeError as exc:
+            skip(e, exc, skipped)
+            continue
+        out.append(e)
+    return out
+
+
+def usable(policy: Any, checkpoint: Path, episodes: list[Episode], skipped: list[str]
+           ) -> list[Episode]:
+    """The episodes our policy can score (its tasks, its observation size); the others are
+    added to ``skipped``. When no episode has a task of the checkpoint, the checkpoint is the
+    wrong one and the job is refused."""
+    known = set(policy.config.tasks)
+    unknown = sorted({e.task for e in episodes} - known)
+    if unknown and not any(e.task in known for e in episodes):
+        raise CurationError(
+            f"checkpoint {checkpoint} was trained on tasks {sorted(known)}, the bags have "
+            f"{unknown}; train a checkpoint on this dataset (`athena-ros train --bags ...`)"
+        )
+    out = []
+    for e in observable(episodes, skipped):
+        dim = e.observations().shape[1]
+        if e.task not in known:
+            skip(e, ValueError(f"task {e.task!r} is not one of the checkpoint's "
+                               f"{sorted(known)}"), skipped)
+        elif dim != policy.config.obs_dim:
+            skip(e, ValueError(f"{dim}-D observations, checkpoint {checkpoint} expects "
+                               f"{policy.config.obs_dim}-D"), skipped)
+        else:
+            out.append(e)
+    return out
