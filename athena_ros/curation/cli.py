@@ -28,6 +28,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "config/mappings/interbotix_aloha.yaml (default: our own topics)")
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
+    parser.add_argument("--exclude-flagged", action="store_true",
+                        help="leave out demos the recorder flagged (lost /action messages, "
+                             "incomplete recording)")
     parser.add_argument("--out", type=Path, default=None,
                         help="result JSON (default: <bags>_report/curation_<method>.json)")
     parser.add_argument("--publish", action="store_true",
@@ -46,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         mapping = TopicMapping.from_yaml(args.mapping) if args.mapping else ATHENA
         outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
-                         args.min_rollouts, mapping, args.task)
+                         args.min_rollouts, mapping, args.task,
+                         getattr(args, "exclude_flagged", False))
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1

@@ -101,8 +101,12 @@ def curate(
     min_rollouts: int = 2,
     mapping: TopicMapping = ATHENA,
     task: str | None = None,
+    exclude_flagged: bool = False,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
+
+    ``exclude_flagged`` leaves out demos the recorder flagged (lost ``/action`` messages, an
+    incomplete recording); they are listed in ``skipped``.
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
     rollouts are needed by the influence methods only. Bags recorded by other tools are read
@@ -120,6 +124,9 @@ def curate(
     for reason in skipped:
         log.warning("skipping %s", reason)
     demos = [e for e in episodes if e.kind == F.KIND_DEMO]
+    if exclude_flagged:
+        skipped += [f"{d.path}: flagged ({d.flagged})" for d in demos if d.flagged]
+        demos = [d for d in demos if not d.flagged]
     if not demos:
         raise CurationError(
             f"{bags}: no readable demo episodes ({len(episodes)} episodes, {len(bad)} unreadable);"

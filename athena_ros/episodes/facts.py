@@ -9,6 +9,8 @@ values (label history, simulator ground truth) are JSON. Keys:
   ``athena.label_source`` (operator | auto), ``athena.label_history`` (JSON list)
 - ``athena.sim_ground_truth``: JSON written by the simulator (defect kind, seed, ...);
   curation never reads it, only evaluation of curation does.
+- ``athena.lost.<topic>``: messages of the topic the recorder lost (never received, dropped,
+  not written); ``athena.incomplete``: the recording ended by a crash or a write error.
 """
 
 from __future__ import annotations
@@ -22,6 +24,22 @@ KEY_LABEL = "athena.label"
 KEY_LABEL_SOURCE = "athena.label_source"
 KEY_LABEL_HISTORY = "athena.label_history"
 KEY_SIM_GROUND_TRUTH = "athena.sim_ground_truth"
+
+KEY_LOST_ACTION = "athena.lost./action"
+KEY_INCOMPLETE = "athena.incomplete"
+
+
+def flag_reason(custom_data: dict[str, str]) -> str | None:
+    """Why an episode is flagged (``/action`` messages lost, recording cut short), or None."""
+    try:
+        lost = int(custom_data.get(KEY_LOST_ACTION, "0"))
+    except ValueError:
+        return f"unreadable {KEY_LOST_ACTION}"
+    reasons = [f"{lost} /action messages lost"] if lost else []
+    if custom_data.get(KEY_INCOMPLETE) == "true":
+        reasons.append("incomplete recording")
+    return "; ".join(reasons) or None
+
 
 KIND_DEMO = "demo"
 KIND_ROLLOUT = "rollout"

@@ -64,6 +64,11 @@ class Episode:
         return None if self.label is None else self.label == F.LABEL_SUCCESS
 
     @property
+    def flagged(self) -> str | None:
+        """Why the recording is suspect (lost ``/action`` messages, incomplete), or None."""
+        return F.flag_reason(self.custom_data)
+
+    @property
     def ground_truth(self) -> dict[str, Any]:
         """Simulator ground truth (defects); for evaluating curation, never for curating."""
         return json.loads(self.custom_data.get(F.KEY_SIM_GROUND_TRUTH, "{}"))
@@ -86,6 +91,7 @@ class EpisodeInfo:
     length: int | None = None
     label: str | None = None
     error: str | None = None
+    flagged: str | None = None  # F.flag_reason: lost /action messages, incomplete recording
 
     @property
     def ok(self) -> bool:
@@ -164,6 +170,7 @@ def _info(path: Path, verify: bool) -> EpisodeInfo:
         task=custom.get(F.KEY_TASK),
         length=length,
         label=custom.get(F.KEY_LABEL),
+        flagged=F.flag_reason(custom),
     )
 
 

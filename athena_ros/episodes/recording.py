@@ -1,50 +1,94 @@
-"""Live recording of one episode: a bounded queue, a writer thread and a crash journal.
+"""Live recording of one episode: a byte-bounded queue, a writer thread, crash-safe chunks.
 
 The recorder node hands every serialized message to :meth:`RecordingSession.offer` from its
-subscription callbacks; offering never blocks on disk I/O (a full queue drops the message and
-counts it). One writer thread drains the queue into the episode bag through
-:class:`~athena_ros.episodes.writer.EpisodeWriter` and appends each message to a journal
-(``.journal`` in the episode directory), flushed after every message, next to a ``.recording``
-marker that holds the episode facts and the topics seen so far.
+subscription callbacks; offering never blocks on disk I/O. Control topics (joint states,
+``/action``: small, the training signal) are always queued; other topics (cameras) are
+dropped and counted when the queued bytes exceed ``max_queue_mb``. One writer thread drains
+the queue into the episode bag (:class:`~athena_ros.episodes.writer.EpisodeWriter`, the mcap
+library's writer) and ends the open MCAP chunk every ``flush_s``, so after a crash every
+message older than that is in a complete chunk on disk. A ``.recording`` marker holds the
+episode facts until the bag is closed.
 
-MCAP only becomes readable when its footer is written at close, so a crash mid-episode would
-leave an unreadable bag. :func:`recover_interrupted` finds such episodes (a ``.recording``
-marker left behind) and rebuilds each bag from its journal, marked ``athena.incomplete`` in
-``custom_data``; with nothing to recover, the directory moves to ``<dataset>/.incomplete/``,
-which no catalog lists. A clean close removes marker and journal.
+A write error (a full disk) ends the episode: the writer stops, the file is repaired in place
+(:func:`~athena_ros.episodes.mcap_repair.repair`: keep every complete chunk) and saved with
+``athena.incomplete``. :func:`recover_interrupted` does the same at start-up for episodes a
+crash left behind (a marker); a recovery that fails (still no space) leaves the marker and
+is retried later with the same result; an episode with nothing usable moves to
+``<dataset>/.incomplete/``, which no catalog lists.
+
+Loss accounting: ``lose(topic, n)`` counts messages a publisher sent that never arrived (from
+its sequence numbers, see :class:`SequenceTracker`); the bag stores, per topic, everything
+lost or dropped as ``athena.lost.<topic>`` in ``custom_data``.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import logging
 import os
-import queue
 import shutil
-import struct
 import threading
-from collections.abc import Iterator
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import yaml
+
+from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import episode_dir
-from athena_ros.episodes.topics import reliable_qos, sensor_data_qos
-from athena_ros.episodes.writer import EpisodeWriter
+from athena_ros.episodes.mcap_bag import TopicInfo, bag_metadata, mcap_path, write_metadata_yaml
+from athena_ros.episodes.mcap_repair import RepairError, repair
+from athena_ros.episodes.topics import ACTION, reliable_qos, sensor_data_qos
+from athena_ros.episodes.writer import TYPESTORE, EpisodeWriter
 
 log = logging.getLogger(__name__)
 
 MARKER = ".recording"
-JOURNAL = ".journal"
 INCOMPLETE_DIR = ".incomplete"
-KEY_INCOMPLETE = "athena.incomplete"
+KEY_INCOMPLETE = F.KEY_INCOMPLETE
 KEY_RECOVERED_FROM = "athena.recovered_from"
+KEY_WRITE_ERROR = "athena.write_error"
+KEY_LOST_PREFIX = "athena.lost."
 
 QOS_PRESETS = {"reliable": reliable_qos, "sensor_data": sensor_data_qos}
 
-# One journal record: connection index, receive time (ns), payload length, then the payload.
-_RECORD = struct.Struct("<IqI")
-_STOP = object()
+
+def lost_key(topic: str) -> str:
+    """``custom_data`` key of the messages of ``topic`` lost in an episode."""
+    return KEY_LOST_PREFIX + topic
+
+
+class SequenceTracker:
+    """Messages lost between a publisher and us, from its publication sequence numbers.
+
+    ``observe`` returns how many numbers were skipped since the previous message of the
+    topic. A number at or below the previous one means a new publisher (a restart): no loss.
+    """
+
+    def __init__(self) -> None:
+        self._last: dict[str, int] = {}
+
+    def observe(self, topic: str, sequence: int) -> int:
+        last = self._last.get(topic)
+        self._last[topic] = sequence
+        if last is None or sequence <= last:
+            return 0
+        return sequence - last - 1
+
+
+@dataclass
+class TopicStats:
+    """Per-topic counters of one session."""
+
+    written: int = 0
+    dropped: int = 0  # received but not written (queue full, write error)
+    lost: int = 0  # never received (publisher sequence gaps)
+
+    @property
+    def missing(self) -> int:
+        return self.dropped + self.lost
 
 
 @dataclass
@@ -56,19 +100,18 @@ class RecordingStats:
     dropped: int = 0
     write_errors: int = 0
     last_error: str = ""
+    bytes_written: int = 0
+    topics: dict[str, TopicStats] = field(default_factory=dict)
 
-
-@dataclass
-class _Topic:
-    name: str
-    msgtype: str
-    qos: str = "reliable"
+    def topic(self, name: str) -> TopicStats:
+        return self.topics.setdefault(name, TopicStats())
 
 
 @dataclass
 class RecordingSession:
-    """Record one episode: ``start()``, ``offer()`` from any thread, then ``stop()`` or
-    ``discard()``. ``qos`` maps topic -> QoS preset name (:data:`QOS_PRESETS`)."""
+    """Record one episode: ``start()``, ``offer()`` from any thread, ``end_at()``, then
+    ``stop()`` or ``discard()``. ``qos`` maps topic -> QoS preset name (:data:`QOS_PRESETS`);
+    ``control`` topics are never dropped for lack of queue space."""
 
     bag_root: Path
     dataset: str
@@ -76,7 +119,9 @@ class RecordingSession:
     kind: str
     task: str
     qos: dict[str, str] = field(default_factory=dict)
-    queue_size: int = 2000
+    control: frozenset[str] = frozenset()
+    max_queue_mb: float = 512.0
+    flush_s: float = 0.2
     stats: RecordingStats = field(default_factory=RecordingStats)
 
     def __post_init__(self) -> None:
@@ -84,11 +129,13 @@ class RecordingSession:
         self._writer = EpisodeWriter(
             self.bag_root, self.dataset, self.episode_id, kind=self.kind, task=self.task
         )
-        self._queue: queue.Queue = queue.Queue(maxsize=self.queue_size)
-        self._topics: list[_Topic] = []
-        self._index: dict[tuple[str, str], int] = {}
+        self._queue: collections.deque = collections.deque()
+        self._queued_bytes = 0
+        self._cond = threading.Condition()
+        self._stopping = False
         self._thread: threading.Thread | None = None
-        self._journal = None
+        self.cutoff_ns: int | None = None
+        self.failed: str | None = None  # the write error that ended the episode
 
     @property
     def length(self) -> int:
@@ -96,36 +143,81 @@ class RecordingSession:
         return self._writer.length
 
     def start(self) -> None:
-        """Create the bag, the marker and the journal, and start the writer thread."""
+        """Create the bag and the marker, and start the writer thread."""
         if self.path.exists():
             raise EpisodeError(f"episode {self.path} already exists")
         self._writer.open()
-        self._write_marker()
-        self._journal = open(self.path / JOURNAL, "ab", buffering=0)  # noqa: SIM115
+        try:
+            _write_marker(self.path, self.dataset, self.episode_id, self.kind, self.task)
+        except OSError as exc:
+            self._writer.abort()
+            raise EpisodeError(f"cannot create episode {self.path}: {exc}") from exc
         self._thread = threading.Thread(
             target=self._drain, name=f"writer-{self.episode_id}", daemon=True
         )
         self._thread.start()
 
-    def offer(self, topic: str, msgtype: str, data: bytes, stamp_ns: int) -> bool:
-        """Queue one serialized message; False (and counted as dropped) if the queue is full."""
-        self.stats.offered += 1
-        try:
-            self._queue.put_nowait((topic, msgtype, bytes(data), int(stamp_ns)))
-        except queue.Full:
-            self.stats.dropped += 1
+    def offer(
+        self, topic: str, msgtype: str, data: bytes, stamp_ns: int, publish_ns: int = 0,
+        sequence: int = 0,
+    ) -> bool:
+        """Queue one serialized message received at ``stamp_ns``; False if it is not recorded
+        (after the stop time: not counted; queue full or writing failed: counted dropped)."""
+        if self.cutoff_ns is not None and stamp_ns > self.cutoff_ns:
             return False
+        self.stats.offered += 1
+        size = len(data)
+        with self._cond:
+            full = self._queued_bytes + size > self.max_queue_mb * 1e6 and topic not in self.control
+            if full or self.failed or self._stopping:
+                self.stats.dropped += 1
+                self.stats.topic(topic).dropped += 1
+                return False
+            self._queue.append((topic, msgtype, data, stamp_ns, publish_ns, sequence))
+            self._queued_bytes += size
+            self._cond.notify()
         return True
 
-    def stop(self) -> Path:
-        """Write what is queued, close the bag (facts into ``custom_data``) and return its path.
+    def lose(self, topic: str, count: int) -> None:
+        """Count ``count`` messages of ``topic`` that were published but never received."""
+        self.stats.topic(topic).lost += count
 
-        Raises :class:`EpisodeError` (bag removed) if not one ``/action`` message arrived.
+    def end_at(self, cutoff_ns: int) -> None:
+        """The episode ends at ``cutoff_ns``: messages received later are not part of it."""
+        self.cutoff_ns = cutoff_ns
+
+    @property
+    def queued_bytes(self) -> int:
+        return self._queued_bytes
+
+    def stop(self) -> Path:
+        """Write what is queued, close the bag (facts and losses into ``custom_data``), return
+        its path. After a write error the bag is repaired and saved as incomplete.
+
+        Raises :class:`EpisodeError` if not one ``/action`` message arrived (bag removed), or
+        if the bag could not be finished (it stays, marked, for :func:`recover_interrupted`).
         """
         self._finish_thread()
-        path = self._writer.close()
-        self._remove_crash_files()
-        return path
+        for topic, stats in sorted(self.stats.topics.items()):
+            self._writer.set_fact(lost_key(topic), str(stats.missing))
+        if self.failed is None:
+            try:
+                path = self._writer.close()
+            except OSError as exc:
+                self.failed = f"closing the bag: {exc}"
+                self.stats.last_error = self.failed
+            else:
+                (self.path / MARKER).unlink(missing_ok=True)
+                return path
+        self._writer.abandon()
+        self._writer.set_fact(KEY_WRITE_ERROR, self.failed)
+        try:
+            return _finish_repaired(self.path, self._writer.facts(), "write_error")
+        except (OSError, RepairError) as exc:
+            raise EpisodeError(
+                f"episode {self.episode_id} hit a write error ({self.failed}) and could not be "
+                f"finished ({exc}); it is kept at {self.path} and recovered at the next start"
+            ) from exc
 
     def discard(self) -> None:
         """Stop and delete the episode."""
@@ -135,112 +227,139 @@ class RecordingSession:
     def _finish_thread(self) -> None:
         if self._thread is None:
             raise EpisodeError(f"episode {self.episode_id} is not recording")
-        self._queue.put(_STOP)
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
         self._thread.join()
         self._thread = None
-        if self._journal is not None:
-            self._journal.close()
-            self._journal = None
 
     def _drain(self) -> None:
-        while (item := self._queue.get()) is not _STOP:
-            topic, msgtype, data, stamp_ns = item
-            try:
-                self._journal_append(topic, msgtype, data, stamp_ns)
-                preset = QOS_PRESETS[self.qos.get(topic, "reliable")]
-                self._writer.write_raw(topic, msgtype, data, stamp_ns, qos=[preset()])
-                self.stats.written += 1
-            except Exception as exc:  # a bad message must not kill the episode
-                self.stats.write_errors += 1
-                self.stats.last_error = f"{topic}: {exc}"
-                log.error("could not write a %s message of %s: %s", topic, self.episode_id, exc)
-
-    def _journal_append(self, topic: str, msgtype: str, data: bytes, stamp_ns: int) -> None:
-        key = (topic, msgtype)
-        index = self._index.get(key)
-        if index is None:
-            index = self._index[key] = len(self._topics)
-            self._topics.append(_Topic(topic, msgtype, self.qos.get(topic, "reliable")))
-            self._write_marker()
-        self._journal.write(_RECORD.pack(index, stamp_ns, len(data)) + data)
-
-    def _write_marker(self) -> None:
-        marker = {
-            "dataset": self.dataset,
-            "episode_id": self.episode_id,
-            "kind": self.kind,
-            "task": self.task,
-            "topics": [t.__dict__ for t in self._topics],
-        }
-        tmp = self.path / (MARKER + ".tmp")
-        tmp.write_text(json.dumps(marker), encoding="utf8")
-        os.replace(tmp, self.path / MARKER)
-
-    def _remove_crash_files(self) -> None:
-        for name in (MARKER, JOURNAL):
-            (self.path / name).unlink(missing_ok=True)
-
-
-def _journal_records(path: Path) -> Iterator[tuple[int, int, bytes]]:
-    """Complete records of a journal; a record cut short by a crash ends the iteration."""
-    with open(path, "rb") as journal:
-        while header := journal.read(_RECORD.size):
-            if len(header) < _RECORD.size:
+        last_flush = time.monotonic()
+        while True:
+            with self._cond:
+                if not self._queue and not self._stopping:
+                    self._cond.wait(self.flush_s)
+                batch, self._queue = self._queue, collections.deque()
+                self._queued_bytes = 0
+                stopping = self._stopping
+            for i, item in enumerate(batch):
+                if not self._write(item):
+                    for topic, *_ in list(batch)[i:]:
+                        self.stats.dropped += 1
+                        self.stats.topic(topic).dropped += 1
+                    break
+            if self.failed is None and (stopping or time.monotonic() - last_flush >= self.flush_s):
+                try:
+                    self._writer.flush()
+                except OSError as exc:
+                    self._fail(f"flush: {exc}")
+                last_flush = time.monotonic()
+            if stopping and not self._queue:
                 return
-            index, stamp_ns, size = _RECORD.unpack(header)
-            data = journal.read(size)
-            if len(data) < size:
-                return
-            yield index, stamp_ns, data
+
+    def _write(self, item: tuple) -> bool:
+        topic, msgtype, data, stamp_ns, publish_ns, sequence = item
+        if self.failed is not None:
+            return False
+        try:
+            preset = QOS_PRESETS[self.qos.get(topic, "reliable")]
+            self._writer.write_raw(topic, msgtype, data, stamp_ns, qos=[preset()],
+                                   publish_ns=publish_ns, sequence=sequence)
+        except OSError as exc:  # the disk: the episode ends here, what is written stays
+            self._fail(f"{topic}: {exc}")
+            return False
+        except Exception as exc:  # a bad message must not kill the episode
+            self.stats.write_errors += 1
+            self.stats.dropped += 1
+            self.stats.topic(topic).dropped += 1
+            self.stats.last_error = f"{topic}: {exc}"
+            log.error("could not write a %s message of %s: %s", topic, self.episode_id, exc)
+            return True
+        self.stats.written += 1
+        self.stats.bytes_written += len(data)
+        self.stats.topic(topic).written += 1
+        return True
+
+    def _fail(self, reason: str) -> None:
+        self.stats.write_errors += 1
+        self.stats.last_error = reason
+        self.failed = reason
+        log.error("episode %s: write error, recording ends: %s", self.episode_id, reason)
+
+
+def _write_marker(path: Path, dataset: str, episode_id: str, kind: str, task: str) -> None:
+    marker = {"dataset": dataset, "episode_id": episode_id, "kind": kind, "task": task}
+    tmp = path / (MARKER + ".tmp")
+    tmp.write_text(json.dumps(marker), encoding="utf8")
+    os.replace(tmp, path / MARKER)
+
+
+def _finish_repaired(path: Path, facts: dict[str, str], why: str) -> Path:
+    """Repair the episode's MCAP in place and write metadata.yaml marked incomplete.
+
+    Raises :class:`EpisodeError` (nothing changed beyond the repair) if no ``/action`` message
+    survived; OSError/RepairError if the disk refuses (safe to retry).
+    """
+    done = repair(mcap_path(path))
+    schemas = {s.id: s.name for s in done.schemas.values()}
+    topics = []
+    for cid, channel in sorted(done.channels.items()):
+        msgtype = schemas.get(channel.schema_id, "")
+        qos = channel.metadata.get("offered_qos_profiles", "")
+        rihs01 = TYPESTORE.hash_rihs01(msgtype) if msgtype in TYPESTORE.types else ""
+        topics.append(TopicInfo(channel.topic, msgtype, yaml.safe_load(qos) or [], rihs01,
+                                done.counts.get(cid, 0)))
+    length = sum(t.count for t in topics if t.name == ACTION)
+    if length == 0:
+        raise EpisodeError(f"{path}: no {ACTION} message reached the disk")
+    facts = {**facts, F.KEY_LENGTH: str(length), KEY_INCOMPLETE: "true", KEY_RECOVERED_FROM: why}
+    write_metadata_yaml(path, bag_metadata(mcap_path(path).name, topics, done.start_ns,
+                                           done.end_ns, facts))
+    (path / MARKER).unlink(missing_ok=True)
+    log.warning("episode %s saved incomplete (%s): %d samples, %d bytes cut off", path, why,
+                length, done.dropped_bytes)
+    return path
 
 
 def recover_interrupted(bag_root: Path | str, dataset: str) -> list[tuple[Path, str]]:
     """Repair episodes of ``dataset`` whose recording was interrupted (a marker is left).
 
-    Returns ``(path, outcome)`` pairs, outcome ``"recovered"`` (bag rebuilt from the journal,
-    ``athena.incomplete`` set) or ``"incomplete"`` (nothing usable: moved to
-    ``<dataset>/.incomplete/<episode_id>``).
+    Returns ``(path, outcome)`` pairs: ``"recovered"`` (every complete chunk kept,
+    ``athena.incomplete`` set), ``"incomplete"`` (nothing usable: moved to
+    ``<dataset>/.incomplete/<episode_id>``) or ``"failed: <why>"`` (left as it is, retried
+    by the next call). Never raises for one bad episode.
     """
     root = Path(bag_root) / dataset
     if not root.is_dir():
         return []
     outcomes = []
     for marker_path in sorted(root.glob(f"*/{MARKER}")):
-        outcomes.append(_recover_one(Path(bag_root), marker_path.parent))
+        path = marker_path.parent
+        try:
+            outcomes.append((path, _recover_one(path)))
+        except (OSError, RepairError, ValueError, KeyError) as exc:
+            log.warning("could not recover %s yet: %s", path, exc)
+            outcomes.append((path, f"failed: {exc}"))
     return outcomes
 
 
-def _recover_one(bag_root: Path, path: Path) -> tuple[Path, str]:
+def _recover_one(path: Path) -> str:
     marker = json.loads((path / MARKER).read_text(encoding="utf8"))
-    topics = [_Topic(**t) for t in marker["topics"]]
-    salvage = path.with_name(path.name + ".salvage")
-    shutil.rmtree(salvage, ignore_errors=True)
-    path.rename(salvage)
-    writer = EpisodeWriter(
-        bag_root, marker["dataset"], marker["episode_id"], kind=marker["kind"], task=marker["task"]
-    )
-    writer.set_fact(KEY_INCOMPLETE, "true")
-    writer.set_fact(KEY_RECOVERED_FROM, "journal")
+    facts = {
+        F.KEY_EPISODE_ID: marker["episode_id"], F.KEY_DATASET: marker["dataset"],
+        F.KEY_KIND: marker["kind"], F.KEY_TASK: marker["task"],
+    }
+    (path / "metadata.yaml.tmp").unlink(missing_ok=True)
     try:
-        writer.open()
-        journal = salvage / JOURNAL
-        records = _journal_records(journal) if journal.exists() else iter(())
-        for index, stamp_ns, data in records:
-            if index >= len(topics):
-                break
-            topic = topics[index]
-            writer.write_raw(
-                topic.name, topic.msgtype, data, stamp_ns, qos=[QOS_PRESETS[topic.qos]()]
-            )
-        writer.close()
-    except EpisodeError as exc:
-        shutil.rmtree(path, ignore_errors=True)
+        if not mcap_path(path).exists():
+            raise EpisodeError(f"{path}: no MCAP file")
+        _finish_repaired(path, facts, "crash")
+    except (EpisodeError, RepairError) as exc:
         target = path.parent / INCOMPLETE_DIR / path.name
         target.parent.mkdir(exist_ok=True)
         shutil.rmtree(target, ignore_errors=True)
-        salvage.rename(target)
+        path.rename(target)
         log.warning("episode %s could not be recovered (%s); moved to %s", path.name, exc, target)
-        return target, "incomplete"
-    shutil.rmtree(salvage)
-    log.warning("recovered interrupted episode %s from its journal (marked incomplete)", path)
-    return path, "recovered"
+        return "incomplete"
+    log.warning("recovered interrupted episode %s (marked incomplete)", path)
+    return "recovered"

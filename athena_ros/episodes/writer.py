@@ -1,7 +1,8 @@
 """The one episode bag writer of the project (rosbag2 version 9, MCAP storage).
 
-Used incrementally by the recorder node (``write_raw`` with CDR bytes as they arrive) and in
-one go by the simulator CLI (``write_episode`` from numpy arrays).
+Used incrementally by the recorder node (``write_raw`` with CDR bytes as they arrive, ``flush``
+to make them crash-safe) and in one go by the simulator CLI (``write_episode`` from numpy
+arrays). Storage is :class:`~athena_ros.episodes.mcap_bag.BagFile` (the mcap library's writer).
 """
 
 from __future__ import annotations
@@ -16,8 +17,7 @@ from typing import Any, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
-from rosbags.interfaces import Connection, Qos
-from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.interfaces import Qos
 from rosbags.typesys import Stores, get_typestore
 from rosbags.typesys.store import Typestore
 
@@ -25,6 +25,7 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import episode_dir, validate_name
 from athena_ros.episodes.labels import label_facts
+from athena_ros.episodes.mcap_bag import BagFile
 from athena_ros.episodes.topics import (
     ACTION,
     DEFAULT_QOS,
@@ -122,8 +123,8 @@ class EpisodeWriter:
         self._facts: dict[str, str] = {}
         if ground_truth is not None:
             self._facts[F.KEY_SIM_GROUND_TRUTH] = json.dumps(dict(ground_truth), sort_keys=True)
-        self._writer: Writer | None = None
-        self._connections: dict[tuple[str, str], Connection] = {}
+        self._writer: BagFile | None = None
+        self._connections: dict[tuple[str, str], int] = {}
         self._length = 0
 
     @property
@@ -135,7 +136,7 @@ class EpisodeWriter:
         """Create the bag directory and the MCAP file; fails if the episode exists."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
-            writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+            writer = BagFile(self.path, self.typestore)
             writer.open()
         except Exception as exc:
             raise EpisodeError(f"cannot create episode bag {self.path}: {exc}") from exc
@@ -159,27 +160,23 @@ class EpisodeWriter:
         qos: Sequence[Qos] | None = None,
         msgdef: str | None = None,
         rihs01: str | None = None,
+        publish_ns: int = 0,
+        sequence: int = 0,
     ) -> None:
         """Append one already-serialized CDR message.
 
         ``qos`` (offered QoS profiles) and ``msgdef``/``rihs01`` (for types outside the
-        typestore) are used when the topic is first seen and ignored afterwards.
+        typestore) are used when the topic is first seen and ignored afterwards;
+        ``publish_ns``/``sequence`` (the publisher's) go into the MCAP message record.
         """
         if self._writer is None:
             raise EpisodeError(f"episode bag {self.path} is not open")
         conn = self._connections.get((topic, msgtype))
         if conn is None:
             profiles = list(qos) if qos is not None else [DEFAULT_QOS.get(topic, reliable_qos())]
-            kwargs: dict[str, Any] = (
-                {"msgdef": msgdef, "rihs01": rihs01}
-                if msgdef is not None and rihs01 is not None
-                else {"typestore": self.typestore}
-            )
-            conn = self._writer.add_connection(
-                topic, msgtype, offered_qos_profiles=profiles, **kwargs
-            )
+            conn = self._writer.add_topic(topic, msgtype, profiles, msgdef, rihs01)
             self._connections[(topic, msgtype)] = conn
-        self._writer.write(conn, int(timestamp_ns), data)
+        self._writer.write(conn, int(timestamp_ns), data, publish_ns, sequence)
         if topic == ACTION:
             self._length += 1
 
@@ -226,22 +223,31 @@ class EpisodeWriter:
         if self._length == 0:
             self.abort()
             raise EpisodeError(f"episode bag {self.path} has no {ACTION} messages; discarded")
-        facts = {
-            F.KEY_EPISODE_ID: self.episode_id,
-            F.KEY_DATASET: self.dataset,
-            F.KEY_KIND: self.kind,
-            F.KEY_TASK: self.task,
-            F.KEY_LENGTH: str(self._length),
-            **self._facts,
-        }
+        facts = self.facts()
         if success is not None:
             facts = label_facts(facts, success, label_source)[0]
-        for key, value in facts.items():
-            self._writer.set_custom_data(key, value)
-        self._writer.close()
+        self._writer.finish(facts)
         self._writer = None
         log.info("wrote episode %s (%d samples) to %s", self.episode_id, self._length, self.path)
         return self.path
+
+    def flush(self) -> None:
+        """End the open chunk: what was written so far survives a crash (see mcap_repair)."""
+        if self._writer is not None:
+            self._writer.flush()
+
+    def facts(self) -> dict[str, str]:
+        """The ``custom_data`` the bag gets at close (extra facts included)."""
+        return {
+            F.KEY_EPISODE_ID: self.episode_id, F.KEY_DATASET: self.dataset, F.KEY_KIND: self.kind,
+            F.KEY_TASK: self.task, F.KEY_LENGTH: str(self._length), **self._facts,
+        }
+
+    def abandon(self) -> None:
+        """Close the file as it is (no summary, directory kept) after a write error."""
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            writer.abort()
 
     def abort(self) -> None:
         """Stop writing and remove the episode directory."""

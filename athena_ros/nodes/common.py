@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -165,11 +166,34 @@ class Diagnostics:
         self._pub.publish(array)
 
 
+DDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def use_dds_profile() -> str | None:
+    """Point Fast DDS at the shipped shared-memory profile (config/fastdds_shm.xml) unless a
+    profile is already set, another RMW is chosen, or ``ATHENA_DDS_PROFILE=off``; returns it."""
+    if os.environ.get(DDS_PROFILE_ENV) or os.environ.get("ATHENA_DDS_PROFILE") == "off":
+        return os.environ.get(DDS_PROFILE_ENV)
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return None
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+    try:
+        path = os.path.join(get_package_share_directory("athena_ros"), "config", "fastdds_shm.xml")
+    except PackageNotFoundError:
+        return None
+    if os.path.isfile(path):
+        os.environ[DDS_PROFILE_ENV] = path
+        return path
+    return None
+
+
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
     spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
     shut down cleanly on SIGINT or SIGTERM."""
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
+    use_dds_profile()
     rclpy.init(args=sys.argv)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     node = node_factory()

@@ -2,14 +2,26 @@
 
 Services (node-private, as rosbag2's recorder): ``~/start_episode``, ``~/stop_episode``,
 ``~/discard_episode``. Events on ``/athena/episodes``. Messages are taken raw (CDR bytes, no
-deserialization) and written by the core :class:`RecordingSession` on its own thread; a full
-queue drops and counts. On start-up, episodes left by a crash are recovered from their journal.
+deserialization), each topic in its own callback group on a multi-threaded executor with the
+control topics subscribed first, so joint states and ``/action`` never wait behind camera
+frames; the core :class:`RecordingSession` writes them on its own thread. Every message is
+stamped with its middleware reception time, and gaps in each publisher's sequence numbers
+are counted as lost (on /diagnostics and in the bag's ``athena.lost.<topic>``).
+
+``stop_episode`` ends the episode at the time of the request: messages received before it
+belong to it, later ones do not; the call waits (at most ``stop_timeout_s``) until every topic
+has delivered a message from after that time or been quiet ``stop_settle_s``. A write error
+(full disk) ends the episode, keeping what was written; start refuses below ``min_free_mb``.
+On start-up (and before each start) episodes left by a crash are recovered.
 """
 
 from __future__ import annotations
 
+import functools
+import shutil
 import threading
 import time
+from pathlib import Path
 
 from athena_msgs.msg import EpisodeEvent
 from athena_msgs.srv import DiscardEpisode, StartEpisode, StopEpisode
@@ -21,7 +33,7 @@ from rclpy.node import Node
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
-from athena_ros.episodes.recording import RecordingSession, recover_interrupted
+from athena_ros.episodes.recording import RecordingSession, SequenceTracker, recover_interrupted
 from athena_ros.nodes.common import Diagnostics, events_qos, message_type, qos_by_name, run, to_time
 
 DEFAULT_TOPICS = [
@@ -36,22 +48,25 @@ DEFAULT_TYPES = [
     "sensor_msgs/msg/JointState",
     "geometry_msgs/msg/PoseStamped",
 ]
+DEFAULT_CONTROL = DEFAULT_TOPICS[:3]
 
 
 class Recorder(Node):
     def __init__(self) -> None:
         super().__init__("recorder")
-        self.bag_root = self.declare_parameter("bag_root", "bags").value
-        self.dataset = validate_name(self.declare_parameter("dataset", "sim_demo").value, "dataset")
-        topics = list(self.declare_parameter("topics", DEFAULT_TOPICS).value)
-        types = list(self.declare_parameter("types", DEFAULT_TYPES).value)
-        qos = list(self.declare_parameter("qos", ["reliable"] * len(topics)).value)
-        self.queue_size = int(self.declare_parameter("queue_size", 2000).value)
-        events_topic = self.declare_parameter("events_topic", "/athena/episodes").value
-        # On stop, keep recording until the topics are quiet this long (messages still in
-        # flight when the operator hits stop belong to the episode), at most stop_timeout_s.
-        self.settle_s = float(self.declare_parameter("stop_settle_s", 0.3).value)
-        self.stop_timeout_s = float(self.declare_parameter("stop_timeout_s", 3.0).value)
+        p = self.declare_parameter
+        self.bag_root = p("bag_root", "bags").value
+        self.dataset = validate_name(p("dataset", "sim_demo").value, "dataset")
+        topics = list(p("topics", DEFAULT_TOPICS).value)
+        types = list(p("types", DEFAULT_TYPES).value)
+        qos = list(p("qos", ["reliable"] * len(topics)).value)
+        self.control = frozenset(p("control_topics", DEFAULT_CONTROL).value)
+        self.max_queue_mb = float(p("max_queue_mb", 1024.0).value)
+        self.flush_s = float(p("flush_s", 0.2).value)
+        self.min_free_mb = float(p("min_free_mb", 1024.0).value)
+        events_topic = p("events_topic", "/athena/episodes").value
+        self.settle_s = float(p("stop_settle_s", 0.3).value)
+        self.stop_timeout_s = float(p("stop_timeout_s", 3.0).value)
         if not (len(topics) == len(types) == len(qos)):
             raise ValueError("parameters topics, types and qos must have the same length")
 
@@ -59,59 +74,82 @@ class Recorder(Node):
         self.events = self.create_publisher(EpisodeEvent, events_topic, events_qos())
         self._lock = threading.Lock()
         self.session: RecordingSession | None = None
-        self._last_message = time.monotonic()
-        self.lost = 0
-        messages = MutuallyExclusiveCallbackGroup()  # apart from the services, so both run
+        self.sequences = SequenceTracker()
+        self._last_rx: dict[str, float] = {}  # monotonic time of the last message per topic
+        self._last_stamp: dict[str, int] = {}  # reception stamp of the last message per topic
+        self.lost_outside = 0  # lost while no episode was recording
+        self.last_episode: dict[str, object] = {}
         self.qos = dict(zip(topics, qos, strict=True))
-        for topic, type_name, qos_name in zip(topics, types, qos, strict=True):
+        # Control topics first: the executor serves ready subscriptions in creation order.
+        order = sorted(range(len(topics)), key=lambda i: topics[i] not in self.control)
+        for i in order:
+            topic, type_name = topics[i], types[i]
             self.create_subscription(
-                message_type(type_name),
-                topic,
-                lambda data, t=topic, m=type_name: self._on_message(t, m, data),
-                qos_by_name(qos_name),
-                raw=True,
-                callback_group=messages,
-                event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_lost),
+                message_type(type_name), topic,
+                functools.partial(self._on_message, topic, type_name),
+                qos_by_name(qos[i]), raw=True,
+                callback_group=MutuallyExclusiveCallbackGroup(),
+                event_callbacks=SubscriptionEventCallbacks(
+                    message_lost=functools.partial(self._on_lost, topic)
+                ),
             )
-        self.create_service(StartEpisode, "~/start_episode", self._start)
-        self.create_service(StopEpisode, "~/stop_episode", self._stop)
-        self.create_service(DiscardEpisode, "~/discard_episode", self._discard)
-        for path, outcome in recover_interrupted(self.bag_root, self.dataset):
-            self.get_logger().warning(f"interrupted episode {path}: {outcome}")
+        services = MutuallyExclusiveCallbackGroup()
+        self.create_service(StartEpisode, "~/start_episode", self._start, callback_group=services)
+        self.create_service(StopEpisode, "~/stop_episode", self._stop, callback_group=services)
+        self.create_service(DiscardEpisode, "~/discard_episode", self._discard,
+                            callback_group=services)
+        self._recover()
         self._update_diagnostics()
-        self.create_timer(1.0, self._update_diagnostics)
+        self.create_timer(1.0, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(
-            f"recording {len(topics)} topics into {self.bag_root}/{self.dataset}/<episode_id>"
+            f"recording {len(topics)} topics ({len(self.control & set(topics))} control) into "
+            f"{self.bag_root}/{self.dataset}/<episode_id>"
         )
 
-    def _on_lost(self, status) -> None:
-        """Messages the middleware dropped before they reached us count as dropped too."""
-        self.lost += status.total_count_change
-        if self.session is not None:
-            self.session.stats.dropped += status.total_count_change
-        self.get_logger().warning(f"{status.total_count_change} message(s) lost by the middleware")
+    def _recover(self) -> None:
+        for path, outcome in recover_interrupted(self.bag_root, self.dataset):
+            self.get_logger().warning(f"interrupted episode {path}: {outcome}")
 
-    def _on_message(self, topic: str, msgtype: str, data: bytes) -> None:
-        self._last_message = time.monotonic()
+    # ---- messages --------------------------------------------------------------------
+    def _on_lost(self, topic: str, status) -> None:
+        """The middleware reports messages it lost; the sequence numbers count them too."""
+        self.get_logger().warning(
+            f"{status.total_count_change} message(s) of {topic} lost by the middleware"
+        )
+
+    def _on_message(self, topic: str, msgtype: str, data: bytes, info: dict) -> None:
+        stamp = int(info.get("received_timestamp") or 0) or self.get_clock().now().nanoseconds
+        gap = self.sequences.observe(topic, int(info.get("publication_sequence_number", 0)))
+        self._last_rx[topic] = time.monotonic()
+        self._last_stamp[topic] = stamp
         session = self.session
-        if session is not None:
-            session.offer(topic, msgtype, data, self.get_clock().now().nanoseconds)
+        if session is None:
+            self.lost_outside += gap
+            return
+        if gap:
+            session.lose(topic, gap)
+        session.offer(topic, msgtype, data, stamp, int(info.get("source_timestamp") or 0),
+                      int(info.get("publication_sequence_number", 0)))
 
+    # ---- services --------------------------------------------------------------------
     def _start(self, request: StartEpisode.Request, response: StartEpisode.Response):
         try:
             task = validate_name(request.task, "task")
             if request.kind not in F.KINDS:
                 raise ValueError(f"kind must be one of {sorted(F.KINDS)}, got {request.kind!r}")
+            if self.session is not None:
+                raise ValueError(f"episode {self.session.episode_id} is still recording")
+            self._check_space()
+            self._recover()
+            session = RecordingSession(
+                Path(self.bag_root), self.dataset, new_episode_id(request.kind, task),
+                request.kind, task, qos=self.qos, control=self.control,
+                max_queue_mb=self.max_queue_mb, flush_s=self.flush_s,
+            )
+            session.start()
             with self._lock:
-                if self.session is not None:
-                    raise ValueError(f"episode {self.session.episode_id} is still recording")
-                session = RecordingSession(
-                    self.bag_root, self.dataset, new_episode_id(request.kind, task),
-                    request.kind, task, qos=self.qos, queue_size=self.queue_size,
-                )
-                session.start()
                 self.session = session
-        except (ValueError, InvalidNameError, EpisodeError) as exc:
+        except (ValueError, InvalidNameError, EpisodeError, OSError) as exc:
             self.diagnostics.reject(f"start_episode: {exc}")
             response.success, response.message = False, str(exc)
             return response
@@ -121,55 +159,90 @@ class Recorder(Node):
         response.message = str(session.path)
         return response
 
-    def _take(self, episode_id: str) -> RecordingSession:
-        deadline = time.monotonic() + self.stop_timeout_s
-        while time.monotonic() < deadline:
-            if time.monotonic() - self._last_message >= self.settle_s:
-                break
-            time.sleep(0.02)
-        with self._lock:
-            session = self.session
-            if session is None:
-                raise ValueError("no episode is recording")
-            if episode_id and episode_id != session.episode_id:
-                raise ValueError(f"episode {episode_id!r} is not recording")
-            self.session = None
-            return session
+    def _check_space(self) -> None:
+        root = Path(self.bag_root)
+        root.mkdir(parents=True, exist_ok=True)
+        free_mb = shutil.disk_usage(root).free / 1e6
+        if free_mb < self.min_free_mb:
+            raise ValueError(
+                f"only {free_mb:.0f} MB free under {root} (min_free_mb is {self.min_free_mb:g})"
+            )
 
-    def _take_or_reject(self, service: str, episode_id: str, response) -> RecordingSession | None:
-        """The session to stop or discard; None (response filled, rejection logged) if none."""
-        try:
-            return self._take(episode_id)
-        except ValueError as exc:
-            self.diagnostics.reject(f"{service}: {exc}")
-            response.success, response.message = False, str(exc)
-            return None
+    def _current(self, episode_id: str) -> RecordingSession:
+        session = self.session
+        if session is None:
+            raise ValueError("no episode is recording")
+        if episode_id and episode_id != session.episode_id:
+            raise ValueError(f"episode {episode_id!r} is not recording")
+        return session
+
+    def _await_tail(self, cutoff_ns: int) -> float:
+        """Wait until every topic delivered a message received after ``cutoff_ns`` or was
+        quiet ``settle_s`` (at most ``stop_timeout_s``); returns the seconds waited."""
+        begin = time.monotonic()
+        while time.monotonic() - begin < self.stop_timeout_s:
+            now = time.monotonic()
+            if all(self._last_stamp.get(t, 0) > cutoff_ns
+                   or now - self._last_rx.get(t, -1e9) >= self.settle_s for t in self.qos):
+                break
+            time.sleep(0.01)
+        return time.monotonic() - begin
+
+    def _take(self, session: RecordingSession) -> bool:
+        with self._lock:
+            if self.session is not session:
+                return False
+            self.session = None
+            return True
 
     def _stop(self, request: StopEpisode.Request, response: StopEpisode.Response):
-        session = self._take_or_reject("stop_episode", request.episode_id, response)
-        if session is None:
+        cutoff = self.get_clock().now().nanoseconds
+        try:
+            session = self._current(request.episode_id)
+        except ValueError as exc:
+            self.diagnostics.reject(f"stop_episode: {exc}")
+            response.success, response.message = False, str(exc)
             return response
+        session.end_at(cutoff)
+        waited = self._await_tail(cutoff)
+        if not self._take(session):
+            response.success, response.message = False, "the episode ended on its own"
+            return response
+        return self._close(session, response, waited)
+
+    def _close(self, session: RecordingSession, response=None, waited: float = 0.0):
         try:
             path = session.stop()
         except EpisodeError as exc:
+            self._remember(session, str(exc))
             self._announce(session, EpisodeEvent.EVENT_DISCARDED, str(session.path))
-            response.success, response.message = False, str(exc)
             self.get_logger().error(str(exc))
+            if response is not None:
+                response.success, response.message = False, str(exc)
             return response
+        self._remember(session, "saved incomplete" if session.failed else "saved")
         self._announce(session, EpisodeEvent.EVENT_SAVED, str(path))
-        stats = session.stats
+        s = session.stats
+        lost = {t: v.missing for t, v in sorted(s.topics.items()) if v.missing}
         self.get_logger().info(
-            f"saved episode {session.episode_id}: {session.length} samples, {stats.written} "
-            f"messages, {stats.dropped} dropped, {stats.write_errors} write errors"
+            f"saved episode {session.episode_id}: {session.length} samples, {s.written} "
+            f"messages ({s.bytes_written / 1e6:.1f} MB), lost {lost or 'none'}, tail wait "
+            f"{waited:.2f} s" + (f", write error: {session.failed}" if session.failed else "")
         )
-        response.success, response.message, response.length = True, str(path), session.length
+        if response is not None:
+            response.success, response.message = True, str(path)
+            response.length = session.length
         return response
 
     def _discard(self, request: DiscardEpisode.Request, response: DiscardEpisode.Response):
-        session = self._take_or_reject("discard_episode", request.episode_id, response)
-        if session is None:
+        try:
+            session = self._current(request.episode_id)
+        except ValueError as exc:
+            self.diagnostics.reject(f"discard_episode: {exc}")
+            response.success, response.message = False, str(exc)
             return response
-        session.discard()
+        if self._take(session):
+            session.discard()
         self._announce(session, EpisodeEvent.EVENT_DISCARDED, str(session.path))
         response.success, response.message = True, f"discarded {session.episode_id}"
         return response
@@ -182,23 +255,42 @@ class Recorder(Node):
         )
         self.events.publish(msg)
 
+    # ---- diagnostics -----------------------------------------------------------------
+    def _tick(self) -> None:
+        session = self.session
+        if session is not None and session.failed and self._take(session):
+            self.get_logger().error(f"write error, ending {session.episode_id}: {session.failed}")
+            self._close(session)
+        self._update_diagnostics()
+
+    def _remember(self, session: RecordingSession, outcome: str) -> None:
+        s = session.stats
+        self.last_episode = {
+            "last_episode": session.episode_id, "last_outcome": outcome,
+            **{f"last_lost {t}": v.missing for t, v in sorted(s.topics.items())},
+        }
+
     def _update_diagnostics(self) -> None:
         session = self.session
         d = self.diagnostics
         if session is None:
-            d.values = {"recording": "none", "lost_by_middleware": self.lost}
+            d.values = {"recording": "none", "lost_between_episodes": self.lost_outside,
+                        **self.last_episode}
             d.message, d.level = "idle", DiagnosticStatus.OK
             return
         s = session.stats
+        missing = sum(v.missing for v in s.topics.values())
         d.values = {
             "recording": session.episode_id, "samples": session.length, "written": s.written,
-            "dropped": s.dropped, "write_errors": s.write_errors, "last_error": s.last_error,
-            "lost_by_middleware": self.lost,
+            "MB_written": round(s.bytes_written / 1e6, 1), "lost": missing,
+            "queued_MB": round(session.queued_bytes / 1e6, 1),
+            **{f"lost {t}": v.missing for t, v in sorted(s.topics.items())},
+            "write_errors": s.write_errors, "last_error": s.last_error, **self.last_episode,
         }
-        bad = s.dropped or s.write_errors
+        bad = missing or s.write_errors
         d.level = DiagnosticStatus.WARN if bad else DiagnosticStatus.OK
         d.message = f"recording {session.episode_id}" + (
-            f" ({s.dropped} dropped, {s.write_errors} write errors)" if bad else ""
+            f" ({missing} lost, {s.write_errors} write errors)" if bad else ""
         )
 
     def close(self) -> None:
@@ -212,7 +304,8 @@ class Recorder(Node):
 
 
 def main() -> None:
-    run(Recorder)
+    # One thread per topic group at most; the writer has its own thread.
+    run(Recorder, threads=6)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,124 @@
+"""ALOHA sensor load generator for ``bench recorder`` (its own process, its own node).
+
+Publishes pre-serialized messages: 4 cameras (``/cam_high`` ``/cam_low`` ``/cam_left_wrist``
+``/cam_right_wrist``, rgb8) at ``--rate`` Hz, both follower joint states and ``/action`` at
+``--control-hz``. Every message carries its sequence number (per topic, from 0) as a fixed-width
+``header.frame_id`` and its publication time in ``header.stamp``, patched into a CDR template,
+so the bench can tell from the bag alone which messages were lost. Writes, per topic, how many
+were published and the publication time of each (JSON, ``--out``).
+
+    python -m athena_ros.bench.loadgen --rate 30 --qos reliable --seconds 20 --out pub.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import struct
+import sys
+import time
+
+CAMERAS = ("/cam_high", "/cam_low", "/cam_left_wrist", "/cam_right_wrist")
+CONTROL = ("/follower_left/joint_states", "/follower_right/joint_states", "/action")
+SEQ_DIGITS = 10
+
+
+def frame_seq(cdr: bytes | memoryview) -> int:
+    """The sequence number a load-generator message carries (header.frame_id), -1 if none."""
+    (size,) = struct.unpack_from("<I", cdr, 12)
+    text = bytes(cdr[16:16 + size - 1])
+    return int(text) if size - 1 == SEQ_DIGITS and text.isdigit() else -1
+
+
+def _templates(height: int, width: int):
+    import numpy as np
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import Image, JointState
+
+    from athena_ros.episodes.topics import JOINT_NAMES, LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
+
+    pixels = np.random.default_rng(0).integers(0, 255, height * width * 3, dtype=np.uint8)
+    image = Image(height=height, width=width, encoding="rgb8", step=width * 3,
+                  data=pixels.tobytes())
+    image.header.frame_id = "0" * SEQ_DIGITS
+    out = {cam: (Image, bytearray(serialize_message(image))) for cam in CAMERAS}
+    for topic, names in zip(CONTROL, (LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES, JOINT_NAMES),
+                            strict=True):
+        msg = JointState(name=list(names), position=[0.1] * len(names))
+        msg.header.frame_id = "0" * SEQ_DIGITS
+        out[topic] = (JointState, bytearray(serialize_message(msg)))
+    return out
+
+
+def _patch(template: bytearray, seq: int, now_ns: int) -> bytes:
+    struct.pack_into("<iI", template, 4, now_ns // 1_000_000_000, now_ns % 1_000_000_000)
+    template[16:16 + SEQ_DIGITS] = b"%010d" % seq
+    return bytes(template)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rate", type=float, default=30.0, help="camera rate (Hz)")
+    ap.add_argument("--control-hz", type=float, default=50.0, help="joint states and /action")
+    ap.add_argument("--qos", choices=("reliable", "sensor_data"), default="reliable",
+                    help="camera QoS (control topics are always reliable)")
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--wait-subscribers", type=int, default=1,
+                    help="wait until every topic has this many subscribers")
+    ap.add_argument("--out", required=True, help="JSON with what was published")
+    args = ap.parse_args(argv)
+
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+
+    from athena_ros.nodes.common import CONTROL as CONTROL_QOS
+    from athena_ros.nodes.common import use_dds_profile
+
+    use_dds_profile()
+    rclpy.init(args=[])
+    node = rclpy.create_node("athena_loadgen")
+    cam_qos = (QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+               if args.qos == "reliable" else qos_profile_sensor_data)
+    templates = _templates(args.height, args.width)
+    pubs = {t: node.create_publisher(kind, t, cam_qos if t in CAMERAS else CONTROL_QOS)
+            for t, (kind, _) in templates.items()}
+    deadline = time.monotonic() + 30
+    while any(p.get_subscription_count() < args.wait_subscribers for p in pubs.values()):
+        if time.monotonic() > deadline:
+            print("loadgen: no subscribers", file=sys.stderr)
+            return 1
+        time.sleep(0.05)
+    time.sleep(0.5)  # let matching settle on both sides
+    published = {t: [] for t in pubs}
+    periods = {t: 1.0 / (args.rate if t in CAMERAS else args.control_hz) for t in pubs}
+    start = time.monotonic()
+    due = dict.fromkeys(pubs, start)
+    end = start + args.seconds
+    late = 0.0
+    while True:
+        topic = min(due, key=due.get)
+        when = due[topic]
+        if when >= end:
+            break
+        wait = when - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        else:
+            late = max(late, -wait)
+        now_ns = time.time_ns()
+        seq = len(published[topic])
+        pubs[topic].publish(_patch(templates[topic][1], seq, now_ns))
+        published[topic].append(now_ns)
+        due[topic] = when + periods[topic]
+    time.sleep(1.0)  # reliable delivery of the tail
+    with open(args.out, "w", encoding="utf8") as f:
+        json.dump({"published": published, "max_late_s": late, "seconds": args.seconds}, f)
+    node.destroy_node()
+    rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
