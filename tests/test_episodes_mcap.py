@@ -49,7 +49,8 @@ def _image_cdr(k: int) -> bytes:
 
 def _step(writer: EpisodeWriter, k: int) -> None:
     t = 1_000_000_000 + k * 20_000_000
-    for topic, names in ((LEFT_JOINT_STATES, JOINT_NAMES[:7]), (RIGHT_JOINT_STATES, JOINT_NAMES[7:])):
+    for topic, names in ((LEFT_JOINT_STATES, JOINT_NAMES[:7]),
+                         (RIGHT_JOINT_STATES, JOINT_NAMES[7:])):
         writer.write_raw(topic, JOINT_STATE_TYPE, joint_state_cdr(names, np.full(7, k), t), t)
     writer.write_raw(ACTION, JOINT_STATE_TYPE, joint_state_cdr(JOINT_NAMES, np.full(14, k), t), t)
     writer.write_raw(IMAGE, IMAGE_TYPE, _image_cdr(k), t)

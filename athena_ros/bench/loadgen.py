@@ -91,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         time.sleep(0.05)
     time.sleep(0.5)  # let matching settle on both sides
+    print("publishing", flush=True)
     published = {t: [] for t in pubs}
     periods = {t: 1.0 / (args.rate if t in CAMERAS else args.control_hz) for t in pubs}
     start = time.monotonic()

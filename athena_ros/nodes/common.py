@@ -179,9 +179,10 @@ def use_dds_profile() -> str | None:
     from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 
     try:
-        path = os.path.join(get_package_share_directory("athena_ros"), "config", "fastdds_shm.xml")
-    except PackageNotFoundError:
-        return None
+        share = get_package_share_directory("athena_ros")
+    except (PackageNotFoundError, OSError):  # OSError: no AMENT_PREFIX_PATH
+        share = os.path.join(sys.prefix, "share", "athena_ros")
+    path = os.path.join(share, "config", "fastdds_shm.xml")
     if os.path.isfile(path):
         os.environ[DDS_PROFILE_ENV] = path
         return path

@@ -2,9 +2,11 @@
 
 Services (node-private, as rosbag2's recorder): ``~/start_episode``, ``~/stop_episode``,
 ``~/discard_episode``. Events on ``/athena/episodes``. Messages are taken raw (CDR bytes, no
-deserialization), each topic in its own callback group on a multi-threaded executor with the
-control topics subscribed first, so joint states and ``/action`` never wait behind camera
-frames; the core :class:`RecordingSession` writes them on its own thread. Every message is
+deserialization) by a second node, ``recorder_topics``, on its own single-threaded executor
+thread (a third of the multi-threaded executor's CPU per message), control topics subscribed
+first so that in every wait cycle joint states and ``/action`` are taken before camera
+frames; services, diagnostics and the stop wait run beside it on this node's executor. The
+core :class:`RecordingSession` writes on a third thread. Every message is
 stamped with its middleware reception time, and gaps in each publisher's sequence numbers
 are counted as lost (on /diagnostics and in the bag's ``athena.lost.<topic>``).
 
@@ -28,6 +30,7 @@ from athena_msgs.srv import DiscardEpisode, StartEpisode, StopEpisode
 from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 from athena_ros.episodes import facts as F
@@ -66,7 +69,7 @@ class Recorder(Node):
         self.min_free_mb = float(p("min_free_mb", 1024.0).value)
         events_topic = p("events_topic", "/athena/episodes").value
         self.settle_s = float(p("stop_settle_s", 0.3).value)
-        self.stop_timeout_s = float(p("stop_timeout_s", 3.0).value)
+        self.stop_timeout_s = float(p("stop_timeout_s", 10.0).value)
         if not (len(topics) == len(types) == len(qos)):
             raise ValueError("parameters topics, types and qos must have the same length")
 
@@ -80,19 +83,22 @@ class Recorder(Node):
         self.lost_outside = 0  # lost while no episode was recording
         self.last_episode: dict[str, object] = {}
         self.qos = dict(zip(topics, qos, strict=True))
+        self.topics_node = Node("recorder_topics", context=self.context)
         # Control topics first: the executor serves ready subscriptions in creation order.
         order = sorted(range(len(topics)), key=lambda i: topics[i] not in self.control)
         for i in order:
             topic, type_name = topics[i], types[i]
-            self.create_subscription(
+            self.topics_node.create_subscription(
                 message_type(type_name), topic,
                 functools.partial(self._on_message, topic, type_name),
                 qos_by_name(qos[i]), raw=True,
-                callback_group=MutuallyExclusiveCallbackGroup(),
                 event_callbacks=SubscriptionEventCallbacks(
                     message_lost=functools.partial(self._on_lost, topic)
                 ),
             )
+        self._topics_executor = SingleThreadedExecutor(context=self.context)
+        self._topics_executor.add_node(self.topics_node)
+        threading.Thread(target=self._spin_topics, name="recorder-topics", daemon=True).start()
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(StartEpisode, "~/start_episode", self._start, callback_group=services)
         self.create_service(StopEpisode, "~/stop_episode", self._stop, callback_group=services)
@@ -105,6 +111,12 @@ class Recorder(Node):
             f"recording {len(topics)} topics ({len(self.control & set(topics))} control) into "
             f"{self.bag_root}/{self.dataset}/<episode_id>"
         )
+
+    def _spin_topics(self) -> None:
+        try:
+            self._topics_executor.spin()
+        except Exception:  # noqa: BLE001 - shutdown of the context ends the spin
+            pass
 
     def _recover(self) -> None:
         for path, outcome in recover_interrupted(self.bag_root, self.dataset):
@@ -216,7 +228,7 @@ class Recorder(Node):
         except EpisodeError as exc:
             self._remember(session, str(exc))
             self._announce(session, EpisodeEvent.EVENT_DISCARDED, str(session.path))
-            self.get_logger().error(str(exc))
+            self.get_logger().error(f"{exc} ({session.stats.offered} messages offered)")
             if response is not None:
                 response.success, response.message = False, str(exc)
             return response
@@ -301,11 +313,14 @@ class Recorder(Node):
                 session.stop()
             except EpisodeError as exc:
                 self.get_logger().error(str(exc))
+        self._topics_executor.shutdown(timeout_sec=1.0)
+        self.topics_node.destroy_node()
 
 
 def main() -> None:
-    # One thread per topic group at most; the writer has its own thread.
-    run(Recorder, threads=6)
+    # Two threads for services and the diagnostics timer (a stop waits without silencing
+    # diagnostics); the topics have their own executor thread, the writer its own.
+    run(Recorder, threads=2)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,288 @@
+"""``athena-ros bench recorder``: does the recorder keep an ALOHA's full sensor load?
+
+For each camera rate x camera QoS x (with / without a niced fine-tuning job beside it): start
+the recorder node as ``ros2 run`` would (default parameters, the shipped DDS profile), a load
+generator in its own process (:mod:`athena_ros.bench.loadgen`: 4 x 480x640 rgb8 cameras,
+both joint states and ``/action`` at 50 Hz, pre-serialized, sequence-numbered), record one
+episode of ``--seconds`` and stop it while the load keeps coming. Ground truth comes from the
+bag itself (read with the mcap library): a message published at least 20 ms before the stop
+request that is not in the bag is lost. Reports per topic published/recorded/lost, what the
+recorder itself reported lost (``athena.lost.<topic>``), MB/s kept, the recorder's CPU, the
+stop latency, and in the same run the ceilings: the mcap writer in-process and the disk.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from . import common
+
+HEADING = "Recorder capacity (`athena-ros bench recorder`)"
+CAMERAS = ("/cam_high", "/cam_low", "/cam_left_wrist", "/cam_right_wrist")
+CONTROL = ("/follower_left/joint_states", "/follower_right/joint_states", "/action")
+MARGIN_NS = 20_000_000
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    common.add_common_arguments(parser, "recorder")
+    parser.add_argument("--seconds", type=float, default=300.0, help="episode length per run")
+    parser.add_argument("--rates", default="10,30,50", help="camera rates (Hz), comma-separated")
+    parser.add_argument("--qos", default="reliable,sensor_data", help="camera QoS presets")
+    parser.add_argument("--beside-curation", choices=("no", "yes", "both"), default="both",
+                        help="run a niced 1-thread fine-tuning job (athena-ros train) beside")
+    parser.add_argument("--work", default="build/bench/recorder_work",
+                        help="bags and logs (each bag is deleted once read)")
+    parser.add_argument("--no-ceilings", action="store_true", help="skip writer/disk ceilings")
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _recorder_params(bags: Path, dataset: str, qos: str) -> list[str]:
+    from athena_ros.nodes.common import param_args
+
+    topics = [*CONTROL, *CAMERAS]
+    types = ["sensor_msgs/msg/JointState"] * 3 + ["sensor_msgs/msg/Image"] * 4
+    return param_args({"bag_root": str(bags), "dataset": dataset, "topics": topics,
+                       "types": types, "qos": ["reliable"] * 3 + [qos] * 4})
+
+
+def _beside_job(work: Path, env: dict) -> subprocess.Popen:
+    """A niced, 1-thread policy training loop (what the finetuner does) on small sim demos."""
+    demos = work / "beside_demos"
+    script = (
+        f"[ -d {demos} ] || athena-ros record-sim --tasks lift_left lift_right --episodes 4 "
+        f"--out {demos} >/dev/null; while true; do athena-ros train --bags {demos} "
+        f"--out {work / 'beside_ckpt'} --steps 20000 --threads 1 --no-progress >/dev/null; done"
+    )
+    return subprocess.Popen(["nice", "-n", "10", "sh", "-c", script], env=env,
+                            start_new_session=True, stdout=subprocess.DEVNULL)
+
+
+def _read_bag(path: Path) -> tuple[dict[str, list[int]], dict[str, str], int]:
+    """Sequence numbers per topic, custom_data and payload bytes of a recorded bag."""
+    from mcap.reader import make_reader
+
+    from athena_ros.bench.loadgen import frame_seq
+    from athena_ros.episodes.labels import read_metadata
+    from athena_ros.episodes.mcap_bag import mcap_path
+
+    seqs: dict[str, list[int]] = {}
+    size = 0
+    with open(mcap_path(path), "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            seqs.setdefault(channel.topic, []).append(frame_seq(message.data))
+            size += len(message.data)
+    return seqs, dict(read_metadata(path).get("custom_data") or {}), size
+
+
+def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
+    client = node.create_client(srv_type, name)
+    try:
+        deadline = time.monotonic() + timeout
+        while not client.service_is_ready():
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"service {name} never appeared")
+            executor.spin_once(timeout_sec=0.05)
+        future = client.call_async(request)
+        while not future.done():
+            if time.monotonic() > deadline + timeout:
+                raise RuntimeError(f"service {name} did not answer")
+            executor.spin_once(timeout_sec=0.01)
+        return future.result()
+    finally:
+        node.destroy_client(client)
+
+
+def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: dict,
+         node, executor) -> dict:
+    from ament_index_python.packages import get_package_prefix
+    from athena_msgs.srv import StartEpisode, StopEpisode
+
+    name = f"r{rate:g}_{qos}_{'beside' if beside else 'alone'}"
+    bags, logs = work / "bags", work / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    exe = Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / "recorder"
+    rec_log = open(logs / f"{name}_recorder.log", "w")  # noqa: SIM115
+    recorder = subprocess.Popen([str(exe), "--ros-args", *_recorder_params(bags, name, qos)],
+                                env=env, stdout=rec_log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+    job = _beside_job(work, env) if beside else None
+    gen = None
+    try:
+        started = _call(node, executor, StartEpisode, "/recorder/start_episode",
+                        StartEpisode.Request(task="bench", kind="demo"))
+        if not started.success:
+            raise RuntimeError(f"start_episode: {started.message}")
+        if job is not None:
+            time.sleep(3.0)  # let the job get going
+        pub_json = work / f"{name}_published.json"
+        gen = subprocess.Popen(
+            [sys.executable, "-m", "athena_ros.bench.loadgen", "--rate", str(rate), "--qos", qos,
+             "--seconds", str(seconds + 3.0), "--out", str(pub_json)],
+            env=env, stdout=subprocess.PIPE, text=True, start_new_session=True)
+        assert gen.stdout is not None
+        if gen.stdout.readline().strip() != "publishing":
+            raise RuntimeError("the load generator did not start")
+        load0, cpu0, t0 = os.getloadavg()[0], _cpu_s(recorder.pid), time.monotonic()
+        time.sleep(seconds)
+        request_ns = time.time_ns()
+        cpu1, t1 = _cpu_s(recorder.pid), time.monotonic()
+        stopped = _call(node, executor, StopEpisode, "/recorder/stop_episode",
+                        StopEpisode.Request(episode_id=started.episode_id), timeout=120)
+        stop_s = time.monotonic() - t1
+        gen.wait(timeout=60)
+        load1 = os.getloadavg()[0]
+        if not stopped.success:
+            raise RuntimeError(f"stop_episode: {stopped.message}")
+        published = json.loads(pub_json.read_text())["published"]
+        seqs, custom, size = _read_bag(Path(stopped.message))
+    finally:
+        for proc in (gen, job, recorder):
+            if proc is not None and proc.poll() is None:
+                os.killpg(proc.pid, 2 if proc is recorder else 9)
+                proc.wait(timeout=30)
+        rec_log.close()
+        shutil.rmtree(bags / name, ignore_errors=True)
+    topics = {}
+    for topic, times in published.items():
+        expected = {k for k, t in enumerate(times) if t <= request_ns - MARGIN_NS}
+        got = set(seqs.get(topic, []))
+        last = max((times[k] for k in got if k < len(times)), default=request_ns)
+        topics[topic] = {
+            "published": len(expected), "recorded": len(got & expected),
+            "lost": len(expected - got), "recorder_reported_lost": int(
+                custom.get(f"athena.lost.{topic}", "0")),
+            "recorded_after_request_ms": round(max(0, last - request_ns) / 1e6, 1),
+        }
+    return {
+        "name": name, "rate_hz": rate, "qos": qos, "beside": beside, "seconds": seconds,
+        "topics": topics, "lost_total": sum(t["lost"] for t in topics.values()),
+        "MB_per_s": round(size / 1e6 / seconds, 1), "recorder_cpu": round(
+            (cpu1 - cpu0) / (t1 - t0), 2), "stop_s": round(stop_s, 2),
+        "loadavg": [round(load0, 1), round(load1, 1)],
+    }
+
+
+def _ceilings(work: Path, megabytes: int) -> dict:
+    """MB/s of the recorder's writer (BagFile, flushed every 0.2 s) in-process, and of the disk
+    (8 MiB writes + fsync), for ``megabytes`` of camera-sized messages."""
+    from athena_ros.episodes.mcap_bag import BagFile
+    from athena_ros.episodes.topics import reliable_qos
+    from athena_ros.episodes.writer import TYPESTORE
+
+    frame = os.urandom(480 * 640 * 3 + 64)
+    n = max(1, megabytes * 1_000_000 // len(frame))
+    path = work / "ceiling_bag"
+    shutil.rmtree(path, ignore_errors=True)
+    bag = BagFile(path, TYPESTORE)
+    bag.open()
+    index = bag.add_topic("/cam_high", "sensor_msgs/msg/Image", [reliable_qos()])
+    t0 = last = time.monotonic()
+    for k in range(n):
+        bag.write(index, k, frame)
+        if time.monotonic() - last > 0.2:
+            bag.flush()
+            last = time.monotonic()
+    bag.finish({})
+    writer = n * len(frame) / 1e6 / (time.monotonic() - t0)
+    shutil.rmtree(path)
+    block = os.urandom(8 << 20)
+    target = work / "ceiling_disk"
+    t0 = time.monotonic()
+    with open(target, "wb") as f:
+        for _ in range(max(1, megabytes // 8)):
+            f.write(block)
+        f.flush()
+        os.fsync(f.fileno())
+    disk = max(1, megabytes // 8) * len(block) / 1e6 / (time.monotonic() - t0)
+    target.unlink()
+    return {"mcap_writer_MB_per_s": round(writer), "disk_MB_per_s": round(disk),
+            "megabytes": megabytes}
+
+
+def render(payload: dict) -> str:
+    rows = []
+    for r in payload["runs"]:
+        t = r["topics"]
+        cams = [t[c] for c in CAMERAS if c in t]
+        pub = sum(c["published"] for c in cams)
+        lost = sum(c["lost"] for c in cams)
+        ctrl = " / ".join(f"{t[c]['lost']}" for c in CONTROL if c in t)
+        rows.append([
+            f"{r['rate_hz']:g} Hz", r["qos"], "yes" if r["beside"] else "no",
+            f"{lost} of {pub}", ctrl, t.get("/action", {}).get("recorder_reported_lost", "-"),
+            r["MB_per_s"], r["recorder_cpu"], r["stop_s"],
+            " / ".join(f"{x:g}" for x in r["loadavg"]),
+        ])
+    table = common.markdown_table(
+        ["cameras", "camera QoS", "training beside", "camera frames lost", "lost L/R joints / "
+         "/action", "recorder's own /action lost", "MB/s kept", "recorder CPU (cores)",
+         "stop_episode (s)", "load avg before / after"], rows)
+    c = payload.get("ceilings") or {}
+    ceil = (f"\n\nCeilings in the same run ({c['megabytes']} MB): the recorder's writer "
+            f"(mcap library, flushed every 0.2 s) in-process {c['mcap_writer_MB_per_s']} MB/s; "
+            f"the disk (8 MiB writes + fsync) {c['disk_MB_per_s']} MB/s.") if c else ""
+    return (
+        f"`{payload['command']}` ({payload['date']}, {payload['machine']}; "
+        f"{payload['seconds']:g} s per run; {payload['note']})\n\n"
+        "Lost = published at least 20 ms before the stop request and not in the bag (sequence "
+        "numbers read back with the mcap library); control topics are reliable; the training "
+        "job beside is a niced (10) 1-thread `athena-ros train` loop.\n\n" + table + ceil
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from athena_ros.nodes.common import use_dds_profile
+
+    if args.quick:
+        args.seconds, args.rates, args.qos, args.beside_curation = 10.0, "30", "reliable", "no"
+    work = Path(args.work).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", str(101 + os.getpid() % 100))
+    os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_log"))
+    os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)
+    use_dds_profile()
+    env = dict(os.environ)
+    rates = [float(x) for x in args.rates.split(",")]
+    qoses = args.qos.split(",")
+    besides = {"no": [False], "yes": [True], "both": [False, True]}[args.beside_curation]
+    rclpy.init(args=[])
+    node = rclpy.create_node("bench_recorder_client")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    runs = []
+    try:
+        for beside in besides:
+            for qos in qoses:
+                for rate in rates:
+                    print(f"bench recorder: {rate:g} Hz {qos} beside={beside} ...", flush=True)
+                    result = _one(rate, qos, beside, args.seconds, work, env, node, executor)
+                    print(json.dumps(result), flush=True)
+                    runs.append(result)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    ceilings = None if args.no_ceilings else _ceilings(work, int(min(2000, 111 * args.seconds)))
+    payload = {**common.header(common.command_line()), "seconds": args.seconds, "runs": runs,
+               "ceilings": ceilings,
+               "note": f"machine shared with other jobs: load average {os.getloadavg()[0]:.1f}"}
+    common.write_json(args.out, payload)
+    if args.results:
+        common.update_section(args.results, HEADING, render(payload))
+    return 0
