@@ -7,11 +7,18 @@ chunks (:class:`athena_ros.policy.rollout.ChunkExecutor`), publish ``/action``; 
 task's step budget close the episode and send the simulator's success check as an automatic
 label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round; a ``PolicyUpdate``
 switches the checkpoint for the next rollout.
+
+``clock: realtime`` (with sim_robot's realtime clock, or a robot): a control loop publishes one
+action per wall-clock tick at ``control_hz`` from the current chunk while the next chunk is
+sampled on another thread from the latest state, ``lead_ticks`` before the current one runs
+out (inference off the control path). A tick without a fresh action repeats the last one and
+counts as missed; inference latency and missed/late ticks go to /diagnostics and the log.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +59,13 @@ class PolicyRunner(Node):
         self.max_steps = int(self.declare_parameter("max_steps", 0).value)  # 0: the task's
         self.state_timeout = float(self.declare_parameter("state_timeout_s", 5.0).value)
         self.run_on_start = bool(self.declare_parameter("run_on_start", False).value)
+        self.clock = self.declare_parameter("clock", "lockstep").value
+        self.control_hz = float(self.declare_parameter("control_hz", 50.0).value)
+        self.lead_ticks = int(self.declare_parameter("lead_ticks", 4).value)
+        self.threads = int(self.declare_parameter("threads", 1).value)
+        if self.clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be lockstep or realtime, got {self.clock!r}")
+        self.timing: dict[str, float] = {}
         labels = self.declare_parameter("labels_topic", "/athena/rollout_labels").value
         updates = self.declare_parameter("update_topic", "/athena/policy_updates").value
         self.diagnostics = Diagnostics(self)
@@ -167,7 +181,7 @@ class PolicyRunner(Node):
             import torch
 
             # One intra-op thread: more only contend with the executor's threads here.
-            torch.set_num_threads(1)
+            torch.set_num_threads(max(1, self.threads))
             self.policy = load_policy(Path(self.checkpoint))
             self.get_logger().info(f"loaded policy {self.checkpoint}")
         started = self._call(self.start_client, StartEpisode.Request(task=task, kind="rollout"))
@@ -180,13 +194,16 @@ class PolicyRunner(Node):
             raise RuntimeError(f"sim refused the reset: {reset.message}")
         executor = ChunkExecutor(self.policy, task, seed=seed)
         steps = self.max_steps or TASKS[task].max_steps
-        stamp = -1
-        for _ in range(steps):
-            stamp, obs = self._wait_state(stamp)
-            with _inference():
-                action = executor.act(obs)
-            self.actions.publish(action_msg(action, stamp))
-        self._wait_state(stamp)  # the state after the last action
+        if self.clock == "realtime":
+            self._drive_realtime(executor, steps)
+        else:
+            stamp = -1
+            for _ in range(steps):
+                stamp, obs = self._wait_state(stamp)
+                with _inference():
+                    action = executor.act(obs)
+                self.actions.publish(action_msg(action, stamp))
+            self._wait_state(stamp)  # the state after the last action
         stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id))
         if not stopped.success:
             raise RuntimeError(f"recorder could not save {started.episode_id}: {stopped.message}")
@@ -197,11 +214,62 @@ class PolicyRunner(Node):
         )
         self.labels.publish(label)
         self.completed += 1
-        self.diagnostics.values = {"rollouts_completed": self.completed}
+        self.diagnostics.values = {"rollouts_completed": self.completed, **self.timing}
         self.get_logger().info(
             f"rollout {started.episode_id} ({task}, seed {seed}): "
             + ("success" if success else "failure")
         )
+
+
+    def _drive_realtime(self, executor, steps: int) -> None:
+        """``steps`` wall-clock ticks; chunks sampled on a thread from the latest state."""
+        period = 1.0 / self.control_hz
+        latencies: list[float] = []
+        result: list = []  # (tick the chunk starts at, chunk) once ready
+
+        import torch
+
+        def infer(obs: np.ndarray, tick: int) -> None:
+            t = time.perf_counter()
+            s = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+            with _inference():
+                chunk = executor.policy.sample(s, executor.task, executor.generator)[0].numpy()
+            latencies.append(time.perf_counter() - t)
+            result.append((tick, chunk.astype(np.float64)))
+
+        _, obs = self._wait_state(-1)
+        infer(obs, 0)  # the first chunk before the clock starts (the robot holds its pose)
+        worker: threading.Thread | None = None
+        chunk_t0, chunk = result.pop()
+        last = chunk[0]
+        missed = late = 0
+        start = time.monotonic()
+        for tick in range(steps):
+            wait = start + tick * period - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            elif -wait > period:
+                late += 1
+            if result:
+                chunk_t0, chunk = result.pop()
+            idx = tick - chunk_t0
+            if (worker is None or not worker.is_alive()) and not result and (
+                    idx >= executor.execute - self.lead_ticks):
+                worker = threading.Thread(target=infer, args=(self._state[1], tick), daemon=True)
+                worker.start()
+            if idx < len(chunk):
+                last = chunk[idx]
+            else:
+                missed += 1  # no fresh action this tick: the last one is repeated
+            self.actions.publish(action_msg(last, time.time_ns()))
+        if worker is not None:
+            worker.join()
+        self.timing = {
+            "inference_ms_mean": round(1e3 * float(np.mean(latencies)), 1),
+            "inference_ms_max": round(1e3 * float(np.max(latencies)), 1),
+            "missed_ticks": missed, "late_ticks": late, "ticks": steps,
+        }
+        self.get_logger().info(f"realtime rollout: {self.timing}")
 
 
 def main() -> None:
