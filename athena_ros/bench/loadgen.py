@@ -30,23 +30,30 @@ def frame_seq(cdr: bytes | memoryview) -> int:
     return int(text) if size - 1 == SEQ_DIGITS and text.isdigit() else -1
 
 
-def _templates(height: int, width: int):
+def _templates(height: int, width: int) -> dict[str, bytearray]:
+    """CDR templates (rosbags' serializer: exact sizes; rclpy's serialize_message pads)."""
     import numpy as np
-    from rclpy.serialization import serialize_message
-    from sensor_msgs.msg import Image, JointState
 
     from athena_ros.episodes.topics import JOINT_NAMES, LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
+    from athena_ros.episodes.writer import TYPESTORE as ts
+
+    def header():
+        return ts.types["std_msgs/msg/Header"](
+            stamp=ts.types["builtin_interfaces/msg/Time"](sec=0, nanosec=0),
+            frame_id="0" * SEQ_DIGITS)
 
     pixels = np.random.default_rng(0).integers(0, 255, height * width * 3, dtype=np.uint8)
-    image = Image(height=height, width=width, encoding="rgb8", step=width * 3,
-                  data=pixels.tobytes())
-    image.header.frame_id = "0" * SEQ_DIGITS
-    out = {cam: (Image, bytearray(serialize_message(image))) for cam in CAMERAS}
+    image = ts.types["sensor_msgs/msg/Image"](
+        header=header(), height=height, width=width, encoding="rgb8", is_bigendian=0,
+        step=width * 3, data=pixels)
+    out = {cam: bytearray(ts.serialize_cdr(image, "sensor_msgs/msg/Image")) for cam in CAMERAS}
+    empty = np.zeros(0)
     for topic, names in zip(CONTROL, (LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES, JOINT_NAMES),
                             strict=True):
-        msg = JointState(name=list(names), position=[0.1] * len(names))
-        msg.header.frame_id = "0" * SEQ_DIGITS
-        out[topic] = (JointState, bytearray(serialize_message(msg)))
+        msg = ts.types["sensor_msgs/msg/JointState"](
+            header=header(), name=list(names), position=np.full(len(names), 0.1),
+            velocity=empty, effort=empty)
+        out[topic] = bytearray(ts.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
     return out
 
 
@@ -81,9 +88,12 @@ def main(argv: list[str] | None = None) -> int:
     node = rclpy.create_node("athena_loadgen")
     cam_qos = (QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
                if args.qos == "reliable" else qos_profile_sensor_data)
+    from sensor_msgs.msg import Image, JointState
+
     templates = _templates(args.height, args.width)
-    pubs = {t: node.create_publisher(kind, t, cam_qos if t in CAMERAS else CONTROL_QOS)
-            for t, (kind, _) in templates.items()}
+    pubs = {t: node.create_publisher(Image if t in CAMERAS else JointState, t,
+                                     cam_qos if t in CAMERAS else CONTROL_QOS)
+            for t in templates}
     deadline = time.monotonic() + 30
     while any(p.get_subscription_count() < args.wait_subscribers for p in pubs.values()):
         if time.monotonic() > deadline:
@@ -110,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
             late = max(late, -wait)
         now_ns = time.time_ns()
         seq = len(published[topic])
-        pubs[topic].publish(_patch(templates[topic][1], seq, now_ns))
+        pubs[topic].publish(_patch(templates[topic], seq, now_ns))
         published[topic].append(now_ns)
         due[topic] = when + periods[topic]
     time.sleep(1.0)  # reliable delivery of the tail
