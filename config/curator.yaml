@@ -13,3 +13,5 @@ curator:
                                          # of athena_ros.adapters ("" = our flow-matching policy)
     curate_on_start: true                # curate the default dataset once at start-up
     result_topic: /athena/retained_demos
+    threads: 0                           # torch threads; 0: the free cores' share (1 on 2 cores)
+    nice: 10                             # below the recorder and the robot (nice 0)

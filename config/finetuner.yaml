@@ -10,6 +10,7 @@ finetuner:
     steps: 6000
     batch_size: 256
     seed: 0
-    threads: 2
+    threads: 0                           # torch threads; 0: the free cores' share (1 on 2 cores)
+    nice: 10                             # below the recorder and the robot (nice 0)
     result_topic: /athena/retained_demos
     update_topic: /athena/policy_updates

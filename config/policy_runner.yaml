@@ -9,5 +9,10 @@ policy_runner:
     max_steps: 0                         # 0: the task's step budget
     state_timeout_s: 5.0
     run_on_start: false                  # else wait for ~/run_rollouts
+    clock: lockstep                      # realtime: one action per wall-clock tick, chunks
+                                         # sampled on another thread (sim_robot clock: realtime)
+    control_hz: 50.0                     # realtime: the robot's control rate
+    lead_ticks: 4                        # realtime: sample the next chunk this many ticks early
+    threads: 1                           # torch threads
     labels_topic: /athena/rollout_labels
     update_topic: /athena/policy_updates

@@ -166,6 +166,32 @@ class Diagnostics:
         self._pub.publish(array)
 
 
+def default_threads() -> int:
+    """Torch threads for a training/scoring node: the cores it may use, one kept for the robot
+    and recorder, the rest shared by curator and finetuner (1 on a 2-core machine)."""
+    cores = len(os.sched_getaffinity(0))
+    return max(1, (cores - 1) // 2)
+
+
+def bound_work(node: Node) -> tuple[int, int]:
+    """Declare and apply ``threads`` (torch intra-op threads; 0 = :func:`default_threads`) and
+    ``nice`` (every thread of this process, default 10: below the recorder and the robot).
+    Returns ``(threads, nice)``."""
+    threads = int(node.declare_parameter("threads", 0).value) or default_threads()
+    nice = int(node.declare_parameter("nice", 10).value)
+    for tid in os.listdir("/proc/self/task"):  # Linux niceness is per thread
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except OSError as exc:  # raising priority needs privileges: keep going, say so
+            node.get_logger().warning(f"cannot set nice {nice}: {exc}")
+            break
+    import torch
+
+    torch.set_num_threads(threads)
+    node.get_logger().info(f"{threads} torch thread(s), nice {nice}")
+    return threads, nice
+
+
 DDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
 
 

@@ -27,7 +27,7 @@ from athena_ros.curation.job import (
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.influence.plugins import PluginError, resolve_factory
-from athena_ros.nodes.common import LATCHED, Diagnostics, run
+from athena_ros.nodes.common import LATCHED, Diagnostics, bound_work, run
 
 
 def result_msg(outcome: CurationOutcome, stamp) -> CurationResult:
@@ -64,6 +64,7 @@ class Curator(Node):
                 raise SystemExit(2) from None
         self.curate_on_start = bool(self.declare_parameter("curate_on_start", True).value)
         topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
+        self.threads, self.nice = bound_work(self)
         self.config = (
             InfluenceConfig.from_yaml(influence_config) if influence_config else InfluenceConfig()
         )

@@ -24,7 +24,7 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.episodes.reader import list_episodes, load_episodes
-from athena_ros.nodes.common import LATCHED, Diagnostics, run
+from athena_ros.nodes.common import LATCHED, Diagnostics, bound_work, run
 
 
 class Finetuner(Node):
@@ -40,7 +40,7 @@ class Finetuner(Node):
         self.steps = int(self.declare_parameter("steps", 6000).value)
         self.batch_size = int(self.declare_parameter("batch_size", 256).value)
         self.seed = int(self.declare_parameter("seed", 0).value)
-        self.threads = int(self.declare_parameter("threads", 2).value)
+        self.threads, self.nice = bound_work(self)
         result_topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         update_topic = self.declare_parameter("update_topic", "/athena/policy_updates").value
         if self.init not in ("scratch", "warm_start"):

@@ -43,6 +43,7 @@ class LoopConfig:
     finetune_steps: int = 1500
     finetune_init: str = "scratch"  # or warm_start: continue from the initial checkpoint
     real_time_factor: float = 20.0
+    clock: str = "lockstep"  # or realtime: sim_robot and policy_runner on the wall clock
     seed: int = 0
     log_dir: Path = Path("build/loop_logs")
 
@@ -84,7 +85,7 @@ class CurationLoop:
                               LATCHED)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         common = {"bag_root": str(self.cfg.bag_root), "dataset": self.cfg.dataset}
-        self.start("sim_robot", real_time_factor=self.cfg.real_time_factor)
+        self.start("sim_robot", real_time_factor=self.cfg.real_time_factor, clock=self.cfg.clock)
         self.start("recorder", **common)
         self.start("labeler", **common)
         return self
@@ -195,7 +196,8 @@ class CurationLoop:
                    preset=self.cfg.preset, steps=self.cfg.finetune_steps, seed=self.cfg.seed,
                    init=self.cfg.finetune_init, base_checkpoint=str(self.checkpoint), **common)
         self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
-                   rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed)
+                   rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed,
+                   clock=self.cfg.clock)
 
     def run_rollouts(self) -> dict[str, str]:
         """One round of policy_runner rollouts; returns ``"successes/rollouts"`` per task."""

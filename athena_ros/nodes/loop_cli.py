@@ -19,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--finetune-steps", type=int, default=3000,
                         help="steps of the curated policy, from scratch: the same budget")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                        help="realtime: the simulated robot free-runs at 50 Hz on the wall clock "
+                        "(latest action held) and policy_runner sends chunked actions per tick")
     parser.add_argument("--fresh", action="store_true",
                         help="delete the dataset first (the demo always starts fresh)")
 
@@ -40,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
         bag_root=args.bags, dataset=args.dataset, tasks=tuple(args.tasks),
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
         ratio=args.ratio, preset=args.preset, train_steps=args.train_steps,
-        finetune_steps=args.finetune_steps, seed=args.seed,
+        finetune_steps=args.finetune_steps, seed=args.seed, clock=args.clock,
         log_dir=Path("build/loop_logs"),
     ))
     return 0
