@@ -27,3 +27,15 @@ def test_summary_counts_removed_demos_per_defect() -> None:
     assert (out["success_before"], out["success_after"]) == ({"lift_left": "1/10"},
                                                              {"lift_left": "4/10"})
     assert out["curated_checkpoint"] == "bags/checkpoints/x"
+    assert out["success_change"].startswith("1/10 -> 4/10: +30.0 points, 95% interval [")
+
+
+def test_success_change_interval_is_newcombes() -> None:
+    from athena_ros.nodes.loop import success_change
+    from athena_ros.policy.evaluate import difference_interval
+
+    # Newcombe (1998), Stat. Med. 17:873, example (a): 56/70 - 48/80 = 0.2, method 10
+    lo, hi = difference_interval(48, 80, 56, 70)
+    assert (round(lo, 4), round(hi, 4)) == (0.0524, 0.3339)
+    text = success_change({"a": "20/40", "b": "28/40"}, {"a": "30/35", "b": "26/35"})
+    assert text == "48/80 -> 56/70: +20.0 points, 95% interval [+5.2, +33.4]"

@@ -241,6 +241,21 @@ def run_loop(cfg: LoopConfig) -> dict:
     return out
 
 
+def success_change(before: dict[str, str], after: dict[str, str]) -> str:
+    """Pooled ``k/n`` before -> after, the change in points and its 95% interval (Newcombe)."""
+    from athena_ros.policy.evaluate import difference_interval
+
+    def pooled(counts: dict[str, str]) -> tuple[int, int]:
+        pairs = [tuple(int(x) for x in v.split("/")) for v in counts.values()]
+        return sum(k for k, _ in pairs), sum(n for _, n in pairs)
+
+    (k1, n1), (k2, n2) = pooled(before), pooled(after)
+    lo, hi = difference_interval(k1, n1, k2, n2)
+    change = 100 * (k2 / max(n2, 1) - k1 / max(n1, 1))
+    return (f"{k1}/{n1} -> {k2}/{n2}: {change:+.1f} points, 95% interval "
+            f"[{100 * lo:+.1f}, {100 * hi:+.1f}]")
+
+
 def summary(cfg: LoopConfig, defects: dict[str, str], checkpoint: Path, result: CurationResult,
             update: PolicyUpdate, before: dict[str, str], after: dict[str, str]) -> dict:
     """What the round did: demos kept per task, the scripted defects of the removed demos
@@ -257,6 +272,7 @@ def summary(cfg: LoopConfig, defects: dict[str, str], checkpoint: Path, result: 
         "kept_per_task": {t.task: f"{t.kept}/{t.total}" for t in result.tasks},
         "removed_per_defect": {d: f"{r}/{n}" for d, (r, n) in sorted(by_defect.items())},
         "success_before": before, "success_after": after,
+        "success_change": success_change(before, after),
         "initial_checkpoint": str(checkpoint), "curated_checkpoint": update.checkpoint_path,
         "report": str(cfg.bag_root / f"{cfg.dataset}_report"), "logs": str(cfg.log_dir),
     }
