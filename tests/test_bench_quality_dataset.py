@@ -26,7 +26,8 @@ def dataset(tmp_path_factory) -> tuple[Path, dict[str, str]]:
 
 def _args(bags: Path, truth: Path, tmp: Path) -> list[str]:
     return ["bench", "quality", "--tiny", "--jobs", "1", "--dataset", str(bags), "--truth",
-            str(truth), "--work", str(tmp / "work"), "--out", str(tmp / "q.json")]
+            str(truth), "--work", str(tmp / "work"), "--out", str(tmp / "q.json"),
+            "--results", str(tmp / "RESULTS.md")]
 
 
 @pytest.mark.parametrize("edit, message", [
