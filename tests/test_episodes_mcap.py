@@ -192,3 +192,21 @@ def test_recover_interrupted_session(tmp_path: Path) -> None:
     assert ep.length == 25 and ep.custom_data[F.KEY_INCOMPLETE] == "true"
     assert ep.flagged == "incomplete recording"
     assert recover_interrupted(tmp_path, "ds") == []  # nothing left to do
+
+
+def test_curation_can_exclude_flagged_demos(tmp_path: Path) -> None:
+    from athena_ros.curation.job import curate
+    from tests.policy_helpers import write_synthetic_dataset
+
+    dataset = write_synthetic_dataset(tmp_path, "flagged", per_task=3)
+    lossy = EpisodeWriter(tmp_path, "flagged", "demo-lift_left-lossy", kind="demo",
+                          task="lift_left").open()
+    for k in range(30):
+        _step(lossy, k)
+    lossy.set_fact(lost_key(ACTION), "3")
+    lossy.close()
+    every = curate(dataset, "random", 0.0)
+    assert "demo-lift_left-lossy" in {d.episode_id for d in every.demos}
+    kept = curate(dataset, "random", 0.0, exclude_flagged=True)
+    assert "demo-lift_left-lossy" not in {d.episode_id for d in kept.demos}
+    assert len(kept.demos) == 6 and any("3 /action messages lost" in s for s in kept.skipped)
