@@ -137,10 +137,14 @@ def curate(
     task: str | None = None,
     adapter: str | None = None,
     loaded: tuple[list[Episode], list[Any]] | None = None,
+    exclude_flagged: bool = False,
     report: Path | str | None = None,
     cache_dir: Path | str | None = None,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
+
+    ``exclude_flagged`` leaves out demos the recorder flagged (lost ``/action`` messages, an
+    incomplete recording); they are listed in ``skipped``.
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
     rollouts are needed by the influence methods only. Bags recorded by other tools are read
@@ -167,6 +171,9 @@ def curate(
         log.warning("skipping %s", reason)
     warnings = [w for e in episodes for w in e.warnings]
     demos = [e for e in episodes if e.kind == F.KIND_DEMO]
+    if exclude_flagged:
+        skipped += [f"{d.path}: flagged ({d.flagged})" for d in demos if d.flagged]
+        demos = [d for d in demos if not d.flagged]
     if not demos:
         raise CurationError(
             f"{bags}: no readable demo episodes ({len(episodes)} episodes, {len(bad)} unreadable"
