@@ -113,11 +113,13 @@ def test_every_node_starts_from_its_parameter_file(tmp_path: Path) -> None:
             executor.add_node(node)
             wait_for(executor, lambda: set(names) <= set(node.get_node_names()),
                      "all six nodes on the graph", 90, procs)
-            services = {name for name, _ in node.get_service_names_and_types()}
-            for service in ("/recorder/start_episode", "/recorder/stop_episode",
-                            "/recorder/discard_episode", "/curator/curate", "/sim_robot/reset",
-                            "/policy_runner/run_rollouts"):
-                assert service in services, service
+            wanted = {"/recorder/start_episode", "/recorder/stop_episode",
+                      "/recorder/discard_episode", "/curator/curate", "/sim_robot/reset",
+                      "/policy_runner/run_rollouts"}
+            # A node is on the graph before its constructor has created its services.
+            wait_for(executor, lambda: wanted <= {name for name, _ in
+                                                  node.get_service_names_and_types()},
+                     f"services {sorted(wanted)}", 90, procs)
             executor.shutdown()
     finally:
         for p in procs:
