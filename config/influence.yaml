@@ -34,3 +34,5 @@ curation:
   tss_gamma: 1.0
   tss_aggregate: mean
   resample_length: 100
+runtime:
+  device: cpu        # cpu | cuda | cuda:N (featurizer, RTA products, S[j, i])

@@ -139,6 +139,19 @@ class CurationConfig:
 
 
 @dataclass
+class RuntimeConfig:
+    """Where the stages run (the feature store stays on disk whatever the device)."""
+
+    device: str = field(
+        default="cpu",
+        metadata=_help(
+            "Featurizer, RTA products and S[j, i]: 'cpu', 'cuda' (under torchrun: "
+            "cuda:LOCAL_RANK) or 'cuda:N'; asking for CUDA without a GPU is an error."
+        ),
+    )
+
+
+@dataclass
 class InfluenceConfig:
     """All stages together, as in ``config/influence.yaml``."""
 
@@ -155,6 +168,9 @@ class InfluenceConfig:
     mii: MIIConfig = field(default_factory=MIIConfig, metadata=_help("Scoring (Sec. 4.2)."))
     curation: CurationConfig = field(
         default_factory=CurationConfig, metadata=_help("Selection and baselines.")
+    )
+    runtime: RuntimeConfig = field(
+        default_factory=RuntimeConfig, metadata=_help("Device of the computation.")
     )
 
     @classmethod

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import fnmatch
 import logging
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -151,8 +151,8 @@ class KroneckerFeaturizer:
     ) -> torch.Tensor:
         """(B, P) features of ``samples`` for ``objective``, noise drawn by ``draw_noise``."""
         fn = objective_fn(adapter, objective)
-        batch = adapter.collate(samples)
         w = self.layers[0].module.weight
+        batch = {k: v.to(w.device) for k, v in adapter.collate(samples).items()}
         tau, eps = draw_noise(
             [s.sample_id for s in samples], num_draws, tuple(adapter.noise_shape), seed,
             dtype=w.dtype, device=w.device,
@@ -235,12 +235,14 @@ def featurize_episodes(
     store: FeatureStore,
     featurizer: KroneckerFeaturizer,
     cfg: FeaturizeConfig,
+    only: Collection[str] | None = None,
 ) -> list[str]:
     """Featurize every episode not yet in ``store``; returns all episode ids, in order.
 
     ``episodes`` maps episode_id -> episode (samples from ``adapter.episode_samples``) or is an
     iterable of (episode_id, samples). Batches of ``cfg.batch_size`` never cross episodes, so
-    a resumed run forms the same batches and writes identical features.
+    a resumed run (or another rank's shard) forms the same batches and writes identical
+    features. ``only``: featurize just these ids (this rank's shard); the others are listed.
     """
     ids: list[str] = []
     done = skipped = 0
@@ -249,6 +251,8 @@ def featurize_episodes(
     stream = _episode_stream(adapter, episodes)
     for eid, get_samples in tqdm(stream, total=total, desc=f"featurize {objective}", unit="ep"):
         ids.append(eid)
+        if only is not None and eid not in only:
+            continue
         if store.has(eid):
             skipped += 1
             continue

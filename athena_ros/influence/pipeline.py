@@ -6,6 +6,7 @@ The one call the curator node and ``athena-ros curate`` need (DESIGN.md section 
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -13,10 +14,19 @@ import numpy as np
 
 from .adapter import InfluenceAdapter
 from .config import InfluenceConfig
+from .distributed import (
+    LOCAL,
+    Reducer,
+    check_index,
+    compute_device,
+    resolve_device,
+    shard,
+    summed_features,
+)
 from .featurize import EpisodeSource, KroneckerFeaturizer, featurize_episodes
 from .mii import DemoScores, demo_scores
 from .rta import RTA, DenseInverse, fit_hessian
-from .score import episode_scores_from_stores
+from .score import episode_scores
 from .store import FeatureStore, checkpoint_hash
 
 logger = logging.getLogger(__name__)
@@ -41,12 +51,17 @@ def compute_influence(
     returns: Mapping[str, int],
     cfg: InfluenceConfig,
     checkpoint: str | None = None,
+    reducer: Reducer = LOCAL,
 ) -> InfluenceResult:
     """Score every demo against the labeled rollouts (Eq. 2 / Prop. 4.1 per ``cfg.mii``).
 
     ``returns`` maps rollout id -> +1 (success) / -1 (failure). ``checkpoint`` keys the
-    feature store (default: ``checkpoint_hash(adapter.model)``).
+    feature store (default: ``checkpoint_hash(adapter.model)``). With a ``reducer`` over
+    several ranks (``distributed.init_distributed``) each rank featurizes its shard of the
+    episodes, the Hessian passes are summed over the ranks and every rank returns the result.
     """
+    device = resolve_device(cfg.runtime.device, int(os.environ.get("LOCAL_RANK", "0")))
+    adapter.model.to(device)
     featurizer = KroneckerFeaturizer(adapter.model, cfg.projection)
     ckpt = checkpoint or checkpoint_hash(adapter.model)
 
@@ -54,17 +69,33 @@ def compute_influence(
         return FeatureStore(cfg.store.root, ckpt, objective, cfg.projection, cfg.featurize,
                             featurizer.feature_dim)
 
+    if reducer.world_size > 1:  # shards need every id up front
+        demos, rollouts = (e if isinstance(e, Mapping) else dict(e) for e in (demos, rollouts))
+    mine = {e for src in (demos, rollouts) if isinstance(src, Mapping)
+            for e in shard(list(src), reducer.rank, reducer.world_size)}
+    only = mine if reducer.world_size > 1 else None
+    if reducer.rank == 0:
+        store("training_loss"), store("test_quantity")  # rank 0 writes the manifests first
+    reducer.barrier()
     train, test = store("training_loss"), store("test_quantity")
-    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer, cfg.featurize)
+    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer,
+                                  cfg.featurize, only)
     rollout_ids = featurize_episodes(adapter, rollouts, "test_quantity", test, featurizer,
-                                     cfg.featurize)
+                                     cfg.featurize, only)
     missing = [e for e in rollout_ids if e not in returns] + [
         e for e in demo_ids if e not in demo_tasks] + [
         e for e in rollout_ids if e not in rollout_tasks]
     if missing:
         raise ValueError(f"episodes without a task or return label: {missing[:5]}")
-    hessian = fit_hessian(lambda: train.iter_blocks(demo_ids, cfg.store.block_rows), cfg.hessian)
-    s = episode_scores_from_stores(hessian, test, rollout_ids, train, demo_ids)
+    check_index(train, demo_ids, only, reducer)
+    check_index(test, rollout_ids, only, reducer)
+    own_demos = [e for e in demo_ids if only is None or e in only]
+    dev = compute_device(device)
+    hessian = fit_hessian(lambda: train.iter_blocks(own_demos, cfg.store.block_rows),
+                          cfg.hessian, reducer, featurizer.feature_dim, dev)
+    phi_te = summed_features(test, rollout_ids, only, reducer)
+    phi_tr = summed_features(train, demo_ids, only, reducer)
+    s = episode_scores(hessian, phi_te, phi_tr, dev)
     lengths = np.array([train.rows(e).shape[0] for e in demo_ids], dtype=np.float64)
     scores = demo_scores(
         s,

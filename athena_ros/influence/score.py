@@ -14,19 +14,22 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 from .rta import RTA, DenseInverse
 from .store import FeatureStore
 
 
 def episode_scores(
-    hessian: RTA | DenseInverse, phi_rollouts: np.ndarray, phi_demos: np.ndarray
+    hessian: RTA | DenseInverse, phi_rollouts: np.ndarray, phi_demos: np.ndarray,
+    device: torch.device | None = None,
 ) -> np.ndarray:
-    """(m, n) ``S[j, i]`` from summed rollout (test quantity) and demo (training loss) features."""
+    """(m, n) ``S[j, i]`` from summed rollout (test quantity) and demo (training loss) features,
+    computed on ``device`` when given."""
     for name, a in (("rollout", phi_rollouts), ("demo", phi_demos)):
         if not np.isfinite(a).all():
             raise FloatingPointError(f"non-finite (NaN/Inf) values in the {name} features")
-    return hessian.score(phi_rollouts, phi_demos)
+    return hessian.score(phi_rollouts, phi_demos, device)
 
 
 def episode_scores_from_stores(

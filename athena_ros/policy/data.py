@@ -45,12 +45,12 @@ def episode_samples(episode: Episode, horizon: int) -> list[PolicySample]:
 
 def collate(model: FlowMatchingPolicy, samples: Sequence[PolicySample]) -> dict[str, torch.Tensor]:
     """Normalized batch tensors ``obs`` (B, D), ``task`` (B, K), ``actions`` (B, H, A)."""
-    dtype = model.obs_mean.dtype
-    obs = torch.as_tensor(np.stack([s.obs for s in samples]), dtype=dtype)
-    actions = torch.as_tensor(np.stack([s.actions for s in samples]), dtype=dtype)
+    dtype, device = model.obs_mean.dtype, model.obs_mean.device
+    obs = torch.as_tensor(np.stack([s.obs for s in samples]), dtype=dtype, device=device)
+    actions = torch.as_tensor(np.stack([s.actions for s in samples]), dtype=dtype, device=device)
     return {
         "obs": model.normalize_obs(obs),
-        "task": model.task_onehot([s.task for s in samples]),
+        "task": model.task_onehot([s.task for s in samples]).to(device),
         "actions": model.normalize_actions(model.relative(actions, obs)),
     }
 
