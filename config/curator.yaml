@@ -9,5 +9,8 @@ curator:
     ratio: 0.25                          # fraction of demos removed
     min_rollouts: 2                      # refuse influence curation with fewer labeled rollouts
     influence_config: config/influence.yaml
+    launcher: none                       # none | torchrun: influence stages as nproc ranks
+    nproc: 2                             # ranks with launcher torchrun
+    device: ""                           # cpu | cuda | cuda:N; "" = influence_config's runtime.device
     curate_on_start: true                # curate the default dataset once at start-up
     result_topic: /athena/retained_demos

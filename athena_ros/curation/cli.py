@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import os
 from pathlib import Path
 
 from athena_ros.curation.job import METHODS
@@ -32,21 +34,49 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="result JSON (default: <bags>_report/curation_<method>.json)")
     parser.add_argument("--publish", action="store_true",
                         help="also publish the result on /athena/retained_demos (live graph)")
+    parser.add_argument("--launcher", choices=("none", "torchrun"), default="none",
+                        help="torchrun: run the influence stages as --nproc ranks "
+                        "(torch.distributed; episodes sharded, Hessian sketch all-reduced)")
+    parser.add_argument("--nproc", type=int, default=2,
+                        help="ranks (processes) with --launcher torchrun")
+    parser.add_argument("--device", default=None,
+                        help="cpu | cuda | cuda:N for the featurizer, RTA products and S "
+                        "(default: the config's runtime.device)")
 
 
 def run(args: argparse.Namespace) -> int:
     from athena_ros.curation.job import CurationError, curate, write_report
     from athena_ros.episodes.mapping import ATHENA, TopicMapping
+    from athena_ros.influence import distributed
     from athena_ros.influence.config import InfluenceConfig
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    rank = int(os.environ.get("RANK", "0"))
+    tag = f"[rank {rank}] " if distributed.launched() else ""
+    logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING,
+                        format=f"%(levelname)s {tag}%(name)s: %(message)s")
     config_path = args.config or (Path("config/influence.yaml")
                                   if Path("config/influence.yaml").is_file() else None)
     config = InfluenceConfig.from_yaml(config_path) if config_path else InfluenceConfig()
+    if args.device:
+        config = dataclasses.replace(config, runtime=dataclasses.replace(
+            config.runtime, device=args.device))
     try:
-        mapping = TopicMapping.from_yaml(args.mapping) if args.mapping else ATHENA
-        outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
-                         args.min_rollouts, mapping, args.task)
+        if args.launcher == "torchrun" and not distributed.launched():
+            from athena_ros.curation.launch import curate_args, curate_torchrun
+
+            outcome = curate_torchrun(args.nproc, curate_args(
+                args.bags, args.method, args.ratio, args.checkpoint, config_path,
+                args.min_rollouts, args.mapping, args.task, config.runtime.device), args.out)
+        else:
+            reducer, _ = distributed.init_distributed(config.runtime.device)
+            mapping = TopicMapping.from_yaml(args.mapping) if args.mapping else ATHENA
+            try:
+                outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
+                                 args.min_rollouts, mapping, args.task, reducer=reducer)
+            finally:
+                distributed.finish()
+            if reducer.rank != 0:
+                return 0  # rank 0 writes the report
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1

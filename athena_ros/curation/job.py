@@ -27,6 +27,7 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.distributed import LOCAL, Reducer
 
 log = logging.getLogger(__name__)
 
@@ -101,12 +102,14 @@ def curate(
     min_rollouts: int = 2,
     mapping: TopicMapping = ATHENA,
     task: str | None = None,
+    reducer: Reducer = LOCAL,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
     rollouts are needed by the influence methods only. Bags recorded by other tools are read
-    through ``mapping``; ``task`` names the task of bags that carry none.
+    through ``mapping``; ``task`` names the task of bags that carry none. ``reducer``: the
+    ranks of a torchrun job (``influence.distributed``); every rank returns the outcome.
     """
     t0 = time.monotonic()
     check_request(method, ratio)
@@ -144,7 +147,7 @@ def curate(
                 f"{min_rollouts} needed; label them with `athena-ros label EPISODE_ID --success` "
                 "(or --failure) or on /athena/rollout_labels"
             )
-        scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg)
+        scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg, reducer)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled = []
@@ -181,7 +184,7 @@ def curate(
 
 def _influence_scores(
     checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
-    cfg: InfluenceConfig,
+    cfg: InfluenceConfig, reducer: Reducer = LOCAL,
 ) -> np.ndarray:
     from athena_ros.influence.pipeline import compute_influence
     from athena_ros.policy.adapter import FlowMatchingAdapter
@@ -216,6 +219,7 @@ def _influence_scores(
         {e.episode_id: 1 if e.success else -1 for e in rollouts},
         cfg,
         checkpoint=checkpoint_id(checkpoint),
+        reducer=reducer,
     )
     order = {eid: k for k, eid in enumerate(result.demo_ids)}
     return np.array([result.scores.score[order[d.episode_id]] for d in demos])

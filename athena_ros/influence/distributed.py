@@ -19,9 +19,12 @@ import logging
 import os
 import sys
 from collections.abc import Collection, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
+
+if TYPE_CHECKING:  # torch is imported where used: the curation CLI's --help stays fast
+    import torch
 
 logger = logging.getLogger(__name__)
 
@@ -51,6 +54,7 @@ class TorchReducer(Reducer):
     """Sums over the ranks of an initialized ``torch.distributed`` process group."""
 
     def __init__(self, device: torch.device | None = None) -> None:
+        import torch
         import torch.distributed as dist
 
         self._dist = dist
@@ -60,6 +64,8 @@ class TorchReducer(Reducer):
         self.device = device if dist.get_backend() == "nccl" else torch.device("cpu")
 
     def _tensor(self, a: np.ndarray) -> torch.Tensor:
+        import torch
+
         return torch.tensor(np.asarray(a, dtype=np.float64), device=self.device)  # a copy
 
     def sum(self, a: np.ndarray) -> np.ndarray:
@@ -86,6 +92,7 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
 
     Asking for CUDA without an available CUDA device is an error that says what torch sees.
     """
+    import torch
     if name == "cpu":
         return torch.device("cpu")
     if not name.startswith("cuda"):
@@ -122,6 +129,7 @@ def init_distributed(device_name: str = "cpu") -> tuple[Reducer, torch.device]:
     device = resolve_device(device_name, local_rank)
     if not launched():
         return LOCAL, device
+    import torch
     import torch.distributed as dist
 
     if not dist.is_initialized():
@@ -191,3 +199,12 @@ def summed_features(store, ids: Sequence[str], only: Collection[str] | None,
     if own:
         out[own] = store.summed([ids[k] for k in own])
     return reducer.sum(out)
+
+
+def finish() -> None:
+    """Leave the process group ``init_distributed`` joined (no-op for one process)."""
+    if launched():
+        import torch.distributed as dist
+
+        if dist.is_initialized():
+            dist.destroy_process_group()

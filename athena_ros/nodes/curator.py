@@ -5,10 +5,13 @@ worker thread (:func:`athena_ros.curation.job.curate`) while the node keeps serv
 progress on ``/diagnostics`` and publishes every demo's score on ``/athena/retained_demos``
 (reliable, transient_local, depth 1), with a JSON + PNG report beside the dataset. Started with
 no parameters it curates the default dataset with the default checkpoint once, then serves.
+With ``launcher: torchrun`` an influence job runs as ``nproc`` torch.distributed ranks
+(:mod:`athena_ros.curation.launch`); ``device`` picks cpu or cuda.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from pathlib import Path
 
@@ -18,12 +21,14 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.node import Node
 
 from athena_ros.curation.job import (
+    INFLUENCE_METHODS,
     CurationError,
     CurationOutcome,
     check_request,
     curate,
     write_report,
 )
+from athena_ros.curation.launch import curate_args, curate_torchrun
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.nodes.common import LATCHED, Diagnostics, run
@@ -56,9 +61,19 @@ class Curator(Node):
         influence_config = self.declare_parameter("influence_config", "").value
         self.curate_on_start = bool(self.declare_parameter("curate_on_start", True).value)
         topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
+        self.launcher = self.declare_parameter("launcher", "none").value
+        self.nproc = int(self.declare_parameter("nproc", 2).value)
+        device = self.declare_parameter("device", "").value
+        self.influence_config = influence_config
         self.config = (
             InfluenceConfig.from_yaml(influence_config) if influence_config else InfluenceConfig()
         )
+        if device:
+            self.config = dataclasses.replace(
+                self.config, runtime=dataclasses.replace(self.config.runtime, device=device))
+        if self.launcher not in ("none", "torchrun") or self.nproc < 1:
+            raise ValueError(f"launcher must be 'none' or 'torchrun' and nproc >= 1, got "
+                             f"{self.launcher!r}, {self.nproc}")
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(CurationResult, topic, LATCHED)
         self.create_service(Curate, "~/curate", self._on_curate)
@@ -110,10 +125,16 @@ class Curator(Node):
         d.publish()
         self.get_logger().info(d.message)
         try:
-            outcome = curate(
-                self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
-                self.min_rollouts,
-            )
+            if self.launcher == "torchrun" and method in INFLUENCE_METHODS:
+                outcome = curate_torchrun(self.nproc, curate_args(
+                    self.bag_root / dataset, method, ratio, self.checkpoint,
+                    self.influence_config, self.min_rollouts,
+                    device=self.config.runtime.device))
+            else:
+                outcome = curate(
+                    self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
+                    self.min_rollouts,
+                )
             report = write_report(outcome, self.bag_root / f"{dataset}_report")
         except (CurationError, ValueError, OSError, RuntimeError) as exc:
             d.level, d.message = DiagnosticStatus.ERROR, f"curation failed: {exc}"
