@@ -4,8 +4,10 @@ Same samples, same (tau, eps) draws, same projection (dense ``Omega = P_in ⊗ P
 time, peak memory and their ratio, plus ATHENA against a plain forward+backward of the training
 loss over the same batch (the floor it cannot beat). Model: a residual MLP velocity field over
 the flattened action chunk (like the project's flow-matching policy) with 4 projected
-``width x width`` blocks; P = 4 * k^2. Each (method, model, P) runs in a fresh process
-(``common.run_worker``) so its peak RSS is its own.
+``width x width`` blocks; P = 4 * k^2. ``--vla`` instead runs the VLA-sized transformer action
+expert (``athena_ros.policy.vla``, ~137M parameters, 64 projected layers in ``blocks.*``,
+P = 64 * k^2, 16384 by default) into its own RESULTS.md section. Each (method, model, P) runs
+in a fresh process (``common.run_worker``) so its peak RSS is its own.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from . import common
 logger = logging.getLogger(__name__)
 
 OBS_DIM, HORIZON, ACT_DIM, BLOCKS = 14, 16, 14, 4
+MODEL_NAMES = {"mlp": "MLP", "vla": "VLA", "vla-tiny": "VLA (tiny)"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,25 +40,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Samples timed for the dense reference (one vmap batch).")
     parser.add_argument("--draws", type=int, default=1, help="(tau, eps) draws per sample.")
     parser.add_argument("--reps", type=int, default=9, help="Timed repetitions (median).")
+    parser.add_argument("--vla", action="store_true",
+                        help="Run the VLA-sized transformer (policy.vla preset 'vla') instead of "
+                        "the MLP sweep; its own RESULTS.md section.")
+    parser.add_argument("--vla-dims", type=int, nargs="+", default=[16384],
+                        help="P for the VLA model (64 layers x k x k).")
+    parser.add_argument("--vla-batch", type=int, default=8, help="VLA ATHENA / fwd+bwd batch.")
+    parser.add_argument("--vla-reps", type=int, default=3, help="VLA timed repetitions.")
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    preset = "vla"
     if args.quick:
         args.widths, args.dims, args.batch, args.dense_batch, args.reps = [64], [64], 4, 2, 2
+        preset, args.vla_dims, args.vla_batch, args.vla_reps = "vla-tiny", [64], 4, 2
     module = "athena_ros.bench.featurize"
+    models = [] if args.vla else [
+        ("mlp", w, args.dims, args.batch, args.dense_batch, args.reps, BLOCKS)
+        for w in args.widths]
+    if args.vla:
+        from athena_ros.policy.vla import VLA_PRESETS
+
+        vla = VLA_PRESETS[preset]
+        models.append((preset, vla.width, args.vla_dims, args.vla_batch, args.dense_batch,
+                       args.vla_reps, 8 * vla.depth))
     rows: list[dict[str, Any]] = []
-    for width in args.widths:
-        base = {"width": width, "draws": args.draws}
-        fb = common.run_worker(module, {**base, "method": "fwdbwd", "batch": args.batch,
-                                        "reps": args.reps, "dim": None})
+    for model, width, dims, batch_size, dense_batch, model_reps, layers in models:
+        base = {"model": model, "width": width, "draws": args.draws}
+        fb = common.run_worker(module, {**base, "method": "fwdbwd", "batch": batch_size,
+                                        "reps": model_reps, "dim": None})
         rows.append(fb)
-        for dim in args.dims:
-            k = round((dim / BLOCKS) ** 0.5)
-            if BLOCKS * k * k != dim:
-                raise ValueError(f"P={dim} is not 4 * k^2")
-            for method, batch, reps in (("athena", args.batch, args.reps),
-                                        ("dense", args.dense_batch, 1)):
+        for dim in dims:
+            k = round((dim / layers) ** 0.5)
+            if layers * k * k != dim:
+                raise ValueError(f"P={dim} is not {layers} * k^2 ({model})")
+            for method, batch, reps in (("athena", batch_size, model_reps),
+                                        ("dense", dense_batch, 1)):
                 res = common.run_worker(module, {**base, "method": method, "batch": batch,
                                                  "reps": reps, "dim": dim, "k": k})
                 rows.append(res)
@@ -66,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
         "results": rows, "summary": summary}
     common.write_json(args.out, payload)
     if args.results:
-        common.update_section(args.results, "Featurization: ATHENA vs dense", _markdown(payload))
+        heading = "Featurization: ATHENA vs dense" + (", VLA-sized model" if args.vla else "")
+        common.update_section(args.results, heading, _markdown(payload))
     return 0
 
 
@@ -75,13 +97,15 @@ def _summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in rows:
         if r["method"] != "athena":
             continue
-        dense = next(d for d in rows if d["method"] == "dense" and d["width"] == r["width"]
-                     and d["dim"] == r["dim"])
-        fb = next(d for d in rows if d["method"] == "fwdbwd" and d["width"] == r["width"])
+        same = [d for d in rows if d.get("model", "mlp") == r.get("model", "mlp")
+                and d["width"] == r["width"]]
+        dense = next(d for d in same if d["method"] == "dense" and d["dim"] == r["dim"])
+        fb = next(d for d in same if d["method"] == "fwdbwd")
         floor = r["fwdbwd_interleaved_time_per_sample_s"]
         out.append({
-            "width": r["width"], "params": r["params"], "params_projected": r["params_projected"],
-            "dim": r["dim"],
+            "model": r.get("model", "mlp"), "width": r["width"], "params": r["params"],
+            "params_projected": r["params_projected"],
+            "dim": r["dim"], "batch": r["batch"],
             "athena_ms": 1e3 * r["time_per_sample_s"], "dense_ms": 1e3 * dense["time_per_sample_s"],
             "fwdbwd_ms": 1e3 * floor,
             "speedup_vs_dense": dense["time_per_sample_s"] / r["time_per_sample_s"],
@@ -97,10 +121,11 @@ def _summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
 def _markdown(p: dict[str, Any]) -> str:
     a = p["args"]
     table = common.markdown_table(
-        ["params (projected)", "P", "ATHENA ms/sample", "dense ms/sample", "speedup",
+        ["model", "params (projected)", "P", "ATHENA ms/sample", "dense ms/sample", "speedup",
          "fwd+bwd ms/sample", "ATHENA / fwd+bwd", "peak RSS MB ATHENA / dense",
          "incremental MB ATHENA / dense / fwd+bwd", "load avg ATHENA / dense"],
-        [[f"{s['params'] / 1e6:.2f}M ({s['params_projected'] / 1e6:.2f}M)", s["dim"],
+        [[MODEL_NAMES.get(s.get("model", "mlp"), s.get("model")),
+          f"{s['params'] / 1e6:.2f}M ({s['params_projected'] / 1e6:.2f}M)", s["dim"],
           f"{s['athena_ms']:.3f}", f"{s['dense_ms']:.0f}", f"{s['speedup_vs_dense']:.0f}x",
           f"{s['fwdbwd_ms']:.3f}", f"{s['athena_over_fwdbwd']:.2f}x",
           f"{s['athena_peak_mb']:.0f} / {s['dense_peak_mb']:.0f}",
@@ -110,8 +135,12 @@ def _markdown(p: dict[str, Any]) -> str:
     )
     return (
         f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}\n\n"
-        f"Residual-MLP velocity field over the flattened chunk (obs {OBS_DIM}, H={HORIZON}, "
-        f"A={ACT_DIM}), {BLOCKS} projected width x width blocks (embed/head not projected), "
+        f"MLP: residual-MLP velocity field over the flattened chunk (obs {OBS_DIM}, "
+        f"H={HORIZON}, A={ACT_DIM}), {BLOCKS} projected width x width blocks (embed/head not "
+        f"projected). VLA: `athena_ros.policy.vla` transformer action expert (preset `vla`: "
+        f"width 1024, 8 blocks of adaLN + q/k/v/o attention + SwiGLU MLP, 4 prefix + 16 action "
+        f"tokens), its 64 `blocks.*` layers projected (k_in = k_out = 16 at P = 16384; "
+        f"the batch for ATHENA / fwd+bwd is {a.get('vla_batch')}, {a.get('vla_reps')} reps). "
         f"{a['draws']} (tau, eps) draw(s) per sample, float32. ATHENA and fwd+bwd (backward of "
         f"the summed loss with all parameter gradients): median of {a['reps']} batches of "
         f"{a['batch']} samples, timed interleaved in one process; dense (torch.func "
@@ -125,8 +154,16 @@ def _markdown(p: dict[str, Any]) -> str:
 
 def _verdict(summary: list[dict[str, Any]]) -> str:
     """Targets of issue 3: >= 300x vs dense at ~20M params and P = 4096; <= 1.5x fwd+bwd."""
-    big = max(summary, key=lambda s: (s["params"], s["dim"]))
-    worst = max(summary, key=lambda s: s["athena_over_fwdbwd"])
+    mlp = [s for s in summary if s.get("model", "mlp") == "mlp"]
+    vla = "".join(
+        f"\nVLA ({s['params'] / 1e6:.0f}M params, P={s['dim']}): {s['speedup_vs_dense']:.0f}x "
+        f"vs dense, {s['athena_over_fwdbwd']:.2f}x fwd+bwd; incremental memory "
+        f"{s['athena_incr_mb']:.0f} MB (ATHENA, batch of {s['batch']}) vs "
+        f"{s['dense_incr_mb']:.0f} MB (dense).\n" for s in summary if s not in mlp)
+    if not mlp:
+        return vla
+    big = max(mlp, key=lambda s: (s["params"], s["dim"]))
+    worst = max(mlp, key=lambda s: s["athena_over_fwdbwd"])
     ok_speed = big["speedup_vs_dense"] >= 300
     ok_floor = worst["athena_over_fwdbwd"] <= 1.5
     return (
@@ -197,12 +234,25 @@ def _worker(spec: dict[str, Any]) -> dict[str, Any]:
             v = self.model(obs, x.reshape(b * m, HORIZON, ACT_DIM), tau.reshape(b * m))
             return ((v.reshape(x.shape) - (eps - a)) ** 2).sum(dim=(-1, -2)).mean(dim=1)
 
-    model = Velocity()
-    adapter = Adapter(model)
-    samples = [Sample(i) for i in range(spec["batch"])]
     method, draws = spec["method"], spec["draws"]
     k = spec.get("k") or 1
-    cfg = ProjectionConfig(k_in=k, k_out=k, layers=["blocks.*.fc"])
+    if spec.get("model", "mlp") == "mlp":
+        model = Velocity()
+        adapter = Adapter(model)
+        samples = [Sample(i) for i in range(spec["batch"])]
+        cfg = ProjectionConfig(k_in=k, k_out=k, layers=["blocks.*.fc"])
+    else:
+        from athena_ros.policy.vla import (
+            VLA_PRESETS,
+            VLAActionExpert,
+            VLAAdapter,
+            synthetic_samples,
+        )
+
+        model = VLAActionExpert(VLA_PRESETS[spec["model"]])
+        adapter = VLAAdapter(model)
+        samples = synthetic_samples(model.config, spec["batch"])
+        cfg = ProjectionConfig(k_in=k, k_out=k, layers=["blocks.*"])
     logging.disable(logging.INFO)
     feat = KroneckerFeaturizer(model, cfg)
     covered, total = coverage(model, feat.layers)
@@ -240,7 +290,8 @@ def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     peak = common.peak_rss_kb()
     per_sample = {n: statistics.median(t) / spec["batch"] for n, t in times.items()}
     return {
-        "method": method, "width": width, "dim": spec.get("dim"), "batch": spec["batch"],
+        "method": method, "model": spec.get("model", "mlp"), "width": width,
+        "dim": spec.get("dim"), "batch": spec["batch"],
         "draws": draws, "params": total, "params_projected": covered, "reps": spec["reps"],
         "time_per_sample_s": per_sample[method], "times_s": times[method],
         "fwdbwd_interleaved_time_per_sample_s": per_sample.get("fwdbwd"),

@@ -6,8 +6,12 @@ rows of the same distribution with random +/-1 returns. Both methods stream G fr
 float32 file in row blocks (read ahead by a thread into 3 reusable buffers, so RSS reflects
 the method and not a memory map), then score ``S[j, i]`` on summed features and rank demos by
 Eq. 2. Reported: median time of fit + scoring, peak RSS (fresh process per row, ``common``),
-and the agreement of the top-50% selection with the dense one
-(|kept_rta ∩ kept_dense| / |kept_dense|).
+the agreement of the top-50% selection with the dense one
+(|kept_rta ∩ kept_dense| / |kept_dense|), and the bare pass ``G^T (G Q)`` with Q of RTA's
+width (``rta.one_pass``), the floor of RTA's streaming. Above ``--dense-max-dim`` the dense
+stage (O(N P^2) time, O(P^2) memory) is not run to the end: its Gram accumulation is timed on
+the first ``--dense-rows`` rows, scaled linearly to N, and added to the measured Cholesky of
+that P x P Gram and the measured scoring (marked "extrapolated").
 """
 
 from __future__ import annotations
@@ -44,6 +48,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reps", type=int, default=3, help="Timed repetitions (median).")
     parser.add_argument("--data-dir", default="build/bench/hessian_data",
                         help="Where the synthetic G files are cached.")
+    parser.add_argument("--dense-max-dim", type=int, default=8192,
+                        help="Above this P, the dense time is extrapolated from measured parts.")
+    parser.add_argument("--dense-rows", type=int, default=2048,
+                        help="Rows whose Gram is timed when the dense time is extrapolated.")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,7 +59,8 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.quick:
-        args.sizes, args.dims, args.ranks, args.episode_len = [2000], [64], [8], 20
+        args.sizes, args.dims, args.ranks, args.episode_len = [2000], [64, 128], [8], 20
+        args.dense_max_dim, args.dense_rows = 64, 500
         args.rollouts, args.reps, args.block_rows = 10, 1, 512
         args.data_dir = str(Path(args.out).parent / "hessian_quick_data")
     module = "athena_ros.bench.hessian"
@@ -62,36 +71,47 @@ def run(args: argparse.Namespace) -> int:
             data = _make_data(Path(args.data_dir), n, dim, args)
             spec = {"data": str(data), "n": n, "dim": dim, "oversampling": args.oversampling,
                     "power_iters": args.power_iters, "block_rows": args.block_rows,
-                    "reps": args.reps}
-            methods = ["dense"] + [f"{v}@{r}" for r in args.ranks for v in ("rta", "rta+compl")]
+                    "reps": args.reps, "dense_rows": min(args.dense_rows, n)}
+            extrapolated = dim > args.dense_max_dim
+            dense = "dense~" if extrapolated else "dense"
+            methods = [dense] + [f"{v}@{r}" for r in args.ranks for v in ("rta", "rta+compl")]
             methods.append(f"rta+compl@{max(args.ranks)}:float64")
+            methods += [f"onepass@{r}" for r in args.ranks]
             # Memory and selections: one fresh process per method. Times: all methods in one
-            # process, interleaved rep by rep, so load from other jobs hits them alike.
+            # process, interleaved rep by rep, so load from other jobs hits them alike (the
+            # extrapolated dense stage is timed once, in its own process).
             res = {m: common.run_worker(module, {**spec, "methods": [m], "reps": 1})[m]
                    for m in methods}
-            timed = common.run_worker(module, {**spec, "methods": methods})
+            timed = common.run_worker(module, {**spec, "methods": [m for m in methods
+                                                                   if m != "dense~"]})
+            timed.setdefault(dense, res[dense])
             half = (n // args.episode_len) // 2
             keep = {m: set(np.argsort(-np.asarray(r.pop("influence")), kind="stable")[:half])
-                    for m, r in res.items()}
+                    for m, r in res.items() if "influence" in r}
             for m, r in res.items():
                 r.update(time_s=timed[m]["time_s"], times_s=timed[m]["times_s"],
                          loadavg_1min=timed[m]["loadavg_1min"], n=n, dim=dim)
-                r["agreement_top50"] = len(keep[m] & keep["dense"]) / len(keep["dense"])
-                r["speedup_vs_dense"] = timed["dense"]["time_s"] / timed[m]["time_s"]
+                r["agreement_top50"] = (len(keep[m] & keep["dense"]) / len(keep["dense"])
+                                        if m in keep and "dense" in keep else None)
+                r["speedup_vs_dense"] = timed[dense]["time_s"] / timed[m]["time_s"]
                 rows.append(r)
                 logger.info("%s", r)
             variants = [(r, "float32") for r in args.ranks] + [(max(args.ranks), "float64")]
             for rank, dtype in variants:
                 suffix = "" if dtype == "float32" else ":float64"
-                pairs = [("dense", "dense"), ("compl", f"rta+compl@{rank}{suffix}")]
+                pairs = [("dense", dense), ("compl", f"rta+compl@{rank}{suffix}")]
                 if not suffix:
-                    pairs.append(("rta", f"rta@{rank}"))
+                    pairs += [("rta", f"rta@{rank}"), ("onepass", f"onepass@{rank}")]
                 entry = {"n": n, "dim": dim, "rank": rank, "rta_dtype": dtype,
-                         "loadavg_1min": timed["dense"]["loadavg_1min"]}
+                         "dense_extrapolated": extrapolated,
+                         "loadavg_1min": timed[dense]["loadavg_1min"]}
                 for key, m in pairs:
                     entry.update({f"{key}_{k}": res[m][k] for k in (
                         "time_s", "peak_rss_mb", "incremental_rss_mb", "agreement_top50",
-                        "speedup_vs_dense")})
+                        "speedup_vs_dense") if res[m][k] is not None})
+                if extrapolated:
+                    entry.update({f"dense_{k}": res[dense][k] for k in (
+                        "gram_rows", "gram_s", "cholesky_s", "score_s")})
                 summary.append(entry)
     payload = {**common.header(common.command_line()),
                "args": {k: v for k, v in vars(args).items() if not k.startswith("_")},
@@ -145,17 +165,32 @@ def _markdown(p: dict[str, Any]) -> str:
     a = p["args"]
     table = common.markdown_table(
         ["N", "P", "r", "RTA dtype", "dense s", "RTA s (speedup)", "RTA+compl. s (speedup)",
-         "agreement RTA / +compl.", "peak RSS MB dense / RTA / +compl.",
-         "incremental MB dense / RTA / +compl.", "load avg"],
-        [[s["n"], s["dim"], s["rank"], s.get("rta_dtype", "float32"), f"{s['dense_time_s']:.2f}",
+         "one pass s (RTA / one pass)", "agreement RTA / +compl.",
+         "peak RSS MB dense / RTA / +compl.", "incremental MB dense / RTA / +compl.",
+         "load avg"],
+        [[s["n"], s["dim"], s["rank"], s.get("rta_dtype", "float32"),
+          f"{s['dense_time_s']:.2f}" + (" (extrapolated)" if s.get("dense_extrapolated")
+                                         else ""),
           _cell(s, "rta", "{t:.2f} ({x:.1f}x)"), _cell(s, "compl", "{t:.2f} ({x:.1f}x)"),
+          _onepass(s),
           f"{_cell(s, 'rta', '{a:.1f}%')} / {_cell(s, 'compl', '{a:.1f}%')}",
-          f"{s['dense_peak_rss_mb']:.0f} / {_cell(s, 'rta', '{m:.0f}')} / "
+          f"{_cell(s, 'dense', '{m:.0f}')} / {_cell(s, 'rta', '{m:.0f}')} / "
           f"{_cell(s, 'compl', '{m:.0f}')}",
-          f"{s['dense_incremental_rss_mb']:.0f} / {_cell(s, 'rta', '{i:.0f}')} / "
+          f"{_cell(s, 'dense', '{i:.0f}')} / {_cell(s, 'rta', '{i:.0f}')} / "
           f"{_cell(s, 'compl', '{i:.0f}')}", f"{s['loadavg_1min']:.1f}"]
          for s in p["summary"]],
     )
+    parts = [
+        f"- N={s['n']}, P={s['dim']}: dense = Gram of {s['dense_gram_rows']} rows "
+        f"{s['dense_gram_s']:.2f} s x N / {s['dense_gram_rows']} + Cholesky "
+        f"{s['dense_cholesky_s']:.2f} s + scoring {s['dense_score_s']:.2f} s (all measured)"
+        for s in p["summary"] if s.get("dense_extrapolated") and s["rta_dtype"] == "float32"]
+    extrapolated = (
+        "\n\nDense times marked extrapolated (P above "
+        f"{a.get('dense_max_dim')}, where the O(N P^2) Gram would take too long here) are "
+        "built from measured parts; no dense selection exists there, so no agreement is "
+        "listed (agreement at smaller P is in the other tables):\n" + "\n".join(parts)
+    ) if parts else ""
     return (
         f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}\n\n"
         f"Synthetic G, singular values i^-{a['decay']} over min(P, 1024) random orthonormal "
@@ -165,38 +200,63 @@ def _markdown(p: dict[str, Any]) -> str:
         f"p={a['oversampling']}, q={a['power_iters']}; damping rule "
         f"0.1 * trace(G^T G) / P for both. Time = fit + S[j, i] + Eq. 2, median of {a['reps']} "
         f"reps timed interleaved in one process (1-minute load average listed; the 2 cores are "
-        f"shared with other jobs). "
+        f"shared with other jobs). One pass = the bare streamed `G^T (G Q)` with Q of RTA's "
+        f"width r + p (`rta.one_pass`), RTA's floor. "
         f"Agreement = overlap of the top-50% demo selections (Eq. 2 ranking) with dense. Peak "
         f"memory: ru_maxrss of a fresh process per method (one rep); incremental = peak minus RSS "
         f"after "
-        f"loading the summed features.\n\n{table}\n{_verdict(p['summary'])}"
+        f"loading the summed features.{extrapolated}\n\n{table}\n{_verdict(p['summary'])}"
     )
+
+
+def _onepass(s: dict[str, Any]) -> str:
+    if "onepass_time_s" not in s:
+        return "-"
+    return f"{s['onepass_time_s']:.2f} ({s['rta_time_s'] / s['onepass_time_s']:.2f}x)"
 
 
 def _cell(s: dict[str, Any], key: str, fmt: str) -> str:
     if f"{key}_time_s" not in s:
         return "-"
+    agreement = s.get(f"{key}_agreement_top50")
+    if "{a" in fmt and agreement is None:
+        return "-"
     return fmt.format(t=s[f"{key}_time_s"], x=s[f"{key}_speedup_vs_dense"],
-                      a=100 * s[f"{key}_agreement_top50"], m=s[f"{key}_peak_rss_mb"],
+                      a=100 * (agreement or 0), m=s[f"{key}_peak_rss_mb"],
                       i=s[f"{key}_incremental_rss_mb"])
 
 
 def _verdict(summary: list[dict[str, Any]]) -> str:
-    """Target of issue 3: >= 10x faster with >= 95% top-50% agreement at the largest N, P."""
-    n, dim = max((s["n"], s["dim"]) for s in summary)
+    """Targets: issue 3, >= 10x faster with >= 95% top-50% agreement at the largest N, P where
+    dense ran; issue 15, >= 20x the dense stage and <= 2x one pass at P >= 16384."""
     lines = []
-    for s in (s for s in summary if (s["n"], s["dim"]) == (n, dim)):
-        for key, name in (("rta", "RTA"), ("compl", "RTA+compl.")):
-            if f"{key}_time_s" not in s:
-                continue
-            name += f" ({s.get('rta_dtype', 'float32')})"
-            ok = s[f"{key}_speedup_vs_dense"] >= 10 and s[f"{key}_agreement_top50"] >= 0.95
-            lines.append(
-                f"- N={n}, P={dim}, r={s['rank']}, {name}: {s[f'{key}_speedup_vs_dense']:.1f}x, "
-                f"{100 * s[f'{key}_agreement_top50']:.1f}% agreement: "
-                f"{'met' if ok else 'MISSED'}"
-            )
-    return "\nTarget >= 10x faster with >= 95% selection agreement:\n" + "\n".join(lines) + "\n"
+    measured = [s for s in summary if not s.get("dense_extrapolated")]
+    if measured:
+        n, dim = max((s["n"], s["dim"]) for s in measured)
+        lines.append("Target >= 10x faster with >= 95% selection agreement:")
+        for s in (s for s in measured if (s["n"], s["dim"]) == (n, dim)):
+            for key, name in (("rta", "RTA"), ("compl", "RTA+compl.")):
+                if f"{key}_time_s" not in s:
+                    continue
+                name += f" ({s.get('rta_dtype', 'float32')})"
+                ok = s[f"{key}_speedup_vs_dense"] >= 10 and s[f"{key}_agreement_top50"] >= 0.95
+                lines.append(
+                    f"- N={n}, P={dim}, r={s['rank']}, {name}: "
+                    f"{s[f'{key}_speedup_vs_dense']:.1f}x, "
+                    f"{100 * s[f'{key}_agreement_top50']:.1f}% agreement: "
+                    f"{'met' if ok else 'MISSED'}"
+                )
+    big = [s for s in summary if s["dim"] >= 16384 and "onepass_time_s" in s]
+    if big:
+        lines.append("Target at P >= 16384: RTA >= 20x the dense stage and <= 2x one pass:")
+        for s in big:
+            ratio = s["rta_time_s"] / s["onepass_time_s"]
+            ok = s["rta_speedup_vs_dense"] >= 20 and ratio <= 2
+            mark = " (dense extrapolated)" if s.get("dense_extrapolated") else ""
+            lines.append(f"- N={s['n']}, P={s['dim']}, r={s['rank']}: "
+                         f"{s['rta_speedup_vs_dense']:.1f}x dense{mark}, {ratio:.2f}x one pass: "
+                         f"{'met' if ok else 'MISSED'}")
+    return "\n" + "\n".join(lines) + "\n"
 
 
 # --- worker (runs in its own process) -------------------------------------------------------
@@ -259,10 +319,10 @@ def _file_blocks(path: Path, n: int, dim: int, block_rows: int):
 
 
 def _method_config(method: str, spec: dict[str, Any]):
-    """'dense', 'rta@R' or 'rta+compl@R' -> HessianConfig."""
+    """'dense', 'dense~', 'rta@R', 'rta+compl@R' or 'onepass@R' -> HessianConfig."""
     from athena_ros.influence.config import HessianConfig
 
-    if method == "dense":
+    if method.startswith("dense"):
         return HessianConfig(method="dense", dtype="float32")
     variant, rest = method.split("@")
     rank, _, dtype = rest.partition(":")
@@ -271,10 +331,44 @@ def _method_config(method: str, spec: dict[str, Any]):
                          dtype=dtype or "float32")
 
 
+def _dense_parts(blocks, spec: dict[str, Any], cfg, rollout_sums, demo_sums, returns, lengths
+                 ) -> dict[str, Any]:
+    """The dense stage in measured parts: Gram of the first ``dense_rows`` rows (the same block
+    products as ``fit_dense``), Cholesky of that damped P x P Gram, S[j, i] + Eq. 2; the time
+    for all N rows is the Gram time scaled by N / rows plus the other two."""
+    import numpy as np
+    import scipy.linalg
+
+    from athena_ros.influence.rta import DenseInverse, damping_value
+    from athena_ros.influence.score import episode_scores, performance_influence
+
+    t0 = time.perf_counter()
+    gram, rows = np.zeros((spec["dim"], spec["dim"])), 0
+    for block in blocks():
+        b = block[: spec["dense_rows"] - rows]
+        gram += b.T @ b
+        rows += b.shape[0]
+        if rows >= spec["dense_rows"]:
+            break
+    gram_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    lam = damping_value(float(np.trace(gram)), spec["dim"], cfg)
+    gram[np.diag_indices_from(gram)] += lam
+    hess = DenseInverse(scipy.linalg.cho_factor(gram, lower=True, overwrite_a=True), lam, rows)
+    cholesky_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    performance_influence(episode_scores(hess, rollout_sums, demo_sums), returns, lengths)
+    score_s = time.perf_counter() - t0
+    total = gram_s * spec["n"] / rows + cholesky_s + score_s
+    return {"method": "dense~", "times_s": [total], "gram_rows": rows, "gram_s": gram_s,
+            "cholesky_s": cholesky_s, "score_s": score_s, "damping": lam,
+            "loadavg_1min": os.getloadavg()[0]}
+
+
 def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
 
-    from athena_ros.influence.rta import array_blocks, fit_hessian
+    from athena_ros.influence.rta import array_blocks, fit_hessian, one_pass
     from athena_ros.influence.score import episode_scores, performance_influence
 
     data = Path(spec["data"])
@@ -286,14 +380,25 @@ def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     cfgs = {m: _method_config(m, spec) for m in spec["methods"]}
     logging.disable(logging.INFO)
     warm = np.random.default_rng(0).standard_normal((256, spec["dim"])).astype(np.float32)
-    for cfg in cfgs.values():  # first-call set-up of BLAS / torch thread pools, not timed
+    for m, cfg in cfgs.items():  # first-call set-up of BLAS / torch thread pools, not timed
+        if m == "dense~":
+            continue  # a P x P Cholesky is no warm-up
         fit_hessian(array_blocks(warm, 128), dataclasses.replace(cfg, rank=min(cfg.rank, 64)))
     base = common.current_rss_kb()
     out: dict[str, dict[str, Any]] = {m: {"times_s": []} for m in cfgs}
     for _ in range(spec["reps"]):
         for m, cfg in cfgs.items():
+            if m == "dense~":
+                out[m] = _dense_parts(blocks, spec, cfg, rollout_sums, demo_sums, returns,
+                                      lengths)
+                continue
             t0 = time.perf_counter()
-            hess = fit_hessian(blocks, cfg)
+            if m.startswith("onepass"):
+                one_pass(blocks, min(cfg.rank + cfg.oversampling, spec["dim"]), spec["dim"])
+                out[m]["times_s"].append(time.perf_counter() - t0)
+                out[m].update(method=m, loadavg_1min=os.getloadavg()[0])
+                continue
+            hess = fit_hessian(blocks, cfg, dim=spec["dim"])
             s = episode_scores(hess, rollout_sums, demo_sums)
             influence = performance_influence(s, returns, lengths)
             out[m]["times_s"].append(time.perf_counter() - t0)
