@@ -20,6 +20,10 @@ BENCHES: dict[str, tuple[str, str]] = {
         "RTA (Eq. 6) vs the dense damped inverse (Eq. 3): time, memory, selection agreement.",
     ),
     "quality": ("athena_ros.bench.quality", "Curated subsets vs full data in sim (Fig. 4, 9)."),
+    "scale": (
+        "athena_ros.bench.scale",
+        "The influence pipeline as 1, 2, ... torchrun ranks: time, speedup, equal results.",
+    ),
     "speed": ("athena_ros.bench.speed", "Table 1: unaccelerated vs ATHENA, time and memory."),
 }
 

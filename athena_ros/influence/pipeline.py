@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import logging
 import os
+import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,6 +41,7 @@ class InfluenceResult:
     lengths: np.ndarray  # (n,) H_i
     scores: DemoScores
     hessian: RTA | DenseInverse
+    seconds: dict[str, float] = field(default_factory=dict)  # stage -> wall time (this rank)
 
 
 def compute_influence(
@@ -74,6 +76,7 @@ def compute_influence(
     mine = {e for src in (demos, rollouts) if isinstance(src, Mapping)
             for e in shard(list(src), reducer.rank, reducer.world_size)}
     only = mine if reducer.world_size > 1 else None
+    t0 = time.perf_counter()
     if reducer.rank == 0:
         store("training_loss"), store("test_quantity")  # rank 0 writes the manifests first
     reducer.barrier()
@@ -89,6 +92,7 @@ def compute_influence(
         raise ValueError(f"episodes without a task or return label: {missing[:5]}")
     check_index(train, demo_ids, only, reducer)
     check_index(test, rollout_ids, only, reducer)
+    t1 = time.perf_counter()
     own_demos = [e for e in demo_ids if only is None or e in only]
     dev = compute_device(device)
     hessian = fit_hessian(lambda: train.iter_blocks(own_demos, cfg.store.block_rows),
@@ -105,6 +109,7 @@ def compute_influence(
         [rollout_tasks[e] for e in rollout_ids],
         cfg.mii,
     )
+    seconds = {"featurize": t1 - t0, "hessian_and_scores": time.perf_counter() - t1}
     logger.info("scored %d demos against %d rollouts (%s)", len(demo_ids), len(rollout_ids),
                 cfg.mii.method)
-    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian)
+    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian, seconds)

@@ -42,6 +42,7 @@ class VLAConfig:
 
 VLA_PRESETS: dict[str, VLAConfig] = {
     "vla": VLAConfig(),
+    "vla-small": VLAConfig(width=256, depth=4, heads=4, mlp=704, time_dim=64),
     "vla-tiny": VLAConfig(width=32, depth=2, heads=4, mlp=64, prefix=2, time_dim=16),
 }
 
