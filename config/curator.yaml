@@ -12,5 +12,7 @@ curator:
     launcher: none                       # none | torchrun: influence stages as nproc ranks
     nproc: 2                             # ranks with launcher torchrun
     device: ""                           # cpu | cuda | cuda:N; "" = influence_config's runtime.device
+    adapter: ""                          # your policy: package.module:factory or an entry point
+                                         # of athena_ros.adapters ("" = our flow-matching policy)
     curate_on_start: true                # curate the default dataset once at start-up
     result_topic: /athena/retained_demos

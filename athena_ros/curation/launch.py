@@ -32,12 +32,14 @@ def curate_args(
     mapping: Path | str | None = None,
     task: str | None = None,
     device: str | None = None,
+    adapter: str | None = None,
 ) -> list[str]:
     """The ``athena-ros curate`` arguments of one job (without ``--out``)."""
     args = ["--bags", str(bags), "--method", method, "--ratio", repr(float(ratio)),
             "--min-rollouts", str(int(min_rollouts))]
     for flag, value in (("--checkpoint", checkpoint), ("--config", config),
-                        ("--mapping", mapping), ("--task", task), ("--device", device)):
+                        ("--mapping", mapping), ("--task", task), ("--device", device),
+                        ("--adapter", adapter)):
         if value:
             args += [flag, str(value)]
     return args

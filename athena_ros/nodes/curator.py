@@ -31,6 +31,7 @@ from athena_ros.curation.job import (
 from athena_ros.curation.launch import curate_args, curate_torchrun
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.plugins import PluginError, resolve_factory
 from athena_ros.nodes.common import LATCHED, Diagnostics, run
 
 
@@ -59,6 +60,13 @@ class Curator(Node):
         self.ratio = float(self.declare_parameter("ratio", 0.25).value)
         self.min_rollouts = int(self.declare_parameter("min_rollouts", 2).value)
         influence_config = self.declare_parameter("influence_config", "").value
+        self.adapter = self.declare_parameter("adapter", "").value or None
+        if self.adapter:  # a plug-in that cannot be found stops the node here, not at curation
+            try:
+                resolve_factory(self.adapter)
+            except PluginError as exc:
+                self.get_logger().fatal(f"parameter adapter: {exc}")
+                raise SystemExit(2) from None
         self.curate_on_start = bool(self.declare_parameter("curate_on_start", True).value)
         topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         self.launcher = self.declare_parameter("launcher", "none").value
@@ -72,8 +80,10 @@ class Curator(Node):
             self.config = dataclasses.replace(
                 self.config, runtime=dataclasses.replace(self.config.runtime, device=device))
         if self.launcher not in ("none", "torchrun") or self.nproc < 1:
-            raise ValueError(f"launcher must be 'none' or 'torchrun' and nproc >= 1, got "
-                             f"{self.launcher!r}, {self.nproc}")
+            self.get_logger().fatal(f"parameters launcher/nproc: launcher must be 'none' or "
+                                    f"'torchrun' and nproc >= 1, got {self.launcher!r}, "
+                                    f"{self.nproc}")
+            raise SystemExit(2)
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(CurationResult, topic, LATCHED)
         self.create_service(Curate, "~/curate", self._on_curate)
@@ -83,6 +93,7 @@ class Curator(Node):
         self.get_logger().info(
             f"curator ready: dataset {self.bag_root / self.dataset}, checkpoint "
             f"{self.checkpoint}, method {self.method}, ratio {self.ratio}"
+            + (f", adapter {self.adapter}" if self.adapter else "")
         )
         if self.curate_on_start:
             if (self.bag_root / self.dataset).is_dir():
@@ -129,11 +140,11 @@ class Curator(Node):
                 outcome = curate_torchrun(self.nproc, curate_args(
                     self.bag_root / dataset, method, ratio, self.checkpoint,
                     self.influence_config, self.min_rollouts,
-                    device=self.config.runtime.device))
+                    device=self.config.runtime.device, adapter=self.adapter))
             else:
                 outcome = curate(
                     self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
-                    self.min_rollouts,
+                    self.min_rollouts, adapter=self.adapter,
                 )
             report = write_report(outcome, self.bag_root / f"{dataset}_report")
         except (CurationError, ValueError, OSError, RuntimeError) as exc:
