@@ -24,6 +24,10 @@ BENCHES: dict[str, tuple[str, str]] = {
         "athena_ros.bench.scale",
         "The influence pipeline as 1, 2, ... torchrun ranks: time, speedup, equal results.",
     ),
+    "recorder": (
+        "athena_ros.bench.recorder",
+        "Recorder under ALOHA load: per-topic loss, MB/s, CPU, stop latency, ceilings.",
+    ),
     "speed": ("athena_ros.bench.speed", "Table 1: unaccelerated vs ATHENA, time and memory."),
 }
 

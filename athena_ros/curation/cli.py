@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "returns the InfluenceAdapter for --checkpoint (default: our policy)")
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
+    parser.add_argument("--exclude-flagged", action="store_true",
+                        help="leave out demos the recorder flagged (lost /action messages, "
+                             "incomplete recording)")
     parser.add_argument("--out", type=Path, default=None,
                         help="result JSON (default: <bags>_report/curation_<method>.json)")
     parser.add_argument("--publish", action="store_true",
@@ -73,13 +76,14 @@ def run(args: argparse.Namespace) -> int:
             outcome = curate_torchrun(args.nproc, curate_args(
                 args.bags, args.method, args.ratio, args.checkpoint, config_path,
                 args.min_rollouts, args.mapping, args.task, config.runtime.device,
-                args.adapter), args.out)
+                args.adapter, getattr(args, "exclude_flagged", False)), args.out)
         else:
             reducer, _ = distributed.init_distributed(config.runtime.device)
             mapping = load_mapping(args.mapping)
             try:
                 outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
                                  args.min_rollouts, mapping, args.task, args.adapter,
+                                 exclude_flagged=getattr(args, "exclude_flagged", False),
                                  reducer=reducer)
             finally:
                 distributed.finish()

@@ -33,6 +33,7 @@ def curate_args(
     task: str | None = None,
     device: str | None = None,
     adapter: str | None = None,
+    exclude_flagged: bool = False,
 ) -> list[str]:
     """The ``athena-ros curate`` arguments of one job (without ``--out``)."""
     args = ["--bags", str(bags), "--method", method, "--ratio", repr(float(ratio)),
@@ -42,7 +43,7 @@ def curate_args(
                         ("--adapter", adapter)):
         if value:
             args += [flag, str(value)]
-    return args
+    return args + (["--exclude-flagged"] if exclude_flagged else [])
 
 
 def curate_torchrun(nproc: int, args: list[str], out: Path | str | None = None
