@@ -118,8 +118,19 @@ def _summary(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _model_text(a: dict[str, Any]) -> str:
+    if a.get("vla"):
+        return ("`athena_ros.policy.vla` transformer action expert (preset `vla`: width 1024, "
+                "8 blocks of adaLN + q/k/v/o attention + SwiGLU MLP, 4 prefix + 16 action tokens), "
+                "its 64 `blocks.*` layers projected (P = 64 k^2; k_in = k_out = 16 at P = 16384); "
+                "the state/prefix/action embeddings and the head are not.")
+    return (f"Residual-MLP velocity field over the flattened chunk (obs {OBS_DIM}, H={HORIZON}, "
+            f"A={ACT_DIM}), {BLOCKS} projected width x width blocks (embed/head not projected).")
+
+
 def _markdown(p: dict[str, Any]) -> str:
     a = p["args"]
+    reps, batch = (a["vla_reps"], a["vla_batch"]) if a.get("vla") else (a["reps"], a["batch"])
     table = common.markdown_table(
         ["model", "params (projected)", "P", "ATHENA ms/sample", "dense ms/sample", "speedup",
          "fwd+bwd ms/sample", "ATHENA / fwd+bwd", "peak RSS MB ATHENA / dense",
@@ -135,15 +146,10 @@ def _markdown(p: dict[str, Any]) -> str:
     )
     return (
         f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}\n\n"
-        f"MLP: residual-MLP velocity field over the flattened chunk (obs {OBS_DIM}, "
-        f"H={HORIZON}, A={ACT_DIM}), {BLOCKS} projected width x width blocks (embed/head not "
-        f"projected). VLA: `athena_ros.policy.vla` transformer action expert (preset `vla`: "
-        f"width 1024, 8 blocks of adaLN + q/k/v/o attention + SwiGLU MLP, 4 prefix + 16 action "
-        f"tokens), its 64 `blocks.*` layers projected (k_in = k_out = 16 at P = 16384; "
-        f"the batch for ATHENA / fwd+bwd is {a.get('vla_batch')}, {a.get('vla_reps')} reps). "
+        f"{_model_text(a)} "
         f"{a['draws']} (tau, eps) draw(s) per sample, float32. ATHENA and fwd+bwd (backward of "
-        f"the summed loss with all parameter gradients): median of {a['reps']} batches of "
-        f"{a['batch']} samples, timed interleaved in one process; dense (torch.func "
+        f"the summed loss with all parameter gradients): median of {reps} batches of "
+        f"{batch} samples, timed interleaved in one process; dense (torch.func "
         f"vmap(grad), then Omega = P_in ⊗ P_out generated in 256 MB row blocks): one batch of "
         f"{a['dense_batch']} samples. Peak memory: ru_maxrss of a fresh process per row; "
         f"incremental = peak minus RSS after set-up. The 2 cores are shared with other jobs; "
