@@ -11,11 +11,12 @@ recorder:
     qos: [reliable, reliable, reliable, reliable]
     # never dropped for lack of queue space (joint states, /action); others are beyond max_queue_mb
     control_topics: [/follower_left/joint_states, /follower_right/joint_states, /action]
-    max_queue_mb: 1024.0         # bytes waiting for the writer thread; beyond: non-control dropped
+    max_queue_mb: 512.0          # bytes waiting for the writer thread; beyond: non-control dropped
     flush_s: 0.2                 # end the open MCAP chunk this often (what a crash can lose)
     min_free_mb: 1024.0          # start_episode refuses with less free space under bag_root
     # stop_episode ends the episode at the request's time; it waits until every topic has sent
     # a message from after it or been quiet stop_settle_s, at most stop_timeout_s
     stop_settle_s: 0.3
     stop_timeout_s: 10.0
+    nice: 0                      # e.g. -5 to stay ahead of other work (needs CAP_SYS_NICE)
     events_topic: /athena/episodes

@@ -40,6 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work", default="build/bench/recorder_work",
                         help="bags and logs (each bag is deleted once read)")
     parser.add_argument("--no-ceilings", action="store_true", help="skip writer/disk ceilings")
+    parser.add_argument("--recorder-nice", type=int, default=0,
+                        help="the recorder's nice parameter (default 0: as `ros2 run` starts it)")
 
 
 def _cpu_s(pid: int) -> float:
@@ -48,13 +50,13 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _recorder_params(bags: Path, dataset: str, qos: str) -> list[str]:
+def _recorder_params(bags: Path, dataset: str, qos: str, nice: int = 0) -> list[str]:
     from athena_ros.nodes.common import param_args
 
     topics = [*CONTROL, *CAMERAS]
     types = ["sensor_msgs/msg/JointState"] * 3 + ["sensor_msgs/msg/Image"] * 4
     return param_args({"bag_root": str(bags), "dataset": dataset, "topics": topics,
-                       "types": types, "qos": ["reliable"] * 3 + [qos] * 4})
+                       "types": types, "qos": ["reliable"] * 3 + [qos] * 4, "nice": nice})
 
 
 def _beside_job(work: Path, env: dict) -> subprocess.Popen:
@@ -105,16 +107,16 @@ def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
 
 
 def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: dict,
-         node, executor) -> dict:
+         node, executor, nice: int = 0) -> dict:
     from ament_index_python.packages import get_package_prefix
     from athena_msgs.srv import StartEpisode, StopEpisode
 
-    name = f"r{rate:g}_{qos}_{'beside' if beside else 'alone'}"
+    name = f"r{rate:g}_{qos}_{'beside' if beside else 'alone'}" + (f"_nice{nice}" if nice else "")
     bags, logs = work / "bags", work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     exe = Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / "recorder"
     rec_log = open(logs / f"{name}_recorder.log", "w")  # noqa: SIM115
-    recorder = subprocess.Popen([str(exe), "--ros-args", *_recorder_params(bags, name, qos)],
+    recorder = subprocess.Popen([str(exe), "--ros-args", *_recorder_params(bags, name, qos, nice)],
                                 env=env, stdout=rec_log, stderr=subprocess.STDOUT,
                                 start_new_session=True)
     job = _beside_job(work, env) if beside else None
@@ -167,6 +169,7 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         }
     return {
         "name": name, "rate_hz": rate, "qos": qos, "beside": beside, "seconds": seconds,
+        "recorder_nice": nice,
         "topics": topics, "lost_total": sum(t["lost"] for t in topics.values()),
         "MB_per_s": round(size / 1e6 / seconds, 1), "recorder_cpu": round(
             (cpu1 - cpu0) / (t1 - t0), 2), "stop_s": round(stop_s, 2),
@@ -221,14 +224,15 @@ def render(payload: dict) -> str:
         ctrl = " / ".join(f"{t[c]['lost']}" for c in CONTROL if c in t)
         rows.append([
             f"{r['rate_hz']:g} Hz", r["qos"], "yes" if r["beside"] else "no",
+            r.get("recorder_nice", 0),
             f"{lost} of {pub}", ctrl, t.get("/action", {}).get("recorder_reported_lost", "-"),
             r["MB_per_s"], r["recorder_cpu"], r["stop_s"],
             " / ".join(f"{x:g}" for x in r["loadavg"]),
         ])
     table = common.markdown_table(
-        ["cameras", "camera QoS", "training beside", "camera frames lost", "lost L/R joints / "
-         "/action", "recorder's own /action lost", "MB/s kept", "recorder CPU (cores)",
-         "stop_episode (s)", "load avg before / after"], rows)
+        ["cameras", "camera QoS", "training beside", "recorder nice", "camera frames lost",
+         "lost L/R joints / /action", "recorder's own /action lost", "MB/s kept",
+         "recorder CPU (cores)", "stop_episode (s)", "load avg before / after"], rows)
     c = payload.get("ceilings") or {}
     ceil = (f"\n\nCeilings in the same run ({c['megabytes']} MB): the recorder's writer "
             f"(mcap library, flushed every 0.2 s) in-process {c['mcap_writer_MB_per_s']} MB/s; "
@@ -271,7 +275,8 @@ def run(args: argparse.Namespace) -> int:
             for qos in qoses:
                 for rate in rates:
                     print(f"bench recorder: {rate:g} Hz {qos} beside={beside} ...", flush=True)
-                    result = _one(rate, qos, beside, args.seconds, work, env, node, executor)
+                    result = _one(rate, qos, beside, args.seconds, work, env, node, executor,
+                                  args.recorder_nice)
                     print(json.dumps(result), flush=True)
                     runs.append(result)
     finally:

@@ -173,18 +173,24 @@ def default_threads() -> int:
     return max(1, (cores - 1) // 2)
 
 
+def set_nice(node: Node, nice: int) -> None:
+    """Give every thread of this process niceness ``nice`` (Linux niceness is per thread);
+    below 0 needs CAP_SYS_NICE: then a warning, and the node runs on."""
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except OSError as exc:
+            node.get_logger().warning(f"cannot set nice {nice}: {exc}")
+            return
+
+
 def bound_work(node: Node) -> tuple[int, int]:
     """Declare and apply ``threads`` (torch intra-op threads; 0 = :func:`default_threads`) and
     ``nice`` (every thread of this process, default 10: below the recorder and the robot).
     Returns ``(threads, nice)``."""
     threads = int(node.declare_parameter("threads", 0).value) or default_threads()
     nice = int(node.declare_parameter("nice", 10).value)
-    for tid in os.listdir("/proc/self/task"):  # Linux niceness is per thread
-        try:
-            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
-        except OSError as exc:  # raising priority needs privileges: keep going, say so
-            node.get_logger().warning(f"cannot set nice {nice}: {exc}")
-            break
+    set_nice(node, nice)
     import torch
 
     torch.set_num_threads(threads)

@@ -37,7 +37,15 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
 from athena_ros.episodes.recording import RecordingSession, SequenceTracker, recover_interrupted
-from athena_ros.nodes.common import Diagnostics, events_qos, message_type, qos_by_name, run, to_time
+from athena_ros.nodes.common import (
+    Diagnostics,
+    events_qos,
+    message_type,
+    qos_by_name,
+    run,
+    set_nice,
+    to_time,
+)
 
 DEFAULT_TOPICS = [
     "/follower_left/joint_states",
@@ -64,7 +72,8 @@ class Recorder(Node):
         types = list(p("types", DEFAULT_TYPES).value)
         qos = list(p("qos", ["reliable"] * len(topics)).value)
         self.control = frozenset(p("control_topics", DEFAULT_CONTROL).value)
-        self.max_queue_mb = float(p("max_queue_mb", 1024.0).value)
+        self.max_queue_mb = float(p("max_queue_mb", 512.0).value)
+        nice = int(p("nice", 0).value)
         self.flush_s = float(p("flush_s", 0.2).value)
         self.min_free_mb = float(p("min_free_mb", 1024.0).value)
         events_topic = p("events_topic", "/athena/episodes").value
@@ -99,6 +108,8 @@ class Recorder(Node):
         self._topics_executor = SingleThreadedExecutor(context=self.context)
         self._topics_executor.add_node(self.topics_node)
         threading.Thread(target=self._spin_topics, name="recorder-topics", daemon=True).start()
+        if nice:
+            set_nice(self, nice)
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(StartEpisode, "~/start_episode", self._start, callback_group=services)
         self.create_service(StopEpisode, "~/stop_episode", self._stop, callback_group=services)
