@@ -173,6 +173,11 @@ def test_sequence_tracker_counts_gaps_and_restarts() -> None:
     t = SequenceTracker()
     assert [t.observe("/a", s) for s in (1, 2, 5, 6, 1, 2, 4)] == [0, 0, 2, 0, 0, 0, 1]
     assert t.observe("/b", 7) == 0
+    # Two publishers on one topic, taking turns (teleop, then the policy, then teleop again).
+    t = SequenceTracker()
+    teleop, policy = [1, 2, 3, 4], [1, 2, 3]
+    assert [t.observe("/action", s) for s in teleop + policy] == [0] * 7
+    assert [t.observe("/action", s) for s in (5, 6, 8, 4, 9)] == [0, 0, 1, 0, 0]
 
 
 def test_recover_interrupted_session(tmp_path: Path) -> None:

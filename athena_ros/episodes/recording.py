@@ -61,21 +61,29 @@ def lost_key(topic: str) -> str:
 
 
 class SequenceTracker:
-    """Messages lost between a publisher and us, from its publication sequence numbers.
+    """Messages lost between publishers and us, from their publication sequence numbers.
 
-    ``observe`` returns how many numbers were skipped since the previous message of the
-    topic. A number at or below the previous one means a new publisher (a restart): no loss.
+    rclpy's message info carries each publisher's sequence number but not who published, so
+    a topic keeps up to ``streams`` runs of numbers: a message continues the run whose last
+    number is the closest below its own (``observe`` returns the numbers skipped), or, with
+    none below, starts a new run (a new or restarted publisher: no loss).
     """
 
-    def __init__(self) -> None:
-        self._last: dict[str, int] = {}
+    def __init__(self, streams: int = 8) -> None:
+        self._runs: dict[str, list[int]] = {}
+        self._streams = streams
 
     def observe(self, topic: str, sequence: int) -> int:
-        last = self._last.get(topic)
-        self._last[topic] = sequence
-        if last is None or sequence <= last:
+        runs = self._runs.setdefault(topic, [])
+        below = [i for i, last in enumerate(runs) if last < sequence]
+        if not below:
+            runs.insert(0, sequence)
+            del runs[self._streams:]
             return 0
-        return sequence - last - 1
+        i = max(below, key=lambda j: runs[j])
+        gap = sequence - runs.pop(i) - 1
+        runs.insert(0, sequence)  # most recently used first
+        return gap
 
 
 @dataclass
