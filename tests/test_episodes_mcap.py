@@ -215,3 +215,15 @@ def test_curation_can_exclude_flagged_demos(tmp_path: Path) -> None:
     kept = curate(dataset, "random", 0.0, exclude_flagged=True)
     assert "demo-lift_left-lossy" not in {d.episode_id for d in kept.demos}
     assert len(kept.demos) == 6 and any("3 /action messages lost" in s for s in kept.skipped)
+
+
+def test_stop_behind_the_robot_estimates_and_flags_the_cut_tail(tmp_path: Path) -> None:
+    s = _session(tmp_path)
+    for k in range(51):  # 1 s at 50 Hz
+        _offer_step(s, 1_000_000_000 + k * 20_000_000)
+    s.end_at(2_500_000_000)  # the stop came 0.5 s after the last message taken
+    assert s.cut_tail(ACTION) == 25
+    ep = read_episode(s.stop())
+    assert ep.custom_data[lost_key(ACTION)] == "25"
+    assert ep.custom_data["athena.tail_cut./action"] == "0.500"
+    assert ep.flagged == "25 /action messages lost; recording stopped behind the robot"

@@ -36,6 +36,8 @@ def flag_reason(custom_data: dict[str, str]) -> str | None:
     except ValueError:
         return f"unreadable {KEY_LOST_ACTION}"
     reasons = [f"{lost} /action messages lost"] if lost else []
+    if "athena.tail_cut./action" in custom_data:
+        reasons.append("recording stopped behind the robot")
     if custom_data.get(KEY_INCOMPLETE) == "true":
         reasons.append("incomplete recording")
     return "; ".join(reasons) or None

@@ -51,6 +51,9 @@ KEY_INCOMPLETE = F.KEY_INCOMPLETE
 KEY_RECOVERED_FROM = "athena.recovered_from"
 KEY_WRITE_ERROR = "athena.write_error"
 KEY_LOST_PREFIX = "athena.lost."
+#: Seconds of a topic's messages before the stop time that the recorder never took (it was
+#: behind when ``stop_timeout_s`` ran out); their estimated count is in ``athena.lost.``.
+KEY_TAIL_CUT_PREFIX = "athena.tail_cut."
 
 QOS_PRESETS = {"reliable": reliable_qos, "sensor_data": sensor_data_qos}
 
@@ -92,7 +95,15 @@ class TopicStats:
 
     written: int = 0
     dropped: int = 0  # received but not written (queue full, write error)
-    lost: int = 0  # never received (publisher sequence gaps)
+    lost: int = 0  # never received (publisher sequence gaps), or estimated cut off at stop
+    received: int = 0
+    first_ns: int = 0  # reception stamps of the first and last message offered
+    last_ns: int = 0
+
+    def rate_hz(self) -> float:
+        """Messages per second received so far (0 with fewer than two)."""
+        span = (self.last_ns - self.first_ns) / 1e9
+        return (self.received - 1) / span if self.received > 1 and span > 0 else 0.0
 
     @property
     def missing(self) -> int:
@@ -174,6 +185,10 @@ class RecordingSession:
         if self.cutoff_ns is not None and stamp_ns > self.cutoff_ns:
             return False
         self.stats.offered += 1
+        st = self.stats.topic(topic)
+        st.received += 1
+        st.first_ns = st.first_ns or stamp_ns
+        st.last_ns = stamp_ns
         size = len(data)
         with self._cond:
             full = self._queued_bytes + size > self.max_queue_mb * 1e6 and topic not in self.control
@@ -193,6 +208,19 @@ class RecordingSession:
     def end_at(self, cutoff_ns: int) -> None:
         """The episode ends at ``cutoff_ns``: messages received later are not part of it."""
         self.cutoff_ns = cutoff_ns
+
+    def cut_tail(self, topic: str) -> int:
+        """The stop could not wait for ``topic`` to catch up with the stop time: count the
+        messages it would have sent since its last one (at its rate so far) as lost, and mark
+        the episode. Returns that estimate."""
+        st = self.stats.topic(topic)
+        behind_s = max(0.0, (self.cutoff_ns - st.last_ns) / 1e9) if st.last_ns else 0.0
+        estimate = round(behind_s * st.rate_hz())
+        st.lost += estimate
+        self._writer.set_fact(KEY_TAIL_CUT_PREFIX + topic, f"{behind_s:.3f}")
+        log.warning("episode %s: %s was %.2f s behind at the stop (about %d messages lost)",
+                    self.episode_id, topic, behind_s, estimate)
+        return estimate
 
     @property
     def queued_bytes(self) -> int:

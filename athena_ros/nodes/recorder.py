@@ -199,17 +199,18 @@ class Recorder(Node):
             raise ValueError(f"episode {episode_id!r} is not recording")
         return session
 
-    def _await_tail(self, cutoff_ns: int) -> float:
+    def _await_tail(self, cutoff_ns: int) -> tuple[float, list[str]]:
         """Wait until every topic delivered a message received after ``cutoff_ns`` or was
-        quiet ``settle_s`` (at most ``stop_timeout_s``); returns the seconds waited."""
+        quiet ``settle_s`` (at most ``stop_timeout_s``); returns the seconds waited and the
+        topics still behind."""
         begin = time.monotonic()
-        while time.monotonic() - begin < self.stop_timeout_s:
+        while True:
             now = time.monotonic()
-            if all(self._last_stamp.get(t, 0) > cutoff_ns
-                   or now - self._last_rx.get(t, -1e9) >= self.settle_s for t in self.qos):
-                break
+            behind = [t for t in self.qos if self._last_stamp.get(t, 0) <= cutoff_ns
+                      and now - self._last_rx.get(t, -1e9) < self.settle_s]
+            if not behind or now - begin >= self.stop_timeout_s:
+                return now - begin, behind
             time.sleep(0.01)
-        return time.monotonic() - begin
 
     def _take(self, session: RecordingSession) -> bool:
         with self._lock:
@@ -227,7 +228,9 @@ class Recorder(Node):
             response.success, response.message = False, str(exc)
             return response
         session.end_at(cutoff)
-        waited = self._await_tail(cutoff)
+        waited, behind = self._await_tail(cutoff)
+        for topic in behind:  # the recorder is behind the robot: say what is cut off
+            session.cut_tail(topic)
         if not self._take(session):
             response.success, response.message = False, "the episode ended on its own"
             return response
