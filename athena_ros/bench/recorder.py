@@ -197,8 +197,10 @@ def _ceilings(work: Path, megabytes: int) -> dict:
         if time.monotonic() - last > 0.2:
             bag.flush()
             last = time.monotonic()
-    bag.finish({})
-    writer = n * len(frame) / 1e6 / (time.monotonic() - t0)
+    written = n * len(frame) / 1e6
+    writer = written / (time.monotonic() - t0)  # into the page cache
+    bag.finish({})  # fsync: through to the disk
+    writer_fsync = written / (time.monotonic() - t0)
     shutil.rmtree(path)
     block = os.urandom(8 << 20)
     target = work / "ceiling_disk"
@@ -210,7 +212,8 @@ def _ceilings(work: Path, megabytes: int) -> dict:
         os.fsync(f.fileno())
     disk = max(1, megabytes // 8) * len(block) / 1e6 / (time.monotonic() - t0)
     target.unlink()
-    return {"mcap_writer_MB_per_s": round(writer), "disk_MB_per_s": round(disk),
+    return {"mcap_writer_MB_per_s": round(writer), "mcap_writer_fsync_MB_per_s":
+            round(writer_fsync), "disk_MB_per_s": round(disk),
             "megabytes": megabytes}
 
 
@@ -235,7 +238,8 @@ def render(payload: dict) -> str:
          "recorder CPU (cores)", "stop_episode (s)", "load avg before / after"], rows)
     c = payload.get("ceilings") or {}
     ceil = (f"\n\nCeilings in the same run ({c['megabytes']} MB): the recorder's writer "
-            f"(mcap library, flushed every 0.2 s) in-process {c['mcap_writer_MB_per_s']} MB/s; "
+            f"(mcap library, flushed every 0.2 s) in-process {c['mcap_writer_MB_per_s']} MB/s "
+            f"({c.get('mcap_writer_fsync_MB_per_s', '-')} MB/s including the closing fsync); "
             f"the disk (8 MiB writes + fsync) {c['disk_MB_per_s']} MB/s.") if c else ""
     return (
         f"`{payload['command']}` ({payload['date']}, {payload['machine']}; "
