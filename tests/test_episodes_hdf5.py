@@ -157,10 +157,13 @@ def test_tag_writes_a_sidecar_and_labels_rollouts(act_dir: Path, capsys) -> None
 def test_bad_sidecar_is_a_bad_episode(act_dir: Path) -> None:
     sidecar_path(act_dir / "episode_1.hdf5").write_text("{not json")
     sidecar_path(act_dir / "episode_2.hdf5").write_text(json.dumps({"athena.kind": 3}))
+    sidecar_path(act_dir / "episode_3.hdf5").write_text(
+        json.dumps({"athena.episode_id": "../../etc"}))
     episodes, bad = load_episodes(act_dir, task="t")
-    assert [e.episode_id for e in episodes] == ["episode_0", "episode_3"]
+    assert [e.episode_id for e in episodes] == ["episode_0"]
     assert "unreadable episode facts" in bad[0].error
     assert "JSON object of strings" in bad[1].error
+    assert "invalid episode id '../../etc'" in bad[2].error
     with pytest.raises(EpisodeError, match="unreadable episode facts"):
         tag([act_dir / "episode_1.hdf5"], task="t")
 

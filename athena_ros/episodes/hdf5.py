@@ -29,6 +29,7 @@ import numpy as np
 
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
+from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.episodes.labels import write_atomic
 
 #: Sample period of the ACT recordings (50 Hz); HDF5 episodes carry no timestamps.
@@ -163,9 +164,13 @@ def read_hdf5(
     except Exception as exc:  # h5py raises OSError, KeyError, ValueError on damaged files
         raise EpisodeError(f"{path}: unreadable HDF5 file ({type(exc).__name__}: {exc})") from exc
     custom.setdefault(F.KEY_LENGTH, str(len(actions)))
+    try:
+        episode_id = validate_name(custom.get(F.KEY_EPISODE_ID, path.stem))
+    except InvalidNameError as exc:
+        raise EpisodeError(f"{path}: {exc}") from None
     return {
         "path": path,
-        "episode_id": custom.get(F.KEY_EPISODE_ID, path.stem),
+        "episode_id": episode_id,
         "dataset": custom.get(F.KEY_DATASET, path.parent.name),
         "kind": custom.get(F.KEY_KIND, F.KIND_DEMO),
         "task": custom.get(F.KEY_TASK, task or ""),
