@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import signal
 import sys
 from collections.abc import Callable
@@ -165,11 +166,61 @@ class Diagnostics:
         self._pub.publish(array)
 
 
+def default_threads() -> int:
+    """Torch threads for a training/scoring node: the cores it may use, one kept for the robot
+    and recorder, the rest shared by curator and finetuner (1 on a 2-core machine)."""
+    cores = len(os.sched_getaffinity(0))
+    return max(1, (cores - 1) // 2)
+
+
+def bound_work(node: Node) -> tuple[int, int]:
+    """Declare and apply ``threads`` (torch intra-op threads; 0 = :func:`default_threads`) and
+    ``nice`` (every thread of this process, default 10: below the recorder and the robot).
+    Returns ``(threads, nice)``."""
+    threads = int(node.declare_parameter("threads", 0).value) or default_threads()
+    nice = int(node.declare_parameter("nice", 10).value)
+    for tid in os.listdir("/proc/self/task"):  # Linux niceness is per thread
+        try:
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+        except OSError as exc:  # raising priority needs privileges: keep going, say so
+            node.get_logger().warning(f"cannot set nice {nice}: {exc}")
+            break
+    import torch
+
+    torch.set_num_threads(threads)
+    node.get_logger().info(f"{threads} torch thread(s), nice {nice}")
+    return threads, nice
+
+
+DDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def use_dds_profile() -> str | None:
+    """Point Fast DDS at the shipped shared-memory profile (config/fastdds_shm.xml) unless a
+    profile is already set, another RMW is chosen, or ``ATHENA_DDS_PROFILE=off``; returns it."""
+    if os.environ.get(DDS_PROFILE_ENV) or os.environ.get("ATHENA_DDS_PROFILE") == "off":
+        return os.environ.get(DDS_PROFILE_ENV)
+    if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
+        return None
+    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+
+    try:
+        share = get_package_share_directory("athena_ros")
+    except (PackageNotFoundError, OSError):  # OSError: no AMENT_PREFIX_PATH
+        share = os.path.join(sys.prefix, "share", "athena_ros")
+    path = os.path.join(share, "config", "fastdds_shm.xml")
+    if os.path.isfile(path):
+        os.environ[DDS_PROFILE_ENV] = path
+        return path
+    return None
+
+
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
     spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
     shut down cleanly on SIGINT or SIGTERM."""
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
+    use_dds_profile()
     rclpy.init(args=sys.argv)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     node = node_factory()
