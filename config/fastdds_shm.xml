@@ -1,5 +1,5 @@
 <?xml version="1.0" encoding="UTF-8" ?>
-<!-- Fast DDS profile the athena_ros nodes use by default on one machine (DESIGN.md section 7):
+<!-- Fast DDS profile the athena_ros nodes use by default on one machine (README "Stack notes"):
      shared-memory transport only, with a 64 MiB segment so that 4 cameras of 480x640 rgb8
      frames fit (the stock 512 KiB segment drops most of them under best-effort QoS).
      The nodes set FASTRTPS_DEFAULT_PROFILES_FILE to this file unless it is already set or
