@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
+import os
 from pathlib import Path
 
 from athena_ros.curation.job import METHODS
@@ -47,26 +49,56 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "and config are unchanged")
     parser.add_argument("--publish", action="store_true",
                         help="also publish the result on /athena/retained_demos (live graph)")
+    parser.add_argument("--launcher", choices=("none", "torchrun"), default="none",
+                        help="torchrun: run the influence stages as --nproc ranks "
+                        "(torch.distributed; episodes sharded, Hessian sketch all-reduced)")
+    parser.add_argument("--nproc", type=int, default=2,
+                        help="ranks (processes) with --launcher torchrun")
+    parser.add_argument("--device", default=None,
+                        help="cpu | cuda | cuda:N for the featurizer, RTA products and S "
+                        "(default: the config's runtime.device)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from athena_ros.curation.job import CurationError, curate, write_report
+    from athena_ros.curation.job import CurationError, curate, feature_cache, write_report
     from athena_ros.curation.job import report_dir as default_report_dir
     from athena_ros.episodes.mapping import load_mapping
+    from athena_ros.influence import distributed
     from athena_ros.influence.config import InfluenceConfig
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    rank = int(os.environ.get("RANK", "0"))
+    tag = f"[rank {rank}] " if distributed.launched() else ""
+    logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING,
+                        format=f"%(levelname)s {tag}%(name)s: %(message)s")
     config_path = args.config or (Path("config/influence.yaml")
                                   if Path("config/influence.yaml").is_file() else None)
     config = InfluenceConfig.from_yaml(config_path) if config_path else InfluenceConfig()
+    if args.device:
+        config = dataclasses.replace(config, runtime=dataclasses.replace(
+            config.runtime, device=args.device))
     as_file = args.out is not None and args.out.suffix == ".json"
     report_dir = (args.out.parent if as_file else args.out) or default_report_dir(args.bags)
     try:
-        mapping = load_mapping(args.mapping)
-        outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
-                         args.min_rollouts, mapping, args.task, args.adapter,
-                         report=report_dir, cache_dir=args.cache_dir,
-                         exclude_flagged=getattr(args, "exclude_flagged", False))
+        if args.launcher == "torchrun" and not distributed.launched():
+            from athena_ros.curation.launch import curate_args, curate_torchrun
+
+            cache = feature_cache(config, report_dir, args.cache_dir)
+            outcome = curate_torchrun(args.nproc, curate_args(
+                args.bags, args.method, args.ratio, args.checkpoint, config_path,
+                args.min_rollouts, args.mapping, args.task, config.runtime.device,
+                args.adapter, getattr(args, "exclude_flagged", False), cache))
+        else:
+            reducer, _ = distributed.init_distributed(config.runtime.device)
+            mapping = load_mapping(args.mapping)
+            try:
+                outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
+                                 args.min_rollouts, mapping, args.task, args.adapter,
+                                 exclude_flagged=getattr(args, "exclude_flagged", False),
+                                 reducer=reducer, report=report_dir, cache_dir=args.cache_dir)
+            finally:
+                distributed.finish()
+            if reducer.rank != 0:
+                return 0  # rank 0 writes the report
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1

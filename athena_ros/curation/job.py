@@ -37,6 +37,7 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.distributed import LOCAL, Reducer
 
 log = logging.getLogger(__name__)
 
@@ -140,6 +141,7 @@ def curate(
     exclude_flagged: bool = False,
     report: Path | str | None = None,
     cache_dir: Path | str | None = None,
+    reducer: Reducer = LOCAL,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
 
@@ -154,7 +156,8 @@ def curate(
     without it the checkpoint is our flow-matching policy. ``loaded``: the
     ``load_episodes(bags, ...)`` result when the caller already read it (several methods).
     Features are cached in :func:`feature_cache` of ``report`` (default :func:`report_dir`)
-    and ``cache_dir``.
+    and ``cache_dir``. ``reducer``: the ranks of a torchrun job (``influence.distributed``);
+    every rank returns the outcome.
     """
     t0 = time.monotonic()
     check_request(method, ratio)
@@ -207,7 +210,8 @@ def curate(
             scores = _demo_score(demos, labeled, cfg)
         else:
             scores, demos, labeled, featurized = _influence_scores(
-                model, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts)
+                model, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts,
+                reducer)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled, featurized = [], 0
@@ -246,7 +250,7 @@ def curate(
 
 def _influence_scores(
     adapter: Any, checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
-    cfg: InfluenceConfig, skipped: list[str], min_rollouts: int,
+    cfg: InfluenceConfig, skipped: list[str], min_rollouts: int, reducer: Reducer = LOCAL,
 ) -> tuple[np.ndarray, list[Episode], list[Episode], int]:
     """Scores of the demos that could be featurized, those demos and rollouts, and how many
     episodes were featurized (not found in the feature cache)."""
@@ -267,6 +271,7 @@ def _influence_scores(
             {e.episode_id: 1 if e.success else -1 for e in rollouts},
             cfg,
             checkpoint=checkpoint_id(checkpoint),
+            reducer=reducer,
             min_rollouts=min_rollouts,
         )
     except ValueError as exc:  # nothing usable left after per-episode failures

@@ -37,7 +37,15 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
 from athena_ros.episodes.recording import RecordingSession, SequenceTracker, recover_interrupted
-from athena_ros.nodes.common import Diagnostics, events_qos, message_type, qos_by_name, run, to_time
+from athena_ros.nodes.common import (
+    Diagnostics,
+    events_qos,
+    message_type,
+    qos_by_name,
+    run,
+    set_nice,
+    to_time,
+)
 
 DEFAULT_TOPICS = [
     "/follower_left/joint_states",
@@ -64,7 +72,8 @@ class Recorder(Node):
         types = list(p("types", DEFAULT_TYPES).value)
         qos = list(p("qos", ["reliable"] * len(topics)).value)
         self.control = frozenset(p("control_topics", DEFAULT_CONTROL).value)
-        self.max_queue_mb = float(p("max_queue_mb", 1024.0).value)
+        self.max_queue_mb = float(p("max_queue_mb", 512.0).value)
+        nice = int(p("nice", 0).value)
         self.flush_s = float(p("flush_s", 0.2).value)
         self.min_free_mb = float(p("min_free_mb", 1024.0).value)
         events_topic = p("events_topic", "/athena/episodes").value
@@ -99,6 +108,8 @@ class Recorder(Node):
         self._topics_executor = SingleThreadedExecutor(context=self.context)
         self._topics_executor.add_node(self.topics_node)
         threading.Thread(target=self._spin_topics, name="recorder-topics", daemon=True).start()
+        if nice:
+            set_nice(self, nice)
         services = MutuallyExclusiveCallbackGroup()
         self.create_service(StartEpisode, "~/start_episode", self._start, callback_group=services)
         self.create_service(StopEpisode, "~/stop_episode", self._stop, callback_group=services)
@@ -188,17 +199,18 @@ class Recorder(Node):
             raise ValueError(f"episode {episode_id!r} is not recording")
         return session
 
-    def _await_tail(self, cutoff_ns: int) -> float:
+    def _await_tail(self, cutoff_ns: int) -> tuple[float, list[str]]:
         """Wait until every topic delivered a message received after ``cutoff_ns`` or was
-        quiet ``settle_s`` (at most ``stop_timeout_s``); returns the seconds waited."""
+        quiet ``settle_s`` (at most ``stop_timeout_s``); returns the seconds waited and the
+        topics still behind."""
         begin = time.monotonic()
-        while time.monotonic() - begin < self.stop_timeout_s:
+        while True:
             now = time.monotonic()
-            if all(self._last_stamp.get(t, 0) > cutoff_ns
-                   or now - self._last_rx.get(t, -1e9) >= self.settle_s for t in self.qos):
-                break
+            behind = [t for t in self.qos if self._last_stamp.get(t, 0) <= cutoff_ns
+                      and now - self._last_rx.get(t, -1e9) < self.settle_s]
+            if not behind or now - begin >= self.stop_timeout_s:
+                return now - begin, behind
             time.sleep(0.01)
-        return time.monotonic() - begin
 
     def _take(self, session: RecordingSession) -> bool:
         with self._lock:
@@ -216,7 +228,9 @@ class Recorder(Node):
             response.success, response.message = False, str(exc)
             return response
         session.end_at(cutoff)
-        waited = self._await_tail(cutoff)
+        waited, behind = self._await_tail(cutoff)
+        for topic in behind:  # the recorder is behind the robot: say what is cut off
+            session.cut_tail(topic)
         if not self._take(session):
             response.success, response.message = False, "the episode ended on its own"
             return response
