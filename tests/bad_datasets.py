@@ -121,6 +121,10 @@ def fact_int(root: Path) -> None:
     edit_facts(demo(root, "demo-bad", TASKS[0], 99), task=7)
 
 
+def no_task(root: Path) -> None:
+    edit_facts(demo(root, "demo-bad", TASKS[0], 99), task=None)
+
+
 def kind_teleop(root: Path) -> None:
     edit_facts(demo(root, "demo-bad", TASKS[0], 99), kind="teleop")
 
@@ -210,6 +214,7 @@ def metadata_garbage(root: Path) -> None:
 SKIPPED: dict[str, tuple[Callable[[Path], None], str]] = {
     "custom_data value a list": (fact_list, r"demo-bad.*custom_data 'athena.length' is a list"),
     "custom_data value an int": (fact_int, r"demo-bad.*custom_data 'athena.task' is a int"),
+    "a demo naming no task among others": (no_task, r"demo-bad: names no task"),
     "kind teleop": (kind_teleop, r"demo-bad.*unknown athena.kind 'teleop'"),
     "label maybe": (label_maybe, r"rollout-bad.*unknown athena.label 'maybe'"),
     "13 positions for 14 names": (positions_short,

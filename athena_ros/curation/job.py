@@ -184,11 +184,15 @@ def curate(
             "`athena-ros record-sim` or the recorder node"
         )
     untasked = [d.path.name for d in demos if not d.task]
-    if untasked:
+    if untasked and len(untasked) == len(demos):
         raise CurationError(
             f"{bags}: {len(untasked)} demos name no task (e.g. {untasked[0]}); bags recorded by "
             "other tools need --task TASK"
         )
+    for d in (d for d in demos if not d.task):  # among demos that name theirs: a bad bag
+        skipped.append(f"{d.path}: names no task (custom_data athena.task), the others do")
+        log.warning("skipping %s", skipped[-1])
+    demos = [d for d in demos if d.task]
     if method in ROLLOUT_METHODS:
         if checkpoint is None and method in INFLUENCE_METHODS:
             raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
