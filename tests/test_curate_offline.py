@@ -3,11 +3,23 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from athena_ros.cli import main as cli
+from athena_ros.curation import baselines
+from athena_ros.curation.job import CurationError, curate
+from athena_ros.episodes.reader import load_episodes
+from athena_ros.influence.config import InfluenceConfig
+from athena_ros.policy.checkpoint import save_checkpoint
+from athena_ros.policy.config import PRESETS, PolicyConfig
+from athena_ros.policy.model import FlowMatchingPolicy
+from tests.ros_required import require
 
 TASKS = ["lift_right", "lift_left"]
 
@@ -27,7 +39,7 @@ def dataset(tmp_path_factory) -> tuple[Path, Path]:
 
 @pytest.mark.slow
 def test_curate_cli_json_matches_the_curator_node(dataset, tmp_path: Path) -> None:
-    pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+    require("rclpy")
     import rclpy
     from athena_msgs.msg import CurationResult
     from rclpy.executors import SingleThreadedExecutor
@@ -79,16 +91,103 @@ def test_curate_refuses_without_enough_labeled_rollouts(dataset, tmp_path: Path,
     assert "athena-ros label" in message
 
 
+def expected_baseline_kept(bags: Path) -> dict[str, list[str]]:
+    """Which demos each App. B.3 baseline keeps at ratio 0.5, from the demos' own arrays:
+    Oracle the shortest, TSS the highest mean frame score (gamma and aggregate of
+    config/influence.yaml), Distillation the closest to the task mean, Random its seeded draw;
+    ties go to the smaller id."""
+    demos = sorted((e for e in load_episodes(bags)[0] if e.kind == "demo"),
+                   key=lambda e: e.episode_id)
+    cur = InfluenceConfig.from_yaml("config/influence.yaml").curation
+    actions = [d.actions for d in demos]
+    scores = {
+        "oracle": [-len(a) for a in actions],
+        "tss": baselines.tss_scores(actions, cur.tss_gamma, cur.tss_aggregate),
+        "distillation": baselines.distillation_scores(actions, [d.task for d in demos],
+                                                      cur.resample_length),
+        "random": baselines.random_scores(len(demos), cur.seed),
+    }
+    keep = len(demos) - round(0.5 * len(demos))
+    return {m: sorted(d.episode_id for _, d in sorted(zip(-np.asarray(s, float), demos,
+                                                          strict=True),
+                                                      key=lambda x: (x[0], x[1].episode_id))
+                      [:keep]) for m, s in scores.items()}
+
+
 def test_curate_baselines_and_bad_inputs(dataset, tmp_path: Path, capsys) -> None:
     bags, ckpt = dataset
+    expected = expected_baseline_kept(bags)
+    # the data tells the methods apart, so routing one to another cannot pass
+    assert len({tuple(v) for v in expected.values()}) == len(expected), expected
     for method in ("random", "oracle", "tss", "distillation"):
         out = tmp_path / f"{method}.json"
         assert cli(["curate", "--bags", str(bags), "--method", method, "--ratio", "0.5",
                     "--out", str(out)]) == 0
-        assert sum(d["kept"] for d in json.loads(out.read_text())["demos"]) == 3
+        result = json.loads(out.read_text())
+        kept = sorted(d["episode_id"] for d in result["demos"] if d["kept"])
+        assert kept == expected[method], method
     empty = tmp_path / "empty"
     empty.mkdir()
     assert cli(["curate", "--bags", str(empty), "--method", "random"]) == 1
     assert "no readable demo episodes" in capsys.readouterr().out
     assert cli(["curate", "--bags", str(bags), "--checkpoint", str(tmp_path / "nope")]) == 1
     assert "weights.pt" in capsys.readouterr().out
+
+
+def _policy_checkpoint(path: Path, tasks: tuple[str, ...], obs_dim: int = 35) -> Path:
+    torch.manual_seed(0)
+    model = FlowMatchingPolicy(PolicyConfig(tasks=tasks, obs_dim=obs_dim, **PRESETS["tiny"]))
+    return save_checkpoint(path, model, {"step": 0})
+
+
+def test_curate_refuses_a_checkpoint_of_other_tasks_or_observations(dataset, tmp_path) -> None:
+    bags, _ = dataset
+    other_tasks = _policy_checkpoint(tmp_path / "other_tasks", ("transfer_cube", "lift_left"))
+    with pytest.raises(CurationError, match=r"trained on tasks \['lift_left', 'transfer_cube'\]"
+                       r", the bags have \['lift_right'\]"):
+        curate(bags, "athena", 0.5, checkpoint=other_tasks)
+    narrow = _policy_checkpoint(tmp_path / "narrow", tuple(sorted(TASKS)), obs_dim=28)
+    with pytest.raises(CurationError, match=r"expects 28-D observations, .* has 35"):
+        curate(bags, "global", 0.5, checkpoint=narrow)
+
+
+@pytest.mark.slow
+def test_curate_publish_reaches_a_live_subscriber(dataset, tmp_path: Path) -> None:
+    """`athena-ros curate --publish` itself, in its own process, to a subscriber node."""
+    require("rclpy")
+    import rclpy
+    from athena_msgs.msg import CurationResult
+    from rclpy.executors import SingleThreadedExecutor
+
+    from athena_ros.nodes.common import LATCHED
+    from tests.rosgraph import ros_context, spin_until
+
+    bags, _ = dataset
+    out = tmp_path / "published.json"
+    code = "import sys; from athena_ros.cli import main; sys.exit(main(sys.argv[1:]))"
+    received: list[CurationResult] = []
+    with ros_context() as context:
+        node = rclpy.create_node("finetuner_stand_in", context=context)
+        node.create_subscription(CurationResult, "/athena/retained_demos", received.append,
+                                 LATCHED)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code, "curate", "--bags", str(bags), "--method", "oracle",
+             "--ratio", "0.5", "--out", str(out), "--publish"],
+            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            cwd=Path(__file__).resolve().parents[1])
+        got = spin_until(executor, lambda: bool(received), 120)
+        output, _ = proc.communicate(timeout=120)
+        executor.shutdown()
+    assert proc.returncode == 0 and got, output
+    assert "published on /athena/retained_demos" in output
+    offline = json.loads(out.read_text())
+    msg = received[0]
+    assert (msg.dataset, msg.method) == (offline["dataset"], "oracle")
+    assert msg.ratio == pytest.approx(0.5)
+    assert [(d.episode_id, d.kept) for d in msg.demos] == [
+        (d["episode_id"], d["kept"]) for d in offline["demos"]]
+    assert [d.score for d in msg.demos] == pytest.approx([d["score"] for d in offline["demos"]])
+    assert sorted(d.episode_id for d in msg.demos if d.kept) == expected_baseline_kept(
+        bags)["oracle"]

@@ -35,6 +35,7 @@ from athena_ros.episodes.topics import (
     sensor_data_qos,
 )
 from athena_ros.episodes.writer import TYPESTORE, joint_state_cdr
+from tests.ros_required import require
 
 T = 25
 
@@ -91,7 +92,7 @@ def test_same_arrays_from_mcap_library_and_rclpy(tmp_path: Path) -> None:
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 
-    rclpy_serialization = pytest.importorskip("rclpy.serialization")
+    rclpy_serialization = require("rclpy.serialization")
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import JointState
 

@@ -3,12 +3,16 @@ demos recorded through the real topic path, labels, bad input, and a SIGKILL mid
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+from tests.ros_required import require
+
+require("rclpy")
 
 import rclpy  # noqa: E402
 from athena_msgs.msg import EpisodeEvent, RolloutLabel, SimStatus  # noqa: E402
@@ -21,7 +25,8 @@ from athena_ros.episodes import facts as F  # noqa: E402
 from athena_ros.episodes.labels import read_metadata  # noqa: E402
 from athena_ros.episodes.reader import list_episodes, read_episode  # noqa: E402
 from athena_ros.episodes.recording import KEY_INCOMPLETE  # noqa: E402
-from athena_ros.nodes.common import CONTROL, events_qos  # noqa: E402
+from athena_ros.nodes.common import CONTROL, action_msg, events_qos  # noqa: E402
+from athena_ros.sim import run_expert  # noqa: E402
 from tests.nodes_harness import NodeProcess, call, wait_for  # noqa: E402
 from tests.rosgraph import ros_context  # noqa: E402
 
@@ -79,6 +84,12 @@ def record(node, executor, procs, state, task: str, kind: str, seed: int) -> tup
     return started.episode_id, reset.steps
 
 
+def file_hashes(root: Path) -> dict[str, str]:
+    """SHA-256 of every file under ``root`` (directories by their presence), by relative path."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            if p.is_file() else "dir" for p in sorted(root.rglob("*"))}
+
+
 def rejections(state) -> list[str]:
     statuses = [s for array in state["diagnostics"] for s in array.status]
     return [s.message for s in statuses if s.message.startswith("rejected")]
@@ -92,6 +103,12 @@ def test_demo_and_rollout_recorded_and_labeled(graph) -> None:
     demo = read_episode(bags / DATASET / demo_id)
     assert demo.kind == "demo" and demo.task == "lift_right"
     assert demo.length == steps  # every teleop action crossed the graph and was recorded
+    # The teleop publishes the scripted expert's actions; the follower's states are the
+    # simulator's answers to them: the bag holds exactly those arrays.
+    expert = run_expert("lift_right", 3, "clean")
+    np.testing.assert_array_equal(demo.actions, expert.actions)
+    np.testing.assert_allclose(demo.qpos[:steps],
+                               np.stack([o.qpos for o in expert.observations]), atol=1e-9)
     saved = [e.episode_id for e in state["events"] if e.event == EpisodeEvent.EVENT_SAVED]
     assert saved == [demo_id, rollout_id]
 
@@ -121,7 +138,7 @@ def test_demo_and_rollout_recorded_and_labeled(graph) -> None:
 def test_bad_input_is_rejected_and_nodes_keep_running(graph) -> None:
     node, executor, procs, state, bags = graph
     demo_id, _ = record(node, executor, procs, state, "lift_left", "demo", seed=1)
-    before = sorted(p.relative_to(bags.parent) for p in bags.parent.rglob("*"))
+    before = file_hashes(bags.parent)
 
     labels = node.create_publisher(RolloutLabel, "/athena/rollout_labels", 10)
     wait_for(executor, lambda: labels.get_subscription_count() > 0, "labeler subscription")
@@ -149,8 +166,7 @@ def test_bad_input_is_rejected_and_nodes_keep_running(graph) -> None:
         assert expected in reasons, f"no rejection mentions {expected!r}:\n{reasons}"
     assert all(p.alive() for p in procs.values())
     # Still working after all that, and nothing was written anywhere.
-    after = sorted(p.relative_to(bags.parent) for p in bags.parent.rglob("*"))
-    assert after == before
+    assert file_hashes(bags.parent) == before
     record(node, executor, procs, state, "lift_left", "demo", seed=2)
 
 
@@ -173,37 +189,64 @@ def test_discarded_episode_leaves_nothing(graph) -> None:
     assert not again.success and "no episode is recording" in again.message
 
 
-def test_sigkill_mid_episode_keeps_saved_episodes_and_recovers_the_interrupted_one(
-    graph, tmp_path: Path
-) -> None:
+def recorder_samples(state, episode_id: str) -> int:
+    """The latest ``samples`` (actions written) the recorder's diagnostics report for it."""
+    latest = -1
+    for array in state["diagnostics"]:
+        for status in array.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if values.get("recording") == episode_id and "samples" in values:
+                latest = int(values["samples"])
+    return latest
+
+
+def test_sigkill_after_n_written_steps_recovers_them(graph, tmp_path: Path) -> None:
+    """Behaviour, whatever the crash-safety mechanism: SIGKILL once the recorder reports N
+    actions written; the restarted recorder recovers a bag of the interrupted episode with
+    those N steps, actions equal to the expert's, marked incomplete; saved episodes intact."""
     node, executor, procs, state, bags = graph
     saved_id, saved_steps = record(node, executor, procs, state, "lift_right", "demo", seed=5)
+    saved_before = file_hashes(bags / DATASET / saved_id)
     started = call(node, executor, StartEpisode, "/recorder/start_episode",
                    StartEpisode.Request(task="lift_right", kind="demo"))
+    assert started.success, started.message
+    state["status"] = None
     reset = call(node, executor, ResetSim, "/sim_robot/reset",
-                 ResetSim.Request(task="lift_right", seed=6, teleop=True))
-    wait_for(executor, lambda: state["status"] is not None and state["status"].seed == 6
-             and state["status"].step >= 40, "40 teleop steps", 60, list(procs.values()))
-    procs["recorder"].kill()  # SIGKILL: no handler runs, the MCAP has no footer
+                 ResetSim.Request(task="lift_right", seed=6, teleop=False))
+    assert reset.success, reset.message
+    # Drive the robot ourselves, one expert action per applied step, so that exactly N
+    # actions exist when the recorder dies.
+    expert = run_expert("lift_right", 6, "clean")
+    n = 40
+    actions = node.create_publisher(JointState, "/action", CONTROL)
+    wait_for(executor, lambda: actions.get_subscription_count() >= 2, "/action subscribers")
+    for k in range(n):
+        actions.publish(action_msg(expert.actions[k], round(k * 1e9 / 50)))
+        wait_for(executor, lambda k=k: state["status"] is not None
+                 and state["status"].step == k + 1, f"sim step {k + 1}", 30,
+                 list(procs.values()))
+    wait_for(executor, lambda: recorder_samples(state, started.episode_id) == n,
+             f"recorder reporting {n} actions written", 30, list(procs.values()))
+    procs["recorder"].kill()  # SIGKILL: no handler runs, no clean close of the bag
 
-    assert read_episode(bags / DATASET / saved_id).length == saved_steps
     interrupted = bags / DATASET / started.episode_id
     assert not (interrupted / "metadata.yaml").exists()
-
     procs["recorder"].stop()
     procs["recorder"] = NodeProcess("recorder", tmp_path, {"bag_root": str(bags),
                                                            "dataset": DATASET})
-    wait_for(executor, lambda: (interrupted / "metadata.yaml").exists()
-             or (bags / DATASET / ".incomplete" / started.episode_id).exists(),
+    lost = bags / DATASET / ".incomplete" / started.episode_id
+    wait_for(executor, lambda: (interrupted / "metadata.yaml").exists() or lost.exists(),
              "recovery on restart", 60, list(procs.values()))
+    assert not lost.exists(), "the interrupted episode was not recovered"
+    recovered = read_episode(interrupted)
+    assert recovered.custom_data[KEY_INCOMPLETE] == "true"
+    assert recovered.kind == "demo" and recovered.task == "lift_right"
+    assert n <= recovered.length <= n  # nothing after the N published actions exists
+    np.testing.assert_array_equal(recovered.actions, expert.actions[:recovered.length])
     infos = {i.episode_id: i for i in list_episodes(bags / DATASET)}
-    assert infos[saved_id].ok
-    if (interrupted / "metadata.yaml").exists():
-        recovered = read_episode(interrupted)
-        assert 0 < recovered.length < reset.steps
-        assert recovered.custom_data[KEY_INCOMPLETE] == "true"
-    else:
-        assert started.episode_id not in infos
+    assert infos[saved_id].ok and infos[started.episode_id].ok
+    assert read_episode(bags / DATASET / saved_id).length == saved_steps
+    assert file_hashes(bags / DATASET / saved_id) == saved_before
 
 
 def test_sim_robot_publishes_camera_images(tmp_path: Path) -> None:

@@ -12,7 +12,9 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+from tests.ros_required import require
+
+require("rclpy")
 
 from athena_msgs.msg import (  # noqa: E402
     CurationResult,

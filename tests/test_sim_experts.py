@@ -84,6 +84,27 @@ def test_defects(sim):
         assert json.loads(json.dumps(episode.ground_truth)) == episode.ground_truth
 
 
+def test_jitter_labels_carry_the_station_offset(sim):
+    """Mean of (labels - executed) over a jitter demo's arm joints is its ground-truth offset,
+    within the AR(1) noise of a T-step mean; the offset is the config's, scaled."""
+    params = load_defect_params()["jitter"]
+    arm = [*range(0, 6), *range(7, 13)]
+    for task, seed in (("lift_right", 5), ("lift_left", 7)):
+        e = run_expert(task, seed, "jitter", sim)
+        offset = np.array(e.ground_truth["label_offset"])
+        mean = (e.actions - e.executed)[:, arm].mean(axis=0)
+        c, sigma = params["correlation"], params["std"]
+        tol = 4 * sigma * np.sqrt((1 + c) / (1 - c) / len(e.actions))  # 4 std of an AR(1) mean
+        np.testing.assert_allclose(mean, offset[arm], atol=tol, rtol=0)
+        assert np.abs(offset[arm]).max() > 2 * tol  # an offset this test can tell from none
+        config = np.array(params["offset"] * 2)
+        scale = offset[arm][config != 0] / config[config != 0]
+        np.testing.assert_allclose(scale, scale[0], atol=1e-3)  # offsets rounded to 1e-5
+        lo, hi = params["offset_scale"]
+        assert lo - 1e-3 <= scale[0] <= hi + 1e-3
+        assert np.all(offset[[6, 13]] == 0) and np.all(offset[arm][config == 0] == 0)
+
+
 def test_sloppy_grasps_often_fail(sim):
     results = [run_expert("lift_right", s, "sloppy", sim).success for s in range(8)]
     assert 0 < sum(results) < len(results)
