@@ -15,6 +15,7 @@ from athena_ros.bench import quality
 from athena_ros.cli import main
 from athena_ros.curation.job import CurationOutcome, curate
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.policy.evaluate import wilson_interval
 
 
 def first_config(tmp_path: Path) -> InfluenceConfig:
@@ -26,6 +27,122 @@ def first_config(tmp_path: Path) -> InfluenceConfig:
 
 def _rate(x: float) -> bool:
     return 0.0 <= x <= 1.0
+
+
+HARMFUL = {"jitter", "sloppy"}  # the defects the benchmark calls harmful (its docstring)
+
+
+def expected_targets(methods: dict, full: dict | None) -> dict[str, bool]:
+    """Issue 7's verdicts, recomputed from the success cells (target text prefix -> met)."""
+    def mean(m: str, rho: float) -> float | None:
+        cell = methods.get(m, {}).get(f"{rho:g}", {}).get("success")
+        return None if cell is None else cell["mean"]
+
+    out = {}
+    a5 = methods.get("athena", {}).get("0.5", {}).get("success")
+    if a5 and full:
+        out["ATHENA at rho=0.5 reaches"] = a5["wilson95"][1] >= full["mean"]
+    for other in ("random", "oracle"):
+        if a5 and mean(other, 0.5) is not None:
+            out[f"ATHENA beats {other.capitalize()}"] = a5["mean"] > mean(other, 0.5)
+    small = [mean("athena", r) for r in (0.1, 0.25) if mean("athena", r) is not None]
+    if small and full:
+        out["ATHENA at rho=0.1 or 0.25"] = max(small) > full["mean"]
+    if "athena" in methods and "global" in methods:
+        a = min(c["min_kept_fraction"] for c in methods["athena"].values())
+        g = min(c["min_kept_fraction"] for c in methods["global"].values())
+        out["MII keeps every task"] = a > 0 and g == 0
+    return out
+
+
+def verdicts(targets: list[dict]) -> dict[str, bool]:
+    return {prefix: t["met"] for t in targets for prefix in (
+        "ATHENA at rho=0.5 reaches", "ATHENA beats Random", "ATHENA beats Oracle",
+        "ATHENA at rho=0.1 or 0.25", "MII keeps every task") if t["target"].startswith(prefix)}
+
+
+def check_against_the_runs(q: dict, work: Path) -> None:
+    """Precision, recall, success cells and target verdicts recomputed from what the run
+    stored: each seed's curation outcomes, ground truth and evaluations."""
+    s = q["settings"]
+    for method, cells in q["methods"].items():
+        for rho_key, cell in cells.items():
+            rows = []
+            for seed in s["seeds"]:
+                seed_dir = work / f"seed{seed}"
+                truth = json.loads((seed_dir / "truth.json").read_text())
+                outcome = json.loads((seed_dir / "curation" / f"{method}_{rho_key}.json")
+                                     .read_text())
+                removed = {d["episode_id"] for d in outcome["demos"] if not d["kept"]}
+                harmful = {e for e, d in truth.items() if d in HARMFUL}
+                hit = len(removed & harmful)
+                rows.append((hit / len(removed) if removed else 0.0,
+                             hit / len(harmful) if harmful else 0.0))
+                (run,) = [r for r in q["runs"] if r["seed"] == seed and r["method"] == method
+                          and f"{r['rho']:g}" == rho_key]
+                assert (run["removed"], run["harmful"], run["removed_harmful"]) == (
+                    len(removed), len(harmful), hit)
+                assert (run["precision"], run["recall"]) == pytest.approx(rows[-1])
+                ev = json.loads((seed_dir / "eval" / f"{method}_{rho_key}.json").read_text())
+                assert run["mean_success"] == ev["mean_success"]
+            assert cell["precision"] == pytest.approx(sum(r[0] for r in rows) / len(rows))
+            assert cell["recall"] == pytest.approx(sum(r[1] for r in rows) / len(rows))
+            evals = [json.loads((work / f"seed{seed}" / "eval" / f"{method}_{rho_key}.json")
+                                .read_text()) for seed in s["seeds"]]
+            k = sum(e["tasks"][t]["successes"] for e in evals for t in s["tasks"])
+            n = sum(e["tasks"][t]["episodes"] for e in evals for t in s["tasks"])
+            assert (cell["success"]["successes"], cell["success"]["trials"]) == (k, n)
+            assert cell["success"]["wilson95"] == pytest.approx(list(wilson_interval(k, n)))
+            assert cell["success"]["mean"] == pytest.approx(
+                sum(e["mean_success"] for e in evals) / len(evals))
+    expected = expected_targets(q["methods"], q["full"])
+    assert verdicts(q["targets"]) == expected and len(expected) == len(q["targets"])
+
+
+def _cell(mean: float, lo: float, hi: float, min_kept: float) -> dict:
+    return {"success": {"mean": mean, "wilson95": [lo, hi]}, "min_kept_fraction": min_kept}
+
+
+def test_target_verdicts_by_hand() -> None:
+    """Each verdict of quality.targets on cells that decide it by a clear margin, both ways
+    (and a tie, which does not beat)."""
+    full = {"mean": 0.5, "wilson95": [0.4, 0.6]}
+    met = {
+        "athena": {"0.1": _cell(0.6, 0.5, 0.7, 0.4), "0.25": _cell(0.3, 0.2, 0.4, 0.5),
+                   "0.5": _cell(0.45, 0.35, 0.55, 0.3)},
+        "global": {"0.5": _cell(0.2, 0.1, 0.3, 0.0)},
+        "random": {"0.5": _cell(0.4, 0.3, 0.5, 0.5)},
+        "oracle": {"0.5": _cell(0.44, 0.3, 0.5, 0.5)},
+    }
+    got = verdicts(quality.targets(met, full))
+    assert got == dict.fromkeys(got, True) and len(got) == 5
+    missed = {
+        "athena": {"0.1": _cell(0.5, 0.4, 0.6, 0.0), "0.25": _cell(0.3, 0.2, 0.4, 0.5),
+                   "0.5": _cell(0.3, 0.2, 0.45, 0.3)},
+        "global": {"0.5": _cell(0.2, 0.1, 0.3, 0.0)},
+        "random": {"0.5": _cell(0.35, 0.3, 0.5, 0.5)},
+        "oracle": {"0.5": _cell(0.3, 0.2, 0.5, 0.5)},  # a tie does not beat
+    }
+    got = verdicts(quality.targets(missed, full))
+    assert got == dict.fromkeys(got, False) and len(got) == 5
+    missed["athena"]["0.1"]["min_kept_fraction"] = 0.2
+    missed["global"]["0.5"]["min_kept_fraction"] = 0.1  # Global keeps every task too
+    assert not verdicts(quality.targets(missed, full))["MII keeps every task"]
+    for methods in (met, missed):
+        assert verdicts(quality.targets(methods, full)) == expected_targets(methods, full)
+
+
+def test_removal_stats_by_hand() -> None:
+    truth = {"a": "clean", "b": "jitter", "c": "sloppy", "d": "hesitation", "e": "jitter"}
+    outcome = {"demos": [{"episode_id": e, "kept": e in ("a", "c", "d")} for e in truth]}
+    stats = quality.removal_stats(outcome, truth)  # removed b, e: both harmful, 2 of 3
+    assert (stats["removed"], stats["harmful"], stats["removed_harmful"]) == (2, 3, 2)
+    assert stats["precision"] == 1.0 and stats["recall"] == pytest.approx(2 / 3)
+    assert stats["removed_fraction_by_defect"] == {"clean": 0.0, "jitter": 1.0,
+                                                    "hesitation": 0.0, "sloppy": 0.0}
+    outcome = {"demos": [{"episode_id": e, "kept": e != "a"} for e in truth]}
+    stats = quality.removal_stats(outcome, truth)
+    assert (stats["precision"], stats["recall"]) == (0.0, 0.0)
 
 
 @pytest.mark.slow
@@ -69,6 +186,7 @@ def test_tiny_quality_and_speed_benchmarks(tmp_path):
         assert _rate(r["mean_success"])
     assert sum(q["defect_counts"]["0"].values()) == n_demos
     assert all(isinstance(t["met"], bool) for t in q["targets"])
+    check_against_the_runs(q, tmp_path / "q")
     assert q["plots"] and all(Path(p).stat().st_size > 0 for p in q["plots"])
 
     # Other ratios reuse one curation's scores: the same kept set as curate() at that ratio.
