@@ -9,9 +9,11 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
+import scipy.stats
 
-from athena_ros.bench import quality
+from athena_ros.bench import quality, quality_stats
 from athena_ros.cli import main
 from athena_ros.curation.job import CurationOutcome, curate
 from athena_ros.influence.config import InfluenceConfig
@@ -32,33 +34,49 @@ def _rate(x: float) -> bool:
 HARMFUL = {"jitter", "sloppy"}  # the defects the benchmark calls harmful (its docstring)
 
 
-def expected_targets(methods: dict, full: dict | None) -> dict[str, bool]:
-    """Issue 7's verdicts, recomputed from the success cells (target text prefix -> met)."""
-    def mean(m: str, rho: float) -> float | None:
-        cell = methods.get(m, {}).get(f"{rho:g}", {}).get("success")
-        return None if cell is None else cell["mean"]
+def expected_targets(methods: dict, full: dict | None, study: dict,
+                     rollouts: list[dict]) -> dict[str, bool]:
+    """Issue 12's verdicts, recomputed from the cells (target text prefix -> met)."""
+    def cell(m: str) -> dict | None:
+        return methods.get(m, {}).get("0.5", {}).get("success")
 
     out = {}
-    a5 = methods.get("athena", {}).get("0.5", {}).get("success")
+    if rollouts:
+        out["full-data policy success"] = all(0.3 <= r["mean_success"] <= 0.7 for r in rollouts)
+    a5, r5 = cell("athena"), cell("random")
     if a5 and full:
-        out["ATHENA at rho=0.5 reaches"] = a5["wilson95"][1] >= full["mean"]
-    for other in ("random", "oracle"):
-        if a5 and mean(other, 0.5) is not None:
-            out[f"ATHENA beats {other.capitalize()}"] = a5["mean"] > mean(other, 0.5)
-    small = [mean("athena", r) for r in (0.1, 0.25) if mean("athena", r) is not None]
-    if small and full:
-        out["ATHENA at rho=0.1 or 0.25"] = max(small) > full["mean"]
-    if "athena" in methods and "global" in methods:
-        a = min(c["min_kept_fraction"] for c in methods["athena"].values())
-        g = min(c["min_kept_fraction"] for c in methods["global"].values())
-        out["MII keeps every task"] = a > 0 and g == 0
+        out["ATHENA at rho=0.5 >= full"] = a5["mean"] >= full["mean"] + 0.05
+    if a5 and r5:
+        diffs = [a5["by_seed"][s] - r5["by_seed"][s] for s in sorted(a5["by_seed"])
+                 if s in r5["by_seed"]]
+        low = None
+        if len(diffs) >= 2:
+            half = scipy.stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1)
+            low = np.mean(diffs) - half / np.sqrt(len(diffs))
+        out["ATHENA at rho=0.5 >= Random"] = (a5["mean"] >= r5["mean"] + 0.05
+                                              and low is not None and low > 0)
+    others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation")
+              if cell(m)]
+    if a5 and others:
+        out["ATHENA >= "] = all(a5["mean"] >= cell(m)["mean"] for m in others)
+    auc = study.get("methods", {}).get("athena", {}).get("auc_strata")
+    if auc is not None:
+        out["harmful-demo ROC-AUC"] = auc >= 0.75
+    if methods.get("athena", {}).get("0.5"):
+        out["MII keeps every task"] = methods["athena"]["0.5"]["min_kept_fraction"] >= 0.3
     return out
 
 
+PREFIXES = ("full-data policy success", "ATHENA at rho=0.5 >= full",
+            "ATHENA at rho=0.5 >= Random", "ATHENA >= ", "harmful-demo ROC-AUC",
+            "MII keeps every task")
+
+
 def verdicts(targets: list[dict]) -> dict[str, bool]:
-    return {prefix: t["met"] for t in targets for prefix in (
-        "ATHENA at rho=0.5 reaches", "ATHENA beats Random", "ATHENA beats Oracle",
-        "ATHENA at rho=0.1 or 0.25", "MII keeps every task") if t["target"].startswith(prefix)}
+    found = {prefix: t["met"] for t in targets for prefix in PREFIXES
+             if t["target"].startswith(prefix)}
+    assert len(found) == len(targets), [t["target"] for t in targets]
+    return found
 
 
 def check_against_the_runs(q: dict, work: Path) -> None:
@@ -95,41 +113,44 @@ def check_against_the_runs(q: dict, work: Path) -> None:
             assert cell["success"]["wilson95"] == pytest.approx(list(wilson_interval(k, n)))
             assert cell["success"]["mean"] == pytest.approx(
                 sum(e["mean_success"] for e in evals) / len(evals))
-    expected = expected_targets(q["methods"], q["full"])
-    assert verdicts(q["targets"]) == expected and len(expected) == len(q["targets"])
+    rollouts = [json.loads((work / f"seed{seed}" / "rollouts.json").read_text())
+                for seed in s["seeds"]]
+    assert [r["mean_success"] for r in q["runs"] if r["method"] == "rollouts"] == [
+        r["mean_success"] for r in rollouts]
+    assert verdicts(q["targets"]) == expected_targets(q["methods"], q["full"], q["signal"],
+                                                      rollouts)
 
 
-def _cell(mean: float, lo: float, hi: float, min_kept: float) -> dict:
-    return {"success": {"mean": mean, "wilson95": [lo, hi]}, "min_kept_fraction": min_kept}
+def _cell(by_seed: list[float], min_kept: float = 0.5) -> dict:
+    return {"success": {"mean": float(np.mean(by_seed)),
+                        "by_seed": {str(s): v for s, v in enumerate(by_seed)}},
+            "min_kept_fraction": min_kept}
+
+
+def _scenario(athena: list[float], random: list[float], oracle: float, rollouts: list[float],
+              auc: float, min_kept: float) -> tuple:
+    methods = {"athena": {"0.5": _cell(athena, min_kept)}, "random": {"0.5": _cell(random)},
+               "oracle": {"0.5": _cell([oracle] * 3)}, "global": {"0.5": _cell([0.1] * 3)}}
+    study = {"methods": {"athena": {"auc_strata": auc, "auc_resid": auc, "auc": auc}}}
+    runs = [{"seed": s, "mean_success": x} for s, x in enumerate(rollouts)]
+    return methods, {"mean": 0.3}, study, runs
 
 
 def test_target_verdicts_by_hand() -> None:
-    """Each verdict of quality.targets on cells that decide it by a clear margin, both ways
-    (and a tie, which does not beat)."""
-    full = {"mean": 0.5, "wilson95": [0.4, 0.6]}
-    met = {
-        "athena": {"0.1": _cell(0.6, 0.5, 0.7, 0.4), "0.25": _cell(0.3, 0.2, 0.4, 0.5),
-                   "0.5": _cell(0.45, 0.35, 0.55, 0.3)},
-        "global": {"0.5": _cell(0.2, 0.1, 0.3, 0.0)},
-        "random": {"0.5": _cell(0.4, 0.3, 0.5, 0.5)},
-        "oracle": {"0.5": _cell(0.44, 0.3, 0.5, 0.5)},
-    }
-    got = verdicts(quality.targets(met, full))
-    assert got == dict.fromkeys(got, True) and len(got) == 5
-    missed = {
-        "athena": {"0.1": _cell(0.5, 0.4, 0.6, 0.0), "0.25": _cell(0.3, 0.2, 0.4, 0.5),
-                   "0.5": _cell(0.3, 0.2, 0.45, 0.3)},
-        "global": {"0.5": _cell(0.2, 0.1, 0.3, 0.0)},
-        "random": {"0.5": _cell(0.35, 0.3, 0.5, 0.5)},
-        "oracle": {"0.5": _cell(0.3, 0.2, 0.5, 0.5)},  # a tie does not beat
-    }
-    got = verdicts(quality.targets(missed, full))
-    assert got == dict.fromkeys(got, False) and len(got) == 5
-    missed["athena"]["0.1"]["min_kept_fraction"] = 0.2
-    missed["global"]["0.5"]["min_kept_fraction"] = 0.1  # Global keeps every task too
-    assert not verdicts(quality.targets(missed, full))["MII keeps every task"]
-    for methods in (met, missed):
-        assert verdicts(quality.targets(methods, full)) == expected_targets(methods, full)
+    """Each verdict of the quality targets on cells that decide it by a clear margin, both
+    ways (a tie with a baseline counts as >=; the Random target also needs its paired
+    interval above 0)."""
+    met = _scenario([0.5, 0.5, 0.5], [0.3, 0.31, 0.29], 0.5, [0.4, 0.6], 0.8, 0.3)
+    got = verdicts(quality_stats.targets(*met))
+    assert got == dict.fromkeys(PREFIXES, True)
+    missed = _scenario([0.34, 0.34, 0.34], [0.3, 0.3, 0.3], 0.36, [0.2, 0.6], 0.74, 0.29)
+    got = verdicts(quality_stats.targets(*missed))
+    assert got == dict.fromkeys(PREFIXES, False)
+    noisy = _scenario([0.6, 0.4, 0.5], [0.3, 0.5, 0.2], 0.5, [0.4, 0.6], 0.8, 0.3)
+    assert np.mean([0.6, 0.4, 0.5]) >= np.mean([0.3, 0.5, 0.2]) + 0.05  # mean alone would pass
+    assert not verdicts(quality_stats.targets(*noisy))["ATHENA at rho=0.5 >= Random"]
+    for scenario in (met, missed, noisy):
+        assert verdicts(quality_stats.targets(*scenario)) == expected_targets(*scenario)
 
 
 def test_removal_stats_by_hand() -> None:

@@ -3,6 +3,15 @@
 # list as bugs are found. Fields: id, file, original (exact text, must occur once in the file),
 # replacement, tests (pytest paths or node ids, run with -x), description.
 
+- id: returns-flipped
+  file: athena_ros/curation/job.py
+  original: "{e.episode_id: 1 if e.success else -1 for e in rollouts}"
+  replacement: "{e.episode_id: -1 if e.success else 1 for e in rollouts}"
+  tests: [tests/test_curation_direction.py]
+  description: >-
+    Issue 16: a successful rollout gets R = -1 and a failure +1, so demos like the
+    successes are removed first.
+
 - id: collate-raw-actions
   file: athena_ros/policy/data.py
   original: '"actions": model.normalize_actions(model.relative(actions, obs)),'
@@ -105,22 +114,29 @@
   description: "`curate --publish` says it published but publishes nothing."
 
 - id: precision-over-harmful
-  file: athena_ros/bench/quality.py
+  file: athena_ros/bench/quality_stats.py
   original: '"precision": hit / len(removed) if removed else 0.0,'
   replacement: '"precision": hit / len(harmful) if harmful else 0.0,'
   tests: [tests/test_bench_quality_speed.py::test_removal_stats_by_hand]
   description: Precision divided by the harmful count (that is recall).
 
-- id: beats-is-not-strict
-  file: athena_ros/bench/quality.py
-  original: '"met": a5["mean"] > o5["mean"]})'
-  replacement: '"met": a5["mean"] >= o5["mean"]})'
+- id: full-target-margin-dropped
+  file: athena_ros/bench/quality_stats.py
+  original: '"met": a5["mean"] >= full["mean"] + 0.05})'
+  replacement: '"met": a5["mean"] >= full["mean"]})'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
-  description: A tie counts as ATHENA beating a baseline.
+  description: "'ATHENA >= full data + 5 points' met without the 5 points."
 
-- id: reach-uses-lower-bound
-  file: athena_ros/bench/quality.py
-  original: '"met": a5["wilson95"][1] >= full["mean"]})'
-  replacement: '"met": a5["wilson95"][0] >= full["mean"]})'
+- id: random-target-interval-ignored
+  file: athena_ros/bench/quality_stats.py
+  original: '"met": a5["mean"] >= r5["mean"] + 0.05 and bool(ci) and ci[0] > 0})'
+  replacement: '"met": a5["mean"] >= r5["mean"] + 0.05})'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
-  description: "'Reaches full-data success within its interval' tested on the wrong bound."
+  description: The Random target met on the mean alone, its paired interval ignored.
+
+- id: mii-target-any-kept
+  file: athena_ros/bench/quality_stats.py
+  original: '"met": a_cell["min_kept_fraction"] >= 0.3})'
+  replacement: '"met": a_cell["min_kept_fraction"] > 0})'
+  tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
+  description: "'Every task keeps >= 30% of its demos' met by keeping any."
