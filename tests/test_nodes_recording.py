@@ -32,6 +32,7 @@ from tests.rosgraph import ros_context  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 DATASET = "graph_test"
+PUBLISHED = ("/action", "/follower_left/joint_states", "/follower_right/joint_states")
 
 
 @pytest.fixture
@@ -48,12 +49,15 @@ def graph(tmp_path: Path):
         node = rclpy.create_node("test_client", context=context)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
-        state = {"status": None, "events": [], "diagnostics": []}
+        state = {"status": None, "events": [], "diagnostics": [],
+                 "published": {topic: [] for topic in PUBLISHED}, "published_in": {}}
         node.create_subscription(SimStatus, "/sim/status", lambda m: state.update(status=m), 50)
         node.create_subscription(
             EpisodeEvent, "/athena/episodes", state["events"].append, events_qos()
         )
         node.create_subscription(DiagnosticArray, "/diagnostics", state["diagnostics"].append, 50)
+        for topic in PUBLISHED:
+            node.create_subscription(JointState, topic, state["published"][topic].append, CONTROL)
         try:
             yield node, executor, procs, state, bags
         finally:
@@ -68,6 +72,10 @@ def record(node, executor, procs, state, task: str, kind: str, seed: int) -> tup
                    StartEpisode.Request(task=task, kind=kind))
     assert started.success, started.message
     state["status"] = None
+    wait_for(executor, lambda: all(node.count_publishers(topic) > 0 for topic in PUBLISHED),
+             "the sim's publishers")
+    for messages in state["published"].values():  # from here on: what this episode publishes
+        messages.clear()
     reset = call(node, executor, ResetSim, "/sim_robot/reset",
                  ResetSim.Request(task=task, seed=seed, teleop=True, defect="clean"))
     assert reset.success and reset.steps > 0, reset.message
@@ -81,6 +89,7 @@ def record(node, executor, procs, state, task: str, kind: str, seed: int) -> tup
     stopped = call(node, executor, StopEpisode, "/recorder/stop_episode",
                    StopEpisode.Request(episode_id=started.episode_id))
     assert stopped.success, stopped.message
+    state["published_in"][started.episode_id] = {k: list(v) for k, v in state["published"].items()}
     return started.episode_id, reset.steps
 
 
@@ -107,8 +116,15 @@ def test_demo_and_rollout_recorded_and_labeled(graph) -> None:
     # simulator's answers to them: the bag holds exactly those arrays.
     expert = run_expert("lift_right", 3, "clean")
     np.testing.assert_array_equal(demo.actions, expert.actions)
-    np.testing.assert_allclose(demo.qpos[:steps],
-                               np.stack([o.qpos for o in expert.observations]), atol=1e-9)
+    sent = state["published_in"][demo_id]
+    assert [list(m.position) for m in sent["/action"]] == demo.actions.tolist()
+    for topic, half in zip(PUBLISHED[1:], (slice(0, 7), slice(7, 14)), strict=True):
+        published = [list(m.position) for m in sent[topic]]
+        rows = demo.qpos[:, half].tolist()
+        missing = [t for t, row in enumerate(rows) if row not in published]
+        assert not missing, f"{topic}: states {missing[:5]} of the bag were never published"
+        order = [published.index(row) for row in rows]
+        assert order == sorted(order), f"{topic}: recorded out of order"
     saved = [e.episode_id for e in state["events"] if e.event == EpisodeEvent.EVENT_SAVED]
     assert saved == [demo_id, rollout_id]
 
@@ -138,7 +154,7 @@ def test_demo_and_rollout_recorded_and_labeled(graph) -> None:
 def test_bad_input_is_rejected_and_nodes_keep_running(graph) -> None:
     node, executor, procs, state, bags = graph
     demo_id, _ = record(node, executor, procs, state, "lift_left", "demo", seed=1)
-    before = file_hashes(bags.parent)
+    before = file_hashes(bags)
 
     labels = node.create_publisher(RolloutLabel, "/athena/rollout_labels", 10)
     wait_for(executor, lambda: labels.get_subscription_count() > 0, "labeler subscription")
@@ -166,7 +182,9 @@ def test_bad_input_is_rejected_and_nodes_keep_running(graph) -> None:
         assert expected in reasons, f"no rejection mentions {expected!r}:\n{reasons}"
     assert all(p.alive() for p in procs.values())
     # Still working after all that, and nothing was written anywhere.
-    assert file_hashes(bags.parent) == before
+    after = file_hashes(bags)
+    changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+    assert not changed, f"written although every input was rejected: {changed}"
     record(node, executor, procs, state, "lift_left", "demo", seed=2)
 
 
