@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -219,9 +220,10 @@ def recorder_samples(state, episode_id: str) -> int:
 
 
 def test_sigkill_after_n_written_steps_recovers_them(graph, tmp_path: Path) -> None:
-    """Behaviour, whatever the crash-safety mechanism: SIGKILL once the recorder reports N
-    actions written; the restarted recorder recovers a bag of the interrupted episode with
-    those N steps, actions equal to the expert's, marked incomplete; saved episodes intact."""
+    """Behaviour, whatever the crash-safety mechanism (journal, MCAP chunks): SIGKILL once the
+    recorder reports N actions written and its flush period has passed; the restarted recorder
+    recovers a bag of the interrupted episode with those N steps, actions equal to the
+    expert's, marked incomplete; saved episodes stay byte for byte as they were."""
     node, executor, procs, state, bags = graph
     saved_id, saved_steps = record(node, executor, procs, state, "lift_right", "demo", seed=5)
     saved_before = file_hashes(bags / DATASET / saved_id)
@@ -245,6 +247,8 @@ def test_sigkill_after_n_written_steps_recovers_them(graph, tmp_path: Path) -> N
                  list(procs.values()))
     wait_for(executor, lambda: recorder_samples(state, started.episode_id) == n,
              f"recorder reporting {n} actions written", 30, list(procs.values()))
+    settle = time.monotonic() + 1.0  # > the recorder's flush_s: what a crash may lose
+    wait_for(executor, lambda: time.monotonic() > settle, "the recorder's flush period")
     procs["recorder"].kill()  # SIGKILL: no handler runs, no clean close of the bag
 
     interrupted = bags / DATASET / started.episode_id
