@@ -43,6 +43,7 @@ class LoopConfig:
     finetune_steps: int = 1500
     finetune_init: str = "scratch"  # or warm_start: continue from the initial checkpoint
     real_time_factor: float = 20.0
+    clock: str = "lockstep"  # or realtime: sim_robot and policy_runner on the wall clock
     seed: int = 0
     log_dir: Path = Path("build/loop_logs")
 
@@ -84,7 +85,7 @@ class CurationLoop:
                               LATCHED)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         common = {"bag_root": str(self.cfg.bag_root), "dataset": self.cfg.dataset}
-        self.start("sim_robot", real_time_factor=self.cfg.real_time_factor)
+        self.start("sim_robot", real_time_factor=self.cfg.real_time_factor, clock=self.cfg.clock)
         self.start("recorder", **common)
         self.start("labeler", **common)
         return self
@@ -195,7 +196,8 @@ class CurationLoop:
                    preset=self.cfg.preset, steps=self.cfg.finetune_steps, seed=self.cfg.seed,
                    init=self.cfg.finetune_init, base_checkpoint=str(self.checkpoint), **common)
         self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
-                   rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed)
+                   rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed,
+                   clock=self.cfg.clock)
 
     def run_rollouts(self) -> dict[str, str]:
         """One round of policy_runner rollouts; returns ``"successes/rollouts"`` per task."""
@@ -241,6 +243,21 @@ def run_loop(cfg: LoopConfig) -> dict:
     return out
 
 
+def success_change(before: dict[str, str], after: dict[str, str]) -> str:
+    """Pooled ``k/n`` before -> after, the change in points and its 95% interval (Newcombe)."""
+    from athena_ros.policy.evaluate import difference_interval
+
+    def pooled(counts: dict[str, str]) -> tuple[int, int]:
+        pairs = [tuple(int(x) for x in v.split("/")) for v in counts.values()]
+        return sum(k for k, _ in pairs), sum(n for _, n in pairs)
+
+    (k1, n1), (k2, n2) = pooled(before), pooled(after)
+    lo, hi = difference_interval(k1, n1, k2, n2)
+    change = 100 * (k2 / max(n2, 1) - k1 / max(n1, 1))
+    return (f"{k1}/{n1} -> {k2}/{n2}: {change:+.1f} points, 95% interval "
+            f"[{100 * lo:+.1f}, {100 * hi:+.1f}]")
+
+
 def summary(cfg: LoopConfig, defects: dict[str, str], checkpoint: Path, result: CurationResult,
             update: PolicyUpdate, before: dict[str, str], after: dict[str, str]) -> dict:
     """What the round did: demos kept per task, the scripted defects of the removed demos
@@ -257,6 +274,7 @@ def summary(cfg: LoopConfig, defects: dict[str, str], checkpoint: Path, result: 
         "kept_per_task": {t.task: f"{t.kept}/{t.total}" for t in result.tasks},
         "removed_per_defect": {d: f"{r}/{n}" for d, (r, n) in sorted(by_defect.items())},
         "success_before": before, "success_after": after,
+        "success_change": success_change(before, after),
         "initial_checkpoint": str(checkpoint), "curated_checkpoint": update.checkpoint_path,
         "report": str(cfg.bag_root / f"{cfg.dataset}_report"), "logs": str(cfg.log_dir),
     }
