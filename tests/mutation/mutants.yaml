@@ -44,26 +44,27 @@
     Issue 16: jitter labels lose the station's calibration offset while the ground truth
     still claims it.
 
-- id: journal-stores-nothing
+- id: crash-chunks-never-flushed
   file: athena_ros/episodes/recording.py
-  original: self._journal.write(_RECORD.pack(index, stamp_ns, len(data)) + data)
+  original: self._writer.flush()
   replacement: pass
   tests: [tests/test_nodes_recording.py::test_sigkill_after_n_written_steps_recovers_them]
   description: >-
-    Issue 16: the crash journal never stores a message, so a SIGKILL loses the episode.
+    Issue 16's "crash journal that stores nothing", for the MCAP-chunk recorder: the open
+    chunk is never ended, so a SIGKILL leaves nothing on disk to recover.
 
 - id: recovered-not-marked-incomplete
   file: athena_ros/episodes/recording.py
-  original: writer.set_fact(KEY_INCOMPLETE, "true")
-  replacement: pass
+  original: 'KEY_INCOMPLETE: "true", KEY_RECOVERED_FROM: why}'
+  replacement: 'KEY_RECOVERED_FROM: why}'
   tests: [tests/test_nodes_recording.py::test_sigkill_after_n_written_steps_recovers_them]
   description: A bag rebuilt after a crash is not marked incomplete.
 
 - id: constant-action-payload
   file: athena_ros/episodes/recording.py
-  original: self._writer.write_raw(topic, msgtype, data, stamp_ns, qos=[preset()])
+  original: 'self._writer.write_raw(topic, msgtype, data, stamp_ns, qos=[preset()],'
   replacement: >-
-    self._writer.write_raw(topic, msgtype, self.__dict__.setdefault("_first", {}).setdefault(topic, data), stamp_ns, qos=[preset()])
+    self._writer.write_raw(topic, msgtype, self.__dict__.setdefault("_first", {}).setdefault(topic, data), stamp_ns, qos=[preset()],
   tests: [tests/test_nodes_recording.py::test_demo_and_rollout_recorded_and_labeled]
   description: >-
     The recorder writes the first payload of each topic again and again: the right number
