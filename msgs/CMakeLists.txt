@@ -19,6 +19,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/DiscardEpisode.srv"
   "srv/Curate.srv"
   "srv/ResetSim.srv"
+  "srv/LabelRollout.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

@@ -1,4 +1,4 @@
-"""Episode and dataset names, and bag paths that never escape the bag root."""
+"""Episode and dataset names, and bag paths that never escape their dataset."""
 
 from __future__ import annotations
 
@@ -24,11 +24,18 @@ def validate_name(name: str, what: str = "episode id") -> str:
 
 
 def episode_dir(bag_root: Path | str, dataset: str, episode_id: str) -> Path:
-    """``<bag_root>/<dataset>/<episode_id>``, checked to lie inside ``bag_root``."""
+    """``<bag_root>/<dataset>/<episode_id>``, resolved: the dataset directory inside the bag
+    root and the episode inside the dataset directory. An episode directory that is a symlink
+    out of its dataset (into another dataset under the same bag root, say) is refused."""
     root = Path(bag_root).resolve()
-    path = (root / validate_name(dataset, "dataset") / validate_name(episode_id)).resolve()
-    if not path.is_relative_to(root):
-        raise InvalidNameError(f"episode path {path} escapes the bag root {root}")
+    dataset_dir = (root / validate_name(dataset, "dataset")).resolve()
+    if not dataset_dir.is_relative_to(root):
+        raise InvalidNameError(f"dataset path {dataset_dir} escapes the bag root {root}")
+    path = (dataset_dir / validate_name(episode_id)).resolve()
+    if not path.is_relative_to(dataset_dir) or path == dataset_dir:
+        raise InvalidNameError(
+            f"episode {episode_id!r} resolves to {path}, outside its dataset {dataset_dir}"
+        )
     return path
 
 

@@ -6,11 +6,12 @@ label is final: a later automatic label is recorded in the history but does not 
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import logging
 import os
-import tempfile
+import secrets
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -40,7 +41,12 @@ def label_facts(
     out = dict(custom)
     applied = not (source == F.SOURCE_AUTO and out.get(F.KEY_LABEL_SOURCE) == F.SOURCE_OPERATOR)
     label = F.LABEL_SUCCESS if success else F.LABEL_FAILURE
-    history = json.loads(out.get(F.KEY_LABEL_HISTORY, "[]"))
+    try:
+        history = json.loads(out.get(F.KEY_LABEL_HISTORY, "[]"))
+    except (TypeError, json.JSONDecodeError) as exc:
+        raise EpisodeError(f"unreadable label history: {exc}") from None
+    if not isinstance(history, list):
+        raise EpisodeError("unreadable label history: not a JSON list")
     history.append(
         {
             "label": label,
@@ -57,19 +63,69 @@ def label_facts(
     return out, applied
 
 
-def read_metadata(bag_dir: Path) -> dict[str, Any]:
-    """The ``rosbag2_bagfile_information`` mapping of ``bag_dir/metadata.yaml``."""
-    path = Path(bag_dir) / "metadata.yaml"
+def _parse_metadata(text: str, path: Path) -> dict[str, Any]:
     try:
-        doc = yaml.safe_load(path.read_text(encoding="utf8"))
-        info = doc["rosbag2_bagfile_information"]
-    except FileNotFoundError:
-        raise EpisodeError(f"{path}: missing (episode incomplete or not a bag)") from None
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
+        info = yaml.safe_load(text)["rosbag2_bagfile_information"]
+    except (yaml.YAMLError, KeyError, TypeError) as exc:
         raise EpisodeError(f"{path}: unreadable bag metadata: {exc}") from exc
     if not isinstance(info, dict):
         raise EpisodeError(f"{path}: unreadable bag metadata")
     return info
+
+
+def read_metadata(bag_dir: Path) -> dict[str, Any]:
+    """The ``rosbag2_bagfile_information`` mapping of ``bag_dir/metadata.yaml``."""
+    path = Path(bag_dir) / "metadata.yaml"
+    try:
+        text = path.read_text(encoding="utf8")
+    except FileNotFoundError:
+        raise EpisodeError(f"{path}: missing (episode incomplete or not a bag)") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise EpisodeError(f"{path}: unreadable bag metadata: {exc}") from exc
+    return _parse_metadata(text, path)
+
+
+def _real_dir(fd: int, bag_dir: Path) -> Path:
+    """The directory ``fd`` is open on, symlinks resolved (Linux: /proc/self/fd)."""
+    try:
+        return Path(os.readlink(f"/proc/self/fd/{fd}"))
+    except OSError:
+        return bag_dir.resolve()
+
+
+def _read_metadata_at(fd: int, real: Path) -> tuple[dict[str, Any], int]:
+    """metadata.yaml of the directory ``fd`` (not through a symlink) and its mode bits."""
+    path = real / "metadata.yaml"
+    try:
+        meta_fd = os.open("metadata.yaml", os.O_RDONLY | os.O_NOFOLLOW, dir_fd=fd)
+    except FileNotFoundError:
+        raise EpisodeError(f"{path}: missing (episode incomplete or not a bag)") from None
+    except OSError as exc:
+        raise EpisodeError(f"{path}: unreadable bag metadata: {exc}") from exc
+    try:
+        with os.fdopen(meta_fd, "rb") as meta:
+            mode = os.fstat(meta.fileno()).st_mode & 0o7777
+            text = meta.read().decode("utf8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise EpisodeError(f"{path}: unreadable bag metadata: {exc}") from exc
+    return _parse_metadata(text, path), mode
+
+
+def _replace_at(fd: int, text: str, mode: int) -> None:
+    """Write metadata.yaml of directory ``fd`` through a temporary file and ``os.replace``."""
+    tmp = f".metadata.{secrets.token_hex(4)}.tmp"
+    tmp_fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, mode, dir_fd=fd)
+    try:
+        with os.fdopen(tmp_fd, "w", encoding="utf8") as out:
+            out.write(text)
+            out.flush()
+            os.fsync(out.fileno())
+        os.replace(tmp, "metadata.yaml", src_dir_fd=fd, dst_dir_fd=fd)
+        os.fsync(fd)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp, dir_fd=fd)
+        raise
 
 
 def set_label(
@@ -78,32 +134,42 @@ def set_label(
     source: str = F.SOURCE_AUTO,
     note: str = "",
     stamp_ns: int | None = None,
+    within: Path | str | None = None,
 ) -> bool:
     """Label the rollout bag at ``bag_dir``; return whether the label became current.
 
     metadata.yaml is rewritten through a temporary file and ``os.replace`` under an exclusive
     lock on the bag directory, so readers see the old or the new file, never a partial one.
+    With ``within`` (the dataset directory), the directory actually opened, symlinks resolved,
+    must lie inside it: a bag that is a symlink into another dataset is refused, not rewritten.
     """
     bag_dir = Path(bag_dir)
-    fd = os.open(bag_dir, os.O_RDONLY)
+    try:
+        fd = os.open(bag_dir, os.O_RDONLY | os.O_DIRECTORY)
+    except OSError as exc:
+        raise EpisodeError(f"{bag_dir}: not an episode directory: {exc.strerror}") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
-        meta_path = bag_dir / "metadata.yaml"
-        info = read_metadata(bag_dir)
+        real = _real_dir(fd, bag_dir)
+        if within is not None:
+            dataset_dir = Path(within).resolve()
+            if not real.is_relative_to(dataset_dir) or real == dataset_dir:
+                raise EpisodeError(f"{bag_dir} resolves to {real}, outside the dataset "
+                                   f"{dataset_dir}; not labeled")
+        info, mode = _read_metadata_at(fd, real)
         custom = info.get("custom_data") or {}
+        if not isinstance(custom, dict):
+            raise EpisodeError(f"{real / 'metadata.yaml'}: custom_data is not a mapping")
         kind = custom.get(F.KEY_KIND)
         if kind != F.KIND_ROLLOUT:
-            raise EpisodeError(f"{meta_path}: only rollouts are labeled, this is kind {kind!r}")
-        info["custom_data"], applied = label_facts(custom, success, source, note, stamp_ns)
+            raise EpisodeError(f"{real / 'metadata.yaml'}: only rollouts are labeled, this is "
+                               f"kind {kind!r}")
+        try:
+            info["custom_data"], applied = label_facts(custom, success, source, note, stamp_ns)
+        except EpisodeError as exc:
+            raise EpisodeError(f"{real / 'metadata.yaml'}: {exc}") from None
         text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False)
-        with tempfile.NamedTemporaryFile(
-            "w", encoding="utf8", dir=bag_dir, prefix=".metadata.", suffix=".tmp", delete=False
-        ) as tmp:
-            tmp.write(text)
-            tmp.flush()
-            os.fsync(tmp.fileno())
-        os.chmod(tmp.name, meta_path.stat().st_mode & 0o7777)
-        os.replace(tmp.name, meta_path)
+        _replace_at(fd, text, mode)
     finally:
         os.close(fd)
     log.info(
@@ -111,6 +177,6 @@ def set_label(
         F.LABEL_SUCCESS if success else F.LABEL_FAILURE,
         source,
         "applied" if applied else "recorded, operator label kept",
-        bag_dir,
+        real,
     )
     return applied

@@ -7,11 +7,13 @@ import logging
 import signal
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.exceptions import ParameterException
 from rclpy.executors import (
     ExternalShutdownException,
     MultiThreadedExecutor,
@@ -168,11 +170,17 @@ class Diagnostics:
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
     spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
-    shut down cleanly on SIGINT or SIGTERM."""
+    shut down cleanly on SIGINT or SIGTERM. A node that refuses its parameters (ValueError,
+    rclpy's ParameterException) exits with status 2 and one line on stderr, no traceback."""
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
     rclpy.init(args=sys.argv)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
-    node = node_factory()
+    try:
+        node = node_factory()
+    except (ValueError, ParameterException) as exc:  # bad parameters: one line, no traceback
+        print(f"{Path(sys.argv[0]).name}: bad parameter: {exc}", file=sys.stderr)
+        rclpy.try_shutdown()
+        sys.exit(2)
     executor = (
         MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
     )

@@ -4,16 +4,23 @@ Starts sim_robot, recorder, labeler, curator, finetuner and policy_runner as sep
 (what a launch file does on a full ROS install), found through the ament index, and drives
 them from a client node: demos by scripted teleop -> initial policy -> rollouts with automatic
 labels -> curate -> fine-tune on the retained demos -> rollouts of the curated policy.
+
+No node outlives the loop: SIGTERM and SIGHUP stop the round like SIGINT (every node started is
+stopped), and each node gets the Linux parent-death signal (SIGTERM when the loop process dies,
+even by SIGKILL).
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import json
 import os
 import shutil
 import signal
 import subprocess
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,9 +31,44 @@ from athena_msgs.srv import Curate, ResetSim, StartEpisode, StopEpisode
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from athena_ros.nodes.common import CONTROL, LATCHED, events_qos, param_args
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+
+
+def die_with_parent() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that makes the child get SIGTERM when this process dies (Linux
+    ``prctl(PR_SET_PDEATHSIG)``); None where prctl is not available."""
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved before the fork
+    except (OSError, AttributeError):
+        return None
+    parent = os.getpid()
+
+    def preexec() -> None:
+        prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+        if os.getppid() != parent:  # the parent died before prctl took effect
+            os._exit(1)
+
+    return preexec
+
+
+@contextlib.contextmanager
+def stop_signals_interrupt() -> Iterator[None]:
+    """SIGTERM and SIGHUP raise KeyboardInterrupt, as SIGINT does, while in the block (main
+    thread only), so a `timeout`, systemd or CI stop unwinds through the nodes' shutdown."""
+    def interrupt(signum, _frame) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGTERM, signal.SIGHUP)}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 @dataclass
@@ -67,11 +109,13 @@ class CurationLoop:
         self.cfg.log_dir.mkdir(parents=True, exist_ok=True)
         log = open(self.cfg.log_dir / f"{name}.log", "w")  # noqa: SIM115
         self.procs[name] = subprocess.Popen(
-            args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+            args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+            preexec_fn=die_with_parent(),
         )
 
     def __enter__(self) -> CurationLoop:
-        rclpy.init(context=self.context)
+        # Signals stay Python's (KeyboardInterrupt), not rclpy's: __exit__ stops the nodes.
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("athena_loop", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -84,9 +128,13 @@ class CurationLoop:
                               LATCHED)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         common = {"bag_root": str(self.cfg.bag_root), "dataset": self.cfg.dataset}
-        self.start("sim_robot", real_time_factor=self.cfg.real_time_factor)
-        self.start("recorder", **common)
-        self.start("labeler", **common)
+        try:
+            self.start("sim_robot", real_time_factor=self.cfg.real_time_factor)
+            self.start("recorder", **common)
+            self.start("labeler", **common)
+        except BaseException:
+            self.__exit__()
+            raise
         return self
 
     def __exit__(self, *exc) -> None:
@@ -100,7 +148,7 @@ class CurationLoop:
                 os.killpg(proc.pid, signal.SIGKILL)
         self.executor.shutdown()
         self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
+        rclpy.try_shutdown(context=self.context)
 
     # ---- helpers ---------------------------------------------------------------------
     def _on_diagnostics(self, array: DiagnosticArray) -> None:
@@ -229,7 +277,7 @@ def run_loop(cfg: LoopConfig) -> dict:
     """The whole round; returns the summary (also printed)."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_LOG_DIR", str(Path("build/ros_log").resolve()))
-    with CurationLoop(cfg) as loop:
+    with stop_signals_interrupt(), CurationLoop(cfg) as loop:
         loop.record_demos()
         loop.train_initial()
         loop.start_curation_nodes()

@@ -36,11 +36,17 @@ def run(args: argparse.Namespace) -> int:
     elif dataset.exists() and any(dataset.iterdir()):
         print(f"{dataset} already holds episodes; pass --fresh to start over")
         return 1
-    run_loop(LoopConfig(
+    cfg = LoopConfig(
         bag_root=args.bags, dataset=args.dataset, tasks=tuple(args.tasks),
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
         ratio=args.ratio, preset=args.preset, train_steps=args.train_steps,
         finetune_steps=args.finetune_steps, seed=args.seed,
         log_dir=Path("build/loop_logs"),
-    ))
+    )
+    try:
+        run_loop(cfg)
+    except KeyboardInterrupt as exc:  # SIGINT, SIGTERM or SIGHUP: every node was stopped
+        print(f"athena-ros loop: interrupted ({exc or 'SIGINT'}); every node it started is "
+              "stopped; logs in build/loop_logs")
+        return 130
     return 0

@@ -1,4 +1,4 @@
-"""One-shot publishers for the CLI: a curation result or an operator label onto a live graph."""
+"""One-shot publisher for the CLI: a curation result onto a live graph."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import os
 import time
 
 import rclpy
-from athena_msgs.msg import CurationResult, RolloutLabel
+from athena_msgs.msg import CurationResult
 
 from athena_ros.curation.job import CurationOutcome
 from athena_ros.nodes.common import LATCHED
@@ -37,6 +37,3 @@ def _publish_once(msg_type, topic: str, msg, qos, wait_s: float, hold_s: float) 
 def publish_result(outcome: CurationOutcome, topic: str = "/athena/retained_demos") -> int:
     return _publish_once(CurationResult, topic, result_msg(outcome, None), LATCHED, 5.0, 2.0)
 
-
-def publish_label(label: RolloutLabel, topic: str = "/athena/rollout_labels") -> int:
-    return _publish_once(RolloutLabel, topic, label, 10, 5.0, 1.0)
