@@ -1,4 +1,5 @@
-"""Issue 6: `athena-ros label` and `athena-ros curate --publish` reach a live graph."""
+"""Issue 6: `athena-ros curate --publish` reaches a live graph; `athena-ros label` refuses a
+path-like id (its verdicts from a live labeler: tests/test_labels_verdict.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
 
 import rclpy  # noqa: E402
-from athena_msgs.msg import CurationResult, RolloutLabel  # noqa: E402
+from athena_msgs.msg import CurationResult  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
 from athena_ros.curation.job import CurationOutcome, DemoResult  # noqa: E402
@@ -29,26 +30,10 @@ def _run_cli(args: list[str]) -> subprocess.Popen:
                             cwd=Path(__file__).resolve().parents[1])
 
 
-def test_label_cli_publishes_an_operator_label() -> None:
-    received: list[RolloutLabel] = []
-    with ros_context() as context:
-        node = rclpy.create_node("labeler_stand_in", context=context)
-        node.create_subscription(RolloutLabel, "/athena/rollout_labels", received.append, 10)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        proc = _run_cli(["label", "rollout-lift_right-1", "--failure", "--note", "slipped"])
-        assert spin_until(executor, lambda: bool(received), 30), proc.communicate()[0]
-        out, _ = proc.communicate(timeout=30)
-        executor.shutdown()
-    assert proc.returncode == 0, out
-    label = received[0]
-    assert (label.episode_id, label.success, label.source, label.note) == (
-        "rollout-lift_right-1", False, "operator", "slipped")
-
-
 def test_label_cli_rejects_a_path_like_id() -> None:
-    out, _ = _run_cli(["label", "../escape", "--success"]).communicate(timeout=30)
-    assert "invalid episode id" in out
+    proc = _run_cli(["label", "../escape", "--success"])
+    out, _ = proc.communicate(timeout=30)
+    assert "invalid episode id" in out and proc.returncode == 2
 
 
 def test_publish_result_reaches_a_subscriber() -> None:

@@ -47,9 +47,10 @@ def node_children(parent: int) -> dict[str, int]:
             cmdline = (entry / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        for arg in cmdline[:2]:
-            name = os.path.basename(arg.decode(errors="replace"))
-            if "lib/athena_ros/" in arg.decode(errors="replace") and name in NODES:
+        args = [a.decode(errors="replace") for a in cmdline]
+        for name in NODES:  # lib/athena_ros/NAME runs `python -m athena_ros.nodes.NAME`
+            if f"athena_ros.nodes.{name}" in args or any(
+                    a.endswith(f"lib/athena_ros/{name}") for a in args):
                 found[name] = int(entry.name)
     return found
 
