@@ -148,6 +148,18 @@ def test_label_for_a_stale_recording_survives_restart_and_lands_after_recovery(
     procs = {"recorder": NodeProcess("recorder", tmp_path, common),
              "labeler": NodeProcess("labeler", tmp_path, labeler_params)}
     try:
+        # A pending label for an episode that is then discarded is rejected with the reason.
+        discarded = call(node, executor, StartEpisode, "/recorder/start_episode",
+                         StartEpisode.Request(task="lift_right", kind="rollout"))
+        rc, out = label_cli(discarded.episode_id, "--success")
+        assert rc == 3 and "still recording" in out, out
+        assert call(node, executor, DiscardEpisode, "/recorder/discard_episode",
+                    DiscardEpisode.Request(episode_id=discarded.episode_id)).success
+        wait_for(executor, lambda: any("discarded" in s.message
+                                       for s in labeler_statuses(state)),
+                 "rejection of the label of a discarded episode", 30, list(procs.values()))
+        assert not (bags / DATASET / JOURNAL_NAME).exists()
+
         started = call(node, executor, StartEpisode, "/recorder/start_episode",
                        StartEpisode.Request(task="lift_right", kind="rollout"))
         assert started.success, started.message
@@ -196,17 +208,6 @@ def test_label_for_a_stale_recording_survives_restart_and_lands_after_recovery(
                                        and e.episode_id == started.episode_id
                                        for e in state["events"]) == 2, "two labeled events")
 
-        # A pending label for an episode that is then discarded is rejected with the reason.
-        again = call(node, executor, StartEpisode, "/recorder/start_episode",
-                     StartEpisode.Request(task="lift_right", kind="rollout"))
-        rc, out = label_cli(again.episode_id, "--success")
-        assert rc == 3, out
-        assert call(node, executor, DiscardEpisode, "/recorder/discard_episode",
-                    DiscardEpisode.Request(episode_id=again.episode_id)).success
-        wait_for(executor, lambda: any("discarded" in s.message
-                                       for s in labeler_statuses(state)),
-                 "rejection of the label of a discarded episode", 30, list(procs.values()))
-        assert not journal.exists()
     finally:
         for p in procs.values():
             p.stop()
