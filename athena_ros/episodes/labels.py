@@ -12,8 +12,9 @@ import json
 import logging
 import os
 import secrets
+import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +86,26 @@ def read_metadata(bag_dir: Path) -> dict[str, Any]:
     return _parse_metadata(text, path)
 
 
+def write_atomic(path: Path, text: str) -> None:
+    """Replace ``path`` by ``text`` through a temporary file in its directory, fsync and
+    ``os.replace``: readers see the old or the new file, never a partial one."""
+    path = Path(path)
+    mode = path.stat().st_mode & 0o7777 if path.exists() else 0o644
+    with tempfile.NamedTemporaryFile(
+        "w", encoding="utf8", dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp",
+        delete=False,
+    ) as tmp:
+        try:
+            tmp.write(text)
+            tmp.flush()
+            os.fsync(tmp.fileno())
+        except BaseException:
+            os.unlink(tmp.name)
+            raise
+    os.chmod(tmp.name, mode)
+    os.replace(tmp.name, path)
+
+
 def _real_dir(fd: int, bag_dir: Path) -> Path:
     """The directory ``fd`` is open on, symlinks resolved (Linux: /proc/self/fd)."""
     try:
@@ -112,7 +133,7 @@ def _read_metadata_at(fd: int, real: Path) -> tuple[dict[str, Any], int]:
 
 
 def _replace_at(fd: int, text: str, mode: int) -> None:
-    """Write metadata.yaml of directory ``fd`` through a temporary file and ``os.replace``."""
+    """:func:`write_atomic` for metadata.yaml of the directory ``fd`` (no path lookups)."""
     tmp = f".metadata.{secrets.token_hex(4)}.tmp"
     tmp_fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, mode, dir_fd=fd)
     try:
@@ -128,21 +149,16 @@ def _replace_at(fd: int, text: str, mode: int) -> None:
         raise
 
 
-def set_label(
+def update_custom_data(
     bag_dir: Path | str,
-    success: bool,
-    source: str = F.SOURCE_AUTO,
-    note: str = "",
-    stamp_ns: int | None = None,
+    update: Callable[[dict[str, str]], dict[str, str]],
     within: Path | str | None = None,
-) -> bool:
-    """Label the rollout bag at ``bag_dir``; return whether the label became current.
-
-    metadata.yaml is rewritten through a temporary file and ``os.replace`` under an exclusive
-    lock on the bag directory, so readers see the old or the new file, never a partial one.
-    With ``within`` (the dataset directory), the directory actually opened, symlinks resolved,
-    must lie inside it: a bag that is a symlink into another dataset is refused, not rewritten.
-    """
+) -> dict[str, str]:
+    """Rewrite ``custom_data`` of ``bag_dir/metadata.yaml`` as ``update(custom_data)`` under an
+    exclusive lock on the bag directory, atomically (temporary file, fsync, ``os.replace``, all
+    relative to the open directory); return it. An exception from ``update`` leaves the file
+    untouched. With ``within`` (the dataset directory), the directory actually opened, symlinks
+    resolved, must lie inside it: a bag that is a symlink into another dataset is refused."""
     bag_dir = Path(bag_dir)
     try:
         fd = os.open(bag_dir, os.O_RDONLY | os.O_DIRECTORY)
@@ -155,28 +171,52 @@ def set_label(
             dataset_dir = Path(within).resolve()
             if not real.is_relative_to(dataset_dir) or real == dataset_dir:
                 raise EpisodeError(f"{bag_dir} resolves to {real}, outside the dataset "
-                                   f"{dataset_dir}; not labeled")
+                                   f"{dataset_dir}; not written")
         info, mode = _read_metadata_at(fd, real)
         custom = info.get("custom_data") or {}
         if not isinstance(custom, dict):
             raise EpisodeError(f"{real / 'metadata.yaml'}: custom_data is not a mapping")
-        kind = custom.get(F.KEY_KIND)
-        if kind != F.KIND_ROLLOUT:
-            raise EpisodeError(f"{real / 'metadata.yaml'}: only rollouts are labeled, this is "
-                               f"kind {kind!r}")
         try:
-            info["custom_data"], applied = label_facts(custom, success, source, note, stamp_ns)
+            info["custom_data"] = update(dict(custom))
         except EpisodeError as exc:
             raise EpisodeError(f"{real / 'metadata.yaml'}: {exc}") from None
-        text = yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False)
-        _replace_at(fd, text, mode)
+        _replace_at(fd, yaml.safe_dump({"rosbag2_bagfile_information": info}, sort_keys=False),
+                    mode)
     finally:
         os.close(fd)
+    return info["custom_data"]
+
+
+def set_label(
+    bag_dir: Path | str,
+    success: bool,
+    source: str = F.SOURCE_AUTO,
+    note: str = "",
+    stamp_ns: int | None = None,
+    within: Path | str | None = None,
+) -> bool:
+    """Label the rollout bag at ``bag_dir``; return whether the label became current.
+
+    metadata.yaml is rewritten by :func:`update_custom_data` (locked, atomic; with ``within``,
+    only inside that dataset directory).
+    """
+    bag_dir = Path(bag_dir)
+    result: dict[str, bool] = {}
+
+    def apply(custom: dict[str, str]) -> dict[str, str]:
+        kind = custom.get(F.KEY_KIND)
+        if kind != F.KIND_ROLLOUT:
+            raise EpisodeError(f"only rollouts are labeled, this is kind {kind!r}")
+        out, result["applied"] = label_facts(custom, success, source, note, stamp_ns)
+        return out
+
+    update_custom_data(bag_dir, apply, within)
+    applied = result["applied"]
     log.info(
         "label %s (%s) %s for %s",
         F.LABEL_SUCCESS if success else F.LABEL_FAILURE,
         source,
         "applied" if applied else "recorded, operator label kept",
-        real,
+        bag_dir,
     )
     return applied
