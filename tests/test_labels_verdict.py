@@ -217,7 +217,7 @@ def test_label_for_a_stale_recording_survives_restart_and_lands_after_recovery(
     ("labeler", {"dataset": "bad name"}, "invalid dataset 'bad name'"),
     ("labeler", {"stale_after_s": "soon"}, "stale_after_s"),
     ("recorder", {"dataset": "../up"}, "invalid dataset '../up'"),
-])
+], ids=["labeler-bad-dataset", "labeler-wrong-type", "recorder-bad-dataset"])
 def test_bad_parameters_give_one_line_not_a_traceback(tmp_path: Path, name: str, params: dict,
                                                        expected: str) -> None:
     proc = NodeProcess(name, tmp_path, {"bag_root": str(tmp_path / "bags"), **params})

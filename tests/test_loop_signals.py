@@ -83,7 +83,7 @@ def _cleanup(pids: dict[str, int]) -> None:
             os.kill(pid, signal.SIGKILL)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
 def test_stop_signal_stops_every_node_the_loop_started(tmp_path: Path, sig: int) -> None:
     loop = start_loop(tmp_path)
     children = wait_for_nodes(loop)

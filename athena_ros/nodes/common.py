@@ -178,7 +178,7 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     try:
         node = node_factory()
     except (ValueError, ParameterException) as exc:  # bad parameters: one line, no traceback
-        print(f"{Path(sys.argv[0]).name}: bad parameter: {exc}", file=sys.stderr)
+        print(f"{Path(sys.argv[0]).stem}: bad parameter: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         sys.exit(2)
     executor = (
