@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "returns the InfluenceAdapter for --checkpoint (default: our policy)")
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
+    parser.add_argument("--exclude-flagged", action="store_true",
+                        help="leave out demos the recorder flagged (lost /action messages, "
+                             "incomplete recording)")
     parser.add_argument("--out", type=Path, default=None,
                         help="result JSON (default: <bags>_report/curation_<method>.json)")
     parser.add_argument("--publish", action="store_true",
@@ -52,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         mapping = load_mapping(args.mapping)
         outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
-                         args.min_rollouts, mapping, args.task, args.adapter)
+                         args.min_rollouts, mapping, args.task, args.adapter,
+                         exclude_flagged=getattr(args, "exclude_flagged", False))
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1
