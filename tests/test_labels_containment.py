@@ -124,9 +124,7 @@ def test_episode_state_follows_recording_recovery_and_discard(tmp_path: Path) ->
     assert episode_state(path)[0] == "wait" and recording_kind(path) == "rollout"
     (path / MARKER).unlink()
     assert episode_state(path)[0] == "gone"  # neither marker nor metadata
-    path.rename(path.with_name("rollout-1.salvage"))  # recovery in progress
-    assert episode_state(path)[0] == "wait"
-    path.with_name("rollout-1.salvage").rename(tmp_path / "ds" / "moved")
+    path.rename(tmp_path / "ds" / "moved")
     state, reason = episode_state(path)
     assert state == "gone" and "discarded" in reason
     (tmp_path / "ds" / INCOMPLETE_DIR / "rollout-1").mkdir(parents=True)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -132,12 +133,6 @@ def test_label_cli_without_a_labeler_says_so(tmp_path: Path) -> None:
     assert "no labeler answered" in done.stdout and "Nothing was labeled" in done.stdout
 
 
-def _publish_actions(executor, publisher, n: int) -> None:
-    for k in range(n):
-        publisher.publish(action_msg(np.full(len(JOINT_NAMES), 0.01 * k), 1_000_000 * (k + 1)))
-        executor.spin_once(timeout_sec=0.01)
-
-
 def test_label_for_a_stale_recording_survives_restart_and_lands_after_recovery(
     tmp_path: Path, client
 ) -> None:
@@ -166,10 +161,25 @@ def test_label_for_a_stale_recording_survives_restart_and_lands_after_recovery(
         episode = bags / DATASET / started.episode_id
         actions = node.create_publisher(JointState, "/action", CONTROL)
         wait_for(executor, lambda: actions.get_subscription_count() > 0, "recorder /action")
-        _publish_actions(executor, actions, 30)
-        wait_for(executor, lambda: "/action" in (episode / MARKER).read_text()
-                 and (episode / ".journal").stat().st_size > 0, "journaled actions", 30,
-                 list(procs.values()))
+        sent = []
+
+        def recorded_30() -> bool:
+            """Publish actions until the recorder reports 30 written (the first ones may go
+            out before its subscription has matched this publisher)."""
+            samples = [int(dict((kv.key, kv.value) for kv in s.values).get("samples", 0))
+                       for s in state["diagnostics"]
+                       if any(kv.key == "recording" and kv.value == started.episode_id
+                              for kv in s.values)]
+            if max(samples, default=0) >= 30:
+                return True
+            actions.publish(action_msg(np.full(len(JOINT_NAMES), 0.01 * len(sent)),
+                                       1_000_000 * (len(sent) + 1)))
+            sent.append(1)
+            return False
+
+        wait_for(executor, recorded_30, "30 recorded actions", 60, list(procs.values()))
+        time.sleep(1.0)  # the recorder ends an MCAP chunk every 0.2 s: on disk by now
+        assert (episode / MARKER).exists()
 
         rc, out = label_cli(started.episode_id, "--failure", "--note", "live")
         assert rc == 3 and "still recording" in out, out

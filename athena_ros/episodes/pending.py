@@ -2,7 +2,7 @@
 
 A label for an episode that still has a ``.recording`` marker (recording, or interrupted and
 not yet recovered) cannot be written yet: metadata.yaml is only final when the recorder closes
-the bag, or rebuilds it from its journal after a crash. Such labels wait in
+the bag, or repairs it after a crash (the recorder's start-up recovery). Such labels wait in
 ``<dataset>/.pending_labels.json`` (replaced atomically on every change, removed when empty;
 a dot-name, so no catalog lists it), and :func:`episode_state` tells when each can be written.
 """
@@ -90,10 +90,9 @@ class PendingLabels:
 
 def episode_state(path: Path) -> tuple[str, str]:
     """``(state, reason)`` of the episode directory ``path`` for a pending label: ``wait``
-    (recording, or being recovered), ``ready`` (bag complete: write the label) or ``gone``
-    (discarded, removed or unrecoverable: reject the label with the reason)."""
-    salvage = path.with_name(path.name + ".salvage")  # recover_interrupted's working copy
-    if (path / MARKER).exists() or salvage.exists():
+    (recording, or interrupted and not yet recovered), ``ready`` (bag complete: write the
+    label) or ``gone`` (discarded, removed or unrecoverable: reject it with the reason)."""
+    if (path / MARKER).exists():  # removed only once metadata.yaml is final
         return "wait", "recording"
     if path.is_dir():
         if (path / "metadata.yaml").exists():

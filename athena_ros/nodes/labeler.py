@@ -12,9 +12,9 @@ override automatic ones; the history is kept in the bag). Each written label is 
 A label for an episode with a ``.recording`` marker is pending: journaled in
 ``<dataset>/.pending_labels.json`` (replayed at start-up, so it survives a restart) and written
 once the bag is complete: at its ``saved`` event, or, when its recorder is gone (a stale
-marker: no recorder reports recording it), after a restarted recorder recovers the episode from
-its crash journal. A pending label is rejected, with the reason, if the episode is discarded or
-cannot be recovered.
+marker: no recorder reports recording it), after a restarted recorder recovers the episode
+(repairs its MCAP). A pending label is rejected, with the reason, if the episode is discarded
+or cannot be recovered.
 """
 
 from __future__ import annotations
