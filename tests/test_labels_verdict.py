@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+from tests.ros_required import require
+
+require("rclpy")
 
 import rclpy  # noqa: E402
 from athena_msgs.msg import EpisodeEvent, RolloutLabel  # noqa: E402

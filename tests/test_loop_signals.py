@@ -13,7 +13,9 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+from tests.ros_required import require
+
+require("rclpy")
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 NODES = ("sim_robot", "recorder", "labeler")
