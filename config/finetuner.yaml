@@ -11,5 +11,9 @@ finetuner:
     batch_size: 256
     seed: 0
     threads: 2
+    mapping: ""                          # topic mapping YAML of other tools' bags; "": ours
+    task: ""                             # task of bags that name none in their custom_data
+    obs: ""                              # proprio | state | images (+); "": base_checkpoint's
+    image_size: 24x32                    # HxW of camera images with obs images
     result_topic: /athena/retained_demos
     update_topic: /athena/policy_updates

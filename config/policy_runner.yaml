@@ -8,6 +8,11 @@ policy_runner:
     seed: 500                            # rollout k of a task starts from seed + k
     max_steps: 0                         # 0: the task's step budget
     state_timeout_s: 5.0
+    camera_topics:                       # cameras a vision policy may observe (by first segment)
+      - /cam_high/camera/color/image_rect_raw
+      - /cam_low/camera/color/image_rect_raw
+      - /cam_left_wrist/camera/color/image_rect_raw
+      - /cam_right_wrist/camera/color/image_rect_raw
     run_on_start: false                  # else wait for ~/run_rollouts
     labels_topic: /athena/rollout_labels
     update_topic: /athena/policy_updates

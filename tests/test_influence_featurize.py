@@ -68,7 +68,7 @@ def test_coverage_is_logged_and_unprojected_layers_named(caplog):
 
 
 def test_no_projectable_layer_is_a_clear_error():
-    model = torch.nn.Sequential(torch.nn.Conv1d(2, 2, 1), torch.nn.ReLU())
+    model = torch.nn.Sequential(torch.nn.Conv1d(2, 2, 1, groups=2), torch.nn.ReLU())
     with pytest.raises(ValueError, match="no projectable layer.*none"):
         KroneckerFeaturizer(model, ProjectionConfig())
     adapter, _ = make_setup("mlp")

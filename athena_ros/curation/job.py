@@ -25,6 +25,7 @@ from athena_ros.curation.select import select
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
+from athena_ros.episodes.observation import ObservationSpec, camera_name, spec_mismatch
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.influence.config import InfluenceConfig
 
@@ -84,6 +85,24 @@ def checkpoint_id(checkpoint: Path) -> str:
         ) from None
 
 
+def checkpoint_spec(checkpoint: Path, mapping: TopicMapping) -> ObservationSpec:
+    """The checkpoint's observation spec, refused (both specs printed) when ``mapping``
+    cannot provide it: a camera or the object pose it does not map."""
+    from athena_ros.policy.checkpoint import CheckpointError, read_spec
+
+    try:
+        spec = read_spec(checkpoint)
+    except CheckpointError as exc:
+        raise CurationError(f"checkpoint {checkpoint}: {exc}") from None
+    cameras = tuple(c for c in spec.cameras if c in {camera_name(t) for t in mapping.cameras})
+    provided = dataclasses.replace(
+        spec, cameras=cameras, object_pose=spec.object_pose and bool(mapping.object_pose))
+    if not provided.same_inputs(spec):
+        raise CurationError(spec_mismatch(spec, provided, f"checkpoint {checkpoint}") +
+                            f" (mapping {mapping.name})")
+    return spec
+
+
 def check_request(method: str, ratio: float) -> None:
     """Reject an unknown method or a ratio outside [0, 1) with a clear message."""
     if method not in METHODS:
@@ -112,8 +131,11 @@ def curate(
     check_request(method, ratio)
     bags = Path(bags)
     cfg = config or InfluenceConfig()
+    spec = None
+    if method in INFLUENCE_METHODS and checkpoint is not None:
+        spec = checkpoint_spec(Path(checkpoint), mapping)
     try:
-        episodes, bad = load_episodes(bags, mapping=mapping, task=task)
+        episodes, bad = load_episodes(bags, mapping=mapping, task=task, spec=spec)
     except EpisodeError as exc:
         raise CurationError(str(exc)) from None
     skipped = [str(b.error) for b in bad]
@@ -198,13 +220,12 @@ def _influence_scores(
             f"checkpoint {checkpoint} was trained on tasks {sorted(known)}, the bags have "
             f"{unknown}; train a checkpoint on this dataset (`athena-ros train --bags ...`)"
         )
-    for episode in demos[:1] + rollouts[:1]:
-        obs = episode.observations()
-        if obs.shape[1] != policy.config.obs_dim:
-            raise CurationError(
-                f"checkpoint {checkpoint} expects {policy.config.obs_dim}-D observations, "
-                f"{episode.path} has {obs.shape[1]}"
-            )
+    spec = policy.config.observation
+    for episode in demos + rollouts:
+        if spec.object_pose and episode.object_pose is None:
+            found = dataclasses.replace(spec, object_pose=False)
+            raise CurationError(spec_mismatch(spec, found, f"checkpoint {checkpoint}") +
+                                f" ({episode.path} has no object pose)")
     mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
     cfg = dataclasses.replace(cfg, mii=mii)
     result = compute_influence(

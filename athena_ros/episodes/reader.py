@@ -23,6 +23,14 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import NAME_RE
 from athena_ros.episodes.labels import read_metadata
 from athena_ros.episodes.mapping import ATHENA, TopicMapping, episode_arrays
+from athena_ros.episodes.observation import (
+    ObservationSpec,
+    camera_name,
+    decode_image,
+    image_stack,
+    state_vector,
+    sync_cameras,
+)
 from athena_ros.episodes.topics import OBJECT_POSE
 from athena_ros.episodes.writer import TYPESTORE
 
@@ -47,6 +55,8 @@ class Episode:
     actions: np.ndarray  # (T, 14) joint-position targets
     object_pose: np.ndarray | None  # (T, 7) xyz + quaternion wxyz, None without the topic
     custom_data: dict[str, str] = field(default_factory=dict)
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # camera -> (T, H, W, 3) uint8
+    sync_gaps: dict[str, int] = field(default_factory=dict)  # camera -> samples beyond tolerance
 
     @property
     def length(self) -> int:
@@ -74,6 +84,14 @@ class Episode:
             raise EpisodeError(f"{self.path}: no {OBJECT_POSE} topic, no 35-D observation")
         return np.concatenate([self.qpos, self.qvel, self.object_pose], axis=1)
 
+    def state(self, spec: ObservationSpec) -> np.ndarray:
+        """(T, spec.state_dim) state observations of ``spec``."""
+        return state_vector(self.qpos, self.qvel, self.object_pose, spec, str(self.path))
+
+    def image_stack(self, spec: ObservationSpec) -> np.ndarray:
+        """(T, n_cam, 3, H, W) uint8 images of ``spec.cameras``."""
+        return image_stack(self.images, spec, str(self.path))
+
 
 @dataclass(frozen=True)
 class EpisodeInfo:
@@ -93,14 +111,28 @@ class EpisodeInfo:
         return self.error is None
 
 
+def _camera_topics(mapping: TopicMapping, spec: ObservationSpec | None) -> dict[str, str]:
+    """Topic -> camera name of the cameras ``spec`` observes, from the mapping's topics."""
+    if spec is None or not spec.cameras:
+        return {}
+    by_name = {camera_name(t): t for t in mapping.cameras}
+    if missing := [c for c in spec.cameras if c not in by_name]:
+        raise EpisodeError(f"mapping {mapping.name} has no camera {', '.join(missing)} "
+                           f"(its cameras: {sorted(by_name) or 'none'})")
+    return {by_name[c]: c for c in spec.cameras}
+
+
 def read_episode(
-    path: Path | str, mapping: TopicMapping = ATHENA, task: str | None = None
+    path: Path | str, mapping: TopicMapping = ATHENA, task: str | None = None,
+    spec: ObservationSpec | None = None,
 ) -> Episode:
     """Read the episode bag directory ``path``; topics and joints as ``mapping`` says.
 
     Facts come from ``custom_data``; a bag without them (recorded by another tool) is a demo
-    named after its directory, of ``task``. Raises :class:`EpisodeError` naming the file for
-    an unreadable or truncated bag, a missing topic or an episode without samples.
+    named after its directory, of ``task``. With a ``spec`` naming cameras, their images are
+    decoded, resized and synchronized to the samples (:mod:`athena_ros.episodes.observation`).
+    Raises :class:`EpisodeError` naming the file for an unreadable or truncated bag, a missing
+    topic, an image that does not decode or an episode without samples.
     """
     path = Path(path)
     meta = read_metadata(path)
@@ -108,17 +140,25 @@ def read_episode(
     files = ", ".join(str(path / f) for f in meta.get("relative_file_paths") or []) or str(path)
     stamps: dict[str, list[int]] = {}
     msgs: dict[str, list[Any]] = {}
-    wanted_topics = {*mapping.topics, mapping.object_pose}
+    cameras = _camera_topics(mapping, spec)
+    frames: dict[str, tuple[list[int], list[np.ndarray]]] = {c: ([], []) for c in cameras}
+    wanted_topics = {*mapping.topics, mapping.object_pose, *cameras}
     try:
         with AnyReader([path], default_typestore=TYPESTORE) as reader:
             topics = {c.topic for c in reader.connections}
-            if missing := [t for t in mapping.topics if t not in topics]:
+            if missing := [t for t in (*mapping.topics, *cameras) if t not in topics]:
                 raise EpisodeError(
                     f"{path}: missing topic(s) {', '.join(missing)} (mapping {mapping.name}; "
                     f"the bag has {sorted(topics)})"
                 )
             wanted = [c for c in reader.connections if c.topic in wanted_topics]
             for conn, ts, raw in reader.messages(connections=wanted):
+                if conn.topic in cameras:  # decoded and resized at once (full frames are big)
+                    msg = reader.deserialize(raw, conn.msgtype)
+                    frames[conn.topic][0].append(ts)
+                    frames[conn.topic][1].append(
+                        decode_image(msg, conn.msgtype, conn.topic, spec.image_size))
+                    continue
                 stamps.setdefault(conn.topic, []).append(ts)
                 msgs.setdefault(conn.topic, []).append(reader.deserialize(raw, conn.msgtype))
     except EpisodeError:
@@ -129,6 +169,25 @@ def read_episode(
     if not msgs.get(clock_topic):
         raise EpisodeError(f"{path}: episode of length zero (no {clock_topic} messages)")
     clock, qpos, qvel, actions, object_pose = episode_arrays(mapping, stamps, msgs, str(path))
+    images: dict[str, np.ndarray] = {}
+    gaps: dict[str, int] = {}
+    if cameras:
+        if empty := [t for t, (ts, _) in frames.items() if not ts]:
+            raise EpisodeError(f"{path}: camera topic(s) {', '.join(empty)} have no messages")
+        sync = sync_cameras(
+            clock,
+            {cameras[t]: (np.asarray(ts, dtype=np.int64), np.stack(px))
+             for t, (ts, px) in frames.items()},
+            int(spec.tolerance_ms * 1e6), str(path),
+        )
+        window = slice(sync.start, sync.stop)
+        clock, qpos, qvel, actions = clock[window], qpos[window], qvel[window], actions[window]
+        object_pose = None if object_pose is None else object_pose[window]
+        images, gaps = sync.images, sync.gaps
+        if any(gaps.values()) or sync.start or sync.stop < len(stamps[clock_topic]):
+            log.warning("%s: kept samples %d..%d of %d where every camera has data; samples "
+                        "farther than %g ms from a frame: %s", path, sync.start, sync.stop,
+                        len(stamps[clock_topic]), spec.tolerance_ms, gaps)
     return Episode(
         path=path,
         episode_id=custom.get(F.KEY_EPISODE_ID, path.name),
@@ -141,6 +200,8 @@ def read_episode(
         actions=actions,
         object_pose=object_pose,
         custom_data=custom,
+        images=images,
+        sync_gaps=gaps,
     )
 
 
@@ -192,9 +253,11 @@ def load_episodes(
     kind: str | None = None,
     mapping: TopicMapping = ATHENA,
     task: str | None = None,
+    spec: ObservationSpec | None = None,
 ) -> tuple[list[Episode], list[EpisodeInfo]]:
     """Read the good episodes of a dataset (optionally only ``episode_ids`` / one ``kind``),
-    through ``mapping``; ``task`` for bags that do not name theirs (see :func:`read_episode`).
+    through ``mapping``; ``task`` for bags that do not name theirs, ``spec`` for cameras (see
+    :func:`read_episode`).
 
     Returns ``(episodes, bad)``: unreadable bags are reported in ``bad`` and skipped. An id in
     ``episode_ids`` that is not in the dataset is reported as bad too.
@@ -215,7 +278,7 @@ def load_episodes(
         if kind is not None and info.kind != kind:
             continue
         try:
-            episodes.append(read_episode(info.path, mapping, task))
+            episodes.append(read_episode(info.path, mapping, task, spec))
         except EpisodeError as exc:
             log.warning("bad episode: %s", exc)
             bad.append(EpisodeInfo(eid, info.path, info.kind, info.task, error=str(exc)))

@@ -27,8 +27,8 @@ class ProjectionConfig:
     layers: list[str] = field(
         default_factory=lambda: ["*"],
         metadata=_help(
-            "fnmatch patterns over module names (model.named_modules()) selecting the nn.Linear "
-            "layers to project; '*' selects every nn.Linear."
+            "fnmatch patterns over module names (model.named_modules()) selecting the nn.Linear, "
+            "nn.Conv1d and nn.Conv2d (groups 1) layers to project; '*' selects all of them."
         ),
     )
     exclude: list[str] = field(

@@ -79,6 +79,7 @@ def per_sample_grads(
     out = []
     for layer in layers:
         gw = g["model." + names[id(layer.module.weight)]]
+        gw = gw.reshape(*gw.shape[:2], -1)  # a conv's (C_out, C_in, *kernel) as a matrix
         if layer.has_bias:
             gb = g["model." + names[id(layer.module.bias)]]
             gw = torch.cat([gw, gb.unsqueeze(-1)], dim=-1)

@@ -13,6 +13,13 @@ index ``a * k_out + c`` pairs column a of P_in with column c of P_out (the colum
 ``vec`` of App. A.2). The D-dimensional gradient is never formed: a forward hook projects x,
 and ``torch.autograd.grad`` of the summed per-sample objective with respect to the layer
 outputs yields delta (weight gradients are not computed at all).
+
+``nn.Conv1d`` / ``nn.Conv2d`` layers (groups 1) are covered the same way (LoGRA's treatment of
+convolutions): the per-sample weight gradient is ``sum_p delta_p u_p^T`` over output positions
+p, with ``u_p`` the unfolded input patch (C_in * kernel entries, the order of
+``weight.reshape(C_out, -1)``). ``P_in^T u_p`` is itself a convolution of the input with
+``P_in`` reshaped to k_in kernels, so the patches are never unfolded; output positions play
+the role of tokens.
 """
 
 from __future__ import annotations
@@ -34,12 +41,29 @@ from .store import FeatureStore
 logger = logging.getLogger(__name__)
 
 
+#: Layer types the featurizer projects (convolutions with ``groups == 1`` only).
+PROJECTABLE = (torch.nn.Linear, torch.nn.Conv1d, torch.nn.Conv2d)
+
+
+def _projectable(module: torch.nn.Module) -> bool:
+    if isinstance(module, torch.nn.Linear):
+        return True
+    return isinstance(module, PROJECTABLE) and module.groups == 1
+
+
+def layer_dims(module: torch.nn.Module) -> tuple[int, int]:
+    """(d_in, d_out) of the weight-gradient matrix: a conv's d_in is C_in * kernel entries."""
+    if isinstance(module, torch.nn.Linear):
+        return module.in_features, module.out_features
+    return module.weight[0].numel(), module.out_channels
+
+
 @dataclass(frozen=True)
 class ProjectedLayer:
     """One projected layer and its seeded Gaussian factors (entries N(0, 1/k))."""
 
     name: str
-    module: torch.nn.Linear
+    module: torch.nn.Module  # nn.Linear, nn.Conv1d or nn.Conv2d
     p_in: torch.Tensor  # (d_in + has_bias, k_in); the last row multiplies the bias input 1
     p_out: torch.Tensor  # (d_out, k_out)
 
@@ -51,12 +75,27 @@ class ProjectedLayer:
     def feature_dim(self) -> int:
         return self.p_in.shape[1] * self.p_out.shape[1]
 
+    @property
+    def is_conv(self) -> bool:
+        return not isinstance(self.module, torch.nn.Linear)
+
     def project_input(self, x: torch.Tensor, batch: int) -> torch.Tensor:
-        """(B, T, k_in): P_in^T [x; 1] for every token of every sample."""
-        x = _per_sample(x, batch, self.name, "input")
-        d_in = self.module.in_features
-        xp = x @ self.p_in[:d_in]
+        """(B, T, k_in): P_in^T [x; 1] for every token (conv: output position) of every sample."""
+        d_in = self.p_in.shape[0] - self.has_bias
+        if self.is_conv:
+            # P_in^T u_p for every output position p: a convolution with k_in kernels.
+            kernels = self.p_in[:d_in].T.reshape(-1, *self.module.weight.shape[1:])
+            xp = self.module._conv_forward(x, kernels, None).flatten(2).transpose(1, 2)
+        else:
+            xp = x @ self.p_in[:d_in]
+        xp = _per_sample(xp, batch, self.name, "input")
         return xp + self.p_in[d_in] if self.has_bias else xp
+
+    def output_error(self, g: torch.Tensor, batch: int) -> torch.Tensor:
+        """(B, T, d_out): the error at the layer's output, tokens (positions) on dim 1."""
+        if self.is_conv:
+            g = g.flatten(2).transpose(1, 2)
+        return _per_sample(g, batch, self.name, "output error")
 
 
 def _per_sample(t: torch.Tensor, batch: int, name: str, what: str) -> torch.Tensor:
@@ -70,20 +109,22 @@ def _per_sample(t: torch.Tensor, batch: int, name: str, what: str) -> torch.Tens
 
 def select_layers(
     model: torch.nn.Module, cfg: ProjectionConfig
-) -> list[tuple[str, torch.nn.Linear]]:
-    """The ``nn.Linear`` modules whose names match ``cfg.layers`` and not ``cfg.exclude``."""
+) -> list[tuple[str, torch.nn.Module]]:
+    """The ``nn.Linear`` / ``nn.Conv1d`` / ``nn.Conv2d`` (groups 1) modules whose names match
+    ``cfg.layers`` and not ``cfg.exclude``."""
     chosen = [
         (name, mod)
         for name, mod in model.named_modules()
-        if isinstance(mod, torch.nn.Linear)
+        if _projectable(mod)
         and any(fnmatch.fnmatchcase(name, p) for p in cfg.layers)
         and not any(fnmatch.fnmatchcase(name, p) for p in cfg.exclude)
     ]
     if not chosen:
-        linears = [n for n, m in model.named_modules() if isinstance(m, torch.nn.Linear)]
+        layers = [n for n, m in model.named_modules() if _projectable(m)]
         raise ValueError(
             f"no projectable layer: patterns {cfg.layers} (exclude {cfg.exclude}) match no "
-            f"nn.Linear of {type(model).__name__}; its nn.Linear modules are {linears or 'none'}"
+            f"nn.Linear/nn.Conv1d/nn.Conv2d of {type(model).__name__}; its projectable modules "
+            f"are {layers or 'none'}"
         )
     return chosen
 
@@ -93,9 +134,10 @@ def make_projections(model: torch.nn.Module, cfg: ProjectionConfig) -> list[Proj
     layers = []
     for name, mod in select_layers(model, cfg):
         rng = keyed_rng(cfg.seed, name)
-        d_in = mod.in_features + (mod.bias is not None)
+        d_in, d_out = layer_dims(mod)
+        d_in += mod.bias is not None
         p_in = torch.from_numpy(rng.standard_normal((d_in, cfg.k_in)) / cfg.k_in**0.5)
-        p_out = torch.from_numpy(rng.standard_normal((mod.out_features, cfg.k_out)))
+        p_out = torch.from_numpy(rng.standard_normal((d_out, cfg.k_out)))
         p_out /= cfg.k_out**0.5
         w = mod.weight
         layers.append(
@@ -205,7 +247,7 @@ class KroneckerFeaturizer:
             for xp, _ in rec:
                 g = next(it)
                 if g is not None:
-                    dp = _per_sample(g, b, layer.name, "output error") @ layer.p_out
+                    dp = layer.output_error(g, b) @ layer.p_out
                     acc += torch.einsum("bti,bto->bio", xp, dp)
             feats.append(acc.reshape(b, -1))
         out = torch.cat(feats, dim=1)

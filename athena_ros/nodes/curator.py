@@ -25,6 +25,7 @@ from athena_ros.curation.job import (
     write_report,
 )
 from athena_ros.episodes.ids import InvalidNameError, validate_name
+from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.nodes.common import LATCHED, Diagnostics, run
 
@@ -53,12 +54,17 @@ class Curator(Node):
         self.method = self.declare_parameter("method", "athena").value
         self.ratio = float(self.declare_parameter("ratio", 0.25).value)
         self.min_rollouts = int(self.declare_parameter("min_rollouts", 2).value)
+        # bags of other recording tools: a topic mapping YAML ("" our own topics) and the
+        # task of bags that name none ("" none)
+        mapping = self.declare_parameter("mapping", "").value
+        self.task = self.declare_parameter("task", "").value or None
         influence_config = self.declare_parameter("influence_config", "").value
         self.curate_on_start = bool(self.declare_parameter("curate_on_start", True).value)
         topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         self.config = (
             InfluenceConfig.from_yaml(influence_config) if influence_config else InfluenceConfig()
         )
+        self.mapping = TopicMapping.from_yaml(mapping) if mapping else ATHENA
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(CurationResult, topic, LATCHED)
         self.create_service(Curate, "~/curate", self._on_curate)
@@ -67,7 +73,8 @@ class Curator(Node):
         self.diagnostics.values = {"state": "idle"}
         self.get_logger().info(
             f"curator ready: dataset {self.bag_root / self.dataset}, checkpoint "
-            f"{self.checkpoint}, method {self.method}, ratio {self.ratio}"
+            f"{self.checkpoint}, method {self.method}, ratio {self.ratio}, mapping "
+            f"{self.mapping.name}" + (f", task {self.task}" if self.task else "")
         )
         if self.curate_on_start:
             if (self.bag_root / self.dataset).is_dir():
@@ -112,7 +119,7 @@ class Curator(Node):
         try:
             outcome = curate(
                 self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
-                self.min_rollouts,
+                self.min_rollouts, self.mapping, self.task,
             )
             report = write_report(outcome, self.bag_root / f"{dataset}_report")
         except (CurationError, ValueError, OSError, RuntimeError) as exc:

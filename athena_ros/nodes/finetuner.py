@@ -4,7 +4,9 @@ Every kept id must be a demo of the result's dataset under ``bag_root``, or the 
 refused (logged, on ``/diagnostics``) and nothing is trained. Training runs on a worker thread
 (:func:`athena_ros.policy.train.train_policy`), from scratch or warm-started from
 ``base_checkpoint`` (its weights and optimizer state, for ``steps`` more steps); the checkpoint
-is announced on ``/athena/policy_updates``.
+is announced on ``/athena/policy_updates``. Bags of other recording tools are read through
+the ``mapping`` parameter (``task`` for bags that name none); the policy observes ``obs``
+(as ``athena-ros train --obs``), by default what ``base_checkpoint`` observes.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from athena_ros.curation.job import checkpoint_id
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, validate_name
+from athena_ros.episodes.mapping import ATHENA, TopicMapping
+from athena_ros.episodes.observation import ObservationSpec, default_spec
 from athena_ros.episodes.reader import list_episodes, load_episodes
 from athena_ros.nodes.common import LATCHED, Diagnostics, run
 
@@ -41,6 +45,11 @@ class Finetuner(Node):
         self.batch_size = int(self.declare_parameter("batch_size", 256).value)
         self.seed = int(self.declare_parameter("seed", 0).value)
         self.threads = int(self.declare_parameter("threads", 2).value)
+        mapping = self.declare_parameter("mapping", "").value  # "": our own topics
+        self.task = self.declare_parameter("task", "").value or None
+        self.obs = self.declare_parameter("obs", "").value  # "": base_checkpoint's, else state
+        self.image_size = self.declare_parameter("image_size", "24x32").value
+        self.mapping = TopicMapping.from_yaml(mapping) if mapping else ATHENA
         result_topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         update_topic = self.declare_parameter("update_topic", "/athena/policy_updates").value
         if self.init not in ("scratch", "warm_start"):
@@ -83,6 +92,18 @@ class Finetuner(Node):
         if not_demos:
             raise ValueError(f"kept ids that are not demos: {not_demos[:5]}")
 
+    def _spec(self) -> ObservationSpec:
+        """What a policy trained from scratch observes (parameters ``obs``, ``image_size``)."""
+        if self.obs:
+            h, w = (int(v) for v in self.image_size.lower().split("x"))
+            return ObservationSpec.parse(self.obs, self.mapping.cameras,
+                                         bool(self.mapping.object_pose), (h, w))
+        if self.base_checkpoint:
+            from athena_ros.policy.checkpoint import read_spec
+
+            return read_spec(self.base_checkpoint)
+        return default_spec(bool(self.mapping.object_pose))
+
     def _work(self, msg: CurationResult) -> None:
         while msg is not None:
             self._train(msg)
@@ -103,9 +124,6 @@ class Finetuner(Node):
             f"{msg.dataset}-{msg.method}-r{msg.ratio:g}-{time.strftime('%Y%m%dT%H%M%S')}"
         )
         try:
-            episodes, bad = load_episodes(self.bag_root / msg.dataset, kept, kind=F.KIND_DEMO)
-            if bad:
-                raise EpisodeError(f"unreadable retained demos: {[b.error for b in bad][:3]}")
             steps = self.steps
             if self.init == "warm_start":
                 shutil.copytree(self.base_checkpoint, out)
@@ -113,7 +131,12 @@ class Finetuner(Node):
                 steps += int(base["step"])
                 policy_cfg = PolicyConfig.from_dict(base["policy"])
             else:
-                policy_cfg = PolicyConfig(**PRESETS[self.preset])
+                policy_cfg = PolicyConfig(**PRESETS[self.preset], observation=self._spec())
+            episodes, bad = load_episodes(self.bag_root / msg.dataset, kept, kind=F.KIND_DEMO,
+                                          mapping=self.mapping, task=self.task,
+                                          spec=policy_cfg.observation)
+            if bad:
+                raise EpisodeError(f"unreadable retained demos: {[b.error for b in bad][:3]}")
             train_cfg = TrainConfig(
                 steps=steps, batch_size=self.batch_size, seed=self.seed, threads=self.threads
             )

@@ -1,8 +1,10 @@
 """policy_runner: drives the robot with the newest policy checkpoint and records rollouts.
 
 For each task, ``rollouts_per_task`` times: open a rollout episode (``recorder/start_episode``),
-reset the simulator to a fresh seed, then in closed loop take the robot's state from its topics
-(both follower joint states and the object pose, matched by stamp), act with receding-horizon
+reset the simulator to a fresh seed, then in closed loop take the robot's observation from its
+topics as the checkpoint's observation spec names it (both follower joint states, the object
+pose if the spec has it, matched by stamp; each camera's frame nearest that stamp within the
+spec's tolerance, decoded and resized as in training), act with receding-horizon
 chunks (:class:`athena_ros.policy.rollout.ChunkExecutor`), publish ``/action``; after the
 task's step budget close the episode and send the simulator's success check as an automatic
 label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round; a ``PolicyUpdate``
@@ -20,11 +22,24 @@ from athena_msgs.srv import ResetSim, StartEpisode, StopEpisode
 from geometry_msgs.msg import PoseStamped
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_srvs.srv import Trigger
 
+from athena_ros.episodes.errors import EpisodeError
+from athena_ros.episodes.observation import (
+    COMPRESSED_IMAGE_TYPE,
+    IMAGE_TYPE,
+    ObservationSpec,
+    camera_name,
+    decode_image,
+    state_vector,
+)
 from athena_ros.episodes.topics import LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
 from athena_ros.nodes.common import CONTROL, LATCHED, Diagnostics, action_msg, run, to_ns
+
+#: Camera topics of sim_robot (and of the Interbotix stack's RealSense drivers).
+CAMERA_TOPICS = [f"/{c}/camera/color/image_rect_raw"
+                 for c in ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")]
 
 
 def _arm(msg: JointState, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -52,6 +67,8 @@ class PolicyRunner(Node):
         self.max_steps = int(self.declare_parameter("max_steps", 0).value)  # 0: the task's
         self.state_timeout = float(self.declare_parameter("state_timeout_s", 5.0).value)
         self.run_on_start = bool(self.declare_parameter("run_on_start", False).value)
+        # topics of the cameras a vision policy may observe (``.../compressed``: CompressedImage)
+        camera_topics = list(self.declare_parameter("camera_topics", CAMERA_TOPICS).value)
         labels = self.declare_parameter("labels_topic", "/athena/rollout_labels").value
         updates = self.declare_parameter("update_topic", "/athena/policy_updates").value
         self.diagnostics = Diagnostics(self)
@@ -68,7 +85,11 @@ class PolicyRunner(Node):
         self.actions = self.create_publisher(JointState, "/action", CONTROL)
         self.labels = self.create_publisher(RolloutLabel, labels, 50)
         self._parts: dict[int, dict[str, object]] = {}
-        self._state: tuple[int, np.ndarray] | None = None
+        self._state: tuple[int, np.ndarray, np.ndarray | None] | None = None
+        self._pending: tuple[int, np.ndarray] | None = None  # state waiting for its images
+        self._frames: dict[str, tuple[int, str, object]] = {}  # camera -> (stamp, type, msg)
+        self._cameras = {camera_name(t): t for t in camera_topics}
+        self.spec: ObservationSpec | None = None  # the loaded checkpoint's
         self._new_state = threading.Condition()
         for topic, kind, key in (
             ("/follower_left/joint_states", JointState, "left"),
@@ -77,6 +98,13 @@ class PolicyRunner(Node):
         ):
             self.create_subscription(
                 kind, topic, lambda m, k=key: self._on_state(k, m), CONTROL, callback_group=topics
+            )
+        for name, topic in self._cameras.items():
+            compressed = topic.endswith("compressed")
+            self.create_subscription(
+                CompressedImage if compressed else Image, topic,
+                lambda m, n=name, c=compressed: self._on_image(n, c, m), 5,
+                callback_group=topics,
             )
         self.create_subscription(PolicyUpdate, updates, self._on_update, LATCHED)
         self.create_service(Trigger, "~/run_rollouts", self._on_run, callback_group=clients)
@@ -87,11 +115,46 @@ class PolicyRunner(Node):
             self._start_round()
 
     # ---- inputs ----------------------------------------------------------------------
+    def _on_image(self, name: str, compressed: bool, msg) -> None:
+        spec = self.spec
+        if spec is None or name not in spec.cameras:
+            return
+        kind = COMPRESSED_IMAGE_TYPE if compressed else IMAGE_TYPE
+        with self._new_state:
+            self._frames[name] = (to_ns(msg.header.stamp), kind, msg)
+            self._complete()
+
+    def _complete(self) -> None:
+        """Publish the pending state once every camera has a frame within the tolerance
+        (caller holds ``_new_state``)."""
+        spec = self.spec
+        if self._pending is None or spec is None:
+            return
+        stamp, obs = self._pending
+        tolerance = spec.tolerance_ms * 1e6
+        frames = [self._frames.get(c) for c in spec.cameras]
+        if any(f is None or abs(f[0] - stamp) > tolerance for f in frames):
+            return
+        self._pending = None
+        images = None
+        if frames:
+            try:
+                images = np.stack([
+                    decode_image(msg, kind, self._cameras[c], spec.image_size)
+                    for c, (_, kind, msg) in zip(spec.cameras, frames, strict=True)
+                ]).transpose(0, 3, 1, 2)
+            except EpisodeError as exc:
+                self.diagnostics.reject(f"camera image: {exc}")
+                return
+        self._state = (stamp, obs, images)
+        self._new_state.notify_all()
+
     def _on_state(self, key: str, msg) -> None:
         stamp = to_ns(msg.header.stamp)
         parts = self._parts.setdefault(stamp, {})
         parts[key] = msg
-        if len(parts) < 3:
+        needs_pose = self.spec is None or self.spec.object_pose
+        if not {"left", "right"} <= parts.keys() or (needs_pose and "pose" not in parts):
             return
         del self._parts[stamp]
         for old in [s for s in self._parts if s < stamp]:
@@ -102,13 +165,17 @@ class PolicyRunner(Node):
         except ValueError as exc:
             self.diagnostics.reject(f"joint states: {exc}")
             return
-        p = parts["pose"].pose
-        pose = [p.position.x, p.position.y, p.position.z,
-                p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z]
-        obs = np.concatenate([ql, qr, vl, vr, pose])
+        pose = None
+        if "pose" in parts:
+            p = parts["pose"].pose
+            pose = np.array([p.position.x, p.position.y, p.position.z,
+                             p.orientation.w, p.orientation.x, p.orientation.y, p.orientation.z])
+        spec = self.spec or ObservationSpec()
+        obs = state_vector(np.concatenate([ql, qr]), np.concatenate([vl, vr]), pose, spec,
+                           "live state")
         with self._new_state:
-            self._state = (stamp, obs)
-            self._new_state.notify_all()
+            self._pending = (stamp, obs)
+            self._complete()
 
     def _on_update(self, msg: PolicyUpdate) -> None:
         self.get_logger().info(f"switching to checkpoint {msg.checkpoint_path}")
@@ -149,13 +216,14 @@ class PolicyRunner(Node):
             raise RuntimeError(f"service {client.srv_name} is not available")
         return client.call(request, timeout_sec=30.0)
 
-    def _wait_state(self, after: int) -> tuple[int, np.ndarray]:
+    def _wait_state(self, after: int) -> tuple[int, np.ndarray, np.ndarray | None]:
         with self._new_state:
             ok = self._new_state.wait_for(
                 lambda: self._state is not None and self._state[0] > after, self.state_timeout
             )
             if not ok:
-                raise RuntimeError(f"no robot state newer than {after} ns")
+                what = ", ".join(("state", *(self.spec.cameras if self.spec else ())))
+                raise RuntimeError(f"no robot observation ({what}) newer than {after} ns")
             return self._state
 
     def _rollout(self, task: str, seed: int) -> None:
@@ -168,13 +236,20 @@ class PolicyRunner(Node):
 
             # One intra-op thread: more only contend with the executor's threads here.
             torch.set_num_threads(1)
-            self.policy = load_policy(Path(self.checkpoint))
-            self.get_logger().info(f"loaded policy {self.checkpoint}")
+            policy = load_policy(Path(self.checkpoint))
+            spec = policy.config.observation
+            if missing := [c for c in spec.cameras if c not in self._cameras]:
+                raise RuntimeError(f"the policy observes camera(s) {missing}; camera_topics "
+                                   f"has {sorted(self._cameras)}")
+            self.policy, self.spec = policy, spec
+            self.get_logger().info(f"loaded policy {self.checkpoint}; observing "
+                                   f"{spec.describe()}")
         started = self._call(self.start_client, StartEpisode.Request(task=task, kind="rollout"))
         if not started.success:
             raise RuntimeError(f"recorder refused the rollout: {started.message}")
         with self._new_state:
-            self._state = None
+            self._state = self._pending = None
+            self._frames.clear()
         reset = self._call(self.reset_client, ResetSim.Request(task=task, seed=seed))
         if not reset.success:
             raise RuntimeError(f"sim refused the reset: {reset.message}")
@@ -182,9 +257,9 @@ class PolicyRunner(Node):
         steps = self.max_steps or TASKS[task].max_steps
         stamp = -1
         for _ in range(steps):
-            stamp, obs = self._wait_state(stamp)
+            stamp, obs, images = self._wait_state(stamp)
             with _inference():
-                action = executor.act(obs)
+                action = executor.act(obs, images)
             self.actions.publish(action_msg(action, stamp))
         self._wait_state(stamp)  # the state after the last action
         stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id))

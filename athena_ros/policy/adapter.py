@@ -32,10 +32,12 @@ class FlowMatchingAdapter:
 
     def episode_samples(self, episode: Episode) -> list[data.PolicySample]:
         """All samples of ``episode``; ``sample_id`` is ``f"{episode_id}:{t}"``."""
-        return data.episode_samples(episode, self.model.config.horizon)
+        c = self.model.config
+        return data.episode_samples(episode, c.horizon, c.observation)
 
     def collate(self, samples: Sequence[data.PolicySample]) -> dict[str, torch.Tensor]:
-        """Normalized ``obs`` (B, D), one-hot ``task`` (B, K), ``actions`` (B, H, A)."""
+        """Normalized ``obs`` (B, D), one-hot ``task`` (B, K), ``actions`` (B, H, A) and, with
+        cameras, ``images`` (B, n_cam, 3, H, W) uint8."""
         return data.collate(self.model, samples)
 
     def training_loss(

@@ -1,5 +1,6 @@
 """Checkpoints: a directory with ``weights.pt`` (state_dict, normalization included),
-``config.json`` (policy + training config, provenance) and ``train_state.pt`` (to resume).
+``config.json`` (policy + training config with the observation spec, provenance) and
+``train_state.pt`` (to resume).
 
 Everything loads with ``torch.load(..., weights_only=True)``; files are written through a
 temporary name and ``os.replace`` so a crash never leaves a half-written checkpoint.
@@ -15,6 +16,7 @@ from typing import Any
 
 import torch
 
+from athena_ros.episodes.observation import ObservationSpec
 from athena_ros.policy.config import PolicyConfig
 from athena_ros.policy.model import FlowMatchingPolicy
 
@@ -64,6 +66,15 @@ def read_config(directory: Path | str) -> dict[str, Any]:
         return config
     except (OSError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"{path}: cannot read checkpoint config: {exc}") from exc
+
+
+def read_spec(directory: Path | str) -> ObservationSpec:
+    """The observation spec the checkpoint's policy was trained with (config.json)."""
+    directory = Path(directory)
+    try:
+        return PolicyConfig.from_dict(read_config(directory)["policy"]).observation
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{directory / CONFIG}: invalid policy config: {exc}") from exc
 
 
 def load_policy(directory: Path | str) -> FlowMatchingPolicy:

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
+
+from athena_ros.episodes.observation import ObservationSpec
 
 
 @dataclass(frozen=True)
@@ -11,7 +13,9 @@ class PolicyConfig:
     """Shape of the action expert; stored as JSON beside the weights."""
 
     tasks: tuple[str, ...] = ()  # task vocabulary, the one-hot order of the task embedding
-    obs_dim: int = 35  # state observation: qpos (14), qvel (14), object pose (7)
+    # what the policy observes (state vector and cameras); carried by the checkpoint
+    observation: ObservationSpec = field(default_factory=ObservationSpec)
+    obs_dim: int = 0  # state vector length; 0: the observation spec's (35 for its default)
     action_dim: int = 14  # ALOHA joint-position targets
     horizon: int = 20  # H: action chunk length predicted per sample
     execute: int = 10  # actions executed from each sampled chunk before re-planning
@@ -22,15 +26,26 @@ class PolicyConfig:
     sample_steps: int = 10  # Euler steps from tau = 1 (noise) to tau = 0 (action)
     std_floor: float = 1e-2  # lower bound of normalization std (near-constant dims)
     relative_actions: bool = True  # model chunks as a_{t+k} - qpos_t (joint-space deltas)
+    # image encoder, by name in athena_ros.policy.encoder.ENCODERS ("conv": trained from scratch)
+    image_encoder: str = "conv"
+    image_features: int = 64  # encoder output width per camera
 
     def __post_init__(self) -> None:
+        if isinstance(self.observation, dict):
+            object.__setattr__(self, "observation", ObservationSpec.from_dict(self.observation))
+        if self.obs_dim == 0:
+            object.__setattr__(self, "obs_dim", self.observation.state_dim)
+        if self.obs_dim != self.observation.state_dim:
+            raise ValueError(f"obs_dim {self.obs_dim} does not match the observation spec "
+                             f"({self.observation.describe()})")
         if not 1 <= self.execute <= self.horizon:
             raise ValueError(f"execute must be in [1, horizon={self.horizon}], got {self.execute}")
         if self.sample_steps < 1 or self.blocks < 1 or self.hidden < 1:
             raise ValueError("sample_steps, blocks and hidden must be positive")
 
     def to_dict(self) -> dict[str, Any]:
-        return {**asdict(self), "tasks": list(self.tasks)}
+        return {**asdict(self), "tasks": list(self.tasks),
+                "observation": self.observation.to_dict()}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
@@ -66,7 +81,7 @@ class TrainConfig:
     state_noise: float = 0.02
     seed: int = 0
     checkpoint_every: int = 1000  # also written at the end
-    threads: int = 2  # torch intra-op threads
+    threads: int = 1  # torch intra-op threads (1: the machine's other work keeps a core)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -1,7 +1,9 @@
 """Samples ``z = (s_t, a_{t:t+H})`` from episodes, and the batched training set.
 
 Chunks that run past the end of an episode are padded by repeating the episode's last action
-(the robot holds its final target), so every step t of an episode yields one sample.
+(the robot holds its final target), so every step t of an episode yields one sample. The
+observation is what the policy's spec (``config.observation``) names: the state vector and,
+with cameras, the step's images (uint8, channels first).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import numpy as np
 import torch
 
 from athena_ros.episodes import Episode
+from athena_ros.episodes.observation import ObservationSpec
 from athena_ros.policy.model import FlowMatchingPolicy
 
 
@@ -24,6 +27,7 @@ class PolicySample:
     task: str
     obs: np.ndarray  # (D,) raw state observation s_t
     actions: np.ndarray  # (H, A) raw action chunk a_{t:t+H}
+    images: np.ndarray | None = None  # (n_cam, 3, H, W) uint8 of a policy with cameras
 
 
 def action_chunks(actions: np.ndarray, horizon: int) -> np.ndarray:
@@ -33,47 +37,66 @@ def action_chunks(actions: np.ndarray, horizon: int) -> np.ndarray:
     return actions[idx]
 
 
-def episode_samples(episode: Episode, horizon: int) -> list[PolicySample]:
-    """All samples of one episode, in time order."""
-    obs = episode.observations()
+def episode_samples(
+    episode: Episode, horizon: int, spec: ObservationSpec | None = None
+) -> list[PolicySample]:
+    """All samples of one episode, in time order, observed as ``spec`` (default the state)."""
+    spec = spec or ObservationSpec()
+    obs = episode.state(spec)
+    images = episode.image_stack(spec) if spec.cameras else None
     chunks = action_chunks(episode.actions, horizon)
     return [
-        PolicySample(f"{episode.episode_id}:{t}", episode.task, obs[t], chunks[t])
+        PolicySample(f"{episode.episode_id}:{t}", episode.task, obs[t], chunks[t],
+                     None if images is None else images[t])
         for t in range(episode.length)
     ]
 
 
 def collate(model: FlowMatchingPolicy, samples: Sequence[PolicySample]) -> dict[str, torch.Tensor]:
-    """Normalized batch tensors ``obs`` (B, D), ``task`` (B, K), ``actions`` (B, H, A)."""
+    """Normalized batch tensors ``obs`` (B, D), ``task`` (B, K), ``actions`` (B, H, A), and
+    ``images`` (B, n_cam, 3, H, W) uint8 for a policy with cameras."""
     dtype = model.obs_mean.dtype
     obs = torch.as_tensor(np.stack([s.obs for s in samples]), dtype=dtype)
     actions = torch.as_tensor(np.stack([s.actions for s in samples]), dtype=dtype)
-    return {
+    batch = {
         "obs": model.normalize_obs(obs),
         "task": model.task_onehot([s.task for s in samples]),
         "actions": model.normalize_actions(model.relative(actions, obs)),
     }
+    if model.config.observation.cameras:
+        if any(s.images is None for s in samples):
+            raise ValueError("the policy observes cameras; a sample has no images")
+        batch["images"] = torch.as_tensor(np.stack([s.images for s in samples]))
+    return batch
 
 
 @dataclass
 class TrainingSet:
-    """All samples of a set of episodes as raw tensors (N, D), (N, H, A) and task names."""
+    """All samples of a set of episodes as raw tensors (N, D), (N, H, A), task names and,
+    with cameras, images (N, n_cam, 3, H, W) uint8."""
 
     obs: torch.Tensor
     actions: torch.Tensor
     tasks: list[str]
+    images: torch.Tensor | None = None
 
     @classmethod
-    def from_episodes(cls, episodes: Sequence[Episode], horizon: int) -> TrainingSet:
+    def from_episodes(
+        cls, episodes: Sequence[Episode], horizon: int, spec: ObservationSpec | None = None
+    ) -> TrainingSet:
         if not episodes:
             raise ValueError("no episodes to train on")
-        obs = np.concatenate([e.observations() for e in episodes])
+        spec = spec or ObservationSpec()
+        obs = np.concatenate([e.state(spec) for e in episodes])
         chunks = np.concatenate([action_chunks(e.actions, horizon) for e in episodes])
         tasks = [e.task for e in episodes for _ in range(e.length)]
+        images = (torch.as_tensor(np.concatenate([e.image_stack(spec) for e in episodes]))
+                  if spec.cameras else None)
         return cls(
             torch.as_tensor(obs, dtype=torch.float32),
             torch.as_tensor(chunks, dtype=torch.float32),
             tasks,
+            images,
         )
 
     def __len__(self) -> int:
@@ -88,8 +111,11 @@ class TrainingSet:
 
     def normalized(self, model: FlowMatchingPolicy) -> dict[str, torch.Tensor]:
         """The whole set as one normalized batch (index it to draw minibatches)."""
-        return {
+        batch = {
             "obs": model.normalize_obs(self.obs),
             "task": model.task_onehot(self.tasks),
             "actions": model.normalize_actions(model.relative(self.actions, self.obs)),
         }
+        if self.images is not None:
+            batch["images"] = self.images
+        return batch

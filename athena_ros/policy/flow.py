@@ -1,6 +1,7 @@
 """The flow-matching objectives of App. A.1 — the one definition used by training and influence.
 
-Batch tensors (normalized): ``obs`` (B, D), ``task`` (B, K) one-hot, ``actions`` (B, H, A).
+Batch tensors (normalized): ``obs`` (B, D), ``task`` (B, K) one-hot, ``actions`` (B, H, A),
+and ``images`` (B, n_cam, 3, H, W) uint8 for a policy with cameras.
 Monte-Carlo draws: ``tau`` (B, M) in [0, 1], ``eps`` (B, M, H, A) ~ N(0, I).
 ``x_tau = tau * eps + (1 - tau) * a``; the model sees the B * M rows sample-major (the M draws
 of sample b contiguous), so samples never mix inside the model.
@@ -21,9 +22,10 @@ def _velocity(
     a = batch["actions"][:, None]
     t = tau[..., None, None]
     x = t * eps + (1.0 - t) * a
+    features = model.features(batch["obs"], batch.get("images"))  # once per sample
     v = model(
         x.reshape(b * m, *x.shape[2:]),
-        batch["obs"].repeat_interleave(m, dim=0),
+        features.repeat_interleave(m, dim=0),
         batch["task"].repeat_interleave(m, dim=0),
         tau.reshape(b * m),
     )

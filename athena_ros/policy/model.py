@@ -2,8 +2,10 @@
 
 pi0-style conditioning on (state, task, tau): the noisy chunk is the main input; the
 conditioning vector ``c = SiLU(Linear([s, task_emb, time_feat]))`` modulates every block (FiLM).
-LayerNorms carry no parameters, so all parameters sit in ``nn.Linear`` layers, the layers the
-influence featurizer projects. Inputs and outputs are in normalized units; the normalization
+When the observation spec names cameras, ``s`` is the state joined with the features of an
+image encoder (:mod:`athena_ros.policy.encoder`), computed once per sample.
+LayerNorms carry no parameters, so all parameters sit in ``nn.Linear`` (and the encoder's
+``nn.Conv2d``) layers, the layers the influence featurizer projects. Inputs and outputs are in normalized units; the normalization
 statistics are buffers saved with the weights. With ``relative_actions`` the chunk is modelled
 as joint-space offsets ``a_{t+k} - qpos_t`` from the current joint positions.
 """
@@ -17,6 +19,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from athena_ros.policy.config import PolicyConfig
+from athena_ros.policy.encoder import build_encoder
 
 
 def time_features(tau: torch.Tensor, dim: int) -> torch.Tensor:
@@ -58,7 +61,9 @@ class FlowMatchingPolicy(nn.Module):
         c = config
         chunk = c.horizon * c.action_dim
         self.task_embed = nn.Linear(len(c.tasks), c.task_dim, bias=False)
-        self.cond = nn.Linear(c.obs_dim + c.task_dim + c.time_dim, c.hidden)
+        self.encoder = build_encoder(c) if c.observation.cameras else None
+        image_dim = 0 if self.encoder is None else self.encoder.out_features
+        self.cond = nn.Linear(c.obs_dim + image_dim + c.task_dim + c.time_dim, c.hidden)
         self.inp = nn.Linear(chunk, c.hidden)
         self.blocks = nn.ModuleList(FiLMBlock(c.hidden) for _ in range(c.blocks))
         self.out_norm = nn.LayerNorm(c.hidden, elementwise_affine=False)
@@ -116,11 +121,22 @@ class FlowMatchingPolicy(nn.Module):
         return F.one_hot(ids, len(self.config.tasks)).to(self.obs_mean.dtype)
 
     # ---- velocity field ------------------------------------------------------------------
+    def features(self, obs: torch.Tensor, images: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, D [+ F]): normalized ``obs`` joined with the encoder's features of ``images``
+        (B, n_cam, 3, H, W) uint8; ``obs`` itself for a policy without cameras."""
+        if self.encoder is None:
+            return obs
+        if images is None:
+            raise ValueError(f"the policy observes cameras {self.config.observation.cameras}; "
+                             "no images were given")
+        return torch.cat([obs, self.encoder(images.to(obs.dtype) / 255.0)], dim=-1)
+
     def forward(
         self, x: torch.Tensor, obs: torch.Tensor, task: torch.Tensor, tau: torch.Tensor
     ) -> torch.Tensor:
-        """Velocity (N, H, A) of noisy chunks ``x`` (N, H, A) given normalized ``obs`` (N, D),
-        one-hot ``task`` (N, K) and ``tau`` (N,). All normalized units."""
+        """Velocity (N, H, A) of noisy chunks ``x`` (N, H, A) given the observation features
+        ``obs`` (N, D [+ F], :meth:`features` of the normalized state), one-hot ``task``
+        (N, K) and ``tau`` (N,). All normalized units."""
         n = x.shape[0]
         cond = torch.cat(
             [obs, self.task_embed(task), time_features(tau, self.config.time_dim)], dim=-1
@@ -139,8 +155,10 @@ class FlowMatchingPolicy(nn.Module):
         generator: torch.Generator | None = None,
         steps: int | None = None,
         noise: torch.Tensor | None = None,
+        images: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Action chunks (B, H, A) in physical units for raw ``obs`` (B, D), one-hot ``task``.
+        """Action chunks (B, H, A) in physical units for raw ``obs`` (B, D), one-hot ``task``
+        and, for a policy with cameras, ``images`` (B, n_cam, 3, H, W) uint8.
 
         The Euler integration starts from ``noise`` (B, H, A) when given, else from a draw of
         ``generator``.
@@ -154,7 +172,7 @@ class FlowMatchingPolicy(nn.Module):
             if tuple(noise.shape) != shape:
                 raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
             x = noise.to(obs.dtype)
-        s = self.normalize_obs(obs)
+        s = self.features(self.normalize_obs(obs), images)
         dt = 1.0 / steps
         for k in range(steps):
             tau = torch.full((b,), 1.0 - k * dt, dtype=obs.dtype)
@@ -163,9 +181,10 @@ class FlowMatchingPolicy(nn.Module):
 
 
 def linear_fraction(model: nn.Module) -> float:
-    """Fraction of trainable parameters inside ``nn.Linear`` layers."""
+    """Fraction of trainable parameters inside ``nn.Linear`` / ``nn.Conv1d`` / ``nn.Conv2d``."""
     total = sum(p.numel() for p in model.parameters())
+    layers = (nn.Linear, nn.Conv1d, nn.Conv2d)
     linear = sum(
-        p.numel() for m in model.modules() if isinstance(m, nn.Linear) for p in m.parameters()
+        p.numel() for m in model.modules() if isinstance(m, layers) for p in m.parameters()
     )
     return linear / total

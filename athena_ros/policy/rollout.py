@@ -29,10 +29,14 @@ class ChunkExecutor:
         self._chunk: np.ndarray | None = None
         self._k = 0
 
-    def act(self, obs: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, images: np.ndarray | None = None) -> np.ndarray:
+        """The next action for state ``obs`` (D,) and, for a policy with cameras, ``images``
+        (n_cam, 3, H, W) uint8."""
         if self._chunk is None or self._k >= self.execute:
             s = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
-            self._chunk = self.policy.sample(s, self.task, self.generator)[0].numpy()
+            pixels = None if images is None else torch.as_tensor(images)[None]
+            self._chunk = self.policy.sample(s, self.task, self.generator,
+                                             images=pixels)[0].numpy()
             self._k = 0
         action = self._chunk[self._k].astype(np.float64)
         self._k += 1

@@ -50,11 +50,14 @@ def noisy_batch(
     absolute target chunk is unchanged, so a relative label points back to the demo."""
     obs = data.obs[idx].clone()
     obs[:, ARM_DIMS] += std * torch.randn(len(idx), len(ARM_DIMS), generator=generator)
-    return {
+    batch = {
         "obs": model.normalize_obs(obs),
         "task": full["task"][idx],
         "actions": model.normalize_actions(model.relative(data.actions[idx], obs)),
     }
+    if "images" in full:
+        batch["images"] = full["images"][idx]
+    return batch
 
 
 def train_policy(
@@ -77,7 +80,7 @@ def train_policy(
         policy_cfg = PolicyConfig(
             **{**policy_cfg.to_dict(), "tasks": sorted({e.task for e in episodes})}
         )
-    data = TrainingSet.from_episodes(episodes, policy_cfg.horizon)
+    data = TrainingSet.from_episodes(episodes, policy_cfg.horizon, policy_cfg.observation)
     torch.manual_seed(train_cfg.seed)
     model = FlowMatchingPolicy(policy_cfg)
     model.set_normalization(*data.statistics(model))
@@ -107,10 +110,11 @@ def train_policy(
         "num_parameters": sum(p.numel() for p in model.parameters()),
     }
     log.info(
-        "training on %d samples from %d episodes, %d parameters",
+        "training on %d samples from %d episodes, %d parameters, observing %s",
         n,
         len(episodes),
         meta["num_parameters"],
+        policy_cfg.observation.describe(),
     )
 
     def save(step: int, loss: float) -> None:

@@ -1,4 +1,8 @@
-"""``athena-ros train``: train the flow-matching policy on the demo bags of a dataset."""
+"""``athena-ros train``: train the flow-matching policy on the demo bags of a dataset.
+
+Bags from other recording tools are read through ``--mapping`` (``--task`` names their task);
+``--obs`` picks what the policy observes (the observation spec stored in the checkpoint).
+"""
 
 from __future__ import annotations
 
@@ -17,6 +21,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="file of episode ids to train on, one a line ('#' comments); default all demos",
     )
     parser.add_argument("--out", type=Path, required=True, help="checkpoint directory")
+    parser.add_argument("--mapping", default=None,
+                        help="topic mapping of bags recorded by other tools: a YAML file (e.g. "
+                        "config/mappings/interbotix_aloha.yaml); default our own topics")
+    parser.add_argument("--task", default=None,
+                        help="task of bags that do not name one in their custom_data")
+    parser.add_argument("--obs", default=None,
+                        help="what the policy observes: proprio (joint positions and "
+                        "velocities), state (proprio + object pose), images (proprio + the "
+                        "mapping's cameras), joined with + (images+state); default state "
+                        "where the mapping has an object pose topic, else proprio")
+    parser.add_argument("--image-size", default="24x32",
+                        help="HxW every camera image is resized to (with --obs images)")
+    parser.add_argument("--sync-tolerance-ms", type=float, default=30.0,
+                        help="largest image-to-sample stamp difference of a synchronized sample")
     parser.add_argument("--preset", default="small", help="policy size: tiny | small | large")
     parser.add_argument("--steps", type=int, default=None, help="optimizer steps")
     parser.add_argument("--batch-size", type=int, default=None)
@@ -29,7 +47,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hidden", type=int, default=None, help="override the preset's width")
     parser.add_argument("--blocks", type=int, default=None, help="override the preset's depth")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -40,9 +58,29 @@ def read_ids(path: Path) -> list[str]:
     return [line for line in lines if line]
 
 
+def observation_spec(args: argparse.Namespace, mapping):
+    """The observation spec of ``--obs`` / ``--image-size`` / ``--sync-tolerance-ms``."""
+    import dataclasses
+
+    from athena_ros.episodes.observation import ObservationSpec, default_spec
+
+    has_pose = bool(mapping.object_pose)
+    if args.obs is None:
+        spec = default_spec(has_pose)
+    else:
+        try:
+            h, w = (int(v) for v in args.image_size.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--image-size must be HxW, got {args.image_size!r}") from None
+        spec = ObservationSpec.parse(args.obs, mapping.cameras, has_pose, (h, w))
+    return dataclasses.replace(spec, tolerance_ms=args.sync_tolerance_ms)
+
+
 def run(args: argparse.Namespace) -> int:
     from athena_ros.episodes import load_episodes
+    from athena_ros.episodes.errors import EpisodeError
     from athena_ros.episodes.facts import KIND_DEMO
+    from athena_ros.episodes.mapping import ATHENA, TopicMapping
     from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
     from athena_ros.policy.train import train_policy
 
@@ -50,13 +88,29 @@ def run(args: argparse.Namespace) -> int:
     if args.preset not in PRESETS:
         print(f"unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
         return 2
-    ids = read_ids(args.episodes) if args.episodes else None
-    episodes, bad = load_episodes(args.bags, ids, kind=KIND_DEMO)
+    try:
+        mapping = TopicMapping.from_yaml(args.mapping) if args.mapping else ATHENA
+        spec = observation_spec(args, mapping)
+        ids = read_ids(args.episodes) if args.episodes else None
+        episodes, bad = load_episodes(args.bags, ids, kind=KIND_DEMO, mapping=mapping,
+                                      task=args.task, spec=spec)
+    except (ValueError, EpisodeError) as exc:
+        print(f"athena-ros train: {exc}")
+        return 2
     for info in bad:
         print(f"skipping bad episode: {info.error}")
     if not episodes:
         print(f"no readable demo episodes in {args.bags}")
         return 1
+    if untasked := [e.path.name for e in episodes if not e.task]:
+        print(f"{len(untasked)} demos name no task (e.g. {untasked[0]}); bags recorded by other "
+              "tools need --task TASK")
+        return 2
+    if spec.object_pose and (nopose := [e.path.name for e in episodes if e.object_pose is None]):
+        print(f"--obs asks for the object pose; {nopose[0]} (and {len(nopose) - 1} more) has "
+              "none; use --obs proprio or images")
+        return 2
+    print(f"observation: {spec.describe()}")
     overrides = {
         k: v
         for k, v in (
@@ -67,7 +121,7 @@ def run(args: argparse.Namespace) -> int:
         )
         if v is not None
     }
-    policy_cfg = PolicyConfig(**{**PRESETS[args.preset], **overrides})
+    policy_cfg = PolicyConfig(**{**PRESETS[args.preset], **overrides}, observation=spec)
     train = {
         k: v
         for k, v in (

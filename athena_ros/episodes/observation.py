@@ -1,0 +1,257 @@
+"""The observation spec: what a policy sees, resolved through a topic mapping.
+
+Proprioception (the 14 joint positions, optionally the 14 velocities) always; the object pose
+(xyz + quaternion wxyz) only where a topic provides it (simulator, motion capture, tags);
+images from named cameras, converted to RGB and resized to ``image_size``. A camera's name is
+the first segment of its topic (``/cam_high/camera/color/image_rect_raw`` -> ``cam_high``).
+Images are synchronized to the control samples by nearest stamp within ``tolerance_ms``;
+samples before a camera's first frame or after its last (beyond the tolerance) are dropped, and
+samples whose nearest frame is farther than the tolerance are counted per episode.
+
+The spec travels with a policy checkpoint; a dataset read with another spec is refused.
+No rclpy, no torch.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from athena_ros.episodes.errors import EpisodeError
+
+IMAGE_TYPE = "sensor_msgs/msg/Image"
+COMPRESSED_IMAGE_TYPE = "sensor_msgs/msg/CompressedImage"
+#: Raw encodings read (channels, channel order to RGB); anything else is refused by name.
+ENCODINGS: dict[str, tuple[int, tuple[int, ...]]] = {
+    "rgb8": (3, (0, 1, 2)),
+    "bgr8": (3, (2, 1, 0)),
+    "rgba8": (4, (0, 1, 2)),
+    "bgra8": (4, (2, 1, 0)),
+    "mono8": (1, (0, 0, 0)),
+    "8UC1": (1, (0, 0, 0)),
+    "8UC3": (3, (0, 1, 2)),
+}
+
+
+def camera_name(topic: str) -> str:
+    """``/cam_high/camera/color/image_rect_raw`` -> ``cam_high``."""
+    parts = [p for p in topic.split("/") if p]
+    if not parts:
+        raise ValueError(f"camera topic {topic!r} has no name")
+    return parts[0]
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """What the policy observes; stored in the checkpoint's config.json."""
+
+    qvel: bool = field(default=True, metadata={"help": "include the 14 joint velocities"})
+    object_pose: bool = field(
+        default=True, metadata={"help": "include the object pose (needs a pose topic)"}
+    )
+    cameras: tuple[str, ...] = field(
+        default=(), metadata={"help": "camera names, in the order the encoder sees them"}
+    )
+    image_size: tuple[int, int] = field(
+        default=(24, 32), metadata={"help": "(height, width) every image is resized to"}
+    )
+    tolerance_ms: float = field(
+        default=30.0,
+        metadata={"help": "largest |image stamp - sample stamp| of a synchronized sample"},
+    )
+
+    def __post_init__(self) -> None:
+        h, w = self.image_size
+        if h < 4 or w < 4:
+            raise ValueError(f"image_size must be at least 4 x 4, got {self.image_size}")
+        if self.tolerance_ms <= 0:
+            raise ValueError("tolerance_ms must be positive")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"duplicate camera in {self.cameras}")
+
+    @property
+    def state_dim(self) -> int:
+        """Length of the state vector: 14 + 14 (qvel) + 7 (object pose)."""
+        return 14 + 14 * self.qvel + 7 * self.object_pose
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        return {**d, "cameras": list(self.cameras), "image_size": list(self.image_size)}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> ObservationSpec:
+        known = set(cls.__dataclass_fields__)
+        if unknown := set(data) - known:
+            raise ValueError(f"unknown observation spec keys {sorted(unknown)}")
+        d = dict(data)
+        if "cameras" in d:
+            d["cameras"] = tuple(str(c) for c in d["cameras"])
+        if "image_size" in d:
+            d["image_size"] = tuple(int(v) for v in d["image_size"])
+        return cls(**d)
+
+    def describe(self) -> str:
+        """One line: ``qpos+qvel+object_pose (35-D), cameras cam_high@24x32``."""
+        parts = ["qpos"] + ["qvel"] * self.qvel + ["object_pose"] * self.object_pose
+        text = f"{'+'.join(parts)} ({self.state_dim}-D)"
+        if self.cameras:
+            h, w = self.image_size
+            text += f", cameras {','.join(self.cameras)} at {h}x{w}"
+        return text
+
+    def same_inputs(self, other: ObservationSpec) -> bool:
+        """True when both specs give the policy the same inputs (tolerance aside)."""
+        return (self.qvel, self.object_pose, self.cameras, self.image_size) == (
+            other.qvel, other.object_pose, other.cameras, other.image_size)
+
+    @classmethod
+    def parse(cls, text: str, mapping_cameras: Sequence[str], has_object_pose: bool,
+              image_size: tuple[int, int] = (24, 32)) -> ObservationSpec:
+        """``--obs``: ``proprio`` | ``state`` (proprio + object pose) | ``images`` (proprio +
+        every camera of the mapping), joined with ``+`` (``images+state``)."""
+        words = set(text.replace(",", "+").split("+"))
+        if unknown := words - {"proprio", "state", "images"}:
+            raise ValueError(f"--obs: unknown part(s) {sorted(unknown)}; "
+                             "use proprio, state or images, joined with +")
+        if "state" in words and not has_object_pose:
+            raise ValueError("--obs state needs an object pose topic, and the mapping has none")
+        cameras = tuple(camera_name(t) for t in mapping_cameras) if "images" in words else ()
+        if "images" in words and not cameras:
+            raise ValueError("--obs images needs cameras, and the mapping lists none")
+        return cls(object_pose="state" in words, cameras=cameras, image_size=image_size)
+
+
+def default_spec(has_object_pose: bool) -> ObservationSpec:
+    """The spec of a policy trained without ``--obs``: the state where a pose topic exists."""
+    return ObservationSpec(object_pose=has_object_pose)
+
+
+def spec_mismatch(expected: ObservationSpec, found: ObservationSpec, where: str) -> str:
+    """The refusal message naming both specs."""
+    return (f"{where}: the checkpoint observes {expected.describe()}, the dataset provides "
+            f"{found.describe()}; train a checkpoint with this data's observations "
+            "(`athena-ros train --obs ...`) or read the bags with the checkpoint's spec")
+
+
+# ---- images ------------------------------------------------------------------------------
+def resize(pixels: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(h, w, 3) uint8 -> (H, W, 3) uint8, bilinear with antialiasing (Pillow)."""
+    from PIL import Image as PILImage
+
+    h, w = size
+    if pixels.shape[:2] == (h, w):
+        return np.ascontiguousarray(pixels)
+    img = PILImage.fromarray(np.ascontiguousarray(pixels), mode="RGB")
+    return np.asarray(img.resize((w, h), PILImage.Resampling.BILINEAR), dtype=np.uint8)
+
+
+def raw_pixels(height: int, width: int, encoding: str, step: int, data: Any,
+               topic: str) -> np.ndarray:
+    """The RGB pixels of a ``sensor_msgs/Image``; refuses unknown encodings and bad sizes."""
+    if encoding not in ENCODINGS:
+        raise EpisodeError(
+            f"{topic}: image encoding {encoding!r} is not read (known: {', '.join(ENCODINGS)})")
+    channels, order = ENCODINGS[encoding]
+    buf = np.frombuffer(bytes(data) if not isinstance(data, np.ndarray) else data.tobytes(),
+                        dtype=np.uint8)
+    if height <= 0 or width <= 0 or step < width * channels or len(buf) < step * height:
+        raise EpisodeError(
+            f"{topic}: {encoding} image of {height}x{width}, step {step}, has {len(buf)} bytes")
+    rows = buf[: step * height].reshape(height, step)[:, : width * channels]
+    return rows.reshape(height, width, channels)[:, :, list(order)]
+
+
+def compressed_pixels(fmt: str, data: Any, topic: str) -> np.ndarray:
+    """The RGB pixels of a ``sensor_msgs/CompressedImage`` (JPEG, PNG, ...)."""
+    from PIL import Image as PILImage
+
+    raw = bytes(data) if not isinstance(data, np.ndarray) else data.tobytes()
+    try:
+        with PILImage.open(io.BytesIO(raw)) as img:
+            return np.asarray(img.convert("RGB"), dtype=np.uint8)
+    except Exception as exc:  # Pillow raises many kinds on damaged data
+        raise EpisodeError(
+            f"{topic}: compressed image ({fmt or 'no format'}) does not decode: {exc}"
+        ) from None
+
+
+def decode_image(msg: Any, msgtype: str, topic: str, size: tuple[int, int]) -> np.ndarray:
+    """(H, W, 3) uint8 of an Image / CompressedImage message, resized to ``size``."""
+    if msgtype == IMAGE_TYPE:
+        pixels = raw_pixels(int(msg.height), int(msg.width), str(msg.encoding), int(msg.step),
+                            msg.data, topic)
+    elif msgtype == COMPRESSED_IMAGE_TYPE:
+        pixels = compressed_pixels(str(msg.format), msg.data, topic)
+    else:
+        raise EpisodeError(f"{topic}: type {msgtype} is not an image "
+                           f"({IMAGE_TYPE} or {COMPRESSED_IMAGE_TYPE})")
+    return resize(pixels, size)
+
+
+# ---- synchronization ---------------------------------------------------------------------
+def nearest(stamps: np.ndarray, clock: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the message nearest each clock time and ``|stamp - clock|`` (ns)."""
+    right = np.clip(np.searchsorted(stamps, clock), 0, len(stamps) - 1)
+    left = np.clip(right - 1, 0, len(stamps) - 1)
+    pick = np.where(np.abs(stamps[left] - clock) <= np.abs(stamps[right] - clock), left, right)
+    return pick, np.abs(stamps[pick] - clock)
+
+
+@dataclass(frozen=True)
+class CameraSync:
+    """Images aligned to a sample clock: the kept sample window and the late samples."""
+
+    start: int  # first kept sample
+    stop: int  # one past the last kept sample
+    images: dict[str, np.ndarray]  # camera -> (stop - start, H, W, 3) uint8
+    gaps: dict[str, int]  # camera -> kept samples whose nearest frame is beyond tolerance
+
+
+def sync_cameras(clock: np.ndarray, frames: Mapping[str, tuple[np.ndarray, np.ndarray]],
+                 tolerance_ns: int, where: str) -> CameraSync:
+    """Align each camera's ``(stamps, images)`` to ``clock`` by nearest stamp.
+
+    Samples outside ``[first frame - tol, last frame + tol]`` of any camera are dropped (no
+    sample without every stream); raises when no sample is left.
+    """
+    lo, hi = clock[0], clock[-1]
+    for stamps, _ in frames.values():
+        lo, hi = max(lo, stamps[0] - tolerance_ns), min(hi, stamps[-1] + tolerance_ns)
+    start, stop = int(np.searchsorted(clock, lo)), int(np.searchsorted(clock, hi, "right"))
+    if start >= stop:
+        raise EpisodeError(f"{where}: the cameras and the samples do not overlap in time")
+    window = clock[start:stop]
+    images, gaps = {}, {}
+    for name, (stamps, pixels) in frames.items():
+        idx, dist = nearest(stamps, window)
+        images[name] = pixels[idx]
+        gaps[name] = int((dist > tolerance_ns).sum())
+    return CameraSync(start, stop, images, gaps)
+
+
+def state_vector(qpos: np.ndarray, qvel: np.ndarray, object_pose: np.ndarray | None,
+                 spec: ObservationSpec, where: str) -> np.ndarray:
+    """(T, spec.state_dim): concat(qpos, [qvel], [object pose])."""
+    parts = [qpos] + [qvel] * spec.qvel
+    if spec.object_pose:
+        if object_pose is None:
+            raise EpisodeError(f"{where}: the observation needs an object pose; none is recorded")
+        parts.append(object_pose)
+    return np.concatenate(parts, axis=-1)
+
+
+def image_stack(images: Mapping[str, np.ndarray], spec: ObservationSpec,
+                where: str) -> np.ndarray:
+    """(T, n_cam, 3, H, W) uint8 in ``spec.cameras`` order (channels first, for the encoder)."""
+    missing = [c for c in spec.cameras if c not in images]
+    if missing:
+        raise EpisodeError(f"{where}: no images of camera(s) {', '.join(missing)}")
+    stack = np.stack([images[c] for c in spec.cameras], axis=1)
+    if stack.shape[2:4] != tuple(spec.image_size):
+        raise EpisodeError(f"{where}: images are {stack.shape[2:4]}, the spec wants "
+                           f"{tuple(spec.image_size)}")
+    return np.ascontiguousarray(stack.transpose(0, 1, 4, 2, 3))
