@@ -90,6 +90,7 @@ def checkpoint_spec(checkpoint: Path, mapping: TopicMapping) -> ObservationSpec:
     cannot provide it: a camera or the object pose it does not map."""
     from athena_ros.policy.checkpoint import CheckpointError, read_spec
 
+    checkpoint_id(checkpoint)  # a missing checkpoint is named with the way to train one
     try:
         spec = read_spec(checkpoint)
     except CheckpointError as exc:

@@ -5,9 +5,10 @@ conditioning vector ``c = SiLU(Linear([s, task_emb, time_feat]))`` modulates eve
 When the observation spec names cameras, ``s`` is the state joined with the features of an
 image encoder (:mod:`athena_ros.policy.encoder`), computed once per sample.
 LayerNorms carry no parameters, so all parameters sit in ``nn.Linear`` (and the encoder's
-``nn.Conv2d``) layers, the layers the influence featurizer projects. Inputs and outputs are in normalized units; the normalization
-statistics are buffers saved with the weights. With ``relative_actions`` the chunk is modelled
-as joint-space offsets ``a_{t+k} - qpos_t`` from the current joint positions.
+``nn.Conv2d``) layers, the layers the influence featurizer projects. Inputs and outputs are
+in normalized units; the normalization statistics are buffers saved with the weights. With
+``relative_actions`` the chunk is modelled as joint-space offsets ``a_{t+k} - qpos_t`` from the
+current joint positions.
 """
 
 from __future__ import annotations

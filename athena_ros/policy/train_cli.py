@@ -110,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"--obs asks for the object pose; {nopose[0]} (and {len(nopose) - 1} more) has "
               "none; use --obs proprio or images")
         return 2
-    print(f"observation: {spec.describe()}")
+    logging.getLogger(__name__).info("observation: %s", spec.describe())
     overrides = {
         k: v
         for k, v in (
