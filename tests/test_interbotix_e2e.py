@@ -15,23 +15,14 @@ import pytest
 import yaml
 
 from athena_ros.cli import main as cli
-from athena_ros.episodes import facts as F
 
 REPO = Path(__file__).resolve().parents[1]
-MAPPING = str(REPO / "config" / "mappings" / "interbotix_aloha.yaml")
+MAPPING = "interbotix_aloha"  # the installed mapping, found by name
+MAPPING_FILE = REPO / "config" / "mappings" / "interbotix_aloha.yaml"
 TASK = "transfer_cube"
 ROLLOUTS = {"episode_005": "success", "episode_006": "failure", "episode_007": "success"}
 INFLUENCE = {"projection": {"k_in": 6, "k_out": 6}, "hessian": {"rank": 16, "oversampling": 4},
              "featurize": {"num_draws": 2, "batch_size": 32}}
-
-
-def tag(bag: Path, **facts: str) -> None:
-    """Episode facts into an existing bag's custom_data (what `athena-ros tag` does)."""
-    meta = bag / "metadata.yaml"
-    doc = yaml.safe_load(meta.read_text())
-    info = doc["rosbag2_bagfile_information"]
-    info["custom_data"] = {**(info.get("custom_data") or {}), **facts}
-    meta.write_text(yaml.safe_dump(doc, sort_keys=False))
 
 
 @pytest.fixture(scope="module")
@@ -43,12 +34,11 @@ def lab(tmp_path_factory) -> dict[str, Path]:
     subprocess.run([sys.executable, str(script), str(bags), "8", "--cameras", "48x64"],
                    check=True, timeout=300)
     (bags / "expected.npz").unlink()
-    for bag in sorted(p for p in bags.iterdir() if p.is_dir()):
-        kind = F.KIND_ROLLOUT if bag.name in ROLLOUTS else F.KIND_DEMO
-        facts = {F.KEY_KIND: kind, F.KEY_TASK: TASK}
-        if bag.name in ROLLOUTS:
-            facts[F.KEY_LABEL] = ROLLOUTS[bag.name]
-        tag(bag, **facts)
+    demos = sorted(str(p) for p in bags.iterdir() if p.name not in ROLLOUTS)
+    assert cli(["tag", *demos, "--task", TASK, "--kind", "demo"]) == 0
+    for name, label in ROLLOUTS.items():
+        assert cli(["tag", str(bags / name), "--task", TASK, "--kind", "rollout",
+                    "--label", label]) == 0
     config = root / "influence.yaml"
     config.write_text(yaml.safe_dump(INFLUENCE))
     ckpt = root / "vision_policy"
@@ -87,7 +77,7 @@ def test_a_checkpoint_of_another_spec_is_refused_printing_both(lab, tmp_path, ca
                 "--out", str(state_ckpt), "--preset", "tiny", "--steps", "2", "--horizon", "8",
                 "--execute", "4", "--no-progress"]) == 0
     sim_mapping = tmp_path / "no_cams.yaml"
-    doc = yaml.safe_load(Path(MAPPING).read_text())
+    doc = yaml.safe_load(MAPPING_FILE.read_text())
     sim_mapping.write_text(yaml.safe_dump({**doc, "cameras": doc["cameras"][:2]}))
     capsys.readouterr()
     code = cli(["curate", "--bags", str(lab["bags"]), "--mapping", str(sim_mapping),

@@ -25,8 +25,9 @@ from athena_ros.curation.job import (
     write_report,
 )
 from athena_ros.episodes.ids import InvalidNameError, validate_name
-from athena_ros.episodes.mapping import ATHENA, TopicMapping
+from athena_ros.episodes.mapping import load_mapping
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.plugins import PluginError, resolve_factory
 from athena_ros.nodes.common import LATCHED, Diagnostics, run
 
 
@@ -54,17 +55,29 @@ class Curator(Node):
         self.method = self.declare_parameter("method", "athena").value
         self.ratio = float(self.declare_parameter("ratio", 0.25).value)
         self.min_rollouts = int(self.declare_parameter("min_rollouts", 2).value)
-        # bags of other recording tools: a topic mapping YAML ("" our own topics) and the
+        # bags of other recording tools: a topic mapping, by name or YAML file ("" our own
+        # topics), and the
         # task of bags that name none ("" none)
         mapping = self.declare_parameter("mapping", "").value
         self.task = self.declare_parameter("task", "").value or None
         influence_config = self.declare_parameter("influence_config", "").value
+        self.adapter = self.declare_parameter("adapter", "").value or None
+        if self.adapter:  # a plug-in that cannot be found stops the node here, not at curation
+            try:
+                resolve_factory(self.adapter)
+            except PluginError as exc:
+                self.get_logger().fatal(f"parameter adapter: {exc}")
+                raise SystemExit(2) from None
         self.curate_on_start = bool(self.declare_parameter("curate_on_start", True).value)
         topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         self.config = (
             InfluenceConfig.from_yaml(influence_config) if influence_config else InfluenceConfig()
         )
-        self.mapping = TopicMapping.from_yaml(mapping) if mapping else ATHENA
+        try:
+            self.mapping = load_mapping(mapping)
+        except ValueError as exc:  # a mapping that cannot be found stops the node here
+            self.get_logger().fatal(f"parameter mapping: {exc}")
+            raise SystemExit(2) from None
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(CurationResult, topic, LATCHED)
         self.create_service(Curate, "~/curate", self._on_curate)
@@ -75,6 +88,7 @@ class Curator(Node):
             f"curator ready: dataset {self.bag_root / self.dataset}, checkpoint "
             f"{self.checkpoint}, method {self.method}, ratio {self.ratio}, mapping "
             f"{self.mapping.name}" + (f", task {self.task}" if self.task else "")
+            + (f", adapter {self.adapter}" if self.adapter else "")
         )
         if self.curate_on_start:
             if (self.bag_root / self.dataset).is_dir():
@@ -119,7 +133,7 @@ class Curator(Node):
         try:
             outcome = curate(
                 self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
-                self.min_rollouts, self.mapping, self.task,
+                self.min_rollouts, self.mapping, self.task, adapter=self.adapter,
             )
             report = write_report(outcome, self.bag_root / f"{dataset}_report")
         except (CurationError, ValueError, OSError, RuntimeError) as exc:

@@ -25,7 +25,7 @@ from athena_ros.curation.job import checkpoint_id
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, validate_name
-from athena_ros.episodes.mapping import ATHENA, TopicMapping
+from athena_ros.episodes.mapping import load_mapping
 from athena_ros.episodes.observation import ObservationSpec, default_spec
 from athena_ros.episodes.reader import list_episodes, load_episodes
 from athena_ros.nodes.common import LATCHED, Diagnostics, run
@@ -49,7 +49,11 @@ class Finetuner(Node):
         self.task = self.declare_parameter("task", "").value or None
         self.obs = self.declare_parameter("obs", "").value  # "": base_checkpoint's, else state
         self.image_size = self.declare_parameter("image_size", "24x32").value
-        self.mapping = TopicMapping.from_yaml(mapping) if mapping else ATHENA
+        try:
+            self.mapping = load_mapping(mapping)
+        except ValueError as exc:  # a mapping that cannot be found stops the node here
+            self.get_logger().fatal(f"parameter mapping: {exc}")
+            raise SystemExit(2) from None
         result_topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         update_topic = self.declare_parameter("update_topic", "/athena/policy_updates").value
         if self.init not in ("scratch", "warm_start"):

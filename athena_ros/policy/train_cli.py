@@ -22,8 +22,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", type=Path, required=True, help="checkpoint directory")
     parser.add_argument("--mapping", default=None,
-                        help="topic mapping of bags recorded by other tools: a YAML file (e.g. "
-                        "config/mappings/interbotix_aloha.yaml); default our own topics")
+                        help="topic mapping of bags recorded by other tools: an installed "
+                        "mapping's name (interbotix_aloha) or a YAML file; default our topics")
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
     parser.add_argument("--obs", default=None,
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.errors import EpisodeError
     from athena_ros.episodes.facts import KIND_DEMO
-    from athena_ros.episodes.mapping import ATHENA, TopicMapping
+    from athena_ros.episodes.mapping import load_mapping
     from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
     from athena_ros.policy.train import train_policy
 
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"unknown preset {args.preset!r}; known: {sorted(PRESETS)}")
         return 2
     try:
-        mapping = TopicMapping.from_yaml(args.mapping) if args.mapping else ATHENA
+        mapping = load_mapping(args.mapping)
         spec = observation_spec(args, mapping)
         ids = read_ids(args.episodes) if args.episodes else None
         episodes, bad = load_episodes(args.bags, ids, kind=KIND_DEMO, mapping=mapping,
