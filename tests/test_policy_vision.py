@@ -78,8 +78,11 @@ def test_vision_samples_carry_images_and_the_features_see_them():
     other = dict(batch, images=255 - batch["images"])
     tau = torch.full((2, 1), 0.5, dtype=torch.float64)
     eps = torch.zeros(2, 1, 4, 14, dtype=torch.float64)
-    assert not torch.allclose(adapter.training_loss(batch, tau, eps),
-                              adapter.training_loss(other, tau, eps))
+    feats, others = (model.features(b["obs"], b["images"]) for b in (batch, other))
+    assert torch.equal(feats[:, :28], others[:, :28])
+    assert (feats[:, 28:] - others[:, 28:]).abs().max() > 1e-3
+    assert not torch.equal(adapter.training_loss(batch, tau, eps),
+                           adapter.training_loss(other, tau, eps))
 
 
 @pytest.mark.parametrize("objective", ["training_loss", "test_quantity"])
