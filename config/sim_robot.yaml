@@ -7,6 +7,7 @@ sim_robot:
     control_hz: 50.0             # control rate; each /action advances one 1/control_hz step
     real_time_factor: 1.0        # scripted teleop publishes at control_hz * this
     publish_images: false        # render cam_high, cam_left_wrist, cam_right_wrist (EGL)
+    image_size: [240, 320]       # rendered height, width of the camera images
     left_joint_states: /follower_left/joint_states
     right_joint_states: /follower_right/joint_states
     action_topic: /action

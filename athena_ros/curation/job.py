@@ -148,8 +148,8 @@ def curate(
     bags = Path(bags)
     cfg = config or InfluenceConfig()
     spec = None
-    if method in INFLUENCE_METHODS and checkpoint is not None:
-        spec = checkpoint_spec(Path(checkpoint), mapping)
+    if method in INFLUENCE_METHODS and checkpoint is not None and not adapter:
+        spec = checkpoint_spec(Path(checkpoint), mapping)  # ours; a plug-in reads its own
     try:
         episodes, bad = load_episodes(bags, mapping=mapping, task=task, spec=spec)
     except EpisodeError as exc:

@@ -35,6 +35,7 @@ from athena_ros.episodes.topics import (
     OBJECT_POSE,
     RIGHT_JOINT_NAMES,
     RIGHT_JOINT_STATES,
+    SIM_CAMERA_TOPICS,
 )
 
 
@@ -131,6 +132,7 @@ ATHENA = TopicMapping(
            JointGroup(RIGHT_JOINT_STATES, RIGHT_JOINT_NAMES)),
     action=(JointGroup(ACTION, JOINT_NAMES),),
     object_pose=OBJECT_POSE,
+    cameras=SIM_CAMERA_TOPICS,  # read only by a policy that observes images
 )
 
 

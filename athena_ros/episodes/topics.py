@@ -32,6 +32,11 @@ LEFT_JOINT_STATES = "/follower_left/joint_states"
 RIGHT_JOINT_STATES = "/follower_right/joint_states"
 ACTION = "/action"
 OBJECT_POSE = "/sim/object_pose"
+#: The simulator's cameras (``sim_robot`` publishes them with ``publish_images``).
+SIM_CAMERAS: tuple[str, ...] = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+SIM_CAMERA_TOPICS: tuple[str, ...] = tuple(
+    f"/{c}/camera/color/image_rect_raw" for c in SIM_CAMERAS)
+IMAGE_TYPE = "sensor_msgs/msg/Image"
 
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
 POSE_STAMPED_TYPE = "geometry_msgs/msg/PoseStamped"

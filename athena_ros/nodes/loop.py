@@ -45,6 +45,15 @@ class LoopConfig:
     real_time_factor: float = 20.0
     seed: int = 0
     log_dir: Path = Path("build/loop_logs")
+    obs: str = "state"  # what the policy observes (as train --obs); images: the sim's cameras
+    image_size: tuple[int, int] = (24, 32)  # the policy's image size (rendered at twice that)
+
+    def spec(self):
+        """The observation spec of ``obs`` over our topic layout."""
+        from athena_ros.episodes.mapping import ATHENA
+        from athena_ros.episodes.observation import ObservationSpec
+
+        return ObservationSpec.parse(self.obs, ATHENA.cameras, True, self.image_size)
 
 
 class CurationLoop:
@@ -84,8 +93,21 @@ class CurationLoop:
                               LATCHED)
         n.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
         common = {"bag_root": str(self.cfg.bag_root), "dataset": self.cfg.dataset}
-        self.start("sim_robot", real_time_factor=self.cfg.real_time_factor)
-        self.start("recorder", **common)
+        cameras = self.cfg.spec().cameras
+        if cameras:  # rendered, published and recorded; the policy resizes them
+            from athena_ros.episodes.topics import IMAGE_TYPE
+            from athena_ros.nodes.recorder import DEFAULT_TOPICS, DEFAULT_TYPES
+
+            h, w = self.cfg.image_size
+            self.start("sim_robot", real_time_factor=self.cfg.real_time_factor,
+                       publish_images=True, image_size=[2 * h, 2 * w])
+            topics = [*DEFAULT_TOPICS, *(f"/{c}/camera/color/image_rect_raw" for c in cameras)]
+            types = [*DEFAULT_TYPES, *[IMAGE_TYPE] * len(cameras)]
+            self.start("recorder", topics=topics, types=types, qos=["reliable"] * len(topics),
+                       **common)
+        else:
+            self.start("sim_robot", real_time_factor=self.cfg.real_time_factor)
+            self.start("recorder", **common)
         self.start("labeler", **common)
         return self
 
@@ -179,11 +201,13 @@ class CurationLoop:
         from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
         from athena_ros.policy.train import train_policy
 
-        episodes, _ = load_episodes(self.cfg.bag_root / self.cfg.dataset, kind="demo")
+        spec = self.cfg.spec()
+        episodes, _ = load_episodes(self.cfg.bag_root / self.cfg.dataset, kind="demo", spec=spec)
         self.say(f"[loop] training the initial policy on all {len(episodes)} demos "
-                 f"({self.cfg.train_steps} steps)")
+                 f"({self.cfg.train_steps} steps, observing {spec.describe()})")
         shutil.rmtree(self.checkpoint, ignore_errors=True)
-        train_policy(episodes, self.checkpoint, PolicyConfig(**PRESETS[self.cfg.preset]),
+        train_policy(episodes, self.checkpoint,
+                     PolicyConfig(**PRESETS[self.cfg.preset], observation=spec),
                      TrainConfig(steps=self.cfg.train_steps, seed=self.cfg.seed))
         return self.checkpoint
 

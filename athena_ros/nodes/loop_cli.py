@@ -19,6 +19,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--finetune-steps", type=int, default=3000,
                         help="steps of the curated policy, from scratch: the same budget")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--obs", default="state",
+                        help="what the policy observes: state (joints + object pose), proprio, "
+                        "or images (joints + the simulator's three cameras, rendered by "
+                        "sim_robot, recorded, and read by a conv encoder)")
+    parser.add_argument("--image-size", default="24x32",
+                        help="HxW of the vision policy's images (with --obs images)")
     parser.add_argument("--fresh", action="store_true",
                         help="delete the dataset first (the demo always starts fresh)")
 
@@ -41,6 +47,7 @@ def run(args: argparse.Namespace) -> int:
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
         ratio=args.ratio, preset=args.preset, train_steps=args.train_steps,
         finetune_steps=args.finetune_steps, seed=args.seed,
-        log_dir=Path("build/loop_logs"),
+        log_dir=Path("build/loop_logs"), obs=args.obs,
+        image_size=tuple(int(v) for v in args.image_size.lower().split("x")),
     ))
     return 0

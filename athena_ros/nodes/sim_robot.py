@@ -46,6 +46,7 @@ class SimRobot(Node):
         task = self.declare_parameter("task", "transfer_cube").value
         seed = int(self.declare_parameter("seed", 0).value)
         self.publish_images = bool(self.declare_parameter("publish_images", False).value)
+        image_size = [int(v) for v in self.declare_parameter("image_size", [240, 320]).value]
         left = self.declare_parameter("left_joint_states", "/follower_left/joint_states").value
         right = self.declare_parameter("right_joint_states", "/follower_right/joint_states").value
         action = self.declare_parameter("action_topic", "/action").value
@@ -53,7 +54,7 @@ class SimRobot(Node):
         if self.real_time_factor <= 0:
             raise ValueError("real_time_factor must be positive")
 
-        self.sim = AlohaSim(render=self.publish_images)
+        self.sim = AlohaSim(render=self.publish_images, image_size=(image_size[0], image_size[1]))
         self.diagnostics = Diagnostics(self)
         self._lock = threading.Lock()
         self.pub_left = self.create_publisher(JointState, left, CONTROL)
