@@ -121,3 +121,21 @@ def test_vision_training_checkpoint_and_acting(tmp_path: Path):
     assert action.shape == (14,) and np.isfinite(action).all()
     with pytest.raises(ValueError, match="no images were given"), torch.inference_mode():
         ChunkExecutor(loaded, ep.task, seed=3).act(ep.state(SPEC)[0])
+
+
+def test_vision_rollouts_in_the_simulator_render_the_cameras():
+    from athena_ros.policy.rollout import run_rollout, run_rollouts_batched
+    from athena_ros.sim import AlohaSim
+
+    spec = ObservationSpec(object_pose=False, cameras=("cam_high", "cam_left_wrist"),
+                           image_size=(12, 16))
+    torch.manual_seed(0)
+    policy = FlowMatchingPolicy(tiny_config(observation=spec, image_features=4)).eval()
+    sims = [AlohaSim(image_size=(24, 32)) for _ in range(2)]
+    try:
+        rollout = run_rollout(policy, sims[0], "lift_right", 3, steps=4)
+        assert rollout.actions.shape == (4, 14) and np.isfinite(rollout.actions).all()
+        assert len(run_rollouts_batched(policy, sims, "lift_right", [3, 4], steps=4)) == 2
+    finally:
+        for sim in sims:
+            sim.close()

@@ -10,6 +10,25 @@ import torch
 from athena_ros.policy.model import FlowMatchingPolicy
 
 
+def camera_images(policy: FlowMatchingPolicy, sim) -> np.ndarray | None:
+    """(n_cam, 3, H, W) uint8 frames of the simulator's cameras the policy observes, resized
+    as in training; None for a policy without cameras."""
+    from athena_ros.episodes.observation import resize
+
+    spec = policy.config.observation
+    if not spec.cameras:
+        return None
+    return np.stack([resize(sim.render(c), spec.image_size) for c in spec.cameras]
+                    ).transpose(0, 3, 1, 2)
+
+
+def state_input(policy: FlowMatchingPolicy, obs) -> np.ndarray:
+    """The policy's state vector of a simulator observation (its spec's layout)."""
+    from athena_ros.episodes.observation import state_vector
+
+    return state_vector(obs.qpos, obs.qvel, obs.object_pose, policy.config.observation, "sim")
+
+
 class ChunkExecutor:
     """Receding-horizon control for one task: ``act(obs)`` returns the next 14-D action.
 
@@ -68,7 +87,7 @@ def run_rollout(
     observations, actions = [obs], []
     with torch.inference_mode():
         for _ in range(steps or TASKS[task].max_steps):
-            action = executor.act(obs.vector())
+            action = executor.act(state_input(policy, obs), camera_images(policy, sim))
             obs = sim.step(action)
             observations.append(obs)
             actions.append(action)
@@ -98,7 +117,8 @@ def run_rollouts_batched(
     sims = sims[: len(seeds)]
     generators = [torch.Generator().manual_seed(s) for s in seeds]
     onehot = policy.task_onehot([task] * len(seeds))
-    obs = np.stack([sim.reset(task, s).vector() for sim, s in zip(sims, seeds, strict=True)])
+    obs = np.stack([state_input(policy, sim.reset(task, s))
+                    for sim, s in zip(sims, seeds, strict=True)])
     chunks = None
     with torch.inference_mode():
         for t in range(steps or TASKS[task].max_steps):
@@ -107,7 +127,10 @@ def run_rollouts_batched(
                     torch.randn((1, c.horizon, c.action_dim), generator=g) for g in generators
                 ])
                 states = torch.as_tensor(obs.astype(np.float32))
-                chunks = policy.sample(states, onehot, noise=noise).numpy()
+                images = (torch.as_tensor(np.stack([camera_images(policy, sim) for sim in sims]))
+                          if c.observation.cameras else None)
+                chunks = policy.sample(states, onehot, noise=noise, images=images).numpy()
             for i, sim in enumerate(sims):
-                obs[i] = sim.step(chunks[i, t % execute].astype(np.float64)).vector()
+                step = sim.step(chunks[i, t % execute].astype(np.float64))
+                obs[i] = state_input(policy, step)
     return [(bool(sim.success()), bool(sim.ever_succeeded)) for sim in sims]
