@@ -10,7 +10,8 @@ finetuner:
     steps: 6000
     batch_size: 256
     seed: 0
-    threads: 2
+    threads: 0                           # torch threads; 0: the free cores' share (1 on 2 cores)
+    nice: 10                             # below the recorder and the robot (nice 0)
     mapping: ""                          # other tools' bags: mapping name or YAML; "": ours
     task: ""                             # task of bags that name none in their custom_data
     obs: ""                              # proprio | state | images (+); "": base_checkpoint's

@@ -14,5 +14,10 @@ policy_runner:
       - /cam_left_wrist/camera/color/image_rect_raw
       - /cam_right_wrist/camera/color/image_rect_raw
     run_on_start: false                  # else wait for ~/run_rollouts
+    clock: lockstep                      # realtime: one action per wall-clock tick, chunks
+                                         # sampled on another thread (sim_robot clock: realtime)
+    control_hz: 50.0                     # realtime: the robot's control rate
+    lead_ticks: 4                        # realtime: sample the next chunk this many ticks early
+    threads: 1                           # torch threads
     labels_topic: /athena/rollout_labels
     update_topic: /athena/policy_updates

@@ -14,11 +14,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bags", type=Path, required=True,
                         help="dataset directory: one rosbag2 episode directory per episode")
     parser.add_argument("--checkpoint", type=Path,
-                        help="policy checkpoint directory (needed by athena and global)")
+                        help="policy checkpoint directory (needed by athena, global, cupid and "
+                        "demo_score)")
     parser.add_argument("--ratio", type=float, default=0.25,
                         help="filtering ratio rho: fraction of demos REMOVED, in [0, 1)")
     parser.add_argument("--method", choices=METHODS, default="athena",
-                        help="athena (MII), global (no MII) or an App. B.3 baseline")
+                        help="athena (MII), global (no MII), cupid (per-task influence), "
+                        "demo_score (rollout-state classifier) or an App. B.3 baseline")
     parser.add_argument("--config", type=Path, default=None,
                         help="influence config YAML (default: config/influence.yaml if present)")
     parser.add_argument("--min-rollouts", type=int, default=2,
@@ -32,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "returns the InfluenceAdapter for --checkpoint (default: our policy)")
     parser.add_argument("--task", default=None,
                         help="task of bags that do not name one in their custom_data")
+    parser.add_argument("--exclude-flagged", action="store_true",
+                        help="leave out demos the recorder flagged (lost /action messages, "
+                             "incomplete recording)")
     parser.add_argument("--out", type=Path, default=None,
                         help="result JSON (default: <bags>_report/curation_<method>.json)")
     parser.add_argument("--publish", action="store_true",
@@ -50,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         mapping = load_mapping(args.mapping)
         outcome = curate(args.bags, args.method, args.ratio, args.checkpoint, config,
-                         args.min_rollouts, mapping, args.task, args.adapter)
+                         args.min_rollouts, mapping, args.task, args.adapter,
+                         exclude_flagged=getattr(args, "exclude_flagged", False))
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1

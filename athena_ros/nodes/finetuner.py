@@ -28,7 +28,7 @@ from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.episodes.mapping import load_mapping
 from athena_ros.episodes.observation import ObservationSpec, default_spec
 from athena_ros.episodes.reader import list_episodes, load_episodes
-from athena_ros.nodes.common import LATCHED, Diagnostics, run
+from athena_ros.nodes.common import LATCHED, Diagnostics, bound_work, run
 
 
 class Finetuner(Node):
@@ -44,7 +44,7 @@ class Finetuner(Node):
         self.steps = int(self.declare_parameter("steps", 6000).value)
         self.batch_size = int(self.declare_parameter("batch_size", 256).value)
         self.seed = int(self.declare_parameter("seed", 0).value)
-        self.threads = int(self.declare_parameter("threads", 2).value)
+        self.threads, self.nice = bound_work(self)
         mapping = self.declare_parameter("mapping", "").value  # "": our own topics
         self.task = self.declare_parameter("task", "").value or None
         self.obs = self.declare_parameter("obs", "").value  # "": base_checkpoint's, else state
