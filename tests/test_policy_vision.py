@@ -139,3 +139,15 @@ def test_vision_rollouts_in_the_simulator_render_the_cameras():
     finally:
         for sim in sims:
             sim.close()
+
+
+def test_bench_vision_quick_covers_the_policy_and_matches_dense(tmp_path: Path):
+    import json
+
+    from athena_ros.cli import main as cli
+
+    out = tmp_path / "vision.json"
+    assert cli(["bench", "vision", "--quick", "--results", "", "--out", str(out)]) == 0
+    r = json.loads(out.read_text())["result"]
+    assert r["covered"] == r["parameters"] and r["conv_layers"] == 3
+    assert r["max_rel_error_vs_dense"] < 1e-4 and r["train_step_ms"] > 0
