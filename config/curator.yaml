@@ -11,6 +11,9 @@ curator:
     mapping: ""                          # other tools' bags: mapping name or YAML; "": ours
     task: ""                             # task of bags that name none in their custom_data
     influence_config: config/influence.yaml
+    launcher: none                       # none | torchrun: influence stages as nproc ranks
+    nproc: 2                             # ranks with launcher torchrun
+    device: ""                           # cpu | cuda | cuda:N; "" = influence_config's runtime.device
     adapter: ""                          # your policy: package.module:factory or an entry point
                                          # of athena_ros.adapters ("" = our flow-matching policy)
     curate_on_start: true                # curate the default dataset once at start-up

@@ -43,3 +43,5 @@ curation:
   demo_score_folds: 3
   demo_score_lr: 0.003
   demo_score_weight_decay: 0.001
+runtime:
+  device: cpu        # cpu | cuda | cuda:N (featurizer, RTA products, S[j, i])

@@ -31,6 +31,7 @@ from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.observation import ObservationSpec, camera_name, spec_mismatch
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.distributed import LOCAL, Reducer
 
 log = logging.getLogger(__name__)
 
@@ -139,6 +140,7 @@ def curate(
     adapter: str | None = None,
     loaded: tuple[list[Episode], list[Any]] | None = None,
     exclude_flagged: bool = False,
+    reducer: Reducer = LOCAL,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
 
@@ -152,6 +154,8 @@ def curate(
     :mod:`athena_ros.influence.plugins`) that makes the influence adapter for ``checkpoint``;
     without it the checkpoint is our flow-matching policy. ``loaded``: the
     ``load_episodes(bags, ...)`` result when the caller already read it (several methods).
+    ``reducer``: the ranks of a torchrun job (``influence.distributed``); every rank returns
+    the outcome.
     """
     t0 = time.monotonic()
     check_request(method, ratio)
@@ -198,7 +202,8 @@ def curate(
         if method == "demo_score":
             scores = _demo_score(demos, labeled, cfg)
         else:
-            scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg, adapter)
+            scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg, adapter,
+                                       reducer)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled = []
@@ -235,7 +240,7 @@ def curate(
 
 def _influence_scores(
     checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
-    cfg: InfluenceConfig, plugin: str | None = None,
+    cfg: InfluenceConfig, plugin: str | None = None, reducer: Reducer = LOCAL,
 ) -> np.ndarray:
     from athena_ros.influence.pipeline import compute_influence
 
@@ -254,6 +259,7 @@ def _influence_scores(
         {e.episode_id: 1 if e.success else -1 for e in rollouts},
         cfg,
         checkpoint=checkpoint_id(checkpoint),
+        reducer=reducer,
     )
     order = {eid: k for k, eid in enumerate(result.demo_ids)}
     return np.array([result.scores.score[order[d.episode_id]] for d in demos])

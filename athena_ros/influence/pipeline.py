@@ -8,17 +8,28 @@ performance influence or MII (Eq. 2, Prop. 4.1).
 from __future__ import annotations
 
 import logging
+import os
+import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .adapter import InfluenceAdapter
 from .config import InfluenceConfig
+from .distributed import (
+    LOCAL,
+    Reducer,
+    check_index,
+    compute_device,
+    resolve_device,
+    shard,
+    summed_features,
+)
 from .featurize import EpisodeSource, KroneckerFeaturizer, featurize_episodes
 from .mii import DemoScores, demo_scores
 from .rta import RTA, DenseInverse, fit_hessian
-from .score import episode_scores_from_stores
+from .score import episode_scores
 from .store import FeatureStore, checkpoint_hash
 
 logger = logging.getLogger(__name__)
@@ -32,6 +43,7 @@ class InfluenceResult:
     lengths: np.ndarray  # (n,) H_i
     scores: DemoScores
     hessian: RTA | DenseInverse
+    seconds: dict[str, float] = field(default_factory=dict)  # stage -> wall time (this rank)
 
 
 def compute_influence(
@@ -43,12 +55,17 @@ def compute_influence(
     returns: Mapping[str, int],
     cfg: InfluenceConfig,
     checkpoint: str | None = None,
+    reducer: Reducer = LOCAL,
 ) -> InfluenceResult:
     """Score every demo against the labeled rollouts (Eq. 2 / Prop. 4.1 per ``cfg.mii``).
 
     ``returns`` maps rollout id -> +1 (success) / -1 (failure). ``checkpoint`` keys the
-    feature store (default: ``checkpoint_hash(adapter.model)``).
+    feature store (default: ``checkpoint_hash(adapter.model)``). With a ``reducer`` over
+    several ranks (``distributed.init_distributed``) each rank featurizes its shard of the
+    episodes, the Hessian passes are summed over the ranks and every rank returns the result.
     """
+    device = resolve_device(cfg.runtime.device, int(os.environ.get("LOCAL_RANK", "0")))
+    adapter.model.to(device)
     featurizer = KroneckerFeaturizer(adapter.model, cfg.projection)
     ckpt = checkpoint or checkpoint_hash(adapter.model)
 
@@ -56,22 +73,40 @@ def compute_influence(
         return FeatureStore(cfg.store.root, ckpt, objective, cfg.projection, cfg.featurize,
                             featurizer.feature_dim)
 
+    if reducer.world_size > 1:  # shards need every id up front
+        demos, rollouts = (e if isinstance(e, Mapping) else dict(e) for e in (demos, rollouts))
+    mine = {e for src in (demos, rollouts) if isinstance(src, Mapping)
+            for e in shard(list(src), reducer.rank, reducer.world_size)}
+    only = mine if reducer.world_size > 1 else None
     # rollout_loss: the rollouts' own flow-matching loss on the chunks they executed, i.e. the
     # training objective evaluated on rollout samples (its own store key).
     rollout_loss = cfg.featurize.test_quantity == "rollout_loss"
+    t0 = time.perf_counter()
+    if reducer.rank == 0:  # rank 0 writes the manifests before the others open the stores
+        store("training_loss"), store("rollout_loss" if rollout_loss else "test_quantity")
+    reducer.barrier()
     train = store("training_loss")
     test = store("rollout_loss" if rollout_loss else "test_quantity")
-    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer, cfg.featurize)
+    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer,
+                                  cfg.featurize, only)
     rollout_ids = featurize_episodes(adapter, rollouts,
                                      "training_loss" if rollout_loss else "test_quantity", test,
-                                     featurizer, cfg.featurize)
+                                     featurizer, cfg.featurize, only)
     missing = [e for e in rollout_ids if e not in returns] + [
         e for e in demo_ids if e not in demo_tasks] + [
         e for e in rollout_ids if e not in rollout_tasks]
     if missing:
         raise ValueError(f"episodes without a task or return label: {missing[:5]}")
-    hessian = fit_hessian(lambda: train.iter_blocks(demo_ids, cfg.store.block_rows), cfg.hessian)
-    s = episode_scores_from_stores(hessian, test, rollout_ids, train, demo_ids)
+    check_index(train, demo_ids, only, reducer)
+    check_index(test, rollout_ids, only, reducer)
+    t1 = time.perf_counter()
+    own_demos = [e for e in demo_ids if only is None or e in only]
+    dev = compute_device(device)
+    hessian = fit_hessian(lambda: train.iter_blocks(own_demos, cfg.store.block_rows),
+                          cfg.hessian, reducer, featurizer.feature_dim, dev)
+    phi_te = summed_features(test, rollout_ids, only, reducer)
+    phi_tr = summed_features(train, demo_ids, only, reducer)
+    s = episode_scores(hessian, phi_te, phi_tr, dev)
     lengths = np.array([train.rows(e).shape[0] for e in demo_ids], dtype=np.float64)
     scores = demo_scores(
         s,
@@ -81,6 +116,7 @@ def compute_influence(
         [rollout_tasks[e] for e in rollout_ids],
         cfg.mii,
     )
+    seconds = {"featurize": t1 - t0, "hessian_and_scores": time.perf_counter() - t1}
     logger.info("scored %d demos against %d rollouts (%s)", len(demo_ids), len(rollout_ids),
                 cfg.mii.method)
-    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian)
+    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian, seconds)

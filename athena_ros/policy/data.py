@@ -55,18 +55,18 @@ def episode_samples(
 def collate(model: FlowMatchingPolicy, samples: Sequence[PolicySample]) -> dict[str, torch.Tensor]:
     """Normalized batch tensors ``obs`` (B, D), ``task`` (B, K), ``actions`` (B, H, A), and
     ``images`` (B, n_cam, 3, H, W) uint8 for a policy with cameras."""
-    dtype = model.obs_mean.dtype
-    obs = torch.as_tensor(np.stack([s.obs for s in samples]), dtype=dtype)
-    actions = torch.as_tensor(np.stack([s.actions for s in samples]), dtype=dtype)
+    dtype, device = model.obs_mean.dtype, model.obs_mean.device
+    obs = torch.as_tensor(np.stack([s.obs for s in samples]), dtype=dtype, device=device)
+    actions = torch.as_tensor(np.stack([s.actions for s in samples]), dtype=dtype, device=device)
     batch = {
         "obs": model.normalize_obs(obs),
-        "task": model.task_onehot([s.task for s in samples]),
+        "task": model.task_onehot([s.task for s in samples]).to(device),
         "actions": model.normalize_actions(model.relative(actions, obs)),
     }
     if model.config.observation.cameras:
         if any(s.images is None for s in samples):
             raise ValueError("the policy observes cameras; a sample has no images")
-        batch["images"] = torch.as_tensor(np.stack([s.images for s in samples]))
+        batch["images"] = torch.as_tensor(np.stack([s.images for s in samples]), device=device)
     return batch
 
 
