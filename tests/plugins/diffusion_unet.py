@@ -99,10 +99,11 @@ class DiffusionUNetAdapter:
 
     def collate(self, samples: Sequence[Sample]) -> dict[str, torch.Tensor]:
         s = self.stats
-        obs = torch.from_numpy(np.stack([x.obs for x in samples])).float()
-        act = torch.from_numpy(np.stack([x.actions for x in samples])).float()
-        return {"obs": (obs - s["obs_mean"]) / s["obs_std"],
-                "actions": (act - s["act_mean"]) / s["act_std"]}
+        dtype = next(self.model.parameters()).dtype
+        obs = torch.from_numpy(np.stack([x.obs for x in samples])).to(dtype)
+        act = torch.from_numpy(np.stack([x.actions for x in samples])).to(dtype)
+        return {"obs": (obs - s["obs_mean"].to(dtype)) / s["obs_std"].to(dtype),
+                "actions": (act - s["act_mean"].to(dtype)) / s["act_std"].to(dtype)}
 
     def _predict(self, batch, tau, eps):
         b, m = tau.shape
