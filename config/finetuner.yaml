@@ -12,5 +12,9 @@ finetuner:
     seed: 0
     threads: 0                           # torch threads; 0: the free cores' share (1 on 2 cores)
     nice: 10                             # below the recorder and the robot (nice 0)
+    mapping: ""                          # other tools' bags: mapping name or YAML; "": ours
+    task: ""                             # task of bags that name none in their custom_data
+    obs: ""                              # proprio | state | images (+); "": base_checkpoint's
+    image_size: 24x32                    # HxW of camera images with obs images
     result_topic: /athena/retained_demos
     update_topic: /athena/policy_updates

@@ -35,6 +35,7 @@ from athena_ros.curation.usable import CurationError, enough_rollouts, observabl
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
+from athena_ros.episodes.observation import ObservationSpec, camera_name, spec_mismatch
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.influence.distributed import LOCAL, Reducer
@@ -105,6 +106,25 @@ def checkpoint_id(checkpoint: Path) -> str:
         ) from None
 
 
+def checkpoint_spec(checkpoint: Path, mapping: TopicMapping) -> ObservationSpec:
+    """The checkpoint's observation spec, refused (both specs printed) when ``mapping``
+    cannot provide it: a camera or the object pose it does not map."""
+    from athena_ros.policy.checkpoint import CheckpointError, read_spec
+
+    checkpoint_id(checkpoint)  # a missing checkpoint is named with the way to train one
+    try:
+        spec = read_spec(checkpoint)
+    except CheckpointError as exc:
+        raise CurationError(f"checkpoint {checkpoint}: {exc}") from None
+    cameras = tuple(c for c in spec.cameras if c in {camera_name(t) for t in mapping.cameras})
+    provided = dataclasses.replace(
+        spec, cameras=cameras, object_pose=spec.object_pose and bool(mapping.object_pose))
+    if not provided.same_inputs(spec):
+        raise CurationError(spec_mismatch(spec, provided, f"checkpoint {checkpoint}") +
+                            f" (mapping {mapping.name})")
+    return spec
+
+
 def check_request(method: str, ratio: float) -> None:
     """Reject an unknown method or a ratio outside [0, 1) with a clear message."""
     if method not in METHODS:
@@ -165,8 +185,11 @@ def curate(
     cfg = config or InfluenceConfig()
     cache = feature_cache(cfg, Path(report) if report else report_dir(bags), cache_dir)
     cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, root=str(cache)))
+    spec = None
+    if method in INFLUENCE_METHODS and checkpoint is not None and not adapter:
+        spec = checkpoint_spec(Path(checkpoint), mapping)  # ours; a plug-in reads its own
     try:
-        episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task)
+        episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task, spec=spec)
     except EpisodeError as exc:
         raise CurationError(str(exc)) from None
     skipped = [str(b.error) for b in bad]

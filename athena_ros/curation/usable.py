@@ -50,7 +50,7 @@ def observable(episodes: list[Episode], skipped: list[str]) -> list[Episode]:
 
 def usable(policy: Any, checkpoint: Path, episodes: list[Episode], skipped: list[str]
            ) -> list[Episode]:
-    """The episodes our policy can score (its tasks, its observation size); the others are
+    """The episodes our policy can score (its tasks, its observation spec); the others are
     added to ``skipped``. When no episode has a task of the checkpoint, the checkpoint is the
     wrong one and the job is refused."""
     known = set(policy.config.tasks)
@@ -61,14 +61,14 @@ def usable(policy: Any, checkpoint: Path, episodes: list[Episode], skipped: list
             f"{unknown}; train a checkpoint on this dataset (`athena-ros train --bags ...`)"
         )
     out = []
-    for e in observable(episodes, skipped):
-        dim = e.observations().shape[1]
-        if e.task not in known:
-            skip(e, ValueError(f"task {e.task!r} is not one of the checkpoint's "
-                               f"{sorted(known)}"), skipped)
-        elif dim != policy.config.obs_dim:
-            skip(e, ValueError(f"{dim}-D observations, checkpoint {checkpoint} expects "
-                               f"{policy.config.obs_dim}-D"), skipped)
-        else:
-            out.append(e)
+    for e in episodes:
+        try:
+            if e.task not in known:
+                raise ValueError(f"task {e.task!r} is not one of the checkpoint's "
+                                 f"{sorted(known)}")
+            e.state(policy.config.observation)  # what the policy observes is there
+        except (EpisodeError, ValueError) as exc:
+            skip(e, exc, skipped)
+            continue
+        out.append(e)
     return out

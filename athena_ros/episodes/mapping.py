@@ -38,6 +38,7 @@ from athena_ros.episodes.topics import (
     OBJECT_POSE,
     RIGHT_JOINT_NAMES,
     RIGHT_JOINT_STATES,
+    SIM_CAMERA_TOPICS,
 )
 
 
@@ -157,6 +158,7 @@ ATHENA = TopicMapping(
            JointGroup(RIGHT_JOINT_STATES, RIGHT_JOINT_NAMES, ranges=_GRIPPERS)),
     action=(JointGroup(ACTION, JOINT_NAMES, ranges=_GRIPPERS),),
     object_pose=OBJECT_POSE,
+    cameras=SIM_CAMERA_TOPICS,  # read only by a policy that observes images
 )
 
 #: A value is warned about when it lies this fraction of its range outside the range.
