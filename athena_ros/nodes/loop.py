@@ -309,6 +309,7 @@ class CurationLoop:
 def run_loop(cfg: LoopConfig) -> dict:
     """The whole round; returns the summary (also printed)."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("MUJOCO_GL", "egl")  # sim_robot renders its cameras headless
     os.environ.setdefault("ROS_LOG_DIR", str(Path("build/ros_log").resolve()))
     with stop_signals_interrupt(), CurationLoop(cfg) as loop:
         loop.record_demos()
