@@ -17,7 +17,7 @@ from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.observation import (
     ObservationSpec,
     decode_image,
-    nearest,
+    latest,
     sync_cameras,
 )
 from athena_ros.episodes.reader import load_episodes, read_episode
@@ -87,19 +87,20 @@ def test_bad_images_are_refused_naming_topic_and_encoding():
         decode_image(broken, Compressed.__msgtype__, JPEG, (4, 4))
 
 
-def test_nearest_stamp_and_the_window_where_every_camera_has_data():
-    stamps = np.array([100, 200, 300])
-    idx, dist = nearest(stamps, np.array([90, 149, 151, 260, 400]))
-    assert idx.tolist() == [0, 0, 1, 2, 2] and dist.tolist() == [10, 49, 49, 40, 100]
+def test_latest_frame_at_or_before_and_the_window_where_every_camera_has_data():
+    idx, age = latest(np.array([100, 200, 300]), np.array([100, 149, 251, 400]))
+    assert idx.tolist() == [0, 0, 1, 2] and age.tolist() == [0, 49, 51, 100]
     clock = np.arange(0, 1000, 100)
     frames = {"a": (np.array([210, 480, 520, 890]), np.arange(4)),
               "b": (np.array([0, 300, 600, 900]), np.arange(4))}
     sync = sync_cameras(clock, frames, 30, "ep")
-    assert (sync.start, sync.stop) == (2, 10)  # 'a' starts at 210: samples 0, 100 dropped
-    assert sync.images["a"].tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
-    assert sync.gaps == {"a": 5, "b": 5}  # samples farther than 30 ns from any frame
+    assert (sync.start, sync.stop) == (3, 10)  # 'a' starts at 210: samples 0, 100, 200 dropped
+    assert sync.images["a"].tolist() == [0, 0, 1, 2, 2, 2, 3]  # never a frame from the future
+    assert sync.gaps == {"a": 5, "b": 4}  # samples whose frame is older than 30 ns
     with pytest.raises(EpisodeError, match="do not overlap"):
         sync_cameras(clock, {"a": (np.array([5000]), np.arange(1))}, 30, "ep")
+    with pytest.raises(EpisodeError, match="camera a: the stamp of frame 2 does not increase"):
+        sync_cameras(clock, {"a": (np.array([0, 50, 50]), np.arange(3))}, 30, "ep")
 
 
 def write_bag(root: Path, name: str, *, cameras=(RAW, JPEG), start_ns=0, broken_at=None,
@@ -134,16 +135,16 @@ def test_episode_images_are_synchronized_by_nearest_stamp(tmp_path: Path, caplog
     path = write_bag(root, "ep_a", start_ns=50_000_000)
     with caplog.at_level(logging.WARNING, logger="athena_ros.episodes.reader"):
         ep = read_episode(path, MAPPING, spec=SPEC)
-    # the sample at 0 ms precedes the first frame (50 ms) by more than 30 ms: dropped
-    assert ep.timestamps_ns[0] == 20_000_000 and ep.length == 11
+    # samples at 0 and 20 ms precede the first frame (50 ms): dropped
+    assert ep.timestamps_ns[0] == 60_000_000 and ep.length == 9
     stack = ep.image_stack(SPEC)
-    assert stack.shape == (11, 2, 3, 6, 8) and stack.dtype == np.uint8
+    assert stack.shape == (9, 2, 3, 6, 8) and stack.dtype == np.uint8
     frame_times = np.arange(50_000_000, 240_000_000, 33_000_000)
-    expect = np.abs(ep.timestamps_ns[:, None] - frame_times[None]).argmin(1) * 10
+    expect = (np.searchsorted(frame_times, ep.timestamps_ns, side="right") - 1) * 10
     np.testing.assert_array_equal(stack[:, 0, 0, 0, 0], expect)
     np.testing.assert_array_equal(stack[:, 1, 0, 0, 0], expect)
-    assert ep.state(SPEC).shape == (11, 35) and ep.sync_gaps == {"cam_high": 0, "cam_wrist": 0}
-    assert "kept samples 1..12 of 12" in caplog.text
+    assert ep.state(SPEC).shape == (9, 35) and ep.sync_gaps == {"cam_high": 1, "cam_wrist": 1}
+    assert "kept samples 3..12 of 12" in caplog.text
     plain = read_episode(path)  # without a camera spec the bag reads as before
     assert plain.length == 12 and not plain.images
 

@@ -4,9 +4,11 @@ Proprioception (the 14 joint positions, optionally the 14 velocities) always; th
 (xyz + quaternion wxyz) only where a topic provides it (simulator, motion capture, tags);
 images from named cameras, converted to RGB and resized to ``image_size``. A camera's name is
 the first segment of its topic (``/cam_high/camera/color/image_rect_raw`` -> ``cam_high``).
-Images are synchronized to the control samples by nearest stamp within ``tolerance_ms``;
-samples before a camera's first frame or after its last (beyond the tolerance) are dropped, and
-samples whose nearest frame is farther than the tolerance are counted per episode.
+Images are synchronized to the control samples by the nearest stamp at or before the sample
+(never a frame from the future: the frame a live policy would have had), at most
+``tolerance_ms`` old; samples before a camera's first frame or more than the tolerance after
+its last are dropped, and samples whose frame is older than the tolerance are counted per
+episode.
 
 The spec travels with a policy checkpoint; a dataset read with another spec is refused.
 No rclpy, no torch.
@@ -61,7 +63,7 @@ class ObservationSpec:
     )
     tolerance_ms: float = field(
         default=30.0,
-        metadata={"help": "largest |image stamp - sample stamp| of a synchronized sample"},
+        metadata={"help": "largest age (sample stamp - frame stamp) of a synchronized frame"},
     )
 
     def __post_init__(self) -> None:
@@ -193,14 +195,6 @@ def decode_image(msg: Any, msgtype: str, topic: str, size: tuple[int, int]) -> n
 
 
 # ---- synchronization ---------------------------------------------------------------------
-def nearest(stamps: np.ndarray, clock: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Index of the message nearest each clock time and ``|stamp - clock|`` (ns)."""
-    right = np.clip(np.searchsorted(stamps, clock), 0, len(stamps) - 1)
-    left = np.clip(right - 1, 0, len(stamps) - 1)
-    pick = np.where(np.abs(stamps[left] - clock) <= np.abs(stamps[right] - clock), left, right)
-    return pick, np.abs(stamps[pick] - clock)
-
-
 @dataclass(frozen=True)
 class CameraSync:
     """Images aligned to a sample clock: the kept sample window and the late samples."""
@@ -208,28 +202,40 @@ class CameraSync:
     start: int  # first kept sample
     stop: int  # one past the last kept sample
     images: dict[str, np.ndarray]  # camera -> (stop - start, H, W, 3) uint8
-    gaps: dict[str, int]  # camera -> kept samples whose nearest frame is beyond tolerance
+    gaps: dict[str, int]  # camera -> kept samples whose frame is older than the tolerance
+
+
+def latest(stamps: np.ndarray, clock: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the latest message at or before each clock time and its age (ns); clock
+    times before the first message get index 0 and a negative age."""
+    idx = np.clip(np.searchsorted(stamps, clock, side="right") - 1, 0, None)
+    return idx, clock - stamps[idx]
 
 
 def sync_cameras(clock: np.ndarray, frames: Mapping[str, tuple[np.ndarray, np.ndarray]],
                  tolerance_ns: int, where: str) -> CameraSync:
-    """Align each camera's ``(stamps, images)`` to ``clock`` by nearest stamp.
+    """Align each camera's ``(stamps, images)`` to ``clock``: the nearest frame at or before
+    each sample.
 
-    Samples outside ``[first frame - tol, last frame + tol]`` of any camera are dropped (no
-    sample without every stream); raises when no sample is left.
+    Samples outside ``[first frame, last frame + tol]`` of any camera are dropped (no sample
+    without every stream, no frame from the future); raises when no sample is left. Stamps
+    that go backwards or repeat are refused naming the camera and the frame index.
     """
     lo, hi = clock[0], clock[-1]
-    for stamps, _ in frames.values():
-        lo, hi = max(lo, stamps[0] - tolerance_ns), min(hi, stamps[-1] + tolerance_ns)
+    for name, (stamps, _) in frames.items():
+        if (bad := np.flatnonzero(np.diff(stamps) <= 0)).size:
+            raise EpisodeError(f"{where}: camera {name}: the stamp of frame {int(bad[0]) + 1} "
+                               "does not increase (it goes back or repeats)")
+        lo, hi = max(lo, stamps[0]), min(hi, stamps[-1] + tolerance_ns)
     start, stop = int(np.searchsorted(clock, lo)), int(np.searchsorted(clock, hi, "right"))
     if start >= stop:
         raise EpisodeError(f"{where}: the cameras and the samples do not overlap in time")
     window = clock[start:stop]
     images, gaps = {}, {}
     for name, (stamps, pixels) in frames.items():
-        idx, dist = nearest(stamps, window)
+        idx, age = latest(stamps, window)
         images[name] = pixels[idx]
-        gaps[name] = int((dist > tolerance_ns).sum())
+        gaps[name] = int((age > tolerance_ns).sum())
     return CameraSync(start, stop, images, gaps)
 
 

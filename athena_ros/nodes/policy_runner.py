@@ -3,8 +3,9 @@
 For each task, ``rollouts_per_task`` times: open a rollout episode (``recorder/start_episode``),
 reset the simulator to a fresh seed, then in closed loop take the robot's observation from its
 topics as the checkpoint's observation spec names it (both follower joint states, the object
-pose if the spec has it, matched by stamp; each camera's frame nearest that stamp within the
-spec's tolerance, decoded and resized as in training), act with receding-horizon
+pose if the spec has it, matched by stamp; each camera's latest frame at or before that stamp,
+at most the spec's tolerance older, decoded and resized as in training), act with
+receding-horizon
 chunks (:class:`athena_ros.policy.rollout.ChunkExecutor`), publish ``/action``; after the
 task's step budget close the episode and send the simulator's success check as an automatic
 label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round; a ``PolicyUpdate``
@@ -21,6 +22,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +103,8 @@ class PolicyRunner(Node):
         self._parts: dict[int, dict[str, object]] = {}
         self._state: tuple[int, np.ndarray, np.ndarray | None] | None = None
         self._pending: tuple[int, np.ndarray] | None = None  # state waiting for its images
-        self._frames: dict[str, tuple[int, str, object]] = {}  # camera -> (stamp, type, msg)
+        # camera -> its last frames (stamp, type, msg), oldest first
+        self._frames: dict[str, deque[tuple[int, str, object]]] = {}
         self._cameras = {camera_name(t): t for t in camera_topics}
         self.spec: ObservationSpec | None = None  # the loaded checkpoint's
         self._new_state = threading.Condition()
@@ -135,7 +138,8 @@ class PolicyRunner(Node):
             return
         kind = COMPRESSED_IMAGE_TYPE if compressed else IMAGE_TYPE
         with self._new_state:
-            self._frames[name] = (to_ns(msg.header.stamp), kind, msg)
+            self._frames.setdefault(name, deque(maxlen=8)).append(
+                (to_ns(msg.header.stamp), kind, msg))
             self._complete()
 
     def _complete(self) -> None:
@@ -146,8 +150,9 @@ class PolicyRunner(Node):
             return
         stamp, obs = self._pending
         tolerance = spec.tolerance_ms * 1e6
-        frames = [self._frames.get(c) for c in spec.cameras]
-        if any(f is None or abs(f[0] - stamp) > tolerance for f in frames):
+        frames = [next((f for f in reversed(self._frames.get(c, ())) if f[0] <= stamp), None)
+                  for c in spec.cameras]
+        if any(f is None or stamp - f[0] > tolerance for f in frames):
             return
         self._pending = None
         images = None

@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", default="24x32",
                         help="HxW every camera image is resized to (with --obs images)")
     parser.add_argument("--sync-tolerance-ms", type=float, default=30.0,
-                        help="largest image-to-sample stamp difference of a synchronized sample")
+                        help="largest age of the camera frame a sample takes (ms)")
     parser.add_argument("--preset", default="small", help="policy size: tiny | small | large")
     parser.add_argument("--steps", type=int, default=None, help="optimizer steps")
     parser.add_argument("--batch-size", type=int, default=None)
