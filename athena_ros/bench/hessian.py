@@ -11,7 +11,8 @@ the agreement of the top-50% selection with the dense one
 width (``rta.one_pass``), the floor of RTA's streaming. Above ``--dense-max-dim`` the dense
 stage (O(N P^2) time, O(P^2) memory) is not run to the end: its Gram accumulation is timed on
 the first ``--dense-rows`` rows, scaled linearly to N, and added to the measured Cholesky of
-that P x P Gram and the measured scoring (marked "extrapolated").
+that P x P Gram and the measured scoring (marked "extrapolated"; ``--dense-chol-dim`` times
+those two on a leading block and scales them by (P / size)^3 and ^2).
 """
 
 from __future__ import annotations
@@ -52,6 +53,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Above this P, the dense time is extrapolated from measured parts.")
     parser.add_argument("--dense-rows", type=int, default=2048,
                         help="Rows whose Gram is timed when the dense time is extrapolated.")
+    parser.add_argument("--dense-chol-dim", type=int, default=None,
+                        help="When extrapolating: time the Cholesky and solve on the leading "
+                        "block of this size, scaled by (P / size)^3 and ^2 (default: all of P).")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.quick:
         args.sizes, args.dims, args.ranks, args.episode_len = [2000], [64, 128], [8], 20
-        args.dense_max_dim, args.dense_rows = 64, 500
+        args.dense_max_dim, args.dense_rows, args.dense_chol_dim = 64, 500, 64
         args.rollouts, args.reps, args.block_rows = 10, 1, 512
         args.data_dir = str(Path(args.out).parent / "hessian_quick_data")
     module = "athena_ros.bench.hessian"
@@ -71,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
             data = _make_data(Path(args.data_dir), n, dim, args)
             spec = {"data": str(data), "n": n, "dim": dim, "oversampling": args.oversampling,
                     "power_iters": args.power_iters, "block_rows": args.block_rows,
-                    "reps": args.reps, "dense_rows": min(args.dense_rows, n)}
+                    "reps": args.reps, "dense_rows": min(args.dense_rows, n),
+                    "dense_chol_dim": min(args.dense_chol_dim or dim, dim)}
             extrapolated = dim > args.dense_max_dim
             dense = "dense~" if extrapolated else "dense"
             methods = [dense] + [f"{v}@{r}" for r in args.ranks for v in ("rta", "rta+compl")]
@@ -111,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
                         "speedup_vs_dense") if res[m][k] is not None})
                 if extrapolated:
                     entry.update({f"dense_{k}": res[dense][k] for k in (
-                        "gram_rows", "gram_s", "cholesky_s", "score_s")})
+                        "gram_rows", "gram_s", "cholesky_s", "score_s", "cholesky_dim")})
                 summary.append(entry)
     payload = {**common.header(common.command_line()),
                "args": {k: v for k, v in vars(args).items() if not k.startswith("_")},
@@ -181,9 +186,13 @@ def _markdown(p: dict[str, Any]) -> str:
          for s in p["summary"]],
     )
     parts = [
-        f"- N={s['n']}, P={s['dim']}: dense = Gram of {s['dense_gram_rows']} rows "
-        f"{s['dense_gram_s']:.2f} s x N / {s['dense_gram_rows']} + Cholesky "
-        f"{s['dense_cholesky_s']:.2f} s + scoring {s['dense_score_s']:.2f} s (all measured)"
+        f"- N={s['n']}, P={s['dim']}: dense = Gram of the first {s['dense_gram_rows']} rows "
+        f"(measured {s['dense_gram_s']:.2f} s) x N / {s['dense_gram_rows']} + Cholesky "
+        f"{s['dense_cholesky_s']:.2f} s + scoring {s['dense_score_s']:.2f} s"
+        + (" (both measured at full P)" if s.get("dense_cholesky_dim", s["dim"]) == s["dim"]
+           else f" (both measured on the leading {s['dense_cholesky_dim']} x "
+           f"{s['dense_cholesky_dim']} block of that damped Gram, scaled by "
+           f"(P / {s['dense_cholesky_dim']})^3 and ^2)")
         for s in p["summary"] if s.get("dense_extrapolated") and s["rta_dtype"] == "float32"]
     extrapolated = (
         "\n\nDense times marked extrapolated (P above "
@@ -351,17 +360,20 @@ def _dense_parts(blocks, spec: dict[str, Any], cfg, rollout_sums, demo_sums, ret
         if rows >= spec["dense_rows"]:
             break
     gram_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
     lam = damping_value(float(np.trace(gram)), spec["dim"], cfg)
     gram[np.diag_indices_from(gram)] += lam
-    hess = DenseInverse(scipy.linalg.cho_factor(gram, lower=True, overwrite_a=True), lam, rows)
-    cholesky_s = time.perf_counter() - t0
+    c = spec["dense_chol_dim"]  # the leading c x c block of an SPD matrix is SPD
+    gram = np.ascontiguousarray(gram[:c, :c])
     t0 = time.perf_counter()
-    performance_influence(episode_scores(hess, rollout_sums, demo_sums), returns, lengths)
-    score_s = time.perf_counter() - t0
+    hess = DenseInverse(scipy.linalg.cho_factor(gram, lower=True, overwrite_a=True), lam, rows)
+    cholesky_s = (time.perf_counter() - t0) * (spec["dim"] / c) ** 3
+    t0 = time.perf_counter()
+    performance_influence(episode_scores(hess, rollout_sums[:, :c], demo_sums[:, :c]),
+                          returns, lengths)
+    score_s = (time.perf_counter() - t0) * (spec["dim"] / c) ** 2
     total = gram_s * spec["n"] / rows + cholesky_s + score_s
     return {"method": "dense~", "times_s": [total], "gram_rows": rows, "gram_s": gram_s,
-            "cholesky_s": cholesky_s, "score_s": score_s, "damping": lam,
+            "cholesky_s": cholesky_s, "score_s": score_s, "cholesky_dim": c, "damping": lam,
             "loadavg_1min": os.getloadavg()[0]}
 
 
