@@ -146,6 +146,10 @@ def test_device_products_equal_host_products():
         dev = fit(array_blocks(g, 64), cfg, device=cpu)
         np.testing.assert_allclose(dev.score(te, tr, cpu), host.score(te, tr), rtol=1e-5)
         assert dev.damping == pytest.approx(host.damping, rel=1e-6)
+        bad = g.copy()
+        bad[117, 3] = np.nan
+        with pytest.raises(FloatingPointError, match="row 117"):
+            fit(array_blocks(bad, 64), cfg, device=cpu)
 
 
 def test_cuda_asked_without_a_gpu_is_a_clear_error():

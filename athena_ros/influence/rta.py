@@ -103,7 +103,7 @@ def _block_sum_squares(b, block: np.ndarray, row: int) -> float:
     """``_sum_squares`` of the product-dtype block ``b`` (host array or device tensor)."""
     if not isinstance(b, torch.Tensor):
         return _sum_squares(b, row)
-    total = float(torch.sum(b * b, dtype=torch.float64))
+    total = float(torch.sum(torch.square(b.to(torch.float64))))  # no float32 overflow
     if not np.isfinite(total):
         _raise_non_finite(block, row)
     return total
