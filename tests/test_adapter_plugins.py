@@ -18,6 +18,7 @@ from athena_ros.episodes.mapping import load_mapping
 from athena_ros.episodes.reader import load_episodes
 from athena_ros.influence.plugins import GROUP, PluginError, load_adapter, registered
 from tests.plugins import diffusion_unet
+from tests.ros_required import require
 
 REPO = Path(__file__).resolve().parents[1]
 PLUGIN = "tests.plugins.diffusion_unet:make_adapter"
@@ -175,7 +176,7 @@ def own_layout(tmp_path_factory) -> dict[str, Path]:
 @pytest.mark.slow
 def test_curator_node_adapter_parameter_matches_the_cli(own_layout, tmp_path: Path,
                                                         monkeypatch) -> None:
-    pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+    require("rclpy")
     import rclpy
     from athena_msgs.msg import CurationResult
     from rclpy.executors import SingleThreadedExecutor
