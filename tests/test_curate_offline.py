@@ -14,11 +14,13 @@ import torch
 from athena_ros.cli import main as cli
 from athena_ros.curation import baselines
 from athena_ros.curation.job import CurationError, curate
+from athena_ros.episodes import write_episode
 from athena_ros.episodes.reader import load_episodes
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.policy.checkpoint import save_checkpoint
 from athena_ros.policy.config import PRESETS, PolicyConfig
 from athena_ros.policy.model import FlowMatchingPolicy
+from tests.policy_helpers import synthetic_episode
 from tests.ros_required import require
 
 TASKS = ["lift_right", "lift_left"]
@@ -135,9 +137,9 @@ def test_curate_baselines_and_bad_inputs(dataset, tmp_path: Path, capsys) -> Non
     assert "weights.pt" in capsys.readouterr().out
 
 
-def _policy_checkpoint(path: Path, tasks: tuple[str, ...], obs_dim: int = 35) -> Path:
+def _policy_checkpoint(path: Path, tasks: tuple[str, ...]) -> Path:
     torch.manual_seed(0)
-    model = FlowMatchingPolicy(PolicyConfig(tasks=tasks, obs_dim=obs_dim, **PRESETS["tiny"]))
+    model = FlowMatchingPolicy(PolicyConfig(tasks=tasks, **PRESETS["tiny"]))
     return save_checkpoint(path, model, {"step": 0})
 
 
@@ -147,9 +149,17 @@ def test_curate_refuses_a_checkpoint_of_other_tasks_or_observations(dataset, tmp
     with pytest.raises(CurationError, match=r"trained on tasks \['lift_left', 'transfer_cube'\]"
                        r", the bags have \['lift_right'\]"):
         curate(bags, "athena", 0.5, checkpoint=other_tasks)
-    narrow = _policy_checkpoint(tmp_path / "narrow", tuple(sorted(TASKS)), obs_dim=28)
-    with pytest.raises(CurationError, match=r"expects 28-D observations, .* has 35"):
-        curate(bags, "global", 0.5, checkpoint=narrow)
+    # a dataset without the object pose the (default, 35-D) checkpoint observes
+    for k, (kind, task) in enumerate([("demo", "lift_left"), ("demo", "lift_right"),
+                                      ("rollout", "lift_left"), ("rollout", "lift_right")]):
+        ep = synthetic_episode(task, k)
+        write_episode(tmp_path / "bags", "no_pose", f"{kind}-{task}-{k}", kind=kind, task=task,
+                      qpos=ep.qpos, qvel=ep.qvel, actions=ep.actions,
+                      success=True if kind == "rollout" else None)
+    with pytest.raises(CurationError, match=r"observes qpos\+qvel\+object_pose \(35-D\), the "
+                       r"dataset provides qpos\+qvel \(28-D\).* has no object pose"):
+        curate(tmp_path / "bags" / "no_pose", "global", 0.5,
+               checkpoint=_policy_checkpoint(tmp_path / "ckpt", tuple(sorted(TASKS))))
 
 
 @pytest.mark.slow

@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from athena_ros.cli import main as cli
+from tests.ros_required import require
 
 REPO = Path(__file__).resolve().parents[1]
 MAPPING = "interbotix_aloha"  # the installed mapping, found by name
@@ -90,7 +91,7 @@ def test_a_checkpoint_of_another_spec_is_refused_printing_both(lab, tmp_path, ca
 
 @pytest.mark.slow
 def test_the_curator_node_matches_the_cli_on_the_same_bags(lab, tmp_path: Path) -> None:
-    pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+    require("rclpy")
     import rclpy
     from athena_msgs.msg import CurationResult
     from rclpy.executors import SingleThreadedExecutor

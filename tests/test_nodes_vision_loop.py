@@ -9,7 +9,9 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+from tests.ros_required import require
+
+require("rclpy")
 
 from athena_ros.episodes.mapping import ATHENA  # noqa: E402
 from athena_ros.episodes.reader import list_episodes, read_episode  # noqa: E402

@@ -102,10 +102,10 @@
 
 - id: checkpoint-obs-check-removed
   file: athena_ros/curation/job.py
-  original: "if obs.shape[1] != policy.config.obs_dim:"
+  original: "if spec.object_pose and episode.object_pose is None:"
   replacement: "if False:"
   tests: [tests/test_curate_offline.py::test_curate_refuses_a_checkpoint_of_other_tasks_or_observations]
-  description: A checkpoint of another observation size is not refused with its message.
+  description: A checkpoint observing an object pose the bags lack is not refused with its message.
 
 - id: publish-does-nothing
   file: athena_ros/curation/cli.py
