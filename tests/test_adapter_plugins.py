@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from athena_ros.cli import main as cli
@@ -216,3 +217,52 @@ def test_curator_node_adapter_parameter_matches_the_cli(own_layout, tmp_path: Pa
     assert sorted(by_id) == sorted(d.episode_id for d in live.demos)
     for d in live.demos:
         assert d.score == pytest.approx(by_id[d.episode_id], rel=1e-6)
+
+
+def _autograd_projected(adapter, featurizer, sample, objective, num_draws, seed):
+    """Plain autograd on one sample alone, then ``(P_in ⊗ P_out)^T vec([dW | db])`` (Eq. 5's
+    exact counterpart), for every layer the featurizer projects."""
+    from athena_ros.influence.adapter import draw_noise
+
+    tau, eps = draw_noise([sample.sample_id], num_draws, adapter.noise_shape, seed,
+                          dtype=torch.float64)
+    adapter.model.zero_grad()
+    getattr(adapter, objective)(adapter.collate([sample]), tau, eps).sum().backward()
+    parts = []
+    for layer in featurizer.layers:
+        m = layer.module
+        g = m.weight.grad.reshape(m.weight.shape[0], -1)
+        if m.bias is not None:
+            g = torch.cat([g, m.bias.grad[:, None]], dim=1)
+        parts.append(g.T.reshape(-1) @ torch.kron(layer.p_in, layer.p_out))
+    return torch.cat(parts)
+
+
+def test_plugin_conv_layers_are_covered_and_exact(lab, caplog) -> None:
+    """Every Conv1d and Linear of the U-Net is projected (100% of its parameters, logged), and
+    its Kronecker features equal per-sample autograd gradients times the explicit projection."""
+    import logging
+
+    from athena_ros.influence.config import ProjectionConfig
+    from athena_ros.influence.featurize import KroneckerFeaturizer, coverage
+
+    adapter = load_adapter(PLUGIN, lab["ckpt"], None)
+    adapter.model.double()
+    convs = [n for n, m in adapter.model.named_modules() if isinstance(m, torch.nn.Conv1d)]
+    linears = [n for n, m in adapter.model.named_modules() if isinstance(m, torch.nn.Linear)]
+    assert len(convs) == 11 and len(linears) == 5
+    with caplog.at_level(logging.INFO, logger="athena_ros.influence.featurize"):
+        featurizer = KroneckerFeaturizer(adapter.model, ProjectionConfig(k_in=3, k_out=2))
+    assert sorted(layer.name for layer in featurizer.layers) == sorted(convs + linears)
+    covered, total = coverage(adapter.model, featurizer.layers)
+    assert covered == total
+    assert "projecting 16 layers" in caplog.text and "(100.00%)" in caplog.text
+    assert "not projected" not in caplog.text
+    episode = load_episodes(lab["bags"], kind="demo",
+                            mapping=load_mapping("interbotix_aloha"))[0][0]
+    samples = adapter.episode_samples(episode)[::9][:4]
+    for objective in ("training_loss", "test_quantity"):
+        phi = featurizer.features(adapter, samples, objective, num_draws=2, seed=5)
+        for k, sample in enumerate(samples):
+            ref = _autograd_projected(adapter, featurizer, sample, objective, 2, 5)
+            torch.testing.assert_close(phi[k].double(), ref, rtol=1e-9, atol=1e-10)

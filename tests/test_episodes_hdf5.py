@@ -175,3 +175,44 @@ def test_curate_and_train_run_on_an_act_directory(act_dir: Path, tmp_path: Path)
     result = json.loads(out.read_text())
     assert result["tasks"] == {"transfer_cube": {"total": 4, "kept": 2}}
     assert result["dataset"] == "sim_transfer_cube_scripted"
+
+
+def test_cameras_through_the_observation_spec(act_dir: Path) -> None:
+    """Images by camera name, resized to the spec; an episode without a camera the spec names
+    is skipped and listed, the rest read."""
+    from athena_ros.episodes.observation import ObservationSpec
+
+    for i in (4, 5):
+        write_act_episode(act_dir / f"episode_{i}.hdf5", seed=i,
+                          cameras=("cam_high", "cam_low"))
+    spec = ObservationSpec(object_pose=False, cameras=("cam_high",), image_size=(6, 8))
+    episodes, bad = load_episodes(act_dir, task="t", spec=spec)
+    assert not bad and len(episodes) == 6
+    assert all(e.images["cam_high"].shape == (e.length, 6, 8, 3) for e in episodes)
+    both = ObservationSpec(object_pose=False, cameras=("cam_high", "cam_low"), image_size=(6, 8))
+    episodes, bad = load_episodes(act_dir, task="t", spec=both)
+    assert [e.episode_id for e in episodes] == ["episode_4", "episode_5"]
+    assert [b.episode_id for b in bad] == [f"episode_{i}" for i in range(4)]
+    assert all("no camera cam_low" in b.error for b in bad)
+
+
+def test_train_and_curate_athena_on_an_act_directory(act_dir: Path, tmp_path: Path) -> None:
+    """ACT episodes -> tag -> train (proprioception) -> athena curation, all from HDF5."""
+    for i in (4, 5):
+        path = act_dir / f"episode_{i}.hdf5"
+        write_act_episode(path, seed=10 + i)
+        assert cli(["tag", str(path), "--kind", "rollout", "--task", "transfer_cube",
+                    "--label", "success" if i == 4 else "failure"]) == 0
+    ckpt = tmp_path / "ckpt"
+    assert cli(["train", "--bags", str(act_dir), "--task", "transfer_cube", "--obs", "proprio",
+                "--out", str(ckpt), "--preset", "tiny", "--steps", "20", "--no-progress"]) == 0
+    config = tmp_path / "influence.yaml"
+    config.write_text("projection: {k_in: 4, k_out: 4}\nfeaturize: {num_draws: 2}\n"
+                      f"store: {{root: {tmp_path / 'features'}}}\n"
+                      "hessian: {rank: 8, oversampling: 4}\n")
+    out = tmp_path / "athena.json"
+    assert cli(["curate", "--bags", str(act_dir), "--task", "transfer_cube", "--checkpoint",
+                str(ckpt), "--method", "athena", "--ratio", "0.25", "--config", str(config),
+                "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["rollouts_used"] == 2 and result["tasks"]["transfer_cube"]["total"] == 4
