@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import shutil
 import subprocess
 import sys
@@ -62,10 +63,12 @@ def _recorder_params(bags: Path, dataset: str, qos: str, nice: int = 0) -> list[
 def _beside_job(work: Path, env: dict) -> subprocess.Popen:
     """A niced, 1-thread policy training loop (what the finetuner does) on small sim demos."""
     demos = work / "beside_demos"
+    cli = f"{shlex.quote(sys.executable)} -m athena_ros.cli"
     script = (
-        f"[ -d {demos} ] || athena-ros record-sim --tasks lift_left lift_right --episodes 4 "
-        f"--out {demos} >/dev/null; while true; do athena-ros train --bags {demos} "
-        f"--out {work / 'beside_ckpt'} --steps 20000 --threads 1 --no-progress >/dev/null; done"
+        f"[ -d {demos} ] || {cli} record-sim --tasks lift_left lift_right --episodes 4 "
+        f"--out {demos} >/dev/null || exit 1; while {cli} train --bags {demos} "
+        f"--out {work / 'beside_ckpt'} --steps 20000 --threads 1 --no-progress >/dev/null; "
+        "do :; done"
     )
     return subprocess.Popen(["nice", "-n", "10", "sh", "-c", script], env=env,
                             start_new_session=True, stdout=subprocess.DEVNULL)
@@ -120,6 +123,10 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
                                 env=env, stdout=rec_log, stderr=subprocess.STDOUT,
                                 start_new_session=True)
     job = _beside_job(work, env) if beside else None
+    if job is not None:
+        time.sleep(5.0)
+        if job.poll() is not None:
+            raise RuntimeError("the training job beside the recorder did not start")
     gen = None
     try:
         started = _call(node, executor, StartEpisode, "/recorder/start_episode",
