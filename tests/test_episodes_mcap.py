@@ -152,7 +152,8 @@ def _offer_step(s: RecordingSession, stamp: int) -> bool:
 
 
 def test_session_stop_time_losses_and_queue_limit_spare_control(tmp_path: Path) -> None:
-    s = _session(tmp_path, max_queue_mb=0.0)  # no room at all for bulk topics
+    s = _session(tmp_path, max_queue_mb=0.0, start_ns=100)  # no room for bulk topics
+    assert not _offer_step(s, 99)  # received before the start: not part of the episode
     for k in range(10):
         assert _offer_step(s, 100 + k)
     assert not s.offer(IMAGE, IMAGE_TYPE, _image_cdr(0), 105)  # bulk dropped, counted

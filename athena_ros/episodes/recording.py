@@ -141,6 +141,7 @@ class RecordingSession:
     control: frozenset[str] = frozenset()
     max_queue_mb: float = 512.0
     flush_s: float = 0.2
+    start_ns: int = 0  # messages received before this are not part of the episode
     stats: RecordingStats = field(default_factory=RecordingStats)
 
     def __post_init__(self) -> None:
@@ -181,8 +182,9 @@ class RecordingSession:
         sequence: int = 0,
     ) -> bool:
         """Queue one serialized message received at ``stamp_ns``; False if it is not recorded
-        (after the stop time: not counted; queue full or writing failed: counted dropped)."""
-        if self.cutoff_ns is not None and stamp_ns > self.cutoff_ns:
+        (before the start or after the stop time: not counted; queue full or writing failed:
+        counted dropped)."""
+        if stamp_ns < self.start_ns or (self.cutoff_ns is not None and stamp_ns > self.cutoff_ns):
             return False
         self.stats.offered += 1
         st = self.stats.topic(topic)

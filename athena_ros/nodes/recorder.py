@@ -10,9 +10,11 @@ core :class:`RecordingSession` writes on a third thread. Every message is
 stamped with its middleware reception time, and gaps in each publisher's sequence numbers
 are counted as lost (on /diagnostics and in the bag's ``athena.lost.<topic>``).
 
-``stop_episode`` ends the episode at the time of the request: messages received before it
-belong to it, later ones do not; the call waits (at most ``stop_timeout_s``) until every topic
-has delivered a message from after that time or been quiet ``stop_settle_s``. A write error
+An episode spans the times of the start and stop requests: messages received (middleware
+reception time) between them belong to it, others do not, however late the recorder takes
+them. ``stop_episode`` waits (at most ``stop_timeout_s``) until every topic has delivered a
+message from after its time or been quiet ``stop_settle_s``; a topic still behind then has
+its cut-off tail estimated and recorded (``athena.tail_cut.<topic>``). A write error
 (full disk) ends the episode, keeping what was written; start refuses below ``min_free_mb``.
 On start-up (and before each start) episodes left by a crash are recovered.
 """
@@ -156,6 +158,7 @@ class Recorder(Node):
 
     # ---- services --------------------------------------------------------------------
     def _start(self, request: StartEpisode.Request, response: StartEpisode.Response):
+        start_ns = self.get_clock().now().nanoseconds
         try:
             task = validate_name(request.task, "task")
             if request.kind not in F.KINDS:
@@ -167,7 +170,7 @@ class Recorder(Node):
             session = RecordingSession(
                 Path(self.bag_root), self.dataset, new_episode_id(request.kind, task),
                 request.kind, task, qos=self.qos, control=self.control,
-                max_queue_mb=self.max_queue_mb, flush_s=self.flush_s,
+                max_queue_mb=self.max_queue_mb, flush_s=self.flush_s, start_ns=start_ns,
             )
             session.start()
             with self._lock:
