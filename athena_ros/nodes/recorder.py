@@ -91,6 +91,8 @@ class Recorder(Node):
         self.sequences = SequenceTracker()
         self._last_rx: dict[str, float] = {}  # monotonic time of the last message per topic
         self._last_stamp: dict[str, int] = {}  # reception stamp of the last message per topic
+        self._lag_s = 0.0
+        self._last_any_rx = 0.0
         self.lost_outside = 0  # lost while no episode was recording
         self.last_episode: dict[str, object] = {}
         self.qos = dict(zip(topics, qos, strict=True))
@@ -147,6 +149,8 @@ class Recorder(Node):
         gap = self.sequences.observe(topic, int(info.get("publication_sequence_number", 0)))
         self._last_rx[topic] = time.monotonic()
         self._last_stamp[topic] = stamp
+        self._lag_s = (time.time_ns() - stamp) / 1e9  # how far behind the middleware we are
+        self._last_any_rx = self._last_rx[topic]
         session = self.session
         if session is None:
             self.lost_outside += gap
@@ -204,13 +208,16 @@ class Recorder(Node):
 
     def _await_tail(self, cutoff_ns: int) -> tuple[float, list[str]]:
         """Wait until every topic delivered a message received after ``cutoff_ns`` or was
-        quiet ``settle_s`` (at most ``stop_timeout_s``); returns the seconds waited and the
-        topics still behind."""
+        quiet ``settle_s`` while the recorder was keeping up with the middleware (at most
+        ``stop_timeout_s``); returns the seconds waited and the topics still behind."""
         begin = time.monotonic()
         while True:
             now = time.monotonic()
+            # The last message taken was fresh, or nothing at all came for a second (the backlog
+            # is drained): silence on a topic then means the topic is quiet, not that we lag.
+            caught_up = self._lag_s < self.settle_s or now - self._last_any_rx >= 1.0
             behind = [t for t in self.qos if self._last_stamp.get(t, 0) <= cutoff_ns
-                      and now - self._last_rx.get(t, -1e9) < self.settle_s]
+                      and (now - self._last_rx.get(t, -1e9) < self.settle_s or not caught_up)]
             if not behind or now - begin >= self.stop_timeout_s:
                 return now - begin, behind
             time.sleep(0.01)
