@@ -14,7 +14,9 @@ An episode spans the times of the start and stop requests: messages received (mi
 reception time) between them belong to it, others do not, however late the recorder takes
 them. ``stop_episode`` waits (at most ``stop_timeout_s``) until every topic has delivered a
 message from after its time or been quiet ``stop_settle_s``; a topic still behind then has
-its cut-off tail estimated and recorded (``athena.tail_cut.<topic>``). A write error
+its cut-off tail estimated and recorded (``athena.tail_cut.<topic>``); messages of the
+episode's span taken only after it was saved are added to its ``athena.lost.<topic>``. A
+write error
 (full disk) ends the episode, keeping what was written; start refuses below ``min_free_mb``.
 On start-up (and before each start) episodes left by a crash are recovered.
 """
@@ -38,7 +40,14 @@ from rclpy.node import Node
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
-from athena_ros.episodes.recording import RecordingSession, SequenceTracker, recover_interrupted
+from athena_ros.episodes.labels import update_custom_data
+from athena_ros.episodes.recording import (
+    KEY_TAIL_CUT_PREFIX,
+    RecordingSession,
+    SequenceTracker,
+    lost_key,
+    recover_interrupted,
+)
 from athena_ros.nodes.common import (
     Diagnostics,
     events_qos,
@@ -95,6 +104,12 @@ class Recorder(Node):
         self._last_any_rx = 0.0
         self.lost_outside = 0  # lost while no episode was recording
         self.last_episode: dict[str, object] = {}
+        # The episode saved last (id, path, start, stop stamp) and the messages of its time
+        # span that the recorder only took after saving it (it was behind): added to the
+        # bag's athena.lost.<topic> by the timer.
+        self._closed: tuple[str, Path, int, int] | None = None
+        self._late: dict[str, int] = {}
+        self._late_lock = threading.Lock()
         self.qos = dict(zip(topics, qos, strict=True))
         self.topics_node = Node("recorder_topics", context=self.context)
         # Control topics first: the executor serves ready subscriptions in creation order.
@@ -154,6 +169,10 @@ class Recorder(Node):
         session = self.session
         if session is None:
             self.lost_outside += gap
+            closed = self._closed
+            if closed is not None and closed[2] <= stamp <= closed[3]:
+                with self._late_lock:  # belonged to that episode
+                    self._late[topic] = self._late.get(topic, 0) + 1
             return
         if gap:
             session.lose(topic, gap)
@@ -257,6 +276,9 @@ class Recorder(Node):
                 response.success, response.message = False, str(exc)
             return response
         self._remember(session, "saved incomplete" if session.failed else "saved")
+        self._late = {}
+        self._closed = (session.episode_id, Path(path), session.start_ns,
+                        session.cutoff_ns if session.cutoff_ns is not None else 2**63 - 1)
         self._announce(session, EpisodeEvent.EVENT_SAVED, str(path))
         s = session.stats
         lost = {t: v.missing for t, v in sorted(s.topics.items()) if v.missing}
@@ -292,7 +314,35 @@ class Recorder(Node):
         self.events.publish(msg)
 
     # ---- diagnostics -----------------------------------------------------------------
+    def _account_late(self) -> None:
+        """Messages of the last episode's span taken after it was saved count as lost in it."""
+        with self._late_lock:
+            late, self._late = self._late, {}
+        if not late or self._closed is None:
+            return
+        episode_id, path, _, _ = self._closed
+
+        def add(custom: dict[str, str]) -> dict[str, str]:
+            for topic, n in late.items():
+                if KEY_TAIL_CUT_PREFIX + topic not in custom:  # an estimate covers these already
+                    custom[lost_key(topic)] = str(int(custom.get(lost_key(topic), "0")) + n)
+            return custom
+
+        try:
+            update_custom_data(path, add)
+        except (OSError, EpisodeError, ValueError) as exc:
+            self.get_logger().error(f"cannot update the losses of {episode_id}: {exc}")
+            return
+        self.get_logger().warning(
+            f"episode {episode_id}: {late} message(s) from before its stop arrived after it was "
+            "saved (the recorder was behind); counted as lost in its bag"
+        )
+        for topic, n in late.items():
+            key = f"last_lost {topic}"
+            self.last_episode[key] = int(self.last_episode.get(key, 0)) + n
+
     def _tick(self) -> None:
+        self._account_late()
         session = self.session
         if session is not None and session.failed and self._take(session):
             self.get_logger().error(f"write error, ending {session.episode_id}: {session.failed}")
