@@ -8,6 +8,8 @@ curator:
     method: athena                       # athena | global | random | oracle | tss | distillation
     ratio: 0.25                          # fraction of demos removed
     min_rollouts: 2                      # refuse influence curation with fewer labeled rollouts
+    mapping: ""                          # other tools' bags: mapping name or YAML; "": ours
+    task: ""                             # task of bags that name none in their custom_data
     influence_config: config/influence.yaml
     launcher: none                       # none | torchrun: influence stages as nproc ranks
     nproc: 2                             # ranks with launcher torchrun

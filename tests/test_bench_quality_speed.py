@@ -9,12 +9,15 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
+import scipy.stats
 
-from athena_ros.bench import quality
+from athena_ros.bench import quality, quality_stats
 from athena_ros.cli import main
 from athena_ros.curation.job import CurationOutcome, curate
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.policy.evaluate import wilson_interval
 
 
 def first_config(tmp_path: Path) -> InfluenceConfig:
@@ -26,6 +29,141 @@ def first_config(tmp_path: Path) -> InfluenceConfig:
 
 def _rate(x: float) -> bool:
     return 0.0 <= x <= 1.0
+
+
+HARMFUL = {"jitter", "sloppy"}  # the defects the benchmark calls harmful (its docstring)
+
+
+def expected_targets(methods: dict, full: dict | None, study: dict,
+                     rollouts: list[dict]) -> dict[str, bool]:
+    """Issue 12's verdicts, recomputed from the cells (target text prefix -> met)."""
+    def cell(m: str) -> dict | None:
+        return methods.get(m, {}).get("0.5", {}).get("success")
+
+    out = {}
+    if rollouts:
+        out["full-data policy success"] = all(0.3 <= r["mean_success"] <= 0.7 for r in rollouts)
+    a5, r5 = cell("athena"), cell("random")
+    if a5 and full:
+        out["ATHENA at rho=0.5 >= full"] = a5["mean"] >= full["mean"] + 0.05
+    if a5 and r5:
+        diffs = [a5["by_seed"][s] - r5["by_seed"][s] for s in sorted(a5["by_seed"])
+                 if s in r5["by_seed"]]
+        low = None
+        if len(diffs) >= 2:
+            half = scipy.stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1)
+            low = np.mean(diffs) - half / np.sqrt(len(diffs))
+        out["ATHENA at rho=0.5 >= Random"] = (a5["mean"] >= r5["mean"] + 0.05
+                                              and low is not None and low > 0)
+    others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation")
+              if cell(m)]
+    if a5 and others:
+        out["ATHENA >= "] = all(a5["mean"] >= cell(m)["mean"] for m in others)
+    auc = study.get("methods", {}).get("athena", {}).get("auc_strata")
+    if auc is not None:
+        out["harmful-demo ROC-AUC"] = auc >= 0.75
+    if methods.get("athena", {}).get("0.5"):
+        out["MII keeps every task"] = methods["athena"]["0.5"]["min_kept_fraction"] >= 0.3
+    return out
+
+
+PREFIXES = ("full-data policy success", "ATHENA at rho=0.5 >= full",
+            "ATHENA at rho=0.5 >= Random", "ATHENA >= ", "harmful-demo ROC-AUC",
+            "MII keeps every task")
+
+
+def verdicts(targets: list[dict]) -> dict[str, bool]:
+    found = {prefix: t["met"] for t in targets for prefix in PREFIXES
+             if t["target"].startswith(prefix)}
+    assert len(found) == len(targets), [t["target"] for t in targets]
+    return found
+
+
+def check_against_the_runs(q: dict, work: Path) -> None:
+    """Precision, recall, success cells and target verdicts recomputed from what the run
+    stored: each seed's curation outcomes, ground truth and evaluations."""
+    s = q["settings"]
+    for method, cells in q["methods"].items():
+        for rho_key, cell in cells.items():
+            rows = []
+            for seed in s["seeds"]:
+                seed_dir = work / f"seed{seed}"
+                truth = json.loads((seed_dir / "truth.json").read_text())
+                outcome = json.loads((seed_dir / "curation" / f"{method}_{rho_key}.json")
+                                     .read_text())
+                removed = {d["episode_id"] for d in outcome["demos"] if not d["kept"]}
+                harmful = {e for e, d in truth.items() if d in HARMFUL}
+                hit = len(removed & harmful)
+                rows.append((hit / len(removed) if removed else 0.0,
+                             hit / len(harmful) if harmful else 0.0))
+                (run,) = [r for r in q["runs"] if r["seed"] == seed and r["method"] == method
+                          and f"{r['rho']:g}" == rho_key]
+                assert (run["removed"], run["harmful"], run["removed_harmful"]) == (
+                    len(removed), len(harmful), hit)
+                assert (run["precision"], run["recall"]) == pytest.approx(rows[-1])
+                ev = json.loads((seed_dir / "eval" / f"{method}_{rho_key}.json").read_text())
+                assert run["mean_success"] == ev["mean_success"]
+            assert cell["precision"] == pytest.approx(sum(r[0] for r in rows) / len(rows))
+            assert cell["recall"] == pytest.approx(sum(r[1] for r in rows) / len(rows))
+            evals = [json.loads((work / f"seed{seed}" / "eval" / f"{method}_{rho_key}.json")
+                                .read_text()) for seed in s["seeds"]]
+            k = sum(e["tasks"][t]["successes"] for e in evals for t in s["tasks"])
+            n = sum(e["tasks"][t]["episodes"] for e in evals for t in s["tasks"])
+            assert (cell["success"]["successes"], cell["success"]["trials"]) == (k, n)
+            assert cell["success"]["wilson95"] == pytest.approx(list(wilson_interval(k, n)))
+            assert cell["success"]["mean"] == pytest.approx(
+                sum(e["mean_success"] for e in evals) / len(evals))
+    rollouts = [json.loads((work / f"seed{seed}" / "rollouts.json").read_text())
+                for seed in s["seeds"]]
+    assert [r["mean_success"] for r in q["runs"] if r["method"] == "rollouts"] == [
+        r["mean_success"] for r in rollouts]
+    assert verdicts(q["targets"]) == expected_targets(q["methods"], q["full"], q["signal"],
+                                                      rollouts)
+
+
+def _cell(by_seed: list[float], min_kept: float = 0.5) -> dict:
+    return {"success": {"mean": float(np.mean(by_seed)),
+                        "by_seed": {str(s): v for s, v in enumerate(by_seed)}},
+            "min_kept_fraction": min_kept}
+
+
+def _scenario(athena: list[float], random: list[float], oracle: float, rollouts: list[float],
+              auc: float, min_kept: float) -> tuple:
+    methods = {"athena": {"0.5": _cell(athena, min_kept)}, "random": {"0.5": _cell(random)},
+               "oracle": {"0.5": _cell([oracle] * 3)}, "global": {"0.5": _cell([0.1] * 3)}}
+    study = {"methods": {"athena": {"auc_strata": auc, "auc_resid": auc, "auc": auc}}}
+    runs = [{"seed": s, "mean_success": x} for s, x in enumerate(rollouts)]
+    return methods, {"mean": 0.3}, study, runs
+
+
+def test_target_verdicts_by_hand() -> None:
+    """Each verdict of the quality targets on cells that decide it by a clear margin, both
+    ways (a tie with a baseline counts as >=; the Random target also needs its paired
+    interval above 0)."""
+    met = _scenario([0.5, 0.5, 0.5], [0.3, 0.31, 0.29], 0.5, [0.4, 0.6], 0.8, 0.3)
+    got = verdicts(quality_stats.targets(*met))
+    assert got == dict.fromkeys(PREFIXES, True)
+    missed = _scenario([0.34, 0.34, 0.34], [0.3, 0.3, 0.3], 0.36, [0.2, 0.6], 0.74, 0.29)
+    got = verdicts(quality_stats.targets(*missed))
+    assert got == dict.fromkeys(PREFIXES, False)
+    noisy = _scenario([0.6, 0.4, 0.5], [0.3, 0.5, 0.2], 0.5, [0.4, 0.6], 0.8, 0.3)
+    assert np.mean([0.6, 0.4, 0.5]) >= np.mean([0.3, 0.5, 0.2]) + 0.05  # mean alone would pass
+    assert not verdicts(quality_stats.targets(*noisy))["ATHENA at rho=0.5 >= Random"]
+    for scenario in (met, missed, noisy):
+        assert verdicts(quality_stats.targets(*scenario)) == expected_targets(*scenario)
+
+
+def test_removal_stats_by_hand() -> None:
+    truth = {"a": "clean", "b": "jitter", "c": "sloppy", "d": "hesitation", "e": "jitter"}
+    outcome = {"demos": [{"episode_id": e, "kept": e in ("a", "c", "d")} for e in truth]}
+    stats = quality.removal_stats(outcome, truth)  # removed b, e: both harmful, 2 of 3
+    assert (stats["removed"], stats["harmful"], stats["removed_harmful"]) == (2, 3, 2)
+    assert stats["precision"] == 1.0 and stats["recall"] == pytest.approx(2 / 3)
+    assert stats["removed_fraction_by_defect"] == {"clean": 0.0, "jitter": 1.0,
+                                                    "hesitation": 0.0, "sloppy": 0.0}
+    outcome = {"demos": [{"episode_id": e, "kept": e != "a"} for e in truth]}
+    stats = quality.removal_stats(outcome, truth)
+    assert (stats["precision"], stats["recall"]) == (0.0, 0.0)
 
 
 @pytest.mark.slow
@@ -69,6 +207,7 @@ def test_tiny_quality_and_speed_benchmarks(tmp_path):
         assert _rate(r["mean_success"])
     assert sum(q["defect_counts"]["0"].values()) == n_demos
     assert all(isinstance(t["met"], bool) for t in q["targets"])
+    check_against_the_runs(q, tmp_path / "q")
     assert q["plots"] and all(Path(p).stat().st_size > 0 for p in q["plots"])
 
     # Other ratios reuse one curation's scores: the same kept set as curate() at that ratio.

@@ -30,6 +30,7 @@ from athena_ros.curation.job import (
 )
 from athena_ros.curation.launch import curate_args, curate_torchrun
 from athena_ros.episodes.ids import InvalidNameError, validate_name
+from athena_ros.episodes.mapping import load_mapping
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.influence.plugins import PluginError, resolve_factory
 from athena_ros.nodes.common import LATCHED, Diagnostics, bound_work, run
@@ -59,6 +60,11 @@ class Curator(Node):
         self.method = self.declare_parameter("method", "athena").value
         self.ratio = float(self.declare_parameter("ratio", 0.25).value)
         self.min_rollouts = int(self.declare_parameter("min_rollouts", 2).value)
+        # bags of other recording tools: a topic mapping, by name or YAML file ("" our own
+        # topics), and the
+        # task of bags that name none ("" none)
+        mapping = self.declare_parameter("mapping", "").value
+        self.task = self.declare_parameter("task", "").value or None
         influence_config = self.declare_parameter("influence_config", "").value
         self.adapter = self.declare_parameter("adapter", "").value or None
         if self.adapter:  # a plug-in that cannot be found stops the node here, not at curation
@@ -85,6 +91,12 @@ class Curator(Node):
                                     f"'torchrun' and nproc >= 1, got {self.launcher!r}, "
                                     f"{self.nproc}")
             raise SystemExit(2)
+        self.mapping_arg = mapping
+        try:
+            self.mapping = load_mapping(mapping)
+        except ValueError as exc:  # a mapping that cannot be found stops the node here
+            self.get_logger().fatal(f"parameter mapping: {exc}")
+            raise SystemExit(2) from None
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(CurationResult, topic, LATCHED)
         self.create_service(Curate, "~/curate", self._on_curate)
@@ -93,7 +105,8 @@ class Curator(Node):
         self.diagnostics.values = {"state": "idle"}
         self.get_logger().info(
             f"curator ready: dataset {self.bag_root / self.dataset}, checkpoint "
-            f"{self.checkpoint}, method {self.method}, ratio {self.ratio}"
+            f"{self.checkpoint}, method {self.method}, ratio {self.ratio}, mapping "
+            f"{self.mapping.name}" + (f", task {self.task}" if self.task else "")
             + (f", adapter {self.adapter}" if self.adapter else "")
         )
         if self.curate_on_start:
@@ -140,12 +153,12 @@ class Curator(Node):
             if self.launcher == "torchrun" and method in INFLUENCE_METHODS:
                 outcome = curate_torchrun(self.nproc, curate_args(
                     self.bag_root / dataset, method, ratio, self.checkpoint,
-                    self.influence_config, self.min_rollouts,
+                    self.influence_config, self.min_rollouts, self.mapping_arg, self.task,
                     device=self.config.runtime.device, adapter=self.adapter))
             else:
                 outcome = curate(
                     self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
-                    self.min_rollouts, adapter=self.adapter,
+                    self.min_rollouts, self.mapping, self.task, adapter=self.adapter,
                 )
             report = write_report(outcome, self.bag_root / f"{dataset}_report")
         except (CurationError, ValueError, OSError, RuntimeError) as exc:
