@@ -9,7 +9,9 @@ from pathlib import Path
 
 import pytest
 
-pytest.importorskip("rclpy", reason="ROS 2 wheels are installed by `make setup`")
+from tests.ros_required import require
+
+require("rclpy")
 
 from athena_ros.nodes.common import DDS_PROFILE_ENV, default_threads, use_dds_profile  # noqa: E402
 from tests.nodes_harness import NodeProcess  # noqa: E402

@@ -75,7 +75,6 @@ class Curator(Node):
                 raise SystemExit(2) from None
         self.curate_on_start = bool(self.declare_parameter("curate_on_start", True).value)
         topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
-        self.threads, self.nice = bound_work(self)
         self.launcher = self.declare_parameter("launcher", "none").value
         self.nproc = int(self.declare_parameter("nproc", 2).value)
         device = self.declare_parameter("device", "").value
@@ -103,6 +102,8 @@ class Curator(Node):
         self._worker: threading.Thread | None = None
         self._lock = threading.Lock()
         self.diagnostics.values = {"state": "idle"}
+        # After the service exists (importing torch takes a while): threads, nice.
+        self.threads, self.nice = bound_work(self)
         self.get_logger().info(
             f"curator ready: dataset {self.bag_root / self.dataset}, checkpoint "
             f"{self.checkpoint}, method {self.method}, ratio {self.ratio}, mapping "

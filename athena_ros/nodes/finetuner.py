@@ -44,7 +44,6 @@ class Finetuner(Node):
         self.steps = int(self.declare_parameter("steps", 6000).value)
         self.batch_size = int(self.declare_parameter("batch_size", 256).value)
         self.seed = int(self.declare_parameter("seed", 0).value)
-        self.threads, self.nice = bound_work(self)
         mapping = self.declare_parameter("mapping", "").value  # "": our own topics
         self.task = self.declare_parameter("task", "").value or None
         self.obs = self.declare_parameter("obs", "").value  # "": base_checkpoint's, else state
@@ -67,6 +66,7 @@ class Finetuner(Node):
         self._worker: threading.Thread | None = None
         self._pending: CurationResult | None = None
         self._lock = threading.Lock()
+        self.threads, self.nice = bound_work(self)  # threads, nice (imports torch)
         self.get_logger().info(f"fine-tuning on {result_topic} ({self.init}, {self.steps} steps)")
 
     def _on_result(self, msg: CurationResult) -> None:
