@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Any
@@ -50,23 +51,27 @@ def observable(episodes: list[Episode], skipped: list[str]) -> list[Episode]:
 
 def usable(policy: Any, checkpoint: Path, episodes: list[Episode], skipped: list[str]
            ) -> list[Episode]:
-    """The episodes our policy can score (its tasks, its observation spec); the others are
-    added to ``skipped``. When no episode has a task of the checkpoint, the checkpoint is the
-    wrong one and the job is refused."""
+    """The episodes our policy can score; one that lacks what the policy observes is added to
+    ``skipped``. A task the checkpoint was not trained on, or an observation no episode has,
+    means the wrong checkpoint: the job is refused."""
+    from athena_ros.episodes.observation import spec_mismatch
+
     known = set(policy.config.tasks)
     unknown = sorted({e.task for e in episodes} - known)
-    if unknown and not any(e.task in known for e in episodes):
+    if unknown:
         raise CurationError(
             f"checkpoint {checkpoint} was trained on tasks {sorted(known)}, the bags have "
             f"{unknown}; train a checkpoint on this dataset (`athena-ros train --bags ...`)"
         )
+    spec = policy.config.observation
+    if episodes and spec.object_pose and all(e.object_pose is None for e in episodes):
+        found = dataclasses.replace(spec, object_pose=False)
+        raise CurationError(spec_mismatch(spec, found, f"checkpoint {checkpoint}") +
+                            f" ({episodes[0].path} has no object pose)")
     out = []
     for e in episodes:
         try:
-            if e.task not in known:
-                raise ValueError(f"task {e.task!r} is not one of the checkpoint's "
-                                 f"{sorted(known)}")
-            e.state(policy.config.observation)  # what the policy observes is there
+            e.state(spec)  # what the policy observes is there
         except (EpisodeError, ValueError) as exc:
             skip(e, exc, skipped)
             continue
