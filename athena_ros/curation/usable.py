@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -52,12 +53,15 @@ def observable(episodes: list[Episode], skipped: list[str]) -> list[Episode]:
 def usable(policy: Any, checkpoint: Path, episodes: list[Episode], skipped: list[str]
            ) -> list[Episode]:
     """The episodes our policy can score; one that lacks what the policy observes is added to
-    ``skipped``. A task the checkpoint was not trained on, or an observation no episode has,
-    means the wrong checkpoint: the job is refused."""
+    ``skipped``. A task of several episodes the checkpoint was not trained on, or an
+    observation no episode has, means the wrong checkpoint: the job is refused."""
     from athena_ros.episodes.observation import spec_mismatch
 
     known = set(policy.config.tasks)
-    unknown = sorted({e.task for e in episodes} - known)
+    counts = Counter(e.task for e in episodes)
+    # A task of several episodes the checkpoint does not know: the wrong checkpoint. A lone
+    # episode of an unknown task looks like a bad bag (a typo): it is skipped below.
+    unknown = sorted(t for t in counts if t not in known and counts[t] > 1)
     if unknown:
         raise CurationError(
             f"checkpoint {checkpoint} was trained on tasks {sorted(known)}, the bags have "
@@ -71,6 +75,9 @@ def usable(policy: Any, checkpoint: Path, episodes: list[Episode], skipped: list
     out = []
     for e in episodes:
         try:
+            if e.task not in known:
+                raise ValueError(f"the only episode of task {e.task!r}, which checkpoint "
+                                 f"{checkpoint} was not trained on ({sorted(known)})")
             e.state(spec)  # what the policy observes is there
         except (EpisodeError, ValueError) as exc:
             skip(e, exc, skipped)
