@@ -73,8 +73,13 @@ def record(node, executor, procs, state, task: str, kind: str, seed: int) -> tup
                    StartEpisode.Request(task=task, kind=kind))
     assert started.success, started.message
     state["status"] = None
-    wait_for(executor, lambda: all(node.count_publishers(topic) > 0 for topic in PUBLISHED),
-             "the sim's publishers")
+    # The sim's publishers and the recorder's subscriptions discovered (under load the first
+    # teleop could otherwise run before the recorder's /action subscription is matched):
+    # /action has the sim, the recorder and this client as subscribers, joint states two.
+    wait_for(executor, lambda: all(node.count_publishers(topic) > 0 for topic in PUBLISHED)
+             and node.count_subscribers("/action") >= 3
+             and all(node.count_subscribers(topic) >= 2 for topic in PUBLISHED[1:]),
+             "the sim's publishers and the recorder's subscriptions")
     for messages in state["published"].values():  # from here on: what this episode publishes
         messages.clear()
     reset = call(node, executor, ResetSim, "/sim_robot/reset",
