@@ -8,7 +8,6 @@ from pathlib import Path
 
 import pytest
 
-from athena_ros.bench import ablate
 from athena_ros.cli import main
 from athena_ros.episodes import load_episodes
 
@@ -53,8 +52,9 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
     before = sorted(p.name for p in bags.iterdir())
     path = tmp_path / "truth.json"
     path.write_text(json.dumps(truth))
-    assert main([*_args(bags, path, tmp_path), "--signal-only", "--ablations", "--methods",
-                 "athena", "demo_score", "oracle"]) == 0
+    assert main([*_args(bags, path, tmp_path), "--signal-only", "--ablations", "as_given",
+                 "balanced", "rollout_loss", "half_rollouts", "--methods", "athena",
+                 "demo_score", "oracle"]) == 0
     q = json.loads((tmp_path / "q.json").read_text())
     assert q["settings"]["tasks"] == sorted(TASKS) and q["failed_jobs"] == 0
     assert json.loads((tmp_path / "work" / "seed0" / "truth.json").read_text()) == truth
@@ -62,10 +62,13 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
     for cell in q["signal"]["methods"].values():
         assert all(0.0 <= cell[k] <= 1.0 for k in ("auc", "precision_0.5") if cell.get(k)
                    is not None)
-    assert sorted(q["ablations"]) == sorted(ablate.VARIANTS)
+    assert sorted(q["ablations"]) == ["as_given", "balanced", "half_rollouts", "rollout_loss"]
     for name, by_method in q["ablations"].items():
         row = by_method["athena"]["0"]
         assert row["rollouts"] == 4, name  # tiny: 2 per task, the floor of the half variant
         assert all(row[k] is None or 0.0 <= row[k] <= 1.0 for k in ("auc", "auc_resid"))
+    # the config as given reproduces the benchmark's own ATHENA ranking
+    assert (q["ablations"]["as_given"]["athena"]["0"]["auc"]
+            == q["signal"]["per_seed"]["0"]["athena"]["auc"])
     assert "eval" not in {p.name for p in (tmp_path / "work" / "seed0").iterdir()}
     assert sorted(p.name for p in bags.iterdir()) == before  # the user's dataset untouched

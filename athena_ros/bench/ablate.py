@@ -18,14 +18,14 @@ logger = logging.getLogger(__name__)
 
 #: name -> (section -> field overrides, fraction of each task's curation rollouts used)
 VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
-    "config as given": ({}, 1.0),
-    "returns: balanced": ({"mii": {"returns": "balanced"}}, 1.0),
-    "test quantity: rollout_loss": ({"featurize": {"test_quantity": "rollout_loss"}}, 1.0),
-    "balanced + rollout_loss": ({"mii": {"returns": "balanced"},
-                                 "featurize": {"test_quantity": "rollout_loss"}}, 1.0),
-    "RTA rank r = 32": ({"hessian": {"rank": 32}}, 1.0),
-    "damping scale x10": ({"hessian": {"damping_scale": 1.0}}, 1.0),
-    "half the rollouts per task": ({}, 0.5),
+    "as_given": ({}, 1.0),  # the config of --influence
+    "balanced": ({"mii": {"returns": "balanced"}}, 1.0),
+    "rollout_loss": ({"featurize": {"test_quantity": "rollout_loss"}}, 1.0),
+    "balanced_rollout_loss": ({"mii": {"returns": "balanced"},
+                               "featurize": {"test_quantity": "rollout_loss"}}, 1.0),
+    "rank32": ({"hessian": {"rank": 32}}, 1.0),  # RTA rank r = 32
+    "damping_x10": ({"hessian": {"damping_scale": 1.0}}, 1.0),
+    "half_rollouts": ({}, 0.5),  # half of each task's curation rollouts
 }
 
 
@@ -35,8 +35,9 @@ def _config(base: Any, overrides: dict[str, dict[str, Any]]) -> Any:
         for section, fields in overrides.items()})
 
 
-def run(work: Path, s: dict[str, Any], methods: tuple[str, ...] = ("athena",)) -> dict[str, Any]:
-    """Per variant and method: ranking quality averaged over the prepared seeds."""
+def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
+        methods: tuple[str, ...] = ("athena",)) -> dict[str, Any]:
+    """Per variant (``names``, default all) and method: ranking quality per prepared seed."""
     from athena_ros.curation.job import curate
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_ROLLOUT
@@ -53,7 +54,8 @@ def run(work: Path, s: dict[str, Any], methods: tuple[str, ...] = ("athena",)) -
             base, store=dataclasses.replace(base.store, root=str(seed_dir / "features")),
             curation=dataclasses.replace(base.curation, seed=seed))
         episodes, bad = load_episodes(seed_dir / "data")
-        for name, (overrides, fraction) in VARIANTS.items():
+        for name in names or list(VARIANTS):
+            overrides, fraction = VARIANTS[name]
             per_task = max(2, int(s["rollouts"] * fraction))  # rollout-<task>-<index>
             eps = [e for e in episodes if e.kind != KIND_ROLLOUT
                    or int(e.episode_id.rsplit("-", 1)[1]) < per_task]
@@ -81,9 +83,15 @@ def markdown(ablations: dict[str, Any]) -> str:
         vals = [r[key] for r in rows.values() if r.get(key) is not None]
         return f"{sum(vals) / len(vals):.2f}" if vals else "-"
 
-    rows = [[name, method, str(len(seeds)), mean(seeds, "auc"), mean(seeds, "auc_strata"),
-             mean(seeds, "auc_resid"), mean(seeds, "precision_0.5")]
+    def change(name: str) -> str:
+        overrides, fraction = VARIANTS.get(name, ({}, 1.0))
+        parts = [f"{sec}.{k} = {v}" for sec, fields in overrides.items() for k, v in fields.items()]
+        parts += [f"{fraction:g} of the rollouts"] if fraction != 1.0 else []
+        return "; ".join(parts) or "none"
+
+    rows = [[name, change(name), method, str(len(seeds)), mean(seeds, "auc"),
+             mean(seeds, "auc_strata"), mean(seeds, "auc_resid"), mean(seeds, "precision_0.5")]
             for name, methods in ablations.items() for method, seeds in methods.items()]
-    return markdown_table(["influence variant", "method", "seeds", "harmful ROC-AUC",
+    return markdown_table(["variant", "change", "method", "seeds", "harmful ROC-AUC",
                            "AUC within length strata", "AUC, length regressed out",
                            "precision @ rho=0.5"], rows)

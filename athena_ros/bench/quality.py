@@ -103,9 +103,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"demo of --dataset; known names: {', '.join(DEFECT_ORDER)}.")
     parser.add_argument("--signal-only", action="store_true",
                         help="Stop after the signal study: no retraining (as --quick).")
-    parser.add_argument("--ablations", action="store_true",
-                        help="Also score ATHENA under each influence option (bench.ablate) on "
-                             "the prepared seeds: the signal study's ablation table.")
+    parser.add_argument("--ablations", nargs="*", default=None, choices=list(ablate.VARIANTS),
+                        help="Also score ATHENA under these influence options (bench.ablate; "
+                             "none named: all) on the prepared seeds: the signal study's "
+                             "ablation table.")
     parser.add_argument("--influence", default="config/influence.yaml",
                         help="Influence engine config (projection, draws, RTA, MII, options).")
     parser.add_argument("--jobs", type=int, default=2,
@@ -205,8 +206,10 @@ def run(args: argparse.Namespace) -> int:
                "wall_seconds": time.monotonic() - t0, "failed_jobs": failures,
                **aggregate(work, s)}
     abl_path = work / "ablations.json"
-    if args.ablations and not args.report_only:
-        abl_path.write_text(json.dumps(ablate.run(work, s), indent=1) + "\n")
+    if args.ablations is not None and not args.report_only:
+        old = json.loads(abl_path.read_text()) if abl_path.exists() else {}
+        new = ablate.run(work, s, args.ablations or None)
+        abl_path.write_text(json.dumps({**old, **new}, indent=1) + "\n")
     if abl_path.exists():
         payload["ablations"] = json.loads(abl_path.read_text())
     payload["plots"] = plots(payload, Path(args.out).with_suffix(""))
