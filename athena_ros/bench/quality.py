@@ -47,7 +47,8 @@ _ALL = ["lift_right", "lift_left", "transfer_cube", "place_on_target"]
 
 #: Mode -> settings; the CLI flags override the mode's values.
 MODES: dict[str, dict[str, Any]] = {
-    # full: evaluation seeds 0-4, every method retrained at rho = 0.25 and 0.5
+    # full: evaluation seeds 0-4, every method retrained at rho = 0.25 and 0.5: 85 policies,
+    # about 3 h on 2 idle cores at the earlier run's ~230 s per subset job (RESULTS.md)
     "full": {"tasks": _ALL, "demos": 50, "rollouts": 20, "eval_episodes": 50,
              "seeds": [0, 1, 2, 3, 4], "rhos": [0.25, 0.5], "preset": "small", "steps": 6000,
              "batch_size": 128, "state_noise": None, "ema": None, "retrain": True},
