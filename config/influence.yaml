@@ -12,8 +12,10 @@ featurize:
   batch_size: 64     # samples per backward pass (never crossing episodes)
   seed: 0            # per-sample noise from (seed, crc32(sample_id))
   dtype: float32     # storage dtype of features
-  test_quantity: square_flow  # rollout objective: square_flow (paper, App. A.1) or
-                              # rollout_loss (flow-matching loss of the executed chunks)
+  test_quantity: rollout_loss  # rollout objective: square_flow (the paper, App. A.1) or
+                               # rollout_loss (flow-matching loss of the executed chunks);
+                               # rollout_loss chosen on dev seed 100: harmful-demo AUC 0.73 vs
+                               # 0.65 (RESULTS.md, issue 12 study)
 store:
   root: build/influence/features
   block_rows: 8192   # rows of G per streamed block

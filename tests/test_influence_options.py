@@ -66,8 +66,9 @@ def test_return_weights_and_config_checks():
         MIIConfig(returns="weird")
     with pytest.raises(ValueError, match="test_quantity"):
         FeaturizeConfig(test_quantity="weird")
-    cfg = InfluenceConfig.from_yaml("config/influence.yaml")  # the documented defaults
-    assert cfg.mii.returns == "paper" and cfg.featurize.test_quantity == "square_flow"
+    assert FeaturizeConfig().test_quantity == "square_flow"  # the paper's form by default
+    cfg = InfluenceConfig.from_yaml("config/influence.yaml")  # chosen on a development seed
+    assert cfg.mii.returns == "paper" and cfg.featurize.test_quantity == "rollout_loss"
 
 
 def test_rollout_loss_scores_rollouts_by_their_own_chunks_loss(tmp_path):
