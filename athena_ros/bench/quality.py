@@ -21,6 +21,7 @@ interrupted run resumes where it stopped (``bench.quality_jobs``).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import os
@@ -140,6 +141,10 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
              dataset=getattr(args, "dataset", None), truth=getattr(args, "truth", None))
     if s["dataset"] or s["truth"]:
         s.update(external_dataset(s["dataset"], s["truth"]))
+    # the content, not only the path: an edited config must not reuse stale curations
+    if not Path(s["influence"]).is_file():
+        raise SystemExit(f"bench quality: influence config {s['influence']} not found")
+    s["influence_sha"] = hashlib.sha256(Path(s["influence"]).read_bytes()).hexdigest()[:16]
     return s
 
 
@@ -225,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
 
 #: Settings that shape the stored datasets, checkpoints and evaluations of a work directory.
 _STORED = ("tasks", "demos", "rollouts", "eval_episodes", "preset", "steps", "batch_size",
-           "state_noise", "ema", "mix", "influence", "dataset", "truth")
+           "state_noise", "ema", "mix", "influence", "influence_sha", "dataset", "truth")
 
 
 def check_work(work: Path, s: dict[str, Any]) -> None:
