@@ -28,8 +28,10 @@ from athena_ros.curation.select import select
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
+from athena_ros.episodes.observation import ObservationSpec, camera_name, spec_mismatch
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.distributed import LOCAL, Reducer
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +101,25 @@ def checkpoint_id(checkpoint: Path) -> str:
         ) from None
 
 
+def checkpoint_spec(checkpoint: Path, mapping: TopicMapping) -> ObservationSpec:
+    """The checkpoint's observation spec, refused (both specs printed) when ``mapping``
+    cannot provide it: a camera or the object pose it does not map."""
+    from athena_ros.policy.checkpoint import CheckpointError, read_spec
+
+    checkpoint_id(checkpoint)  # a missing checkpoint is named with the way to train one
+    try:
+        spec = read_spec(checkpoint)
+    except CheckpointError as exc:
+        raise CurationError(f"checkpoint {checkpoint}: {exc}") from None
+    cameras = tuple(c for c in spec.cameras if c in {camera_name(t) for t in mapping.cameras})
+    provided = dataclasses.replace(
+        spec, cameras=cameras, object_pose=spec.object_pose and bool(mapping.object_pose))
+    if not provided.same_inputs(spec):
+        raise CurationError(spec_mismatch(spec, provided, f"checkpoint {checkpoint}") +
+                            f" (mapping {mapping.name})")
+    return spec
+
+
 def check_request(method: str, ratio: float) -> None:
     """Reject an unknown method or a ratio outside [0, 1) with a clear message."""
     if method not in METHODS:
@@ -118,8 +139,13 @@ def curate(
     task: str | None = None,
     adapter: str | None = None,
     loaded: tuple[list[Episode], list[Any]] | None = None,
+    exclude_flagged: bool = False,
+    reducer: Reducer = LOCAL,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags``.
+
+    ``exclude_flagged`` leaves out demos the recorder flagged (lost ``/action`` messages, an
+    incomplete recording); they are listed in ``skipped``.
 
     ``checkpoint`` (a policy checkpoint directory) and at least ``min_rollouts`` labeled
     rollouts are needed by the influence methods only. Bags recorded by other tools are read
@@ -128,19 +154,27 @@ def curate(
     :mod:`athena_ros.influence.plugins`) that makes the influence adapter for ``checkpoint``;
     without it the checkpoint is our flow-matching policy. ``loaded``: the
     ``load_episodes(bags, ...)`` result when the caller already read it (several methods).
+    ``reducer``: the ranks of a torchrun job (``influence.distributed``); every rank returns
+    the outcome.
     """
     t0 = time.monotonic()
     check_request(method, ratio)
     bags = Path(bags)
     cfg = config or InfluenceConfig()
+    spec = None
+    if method in INFLUENCE_METHODS and checkpoint is not None and not adapter:
+        spec = checkpoint_spec(Path(checkpoint), mapping)  # ours; a plug-in reads its own
     try:
-        episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task)
+        episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task, spec=spec)
     except EpisodeError as exc:
         raise CurationError(str(exc)) from None
     skipped = [str(b.error) for b in bad]
     for reason in skipped:
         log.warning("skipping %s", reason)
     demos = [e for e in episodes if e.kind == F.KIND_DEMO]
+    if exclude_flagged:
+        skipped += [f"{d.path}: flagged ({d.flagged})" for d in demos if d.flagged]
+        demos = [d for d in demos if not d.flagged]
     if not demos:
         raise CurationError(
             f"{bags}: no readable demo episodes ({len(episodes)} episodes, {len(bad)} unreadable);"
@@ -168,7 +202,8 @@ def curate(
         if method == "demo_score":
             scores = _demo_score(demos, labeled, cfg)
         else:
-            scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg, adapter)
+            scores = _influence_scores(Path(checkpoint), demos, labeled, method, cfg, adapter,
+                                       reducer)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled = []
@@ -205,7 +240,7 @@ def curate(
 
 def _influence_scores(
     checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
-    cfg: InfluenceConfig, plugin: str | None = None,
+    cfg: InfluenceConfig, plugin: str | None = None, reducer: Reducer = LOCAL,
 ) -> np.ndarray:
     from athena_ros.influence.pipeline import compute_influence
 
@@ -224,6 +259,7 @@ def _influence_scores(
         {e.episode_id: 1 if e.success else -1 for e in rollouts},
         cfg,
         checkpoint=checkpoint_id(checkpoint),
+        reducer=reducer,
     )
     order = {eid: k for k, eid in enumerate(result.demo_ids)}
     return np.array([result.scores.score[order[d.episode_id]] for d in demos])
@@ -255,13 +291,12 @@ def _adapter(
             f"checkpoint {checkpoint} was trained on tasks {sorted(known)}, the bags have "
             f"{unknown}; train a checkpoint on this dataset (`athena-ros train --bags ...`)"
         )
-    for episode in demos[:1] + rollouts[:1]:
-        obs = episode.observations()
-        if obs.shape[1] != policy.config.obs_dim:
-            raise CurationError(
-                f"checkpoint {checkpoint} expects {policy.config.obs_dim}-D observations, "
-                f"{episode.path} has {obs.shape[1]}"
-            )
+    spec = policy.config.observation
+    for episode in demos + rollouts:
+        if spec.object_pose and episode.object_pose is None:
+            found = dataclasses.replace(spec, object_pose=False)
+            raise CurationError(spec_mismatch(spec, found, f"checkpoint {checkpoint}") +
+                                f" ({episode.path} has no object pose)")
     return FlowMatchingAdapter(policy)
 
 

@@ -19,6 +19,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--finetune-steps", type=int, default=3000,
                         help="steps of the curated policy, from scratch: the same budget")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
+                        help="realtime: the simulated robot free-runs at 50 Hz on the wall clock "
+                        "(latest action held) and policy_runner sends chunked actions per tick")
+    parser.add_argument("--obs", default="state",
+                        help="what the policy observes: state (joints + object pose), proprio, "
+                        "or images (joints + the simulator's three cameras, rendered by "
+                        "sim_robot, recorded, and read by a conv encoder)")
+    parser.add_argument("--image-size", default="24x32",
+                        help="HxW of the vision policy's images (with --obs images)")
     parser.add_argument("--fresh", action="store_true",
                         help="delete the dataset first (the demo always starts fresh)")
 
@@ -36,11 +45,18 @@ def run(args: argparse.Namespace) -> int:
     elif dataset.exists() and any(dataset.iterdir()):
         print(f"{dataset} already holds episodes; pass --fresh to start over")
         return 1
-    run_loop(LoopConfig(
+    cfg = LoopConfig(
         bag_root=args.bags, dataset=args.dataset, tasks=tuple(args.tasks),
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
         ratio=args.ratio, preset=args.preset, train_steps=args.train_steps,
-        finetune_steps=args.finetune_steps, seed=args.seed,
-        log_dir=Path("build/loop_logs"),
-    ))
+        finetune_steps=args.finetune_steps, seed=args.seed, clock=args.clock,
+        log_dir=Path("build/loop_logs"), obs=args.obs,
+        image_size=tuple(int(v) for v in args.image_size.lower().split("x")),
+    )
+    try:
+        run_loop(cfg)
+    except KeyboardInterrupt as exc:  # SIGINT, SIGTERM or SIGHUP: every node was stopped
+        print(f"athena-ros loop: interrupted ({exc or 'SIGINT'}); every node it started is "
+              "stopped; logs in build/loop_logs")
+        return 130
     return 0
