@@ -21,6 +21,7 @@ interrupted run resumes where it stopped (``bench.quality_jobs``).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import logging
 import os
@@ -47,7 +48,8 @@ _ALL = ["lift_right", "lift_left", "transfer_cube", "place_on_target"]
 
 #: Mode -> settings; the CLI flags override the mode's values.
 MODES: dict[str, dict[str, Any]] = {
-    # full: evaluation seeds 0-4, every method retrained at rho = 0.25 and 0.5
+    # full: evaluation seeds 0-4, every method retrained at rho = 0.25 and 0.5: 85 policies,
+    # about 3 h on 2 idle cores at the earlier run's ~230 s per subset job (RESULTS.md)
     "full": {"tasks": _ALL, "demos": 50, "rollouts": 20, "eval_episodes": 50,
              "seeds": [0, 1, 2, 3, 4], "rhos": [0.25, 0.5], "preset": "small", "steps": 6000,
              "batch_size": 128, "state_noise": None, "ema": None, "retrain": True},
@@ -103,9 +105,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"demo of --dataset; known names: {', '.join(DEFECT_ORDER)}.")
     parser.add_argument("--signal-only", action="store_true",
                         help="Stop after the signal study: no retraining (as --quick).")
-    parser.add_argument("--ablations", action="store_true",
-                        help="Also score ATHENA under each influence option (bench.ablate) on "
-                             "the prepared seeds: the signal study's ablation table.")
+    parser.add_argument("--ablations", nargs="*", default=None, choices=list(ablate.VARIANTS),
+                        help="Also score ATHENA under these influence options (bench.ablate; "
+                             "none named: all) on the prepared seeds: the signal study's "
+                             "ablation table.")
     parser.add_argument("--influence", default="config/influence.yaml",
                         help="Influence engine config (projection, draws, RTA, MII, options).")
     parser.add_argument("--jobs", type=int, default=2,
@@ -138,6 +141,10 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
              dataset=getattr(args, "dataset", None), truth=getattr(args, "truth", None))
     if s["dataset"] or s["truth"]:
         s.update(external_dataset(s["dataset"], s["truth"]))
+    # the content, not only the path: an edited config must not reuse stale curations
+    if not Path(s["influence"]).is_file():
+        raise SystemExit(f"bench quality: influence config {s['influence']} not found")
+    s["influence_sha"] = hashlib.sha256(Path(s["influence"]).read_bytes()).hexdigest()[:16]
     return s
 
 
@@ -205,8 +212,10 @@ def run(args: argparse.Namespace) -> int:
                "wall_seconds": time.monotonic() - t0, "failed_jobs": failures,
                **aggregate(work, s)}
     abl_path = work / "ablations.json"
-    if args.ablations and not args.report_only:
-        abl_path.write_text(json.dumps(ablate.run(work, s), indent=1) + "\n")
+    if args.ablations is not None and not args.report_only:
+        old = json.loads(abl_path.read_text()) if abl_path.exists() else {}
+        new = ablate.run(work, s, args.ablations or None)
+        abl_path.write_text(json.dumps({**old, **new}, indent=1) + "\n")
     if abl_path.exists():
         payload["ablations"] = json.loads(abl_path.read_text())
     payload["plots"] = plots(payload, Path(args.out).with_suffix(""))
@@ -221,7 +230,7 @@ def run(args: argparse.Namespace) -> int:
 
 #: Settings that shape the stored datasets, checkpoints and evaluations of a work directory.
 _STORED = ("tasks", "demos", "rollouts", "eval_episodes", "preset", "steps", "batch_size",
-           "state_noise", "ema", "mix", "influence", "dataset", "truth")
+           "state_noise", "ema", "mix", "influence", "influence_sha", "dataset", "truth")
 
 
 def check_work(work: Path, s: dict[str, Any]) -> None:
