@@ -239,7 +239,7 @@ def read_episode(
         images, gaps = sync.images, sync.gaps
         if any(gaps.values()) or sync.start or sync.stop < len(arrays.clock):
             log.warning("%s: kept samples %d..%d of %d where every camera has data; samples "
-                        "farther than %g ms from a frame: %s", path, sync.start, sync.stop,
+                        "whose frame is older than %g ms: %s", path, sync.start, sync.stop,
                         len(arrays.clock), spec.tolerance_ms, gaps)
     return Episode(
         path=path,
