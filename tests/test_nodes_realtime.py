@@ -16,10 +16,12 @@ import rclpy  # noqa: E402
 from athena_msgs.msg import EpisodeEvent  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rosbags.highlevel import AnyReader  # noqa: E402
 from std_srvs.srv import Trigger  # noqa: E402
 
 from athena_ros.episodes.reader import read_episode  # noqa: E402
 from athena_ros.episodes.recording import lost_key  # noqa: E402
+from athena_ros.episodes.writer import TYPESTORE  # noqa: E402
 from athena_ros.nodes.common import events_qos  # noqa: E402
 from tests.nodes_harness import NodeProcess, call, wait_for  # noqa: E402
 from tests.rosgraph import ros_context  # noqa: E402
@@ -79,8 +81,13 @@ def test_realtime_rollout_is_recorded_and_reports_missed_ticks(tmp_path: Path) -
         for p in procs:
             p.stop()
     saved = next(e for e in events if e.event == EpisodeEvent.EVENT_SAVED)
+    # Every action the policy sent is in the bag.
+    with AnyReader([Path(saved.path)], default_typestore=TYPESTORE) as bag:
+        assert sum(c.msgcount for c in bag.connections if c.topic == "/action") == STEPS
     ep = read_episode(saved.path)
-    assert ep.kind == "rollout" and ep.length == STEPS  # every action the policy sent
+    # The reader keeps the samples where every topic has data: an action after the robot's
+    # last state published before the stop is trimmed, nothing else.
+    assert ep.kind == "rollout" and STEPS - 1 <= ep.length <= STEPS
     assert ep.custom_data[lost_key("/action")] == "0"
     runner, sim = _values(diags, "policy_runner"), _values(diags, "sim_robot")
     assert int(runner["ticks"]) == STEPS and 0 <= int(runner["missed_ticks"]) <= STEPS

@@ -182,19 +182,24 @@ class Labeler(Node):
             state, reason = "gone", str(exc)
         if state == "wait":
             return
+        rejections = []
         for label in self.pending.of(episode_id):
             what = (f"pending {'success' if label.success else 'failure'} label for "
                     f"{episode_id!r} from {label.source!r}")
             if state == "gone":
-                self.diagnostics.reject(f"{what}: {reason}")
+                rejections.append(f"{what}: {reason}")
                 continue
             try:
                 verdict = self._write(path, episode_id, label.success, label.source,
                                       label.note, label.stamp_ns)
                 self.get_logger().info(f"{what}: {verdict.reason}")
             except (ValueError, EpisodeError) as exc:
-                self.diagnostics.reject(f"{what}: {exc}")
+                rejections.append(f"{what}: {exc}")
+        # Forget the labels before announcing their rejection: whoever sees the rejection on
+        # /diagnostics finds the pending file already updated.
         self.pending.remove(episode_id)
+        for message in rejections:
+            self.diagnostics.reject(message)
         self._update_diagnostics()
 
     def _check(self) -> None:

@@ -94,15 +94,15 @@
   description: "--method tss routed to Oracle's scores."
 
 - id: checkpoint-task-check-removed
-  file: athena_ros/curation/job.py
-  original: unknown = sorted({e.task for e in demos + rollouts} - known)
+  file: athena_ros/curation/usable.py
+  original: unknown = sorted(t for t in counts if t not in known and counts[t] > 1)
   replacement: unknown = []
   tests: [tests/test_curate_offline.py::test_curate_refuses_a_checkpoint_of_other_tasks_or_observations]
   description: A checkpoint of other tasks is not refused with its message.
 
 - id: checkpoint-obs-check-removed
-  file: athena_ros/curation/job.py
-  original: "if spec.object_pose and episode.object_pose is None:"
+  file: athena_ros/curation/usable.py
+  original: "if episodes and spec.object_pose and all(e.object_pose is None for e in episodes):"
   replacement: "if False:"
   tests: [tests/test_curate_offline.py::test_curate_refuses_a_checkpoint_of_other_tasks_or_observations]
   description: A checkpoint observing an object pose the bags lack is not refused with its message.
