@@ -88,3 +88,26 @@ def wait_for(executor: SingleThreadedExecutor, condition: Callable[[], bool], wh
             assert p.alive(), f"{p.name} died:\n{p.output()[-4000:]}"
     logs = "\n".join(f"--- {p.name}\n{p.output()[-3000:]}" for p in procs)
     raise AssertionError(f"timed out waiting for {what}\n{logs}")
+
+
+def first_curation_result(curator: NodeProcess, timeout: float = 300.0):
+    """The first latched ``CurationResult`` on /athena/retained_demos; stops ``curator``."""
+    import rclpy
+    from athena_msgs.msg import CurationResult
+
+    from athena_ros.nodes.common import LATCHED
+    from tests.rosgraph import ros_context
+
+    received: list[CurationResult] = []
+    try:
+        with ros_context() as context:
+            node = rclpy.create_node("listener", context=context)
+            node.create_subscription(CurationResult, "/athena/retained_demos", received.append,
+                                     LATCHED)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            wait_for(executor, lambda: bool(received), "CurationResult", timeout, [curator])
+            executor.shutdown()
+    finally:
+        curator.stop()
+    return received[0]

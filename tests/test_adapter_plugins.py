@@ -178,13 +178,8 @@ def own_layout(tmp_path_factory) -> dict[str, Path]:
 def test_curator_node_adapter_parameter_matches_the_cli(own_layout, tmp_path: Path,
                                                         monkeypatch) -> None:
     require("rclpy")
-    import rclpy
-    from athena_msgs.msg import CurationResult
-    from rclpy.executors import SingleThreadedExecutor
 
-    from athena_ros.nodes.common import LATCHED
-    from tests.nodes_harness import NodeProcess, wait_for
-    from tests.rosgraph import ros_context
+    from tests.nodes_harness import NodeProcess, first_curation_result
 
     bags, ckpt, config = own_layout["bags"], own_layout["ckpt"], own_layout["config"]
     out = tmp_path / "offline.json"
@@ -199,19 +194,7 @@ def test_curator_node_adapter_parameter_matches_the_cli(own_layout, tmp_path: Pa
     assert "parameter adapter: adapter 'no_such_plugin'" in bad.output()
     bad.stop()
     curator = NodeProcess("curator", tmp_path, {**params, "adapter": PLUGIN})
-    try:
-        with ros_context() as context:
-            node = rclpy.create_node("listener", context=context)
-            received: list[CurationResult] = []
-            node.create_subscription(CurationResult, "/athena/retained_demos", received.append,
-                                     LATCHED)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
-            wait_for(executor, lambda: bool(received), "CurationResult", 300, [curator])
-            executor.shutdown()
-    finally:
-        curator.stop()
-    live = received[0]
+    live = first_curation_result(curator)
     assert live.checkpoint_id == offline["checkpoint_id"] and live.rollouts_used == 2
     by_id = {d["episode_id"]: d["score"] for d in offline["demos"]}
     assert sorted(by_id) == sorted(d.episode_id for d in live.demos)

@@ -43,13 +43,8 @@ def dataset(tmp_path_factory) -> tuple[Path, Path]:
 @pytest.mark.parametrize("method", ["athena", "cupid", "demo_score"])
 def test_curate_cli_json_matches_the_curator_node(dataset, tmp_path: Path, method: str) -> None:
     require("rclpy")
-    import rclpy
-    from athena_msgs.msg import CurationResult
-    from rclpy.executors import SingleThreadedExecutor
 
-    from athena_ros.nodes.common import LATCHED
-    from tests.nodes_harness import NodeProcess, wait_for
-    from tests.rosgraph import ros_context
+    from tests.nodes_harness import NodeProcess, first_curation_result
 
     bags, ckpt = dataset
     out = tmp_path / "result.json"
@@ -64,19 +59,7 @@ def test_curate_cli_json_matches_the_curator_node(dataset, tmp_path: Path, metho
         "bag_root": str(bags.parent), "dataset": bags.name, "checkpoint": str(ckpt),
         "method": method, "ratio": 0.5, "influence_config": "config/influence.yaml",
     })
-    try:
-        with ros_context() as context:
-            node = rclpy.create_node("listener", context=context)
-            received: list[CurationResult] = []
-            node.create_subscription(CurationResult, "/athena/retained_demos", received.append,
-                                     LATCHED)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
-            wait_for(executor, lambda: bool(received), "CurationResult", 300, [curator])
-            executor.shutdown()
-    finally:
-        curator.stop()
-    live = received[0]
+    live = first_curation_result(curator)
     assert sorted(d.episode_id for d in live.demos if d.kept) == offline_kept
     assert live.checkpoint_id == offline["checkpoint_id"]
     by_id = {d["episode_id"]: d["score"] for d in offline["demos"]}

@@ -92,13 +92,8 @@ def test_a_checkpoint_of_another_spec_is_refused_printing_both(lab, tmp_path, ca
 @pytest.mark.slow
 def test_the_curator_node_matches_the_cli_on_the_same_bags(lab, tmp_path: Path) -> None:
     require("rclpy")
-    import rclpy
-    from athena_msgs.msg import CurationResult
-    from rclpy.executors import SingleThreadedExecutor
 
-    from athena_ros.nodes.common import LATCHED
-    from tests.nodes_harness import NodeProcess, wait_for
-    from tests.rosgraph import ros_context
+    from tests.nodes_harness import NodeProcess, first_curation_result
 
     out = tmp_path / "cli.json"
     assert curate(lab, out) == 0
@@ -109,19 +104,7 @@ def test_the_curator_node_matches_the_cli_on_the_same_bags(lab, tmp_path: Path) 
         "method": "athena", "ratio": 0.4, "influence_config": str(lab["config"]),
         "mapping": MAPPING, "task": TASK,
     })
-    try:
-        with ros_context() as context:
-            node = rclpy.create_node("listener", context=context)
-            received: list[CurationResult] = []
-            node.create_subscription(CurationResult, "/athena/retained_demos", received.append,
-                                     LATCHED)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
-            wait_for(executor, lambda: bool(received), "CurationResult", 300, [curator])
-            executor.shutdown()
-    finally:
-        curator.stop()
-    live = received[0]
+    live = first_curation_result(curator)
     assert live.rollouts_used == 3 and live.checkpoint_id == offline["checkpoint_id"]
     assert sorted(d.episode_id for d in live.demos if d.kept) == sorted(
         d["episode_id"] for d in offline["demos"] if d["kept"])
