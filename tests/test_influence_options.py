@@ -110,3 +110,7 @@ def test_rollout_loss_scores_rollouts_by_their_own_chunks_loss(tmp_path):
                                                                  test_quantity="square_flow"))
     res_sq = compute_influence(adapter, demos, rollouts, demo_tasks, rollout_tasks, returns, sq)
     assert not np.allclose(res_sq.s, res.s)
+    # the paper's Psi for f_sf carries the minus of Eq. app_action_inf_sf: S = -Phi_sf^T M Phi_tr
+    sf_rows = rows(rollouts, "test_quantity")
+    phi_sf = np.stack([sf_rows[e].sum(0) for e in res_sq.rollout_ids])
+    np.testing.assert_allclose(res_sq.s, -(phi_sf @ inv @ phi_tr.T), rtol=1e-6)

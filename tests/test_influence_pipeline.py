@@ -48,7 +48,7 @@ def test_pipeline_matches_manual_composition(tmp_path):
     inv = np.linalg.inv(big.T @ big + lam * np.eye(big.shape[1]))
     phi_tr = np.stack([g[e].sum(0) for e in res.demo_ids])
     phi_te = np.stack([t[e].sum(0) for e in res.rollout_ids])
-    s = phi_te @ inv @ phi_tr.T
+    s = -(phi_te @ inv @ phi_tr.T)  # Eq. app_action_inf_sf: Psi = -grad f_sf^T H^-1 grad L
     np.testing.assert_allclose(res.s, s, rtol=1e-6)
     expect = demo_scores(s, np.array([1, -1, 1]), np.array([3, 4, 5]), ["A", "A", "B"],
                          ["A", "B", "B"], cfg.mii)

@@ -129,7 +129,12 @@ def compute_influence(
                           cfg.hessian, reducer, featurizer.feature_dim, dev)
     phi_te = summed_features(test, rollout_ids, only, reducer)
     phi_tr = summed_features(train, demo_ids, only, reducer)
-    s = episode_scores(hessian, phi_te, phi_tr, dev)
+    # Psi = -grad f^T H^-1 grad L (Eq. if_classic / app_action_inf_sf): the change of f when z
+    # is upweighted. episode_scores is bilinear without that minus, so square_flow (f = f_sf)
+    # takes it here; rollout_loss scores f = -L(rollout chunks), whose two minus signs cancel
+    # (the decrease of the rollout's own loss, CUPID's sign).
+    sign = 1.0 if rollout_loss else -1.0
+    s = sign * episode_scores(hessian, phi_te, phi_tr, dev)
     lengths = np.array([train.rows(e).shape[0] for e in demo_ids], dtype=np.float64)
     scores = demo_scores(
         s,

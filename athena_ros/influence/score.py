@@ -6,7 +6,8 @@ rollout j and demo i collapses onto per-episode summed features::
     S[j, i] = sum_{z^ in tau_j} sum_{z in xi_i} psi(z^, z) = Phi_j^T M Phi_i,
 
 with ``M`` the damped inverse of Eq. 3 or its rank-r truncation of Eq. 6, costing
-O((m + n) P r) instead of O(N_te N_tr). Sign convention as Eq. 3/6 (no minus sign).
+O((m + n) P r) instead of O(N_te N_tr). Sign convention as Eq. 3/6 (no minus sign); the
+pipeline applies the minus of Eq. app_action_inf_sf for the square-flow test quantity.
 """
 
 from __future__ import annotations
