@@ -21,9 +21,13 @@ VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
     "as_given": ({}, 1.0),  # the config of --influence
     "balanced": ({"mii": {"returns": "balanced"}}, 1.0),
     "rollout_loss": ({"featurize": {"test_quantity": "rollout_loss"}}, 1.0),
+    # the paper's exact form: square-flow surrogate with Eq. app_action_inf_sf's sign, R = +-1
+    "square_flow": ({"featurize": {"test_quantity": "square_flow"}, "mii": {"returns": "paper"}},
+                    1.0),
     "balanced_rollout_loss": ({"mii": {"returns": "balanced"},
                                "featurize": {"test_quantity": "rollout_loss"}}, 1.0),
     "rank32": ({"hessian": {"rank": 32}}, 1.0),  # RTA rank r = 32
+    "draws8": ({"featurize": {"num_draws": 8}}, 1.0),  # M = 8 (tau, eps) draws per sample
     "damping_x10": ({"hessian": {"damping_scale": 1.0}}, 1.0),
     "half_rollouts": ({}, 0.5),  # half of each task's curation rollouts
 }

@@ -44,26 +44,29 @@ from .quality_stats import aggregate, removal_stats
 __all__ = ["HEADING", "METHODS", "add_arguments", "aggregate", "markdown", "removal_stats",
            "reselect", "run", "settings"]
 
-_ALL = ["lift_right", "lift_left", "transfer_cube", "place_on_target"]
+#: The benchmark's tasks: transfer_cube is left out (7/50 even for a clean-data policy at this
+#: budget, RESULTS.md), three tasks keep MII's cross-task structure (issue 12).
+_TASKS = ["lift_right", "lift_left", "place_on_target"]
 
 #: Mode -> settings; the CLI flags override the mode's values.
 MODES: dict[str, dict[str, Any]] = {
-    # full: evaluation seeds 0-4, every method retrained at rho = 0.25 and 0.5: 85 policies,
-    # about 3 h on 2 idle cores at the earlier run's ~230 s per subset job (RESULTS.md)
-    "full": {"tasks": _ALL, "demos": 50, "rollouts": 20, "eval_episodes": 50,
+    # full: evaluation seeds 0-4; every method retrained at rho = 0.5, ATHENA and Random also
+    # at 0.25: 5 x (1 + 8 + 2) = 55 policies, about 2.3 h on 2 idle cores (RESULTS.md)
+    "full": {"tasks": _TASKS, "demos": 50, "rollouts": 20, "eval_episodes": 50,
              "seeds": [0, 1, 2, 3, 4], "rhos": [0.25, 0.5], "preset": "small", "steps": 6000,
-             "batch_size": 128, "state_noise": None, "ema": None, "retrain": True},
+             "batch_size": 128, "state_noise": None, "ema": None, "retrain": True,
+             "secondary_methods": ["athena", "random"]},
     # quick: the signal study only, one development seed, the full mode's preparation
-    "quick": {"tasks": _ALL, "demos": 50, "rollouts": 20, "eval_episodes": 50,
+    "quick": {"tasks": _TASKS, "demos": 50, "rollouts": 20, "eval_episodes": 50,
               "seeds": [DEV_SEEDS[0]], "rhos": [0.1, 0.25, 0.5], "preset": "small",
               "steps": 6000, "batch_size": 128, "state_noise": None, "ema": None,
-              "retrain": False},
+              "retrain": False, "secondary_methods": None},
     "tiny": {"tasks": ["lift_right", "lift_left"], "demos": 4, "rollouts": 2, "eval_episodes": 2,
              "seeds": [0], "rhos": [0.5], "preset": "tiny", "steps": 30, "batch_size": 32,
-             "state_noise": None, "ema": None, "retrain": True},
+             "state_noise": None, "ema": None, "retrain": True, "secondary_methods": None},
 }
 _FLAGS = ("tasks", "demos", "rollouts", "eval_episodes", "seeds", "rhos", "preset", "steps",
-          "batch_size", "state_noise", "ema")
+          "batch_size", "state_noise", "ema", "secondary_methods")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -95,6 +98,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ema", type=float, default=None,
                         help="Decay of the weights' moving average used for rollouts and "
                              "influence (0: off); default TrainConfig's.")
+    parser.add_argument("--secondary-methods", nargs="+", default=None, choices=METHODS,
+                        help="Methods retrained at the ratios before the last of --rhos (every "
+                             "method is curated, and retrained at the last ratio); default: "
+                             "the mode's (full: athena random).")
     parser.add_argument("--mix", default=None,
                         help="Defect mix YAML (default config/sim_tasks.yaml).")
     parser.add_argument("--dataset", default=None,

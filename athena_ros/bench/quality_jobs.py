@@ -103,10 +103,18 @@ def subset_specs(work: Path, s: dict[str, Any], seed: int) -> list[dict[str, Any
     if not s.get("retrain", True):
         return []
     seed_dir = work / f"seed{seed}"
-    names = ["full"] + [tag(m, r) for r in s["rhos"] for m in s["methods"]]
+    names = ["full"] + [tag(m, r) for r, m in retrained(s)]
     return [{**s, "seed": seed, "name": f"seed{seed}/{n}", "tag": n,
              "seed_dir": str(seed_dir)}
             for n in names if not (seed_dir / "eval" / f"{n}.json").exists()]
+
+
+def retrained(s: dict[str, Any]) -> list[tuple[float, str]]:
+    """The (rho, method) subsets retrained: every method at the primary rho (the last of
+    ``rhos``), only ``secondary_methods`` (all when unset) at the other ratios."""
+    second = s.get("secondary_methods")
+    return [(r, m) for r in s["rhos"] for m in s["methods"]
+            if r == s["rhos"][-1] or second is None or m in second]
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -9,6 +9,7 @@ from typing import Any
 
 from . import ablate, common, signal
 from .quality_defs import DEFECT_ORDER, EVAL_SEED, HARMFUL, METHODS
+from .quality_jobs import retrained
 
 
 def plots(p: dict[str, Any], stem: Path) -> list[str]:
@@ -143,8 +144,7 @@ def markdown(p: dict[str, Any]) -> str:
         _diff(methods.get("athena", {}).get(r, {}).get("full_minus_athena")) for r in rhos]])
     rollouts = [r for r in p["runs"] if r["method"] == "rollouts"]
     evaluated = sum(1 for r in p["runs"] if r["method"] != "rollouts" and "mean_success" in r)
-    planned = (len(s["seeds"]) * (1 + len(s["methods"]) * len(s["rhos"]))
-               if s.get("retrain", True) else 0)
+    planned = len(s["seeds"]) * (1 + len(retrained(s))) if s.get("retrain", True) else 0
     curated = sorted({r["seed"] for r in p["runs"] if r["method"] in METHODS})
     lines = [
         f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}  \n"

@@ -18,7 +18,10 @@ class PolicyConfig:
     obs_dim: int = 0  # state vector length; 0: the observation spec's (35 for its default)
     action_dim: int = 14  # ALOHA joint-position targets
     horizon: int = 20  # H: action chunk length predicted per sample
-    execute: int = 10  # actions executed from each sampled chunk before re-planning
+    # actions executed from each sampled chunk before re-planning; the whole chunk by
+    # default: on dev seed 100 a defect-mix policy re-planning every 10 steps succeeded in
+    # 22% of its rollouts, every 20 in 33% (fewer draws of a defective mode, RESULTS.md)
+    execute: int = 20
     hidden: int = 384  # width of the residual MLP
     blocks: int = 3  # residual FiLM blocks
     task_dim: int = 32  # task embedding width (a Linear over the one-hot)
