@@ -50,3 +50,45 @@ def test_record_sim_round_trip(tmp_path: Path, capsys) -> None:
     np.testing.assert_array_equal(ep.observations(), [o.vector() for o in expert.observations])
     assert main(args) == 0  # a second run skips the complete episodes
     assert json.loads(capsys.readouterr().out)["skipped"] == 2
+
+
+def test_record_sim_cameras_write_the_frames_a_live_policy_sees(tmp_path: Path, capsys) -> None:
+    """--cameras: every step's frame of each camera, rendered and downsampled as a live
+    policy's input, reads back through the vision spec pixel for pixel."""
+    from athena_ros.episodes.observation import ObservationSpec, resize
+    from athena_ros.episodes.topics import camera_topic
+    from athena_ros.sim import AlohaSim, plan_dataset, run_expert
+
+    out = tmp_path / "bags" / "cams"
+    args = ["record-sim", "--tasks", "lift_right", "--episodes", "1", "--out", str(out),
+            "--seed", "3", "--cameras", "cam_high", "cam_right_wrist", "--image-size", "6x8"]
+    assert main(args) == 0
+    capsys.readouterr()
+    (info,) = list_episodes(out, verify=True)
+    spec = ObservationSpec(object_pose=False, cameras=("cam_high", "cam_right_wrist"),
+                           image_size=(6, 8))
+    ep = read_episode(info.path, spec=spec)
+    stack = ep.image_stack(spec)  # (T, 2, 3, 6, 8)
+    assert stack.shape == (len(ep.actions), 2, 3, 6, 8)
+    assert (np.abs(np.diff(stack[:, 1].astype(int), axis=0)).sum() > 0)  # the wrist moves
+    task, seed, _ = plan_dataset(["lift_right"], 1, {"lift_right": {"clean": 1.0}}, 3)[0]
+    sim = AlohaSim()
+    try:
+        expert = run_expert(task, seed, "clean", sim, observe=lambda s: resize(
+            s.render("cam_right_wrist"), (6, 8)))
+    finally:
+        sim.close()
+    want = np.stack(expert.frames).transpose(0, 3, 1, 2)
+    np.testing.assert_array_equal(stack[:, 1], want)
+    topics = set(yaml_topics(info.path))
+    assert {camera_topic("cam_high"), camera_topic("cam_right_wrist")} <= topics
+    assert camera_topic("cam_left_wrist") not in topics
+    assert main([*args[:-5], "--cameras", "cam_nope"]) == 2
+    assert "unknown camera" in capsys.readouterr().out
+
+
+def yaml_topics(path: Path) -> list[str]:
+    import yaml
+
+    meta = yaml.safe_load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    return [t["topic_metadata"]["name"] for t in meta["topics_with_message_count"]]

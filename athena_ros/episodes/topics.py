@@ -34,8 +34,14 @@ ACTION = "/action"
 OBJECT_POSE = "/sim/object_pose"
 #: The simulator's cameras (``sim_robot`` publishes them with ``publish_images``).
 SIM_CAMERAS: tuple[str, ...] = ("cam_high", "cam_left_wrist", "cam_right_wrist")
-SIM_CAMERA_TOPICS: tuple[str, ...] = tuple(
-    f"/{c}/camera/color/image_rect_raw" for c in SIM_CAMERAS)
+
+
+def camera_topic(camera: str) -> str:
+    """The image topic of a camera, as the RealSense driver names it."""
+    return f"/{camera}/camera/color/image_rect_raw"
+
+
+SIM_CAMERA_TOPICS: tuple[str, ...] = tuple(camera_topic(c) for c in SIM_CAMERAS)
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 
 JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"

@@ -29,6 +29,7 @@ from athena_ros.episodes.mcap_bag import BagFile
 from athena_ros.episodes.topics import (
     ACTION,
     DEFAULT_QOS,
+    IMAGE_TYPE,
     JOINT_NAMES,
     JOINT_STATE_TYPE,
     LEFT_JOINT_NAMES,
@@ -38,7 +39,9 @@ from athena_ros.episodes.topics import (
     RIGHT_JOINT_NAMES,
     RIGHT_JOINT_STATES,
     WORLD_FRAME,
+    camera_topic,
     reliable_qos,
+    sensor_data_qos,
 )
 
 log = logging.getLogger(__name__)
@@ -90,6 +93,20 @@ def pose_stamped_cdr(pose: np.ndarray, timestamp_ns: int, frame_id: str = WORLD_
         ),
     )
     return bytes(ts.serialize_cdr(msg, POSE_STAMPED_TYPE))
+
+
+def image_cdr(pixels: np.ndarray, timestamp_ns: int, frame_id: str) -> bytes:
+    """CDR bytes of a ``sensor_msgs/msg/Image`` (rgb8) of ``pixels`` (H, W, 3) uint8."""
+    ts = TYPESTORE
+    pixels = np.ascontiguousarray(pixels, dtype=np.uint8)
+    if pixels.ndim != 3 or pixels.shape[2] != 3:
+        raise ValueError(f"expected (H, W, 3) RGB pixels, got shape {pixels.shape}")
+    h, w = pixels.shape[:2]
+    msg = ts.types[IMAGE_TYPE](
+        header=_header(ts, timestamp_ns, frame_id), height=h, width=w, encoding="rgb8",
+        is_bigendian=0, step=w * 3, data=pixels.reshape(-1),
+    )
+    return bytes(ts.serialize_cdr(msg, IMAGE_TYPE))
 
 
 class EpisodeWriter:
@@ -289,11 +306,14 @@ def write_episode(
     control_hz: float = 50.0,
     ground_truth: Mapping[str, Any] | None = None,
     success: bool | None = None,
+    images: Mapping[str, ArrayLike] | None = None,
 ) -> Path:
     """Write a whole episode from arrays: ``qpos``/``qvel`` (T or T+1, 14), ``actions`` (T, 14),
     ``object_pose`` (T or T+1, 7, xyz + quat wxyz). Step t is stamped ``timestamps_ns[t]``
     (default ``t / control_hz`` seconds); a trailing final observation is written without action.
-    ``success`` labels a rollout (source auto).
+    ``success`` labels a rollout (source auto). ``images`` maps a camera name to its frames
+    (T or T+1, H, W, 3) uint8, written as rgb8 ``sensor_msgs/Image`` on
+    ``/<camera>/camera/color/image_rect_raw`` with the step's stamp (frame before state).
     """
     actions = np.asarray(actions, dtype=np.float64)
     qpos = np.asarray(qpos, dtype=np.float64)
@@ -304,7 +324,8 @@ def write_episode(
         raise EpisodeError(f"episode {episode_id} has no actions")
     if n_obs not in (n_act, n_act + 1):
         raise ValueError(f"{n_obs} observations for {n_act} actions: expected T or T+1")
-    for name, arr in (("qvel", qvel), ("object_pose", object_pose)):
+    frames = {cam: np.asarray(v, dtype=np.uint8) for cam, v in (images or {}).items()}
+    for name, arr in (("qvel", qvel), ("object_pose", object_pose), *frames.items()):
         if arr is not None and len(arr) != n_obs:
             raise ValueError(f"{name} has {len(arr)} rows, qpos has {n_obs}")
     if timestamps_ns is None:
@@ -316,6 +337,10 @@ def write_episode(
     writer.open()
     try:
         for t in range(n_obs):
+            for cam, pixels in frames.items():
+                writer.write_raw(camera_topic(cam), IMAGE_TYPE,
+                                 image_cdr(pixels[t], int(timestamps_ns[t]), cam),
+                                 int(timestamps_ns[t]), qos=[sensor_data_qos()])
             writer.write_step(
                 int(timestamps_ns[t]),
                 qpos[t],

@@ -83,6 +83,7 @@ class LoopConfig:
     preset: str = "small"
     train_steps: int = 1500
     finetune_steps: int = 1500
+    batch_size: int = 256  # of the initial training and the fine-tuning
     finetune_init: str = "scratch"  # or warm_start: continue from the initial checkpoint
     real_time_factor: float = 20.0
     clock: str = "lockstep"  # or realtime: sim_robot and policy_runner on the wall clock
@@ -264,7 +265,8 @@ class CurationLoop:
         shutil.rmtree(self.checkpoint, ignore_errors=True)
         train_policy(episodes, self.checkpoint,
                      PolicyConfig(**PRESETS[self.cfg.preset], observation=spec),
-                     TrainConfig(steps=self.cfg.train_steps, seed=self.cfg.seed))
+                     TrainConfig(steps=self.cfg.train_steps, batch_size=self.cfg.batch_size,
+                                 seed=self.cfg.seed))
         return self.checkpoint
 
     def start_curation_nodes(self) -> None:
@@ -273,6 +275,7 @@ class CurationLoop:
                    method=self.cfg.method, ratio=self.cfg.ratio, curate_on_start=False, **common)
         self.start("finetuner", checkpoint_root=str(self.cfg.bag_root / "checkpoints"),
                    preset=self.cfg.preset, steps=self.cfg.finetune_steps, seed=self.cfg.seed,
+                   batch_size=self.cfg.batch_size,
                    init=self.cfg.finetune_init, base_checkpoint=str(self.checkpoint), **common)
         self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
                    rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed,

@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-steps", type=int, default=3000)
     parser.add_argument("--finetune-steps", type=int, default=3000,
                         help="steps of the curated policy, from scratch: the same budget")
+    parser.add_argument("--batch-size", type=int, default=256,
+                        help="batch of the initial training and the fine-tuning (smaller "
+                        "keeps a vision round short)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep",
                         help="realtime: the simulated robot free-runs at 50 Hz on the wall clock "
@@ -49,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
         bag_root=args.bags, dataset=args.dataset, tasks=tuple(args.tasks),
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
         ratio=args.ratio, preset=args.preset, train_steps=args.train_steps,
-        finetune_steps=args.finetune_steps, seed=args.seed, clock=args.clock,
+        finetune_steps=args.finetune_steps, batch_size=args.batch_size, seed=args.seed,
+        clock=args.clock,
         log_dir=Path("build/loop_logs"), obs=args.obs,
         image_size=tuple(int(v) for v in args.image_size.lower().split("x")),
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 from pathlib import Path
 
 ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
@@ -42,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # a vision checkpoint renders headless cameras
     from athena_ros.policy.evaluate import evaluate
 
     logging.basicConfig(level=logging.WARNING)

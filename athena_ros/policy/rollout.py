@@ -48,10 +48,15 @@ class ChunkExecutor:
         self._chunk: np.ndarray | None = None
         self._k = 0
 
+    @property
+    def replans(self) -> bool:
+        """True when the next ``act`` samples a new chunk (and needs the camera images)."""
+        return self._chunk is None or self._k >= self.execute
+
     def act(self, obs: np.ndarray, images: np.ndarray | None = None) -> np.ndarray:
         """The next action for state ``obs`` (D,) and, for a policy with cameras, ``images``
-        (n_cam, 3, H, W) uint8."""
-        if self._chunk is None or self._k >= self.execute:
+        (n_cam, 3, H, W) uint8 (read only when it :attr:`replans`)."""
+        if self.replans:
             s = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
             pixels = None if images is None else torch.as_tensor(images)[None]
             self._chunk = self.policy.sample(s, self.task, self.generator,
@@ -87,7 +92,8 @@ def run_rollout(
     observations, actions = [obs], []
     with torch.inference_mode():
         for _ in range(steps or TASKS[task].max_steps):
-            action = executor.act(state_input(policy, obs), camera_images(policy, sim))
+            images = camera_images(policy, sim) if executor.replans else None
+            action = executor.act(state_input(policy, obs), images)
             obs = sim.step(action)
             observations.append(obs)
             actions.append(action)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +38,8 @@ class ExpertEpisode:
     # (T, 14) targets the follower executed, when they differ from the labels (jitter);
     # None: the labels were executed. Replays of the demo should execute these.
     executed: np.ndarray | None = None
+    # what ``run_expert``'s ``observe`` returned at each observation (camera frames), or empty
+    frames: list = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -101,11 +103,13 @@ def run_expert(
     defect: str = "clean",
     sim: AlohaSim | None = None,
     defect_params: dict | None = None,
+    observe: Callable[[AlohaSim], Any] | None = None,
 ) -> ExpertEpisode:
     """Reset ``task`` at ``seed``, run its scripted expert with ``defect``, record it.
 
     ``defect_params`` are that defect's strengths; None reads the task's from the default
-    config.
+    config. ``observe(sim)`` (e.g. rendering the cameras) is called at every recorded
+    observation, its results kept in ``frames``.
     The defect's random draws depend only on (task, seed, defect).
     """
     if task not in TASKS:
@@ -124,15 +128,18 @@ def run_expert(
     truth.update(more)
     labels, more = defects.edit_labels(defect, actions, params, rng)
     truth.update(more)
-    observations = []
+    observations, frames = [], []
     for a in actions:
         observations.append(obs)
+        if observe is not None:
+            frames.append(observe(sim))
         obs = sim.step(a)
     success = sim.success()
     truth = {"defect": defect, "params": params, **truth}
     log.debug("%s seed %d %s: %d steps, success %s", task, seed, defect, len(actions), success)
     executed = None if labels is actions else actions
-    return ExpertEpisode(task, int(seed), defect, observations, labels, success, truth, executed)
+    return ExpertEpisode(task, int(seed), defect, observations, labels, success, truth, executed,
+                         frames)
 
 
 def plan_dataset(
