@@ -26,7 +26,7 @@ def test_loop_round_with_the_vision_policy(tmp_path: Path) -> None:
         bag_root=tmp_path / "bags", dataset="vision", tasks=("lift_right",),
         demos_per_task=3, rollouts_per_task=2, ratio=0.34, preset="tiny", train_steps=20,
         finetune_steps=10, real_time_factor=50.0, log_dir=tmp_path / "logs", obs="images",
-        image_size=(12, 16),
+        image_size=(12, 16), batch_size=8,
     )
     with CurationLoop(cfg, say=lambda _: None) as loop:
         loop.record_demos()
@@ -42,5 +42,7 @@ def test_loop_round_with_the_vision_policy(tmp_path: Path) -> None:
     assert len(result.demos) == 3 and result.rollouts_used == 2
     trained = read_config(update.checkpoint_path)
     assert trained["policy"]["observation"]["cameras"] == list(spec.cameras)
+    assert trained["train"]["batch_size"] == 8  # the loop's batch reaches the finetuner
+    assert read_config(loop.checkpoint)["train"]["batch_size"] == 8
     assert set(trained["episodes"]) == {d.episode_id for d in result.demos if d.kept}
     assert len(list_episodes(cfg.bag_root / cfg.dataset)) == 5
