@@ -141,6 +141,23 @@ def test_vision_rollouts_in_the_simulator_render_the_cameras():
             sim.close()
 
 
+def test_a_rollout_renders_the_cameras_only_when_it_samples_a_chunk():
+    from athena_ros.policy.rollout import run_rollout
+    from athena_ros.sim import AlohaSim
+
+    spec = ObservationSpec(object_pose=False, cameras=("cam_high",), image_size=(6, 8))
+    policy = FlowMatchingPolicy(tiny_config(observation=spec, image_features=4)).eval()
+    sim = AlohaSim(image_size=(24, 32))
+    rendered = []
+    render = sim.render
+    sim.render = lambda camera: rendered.append(sim.steps) or render(camera)
+    try:
+        run_rollout(policy, sim, "lift_right", 3, steps=7)  # execute 2: chunks at 0, 2, 4, 6
+    finally:
+        sim.close()
+    assert rendered == [0, 2, 4, 6]
+
+
 def test_bench_vision_quick_covers_the_policy_and_matches_dense(tmp_path: Path):
     import json
 
