@@ -155,7 +155,8 @@ def _dataset(s: dict[str, Any], data: Path) -> None:
 
     if not s.get("dataset"):
         record_sim.run(argparse.Namespace(tasks=s["tasks"], episodes=s["demos"], out=data,
-                                          mix=s["mix"], seed=s["seed"]))
+                                          mix=s["mix"], seed=s["seed"], cameras=None,
+                                          image_size="24x32"))
         return
     demos, _ = load_episodes(s["dataset"], kind=KIND_DEMO)
     data.mkdir(parents=True, exist_ok=True)

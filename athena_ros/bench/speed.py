@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     tasks = list(ALL_TASKS[: max(s["task_counts"])])
     data, ckpt = work / "data", work / f"ckpt_{s['preset']}"
     record_sim.run(argparse.Namespace(tasks=tasks, episodes=s["demos"], out=data, mix=s["mix"],
-                                      seed=0))
+                                      seed=0, cameras=None, image_size="24x32"))
     if not (ckpt / "config.json").exists():
         episodes, _ = load_episodes(data, kind=KIND_DEMO)
         train_policy(episodes, ckpt, PolicyConfig(**PRESETS[s["preset"]], tasks=tuple(tasks)),
