@@ -1,6 +1,7 @@
 """``athena-ros bench recorder``: does the recorder keep an ALOHA's full sensor load?
 
-For each camera rate x camera QoS x (with / without a niced fine-tuning job beside it): start
+For each camera rate x camera QoS x (with / without a curate + fine-tune job beside it,
+:mod:`athena_ros.bench.beside`): start
 the recorder node as ``ros2 run`` would (default parameters, the shipped DDS profile), a load
 generator in its own process (:mod:`athena_ros.bench.loadgen`: 4 x 480x640 rgb8 cameras,
 both joint states and ``/action`` at 50 Hz, pre-serialized, sequence-numbered), record one
@@ -9,6 +10,7 @@ bag itself (read with the mcap library): a message published at least 20 ms befo
 request that is not in the bag is lost. Reports per topic published/recorded/lost, what the
 recorder itself reported lost (``athena.lost.<topic>``), MB/s kept, the recorder's CPU, the
 stop latency, and in the same run the ceilings: the mcap writer in-process and the disk.
+Each run's bag is deleted once read; a run that would not fit on the disk is refused.
 """
 
 from __future__ import annotations
@@ -16,13 +18,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shlex
 import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from . import beside as beside_job
 from . import common
 
 HEADING = "Recorder capacity (`athena-ros bench recorder`)"
@@ -37,7 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rates", default="10,30,50", help="camera rates (Hz), comma-separated")
     parser.add_argument("--qos", default="reliable,sensor_data", help="camera QoS presets")
     parser.add_argument("--beside-curation", choices=("no", "yes", "both"), default="both",
-                        help="run a niced 1-thread fine-tuning job (athena-ros train) beside")
+                        help="run a curate + fine-tune loop (athena-ros curate, then train on "
+                        "the kept demos; 1 torch thread, niced) beside the recorder")
+    parser.add_argument("--beside-nice", type=int, default=10,
+                        help="niceness of the job beside (10: the curator/finetuner default)")
+    parser.add_argument("--beside-sched", choices=("other", "batch", "idle"), default="other",
+                        help="Linux scheduling policy of the job beside")
     parser.add_argument("--work", default="build/bench/recorder_work",
                         help="bags and logs (each bag is deleted once read)")
     parser.add_argument("--no-ceilings", action="store_true", help="skip writer/disk ceilings")
@@ -60,18 +67,39 @@ def _recorder_params(bags: Path, dataset: str, qos: str, nice: int = 0) -> list[
                        "types": types, "qos": ["reliable"] * 3 + [qos] * 4, "nice": nice})
 
 
-def _beside_job(work: Path, env: dict) -> subprocess.Popen:
-    """A niced, 1-thread policy training loop (what the finetuner does) on small sim demos."""
-    demos = work / "beside_demos"
-    cli = f"{shlex.quote(sys.executable)} -m athena_ros.cli"
-    script = (
-        f"[ -d {demos} ] || {cli} record-sim --tasks lift_left lift_right --episodes 4 "
-        f"--out {demos} >/dev/null || exit 1; while {cli} train --bags {demos} "
-        f"--out {work / 'beside_ckpt'} --steps 20000 --threads 1 --no-progress >/dev/null; "
-        "do :; done"
-    )
-    return subprocess.Popen(["nice", "-n", "10", "sh", "-c", script], env=env,
-                            start_new_session=True, stdout=subprocess.DEVNULL)
+def _bytes_per_run(rate: float, seconds: float) -> int:
+    """What one run writes: 4 rgb8 480x640 cameras at ``rate`` and 3 x 50 Hz joint states over
+    the episode plus the load generator's extra seconds and the stop wait, 10% for MCAP."""
+    per_s = 4 * rate * (480 * 640 * 3 + 200) + 3 * 50 * 600
+    return int(1.1 * per_s * (seconds + 15.0))
+
+
+def check_free_space(path: Path, need: int, what: str) -> None:
+    """Refuse (RuntimeError) when ``need`` bytes plus the recorder's 1 GB floor (min_free_mb)
+    and 1 GB of slack are not free under ``path``."""
+    free = shutil.disk_usage(path).free
+    if free < need + 2_000_000_000:
+        raise RuntimeError(
+            f"{what} writes about {need / 1e9:.1f} GB, but only {free / 1e9:.1f} GB are free "
+            f"under {path} (plus 2 GB kept free); free space, choose a --work on a larger disk "
+            "or shorten --seconds")
+
+
+def _threads_of_group(pgid: int) -> dict[str, list[int]]:
+    """Niceness and scheduling policy of every thread of every process in group ``pgid``."""
+    nices, policies = set(), set()
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            tids = os.listdir(f"/proc/{pid}/task")
+            for tid in tids:
+                with open(f"/proc/{pid}/task/{tid}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                if int(fields[2]) == pgid:
+                    nices.add(int(fields[16]))
+                    policies.add(int(fields[38]))
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+    return {"nice": sorted(nices), "policy": sorted(policies)}
 
 
 def _read_bag(path: Path) -> tuple[dict[str, list[int]], dict[str, str], int]:
@@ -110,23 +138,28 @@ def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
 
 
 def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: dict,
-         node, executor, nice: int = 0) -> dict:
+         node, executor, nice: int = 0, beside_opts: tuple[int, str] = (10, "other")) -> dict:
     from ament_index_python.packages import get_package_prefix
     from athena_msgs.srv import StartEpisode, StopEpisode
 
     name = f"r{rate:g}_{qos}_{'beside' if beside else 'alone'}" + (f"_nice{nice}" if nice else "")
     bags, logs = work / "bags", work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(bags, ignore_errors=True)  # a killed earlier run's bags
+    bags.mkdir(parents=True)
+    check_free_space(bags, _bytes_per_run(rate, seconds), f"the {name} run")
     exe = Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / "recorder"
     rec_log = open(logs / f"{name}_recorder.log", "w")  # noqa: SIM115
     recorder = subprocess.Popen([str(exe), "--ros-args", *_recorder_params(bags, name, qos, nice)],
                                 env=env, stdout=rec_log, stderr=subprocess.STDOUT,
                                 start_new_session=True)
-    job = _beside_job(work, env) if beside else None
+    job = beside_job.start(work / "beside", env, *beside_opts) if beside else None
     if job is not None:
         time.sleep(5.0)
         if job.poll() is not None:
-            raise RuntimeError("the training job beside the recorder did not start")
+            raise RuntimeError("the curate + fine-tune job beside the recorder did not start "
+                               f"(see {work / 'beside' / 'beside.log'})")
+    threads = None
     gen = None
     try:
         started = _call(node, executor, StartEpisode, "/recorder/start_episode",
@@ -147,11 +180,19 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         time.sleep(seconds)
         request_ns = time.time_ns()
         cpu1, t1 = _cpu_s(recorder.pid), time.monotonic()
+        if job is not None:
+            if job.poll() is not None:
+                raise RuntimeError("the job beside the recorder failed during the run (see "
+                                   f"{work / 'beside' / 'beside.log'})")
+            threads = _threads_of_group(job.pid)
         stopped = _call(node, executor, StopEpisode, "/recorder/stop_episode",
                         StopEpisode.Request(episode_id=started.episode_id), timeout=120)
         stop_s = time.monotonic() - t1
         gen.wait(timeout=60)
         load1 = os.getloadavg()[0]
+        if job is not None:  # not beside the read-back
+            os.killpg(job.pid, 9)
+            job.wait(timeout=30)
         if not stopped.success:
             raise RuntimeError(f"stop_episode: {stopped.message}")
         published = json.loads(pub_json.read_text())["published"]
@@ -181,6 +222,8 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         "MB_per_s": round(size / 1e6 / seconds, 1), "recorder_cpu": round(
             (cpu1 - cpu0) / (t1 - t0), 2), "stop_s": round(stop_s, 2),
         "loadavg": [round(load0, 1), round(load1, 1)],
+        **({"beside_threads": threads, "beside_cycles": beside_job.cycles(work / "beside"),
+            "beside_nice": beside_opts[0], "beside_sched": beside_opts[1]} if beside else {}),
     }
 
 
@@ -224,6 +267,15 @@ def _ceilings(work: Path, megabytes: int) -> dict:
             "megabytes": megabytes}
 
 
+def _beside_cell(r: dict) -> str:
+    if not r["beside"]:
+        return "-"
+    c, t = r.get("beside_cycles") or {}, r.get("beside_threads") or {}
+    return (f"{c.get('curate', '?')} / {c.get('train', '?')} (nice "
+            f"{','.join(map(str, t.get('nice', [])))}, policy "
+            f"{','.join(map(str, t.get('policy', [])))})")
+
+
 def render(payload: dict) -> str:
     rows = []
     for r in payload["runs"]:
@@ -237,12 +289,13 @@ def render(payload: dict) -> str:
             r.get("recorder_nice", 0),
             f"{lost} of {pub}", ctrl, t.get("/action", {}).get("recorder_reported_lost", "-"),
             r["MB_per_s"], r["recorder_cpu"], r["stop_s"],
-            " / ".join(f"{x:g}" for x in r["loadavg"]),
+            " / ".join(f"{x:g}" for x in r["loadavg"]), _beside_cell(r),
         ])
     table = common.markdown_table(
-        ["cameras", "camera QoS", "training beside", "recorder nice", "camera frames lost",
-         "lost L/R joints / /action", "recorder's own /action lost", "MB/s kept",
-         "recorder CPU (cores)", "stop_episode (s)", "load avg before / after"], rows)
+        ["cameras", "camera QoS", "curate + fine-tune beside", "recorder nice",
+         "camera frames lost", "lost L/R joints / /action", "recorder's own /action lost",
+         "MB/s kept", "recorder CPU (cores)", "stop_episode (s)", "load avg before / after",
+         "beside: curations / fine-tunings done (threads' nice, policy)"], rows)
     c = payload.get("ceilings") or {}
     ceil = (f"\n\nCeilings in the same run ({c['megabytes']} MB): the recorder's writer "
             f"(mcap library, flushed every 0.2 s) in-process {c['mcap_writer_MB_per_s']} MB/s "
@@ -252,8 +305,12 @@ def render(payload: dict) -> str:
         f"`{payload['command']}` ({payload['date']}, {payload['machine']}; "
         f"{payload['seconds']:g} s per run; {payload['note']})\n\n"
         "Lost = published at least 20 ms before the stop request and not in the bag (sequence "
-        "numbers read back with the mcap library); control topics are reliable; the training "
-        "job beside is a niced (10) 1-thread `athena-ros train` loop.\n\n" + table + ceil
+        "numbers read back with the mcap library); control topics are reliable. The job beside "
+        "(`athena_ros.bench.beside`) loops `athena-ros curate --method athena` (8 sim demos, 4 "
+        "labeled rollouts, no feature cache) then `athena-ros train` (preset small, 300 steps) "
+        "on the kept demos, 1 torch thread, niced as the curator/finetuner nodes; its threads' "
+        "niceness and scheduling policy (0 normal, 3 batch, 5 idle) were read from /proc during "
+        "the run.\n\n" + table + ceil
     )
 
 
@@ -276,29 +333,49 @@ def run(args: argparse.Namespace) -> int:
     rates = [float(x) for x in args.rates.split(",")]
     qoses = args.qos.split(",")
     besides = {"no": [False], "yes": [True], "both": [False, True]}[args.beside_curation]
+    shutil.rmtree(work / "bags", ignore_errors=True)  # a killed earlier bench's bags
+    try:
+        check_free_space(work, _bytes_per_run(max(rates), args.seconds),
+                         f"the longest run ({max(rates):g} Hz, {args.seconds:g} s)")
+        if True in besides:
+            print("bench recorder: preparing the curate + fine-tune job ...", flush=True)
+            (work / "beside").mkdir(exist_ok=True)
+            beside_job.prepare(work / "beside", env)
+    except RuntimeError as exc:
+        print(f"bench recorder: {exc}")
+        return 2
     rclpy.init(args=[])
     node = rclpy.create_node("bench_recorder_client")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    runs = []
+    runs, failed = [], None
     try:
-        for beside in besides:
-            for qos in qoses:
-                for rate in rates:
-                    print(f"bench recorder: {rate:g} Hz {qos} beside={beside} ...", flush=True)
-                    result = _one(rate, qos, beside, args.seconds, work, env, node, executor,
-                                  args.recorder_nice)
-                    print(json.dumps(result), flush=True)
-                    runs.append(result)
+        for beside, qos, rate in ((b, q, r) for b in besides for q in qoses for r in rates):
+            print(f"bench recorder: {rate:g} Hz {qos} beside={beside} ...", flush=True)
+            try:
+                result = _one(rate, qos, beside, args.seconds, work, env, node, executor,
+                              args.recorder_nice, (args.beside_nice, args.beside_sched))
+            except RuntimeError as exc:  # refused for space, a failed service, a dead job
+                failed = f"bench recorder: {rate:g} Hz {qos} beside={beside}: {exc}"
+                print(failed, flush=True)
+                break
+            print(json.dumps(result), flush=True)
+            runs.append(result)
     finally:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-    ceilings = None if args.no_ceilings else _ceilings(work, int(min(2000, 111 * args.seconds)))
+    megabytes = int(min(2000, 111 * args.seconds))
+    ceilings = None
+    if not (args.no_ceilings or failed):
+        check_free_space(work, megabytes * 1_000_000, "the ceilings")
+        ceilings = _ceilings(work, megabytes)
     payload = {**common.header(common.command_line()), "seconds": args.seconds, "runs": runs,
                "ceilings": ceilings,
                "note": f"machine shared with other jobs: load average {os.getloadavg()[0]:.1f}"}
     common.write_json(args.out, payload)
+    if failed:
+        return 1  # the partial runs are in --out; RESULTS.md is left alone
     if args.results:
         common.update_section(args.results, HEADING, render(payload))
     return 0

@@ -54,18 +54,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(torch.distributed; episodes sharded, Hessian sketch all-reduced)")
     parser.add_argument("--nproc", type=int, default=2,
                         help="ranks (processes) with --launcher torchrun")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads per process (1: leaves the other core of a "
+                        "2-core machine to the robot and recorder)")
     parser.add_argument("--device", default=None,
                         help="cpu | cuda | cuda:N for the featurizer, RTA products and S "
                         "(default: the config's runtime.device)")
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
     from athena_ros.curation.job import CurationError, curate, feature_cache, write_report
     from athena_ros.curation.job import report_dir as default_report_dir
     from athena_ros.episodes.mapping import load_mapping
     from athena_ros.influence import distributed
     from athena_ros.influence.config import InfluenceConfig
 
+    torch.set_num_threads(max(1, args.threads))
     rank = int(os.environ.get("RANK", "0"))
     tag = f"[rank {rank}] " if distributed.launched() else ""
     logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING,
