@@ -69,9 +69,9 @@ def _recorder_params(bags: Path, dataset: str, qos: str, nice: int = 0) -> list[
 
 def _bytes_per_run(rate: float, seconds: float) -> int:
     """What one run writes: 4 rgb8 480x640 cameras at ``rate`` and 3 x 50 Hz joint states over
-    the episode plus the load generator's extra seconds and the stop wait, 10% for MCAP."""
+    the episode, 10 s more for the stop wait, 5% for MCAP's records and indexes."""
     per_s = 4 * rate * (480 * 640 * 3 + 200) + 3 * 50 * 600
-    return int(1.1 * per_s * (seconds + 15.0))
+    return int(1.05 * per_s * (seconds + 10.0))
 
 
 def check_free_space(path: Path, need: int, what: str) -> None:
