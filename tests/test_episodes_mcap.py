@@ -3,7 +3,9 @@ repair that keeps every complete chunk (idempotent), sequence-gap loss accountin
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -228,3 +230,50 @@ def test_stop_behind_the_robot_estimates_and_flags_the_cut_tail(tmp_path: Path) 
     assert ep.custom_data[lost_key(ACTION)] == "25"
     assert ep.custom_data["athena.tail_cut./action"] == "0.500"
     assert ep.flagged == "25 /action messages lost; recording stopped behind the robot"
+
+
+def _fs_type(path: Path) -> str:
+    """Filesystem type of the mount holding ``path`` (longest mount point prefix)."""
+    best, kind = "", ""
+    for line in Path("/proc/self/mounts").read_text().splitlines():
+        _, mount, fstype, *_ = line.split()
+        if str(path.resolve()).startswith(mount.rstrip("/") + "/") and len(mount) > len(best):
+            best, kind = mount, fstype
+    return kind
+
+
+def _resident(path: Path) -> int:
+    """Bytes of ``path`` in the page cache (util-linux fincore)."""
+    out = subprocess.run(["fincore", "--bytes", "--noheadings", "--output", "RES", str(path)],
+                         capture_output=True, text=True, check=True).stdout
+    return int(out.split()[0])
+
+
+@pytest.mark.skipif(shutil.which("fincore") is None, reason="needs util-linux fincore")
+def test_flush_writes_the_bag_back_and_drops_it_from_the_page_cache(tmp_path):
+    from athena_ros.episodes.mcap_bag import BagFile
+    from athena_ros.episodes.topics import reliable_qos
+    from athena_ros.episodes.writer import TYPESTORE
+
+    if _fs_type(tmp_path) in ("tmpfs", "ramfs", "overlay"):
+        pytest.skip(f"{tmp_path} is on {_fs_type(tmp_path)}: its pages cannot leave memory")
+    frames = [os.urandom(921_664) for _ in range(4)]
+    resident = {}
+    for writeback in (4 << 20, 0):  # 0: the kernel's own write-back, the pages stay cached
+        bag = BagFile(tmp_path / f"bag{writeback}", TYPESTORE, writeback_bytes=writeback)
+        bag.open()
+        index = bag.add_topic(IMAGE, IMAGE_TYPE, [reliable_qos()])
+        for k in range(40):
+            bag.write(index, k + 1, frames[k % 4])
+            if k % 5 == 4:
+                bag.flush()
+        resident[writeback] = _resident(bag.file), bag.file.stat().st_size
+        bag.finish({})
+        resident[writeback] += (_resident(bag.file),)
+        with open(bag.file, "rb") as f:  # what was written is all there, in order
+            data = [bytes(m.data) for _, _, m in make_reader(f).iter_messages()]
+        assert data == [frames[k % 4] for k in range(40)]
+    on_the_way, size, closed = resident[4 << 20]
+    assert size > 36e6 and on_the_way <= 5 * 921_664 + (1 << 20)  # at most since the last sync
+    assert closed == 0
+    assert resident[0][0] > 0.9 * resident[0][1]  # the counterpart: all of it still cached

@@ -28,6 +28,9 @@ PROFILE = "ros2"
 LIBRARY = "athena_ros"
 #: Chunk size: an image (900 KB) closes its own chunk; control messages are flushed by time.
 CHUNK_SIZE = 256 * 1024
+#: Bytes written between write-backs (:meth:`BagFile.flush`): synced, then dropped from the
+#: page cache. 0: leave the pages to the kernel.
+WRITEBACK_BYTES = 64 * 1024 * 1024
 
 
 def mcap_path(bag_dir: Path) -> Path:
@@ -100,11 +103,14 @@ def write_metadata_yaml(bag_dir: Path, info: dict) -> None:
 class BagFile:
     """Write one bag directory: ``open()``, ``add_topic``, ``write``…, ``finish()``."""
 
-    def __init__(self, bag_dir: Path, typestore: Typestore, chunk_size: int = CHUNK_SIZE):
+    def __init__(self, bag_dir: Path, typestore: Typestore, chunk_size: int = CHUNK_SIZE,
+                 writeback_bytes: int = WRITEBACK_BYTES):
         self.dir = Path(bag_dir)
         self.file = mcap_path(self.dir)
         self.typestore = typestore
         self.chunk_size = chunk_size
+        self.writeback_bytes = writeback_bytes
+        self._synced = 0  # file offset up to which the bag is on disk and out of the cache
         self.topics: list[TopicInfo] = []
         self._schemas: dict[str, int] = {}
         self._writer: McapWriter | None = None
@@ -155,8 +161,20 @@ class BagFile:
         self.bytes += len(data)
 
     def flush(self) -> None:
-        """End the open chunk and hand everything written to the operating system."""
+        """End the open chunk and hand everything written to the operating system; once
+        ``writeback_bytes`` more have been written, sync them and drop them from the page cache.
+
+        A recording of minutes at 100+ MB/s otherwise fills memory with its own pages, and
+        the kernel reclaims and compacts memory inside other processes' allocations (direct
+        reclaim): without this, 5-minute recordings at 30 and 50 Hz lost bursts of camera
+        frames, 2-4 minutes in, while free memory stayed below 1 GB (RESULTS.md)."""
         self._writer.flush()
+        end = self._stream.tell()
+        if self.writeback_bytes and end - self._synced >= self.writeback_bytes:
+            fd = self._stream.fileno()
+            os.fdatasync(fd)
+            os.posix_fadvise(fd, 0, end, os.POSIX_FADV_DONTNEED)
+            self._synced = end
 
     def finish(self, custom_data: Mapping[str, str]) -> None:
         """Write the summary and footer, fsync, then metadata.yaml with ``custom_data``."""
@@ -166,7 +184,10 @@ class BagFile:
         )
         self._writer.finish()
         self._stream.flush()
-        os.fsync(self._stream.fileno())
+        fd = self._stream.fileno()
+        os.fsync(fd)
+        if self.writeback_bytes:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
         self._stream.close()
         self._writer = self._stream = None
         write_metadata_yaml(self.dir, info)
