@@ -267,6 +267,10 @@ def _ceilings(work: Path, megabytes: int) -> dict:
             "megabytes": megabytes}
 
 
+def subheading(seconds: float, qoses: list[str]) -> str:
+    return f"{seconds:g} s per run, camera QoS {', '.join(qoses)}"
+
+
 def _beside_cell(r: dict) -> str:
     if not r["beside"]:
         return "-"
@@ -376,6 +380,7 @@ def run(args: argparse.Namespace) -> int:
     common.write_json(args.out, payload)
     if failed:
         return 1  # the partial runs are in --out; RESULTS.md is left alone
-    if args.results:
-        common.update_section(args.results, HEADING, render(payload))
+    if args.results:  # one subsection per episode length and QoS set: runs of both stay
+        common.update_subsection(args.results, HEADING, subheading(args.seconds, qoses),
+                                 render(payload))
     return 0
