@@ -91,13 +91,6 @@ class LoopConfig:
     log_dir: Path = Path("build/loop_logs")
     obs: str = "state"  # what the policy observes (as train --obs); images: the sim's cameras
     image_size: tuple[int, int] = (24, 32)  # the policy's image size (rendered at twice that)
-    # torch threads of the initial training and the finetuner; 0: every core, since the
-    # round's stages run one at a time (with one core kept busy by a nice-19 job, 2 threads
-    # trained 1.5x faster than 1 on 2 cores, README "What make demo printed")
-    threads: int = 0
-
-    def torch_threads(self) -> int:
-        return self.threads or len(os.sched_getaffinity(0))
 
     def spec(self):
         """The observation spec of ``obs`` over our topic layout."""
@@ -273,7 +266,7 @@ class CurationLoop:
         train_policy(episodes, self.checkpoint,
                      PolicyConfig(**PRESETS[self.cfg.preset], observation=spec),
                      TrainConfig(steps=self.cfg.train_steps, batch_size=self.cfg.batch_size,
-                                 seed=self.cfg.seed, threads=self.cfg.torch_threads()))
+                                 seed=self.cfg.seed))
         return self.checkpoint
 
     def start_curation_nodes(self) -> None:
@@ -282,7 +275,7 @@ class CurationLoop:
                    method=self.cfg.method, ratio=self.cfg.ratio, curate_on_start=False, **common)
         self.start("finetuner", checkpoint_root=str(self.cfg.bag_root / "checkpoints"),
                    preset=self.cfg.preset, steps=self.cfg.finetune_steps, seed=self.cfg.seed,
-                   batch_size=self.cfg.batch_size, threads=self.cfg.torch_threads(),
+                   batch_size=self.cfg.batch_size,
                    init=self.cfg.finetune_init, base_checkpoint=str(self.checkpoint), **common)
         self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
                    rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed,

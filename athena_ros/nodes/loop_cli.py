@@ -31,9 +31,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "sim_robot, recorded, and read by a conv encoder)")
     parser.add_argument("--image-size", default="24x32",
                         help="HxW of the vision policy's images (with --obs images)")
-    parser.add_argument("--threads", type=int, default=0,
-                        help="torch threads of the initial training and the finetuner (0: "
-                        "every core; the round's stages run one at a time)")
     parser.add_argument("--fresh", action="store_true",
                         help="delete the dataset first (the demo always starts fresh)")
 
@@ -56,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
         ratio=args.ratio, preset=args.preset, train_steps=args.train_steps,
         finetune_steps=args.finetune_steps, batch_size=args.batch_size, seed=args.seed,
-        clock=args.clock, threads=args.threads,
+        clock=args.clock,
         log_dir=Path("build/loop_logs"), obs=args.obs,
         image_size=tuple(int(v) for v in args.image_size.lower().split("x")),
     )
