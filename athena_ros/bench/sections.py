@@ -1,13 +1,15 @@
 """RESULTS.md sections of benchmarks that have a full and a quick mode: one ``###`` part each.
 
 A run writing its JSON to a mode's default path rewrites its ``## heading`` section with a part
-per mode whose JSON exists (full first), so a quick run does not erase the full results and
-vice versa; a run writing elsewhere (tests, experiments) renders only itself.
+per mode (full first): from the mode's JSON where it exists, else the part the file already
+has, so a quick run does not erase the full results and vice versa, even from another work
+tree; a run writing elsewhere (tests, experiments) renders only itself.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -38,7 +40,20 @@ def update_mode_sections(
             data = payload
         elif path.exists():
             data = json.loads(path.read_text())
-        else:
+        else:  # another work tree's run: keep what the file already says for that mode
+            if kept := _subsection(results, heading, TITLES.get(mode, mode)):
+                parts.append(kept)
             continue
         parts.append(f"### {TITLES.get(mode, mode)}\n\n{render(data).strip()}\n")
     common.update_section(results, heading, "\n".join(parts))
+
+
+def _subsection(results: str | Path, heading: str, title: str) -> str | None:
+    """The ``### title`` part of the ``## heading`` section of ``results``, if it has one."""
+    path = Path(results)
+    text = path.read_text() if path.exists() else ""
+    section = re.search(rf"^## {re.escape(heading)}\n(.*?)(?=^## |\Z)", text, re.S | re.M)
+    if not section:
+        return None
+    part = re.search(rf"^### {re.escape(title)}\n.*?(?=^### |\Z)", section.group(1), re.S | re.M)
+    return part.group(0).rstrip() + "\n" if part else None
