@@ -83,7 +83,7 @@ class LoopConfig:
     preset: str = "small"
     train_steps: int = 1500
     finetune_steps: int = 1500
-    batch_size: int = 256  # of the initial training and the fine-tuning
+    batch_size: int = 128  # of the initial training and the fine-tuning (10-min make demo)
     finetune_init: str = "scratch"  # or warm_start: continue from the initial checkpoint
     real_time_factor: float = 20.0
     clock: str = "lockstep"  # or realtime: sim_robot and policy_runner on the wall clock

@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-steps", type=int, default=3000)
     parser.add_argument("--finetune-steps", type=int, default=3000,
                         help="steps of the curated policy, from scratch: the same budget")
-    parser.add_argument("--batch-size", type=int, default=256,
+    parser.add_argument("--batch-size", type=int, default=128,
                         help="batch of the initial training and the fine-tuning (smaller "
                         "keeps a vision round short)")
     parser.add_argument("--seed", type=int, default=0)
