@@ -80,6 +80,15 @@ def labeler_statuses(state) -> list[DiagnosticStatus]:
     return [s for s in state["diagnostics"] if s.name.endswith("/labeler")]
 
 
+def labeler_rejected(state, text: str) -> bool:
+    """A labeler status reports a rejection containing ``text``: the one published at the
+    rejection, or ``last_rejection`` of every later one (the first can go out before this
+    test's /diagnostics subscription has matched a freshly started labeler)."""
+    return any(text in s.message or any(kv.key == "last_rejection" and text in kv.value
+                                        for kv in s.values)
+               for s in labeler_statuses(state))
+
+
 def test_label_cli_exit_status_is_the_labelers_verdict(tmp_path: Path, client) -> None:
     node, executor, state = client
     bags = tmp_path / "bags"
@@ -115,7 +124,7 @@ def test_label_cli_exit_status_is_the_labelers_verdict(tmp_path: Path, client) -
         wait_for(executor, lambda: labels.get_subscription_count() > 0, "labeler subscription",
                  30, [labeler])
         labels.publish(RolloutLabel(episode_id="rollout-link", success=True, source="operator"))
-        wait_for(executor, lambda: any("outside" in s.message for s in labeler_statuses(state)),
+        wait_for(executor, lambda: labeler_rejected(state, "outside"),
                  "rejection of the symlinked episode on /diagnostics", 30, [labeler])
         assert labeler.alive()
     finally:
@@ -152,8 +161,7 @@ def test_label_for_a_stale_recording_survives_restart_and_lands_after_recovery(
         assert rc == 3 and "still recording" in out, out
         assert call(node, executor, DiscardEpisode, "/recorder/discard_episode",
                     DiscardEpisode.Request(episode_id=discarded.episode_id)).success
-        wait_for(executor, lambda: any("discarded" in s.message
-                                       for s in labeler_statuses(state)),
+        wait_for(executor, lambda: labeler_rejected(state, "discarded"),
                  "rejection of the label of a discarded episode", 30, list(procs.values()))
         assert not (bags / DATASET / JOURNAL_NAME).exists()
 
