@@ -14,8 +14,8 @@ featurize:
   dtype: float32     # storage dtype of features
   test_quantity: rollout_loss  # rollout objective: square_flow (the paper, App. A.1) or
                                # rollout_loss (flow-matching loss of the executed chunks);
-                               # rollout_loss chosen on dev seed 100: harmful-demo AUC 0.73 vs
-                               # 0.65 (RESULTS.md, issue 12 study)
+                               # rollout_loss chosen on dev seed 100 (execute 20, with
+                               # returns: success): jitter AUC 0.95 vs 0.46 (RESULTS.md)
 store:
   root: ""           # feature cache; "" -> <bags>_report/features (or beside --out)
   block_rows: 8192   # rows of G per streamed block
@@ -32,8 +32,10 @@ hessian:
 mii:
   method: mii        # mii (Prop. 4.1), global (Eq. 2) or local
   epsilon: 0.001     # utility floor
-  returns: paper     # paper (R = +-1 over all rollouts, Eq. 2) or balanced (mean over
-                     # successes minus mean over failures)
+  returns: success    # paper (R = +-1 over all rollouts, Eq. 2), balanced (mean over
+                     # successes minus mean over failures) or success (R = 1 / 0: mean over
+                     # the successes). success chosen on dev seed 100: harmful (jitter) AUC
+                     # 0.95 vs paper 0.29, balanced 0.59 (RESULTS.md, issue 12 study)
 curation:
   rho: 0.1           # fraction of demos removed
   seed: 0            # Random baseline

@@ -48,7 +48,7 @@ def test_bad_truth_maps_are_refused(dataset, tmp_path, edit, message):
 @pytest.mark.slow
 def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
     bags, truth = dataset
-    assert any(v in ("jitter", "sloppy") for v in truth.values())
+    assert "jitter" in truth.values()  # the benchmark's harmful defect (quality_defs.HARMFUL)
     before = sorted(p.name for p in bags.iterdir())
     path = tmp_path / "truth.json"
     path.write_text(json.dumps(truth))

@@ -31,7 +31,7 @@ def _rate(x: float) -> bool:
     return 0.0 <= x <= 1.0
 
 
-HARMFUL = {"jitter", "sloppy"}  # the defects the benchmark calls harmful (its docstring)
+HARMFUL = {"jitter"}  # the defects the benchmark calls harmful (quality_defs)
 
 
 def expected_targets(methods: dict, full: dict | None, study: dict,
@@ -156,9 +156,9 @@ def test_target_verdicts_by_hand() -> None:
 def test_removal_stats_by_hand() -> None:
     truth = {"a": "clean", "b": "jitter", "c": "sloppy", "d": "hesitation", "e": "jitter"}
     outcome = {"demos": [{"episode_id": e, "kept": e in ("a", "c", "d")} for e in truth]}
-    stats = quality.removal_stats(outcome, truth)  # removed b, e: both harmful, 2 of 3
-    assert (stats["removed"], stats["harmful"], stats["removed_harmful"]) == (2, 3, 2)
-    assert stats["precision"] == 1.0 and stats["recall"] == pytest.approx(2 / 3)
+    stats = quality.removal_stats(outcome, truth)  # removed b, e: both harmful, 2 of 2
+    assert (stats["removed"], stats["harmful"], stats["removed_harmful"]) == (2, 2, 2)
+    assert stats["precision"] == 1.0 and stats["recall"] == 1.0
     assert stats["removed_fraction_by_defect"] == {"clean": 0.0, "jitter": 1.0,
                                                     "hesitation": 0.0, "sloppy": 0.0}
     outcome = {"demos": [{"episode_id": e, "kept": e != "a"} for e in truth]}

@@ -54,6 +54,23 @@ def test_balanced_local_and_cross_by_hand():
     np.testing.assert_allclose(paper_cross, [0 + 2, (-3 - 1) / 2, 1 + 1])
 
 
+def test_success_returns_average_the_successes_only():
+    """mii.returns = success: R = 1 / 0, the mean over the successes (failures weigh 0)."""
+    np.testing.assert_allclose(performance_influence(S, R, H, "success"), [2, 0 / 2, 1])
+    demo_tasks, rollout_tasks = ["A", "A", "B"], ["A", "A", "B", "B"]
+    local, cross = split_influence(S, R, H, demo_tasks, rollout_tasks, "success")
+    # task A's demos: local = rollout 0 (its only success), cross = rollouts 2, 3 (no success)
+    np.testing.assert_allclose(local[:2], [2 / 1, 0 / 2])
+    np.testing.assert_allclose(cross[:2], [0, 0])
+    # demo 2 (task B): no success of its own task; cross = rollout 0
+    np.testing.assert_allclose([local[2], cross[2]], [0, 1])
+    r2 = np.array([1.0, 1.0, -1.0, 1.0])
+    np.testing.assert_allclose(return_weights(r2, "success"), [1 / 3, 1 / 3, 0, 1 / 3])
+    mask = np.array([True, False, True, True])
+    np.testing.assert_allclose(return_weights(r2, "success", mask), [0.5, 0, 0, 0.5])
+    np.testing.assert_allclose(return_weights(-np.ones(3), "success"), [0, 0, 0])
+
+
 def test_return_weights_and_config_checks():
     np.testing.assert_allclose(return_weights(R, "paper"), R / 4)
     np.testing.assert_allclose(return_weights(R, "balanced"), [1, -1 / 3, -1 / 3, -1 / 3])
@@ -68,7 +85,8 @@ def test_return_weights_and_config_checks():
         FeaturizeConfig(test_quantity="weird")
     assert FeaturizeConfig().test_quantity == "square_flow"  # the paper's form by default
     cfg = InfluenceConfig.from_yaml("config/influence.yaml")  # chosen on a development seed
-    assert cfg.mii.returns == "paper" and cfg.featurize.test_quantity == "rollout_loss"
+    assert cfg.mii.returns == "success" and cfg.featurize.test_quantity == "rollout_loss"
+    assert MIIConfig().returns == "paper"  # the paper's form by default
 
 
 def test_rollout_loss_scores_rollouts_by_their_own_chunks_loss(tmp_path):

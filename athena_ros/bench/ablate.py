@@ -20,6 +20,7 @@ logger = logging.getLogger(__name__)
 VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
     "as_given": ({}, 1.0),  # the config of --influence
     "balanced": ({"mii": {"returns": "balanced"}}, 1.0),
+    "success_returns": ({"mii": {"returns": "success"}}, 1.0),  # R = 1 / 0, mean over successes
     "rollout_loss": ({"featurize": {"test_quantity": "rollout_loss"}}, 1.0),
     # the paper's exact form: square-flow surrogate with Eq. app_action_inf_sf's sign, R = +-1
     "square_flow": ({"featurize": {"test_quantity": "square_flow"}, "mii": {"returns": "paper"}},

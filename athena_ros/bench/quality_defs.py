@@ -4,7 +4,10 @@ from __future__ import annotations
 
 HEADING = "Curation quality in simulation"
 METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation")
-HARMFUL = ("jitter", "sloppy")  # hesitation is harmless (longer), mode_mix a valid strategy
+#: The defects whose demos cost the policy success: leave-one-defect-out training on dev seed
+#: 100 at execute 20 (RESULTS.md): without jitter 44% vs 33% with all demos; without sloppy
+#: 25% and without mode_mix 34% (those demos help or do not matter); hesitation is longer.
+HARMFUL = ("jitter",)
 DEFECT_ORDER = ("clean", "jitter", "hesitation", "sloppy", "mode_mix")
 ROLLOUT_SEED_BASE = 500_000  # curation rollouts: far from eval seeds 0.. and demo seeds 1e6..
 EVAL_SEED = 0  # every policy is evaluated on the same episodes (paired comparison)

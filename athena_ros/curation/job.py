@@ -3,8 +3,9 @@
 
 Demos and labeled rollouts are read from ``<bags>``; ``athena`` (MII, Prop. 4.1) and
 ``global`` (Eq. 2, no MII) score demos with the influence engine against the rollouts' labels
-(R = +1 success, -1 failure); ``cupid`` is CUPID-style per-task influence (own task's rollouts
-only, no rank normalization, the rollouts' loss on their executed chunks as test quantity);
+(weighted by ``mii.returns``: the paper's R = +1 success, -1 failure, or a documented
+variant); ``cupid`` is CUPID-style per-task influence (own task's rollouts only, no rank
+normalization, R = +-1, the rollouts' loss on their executed chunks as test quantity);
 ``demo_score`` is Demo-SCORE's rollout-state classifier (``curation.demo_score``); ``random``,
 ``oracle``, ``tss`` and ``distillation`` are the App. B.3 baselines on the demos' actions. The
 top ``(1 - ratio)`` demos are kept.
@@ -285,9 +286,10 @@ def _influence_scores(
 
     mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
     cfg = dataclasses.replace(cfg, mii=mii)
-    if method == "cupid":
+    if method == "cupid":  # CUPID's own form, whatever ATHENA's options: loss, R = +-1
         cfg = dataclasses.replace(
-            cfg, featurize=dataclasses.replace(cfg.featurize, test_quantity="rollout_loss"))
+            cfg, featurize=dataclasses.replace(cfg.featurize, test_quantity="rollout_loss"),
+            mii=dataclasses.replace(cfg.mii, returns="paper"))
     try:
         result = compute_influence(
             adapter,

@@ -14,7 +14,7 @@ from typing import Any
 import yaml
 
 TEST_QUANTITIES = ("square_flow", "rollout_loss")
-RETURN_WEIGHTINGS = ("paper", "balanced")
+RETURN_WEIGHTINGS = ("paper", "balanced", "success")
 
 
 def _help(text: str) -> dict[str, str]:
@@ -141,8 +141,9 @@ class MIIConfig:
     returns: str = field(
         default="paper",
         metadata=_help(
-            "Return weighting: 'paper' (R = +-1 over all rollouts, Eq. 2) or 'balanced' "
-            "(mean over successes minus mean over failures)."
+            "Return weighting: 'paper' (R = +-1 over all rollouts, Eq. 2), 'balanced' "
+            "(mean over successes minus mean over failures) or 'success' (R = 1 / 0: mean "
+            "over the successes only)."
         ),
     )
 

@@ -59,7 +59,7 @@ def check_lengths(lengths: np.ndarray, n: int) -> np.ndarray:
     return h
 
 
-WEIGHTINGS = ("paper", "balanced")
+WEIGHTINGS = ("paper", "balanced", "success")
 
 
 def return_weights(
@@ -75,6 +75,12 @@ def return_weights(
       ``w_j = +1/m_+`` for a success and ``-1/m_-`` for a failure; a class with no rollout in
       ``mask`` contributes nothing. With few successes Eq. 2 is nearly "minus the mean
       influence on failures"; this keeps the successes' half of the signal.
+    * ``success``: ``R = 1`` for a success and ``0`` for a failure (the success indicator as
+      the return), averaged over the successes in ``mask``: a demo's influence on the policy's
+      successful behavior alone. Same expectation as the paper's form under on-policy
+      rollouts (``E[grad log pi] = 0``), but a demo that lowers the likelihood of every
+      rollout is not rewarded for pushing away from the failures. No success in ``mask``:
+      all weights 0.
     """
     r = check_returns(returns)
     keep = np.ones(r.shape, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
@@ -83,6 +89,9 @@ def return_weights(
     if weighting == "balanced":
         succ, fail = keep & (r > 0), keep & (r < 0)
         return (succ / max(int(succ.sum()), 1)) - (fail / max(int(fail.sum()), 1))
+    if weighting == "success":
+        succ = keep & (r > 0)
+        return succ / max(int(succ.sum()), 1)
     raise ValueError(f"unknown return weighting {weighting!r}; expected one of {WEIGHTINGS}")
 
 
