@@ -21,6 +21,7 @@ VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
     "as_given": ({}, 1.0),  # the config of --influence
     "balanced": ({"mii": {"returns": "balanced"}}, 1.0),
     "success_returns": ({"mii": {"returns": "success"}}, 1.0),  # R = 1 / 0, mean over successes
+    "paper_returns": ({"mii": {"returns": "paper"}}, 1.0),  # R = +-1 over all rollouts (Eq. 2)
     "rollout_loss": ({"featurize": {"test_quantity": "rollout_loss"}}, 1.0),
     # the paper's exact form: square-flow surrogate with Eq. app_action_inf_sf's sign, R = +-1
     "square_flow": ({"featurize": {"test_quantity": "square_flow"}, "mii": {"returns": "paper"}},
@@ -56,7 +57,7 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
         info = json.loads((seed_dir / "demos.json").read_text())
         base = InfluenceConfig.from_yaml(s["influence"])
         base = dataclasses.replace(
-            base, store=dataclasses.replace(base.store, root=str(seed_dir / "features")),
+            base, store=dataclasses.replace(base.store, root=str((seed_dir / "features").resolve())),
             curation=dataclasses.replace(base.curation, seed=seed))
         episodes, bad = load_episodes(seed_dir / "data")
         for name in names or list(VARIANTS):

@@ -191,7 +191,7 @@ def prep_job(s: dict[str, Any]) -> dict[str, Any]:
         write_json(marker, result)
     cfg = InfluenceConfig.from_yaml(s["influence"])
     cfg = dataclasses.replace(
-        cfg, store=dataclasses.replace(cfg.store, root=str(seed_dir / "features")),
+        cfg, store=dataclasses.replace(cfg.store, root=str((seed_dir / "features").resolve())),
         curation=dataclasses.replace(cfg.curation, seed=seed))
     loaded = load_episodes(data)  # read once for every method
     timings = {}
