@@ -56,8 +56,9 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
             continue
         info = json.loads((seed_dir / "demos.json").read_text())
         base = InfluenceConfig.from_yaml(s["influence"])
+        features = str((seed_dir / "features").resolve())
         base = dataclasses.replace(
-            base, store=dataclasses.replace(base.store, root=str((seed_dir / "features").resolve())),
+            base, store=dataclasses.replace(base.store, root=features),
             curation=dataclasses.replace(base.curation, seed=seed))
         episodes, bad = load_episodes(seed_dir / "data")
         for name in names or list(VARIANTS):
