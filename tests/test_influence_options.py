@@ -71,6 +71,22 @@ def test_success_returns_average_the_successes_only():
     np.testing.assert_allclose(return_weights(-np.ones(3), "success"), [0, 0, 0])
 
 
+def test_success_returns_without_any_success_fall_back_to_the_papers(caplog):
+    """No successful rollout: 'success' would weigh everything 0; the paper's R = +-1 is used."""
+    demo_tasks, rollout_tasks = ["A", "A", "B"], ["A", "A", "B", "B"]
+    fails = -np.ones(4)
+    for method in ("mii", "global", "local"):
+        got = demo_scores(S, fails, H, demo_tasks, rollout_tasks,
+                          MIIConfig(method=method, returns="success"))
+        want = demo_scores(S, fails, H, demo_tasks, rollout_tasks,
+                           MIIConfig(method=method, returns="paper"))
+        np.testing.assert_allclose(got.score, want.score)
+    assert "no rollout succeeded" in caplog.text
+    with_one = demo_scores(S, R, H, demo_tasks, rollout_tasks,
+                           MIIConfig(method="global", returns="success"))
+    np.testing.assert_allclose(with_one.score, [2, 0, 1])  # one success: no fallback
+
+
 def test_return_weights_and_config_checks():
     np.testing.assert_allclose(return_weights(R, "paper"), R / 4)
     np.testing.assert_allclose(return_weights(R, "balanced"), [1, -1 / 3, -1 / 3, -1 / 3])

@@ -18,6 +18,7 @@ or the class-balanced form (``score.return_weights``).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -26,6 +27,8 @@ import scipy.stats
 
 from .config import MIIConfig
 from .score import check_lengths, check_returns, performance_influence, return_weights
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -120,12 +123,19 @@ def demo_scores(
     cfg: MIIConfig,
 ) -> DemoScores:
     """Scores by ``cfg.method``: 'mii' (Prop. 4.1), 'global' (Eq. 2) or 'local' (own task,
-    CUPID-style: no rank normalization); returns weighted by ``cfg.returns``."""
-    local, cross = split_influence(s, returns, lengths, demo_tasks, rollout_tasks, cfg.returns)
+    CUPID-style: no rank normalization); returns weighted by ``cfg.returns``. ``success``
+    with no successful rollout at all carries no information (every weight 0): the paper's
+    ``R = +-1`` is used instead, with a warning."""
+    weighting = cfg.returns
+    if weighting == "success" and not (check_returns(returns) > 0).any():
+        logger.warning("mii.returns = success but no rollout succeeded: scoring with the "
+                       "paper's R = +-1 (Eq. 2) instead")
+        weighting = "paper"
+    local, cross = split_influence(s, returns, lengths, demo_tasks, rollout_tasks, weighting)
     if cfg.method == "mii":
         return mii_scores(local, cross, demo_tasks, cfg.epsilon)
     if cfg.method == "global":
-        return DemoScores(performance_influence(s, returns, lengths, cfg.returns), local, cross,
+        return DemoScores(performance_influence(s, returns, lengths, weighting), local, cross,
                           None, None)
     if cfg.method == "local":
         return DemoScores(local.copy(), local, cross, None, None)
