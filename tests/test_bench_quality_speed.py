@@ -238,3 +238,15 @@ def test_tiny_quality_and_speed_benchmarks(tmp_path):
     assert "## Other section\n\nkept as is" in text
     for heading in (quality.HEADING, "Speed: ATHENA vs unaccelerated"):
         assert text.count(f"## {heading}\n") == 1
+
+
+def test_retrained_subsets_by_hand() -> None:
+    from athena_ros.bench.quality_jobs import retrained
+
+    s = {"rhos": [0.25, 0.5], "methods": ["athena", "random", "tss"],
+         "secondary_methods": ["athena", "random"], "retrain_methods": None}
+    assert retrained(s) == [(0.25, "athena"), (0.25, "random"), (0.5, "athena"),
+                            (0.5, "random"), (0.5, "tss")]
+    assert retrained({**s, "retrain_methods": ["athena", "tss"]}) == [
+        (0.25, "athena"), (0.5, "athena"), (0.5, "tss")]
+    assert len(retrained({**s, "secondary_methods": None})) == 6

@@ -55,18 +55,19 @@ MODES: dict[str, dict[str, Any]] = {
     "full": {"tasks": _TASKS, "demos": 50, "rollouts": 20, "eval_episodes": 50,
              "seeds": [0, 1, 2, 3, 4], "rhos": [0.25, 0.5], "preset": "small", "steps": 6000,
              "batch_size": 128, "state_noise": None, "ema": None, "retrain": True,
-             "secondary_methods": ["athena", "random"]},
+             "secondary_methods": ["athena", "random"], "retrain_methods": None},
     # quick: the signal study only, one development seed, the full mode's preparation
     "quick": {"tasks": _TASKS, "demos": 50, "rollouts": 20, "eval_episodes": 50,
               "seeds": [DEV_SEEDS[0]], "rhos": [0.1, 0.25, 0.5], "preset": "small",
               "steps": 6000, "batch_size": 128, "state_noise": None, "ema": None,
-              "retrain": False, "secondary_methods": None},
+              "retrain": False, "secondary_methods": None, "retrain_methods": None},
     "tiny": {"tasks": ["lift_right", "lift_left"], "demos": 4, "rollouts": 2, "eval_episodes": 2,
              "seeds": [0], "rhos": [0.5], "preset": "tiny", "steps": 30, "batch_size": 32,
-             "state_noise": None, "ema": None, "retrain": True, "secondary_methods": None},
+             "state_noise": None, "ema": None, "retrain": True, "secondary_methods": None,
+             "retrain_methods": None},
 }
 _FLAGS = ("tasks", "demos", "rollouts", "eval_episodes", "seeds", "rhos", "preset", "steps",
-          "batch_size", "state_noise", "ema", "secondary_methods")
+          "batch_size", "state_noise", "ema", "secondary_methods", "retrain_methods")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -102,6 +103,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Methods retrained at the ratios before the last of --rhos (every "
                              "method is curated, and retrained at the last ratio); default: "
                              "the mode's (full: athena random).")
+    parser.add_argument("--retrain-methods", nargs="+", default=None, choices=METHODS,
+                        help="Only these methods' subsets are retrained and evaluated (every "
+                             "method of --methods is still curated and in the signal study); "
+                             "default: all of --methods.")
     parser.add_argument("--mix", default=None,
                         help="Defect mix YAML (default config/sim_tasks.yaml).")
     parser.add_argument("--dataset", default=None,

@@ -111,10 +111,12 @@ def subset_specs(work: Path, s: dict[str, Any], seed: int) -> list[dict[str, Any
 
 def retrained(s: dict[str, Any]) -> list[tuple[float, str]]:
     """The (rho, method) subsets retrained: every method at the primary rho (the last of
-    ``rhos``), only ``secondary_methods`` (all when unset) at the other ratios."""
-    second = s.get("secondary_methods")
+    ``rhos``), only ``secondary_methods`` (all when unset) at the other ratios; only
+    ``retrain_methods`` (all when unset) at any."""
+    second, only = s.get("secondary_methods"), s.get("retrain_methods")
     return [(r, m) for r in s["rhos"] for m in s["methods"]
-            if r == s["rhos"][-1] or second is None or m in second]
+            if (r == s["rhos"][-1] or second is None or m in second)
+            and (only is None or m in only)]
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -78,8 +78,9 @@ def return_weights(
     * ``success``: ``R = 1`` for a success and ``0`` for a failure (the success indicator as
       the return), averaged over the successes in ``mask``: a demo's influence on the policy's
       successful behavior alone. Up to a positive factor the same expectation as the paper's
-      form under on-policy rollouts (they differ by a baseline, ``E[grad log pi] = 0``), but a demo that lowers the likelihood of every
-      rollout is not rewarded for pushing away from the failures. No success in ``mask``:
+      form under on-policy rollouts (they differ by a baseline, ``E[grad log pi] = 0``), but a
+      demo that lowers the likelihood of every rollout is not rewarded for pushing away from
+      the failures. No success in ``mask``:
       all weights 0.
     """
     r = check_returns(returns)
