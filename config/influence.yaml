@@ -14,8 +14,8 @@ featurize:
   dtype: float32     # storage dtype of features
   test_quantity: rollout_loss  # rollout objective: square_flow (the paper, App. A.1) or
                                # rollout_loss (flow-matching loss of the executed chunks);
-                               # rollout_loss chosen on dev seed 100 (execute 20, with
-                               # returns: success): jitter AUC 0.95 vs 0.46 (RESULTS.md)
+                               # rollout_loss chosen with returns: success on dev seeds
+                               # 100 / 101 (RESULTS.md, issue 12)
 store:
   root: ""           # feature cache; "" -> <bags>_report/features (or beside --out)
   block_rows: 8192   # rows of G per streamed block
@@ -32,10 +32,11 @@ hessian:
 mii:
   method: mii        # mii (Prop. 4.1), global (Eq. 2) or local
   epsilon: 0.001     # utility floor
-  returns: success    # paper (R = +-1 over all rollouts, Eq. 2), balanced (mean over
+  returns: success   # paper (R = +-1 over all rollouts, Eq. 2), balanced (mean over
                      # successes minus mean over failures) or success (R = 1 / 0: mean over
-                     # the successes). success chosen on dev seed 100: harmful (jitter) AUC
-                     # 0.95 vs paper 0.29, balanced 0.59 (RESULTS.md, issue 12 study)
+                     # the successes). success + rollout_loss chosen on dev seeds 100 / 101:
+                     # jitter AUC 0.95 / 0.44 (mean 0.70) vs paper 0.29 / 0.46; seed-fragile
+                     # (RESULTS.md, "Choosing the return weighting")
 curation:
   rho: 0.1           # fraction of demos removed
   seed: 0            # Random baseline

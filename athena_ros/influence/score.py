@@ -80,8 +80,7 @@ def return_weights(
       successful behavior alone. Up to a positive factor the same expectation as the paper's
       form under on-policy rollouts (they differ by a baseline, ``E[grad log pi] = 0``), but a
       demo that lowers the likelihood of every rollout is not rewarded for pushing away from
-      the failures. No success in ``mask``:
-      all weights 0.
+      the failures. No success in ``mask``: all weights 0.
     """
     r = check_returns(returns)
     keep = np.ones(r.shape, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
