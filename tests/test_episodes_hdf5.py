@@ -13,8 +13,8 @@ import pytest
 from athena_ros.cli import main as cli
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
-from athena_ros.episodes.hdf5 import DT_NS, read_hdf5, sidecar_path
 from athena_ros.episodes.reader import list_episodes, load_episodes, read_episode
+from athena_ros.episodes.readers.aloha_hdf5 import DT_NS, read_hdf5, sidecar_path
 from athena_ros.episodes.tag import tag
 
 

@@ -4,7 +4,8 @@ One rosbag2 directory (metadata.yaml version 9, one MCAP file) per episode under
 ``<bag_root>/<dataset>/<episode_id>/``, readable by ``ros2 bag``, Foxglove and the ``mcap``
 library; episode facts (kind, task, label) in ``metadata.yaml`` ``custom_data``
 (:mod:`athena_ros.episodes.facts`), so a copied bag carries its label. ALOHA/ACT HDF5
-episodes read through the same interface (:mod:`athena_ros.episodes.hdf5`). No rclpy.
+episodes read through the same interface: one reader per format
+(:mod:`athena_ros.episodes.readers`). No rclpy.
 """
 
 from athena_ros.episodes.errors import EpisodeError

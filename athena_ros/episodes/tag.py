@@ -6,8 +6,8 @@ and (for rollouts) label in ``metadata.yaml`` ``custom_data`` (keys in
 and ``os.replace`` (:func:`athena_ros.episodes.labels.update_custom_data`, the labeler's
 writer), so it is the old or the new file, never a partial one. An ALOHA HDF5 episode
 (``episode_N.hdf5``) keeps the same keys in its sidecar ``episode_N.json``
-(:mod:`athena_ros.episodes.hdf5`). Every path is checked before any is written: one bad value
-or path refuses the whole call and changes nothing.
+(:mod:`athena_ros.episodes.readers.aloha_hdf5`). Every path is checked before any is written:
+one bad value or path refuses the whole call and changes nothing.
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def _store(path: Path) -> tuple[
 ]:
     """(read the facts, locked atomic update of the facts) of the episode at ``path``."""
     if path.is_file() and path.suffix == ".hdf5":
-        from athena_ros.episodes import hdf5
+        from athena_ros.episodes.readers import aloha_hdf5 as hdf5
 
         return (lambda: hdf5.read_sidecar(path)), (lambda fn: hdf5.update_sidecar(path, fn))
     if not path.is_dir():

@@ -28,9 +28,14 @@ from typing import Any
 import numpy as np
 
 from athena_ros.episodes import facts as F
+from athena_ros.episodes.episode import Episode
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.episodes.labels import write_atomic
+from athena_ros.episodes.mapping import TopicMapping
+from athena_ros.episodes.observation import ObservationSpec
+from athena_ros.episodes.observation import resize as resize_image
+from athena_ros.episodes.readers.base import ARRAYS, EpisodeReader, check_finite
 
 #: Sample period of the ACT recordings (50 Hz); HDF5 episodes carry no timestamps.
 DT_NS = 20_000_000
@@ -102,7 +107,7 @@ def _array(f: Any, name: str, where: str, length: int | None) -> np.ndarray:
 
 def _images(
     f: Any, cameras: Sequence[str], length: int, where: str,
-    resize: Callable[[np.ndarray], np.ndarray] | None,
+    resize_frame: Callable[[np.ndarray], np.ndarray] | None,
 ) -> dict[str, np.ndarray]:
     group = f.get(IMAGES)
     have = sorted(group) if group is not None else []
@@ -117,7 +122,7 @@ def _images(
                 f"({length}, H, W, 3) uint8"
             )
         frames = (ds[t] for t in range(length))
-        out[cam] = np.stack([resize(im) if resize else im for im in frames])
+        out[cam] = np.stack([resize_frame(im) if resize_frame else im for im in frames])
     return out
 
 
@@ -140,7 +145,7 @@ def read_hdf5(
     cameras: Sequence[str] = (),
     resize: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> dict[str, Any]:
-    """The fields of an :class:`~athena_ros.episodes.reader.Episode` from ``episode_N.hdf5``.
+    """The fields of an :class:`~athena_ros.episodes.episode.Episode` from ``episode_N.hdf5``.
 
     ``cameras`` are the image streams to load (``/observations/images/<cam>``), each frame
     passed through ``resize`` when given. Facts come from the sidecar (:func:`read_sidecar`);
@@ -182,3 +187,28 @@ def read_hdf5(
         "custom_data": custom,
         "images": images,
     }
+
+
+class AlohaHdf5Reader(EpisodeReader):
+    """``episode_N.hdf5`` files of an ACT dataset directory; cameras by name, frames resized to
+    the spec's size (they are already one per sample, no synchronization)."""
+
+    name = "aloha-hdf5"
+
+    def recognizes(self, path: Path) -> bool:
+        return is_hdf5_episode(path)
+
+    def episode_name(self, path: Path) -> str:
+        return path.stem
+
+    def facts(self, path: Path) -> dict[str, str]:
+        return {F.KEY_LENGTH: str(hdf5_length(path)),
+                **F.check_facts(read_sidecar(path), str(path))}
+
+    def read(self, path: Path, mapping: TopicMapping, task: str | None,
+             spec: ObservationSpec | None) -> Episode:
+        cams = spec.cameras if spec is not None else ()
+        episode = Episode(**read_hdf5(path, task, cams,
+                                      lambda im: resize_image(im, spec.image_size)))
+        check_finite({a: getattr(episode, a) for a in ARRAYS}, episode.episode_id, path)
+        return episode
