@@ -17,7 +17,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "record-sim": ("athena_ros.episodes.record_sim", "record scripted sim demos as episode bags"),
     "train": ("athena_ros.policy.train_cli", "train the flow-matching policy on demo bags"),
     "eval": ("athena_ros.policy.eval_cli", "success per task of a checkpoint in the simulator"),
-    "curate": ("athena_ros.curation.cli", "curate a dataset of episode bags offline"),
+    "curate": ("athena_ros.nodes.curate_cli", "curate a dataset of episode bags offline"),
     "label": ("athena_ros.nodes.label_cli", "label a rollout success or failure (operator)"),
     "tag": ("athena_ros.episodes.tag", "write episode facts (task, kind, label) into bags"),
     "loop": ("athena_ros.nodes.loop_cli", "one round of the curation loop in simulation"),

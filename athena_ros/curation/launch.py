@@ -1,66 +1,116 @@
-"""A curation job over several processes: ``torchrun`` running ``athena-ros curate``.
+"""The one entry point of a curation, :func:`run_curation`, and its torchrun launcher.
 
-``athena-ros curate --launcher torchrun --nproc N`` and the curator node (parameters
-``launcher``, ``nproc``) both call :func:`curate_torchrun`: it starts
-``torchrun --standalone --nproc-per-node N -m athena_ros.cli curate ... --out JSON`` on the
-loopback interface, waits, and reads the outcome rank 0 wrote. Each rank featurizes its shard
-of the episodes into the shared feature store; the Hessian stage is all-reduced
+``athena-ros curate`` and the curator node both call :func:`run_curation` with a
+:class:`~athena_ros.curation.request.CurationRequest`; it owns the launcher choice. With
+``launcher: torchrun`` it writes the request and the influence config as one JSON file, starts
+``torchrun --standalone --nproc-per-node N -m athena_ros.curation.launch JOB OUT`` on the
+loopback interface, and reads the outcome rank 0 wrote; every rank reads the same request as
+data (no command line to re-parse, no config to reload). Each rank featurizes its shard of the
+episodes into the shared feature store; the Hessian stage is all-reduced
 (``athena_ros.influence.distributed``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
+import os
 import subprocess
+import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
-from athena_ros.curation.job import CurationError, CurationOutcome
-from athena_ros.influence.distributed import torchrun_command, torchrun_env
+from athena_ros.curation.job import CurationError, CurationOutcome, curate, write_report
+from athena_ros.curation.request import CurationRequest
+from athena_ros.influence import distributed
+from athena_ros.influence.config import InfluenceConfig
 
 log = logging.getLogger(__name__)
 
-
-def curate_args(
-    bags: Path | str,
-    method: str,
-    ratio: float,
-    checkpoint: Path | str | None = None,
-    config: Path | str | None = None,
-    min_rollouts: int = 2,
-    mapping: Path | str | None = None,
-    task: str | None = None,
-    device: str | None = None,
-    adapter: str | None = None,
-    exclude_flagged: bool = False,
-    cache_dir: Path | str | None = None,
-) -> list[str]:
-    """The ``athena-ros curate`` arguments of one job (without ``--out``; pass ``cache_dir``,
-    as :func:`athena_ros.curation.job.feature_cache` resolves it, so the ranks' features
-    persist)."""
-    args = ["--bags", str(bags), "--method", method, "--ratio", repr(float(ratio)),
-            "--min-rollouts", str(int(min_rollouts))]
-    for flag, value in (("--checkpoint", checkpoint), ("--config", config),
-                        ("--mapping", mapping), ("--task", task), ("--device", device),
-                        ("--adapter", adapter), ("--cache-dir", cache_dir)):
-        if value:
-            args += [flag, str(value)]
-    return args + (["--exclude-flagged"] if exclude_flagged else [])
+#: The default influence config, read when present in the working directory.
+DEFAULT_CONFIG = Path("config/influence.yaml")
 
 
-def curate_torchrun(nproc: int, args: list[str], out: Path | str | None = None
-                    ) -> CurationOutcome:
-    """Run ``athena-ros curate ARGS`` as ``nproc`` torchrun ranks; the outcome rank 0 wrote.
+@dataclass
+class CurationRun:
+    """A finished curation: its outcome and the report files (``json``, ``scores_png``,
+    ``kept_png``; ``json`` is ``out`` when the request names a JSON file)."""
+
+    outcome: CurationOutcome
+    report: dict[str, Path]
+
+
+def load_config(path: Path | str | None) -> InfluenceConfig:
+    """The influence config at ``path``; without one ``config/influence.yaml`` when present,
+    else the defaults."""
+    if not path and DEFAULT_CONFIG.is_file():
+        path = DEFAULT_CONFIG
+    return InfluenceConfig.from_yaml(path) if path else InfluenceConfig()
+
+
+def with_device(config: InfluenceConfig, device: str | None) -> InfluenceConfig:
+    """``config`` with ``runtime.device`` set to ``device`` when one is given."""
+    if not device:
+        return config
+    return dataclasses.replace(config, runtime=dataclasses.replace(config.runtime, device=device))
+
+
+def run_curation(request: CurationRequest, config: InfluenceConfig) -> CurationRun | None:
+    """Run ``request`` in this process or as torchrun ranks, and write its report.
+
+    Raises :class:`CurationError` (or ``ValueError``) with the reason. Inside ranks that
+    torchrun started around this process, every rank curates and rank 0 alone writes the
+    report; the others return None.
+    """
+    request.check()
+    config = with_device(config, request.device)
+    if request.launcher == "torchrun" and not distributed.launched():
+        outcome = curate_torchrun(request, config)
+    else:
+        reducer, _ = distributed.init_distributed(config.runtime.device)
+        try:
+            outcome = _curate(request, config, reducer)
+        finally:
+            distributed.finish()
+        if reducer.rank != 0:
+            return None
+    report = write_report(outcome, request.report_dir())
+    if request.out is not None and request.out.suffix == ".json":
+        request.out.write_text(json.dumps(outcome.to_dict(), indent=2), encoding="utf8")
+        report["json"] = request.out
+    return CurationRun(outcome, report)
+
+
+def _curate(request: CurationRequest, config: InfluenceConfig,
+            reducer: distributed.Reducer = distributed.LOCAL) -> CurationOutcome:
+    from athena_ros.episodes.mapping import load_mapping
+
+    r = request
+    return curate(r.bags, r.method, r.ratio, r.checkpoint, config, r.min_rollouts,
+                  load_mapping(r.mapping), r.task, r.adapter, exclude_flagged=r.exclude_flagged,
+                  reducer=reducer, report=r.report_dir(), cache_dir=r.cache_dir)
+
+
+def rank_job(request: CurationRequest, config: InfluenceConfig) -> dict:
+    """What every rank reads: the request and the config (its device already chosen)."""
+    return {"request": request.to_dict(), "config": dataclasses.asdict(config)}
+
+
+def curate_torchrun(request: CurationRequest, config: InfluenceConfig) -> CurationOutcome:
+    """Run ``request`` as ``request.nproc`` torchrun ranks; the outcome rank 0 wrote.
 
     The ranks' output goes to this process's stdout/stderr.
     """
+    nproc = request.nproc
     with tempfile.TemporaryDirectory(prefix="athena_torchrun_") as tmp:
-        path = Path(out) if out else Path(tmp) / "outcome.json"
-        cmd = torchrun_command(nproc, "athena_ros.cli", ["curate", *args, "--out", str(path)])
+        job, out = Path(tmp) / "job.json", Path(tmp) / "outcome.json"
+        job.write_text(json.dumps(rank_job(request, config)), encoding="utf8")
+        cmd = distributed.torchrun_command(nproc, __name__, [str(job), str(out)])
         log.info("launching %d ranks: %s", nproc, " ".join(cmd))
         try:
-            proc = subprocess.run(cmd, env=torchrun_env(), check=False)
+            proc = subprocess.run(cmd, env=distributed.torchrun_env(), check=False)
         except OSError as exc:
             raise CurationError(f"cannot start torchrun: {exc}") from None
         if proc.returncode != 0:
@@ -68,7 +118,35 @@ def curate_torchrun(nproc: int, args: list[str], out: Path | str | None = None
                 f"torchrun curation with {nproc} ranks failed (exit {proc.returncode}); the "
                 "ranks' messages are above")
         try:
-            return CurationOutcome.from_dict(json.loads(path.read_text(encoding="utf8")))
+            return CurationOutcome.from_dict(json.loads(out.read_text(encoding="utf8")))
         except (OSError, ValueError, TypeError) as exc:
-            raise CurationError(f"torchrun curation wrote no readable outcome {path}: {exc}"
+            raise CurationError(f"torchrun curation wrote no readable outcome {out}: {exc}"
                                 ) from None
+
+
+def rank_main(job_path: str, out_path: str) -> int:
+    """One torchrun rank: curate the job's request; rank 0 writes the outcome to ``out_path``."""
+    import torch
+
+    torch.set_num_threads(1)  # one thread per rank: the ranks share the machine's cores
+    rank = int(os.environ.get("RANK", "0"))
+    logging.basicConfig(level=logging.INFO if rank == 0 else logging.WARNING,
+                        format=f"%(levelname)s [rank {rank}] %(name)s: %(message)s")
+    job = json.loads(Path(job_path).read_text(encoding="utf8"))
+    request = CurationRequest.from_dict(job["request"])
+    config = InfluenceConfig.from_dict(job["config"])
+    reducer, _ = distributed.init_distributed(config.runtime.device)
+    try:
+        outcome = _curate(request, config, reducer)
+    except (CurationError, ValueError) as exc:
+        print(f"curation rank {rank}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        distributed.finish()
+    if reducer.rank == 0:
+        Path(out_path).write_text(json.dumps(outcome.to_dict()), encoding="utf8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(rank_main(*sys.argv[1:3]))

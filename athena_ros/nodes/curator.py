@@ -1,11 +1,13 @@
 """curator: ATHENA curation beside the robot (``ros2 run athena_ros curator``).
 
 ``~/curate`` (athena_msgs/srv/Curate) answers at once, accepted or rejected; the job runs on a
-worker thread (:func:`athena_ros.curation.job.curate`) while the node keeps serving, reports
-progress on ``/diagnostics`` and publishes every demo's score on ``/athena/retained_demos``
+worker thread (:func:`athena_ros.curation.launch.run_curation`) while the node keeps serving,
+reports progress on ``/diagnostics`` and publishes every demo's score on ``/athena/retained_demos``
 (reliable, transient_local, depth 1), with a JSON + PNG report beside the dataset. Started with
 no parameters it curates the default dataset with the default checkpoint once, then serves.
-With ``launcher: torchrun`` an influence job runs as ``nproc`` torch.distributed ranks
+Its parameters are the fields of :class:`athena_ros.curation.request.CurationRequest` (the
+flags of ``athena-ros curate``) plus ``bag_root``/``dataset``, ``influence_config`` and the
+node's own; with ``launcher: torchrun`` a job runs as ``nproc`` torch.distributed ranks
 (:mod:`athena_ros.curation.launch`); ``device`` picks cpu or cuda.
 """
 
@@ -13,28 +15,25 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 from athena_msgs.msg import CurationResult, DemoScore, TaskCount
 from athena_msgs.srv import Curate
 from diagnostic_msgs.msg import DiagnosticStatus
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
-from athena_ros.curation.job import (
-    INFLUENCE_METHODS,
-    CurationError,
-    CurationOutcome,
-    check_request,
-    curate,
-    feature_cache,
-    write_report,
-)
-from athena_ros.curation.launch import curate_args, curate_torchrun
+from athena_ros.curation.job import CurationError, CurationOutcome, check_request
+from athena_ros.curation.launch import load_config, run_curation
+from athena_ros.curation.request import CurationRequest, node_parameters
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.episodes.mapping import load_mapping
-from athena_ros.influence.config import InfluenceConfig
 from athena_ros.influence.plugins import PluginError, resolve_factory
 from athena_ros.nodes.common import LATCHED, Diagnostics, bound_work, run
+
+T = TypeVar("T")
 
 
 def result_msg(outcome: CurationOutcome, stamp) -> CurationResult:
@@ -58,46 +57,24 @@ class Curator(Node):
         super().__init__("curator")
         self.bag_root = Path(self.declare_parameter("bag_root", "bags").value)
         self.dataset = self.declare_parameter("dataset", "sim_demo").value
-        self.checkpoint = self.declare_parameter("checkpoint", "bags/sim_demo_policy").value
-        self.method = self.declare_parameter("method", "athena").value
-        self.ratio = float(self.declare_parameter("ratio", 0.25).value)
-        self.min_rollouts = int(self.declare_parameter("min_rollouts", 2).value)
-        # bags of other recording tools: a topic mapping, by name or YAML file ("" our own
-        # topics), and the
-        # task of bags that name none ("" none)
-        mapping = self.declare_parameter("mapping", "").value
-        self.task = self.declare_parameter("task", "").value or None
+        # The request's fields (curation.request): the same names, helps and defaults as
+        # `athena-ros curate`'s flags; "" stands for none.
+        values = {name: self.declare_parameter(
+                      name, default, ParameterDescriptor(description=help_text)).value
+                  for name, (default, help_text) in node_parameters().items()}
         influence_config = self.declare_parameter("influence_config", "").value
-        self.adapter = self.declare_parameter("adapter", "").value or None
-        if self.adapter:  # a plug-in that cannot be found stops the node here, not at curation
-            try:
-                resolve_factory(self.adapter)
-            except PluginError as exc:
-                self.get_logger().fatal(f"parameter adapter: {exc}")
-                raise SystemExit(2) from None
         self.curate_on_start = bool(self.declare_parameter("curate_on_start", True).value)
         topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
-        self.launcher = self.declare_parameter("launcher", "none").value
-        self.nproc = int(self.declare_parameter("nproc", 2).value)
-        device = self.declare_parameter("device", "").value
-        self.influence_config = influence_config
-        self.config = (
-            InfluenceConfig.from_yaml(influence_config) if influence_config else InfluenceConfig()
-        )
-        if device:
-            self.config = dataclasses.replace(
-                self.config, runtime=dataclasses.replace(self.config.runtime, device=device))
-        if self.launcher not in ("none", "torchrun") or self.nproc < 1:
-            self.get_logger().fatal(f"parameters launcher/nproc: launcher must be 'none' or "
-                                    f"'torchrun' and nproc >= 1, got {self.launcher!r}, "
-                                    f"{self.nproc}")
-            raise SystemExit(2)
-        self.mapping_arg = mapping
-        try:
-            self.mapping = load_mapping(mapping)
-        except ValueError as exc:  # a mapping that cannot be found stops the node here
-            self.get_logger().fatal(f"parameter mapping: {exc}")
-            raise SystemExit(2) from None
+        # A request, config, mapping or plug-in that cannot work stops the node here, not at
+        # the first curation.
+        self.request = request = self._required("request", lambda: CurationRequest.from_parameters(
+            values, self.bag_root / self.dataset))
+        self._required("launcher/nproc", request.check)
+        self.config = self._required("influence_config", lambda: load_config(influence_config))
+        self.mapping = self._required("mapping", lambda: load_mapping(request.mapping))
+        if request.adapter:
+            self._required("adapter", lambda: resolve_factory(request.adapter))
+        self.method, self.ratio = self.request.method, self.request.ratio
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(CurationResult, topic, LATCHED)
         self.create_service(Curate, "~/curate", self._on_curate)
@@ -108,9 +85,9 @@ class Curator(Node):
         self.threads, self.nice = bound_work(self)
         self.get_logger().info(
             f"curator ready: dataset {self.bag_root / self.dataset}, checkpoint "
-            f"{self.checkpoint}, method {self.method}, ratio {self.ratio}, mapping "
-            f"{self.mapping.name}" + (f", task {self.task}" if self.task else "")
-            + (f", adapter {self.adapter}" if self.adapter else "")
+            f"{self.request.checkpoint}, method {self.method}, ratio {self.ratio}, mapping "
+            f"{self.mapping.name}" + (f", task {self.request.task}" if self.request.task else "")
+            + (f", adapter {self.request.adapter}" if self.request.adapter else "")
         )
         if self.curate_on_start:
             if (self.bag_root / self.dataset).is_dir():
@@ -119,6 +96,14 @@ class Curator(Node):
                 self.get_logger().warning(
                     f"no dataset at {self.bag_root / self.dataset}; waiting for ~/curate"
                 )
+
+    def _required(self, parameter: str, make: Callable[[], T]) -> T:
+        """``make()``, or the node stops with the reason when ``parameter`` is unusable."""
+        try:
+            return make()
+        except (CurationError, PluginError, ValueError) as exc:
+            self.get_logger().fatal(f"parameter {parameter}: {exc}")
+            raise SystemExit(2) from None
 
     def _on_curate(self, request: Curate.Request, response: Curate.Response):
         dataset = request.dataset or self.dataset
@@ -153,20 +138,10 @@ class Curator(Node):
         d.publish()
         self.get_logger().info(d.message)
         try:
-            report_dir = self.bag_root / f"{dataset}_report"
-            if self.launcher == "torchrun" and method in INFLUENCE_METHODS:
-                outcome = curate_torchrun(self.nproc, curate_args(
-                    self.bag_root / dataset, method, ratio, self.checkpoint,
-                    self.influence_config, self.min_rollouts, self.mapping_arg, self.task,
-                    device=self.config.runtime.device, adapter=self.adapter,
-                    cache_dir=feature_cache(self.config, report_dir, None)))
-            else:
-                outcome = curate(
-                    self.bag_root / dataset, method, ratio, self.checkpoint, self.config,
-                    self.min_rollouts, self.mapping, self.task, adapter=self.adapter,
-                    report=report_dir,
-                )
-            report = write_report(outcome, report_dir)
+            request = dataclasses.replace(self.request, bags=self.bag_root / dataset,
+                                          method=method, ratio=ratio)
+            done = run_curation(request, self.config)
+            outcome, report = done.outcome, done.report
         except (CurationError, ValueError, OSError, RuntimeError) as exc:
             d.level, d.message = DiagnosticStatus.ERROR, f"curation failed: {exc}"
             d.values = {"state": "failed", "dataset": dataset, "method": method}

@@ -1,0 +1,165 @@
+"""One curation request, spelled out once: :class:`CurationRequest`.
+
+Every door into curation is made from this dataclass, so they cannot drift apart:
+``athena-ros curate``'s flags (:func:`add_arguments`, :meth:`CurationRequest.from_namespace`),
+the curator node's parameters (:func:`node_parameters`,
+:meth:`CurationRequest.from_parameters`; ``config/curator.yaml`` is checked against them by the
+tests) and the request torchrun's ranks read (:meth:`~CurationRequest.to_dict`,
+:meth:`~CurationRequest.from_dict`). Each field carries ``metadata`` (Kronfluence style):
+``help``, and where it applies ``choices``, ``metavar``, ``node_default`` (the node's default
+when it differs) and ``node`` (False: the node spells the field otherwise, with the reason).
+A field added here reaches all doors without further edits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from athena_ros.curation.job import METHODS, check_request
+from athena_ros.curation.job import report_dir as default_report_dir
+from athena_ros.curation.usable import CurationError
+
+LAUNCHERS = ("none", "torchrun")
+
+
+def _arg(default: Any, help: str, **extra: Any) -> Any:  # noqa: A002 (Kronfluence's name)
+    return field(default=default, metadata={"help": help, **extra})
+
+
+@dataclass(frozen=True)
+class CurationRequest:
+    """What to curate and how; the influence options live in ``InfluenceConfig``."""
+
+    bags: Path = field(metadata={
+        "help": "dataset directory: one episode per entry (rosbag2 directory, ALOHA .hdf5)",
+        "node": "the node curates <bag_root>/<dataset>, the dataset named per request"})
+    method: str = _arg(
+        "athena", "athena (MII), global (no MII), cupid (per-task influence), demo_score "
+        "(rollout-state classifier) or an App. B.3 baseline", choices=METHODS)
+    ratio: float = _arg(0.25, "filtering ratio rho: fraction of demos REMOVED, in [0, 1)")
+    checkpoint: Path | None = _arg(
+        None, "policy checkpoint directory (needed by athena, global, cupid and demo_score)",
+        node_default="bags/sim_demo_policy")
+    mapping: str | None = _arg(
+        None, "topic mapping for bags recorded by other tools: an installed mapping's name "
+        "(interbotix_aloha) or a YAML file (default: our topics)")
+    task: str | None = _arg(None, "task of bags that do not name one in their custom_data")
+    adapter: str | None = _arg(
+        None, "your own policy: a plug-in `package.module:factory` or the name of an "
+        "`athena_ros.adapters` entry point; factory(checkpoint, config) returns the "
+        "InfluenceAdapter for the checkpoint (default: our policy)", metavar="MODULE:FACTORY")
+    exclude_flagged: bool = _arg(
+        False, "leave out demos the recorder flagged (lost /action messages, incomplete "
+        "recording)")
+    min_rollouts: int = _arg(2, "refuse influence curation with fewer labeled rollouts")
+    launcher: str = _arg(
+        "none", "torchrun: run the job as nproc ranks (torch.distributed; episodes sharded, "
+        "Hessian sketch all-reduced)", choices=LAUNCHERS)
+    nproc: int = _arg(2, "ranks (processes) with launcher torchrun")
+    device: str | None = _arg(
+        None, "cpu | cuda | cuda:N for the featurizer, RTA products and S (default: the "
+        "config's runtime.device)")
+    out: Path | None = _arg(
+        None, "where every output goes: a report directory, or a result JSON FILE.json with "
+        "the plots and the feature cache beside it (default: <bags>_report/)")
+    cache_dir: Path | None = _arg(
+        None, "feature cache directory (default: the config's store.root, else features/ in "
+        "the report directory); reused while episodes, checkpoint and config are unchanged")
+
+    def check(self) -> None:
+        """Refuse a request no curation can run, with the reason (:class:`CurationError`)."""
+        check_request(self.method, self.ratio)
+        if self.launcher not in LAUNCHERS or self.nproc < 1:
+            raise CurationError(f"launcher must be one of {', '.join(LAUNCHERS)} and nproc >= 1,"
+                                f" got {self.launcher!r}, {self.nproc}")
+
+    def report_dir(self) -> Path:
+        """Where the report goes: ``out`` (the directory of ``out`` when it names a JSON file),
+        else :func:`athena_ros.curation.job.report_dir` of ``bags``."""
+        if self.out is None:
+            return default_report_dir(self.bags)
+        return self.out.parent if self.out.suffix == ".json" else self.out
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready values (paths as strings)."""
+        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> CurationRequest:
+        """The request of :meth:`to_dict`; unknown keys raise ``ValueError``."""
+        types = _types()
+        if unknown := set(data) - set(types):
+            raise ValueError(f"unknown curation request field(s) {sorted(unknown)}")
+        return cls(**{k: _typed(v, types[k]) for k, v in data.items()})
+
+    @classmethod
+    def from_namespace(cls, args: argparse.Namespace) -> CurationRequest:
+        """The request of parsed :func:`add_arguments` flags."""
+        return cls.from_dict({name: getattr(args, name) for name in _types()})
+
+    @classmethod
+    def from_parameters(cls, values: dict[str, Any], bags: Path | str) -> CurationRequest:
+        """The request of the node's parameter values (``""`` is None) for dataset ``bags``."""
+        return cls.from_dict({**{k: None if v == "" else v for k, v in values.items()},
+                              "bags": bags})
+
+
+def _types() -> dict[str, Any]:
+    """Field name -> its type, None removed (``Path | None`` -> Path)."""
+    hints = typing.get_type_hints(CurationRequest)
+    out = {}
+    for f in dataclasses.fields(CurationRequest):
+        args = [a for a in typing.get_args(hints[f.name]) if a is not type(None)]
+        out[f.name] = args[0] if args else hints[f.name]
+    return out
+
+
+def _plain(value: Any) -> Any:
+    return str(value) if isinstance(value, Path) else value
+
+
+def _typed(value: Any, kind: Any) -> Any:
+    if value is None:
+        return None
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ValueError(f"expected true or false, got {value!r}")
+        return value
+    return kind(value)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """One ``--flag`` per request field, with its help, choices and default."""
+    types = _types()
+    for f in dataclasses.fields(CurationRequest):
+        meta, kind = f.metadata, types[f.name]
+        flag = "--" + f.name.replace("_", "-")
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                                help=meta["help"])
+            continue
+        extra = {k: meta[k] for k in ("choices", "metavar") if k in meta}
+        if f.default is dataclasses.MISSING:
+            extra["required"] = True
+        else:
+            extra["default"] = f.default
+        parser.add_argument(flag, type=kind, help=meta["help"], **extra)
+
+
+def node_fields() -> list[dataclasses.Field]:
+    """The request fields the curator node declares as parameters of the same name."""
+    return [f for f in dataclasses.fields(CurationRequest) if f.metadata.get("node", True) is True]
+
+
+def node_parameters() -> dict[str, tuple[Any, str]]:
+    """Parameter name -> (default, help) for the node (ROS parameters have no None: ``""``)."""
+    out = {}
+    for f in node_fields():
+        default = f.metadata.get("node_default", f.default)
+        out[f.name] = ("" if default is None else _plain(default), f.metadata["help"])
+    return out
