@@ -14,7 +14,7 @@ import sys
 VERBS: dict[str, tuple[str, str]] = {
     "bench": ("athena_ros.bench.cli", "Benchmarks (results as JSON and a markdown table in RESULTS.md)."),  # noqa: E501
     "experts": ("athena_ros.sim.cli", "success of the scripted sim experts per task"),
-    "record-sim": ("athena_ros.episodes.record_sim", "record scripted sim demos as episode bags"),
+    "record-sim": ("athena_ros.sim.record", "record scripted sim demos as episode bags"),
     "train": ("athena_ros.policy.train_cli", "train the flow-matching policy on demo bags"),
     "eval": ("athena_ros.policy.eval_cli", "success per task of a checkpoint in the simulator"),
     "curate": ("athena_ros.nodes.curate_cli", "curate a dataset of episode bags offline"),

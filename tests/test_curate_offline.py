@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -13,9 +14,11 @@ import torch
 
 from athena_ros.cli import main as cli
 from athena_ros.curation import baselines
-from athena_ros.curation.job import CurationError, curate
+from athena_ros.curation.job import METHODS, CurationError, curate
+from athena_ros.episodes import facts as F
 from athena_ros.episodes import write_episode
-from athena_ros.episodes.reader import load_episodes
+from athena_ros.episodes.labels import update_custom_data
+from athena_ros.episodes.reader import list_episodes, load_episodes
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.policy.checkpoint import save_checkpoint
 from athena_ros.policy.config import PRESETS, PolicyConfig
@@ -39,32 +42,102 @@ def dataset(tmp_path_factory) -> tuple[Path, Path]:
     return bags, ckpt
 
 
+def _flag_one_demo(bags: Path, into: Path) -> tuple[Path, str]:
+    """A copy of ``bags`` in which the recorder flagged one demo (lost /action messages)."""
+    copy = into / bags.name
+    shutil.copytree(bags, copy)
+    demo = sorted(i.episode_id for i in list_episodes(copy) if i.kind == F.KIND_DEMO)[0]
+    update_custom_data(copy / demo, lambda c: {**c, F.KEY_LOST_ACTION: "3"})
+    return copy, demo
+
+
+def _node_results(params: dict, log_dir: Path) -> dict[str, object]:
+    """method -> CurationResult of a curator node asked for every method in turn."""
+    import rclpy
+    from athena_msgs.msg import CurationResult
+    from athena_msgs.srv import Curate
+    from rclpy.executors import SingleThreadedExecutor
+
+    from athena_ros.nodes.common import LATCHED
+    from tests.nodes_harness import NodeProcess, call, wait_for
+    from tests.rosgraph import ros_context
+
+    curator = NodeProcess("curator", log_dir, {**params, "curate_on_start": False})
+    results: dict[str, object] = {}
+    try:
+        with ros_context() as context:
+            node = rclpy.create_node("listener", context=context)
+            node.create_subscription(CurationResult, "/athena/retained_demos",
+                                     lambda m: results.setdefault(m.method, m), LATCHED)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            for method in METHODS:
+                request = Curate.Request(dataset=params["dataset"], method=method, ratio=0.5)
+                # the previous job may still be publishing its diagnostics: ask again
+                wait_for(executor, lambda r=request: call(
+                    node, executor, Curate, "/curator/curate", r).success,
+                    f"curate {method} accepted", 60, [curator])
+                wait_for(executor, lambda m=method: m in results, f"{method} result", 300,
+                         [curator])
+            executor.shutdown()
+    finally:
+        curator.stop()
+    return results
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("method", ["athena", "cupid", "demo_score"])
-def test_curate_cli_json_matches_the_curator_node(dataset, tmp_path: Path, method: str) -> None:
+@pytest.mark.parametrize("exclude_flagged", [False, True])
+def test_cli_node_and_torchrun_agree_on_every_method(dataset, tmp_path: Path, monkeypatch,
+                                                      exclude_flagged: bool) -> None:
+    """One request through every door: the CLI in one process, the curator node (its jobs as
+    two torchrun ranks, or in its own process with exclude_flagged), and the CLI's torchrun
+    launcher for an influence method and a baseline."""
     require("rclpy")
-
-    from tests.nodes_harness import NodeProcess, first_curation_result
-
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])  # ranks run `-m athena_ros...`
     bags, ckpt = dataset
-    out = tmp_path / "result.json"
-    assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--ratio", "0.5",
-                "--method", method, "--out", str(out)]) == 0
-    offline = json.loads(out.read_text())
-    assert len(offline["demos"]) == 6 and offline["rollouts_used"] == 4
-    offline_kept = sorted(d["episode_id"] for d in offline["demos"] if d["kept"])
-    assert len(offline_kept) == 3
-
-    curator = NodeProcess("curator", tmp_path, {
+    flagged = None
+    if exclude_flagged:
+        bags, flagged = _flag_one_demo(bags, tmp_path / "bags")
+    flag = ["--exclude-flagged"] if exclude_flagged else []
+    offline = {}
+    for method in METHODS:
+        out = tmp_path / "cli" / f"{method}.json"
+        assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--ratio", "0.5",
+                    "--method", method, "--out", str(out), *flag]) == 0
+        offline[method] = json.loads(out.read_text())
+        assert len(offline[method]["demos"]) == 5 if exclude_flagged else 6
+    if exclude_flagged:
+        assert all(flagged not in {d["episode_id"] for d in r["demos"]} and
+                   any(flagged in s and "flagged" in s for s in r["skipped"])
+                   for r in offline.values())
+    launcher = {} if exclude_flagged else {"launcher": "torchrun", "nproc": 2}
+    live = _node_results({
         "bag_root": str(bags.parent), "dataset": bags.name, "checkpoint": str(ckpt),
-        "method": method, "ratio": 0.5, "influence_config": "config/influence.yaml",
-    })
-    live = first_curation_result(curator)
-    assert sorted(d.episode_id for d in live.demos if d.kept) == offline_kept
-    assert live.checkpoint_id == offline["checkpoint_id"]
-    by_id = {d["episode_id"]: d["score"] for d in offline["demos"]}
-    for d in live.demos:
-        assert d.score == pytest.approx(by_id[d.episode_id], rel=1e-6)
+        "influence_config": "config/influence.yaml", "exclude_flagged": exclude_flagged,
+        "out": str(tmp_path / "node"), **launcher}, tmp_path)
+    ranks = {}
+    if exclude_flagged:  # the torchrun path of the CLI, where the node ran in one process
+        for method in ("athena", "tss"):
+            out = tmp_path / "ranks" / f"{method}.json"
+            assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--ratio",
+                        "0.5", "--method", method, "--out", str(out), "--launcher", "torchrun",
+                        "--nproc", "2", *flag]) == 0
+            ranks[method] = json.loads(out.read_text())
+    for method, expected in offline.items():
+        got = live[method]
+        assert [(d.episode_id, d.kept) for d in got.demos] == [
+            (d["episode_id"], d["kept"]) for d in expected["demos"]], method
+        assert [d.score for d in got.demos] == pytest.approx(
+            [d["score"] for d in expected["demos"]], rel=1e-4, abs=1e-12), method
+        assert (got.checkpoint_id, got.rollouts_used, list(got.skipped)) == (
+            expected["checkpoint_id"], expected["rollouts_used"], expected["skipped"]), method
+        assert (tmp_path / "node" / f"curation_{method}.json").is_file()
+    for method, got in ranks.items():
+        assert [(d["episode_id"], d["kept"]) for d in got["demos"]] == [
+            (d["episode_id"], d["kept"]) for d in offline[method]["demos"]], method
+        assert [d["score"] for d in got["demos"]] == pytest.approx(
+            [d["score"] for d in offline[method]["demos"]], rel=1e-4, abs=1e-12), method
+        assert got["skipped"] == offline[method]["skipped"]
 
 
 def test_curate_refuses_without_enough_labeled_rollouts(dataset, tmp_path: Path, capsys) -> None:

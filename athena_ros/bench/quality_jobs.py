@@ -152,8 +152,9 @@ def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any]) -> f
 def _dataset(s: dict[str, Any], data: Path) -> None:
     """The seed's demos: recorded from the defect mix, or copied from ``--dataset`` (the
     rollouts are written next to them, never into the user's dataset)."""
-    from athena_ros.episodes import load_episodes, record_sim
+    from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
+    from athena_ros.sim import record as record_sim
 
     if not s.get("dataset"):
         record_sim.run(argparse.Namespace(tasks=s["tasks"], episodes=s["demos"], out=data,

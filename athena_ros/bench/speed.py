@@ -77,10 +77,11 @@ def _mode(args: argparse.Namespace) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from athena_ros.episodes import load_episodes, record_sim
+    from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
     from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
     from athena_ros.policy.train import train_policy
+    from athena_ros.sim import record as record_sim
     from athena_ros.sim.dataset import default_config_path
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "

@@ -1,0 +1,106 @@
+"""The import graph of athena_ros: which package may import which, read from the source (ast).
+
+The core packages never import rclpy, ROS messages or the nodes package (nodes are thin
+adapters over the core, and the core runs without ROS); ``influence`` imports no other package
+of the project; and no package grows an import arrow that ``ALLOWED`` does not list. Imports
+inside functions count too: a lazy import is still an arrow.
+"""
+
+from __future__ import annotations
+
+import ast
+import shutil
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "athena_ros"
+CORE = ("influence", "curation", "policy", "sim", "episodes")
+ROS = ("rclpy", "rcl_interfaces", "builtin_interfaces", "athena_msgs", "std_msgs", "sensor_msgs",
+       "geometry_msgs", "diagnostic_msgs", "rosgraph_msgs")
+# package -> the project packages it may import (itself always). Editing this table is how a
+# new arrow is agreed on; the top-level modules (cli.py) and nodes/ may import any package.
+ALLOWED: dict[str, set[str]] = {
+    "influence": set(),
+    "episodes": set(),
+    "sim": {"episodes"},
+    "policy": {"episodes", "sim"},
+    "curation": {"episodes", "influence", "policy"},
+    "bench": {"curation", "episodes", "influence", "nodes", "policy", "sim"},
+}
+
+
+def _module_name(path: Path, root: Path) -> list[str]:
+    parts = ["athena_ros", *path.relative_to(root).with_suffix("").parts]
+    return parts[:-1] if parts[-1] == "__init__" else parts
+
+
+def imports(path: Path, root: Path) -> list[tuple[int, str]]:
+    """(line, absolute dotted name) of every import in ``path``, relative ones resolved."""
+    tree = ast.parse(path.read_text(encoding="utf8"), str(path))
+    here = _module_name(path, root)
+    is_package = path.name == "__init__.py"
+    out: list[tuple[int, str]] = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = here if is_package else here[:-1]
+                base = base[:len(base) - node.level + 1]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            out.append((node.lineno, module))
+            out += [(node.lineno, f"{module}.{a.name}") for a in node.names]
+    return out
+
+
+def violations(root: Path = PACKAGE) -> list[str]:
+    """Every import in the package at ``root`` that breaks the rules above."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root)
+        package = rel.parts[0] if len(rel.parts) > 1 else None
+        if package not in ALLOWED:
+            continue  # nodes/, ros_layout/, the top-level modules
+        for line, name in imports(path, root):
+            parts = name.split(".")
+            where = f"athena_ros/{rel.as_posix()}:{line} imports {name}"
+            if package in CORE and parts[0] in ROS:
+                found.append(f"{where}: the core never imports ROS")
+            elif parts[0] == "athena_ros" and len(parts) > 1 and parts[1] != package:
+                target = parts[1]
+                if package in CORE and target == "nodes":
+                    found.append(f"{where}: the core never imports the nodes")
+                elif (root / target).is_dir() and target not in ALLOWED[package]:
+                    found.append(f"{where}: {package} -> {target} is not an allowed arrow")
+    return found
+
+
+def test_the_import_graph_keeps_its_shape() -> None:
+    assert violations() == []
+
+
+def test_the_influence_engine_imports_no_other_package() -> None:
+    assert ALLOWED["influence"] == set()
+    assert "sim" not in ALLOWED["episodes"]
+
+
+@pytest.mark.parametrize(("module", "planted", "reason"), [
+    ("episodes/facts.py", "import rclpy\n", "never imports ROS"),
+    ("curation/job.py", "def _late():\n    from rclpy.node import Node\n", "never imports ROS"),
+    ("policy/model.py", "from athena_msgs.msg import CurationResult\n", "never imports ROS"),
+    ("curation/select.py", "from athena_ros.nodes import publish\n", "never imports the nodes"),
+    ("influence/score.py", "from athena_ros.episodes import facts\n", "influence -> episodes"),
+    ("episodes/ids.py", "from ..sim import env\n", "episodes -> sim"),
+])
+def test_a_planted_import_is_caught(tmp_path: Path, module: str, planted: str,
+                                    reason: str) -> None:
+    copy = tmp_path / "athena_ros"
+    shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__", "lib"))
+    assert violations(copy) == []
+    with open(copy / module, "a", encoding="utf8") as fh:
+        fh.write("\n" + planted)
+    found = violations(copy)
+    assert len(found) >= 1 and all(module in v and reason in v for v in found), found
