@@ -104,3 +104,36 @@ def test_a_planted_import_is_caught(tmp_path: Path, module: str, planted: str,
         fh.write("\n" + planted)
     found = violations(copy)
     assert len(found) >= 1 and all(module in v and reason in v for v in found), found
+
+
+# Size limits: a file over MAX_FILE lines or a function over MAX_FUNCTION lines says that
+# something else lives in it. The three entries below are over today and may not grow; split
+# them when they are next worked on, then delete the entry.
+MAX_FILE, MAX_FUNCTION = 400, 100
+OVER: dict[str, int] = {
+    "athena_ros/episodes/recording.py": 403,
+    "athena_ros/nodes/recorder.py": 401,
+    "athena_ros/bench/quality_report.py:markdown": 101,
+}
+
+
+def sizes(root: Path = PACKAGE) -> dict[str, int]:
+    """Lines of every file, and of every function as ``file:function``, in ``root``."""
+    out = {}
+    for path in sorted(root.rglob("*.py")):
+        rel = f"athena_ros/{path.relative_to(root).as_posix()}"
+        text = path.read_text(encoding="utf8")
+        out[rel] = text.count("\n")
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                name = f"{rel}:{node.name}"
+                out[name] = max(out.get(name, 0), node.end_lineno - node.lineno + 1)
+    return out
+
+
+def test_no_file_over_400_lines_and_no_function_over_100() -> None:
+    measured = sizes()
+    too_long = {name: n for name, n in measured.items()
+                if n > (MAX_FUNCTION if ":" in name else MAX_FILE) and n > OVER.get(name, 0)}
+    assert too_long == {}
+    assert all(name in measured for name in OVER), "an entry of OVER names nothing: delete it"

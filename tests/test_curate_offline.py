@@ -51,8 +51,13 @@ def _flag_one_demo(bags: Path, into: Path) -> tuple[Path, str]:
     return copy, demo
 
 
-def _node_results(params: dict, log_dir: Path) -> dict[str, object]:
-    """method -> CurationResult of a curator node asked for every method in turn."""
+# Small enough to keep sixteen curations fast, large enough to tell demos apart.
+SMALL = ("projection: {k_in: 8, k_out: 8}\nfeaturize: {num_draws: 1}\n"
+         "hessian: {rank: 8, oversampling: 4}\ncuration: {demo_score_epochs: 5}\n")
+
+
+def _node_results(params: dict, methods: tuple[str, ...], log_dir: Path) -> dict[str, object]:
+    """method -> CurationResult of a curator node asked for each of ``methods`` in turn."""
     import rclpy
     from athena_msgs.msg import CurationResult
     from athena_msgs.srv import Curate
@@ -71,7 +76,7 @@ def _node_results(params: dict, log_dir: Path) -> dict[str, object]:
                                      lambda m: results.setdefault(m.method, m), LATCHED)
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(node)
-            for method in METHODS:
+            for method in methods:
                 request = Curate.Request(dataset=params["dataset"], method=method, ratio=0.5)
                 # the previous job may still be publishing its diagnostics: ask again
                 wait_for(executor, lambda r=request: call(
@@ -89,18 +94,21 @@ def _node_results(params: dict, log_dir: Path) -> dict[str, object]:
 @pytest.mark.parametrize("exclude_flagged", [False, True])
 def test_cli_node_and_torchrun_agree_on_every_method(dataset, tmp_path: Path, monkeypatch,
                                                       exclude_flagged: bool) -> None:
-    """One request through every door: the CLI in one process, the curator node (its jobs as
-    two torchrun ranks, or in its own process with exclude_flagged), and the CLI's torchrun
-    launcher for an influence method and a baseline."""
+    """One request through every door: the CLI in one process, the curator node (every method
+    as two torchrun ranks; with exclude_flagged an influence method and a baseline in the
+    node's own process, and through the CLI's torchrun launcher)."""
     require("rclpy")
     monkeypatch.chdir(Path(__file__).resolve().parents[1])  # ranks run `-m athena_ros...`
     bags, ckpt = dataset
     flagged = None
     if exclude_flagged:
         bags, flagged = _flag_one_demo(bags, tmp_path / "bags")
-    flag = ["--exclude-flagged"] if exclude_flagged else []
+    config = tmp_path / "small.yaml"
+    config.write_text(SMALL)
+    flag = ["--config", str(config)] + (["--exclude-flagged"] if exclude_flagged else [])
+    methods = ("athena", "tss") if exclude_flagged else METHODS
     offline = {}
-    for method in METHODS:
+    for method in methods:
         out = tmp_path / "cli" / f"{method}.json"
         assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--ratio", "0.5",
                     "--method", method, "--out", str(out), *flag]) == 0
@@ -113,11 +121,11 @@ def test_cli_node_and_torchrun_agree_on_every_method(dataset, tmp_path: Path, mo
     launcher = {} if exclude_flagged else {"launcher": "torchrun", "nproc": 2}
     live = _node_results({
         "bag_root": str(bags.parent), "dataset": bags.name, "checkpoint": str(ckpt),
-        "influence_config": "config/influence.yaml", "exclude_flagged": exclude_flagged,
-        "out": str(tmp_path / "node"), **launcher}, tmp_path)
+        "influence_config": str(config), "exclude_flagged": exclude_flagged,
+        "out": str(tmp_path / "node"), **launcher}, methods, tmp_path)
     ranks = {}
     if exclude_flagged:  # the torchrun path of the CLI, where the node ran in one process
-        for method in ("athena", "tss"):
+        for method in methods:
             out = tmp_path / "ranks" / f"{method}.json"
             assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--ratio",
                         "0.5", "--method", method, "--out", str(out), "--launcher", "torchrun",

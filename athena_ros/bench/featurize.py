@@ -184,16 +184,11 @@ def _verdict(summary: list[dict[str, Any]]) -> str:
 # --- worker (runs in its own process) -------------------------------------------------------
 
 
-def _worker(spec: dict[str, Any]) -> dict[str, Any]:
+def _mlp(width: int, batch: int) -> tuple[Any, Any, list[Any]]:
+    """(velocity MLP of ``BLOCKS`` residual blocks, its flow-matching adapter, ``batch``
+    seeded samples): the benchmark's own policy, so its size is a free parameter."""
     import torch
     from torch import nn
-
-    from athena_ros.influence.config import ProjectionConfig
-    from athena_ros.influence.dense import dense_features, per_sample_grads
-    from athena_ros.influence.featurize import KroneckerFeaturizer, coverage
-
-    torch.manual_seed(0)
-    width = spec["width"]
 
     class Block(nn.Module):
         def __init__(self) -> None:
@@ -240,30 +235,39 @@ def _worker(spec: dict[str, Any]) -> dict[str, Any]:
             v = self.model(obs, x.reshape(b * m, HORIZON, ACT_DIM), tau.reshape(b * m))
             return ((v.reshape(x.shape) - (eps - a)) ** 2).sum(dim=(-1, -2)).mean(dim=1)
 
-    method, draws = spec["method"], spec["draws"]
+    model = Velocity()
+    return model, Adapter(model), [Sample(i) for i in range(batch)]
+
+
+def _model(spec: dict[str, Any]) -> tuple[Any, Any, list[Any], Any]:
+    """(model, adapter, samples, projection config) of a worker's ``spec``."""
+    from athena_ros.influence.config import ProjectionConfig
+
     k = spec.get("k") or 1
     if spec.get("model", "mlp") == "mlp":
-        model = Velocity()
-        adapter = Adapter(model)
-        samples = [Sample(i) for i in range(spec["batch"])]
-        cfg = ProjectionConfig(k_in=k, k_out=k, layers=["blocks.*.fc"])
-    else:
-        from athena_ros.policy.vla import (
-            VLA_PRESETS,
-            VLAActionExpert,
-            VLAAdapter,
-            synthetic_samples,
-        )
+        model, adapter, samples = _mlp(spec["width"], spec["batch"])
+        return model, adapter, samples, ProjectionConfig(k_in=k, k_out=k, layers=["blocks.*.fc"])
+    from athena_ros.policy.vla import VLA_PRESETS, VLAActionExpert, VLAAdapter, synthetic_samples
 
-        model = VLAActionExpert(VLA_PRESETS[spec["model"]])
-        adapter = VLAAdapter(model)
-        samples = synthetic_samples(model.config, spec["batch"])
-        cfg = ProjectionConfig(k_in=k, k_out=k, layers=["blocks.*"])
+    model = VLAActionExpert(VLA_PRESETS[spec["model"]])
+    samples = synthetic_samples(model.config, spec["batch"])
+    return model, VLAAdapter(model), samples, ProjectionConfig(k_in=k, k_out=k,
+                                                                layers=["blocks.*"])
+
+
+def _worker(spec: dict[str, Any]) -> dict[str, Any]:
+    import torch
+
+    from athena_ros.influence.adapter import draw_noise
+    from athena_ros.influence.dense import dense_features, per_sample_grads
+    from athena_ros.influence.featurize import KroneckerFeaturizer, coverage
+
+    torch.manual_seed(0)
+    method, draws = spec["method"], spec["draws"]
+    model, adapter, samples, cfg = _model(spec)
     logging.disable(logging.INFO)
     feat = KroneckerFeaturizer(model, cfg)
     covered, total = coverage(model, feat.layers)
-
-    from athena_ros.influence.adapter import draw_noise
 
     def athena():
         feat.features(adapter, samples, "training_loss", draws, 0)
@@ -296,7 +300,7 @@ def _worker(spec: dict[str, Any]) -> dict[str, Any]:
     peak = common.peak_rss_kb()
     per_sample = {n: statistics.median(t) / spec["batch"] for n, t in times.items()}
     return {
-        "method": method, "model": spec.get("model", "mlp"), "width": width,
+        "method": method, "model": spec.get("model", "mlp"), "width": spec["width"],
         "dim": spec.get("dim"), "batch": spec["batch"],
         "draws": draws, "params": total, "params_projected": covered, "reps": spec["reps"],
         "time_per_sample_s": per_sample[method], "times_s": times[method],

@@ -20,7 +20,6 @@ again.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import time
@@ -31,12 +30,12 @@ from typing import Any
 import numpy as np
 
 from athena_ros.curation import baselines
+from athena_ros.curation.checkpoints import checkpoint_id, checkpoint_spec
 from athena_ros.curation.select import select
 from athena_ros.curation.usable import CurationError, enough_rollouts, observable, usable
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
-from athena_ros.episodes.observation import ObservationSpec, camera_name, spec_mismatch
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.influence.distributed import LOCAL, Reducer
@@ -82,48 +81,6 @@ class CurationOutcome:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CurationOutcome:
         return cls(**{**data, "demos": [DemoResult(**d) for d in data["demos"]]})
-
-
-def checkpoint_id(checkpoint: Path) -> str:
-    """Content hash of a checkpoint (first 16 hex digits of SHA-256): of ``weights.pt`` in our
-    checkpoint directories; of the file itself, or of every file of a directory without
-    ``weights.pt`` (names and bytes, sorted), for a plug-in's checkpoint."""
-    checkpoint = Path(checkpoint)
-    weights = checkpoint / "weights.pt"
-    try:
-        if checkpoint.is_file():
-            return hashlib.sha256(checkpoint.read_bytes()).hexdigest()[:16]
-        if checkpoint.is_dir() and not weights.exists():
-            digest = hashlib.sha256()
-            for f in sorted(p for p in checkpoint.rglob("*") if p.is_file()):
-                digest.update(str(f.relative_to(checkpoint)).encode() + b"\0")
-                digest.update(hashlib.sha256(f.read_bytes()).digest())
-            return digest.hexdigest()[:16]
-        return hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
-    except OSError as exc:
-        raise CurationError(
-            f"checkpoint {checkpoint}: cannot read {weights} ({exc.strerror}); train one with "
-            "`athena-ros train --bags DIR --out CKPT`"
-        ) from None
-
-
-def checkpoint_spec(checkpoint: Path, mapping: TopicMapping) -> ObservationSpec:
-    """The checkpoint's observation spec, refused (both specs printed) when ``mapping``
-    cannot provide it: a camera or the object pose it does not map."""
-    from athena_ros.policy.checkpoint import CheckpointError, read_spec
-
-    checkpoint_id(checkpoint)  # a missing checkpoint is named with the way to train one
-    try:
-        spec = read_spec(checkpoint)
-    except CheckpointError as exc:
-        raise CurationError(f"checkpoint {checkpoint}: {exc}") from None
-    cameras = tuple(c for c in spec.cameras if c in {camera_name(t) for t in mapping.cameras})
-    provided = dataclasses.replace(
-        spec, cameras=cameras, object_pose=spec.object_pose and bool(mapping.object_pose))
-    if not provided.same_inputs(spec):
-        raise CurationError(spec_mismatch(spec, provided, f"checkpoint {checkpoint}") +
-                            f" (mapping {mapping.name})")
-    return spec
 
 
 def check_request(method: str, ratio: float) -> None:
@@ -196,14 +153,55 @@ def curate(
     skipped = [str(b.error) for b in bad]
     for reason in skipped:
         log.warning("skipping %s", reason)
-    warnings = [w for e in episodes for w in e.warnings]
+    demos = _demos(bags, episodes, len(bad), skipped, exclude_flagged)
+    if method in ROLLOUT_METHODS:
+        if checkpoint is None and method in INFLUENCE_METHODS:
+            raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
+        ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
+        scores, demos, labeled, featurized = _rollout_scores(
+            bags, episodes, demos, method, checkpoint, cfg, adapter, skipped, min_rollouts,
+            reducer)
+    else:
+        ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
+        labeled, featurized = [], 0
+        scores = _baseline_scores(demos, method, cfg)
+    selection = select([d.episode_id for d in demos], scores, [d.task for d in demos], ratio)
+    kept = set(selection.kept)
+    outcome = CurationOutcome(
+        dataset=bags.name,
+        method=method,
+        ratio=float(ratio),
+        checkpoint_id=ckpt_id,
+        demos=[DemoResult(d.episode_id, d.task, float(s), d.episode_id in kept)
+               for d, s in zip(demos, scores, strict=True)],
+        tasks={t: {"total": selection.per_task_total[t], "kept": selection.per_task_kept[t]}
+               for t in selection.per_task_total},
+        rollouts_used=len(labeled),
+        seconds=time.monotonic() - t0,
+        skipped=skipped,
+        warnings=[w for e in episodes for w in e.warnings],
+        featurized=featurized,
+    )
+    log.info(
+        "%s at ratio %.2f kept %d of %d demos (%s) in %.1f s",
+        method, ratio, len(kept), len(demos),
+        ", ".join(f"{t} {c['kept']}/{c['total']}" for t, c in outcome.tasks.items()),
+        outcome.seconds,
+    )
+    return outcome
+
+
+def _demos(bags: Path, episodes: list[Episode], n_bad: int, skipped: list[str],
+           exclude_flagged: bool) -> list[Episode]:
+    """The demos to score: flagged ones left out when asked, those naming no task skipped
+    (both listed in ``skipped``); refused when none is left."""
     demos = [e for e in episodes if e.kind == F.KIND_DEMO]
     if exclude_flagged:
         skipped += [f"{d.path}: flagged ({d.flagged})" for d in demos if d.flagged]
         demos = [d for d in demos if not d.flagged]
     if not demos:
         raise CurationError(
-            f"{bags}: no readable demo episodes ({len(episodes)} episodes, {len(bad)} unreadable"
+            f"{bags}: no readable demo episodes ({len(episodes)} episodes, {n_bad} unreadable"
             f"{': ' + '; '.join(skipped[:3]) if skipped else ''}); record some with "
             "`athena-ros record-sim` or the recorder node"
         )
@@ -216,64 +214,31 @@ def curate(
     for d in (d for d in demos if not d.task):  # among demos that name theirs: a bad bag
         skipped.append(f"{d.path}: names no task (custom_data athena.task), the others do")
         log.warning("skipping %s", skipped[-1])
-    demos = [d for d in demos if d.task]
-    if method in ROLLOUT_METHODS:
-        if checkpoint is None and method in INFLUENCE_METHODS:
-            raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
-        ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
-        rollouts = [e for e in episodes if e.kind == F.KIND_ROLLOUT]
-        labeled = [e for e in rollouts if e.success is not None]
-        log.info("%d of %d rollouts are labeled", len(labeled), len(rollouts))
-        enough_rollouts(bags, labeled, rollouts, min_rollouts)
-        featurized = 0
-        if method == "demo_score":
-            demos, labeled = observable(demos, skipped), observable(labeled, skipped)
-        else:
-            model, demos, labeled = _adapter(Path(checkpoint), demos, labeled, cfg, adapter,
-                                             skipped)
-        if not demos:
-            raise CurationError(f"{bags}: no usable demos left: {'; '.join(skipped[-3:])}")
-        enough_rollouts(bags, labeled, rollouts, min_rollouts, skipped)
-        if method == "demo_score":
-            scores = _demo_score(demos, labeled, cfg)
-        else:
-            scores, demos, labeled, featurized = _influence_scores(
-                model, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts,
-                reducer)
+    return [d for d in demos if d.task]
+
+
+def _rollout_scores(
+    bags: Path, episodes: list[Episode], demos: list[Episode], method: str,
+    checkpoint: Path | str | None, cfg: InfluenceConfig, adapter: str | None,
+    skipped: list[str], min_rollouts: int, reducer: Reducer,
+) -> tuple[np.ndarray, list[Episode], list[Episode], int]:
+    """Scores of a method that needs labeled rollouts (:data:`ROLLOUT_METHODS`): the scores,
+    the demos and rollouts they cover, and how many episodes were featurized."""
+    rollouts = [e for e in episodes if e.kind == F.KIND_ROLLOUT]
+    labeled = [e for e in rollouts if e.success is not None]
+    log.info("%d of %d rollouts are labeled", len(labeled), len(rollouts))
+    enough_rollouts(bags, labeled, rollouts, min_rollouts)
+    if method == "demo_score":
+        demos, labeled = observable(demos, skipped), observable(labeled, skipped)
     else:
-        ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
-        labeled, featurized = [], 0
-        scores = _baseline_scores(demos, method, cfg)
-    ids = [d.episode_id for d in demos]
-    tasks = [d.task for d in demos]
-    selection = select(ids, scores, tasks, ratio)
-    kept = set(selection.kept)
-    outcome = CurationOutcome(
-        dataset=bags.name,
-        method=method,
-        ratio=float(ratio),
-        checkpoint_id=ckpt_id,
-        demos=[
-            DemoResult(i, t, float(s), i in kept)
-            for i, t, s in zip(ids, tasks, scores, strict=True)
-        ],
-        tasks={
-            t: {"total": selection.per_task_total[t], "kept": selection.per_task_kept[t]}
-            for t in selection.per_task_total
-        },
-        rollouts_used=len(labeled),
-        seconds=time.monotonic() - t0,
-        skipped=skipped,
-        warnings=warnings,
-        featurized=featurized,
-    )
-    log.info(
-        "%s at ratio %.2f kept %d of %d demos (%s) in %.1f s",
-        method, ratio, len(kept), len(ids),
-        ", ".join(f"{t} {c['kept']}/{c['total']}" for t, c in outcome.tasks.items()),
-        outcome.seconds,
-    )
-    return outcome
+        model, demos, labeled = _adapter(Path(checkpoint), demos, labeled, cfg, adapter, skipped)
+    if not demos:
+        raise CurationError(f"{bags}: no usable demos left: {'; '.join(skipped[-3:])}")
+    enough_rollouts(bags, labeled, rollouts, min_rollouts, skipped)
+    if method == "demo_score":
+        return _demo_score(demos, labeled, cfg), demos, labeled, 0
+    return _influence_scores(model, Path(checkpoint), demos, labeled, method, cfg, skipped,
+                             min_rollouts, reducer)
 
 
 def _influence_scores(

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -83,37 +83,16 @@ def compute_influence(
 
     if reducer.world_size > 1:  # shards need every id up front
         demos, rollouts = (e if isinstance(e, Mapping) else dict(e) for e in (demos, rollouts))
-    mine = {e for src in (demos, rollouts) if isinstance(src, Mapping)
-            for e in shard(list(src), reducer.rank, reducer.world_size)}
-    only = mine if reducer.world_size > 1 else None
     # rollout_loss: the rollouts' own flow-matching loss on the chunks they executed, i.e. the
     # training objective evaluated on rollout samples (its own store key).
     rollout_loss = cfg.featurize.test_quantity == "rollout_loss"
     t0 = time.perf_counter()
-    if reducer.rank == 0:  # rank 0 writes the manifests before the others open the stores
-        store("training_loss", demos), store("rollout_loss" if rollout_loss else "test_quantity",
-                                             rollouts)
-    reducer.barrier()
-    train = store("training_loss", demos)
-    test = store("rollout_loss" if rollout_loss else "test_quantity", rollouts)
-    skipped: dict[str, str] = {}
-    done: list[str] = []
-    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer,
-                                  cfg.featurize, only, skipped=skipped, featurized=done)
-    rollout_ids = featurize_episodes(adapter, rollouts,
-                                     "training_loss" if rollout_loss else "test_quantity", test,
-                                     featurizer, cfg.featurize, only, skipped=skipped,
-                                     featurized=done)
-    if reducer.world_size > 1:  # another rank's skips: ids its shard left out of the store
-        reducer.barrier()
-        for ids, st in ((demo_ids, train), (rollout_ids, test)):
-            for eid in [e for e in ids if not st.has(e)]:
-                skipped.setdefault(eid, "featurization failed on another rank")
-                ids.remove(eid)
+    f = _featurize(adapter, demos, rollouts, cfg, featurizer, store, reducer, rollout_loss)
+    train, test, demo_ids, rollout_ids, only = f.train, f.test, f.demo_ids, f.rollout_ids, f.only
     if not demo_ids or len(rollout_ids) < min_rollouts:
         raise ValueError(
             f"{len(demo_ids)} demos and {len(rollout_ids)} rollouts could be featurized "
-            f"(at least 1 and {min_rollouts} needed): {list(skipped.values())[:3]}"
+            f"(at least 1 and {min_rollouts} needed): {list(f.skipped.values())[:3]}"
         )
     missing = [e for e in rollout_ids if e not in returns] + [
         e for e in demo_ids if e not in demo_tasks] + [
@@ -147,5 +126,51 @@ def compute_influence(
     seconds = {"featurize": t1 - t0, "hessian_and_scores": time.perf_counter() - t1}
     logger.info("scored %d demos against %d rollouts (%s)", len(demo_ids), len(rollout_ids),
                 cfg.mii.method)
-    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian, skipped,
-                           len(done), seconds)
+    return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian, f.skipped,
+                           f.featurized, seconds)
+
+
+@dataclass
+class _Features:
+    """The feature stores of one call and the ids featurized into them."""
+
+    train: FeatureStore
+    test: FeatureStore
+    demo_ids: list[str]
+    rollout_ids: list[str]
+    only: set[str] | None  # this rank's shard (None: one process)
+    skipped: dict[str, str]
+    featurized: int
+
+
+def _featurize(
+    adapter: InfluenceAdapter, demos: EpisodeSource, rollouts: EpisodeSource,
+    cfg: InfluenceConfig, featurizer: KroneckerFeaturizer,
+    store: Callable[[str, EpisodeSource], FeatureStore], reducer: Reducer, rollout_loss: bool,
+) -> _Features:
+    """Per-sample features (Eq. 5) of the demos (training loss) and rollouts (test quantity)
+    into their stores, this rank's shard only; ids another rank failed on are skipped."""
+    mine = {e for src in (demos, rollouts) if isinstance(src, Mapping)
+            for e in shard(list(src), reducer.rank, reducer.world_size)}
+    only = mine if reducer.world_size > 1 else None
+    if reducer.rank == 0:  # rank 0 writes the manifests before the others open the stores
+        store("training_loss", demos), store("rollout_loss" if rollout_loss else "test_quantity",
+                                             rollouts)
+    reducer.barrier()
+    train = store("training_loss", demos)
+    test = store("rollout_loss" if rollout_loss else "test_quantity", rollouts)
+    skipped: dict[str, str] = {}
+    done: list[str] = []
+    demo_ids = featurize_episodes(adapter, demos, "training_loss", train, featurizer,
+                                  cfg.featurize, only, skipped=skipped, featurized=done)
+    rollout_ids = featurize_episodes(adapter, rollouts,
+                                     "training_loss" if rollout_loss else "test_quantity", test,
+                                     featurizer, cfg.featurize, only, skipped=skipped,
+                                     featurized=done)
+    if reducer.world_size > 1:  # another rank's skips: ids its shard left out of the store
+        reducer.barrier()
+        for ids, st in ((demo_ids, train), (rollout_ids, test)):
+            for eid in [e for e in ids if not st.has(e)]:
+                skipped.setdefault(eid, "featurization failed on another rank")
+                ids.remove(eid)
+    return _Features(train, test, demo_ids, rollout_ids, only, skipped, len(done))

@@ -14,6 +14,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -72,6 +73,84 @@ def noisy_batch(
     return batch
 
 
+@dataclass
+class _Run:
+    """What one training run changes: the model, its average, the optimizer, the generator,
+    and where it started (a resumed run: its step and the time spent before)."""
+
+    out: Path
+    model: FlowMatchingPolicy
+    average: FlowMatchingPolicy | None
+    optimizer: torch.optim.Optimizer
+    generator: torch.Generator
+    start: int = 0
+    prior_seconds: float = 0.0
+    prior_cpu: float = 0.0
+
+    def resume(self, resume: bool, steps: int) -> None:
+        """Continue from ``train_state.pt`` when asked and present; never overwrite another
+        run's checkpoint."""
+        state = load_train_state(self.out) if resume else None
+        if state is None and (self.out / "weights.pt").exists():
+            raise FileExistsError(
+                f"{self.out} already holds a checkpoint; resume it or choose another")
+        if state is None:
+            return
+        load_weights(self.average or self.model, self.out / "weights.pt")
+        if self.average is not None:
+            self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        self.start = int(state["step"])
+        self.prior_seconds = float(state["train_seconds"])
+        self.prior_cpu = float(state.get("train_cpu_seconds", 0.0))
+        log.info("resuming %s at step %d of %d", self.out, self.start, steps)
+
+    def save(self, meta: dict, step: int, loss: float, t0: float, c0: float) -> None:
+        seconds = self.prior_seconds + time.monotonic() - t0
+        cpu = self.prior_cpu + time.process_time() - c0  # this process's CPU time (all threads)
+        train_state = {
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "step": step,
+            "train_seconds": seconds,
+            "train_cpu_seconds": cpu,
+        }
+        if self.average is not None:
+            train_state["model"] = self.model.state_dict()
+        save_checkpoint(
+            self.out,
+            self.average or self.model,
+            {**meta, "step": step, "loss_ema": loss, "train_seconds": seconds,
+             "train_cpu_seconds": cpu},
+            train_state,
+        )
+
+    def step(self, data: TrainingSet, full: dict[str, torch.Tensor], cfg: TrainConfig,
+             step: int) -> float:
+        """One optimizer step on a batch drawn from ``generator``; the batch loss."""
+        model, generator = self.model, self.generator
+        h, a = model.config.horizon, model.config.action_dim
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(step, cfg)
+        idx = torch.randint(len(data), (cfg.batch_size,), generator=generator)
+        if cfg.state_noise > 0:
+            batch = noisy_batch(model, data, full, idx, cfg.state_noise, generator)
+        else:
+            batch = {k: v[idx] for k, v in full.items()}
+        tau = torch.rand(cfg.batch_size, 1, generator=generator)
+        eps = torch.randn(cfg.batch_size, 1, h, a, generator=generator)
+        loss = flow_matching_loss(model, batch, tau, eps).mean() / (h * a)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        self.optimizer.step()
+        if self.average is not None:
+            update_ema(self.average, model, cfg.ema, step)
+        return loss.detach().item()
+
+
 def train_policy(
     episodes: Sequence[Episode],
     out: Path | str,
@@ -100,99 +179,43 @@ def train_policy(
         model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
     )
     generator = torch.Generator().manual_seed(train_cfg.seed)
-    start, prior_seconds, prior_cpu = 0, 0.0, 0.0
-    state = load_train_state(out) if resume else None
-    if state is None and (out / "weights.pt").exists():
-        raise FileExistsError(f"{out} already holds a checkpoint; resume it or choose another")
-    average = copy.deepcopy(model) if train_cfg.ema > 0 else None
-    if state is not None:
-        load_weights(average or model, out / "weights.pt")
-        if average is not None:
-            model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        generator.set_state(state["generator"])
-        start = int(state["step"])
-        prior_seconds = float(state["train_seconds"])
-        prior_cpu = float(state.get("train_cpu_seconds", 0.0))
-        log.info("resuming %s at step %d of %d", out, start, train_cfg.steps)
+    run = _Run(out, model, copy.deepcopy(model) if train_cfg.ema > 0 else None, optimizer,
+               generator)
+    run.resume(resume, train_cfg.steps)
     full = data.normalized(model)
-    n, (h, a) = len(data), (policy_cfg.horizon, policy_cfg.action_dim)
     meta = {
         "train": train_cfg.to_dict(),
         "episodes": [e.episode_id for e in episodes],
         "datasets": sorted({str(e.path.parent) for e in episodes}),
-        "num_samples": n,
+        "num_samples": len(data),
         "num_parameters": sum(p.numel() for p in model.parameters()),
     }
     log.info(
         "training on %d samples from %d episodes, %d parameters, observing %s",
-        n,
+        len(data),
         len(episodes),
         meta["num_parameters"],
         policy_cfg.observation.describe(),
     )
-
-    def save(step: int, loss: float) -> None:
-        seconds = prior_seconds + time.monotonic() - t0
-        cpu = prior_cpu + time.process_time() - c0  # this process's CPU time (all threads)
-        train_state = {
-            "optimizer": optimizer.state_dict(),
-            "generator": generator.get_state(),
-            "step": step,
-            "train_seconds": seconds,
-            "train_cpu_seconds": cpu,
-        }
-        if average is not None:
-            train_state["model"] = model.state_dict()
-        save_checkpoint(
-            out,
-            average or model,
-            {
-                **meta,
-                "step": step,
-                "loss_ema": loss,
-                "train_seconds": seconds,
-                "train_cpu_seconds": cpu,
-            },
-            train_state,
-        )
-
     model.train()
     t0, c0 = time.monotonic(), time.process_time()
     ema = float("nan")
     bar = tqdm(
-        range(start, train_cfg.steps),
-        initial=start,
+        range(run.start, train_cfg.steps),
+        initial=run.start,
         total=train_cfg.steps,
         desc="train",
         disable=not progress,
         dynamic_ncols=True,
     )
     for step in bar:
-        for group in optimizer.param_groups:
-            group["lr"] = learning_rate(step, train_cfg)
-        idx = torch.randint(n, (train_cfg.batch_size,), generator=generator)
-        if train_cfg.state_noise > 0:
-            batch = noisy_batch(model, data, full, idx, train_cfg.state_noise, generator)
-        else:
-            batch = {k: v[idx] for k, v in full.items()}
-        tau = torch.rand(train_cfg.batch_size, 1, generator=generator)
-        eps = torch.randn(train_cfg.batch_size, 1, h, a, generator=generator)
-        loss = flow_matching_loss(model, batch, tau, eps).mean() / (h * a)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if train_cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(model.parameters(), train_cfg.grad_clip)
-        optimizer.step()
-        if average is not None:
-            update_ema(average, model, train_cfg.ema, step)
-        value = loss.detach().item()
+        value = run.step(data, full, train_cfg, step)
         ema = value if math.isnan(ema) else 0.98 * ema + 0.02 * value
         bar.set_postfix(loss=f"{ema:.4f}", refresh=False)
         done = step + 1
         if done % train_cfg.checkpoint_every == 0 or done == train_cfg.steps:
-            save(done, ema)
+            run.save(meta, done, ema, t0, c0)
     bar.close()
-    if start >= train_cfg.steps:
-        log.info("%s already trained for %d steps", out, start)
-    return (average or model).eval()
+    if run.start >= train_cfg.steps:
+        log.info("%s already trained for %d steps", out, run.start)
+    return (run.average or model).eval()
