@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import yaml
 
 from tests.ros_required import require
 
@@ -14,6 +15,7 @@ require("rclpy")
 import rclpy  # noqa: E402
 from athena_msgs.msg import RolloutLabel  # noqa: E402
 from athena_msgs.srv import Curate  # noqa: E402
+from rcl_interfaces.srv import ListParameters  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
 from athena_ros.episodes import facts as F  # noqa: E402
@@ -47,6 +49,18 @@ def test_curator_comes_up_like_ros2_run_and_rejects_bad_requests(tmp_path: Path)
             ):
                 response = call(node, executor, Curate, "/curator/curate", request)
                 assert not response.success and expected in response.message, response.message
+            # its parameters are config/curator.yaml's keys, no more, no fewer
+            listed: set[str] = set()
+
+            def parameters() -> bool:
+                listed.clear()
+                listed.update(call(node, executor, ListParameters, "/curator/list_parameters",
+                                   ListParameters.Request()).result.names)
+                return expected <= listed
+
+            expected = set(yaml.safe_load(params.read_text())["curator"]["ros__parameters"])
+            wait_for(executor, parameters, "the curator's parameters", 60, [curator])
+            assert listed - expected <= {"use_sim_time", "start_type_description_service"}
             assert curator.alive()
             executor.shutdown()
     finally:
