@@ -21,7 +21,7 @@ curator:
     device: ""                           # cpu | cuda | cuda:N; "" = influence_config's runtime.device
     out: ""                              # report directory or FILE.json; "" = <bag_root>/<dataset>_report
     cache_dir: ""                        # feature cache; "" = store.root, else features/ in the report dir
-    influence_config: config/influence.yaml  # "" = config/influence.yaml if present, else defaults
+    influence_config: config/influence.yaml  # "" = the built-in defaults
     curate_on_start: true                # curate the default dataset once at start-up
     result_topic: /athena/retained_demos
     threads: 0                           # torch threads; 0: the free cores' share (1 on 2 cores)

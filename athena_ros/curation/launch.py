@@ -42,11 +42,12 @@ class CurationRun:
     report: dict[str, Path]
 
 
-def load_config(path: Path | str | None) -> InfluenceConfig:
-    """The influence config at ``path``; without one ``config/influence.yaml`` when present,
-    else the defaults."""
-    if not path and DEFAULT_CONFIG.is_file():
-        path = DEFAULT_CONFIG
+def load_config(path: Path | str | None, fallback: Path | None = DEFAULT_CONFIG
+                ) -> InfluenceConfig:
+    """The influence config at ``path``; without one ``fallback`` when that file exists, else
+    the built-in defaults."""
+    if not path and fallback is not None and fallback.is_file():
+        path = fallback
     return InfluenceConfig.from_yaml(path) if path else InfluenceConfig()
 
 

@@ -70,7 +70,9 @@ class Curator(Node):
         self.request = request = self._required("request", lambda: CurationRequest.from_parameters(
             values, self.bag_root / self.dataset))
         self._required("launcher/nproc", request.check)
-        self.config = self._required("influence_config", lambda: load_config(influence_config))
+        # "" is the built-in defaults (the CLI reads config/influence.yaml when present)
+        self.config = self._required("influence_config",
+                                     lambda: load_config(influence_config, fallback=None))
         self.mapping = self._required("mapping", lambda: load_mapping(request.mapping))
         if request.adapter:
             self._required("adapter", lambda: resolve_factory(request.adapter))
