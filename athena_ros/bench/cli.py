@@ -11,6 +11,10 @@ import argparse
 import importlib
 
 BENCHES: dict[str, tuple[str, str]] = {
+    "faults": (
+        "athena_ros.bench.faults",
+        "Curation under SIGKILLs at random points and concurrent runs: reruns identical?",
+    ),
     "featurize": (
         "athena_ros.bench.featurize",
         "Eq. 5 Kronecker featurization vs dense per-sample gradients x projection.",

@@ -67,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
 
     from athena_ros.curation.job import CurationError, curate, feature_cache, write_report
     from athena_ros.curation.job import report_dir as default_report_dir
+    from athena_ros.curation.report_files import write_files
     from athena_ros.episodes.mapping import load_mapping
     from athena_ros.influence import distributed
     from athena_ros.influence.config import InfluenceConfig
@@ -108,11 +109,16 @@ def run(args: argparse.Namespace) -> int:
     except (CurationError, ValueError) as exc:
         print(f"athena-ros curate: {exc}")
         return 1
-    report = write_report(outcome, report_dir)
-    out = report["json"]
-    if as_file:
-        out = args.out
-        out.write_text(json.dumps(outcome.to_dict(), indent=2), encoding="utf8")
+    try:
+        report = write_report(outcome, report_dir)
+        out = report["json"]
+        if as_file:
+            out = args.out
+            write_files(out.with_name(f".{out.name}.lock"),
+                        [(out, json.dumps(outcome.to_dict(), indent=2))])
+    except CurationError as exc:
+        print(f"athena-ros curate: {exc}")
+        return 1
     for task, counts in outcome.tasks.items():
         print(f"{task}: kept {counts['kept']} of {counts['total']}")
     for reason in outcome.skipped:

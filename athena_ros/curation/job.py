@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from athena_ros.curation import baselines
+from athena_ros.curation.report_files import figure_bytes, write_files
 from athena_ros.curation.select import select
 from athena_ros.curation.usable import CurationError, enough_rollouts, observable, usable
 from athena_ros.episodes import facts as F
@@ -38,6 +39,7 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.observation import ObservationSpec, camera_name, spec_mismatch
 from athena_ros.episodes.reader import Episode, load_episodes
+from athena_ros.episodes.snapshot import label_state
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.influence.distributed import LOCAL, Reducer
 
@@ -71,6 +73,9 @@ class CurationOutcome:
     skipped: list[str] = field(default_factory=list)  # unusable episodes: path and reason
     warnings: list[str] = field(default_factory=list)  # e.g. values outside calibrated ranges
     featurized: int = 0  # episodes featurized by this job (the others came from the cache)
+    # rollout id -> the label state this job read: label, source, facts digest (a labeler may
+    # be relabeling during the job; episodes.snapshot.label_state)
+    labels: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def kept_ids(self) -> list[str]:
@@ -266,6 +271,7 @@ def curate(
         skipped=skipped,
         warnings=warnings,
         featurized=featurized,
+        labels={e.episode_id: label_state(e.custom_data) for e in labeled},
     )
     log.info(
         "%s at ratio %.2f kept %d of %d demos (%s) in %.1f s",
@@ -305,6 +311,8 @@ def _influence_scores(
         )
     except ValueError as exc:  # nothing usable left after per-episode failures
         raise CurationError(f"{checkpoint}: {exc}") from None
+    except OSError as exc:  # the feature store's disk (StoreFullError names the store)
+        raise CurationError(str(exc)) from None
     paths = {e.episode_id: e.path for e in demos + rollouts}
     for eid, reason in result.skipped.items():
         skipped.append(f"{paths[eid]}: {reason}")
@@ -383,7 +391,8 @@ def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) ->
 
 
 def write_report(outcome: CurationOutcome, out_dir: Path | str) -> dict[str, Path]:
-    """``curation_<method>.json`` plus PNG plots of scores per task and demos kept per task."""
+    """``curation_<method>.json`` plus PNG plots of scores per task and demos kept per task,
+    each replaced atomically, under a lock, the JSON last (:func:`write_files`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -393,7 +402,6 @@ def write_report(outcome: CurationOutcome, out_dir: Path | str) -> dict[str, Pat
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"curation_{outcome.method}"
     paths = {"json": out_dir / f"{stem}.json"}
-    paths["json"].write_text(json.dumps(outcome.to_dict(), indent=2), encoding="utf8")
 
     tasks = sorted(outcome.tasks)
     fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(tasks)), 3.5))
@@ -407,8 +415,7 @@ def write_report(outcome: CurationOutcome, out_dir: Path | str) -> dict[str, Pat
     ax.set_title(f"{outcome.dataset}: scores per task (green kept, red removed)")
     fig.tight_layout()
     paths["scores_png"] = out_dir / f"{stem}_scores.png"
-    fig.savefig(paths["scores_png"], dpi=100)
-    plt.close(fig)
+    scores_png = figure_bytes(fig)
 
     fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(tasks)), 3.0))
     totals = [outcome.tasks[t]["total"] for t in tasks]
@@ -420,6 +427,7 @@ def write_report(outcome: CurationOutcome, out_dir: Path | str) -> dict[str, Pat
     ax.legend()
     fig.tight_layout()
     paths["kept_png"] = out_dir / f"{stem}_kept.png"
-    fig.savefig(paths["kept_png"], dpi=100)
-    plt.close(fig)
+    write_files(out_dir / f".{stem}.lock", [
+        (paths["scores_png"], scores_png), (paths["kept_png"], figure_bytes(fig)),
+        (paths["json"], json.dumps(outcome.to_dict(), indent=2))])  # the result last
     return paths

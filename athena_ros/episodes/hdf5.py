@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 
 from athena_ros.episodes import facts as F
+from athena_ros.episodes.atomic import write_atomic
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, validate_name
-from athena_ros.episodes.labels import write_atomic
 
 #: Sample period of the ACT recordings (50 Hz); HDF5 episodes carry no timestamps.
 DT_NS = 20_000_000

@@ -12,7 +12,6 @@ import json
 import logging
 import os
 import secrets
-import tempfile
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -86,26 +85,6 @@ def read_metadata(bag_dir: Path) -> dict[str, Any]:
     return _parse_metadata(text, path)
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Replace ``path`` by ``text`` through a temporary file in its directory, fsync and
-    ``os.replace``: readers see the old or the new file, never a partial one."""
-    path = Path(path)
-    mode = path.stat().st_mode & 0o7777 if path.exists() else 0o644
-    with tempfile.NamedTemporaryFile(
-        "w", encoding="utf8", dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp",
-        delete=False,
-    ) as tmp:
-        try:
-            tmp.write(text)
-            tmp.flush()
-            os.fsync(tmp.fileno())
-        except BaseException:
-            os.unlink(tmp.name)
-            raise
-    os.chmod(tmp.name, mode)
-    os.replace(tmp.name, path)
-
-
 def _real_dir(fd: int, bag_dir: Path) -> Path:
     """The directory ``fd`` is open on, symlinks resolved (Linux: /proc/self/fd)."""
     try:
@@ -133,7 +112,8 @@ def _read_metadata_at(fd: int, real: Path) -> tuple[dict[str, Any], int]:
 
 
 def _replace_at(fd: int, text: str, mode: int) -> None:
-    """:func:`write_atomic` for metadata.yaml of the directory ``fd`` (no path lookups)."""
+    """:func:`athena_ros.episodes.atomic.write_atomic` for metadata.yaml of the directory
+    ``fd`` (no path lookups)."""
     tmp = f".metadata.{secrets.token_hex(4)}.tmp"
     tmp_fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, mode, dir_fd=fd)
     try:

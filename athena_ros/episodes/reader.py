@@ -40,6 +40,7 @@ from athena_ros.episodes.observation import (
     state_vector,
     sync_cameras,
 )
+from athena_ros.episodes.snapshot import data_fingerprint, recording_reason
 from athena_ros.episodes.topics import OBJECT_POSE
 from athena_ros.episodes.writer import TYPESTORE
 
@@ -314,6 +315,8 @@ def _info(path: Path, verify: bool) -> EpisodeInfo:
     name = path.stem if hdf5.is_hdf5_episode(path) else path.name
     if not NAME_RE.fullmatch(name) or ".." in name:
         return EpisodeInfo(name, path, error=f"{path}: not a valid episode id")
+    if busy := recording_reason(path):
+        return EpisodeInfo(name, path, error=busy)
     try:
         if hdf5.is_hdf5_episode(path):
             custom = {F.KEY_LENGTH: str(hdf5.hdf5_length(path)),
@@ -380,7 +383,9 @@ def load_episodes(
     :func:`read_episode`).
 
     Returns ``(episodes, bad)``: unreadable bags are reported in ``bad`` and skipped. An id in
-    ``episode_ids`` that is not in the dataset is reported as bad too.
+    ``episode_ids`` that is not in the dataset is reported as bad too, and so is an episode
+    still being recorded: its marker is present, or its data files changed while it was read
+    (:mod:`athena_ros.episodes.snapshot`).
     """
     catalog = {info.episode_id: info for info in list_episodes(dataset_dir)}
     wanted = list(catalog) if episode_ids is None else list(dict.fromkeys(episode_ids))
@@ -397,9 +402,17 @@ def load_episodes(
             continue
         if kind is not None and info.kind != kind:
             continue
+        before = data_fingerprint(info.path)
         try:
-            episodes.append(read_episode(info.path, mapping, task, spec))
+            episode = read_episode(info.path, mapping, task, spec)
         except EpisodeError as exc:
-            log.warning("bad episode: %s", exc)
-            bad.append(EpisodeInfo(eid, info.path, info.kind, info.task, error=str(exc)))
+            episode, error = None, str(exc)
+        if data_fingerprint(info.path) != before or recording_reason(info.path):
+            episode, error = None, (f"{info.path}: its data files changed while it was read "
+                                    "(still being recorded?); skipped")
+        if episode is None:
+            log.warning("bad episode: %s", error)
+            bad.append(EpisodeInfo(eid, info.path, info.kind, info.task, error=error))
+            continue
+        episodes.append(episode)
     return episodes, bad

@@ -290,7 +290,8 @@ def featurize_episodes(
     features. ``only``: featurize just these ids (this rank's shard); the others are listed.
     With ``skipped``, an episode that fails (no samples, non-finite features, a bad shape) is
     recorded there with the reason and left out instead of aborting the run; ``featurized``
-    collects the ids that were computed (not found in the store).
+    collects the ids that were computed (not found in the store). Each entry is computed
+    under its store lock, so a concurrent run on the same store waits and reuses it.
     """
     ids: list[str] = []
     done = cached = 0
@@ -305,14 +306,21 @@ def featurize_episodes(
             ids.append(eid)
             cached += 1
             continue
-        try:
-            _featurize_one(adapter, eid, get_samples, objective, store, featurizer, cfg, dtype)
-        except (ValueError, TypeError, IndexError, KeyError, ArithmeticError, RuntimeError) as exc:
-            if skipped is None:
-                raise
-            skipped[eid] = f"{objective} featurization failed: {type(exc).__name__}: {exc}"
-            logger.warning("episode %s: %s", eid, skipped[eid])
-            continue
+        with store.writing(eid) as present:  # another run may be writing this entry
+            if present:
+                ids.append(eid)
+                cached += 1
+                continue
+            try:
+                _featurize_one(adapter, eid, get_samples, objective, store, featurizer, cfg,
+                               dtype)
+            except (ValueError, TypeError, IndexError, KeyError, ArithmeticError,
+                    RuntimeError) as exc:
+                if skipped is None:
+                    raise
+                skipped[eid] = f"{objective} featurization failed: {type(exc).__name__}: {exc}"
+                logger.warning("episode %s: %s", eid, skipped[eid])
+                continue
         ids.append(eid)
         if featurized is not None:
             featurized.append(eid)

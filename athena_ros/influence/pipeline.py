@@ -30,7 +30,7 @@ from .featurize import EpisodeSource, KroneckerFeaturizer, featurize_episodes
 from .mii import DemoScores, demo_scores
 from .rta import RTA, DenseInverse, fit_hessian
 from .score import episode_scores
-from .store import FeatureStore, checkpoint_hash
+from .store import FeatureStore, checkpoint_hash, episode_versions
 
 logger = logging.getLogger(__name__)
 
@@ -76,10 +76,8 @@ def compute_influence(
     ckpt = checkpoint or checkpoint_hash(adapter.model)
 
     def store(objective: str, episodes: EpisodeSource) -> FeatureStore:
-        versions = ({str(k): v.content_digest for k, v in episodes.items()
-                     if hasattr(v, "content_digest")} if isinstance(episodes, Mapping) else None)
         return FeatureStore(cfg.store.root, ckpt, objective, cfg.projection, cfg.featurize,
-                            featurizer.feature_dim, versions)
+                            featurizer.feature_dim, episode_versions(episodes))
 
     if reducer.world_size > 1:  # shards need every id up front
         demos, rollouts = (e if isinstance(e, Mapping) else dict(e) for e in (demos, rollouts))

@@ -1,32 +1,63 @@
 """On-disk feature store: per-episode, per-sample projected gradients (rows of G).
 
 Layout: ``<root>/<key digest>/manifest.json`` plus, per finished episode, ``<h>.npy``
-(H_i x P rows) and ``<h>.json`` (episode id, sample ids), ``h`` a hash of the episode id and
-its content version (e.g. :attr:`athena_ros.episodes.Episode.content_digest`, which covers the
-dataset and the data): a changed episode gets other files and is featurized again. The
-key is (checkpoint hash, objective, projection config, noise config, P): a changed checkpoint
-or config lands in a different directory, so stale features are never reused. Files are
-written to a temporary name and renamed, the ``.json`` last, so an interrupted run leaves only
-complete episodes and resumes where it stopped. Reading streams row blocks from memory-mapped
-files, so memory stays bounded by the block size.
+(H_i x P rows), ``<h>.json`` (episode id, content version, sample ids, shape, dtype and the
+SHA-256 of the rows' bytes) and ``<h>.lock``, ``h`` a hash of the episode id and its content
+version (:func:`episode_versions`: :attr:`athena_ros.episodes.Episode.content_digest`, which
+covers every array and fact a curation reads): a changed episode gets other files and is
+featurized again. The key is (checkpoint hash, objective, projection config, noise config,
+dtype, P): a changed checkpoint or config lands in a different directory, so stale features
+are never reused. Only features are stored; the Hessian stage and the scores are recomputed
+by every run from them.
+
+Crash consistency. Each file is written to a temporary unique to its writer (pid + random)
+and ``os.replace`` d after an fsync (:func:`athena_ros.episodes.atomic.write_atomic`), the
+``.json`` last: a run killed at any moment leaves complete entries, the old file or
+temporaries (removed by the next run once their writer is dead). On read an entry counts only
+if its ``.json`` parses, names the episode and version, and the ``.npy`` has the recorded
+shape, dtype and checksum; anything else (torn, truncated, overwritten) is logged and treated
+as missing, so the episode is featurized again. A full disk raises :class:`StoreFullError`,
+naming the store, with every complete entry kept.
+
+Sharing. Several processes (two curations, the curator node and a CLI run, torchrun ranks)
+may use one store at once. Shared without a lock: reading entries (a reader sees complete
+files only, and checks them). Locked: creating ``manifest.json`` (``manifest.lock``) and
+writing one episode's entry (``<h>.lock``, held from the check that it is missing through
+featurization to the ``.json``), so two runs never write one entry at once and the second
+reuses the first's features instead of computing them again. The locks are ``fcntl.flock``:
+the kernel drops a dead process's lock, so none is ever stale. Reading streams row blocks
+from memory-mapped files, so memory stays bounded by the block size; the checksum costs one
+extra read of each entry per process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
 import logging
-import os
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
+from athena_ros.episodes.atomic import clean_temporaries, locked, write_atomic
+
 from .config import FeaturizeConfig, ProjectionConfig
 
 logger = logging.getLogger(__name__)
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+class StoreFullError(OSError):
+    """The store's disk is full (or over quota): what failed, with the way out."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
 
 
 def checkpoint_hash(model: torch.nn.Module) -> str:
@@ -39,8 +70,21 @@ def checkpoint_hash(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
+def episode_versions(episodes: object) -> dict[str, str] | None:
+    """Episode id -> content version (``content_digest``) of a mapping of episodes, the part
+    of each entry's name that changes with the episode's data; None for other sources."""
+    if not isinstance(episodes, Mapping):
+        return None
+    return {str(k): v.content_digest for k, v in episodes.items()
+            if hasattr(v, "content_digest")}
+
+
 def _digest(text: str, n: int) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:n]
+
+
+def _checksum(rows: np.ndarray) -> str:
+    return hashlib.sha256(memoryview(np.ascontiguousarray(rows)).cast("B")).hexdigest()
 
 
 class FeatureStore:
@@ -67,54 +111,145 @@ class FeatureStore:
         }
         self.feature_dim = int(feature_dim)
         self.path = Path(root) / _digest(json.dumps(self.key, sort_keys=True), 16)
-        self.path.mkdir(parents=True, exist_ok=True)
+        self._verified: dict[str, tuple[Any, ...]] = {}  # episode id -> file state checked
+        self._held: set[str] = set()  # entries whose lock this store holds
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            for tmp in clean_temporaries(self.path):
+                logger.info("removed %s, left by a writer that died", tmp)
+            with locked(self.path / "manifest.lock"):
+                self._check_manifest()
+        except OSError as exc:
+            self._raise_full(exc, "its manifest")
+            raise
+
+    def _check_manifest(self) -> None:
         manifest = self.path / "manifest.json"
-        if manifest.exists():
+        try:
             found = json.loads(manifest.read_text())
-            if found != self.key:
-                raise ValueError(f"feature store {self.path} holds another key: {found}")
-        else:
-            _atomic_write(manifest, json.dumps(self.key, indent=1, sort_keys=True).encode())
+        except FileNotFoundError:
+            found = None
+        except (OSError, ValueError) as exc:  # written atomically: only a damaged disk
+            logger.warning("feature store %s: unreadable manifest (%s); rewriting it",
+                           self.path, exc)
+            found = None
+        if found is None:
+            write_atomic(manifest, json.dumps(self.key, indent=1, sort_keys=True),
+                         "store.manifest")
+        elif found != self.key:
+            raise ValueError(f"feature store {self.path} holds another key: {found}")
+
+    def _raise_full(self, exc: OSError, what: str) -> None:
+        if exc.errno in _FULL:
+            raise StoreFullError(exc.errno, (
+                f"feature store {self.path}: no space left on the device writing {what} "
+                f"({exc.strerror}); complete entries are kept: free space and run again"
+            )) from exc
 
     def _file(self, episode_id: str, ext: str) -> Path:
         version = self.versions.get(episode_id)
         name = episode_id if version is None else f"{episode_id}\0{version}"
         return self.path / f"{_digest(name, 24)}{ext}"
 
+    def _damaged(self, episode_id: str, why: str) -> None:
+        self._verified.pop(episode_id, None)
+        logger.warning("feature store %s: entry of episode %r is damaged (%s); it counts as "
+                       "missing and is featurized again", self.path, episode_id, why)
+
+    def _entry(self, episode_id: str) -> tuple[dict[str, Any], np.ndarray] | None:
+        """The checked (sidecar, memory-mapped rows) of a complete entry, else None."""
+        meta_path, npy = self._file(episode_id, ".json"), self._file(episode_id, ".npy")
+        try:
+            meta = json.loads(meta_path.read_bytes())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:
+            return self._damaged(episode_id, f"unreadable {meta_path.name}: {exc}")
+        if not isinstance(meta, dict) or "sha256" not in meta:
+            return self._damaged(episode_id, f"{meta_path.name} has no checksum")
+        if (meta.get("episode_id"), meta.get("version")) != (
+                episode_id, self.versions.get(episode_id)):
+            return self._damaged(episode_id, f"{meta_path.name} names another episode")
+        try:
+            st = npy.stat()
+            rows = np.load(npy, mmap_mode="r")
+        except (OSError, ValueError) as exc:
+            return self._damaged(episode_id, f"unreadable {npy.name}: {exc}")
+        state = (st.st_ino, st.st_size, st.st_mtime_ns, meta["sha256"])
+        if self._verified.get(episode_id) != state:
+            shape = [len(meta.get("sample_ids", [])), self.feature_dim]
+            if list(rows.shape) != shape or str(rows.dtype) != meta.get("dtype"):
+                return self._damaged(episode_id, f"{npy.name} holds {rows.dtype} "
+                                     f"{list(rows.shape)}, expected {meta.get('dtype')} {shape}")
+            if _checksum(rows) != meta["sha256"]:
+                return self._damaged(episode_id, f"checksum of {npy.name} differs")
+            self._verified[episode_id] = state
+        return meta, rows
+
     def has(self, episode_id: str) -> bool:
-        """True when the episode was completely written."""
-        return self._file(episode_id, ".json").exists()
+        """True when the episode's entry is complete and intact (checksum verified)."""
+        return self._entry(episode_id) is not None
+
+    @contextlib.contextmanager
+    def writing(self, episode_id: str) -> Iterator[bool]:
+        """Hold the entry's lock (wait for another writer of it); yield whether it is complete
+        now, e.g. written by another run meanwhile. :meth:`put` inside the block."""
+        with locked(self._file(episode_id, ".lock")):
+            self._held.add(episode_id)
+            try:
+                yield self.has(episode_id)
+            finally:
+                self._held.discard(episode_id)
 
     def put(self, episode_id: str, sample_ids: Sequence[str], rows: np.ndarray) -> None:
-        """Store one episode's (H_i, P) rows; the ``.json`` written last marks completion."""
+        """Store one episode's (H_i, P) rows; the ``.json`` (with the checksum) written last
+        marks completion. Takes the entry's lock unless :meth:`writing` holds it."""
         if rows.ndim != 2 or rows.shape != (len(sample_ids), self.feature_dim):
             raise ValueError(
                 f"episode {episode_id!r}: rows of shape {rows.shape}, expected "
                 f"({len(sample_ids)}, {self.feature_dim})"
             )
         _check_finite(rows, f"episode {episode_id!r}")
-        npy = self._file(episode_id, ".npy")
-        tmp = npy.with_suffix(".npy.tmp")
-        with open(tmp, "wb") as fh:
-            np.save(fh, rows)
-        os.replace(tmp, npy)
+        if episode_id not in self._held:
+            with self.writing(episode_id):
+                return self.put(episode_id, sample_ids, rows)
+        rows = np.ascontiguousarray(rows)
         meta = {"episode_id": episode_id, "version": self.versions.get(episode_id),
-                "sample_ids": list(sample_ids)}
-        _atomic_write(self._file(episode_id, ".json"), json.dumps(meta).encode())
+                "sample_ids": list(sample_ids), "dtype": str(rows.dtype),
+                "sha256": _checksum(rows)}
+        try:
+            write_atomic(self._file(episode_id, ".npy"), lambda fh: np.save(fh, rows),
+                         "store.npy")
+            write_atomic(self._file(episode_id, ".json"), json.dumps(meta), "store.json")
+        except OSError as exc:
+            self._raise_full(exc, f"episode {episode_id!r} ({rows.nbytes} bytes)")
+            raise
+        self._verified.pop(episode_id, None)
 
     def rows(self, episode_id: str) -> np.ndarray:
-        """The (H_i, P) rows of one episode, memory-mapped read-only."""
-        if not self.has(episode_id):
+        """The (H_i, P) rows of one episode, memory-mapped read-only (checksum verified)."""
+        entry = self._entry(episode_id)
+        if entry is None:
             raise KeyError(f"episode {episode_id!r} is not in feature store {self.path}")
-        return np.load(self._file(episode_id, ".npy"), mmap_mode="r")
+        return entry[1]
 
     def sample_ids(self, episode_id: str) -> list[str]:
-        return json.loads(self._file(episode_id, ".json").read_text())["sample_ids"]
+        entry = self._entry(episode_id)
+        if entry is None:
+            raise KeyError(f"episode {episode_id!r} is not in feature store {self.path}")
+        return list(entry[0]["sample_ids"])
 
     def episode_ids(self) -> list[str]:
-        """Ids of all complete episodes (of any version), sorted."""
-        return sorted(json.loads(p.read_text())["episode_id"] for p in self.path.glob("*.json")
-                      if p.name != "manifest.json")
+        """Ids of all episodes (of any version) with a readable sidecar, sorted."""
+        ids = []
+        for p in self.path.glob("*.json"):
+            if p.name == "manifest.json":
+                continue
+            try:
+                ids.append(json.loads(p.read_text())["episode_id"])
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+        return sorted(ids)
 
     def summed(self, episode_ids: Sequence[str]) -> np.ndarray:
         """(n, P) float64 per-episode summed features Phi_i = sum_{z in xi_i} phi_z."""
@@ -155,9 +290,3 @@ def _check_finite(a: np.ndarray, what: str) -> None:
             f"non-finite feature values (NaN/Inf) in {what}: {len(bad)} entries, first at "
             f"row {bad[0][0]}, column {bad[0][1]}"
         )
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)

@@ -1,0 +1,59 @@
+"""What a reader saw of an episode that others may be writing while it reads.
+
+- The recorder keeps a ``.recording`` marker in an episode directory from its first message
+  until ``metadata.yaml`` is complete (:mod:`athena_ros.episodes.recording`): an episode with
+  the marker is still being recorded and is skipped with that reason (:func:`recording_reason`).
+- A bag without the marker whose data files change while it is read (another tool still
+  recording into it) is skipped too: :func:`data_fingerprint` is taken before and after the
+  read. ``metadata.yaml`` is left out of the fingerprint: labelers replace it atomically
+  (:func:`athena_ros.episodes.labels.update_custom_data`), so one read gets the old or the new
+  facts, whole.
+- :func:`label_state` says which label state a curation used: the label, its source and a
+  digest of the facts (``custom_data``, label history included) that were read.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from athena_ros.episodes import facts as F
+from athena_ros.episodes.recording import MARKER
+
+METADATA = "metadata.yaml"
+
+
+def recording_reason(path: Path) -> str | None:
+    """Why the episode at ``path`` must not be read yet, or None."""
+    if path.is_dir() and (path / MARKER).exists():
+        return f"{path}: still being recorded ({MARKER} marker present); skipped until it ends"
+    return None
+
+
+def data_fingerprint(path: Path) -> tuple[tuple[str, int, int, int], ...]:
+    """(name, inode, size, mtime) of the episode's data files: its bag files (not
+    ``metadata.yaml``) or its HDF5 file."""
+    files = [path] if path.is_file() else sorted(
+        p for p in path.iterdir() if p.is_file() and p.name != METADATA)
+    out = []
+    for p in files:
+        try:
+            st = p.stat()
+        except FileNotFoundError:
+            continue
+        out.append((p.name, st.st_ino, st.st_size, st.st_mtime_ns))
+    return tuple(out)
+
+
+def facts_digest(custom: Mapping[str, str]) -> str:
+    """First 16 hex digits of SHA-256 over the facts as read (sorted JSON)."""
+    return hashlib.sha256(json.dumps(dict(custom), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def label_state(custom: Mapping[str, str]) -> dict[str, Any]:
+    """The label state a curation read: label, its source and :func:`facts_digest`."""
+    return {"label": custom.get(F.KEY_LABEL), "source": custom.get(F.KEY_LABEL_SOURCE),
+            "facts_digest": facts_digest(custom)}
