@@ -89,7 +89,7 @@ def curate_command(bags: Path, checkpoint: Path, config: Path, out: Path, cache:
 
 def start(cmd: list[str], kill_at: str | None = None, trace: Path | None = None,
           log_path: Path | None = None) -> subprocess.Popen:
-    """Start ``cmd`` with the kill point ``kill_at`` (``[PREFIX:]K``) and a fault trace."""
+    """Start ``cmd`` with the kill point ``kill_at`` (``[NAME:]K``) and a fault trace."""
     env = {k: v for k, v in os.environ.items() if k not in ("ATHENA_ROS_KILL_AT",)}
     if kill_at:
         env["ATHENA_ROS_KILL_AT"] = kill_at

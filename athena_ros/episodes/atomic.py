@@ -11,9 +11,9 @@ Shared by the label and sidecar writers, the feature store and the curation repo
   lock behind; the (empty) lock file stays and is reused.
 - :func:`clean_temporaries` removes the temporaries of writers that are dead (their pid is in
   the name); a live writer's are left alone.
-- :func:`fault_point` marks a moment of a write. With ``ATHENA_ROS_KILL_AT=[PREFIX:]K`` in the
-  environment the process SIGKILLs itself at the K-th point hit (whose name starts with
-  PREFIX): the crash tests and ``athena-ros bench faults`` kill at exact moments with it.
+- :func:`fault_point` marks a moment of a write. With ``ATHENA_ROS_KILL_AT=[NAME:]K`` in the
+  environment the process SIGKILLs itself at the K-th point hit (of that name; of any name
+  without one): the crash tests and ``athena-ros bench faults`` kill at exact moments so.
   ``ATHENA_ROS_FAULT_TRACE=FILE`` appends the name of every point hit to FILE.
 """
 
@@ -43,11 +43,11 @@ def fault_point(name: str) -> None:
     spec = os.environ.get(KILL_ENV)
     if not spec:
         return
-    prefix, _, count = spec.rpartition(":")
-    if not name.startswith(prefix):
+    point, _, count = spec.rpartition(":")
+    if point and name != point:
         return
-    _hits[prefix] = _hits.get(prefix, 0) + 1
-    if _hits[prefix] == int(count):
+    _hits[point] = _hits.get(point, 0) + 1
+    if _hits[point] == int(count):
         os.kill(os.getpid(), signal.SIGKILL)
 
 
