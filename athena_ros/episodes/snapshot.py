@@ -35,9 +35,10 @@ def recording_reason(path: Path) -> str | None:
 
 def data_fingerprint(path: Path) -> tuple[tuple[str, int, int, int], ...]:
     """(name, inode, size, mtime) of the episode's data files: its bag files (not
-    ``metadata.yaml``) or its HDF5 file."""
-    files = [path] if path.is_file() else sorted(
-        p for p in path.iterdir() if p.is_file() and p.name != METADATA)
+    ``metadata.yaml`` nor hidden files) or its HDF5 file."""
+    files = [path] if path.is_file() else sorted(  # hidden: a labeler's temporaries
+        p for p in path.iterdir() if p.is_file() and p.name != METADATA
+        and not p.name.startswith("."))
     out = []
     for p in files:
         try:
