@@ -3,15 +3,18 @@
 Every killed ``athena-ros curate`` is a real process killed by SIGKILL (its own, at the k-th
 write point of ``ATHENA_ROS_KILL_AT``); its rerun on what it left must equal an uninterrupted
 run byte for byte: the result JSON (less ``seconds`` and ``featurized``, which describe the
-run), the plots and every feature-store file.
+run), the plots and every feature-store file. A kill inside a store write dies holding that
+entry's lock: the rerun not blocking on it shows that the kernel released it.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import signal
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -24,6 +27,7 @@ from athena_ros.bench.faults import (
     temporaries,
 )
 from athena_ros.cli import main as cli
+from athena_ros.episodes.atomic import locked
 from tests import bad_datasets as B
 from tests.test_bad_input import tiny_checkpoint  # noqa: F401 (fixture)
 
@@ -113,18 +117,41 @@ def test_a_damaged_entry_counts_as_missing_and_is_featurized_again(
     _assert_like_reference(run_dir, setup)
 
 
+def _blocked_on_flock() -> set[int]:
+    """Pids waiting for an flock (Linux /proc/locks: the waiter's line has ``->``)."""
+    pids = set()
+    for line in Path("/proc/locks").read_text().splitlines():
+        fields = line.split()
+        if "->" in fields and fields[fields.index("->") + 1] == "FLOCK":
+            pids.add(int(fields[fields.index("->") + 4]))
+    return pids
+
+
 def test_two_concurrent_curations_on_one_store_and_report_dir(setup: dict,
                                                               tmp_path: Path) -> None:
-    report = tmp_path / "report"
+    """Both wait at the first entry (the test holds every entry's lock until both are
+    there), then race for each entry: the locks let each be featurized once."""
+    report, features = tmp_path / "report", tmp_path / "features"
     report.mkdir()
-    procs = [start(curate_command(setup["bags"], setup["ckpt"], setup["config"],
-                                  report / f"{n}.json", tmp_path / "features", METHOD),
-                   log_path=tmp_path / f"{n}.log") for n in "ab"]
+    held = contextlib.ExitStack()
+    for lock in (setup["ref"] / "features").rglob("*.lock"):
+        if lock.name != "manifest.lock":
+            target = features / lock.relative_to(setup["ref"] / "features")
+            target.parent.mkdir(parents=True, exist_ok=True)
+            held.enter_context(locked(target))
+    with held:
+        procs = [start(curate_command(setup["bags"], setup["ckpt"], setup["config"],
+                                      report / f"{n}.json", features, METHOD),
+                       log_path=tmp_path / f"{n}.log") for n in "ab"]
+        deadline = time.monotonic() + 120
+        while not {p.pid for p in procs} <= _blocked_on_flock():
+            assert time.monotonic() < deadline, "the runs never waited for an entry's lock"
+            assert all(p.poll() is None for p in procs), "a run ended without the lock"
+            time.sleep(0.05)
     assert [p.wait(timeout=180) for p in procs] == [0, 0], [
         (tmp_path / f"{n}.log").read_text()[-2000:] for n in "ab"]
     own = [report / f"{n}.json" for n in "ab"]
     assert [result_digest(p) for p in own] == [setup["result"]] * 2  # each equals a solo run
-    # the entry locks: each episode featurized by one of the two, the other reused it
     assert sum(json.loads(p.read_text())["featurized"] for p in own) == EPISODES
     for p in own:
         p.unlink()

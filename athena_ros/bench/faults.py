@@ -33,6 +33,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from athena_ros.episodes.atomic import KILL_ENV, TRACE_ENV
+
 from . import common
 
 logger = logging.getLogger(__name__)
@@ -90,13 +92,16 @@ def curate_command(bags: Path, checkpoint: Path, config: Path, out: Path, cache:
 def start(cmd: list[str], kill_at: str | None = None, trace: Path | None = None,
           log_path: Path | None = None) -> subprocess.Popen:
     """Start ``cmd`` with the kill point ``kill_at`` (``[NAME:]K``) and a fault trace."""
-    env = {k: v for k, v in os.environ.items() if k not in ("ATHENA_ROS_KILL_AT",)}
+    env = {k: v for k, v in os.environ.items() if k not in (KILL_ENV, TRACE_ENV)}
     if kill_at:
-        env["ATHENA_ROS_KILL_AT"] = kill_at
+        env[KILL_ENV] = kill_at
     if trace:
-        env["ATHENA_ROS_FAULT_TRACE"] = str(trace)
-    out = open(log_path, "w") if log_path else subprocess.DEVNULL  # noqa: SIM115
-    return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
+        env[TRACE_ENV] = str(trace)
+    if log_path is None:
+        return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.STDOUT)
+    with open(log_path, "w") as out:  # the child keeps its own descriptor
+        return subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT)
 
 
 def store_state(run_dir: Path) -> dict[str, int]:
@@ -211,8 +216,8 @@ SCENARIOS: dict[str, Callable[[argparse.Namespace, Path], list[dict[str, Any]]]]
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    if args.quick:
-        args.kills, args.concurrent, args.episodes = 2, 1, 2
+    if args.quick:  # a smoke run: its figures do not replace the section's
+        args.kills, args.concurrent, args.episodes, args.results = 2, 1, 2, ""
         args.work_dir = str(Path(args.out).parent / "faults_quick")
     work = Path(args.work_dir).resolve()
     work.mkdir(parents=True, exist_ok=True)

@@ -141,3 +141,35 @@
   replacement: '"met": a_cell["min_kept_fraction"] > 0})'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
   description: "'Every task keeps >= 30% of its demos' met by keeping any."
+
+- id: store-checksum-not-checked
+  file: athena_ros/influence/store.py
+  original: "if _checksum(rows) != meta[\"sha256\"]:"
+  replacement: "if False:"
+  tests: ["tests/test_curate_faults.py::test_a_damaged_entry_counts_as_missing_and_is_featurized_again"]
+  description: >-
+    A feature file with a flipped byte is read as valid: a curation silently scores demos
+    with damaged features.
+
+- id: store-entry-not-locked
+  file: athena_ros/influence/store.py
+  original: "        with locked(self._file(episode_id, \".lock\")):"
+  replacement: "        with contextlib.nullcontext():"
+  tests: ["tests/test_curate_faults.py::test_two_concurrent_curations_on_one_store_and_report_dir"]
+  description: >-
+    Two curations on one store featurize the same episodes twice, racing on one entry.
+
+- id: digest-ignores-qvel
+  file: athena_ros/episodes/reader.py
+  original: "for a in (self.timestamps_ns, self.qpos, self.qvel, self.actions, self.object_pose,"
+  replacement: "for a in (self.timestamps_ns, self.qpos, self.actions, self.object_pose,"
+  tests: [tests/test_store_key.py]
+  description: >-
+    An episode re-recorded with other joint velocities keeps its stale features.
+
+- id: recording-marker-ignored
+  file: athena_ros/episodes/snapshot.py
+  original: "if path.is_dir() and (path / MARKER).exists():"
+  replacement: "if False:"
+  tests: [tests/test_curate_live.py]
+  description: An episode the recorder is still finishing is read and curated.
