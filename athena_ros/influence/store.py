@@ -165,8 +165,9 @@ class FeatureStore:
             return None
         except (OSError, ValueError) as exc:
             return self._damaged(episode_id, f"unreadable {meta_path.name}: {exc}")
-        if not isinstance(meta, dict) or "sha256" not in meta:
-            return self._damaged(episode_id, f"{meta_path.name} has no checksum")
+        if not isinstance(meta, dict) or "sha256" not in meta or not isinstance(
+                meta.get("sample_ids"), list):
+            return self._damaged(episode_id, f"{meta_path.name} has no checksum or sample ids")
         if (meta.get("episode_id"), meta.get("version")) != (
                 episode_id, self.versions.get(episode_id)):
             return self._damaged(episode_id, f"{meta_path.name} names another episode")
@@ -177,7 +178,7 @@ class FeatureStore:
             return self._damaged(episode_id, f"unreadable {npy.name}: {exc}")
         state = (st.st_ino, st.st_size, st.st_mtime_ns, meta["sha256"])
         if self._verified.get(episode_id) != state:
-            shape = [len(meta.get("sample_ids", [])), self.feature_dim]
+            shape = [len(meta["sample_ids"]), self.feature_dim]
             if list(rows.shape) != shape or str(rows.dtype) != meta.get("dtype"):
                 return self._damaged(episode_id, f"{npy.name} holds {rows.dtype} "
                                      f"{list(rows.shape)}, expected {meta.get('dtype')} {shape}")
