@@ -40,7 +40,7 @@ from athena_ros.episodes.observation import (
     state_vector,
     sync_cameras,
 )
-from athena_ros.episodes.snapshot import data_fingerprint, recording_reason
+from athena_ros.episodes.snapshot import read_unchanged, recording_reason
 from athena_ros.episodes.topics import OBJECT_POSE
 from athena_ros.episodes.writer import TYPESTORE
 
@@ -402,17 +402,10 @@ def load_episodes(
             continue
         if kind is not None and info.kind != kind:
             continue
-        before = data_fingerprint(info.path)
         try:
-            episode = read_episode(info.path, mapping, task, spec)
+            episodes.append(read_unchanged(
+                info.path, lambda p=info.path: read_episode(p, mapping, task, spec)))
         except EpisodeError as exc:
-            episode, error = None, str(exc)
-        if data_fingerprint(info.path) != before or recording_reason(info.path):
-            episode, error = None, (f"{info.path}: its data files changed while it was read "
-                                    "(still being recorded?); skipped")
-        if episode is None:
-            log.warning("bad episode: %s", error)
-            bad.append(EpisodeInfo(eid, info.path, info.kind, info.task, error=error))
-            continue
-        episodes.append(episode)
+            log.warning("bad episode: %s", exc)
+            bad.append(EpisodeInfo(eid, info.path, info.kind, info.task, error=str(exc)))
     return episodes, bad

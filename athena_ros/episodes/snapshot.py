@@ -4,10 +4,11 @@
   until ``metadata.yaml`` is complete (:mod:`athena_ros.episodes.recording`): an episode with
   the marker is still being recorded and is skipped with that reason (:func:`recording_reason`).
 - A bag without the marker whose data files change while it is read (another tool still
-  recording into it) is skipped too: :func:`data_fingerprint` is taken before and after the
-  read. ``metadata.yaml`` is left out of the fingerprint: labelers replace it atomically
-  (:func:`athena_ros.episodes.labels.update_custom_data`), so one read gets the old or the new
-  facts, whole.
+  recording into it) is skipped too: :func:`read_unchanged` compares its
+  :func:`data_fingerprint` before and after the read. ``metadata.yaml`` and hidden files are
+  left out of the fingerprint: labelers replace the metadata atomically through hidden
+  temporaries (:func:`athena_ros.episodes.labels.update_custom_data`), so one read gets the
+  old or the new facts, whole.
 - :func:`label_state` says which label state a curation used: the label, its source and a
   digest of the facts (``custom_data``, label history included) that were read.
 """
@@ -16,12 +17,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from athena_ros.episodes import facts as F
+from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.recording import MARKER
+
+T = TypeVar("T")
 
 METADATA = "metadata.yaml"
 
@@ -47,6 +51,22 @@ def data_fingerprint(path: Path) -> tuple[tuple[str, int, int, int], ...]:
             continue
         out.append((p.name, st.st_ino, st.st_size, st.st_mtime_ns))
     return tuple(out)
+
+
+def read_unchanged(path: Path, read: Callable[[], T]) -> T:
+    """``read()`` of the episode at ``path``, refused (:class:`EpisodeError`, whatever the read
+    raised) when its data files changed meanwhile or its recording marker appeared."""
+    before = data_fingerprint(path)
+    try:
+        result = read()
+    except EpisodeError:
+        if data_fingerprint(path) == before and not recording_reason(path):
+            raise
+        result = None
+    if result is None or data_fingerprint(path) != before or recording_reason(path):
+        raise EpisodeError(f"{path}: its data files changed while it was read (still being "
+                           "recorded?); skipped")
+    return result
 
 
 def facts_digest(custom: Mapping[str, str]) -> str:
