@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from athena_ros.curation.job import CurationError, CurationOutcome, curate, write_report
+from athena_ros.curation.report_files import write_files
 from athena_ros.curation.request import CurationRequest
 from athena_ros.influence import distributed
 from athena_ros.influence.config import InfluenceConfig
@@ -79,7 +80,9 @@ def run_curation(request: CurationRequest, config: InfluenceConfig) -> CurationR
             return None
     report = write_report(outcome, request.report_dir())
     if request.out is not None and request.out.suffix == ".json":
-        request.out.write_text(json.dumps(outcome.to_dict(), indent=2), encoding="utf8")
+        out = request.out
+        write_files(out.with_name(f".{out.name}.lock"),
+                    [(out, json.dumps(outcome.to_dict(), indent=2))])
         report["json"] = request.out
     return CurationRun(outcome, report)
 

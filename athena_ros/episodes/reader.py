@@ -20,6 +20,7 @@ from athena_ros.episodes.ids import NAME_RE
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.observation import ObservationSpec
 from athena_ros.episodes.readers import EpisodeReader, dataset_episodes, reader_for
+from athena_ros.episodes.snapshot import read_unchanged, recording_reason
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,8 @@ def _info(path: Path, reader: EpisodeReader, verify: bool) -> EpisodeInfo:
     name = reader.episode_name(path)
     if not NAME_RE.fullmatch(name) or ".." in name:
         return EpisodeInfo(name, path, error=f"{path}: not a valid episode id")
+    if busy := recording_reason(path):
+        return EpisodeInfo(name, path, error=busy)
     try:
         custom = reader.facts(path)
         length = int(custom[F.KEY_LENGTH]) if F.KEY_LENGTH in custom else None
@@ -106,7 +109,9 @@ def load_episodes(
     :func:`read_episode`).
 
     Returns ``(episodes, bad)``: unreadable bags are reported in ``bad`` and skipped. An id in
-    ``episode_ids`` that is not in the dataset is reported as bad too.
+    ``episode_ids`` that is not in the dataset is reported as bad too, and so is an episode
+    still being recorded: its marker is present, or its data files changed while it was read
+    (:mod:`athena_ros.episodes.snapshot`).
     """
     catalog = {info.episode_id: info for info in list_episodes(dataset_dir)}
     wanted = list(catalog) if episode_ids is None else list(dict.fromkeys(episode_ids))
@@ -124,7 +129,8 @@ def load_episodes(
         if kind is not None and info.kind != kind:
             continue
         try:
-            episodes.append(read_episode(info.path, mapping, task, spec))
+            episodes.append(read_unchanged(
+                info.path, lambda p=info.path: read_episode(p, mapping, task, spec)))
         except EpisodeError as exc:
             log.warning("bad episode: %s", exc)
             bad.append(EpisodeInfo(eid, info.path, info.kind, info.task, error=str(exc)))
