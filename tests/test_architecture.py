@@ -2,7 +2,9 @@
 
 The core packages never import rclpy, ROS messages or the nodes package (nodes are thin
 adapters over the core, and the core runs without ROS); ``influence`` imports no other package
-of the project; and no package grows an import arrow that ``ALLOWED`` does not list. Imports
+of the project; the core reaches a top-level module only when it is one of ``LEAVES``, which
+import nothing of the project; and no package grows an import arrow that ``ALLOWED`` does not
+list. Imports
 inside functions count too: a lazy import is still an arrow.
 """
 
@@ -28,6 +30,10 @@ ALLOWED: dict[str, set[str]] = {
     "curation": {"episodes", "influence", "policy"},
     "bench": {"curation", "episodes", "influence", "nodes", "policy", "sim"},
 }
+
+
+# Top-level modules every package may import: small helpers that import nothing of the project.
+LEAVES = ("atomic",)
 
 
 def _module_name(path: Path, root: Path) -> list[str]:
@@ -75,6 +81,14 @@ def violations(root: Path = PACKAGE) -> list[str]:
                     found.append(f"{where}: the core never imports the nodes")
                 elif (root / target).is_dir() and target not in ALLOWED[package]:
                     found.append(f"{where}: {package} -> {target} is not an allowed arrow")
+                elif (package in CORE and (root / f"{target}.py").is_file()
+                      and target not in LEAVES):
+                    found.append(f"{where}: {package} -> the top-level module {target} is not "
+                                 "an allowed arrow (only LEAVES)")
+    for leaf in LEAVES:  # a leaf the core shares imports nothing of the project
+        path = root / f"{leaf}.py"
+        found += [f"athena_ros/{leaf}.py:{line} imports {name}: a leaf imports no project module"
+                  for line, name in imports(path, root) if name.split(".")[0] == "athena_ros"]
     return found
 
 
@@ -94,6 +108,8 @@ def test_the_influence_engine_imports_no_other_package() -> None:
     ("curation/select.py", "from athena_ros.nodes import publish\n", "never imports the nodes"),
     ("influence/score.py", "from athena_ros.episodes import facts\n", "influence -> episodes"),
     ("episodes/ids.py", "from ..sim import env\n", "episodes -> sim"),
+    ("atomic.py", "from athena_ros.episodes import facts\n", "a leaf imports no project"),
+    ("influence/rta.py", "from athena_ros import cli\n", "top-level module cli"),
 ])
 def test_a_planted_import_is_caught(tmp_path: Path, module: str, planted: str,
                                     reason: str) -> None:

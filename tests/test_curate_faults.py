@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from athena_ros.atomic import locked
 from athena_ros.bench.faults import (
     curate_command,
     file_digests,
@@ -27,7 +28,6 @@ from athena_ros.bench.faults import (
     temporaries,
 )
 from athena_ros.cli import main as cli
-from athena_ros.episodes.atomic import locked
 from tests import bad_datasets as B
 from tests.test_bad_input import tiny_checkpoint  # noqa: F401 (fixture)
 

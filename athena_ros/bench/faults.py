@@ -4,7 +4,7 @@ On a small simulator dataset (scripted demos, a tiny policy trained on them, its
 rollouts) an uninterrupted ``athena-ros curate`` is the reference. Then, ``--kills`` times,
 a run into an empty feature store and report directory is killed with SIGKILL at a random
 moment, alternately a random time within the reference's wall time and a random write point
-(:func:`athena_ros.episodes.atomic.fault_point`: before or after a temporary is renamed, in
+(:func:`athena_ros.atomic.fault_point`: before or after a temporary is renamed, in
 the feature store or the report), and rerun uninterrupted on what it left. A rerun is
 identical when its result JSON (less ``seconds`` and ``featurized``, which describe the run),
 its plots and every feature-store file equal the reference's byte for byte; also counted: the
@@ -33,7 +33,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from athena_ros.episodes.atomic import KILL_ENV, TRACE_ENV
+from athena_ros.atomic import KILL_ENV, TRACE_ENV
 
 from . import common
 

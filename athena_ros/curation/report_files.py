@@ -3,7 +3,7 @@
 The files of one report (``curation_<method>.json`` and its plots) are written under an
 exclusive lock of the report directory (``.curation_<method>.lock``, an ``fcntl.flock`` that
 the kernel releases if the writer dies), each replaced atomically
-(:func:`athena_ros.episodes.atomic.write_atomic`), the result JSON last. Two runs writing the
+(:func:`athena_ros.atomic.write_atomic`), the result JSON last. Two runs writing the
 same report at once therefore leave the set of one of them; a run killed midway leaves each
 file old or new, never partial, and a rerun rewrites them. A full disk is a
 :class:`CurationError` naming the file; the files not yet replaced keep their old contents.
@@ -17,8 +17,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from athena_ros.atomic import clean_temporaries, locked, write_atomic
 from athena_ros.curation.usable import CurationError
-from athena_ros.episodes.atomic import clean_temporaries, locked, write_atomic
 
 
 def figure_bytes(fig: Any, dpi: int = 100) -> bytes:

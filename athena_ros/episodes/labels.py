@@ -112,7 +112,7 @@ def _read_metadata_at(fd: int, real: Path) -> tuple[dict[str, Any], int]:
 
 
 def _replace_at(fd: int, text: str, mode: int) -> None:
-    """:func:`athena_ros.episodes.atomic.write_atomic` for metadata.yaml of the directory
+    """:func:`athena_ros.atomic.write_atomic` for metadata.yaml of the directory
     ``fd`` (no path lookups)."""
     tmp = f".metadata.{secrets.token_hex(4)}.tmp"
     tmp_fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, mode, dir_fd=fd)

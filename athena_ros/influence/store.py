@@ -11,7 +11,7 @@ are never reused. Only features are stored; the Hessian stage and the scores are
 by every run from them.
 
 Crash consistency. Each file is written to a temporary unique to its writer (pid + random)
-and ``os.replace`` d after an fsync (:func:`athena_ros.episodes.atomic.write_atomic`), the
+and ``os.replace`` d after an fsync (:func:`athena_ros.atomic.write_atomic`), the
 ``.json`` last: a run killed at any moment leaves complete entries, the old file or
 temporaries (removed by the next run once their writer is dead). On read an entry counts only
 if its ``.json`` parses, names the episode and version, and the ``.npy`` has the recorded
@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from athena_ros.episodes.atomic import clean_temporaries, locked, write_atomic
+from athena_ros.atomic import clean_temporaries, locked, write_atomic
 
 from .config import FeaturizeConfig, ProjectionConfig
 

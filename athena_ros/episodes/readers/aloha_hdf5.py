@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from athena_ros.atomic import write_atomic
 from athena_ros.episodes import facts as F
-from athena_ros.episodes.atomic import write_atomic
 from athena_ros.episodes.episode import Episode
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, validate_name
