@@ -1,0 +1,257 @@
+"""``athena-ros inspect PATH``: what a bag, an HDF5 episode, a dataset or a LeRobot dataset holds.
+
+For each stream (a bag's topic, an HDF5 dataset, a LeRobot column) its type, message count,
+rate and duration; the episode facts; the gaps found when the streams are synchronized to the
+sample clock (samples before a stream's first message or after its last, samples whose latest
+message is older than the tolerance: what the reader would trim or count); which installed
+mapping fits, and where none does a proposed mapping YAML built from the JointState and Image
+topics found (:mod:`athena_ros.episodes.propose`). A dataset directory lists its episodes'
+facts and inspects the first readable one. ``--json`` prints the same as one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from athena_ros.episodes import hdf5
+from athena_ros.episodes.errors import EpisodeError
+from athena_ros.episodes.mapping import ATHENA, TopicMapping, load_mapping, mapping_names
+from athena_ros.episodes.observation import COMPRESSED_IMAGE_TYPE, IMAGE_TYPE
+from athena_ros.episodes.topics import JOINT_STATE_TYPE
+
+NS = 1_000_000_000
+
+
+def stream_summary(name: str, kind: str, stamps_ns: Sequence[int] | np.ndarray,
+                   shape: Sequence[int] | None = None) -> dict[str, Any]:
+    """Count, duration, mean rate and largest gap of one stream's message times."""
+    t = np.asarray(stamps_ns, dtype=np.int64)
+    duration = float(t[-1] - t[0]) / NS if len(t) > 1 else 0.0
+    out: dict[str, Any] = {
+        "name": name, "type": kind, "count": int(len(t)), "duration_s": round(duration, 6),
+        "rate_hz": round((len(t) - 1) / duration, 3) if duration > 0 else None,
+        "max_gap_s": round(float(np.diff(t).max()) / NS, 6) if len(t) > 1 else None,
+    }
+    if shape is not None:
+        out["shape"] = [int(s) for s in shape]
+    return out
+
+
+def sync_gaps(clock: np.ndarray, streams: Mapping[str, np.ndarray],
+              tolerance_ms: float) -> list[dict[str, Any]]:
+    """Per stream, what synchronizing it to ``clock`` by the latest message at or before each
+    sample finds: samples before its first message, samples more than the tolerance after its
+    last one, and samples whose message is older than the tolerance (and the oldest age)."""
+    tol = int(tolerance_ms * 1e6)
+    out = []
+    for name, stamps in streams.items():
+        s = np.sort(np.asarray(stamps, dtype=np.int64))
+        if not len(s) or not len(clock):
+            out.append({"stream": name, "before_first": int(len(clock)), "after_last": 0,
+                        "late": 0, "max_age_ms": None})
+            continue
+        before = clock < s[0]
+        after = clock > s[-1] + tol
+        inside = ~before & ~after
+        idx = np.clip(np.searchsorted(s, clock[inside], side="right") - 1, 0, None)
+        age = clock[inside] - s[idx]
+        out.append({
+            "stream": name, "before_first": int(before.sum()), "after_last": int(after.sum()),
+            "late": int((age > tol).sum()),
+            "max_age_ms": round(float(age.max()) / 1e6, 3) if age.size else None,
+        })
+    return out
+
+
+def mapping_fit(mapping: TopicMapping, joints: Mapping[str, Sequence[str]],
+                cameras: Sequence[str]) -> dict[str, Any]:
+    """Whether ``mapping`` reads an episode whose joint streams carry ``joints`` (stream ->
+    joint names) and whose image streams are ``cameras``; what is missing when it does not."""
+    missing = []
+    for group in mapping.state + mapping.action:
+        if group.topic not in joints:
+            missing.append(f"stream {group.topic}")
+            continue
+        have = set(joints[group.topic])
+        missing += [f"joint {j} of {group.topic}" for j in group.joints if j not in have]
+    return {"mapping": mapping.name, "fits": not missing, "missing": sorted(set(missing)),
+            "cameras": [c for c in mapping.cameras if c in set(cameras)]}
+
+
+def installed_mappings() -> list[TopicMapping]:
+    """Our own layout and every installed mapping that loads."""
+    out = [ATHENA]
+    for name in mapping_names():
+        try:
+            out.append(load_mapping(name))
+        except ValueError:
+            continue
+    return out
+
+
+def inspect_bag(path: Path, tolerance_ms: float) -> dict[str, Any]:
+    """Streams, facts, sync gaps and mapping fits of one rosbag2 episode directory."""
+    from rosbags.highlevel import AnyReader
+
+    from athena_ros.episodes.labels import read_metadata
+    from athena_ros.episodes.writer import TYPESTORE
+
+    custom = dict(read_metadata(path).get("custom_data") or {})
+    stamps: dict[str, list[int]] = {}
+    types: dict[str, str] = {}
+    joints: dict[str, list[str]] = {}
+    try:
+        with AnyReader([path], default_typestore=TYPESTORE) as reader:
+            for conn in reader.connections:
+                types[conn.topic] = conn.msgtype
+            for conn, ts, raw in reader.messages():
+                stamps.setdefault(conn.topic, []).append(ts)
+                if conn.msgtype == JOINT_STATE_TYPE and conn.topic not in joints:
+                    joints[conn.topic] = [str(n) for n in
+                                          reader.deserialize(raw, conn.msgtype).name]
+    except Exception as exc:  # rosbags raises many kinds on damaged files
+        raise EpisodeError(f"{path}: unreadable bag ({type(exc).__name__}: {exc})") from exc
+    cameras = [t for t, k in types.items() if k in (IMAGE_TYPE, COMPRESSED_IMAGE_TYPE)]
+    streams = [stream_summary(t, types[t], stamps.get(t, [])) for t in sorted(types)]
+    fits = [mapping_fit(m, joints, cameras) for m in installed_mappings()]
+    fitting = next((m for m, f in zip(installed_mappings(), fits, strict=True) if f["fits"]),
+                   None)
+    clock_topic = fitting.action[0].topic if fitting else _guess_clock(joints, stamps)
+    clock = np.asarray(stamps.get(clock_topic, []), dtype=np.int64) if clock_topic else None
+    gaps = [] if clock is None else sync_gaps(
+        clock, {t: np.asarray(v) for t, v in stamps.items() if t != clock_topic}, tolerance_ms)
+    report = {"path": str(path), "format": "rosbag2", "facts": custom, "streams": streams,
+              "clock": clock_topic, "sync_gaps": gaps, "mappings": fits}
+    if not any(f["fits"] for f in fits):
+        from athena_ros.episodes.propose import propose_mapping
+
+        report["proposed_mapping"] = propose_mapping(joints, cameras, types)
+    return report
+
+
+def _guess_clock(joints: Mapping[str, Sequence[str]],
+                 stamps: Mapping[str, Sequence[int]]) -> str | None:
+    """Without a fitting mapping: ``/action`` if recorded, else the busiest JointState topic."""
+    if "/action" in stamps:
+        return "/action"
+    return max(joints, key=lambda t: len(stamps.get(t, ())), default=None)
+
+
+def inspect_hdf5(path: Path, tolerance_ms: float) -> dict[str, Any]:
+    """Datasets (shape, dtype), facts and sync of an ALOHA/ACT HDF5 episode (one 50 Hz clock:
+    every dataset has one row per sample, so there are no gaps unless lengths differ)."""
+    import h5py
+
+    rows: list[tuple[str, str, tuple[int, ...]]] = []
+    try:
+        with h5py.File(path, "r") as f:
+            f.visititems(lambda name, obj: rows.append((f"/{name}", str(obj.dtype), obj.shape))
+                         if isinstance(obj, h5py.Dataset) else None)
+    except OSError as exc:
+        raise EpisodeError(f"{path}: unreadable HDF5 file ({exc})") from None
+    length = next((shape[0] for name, _, shape in rows if name == hdf5.ACTION), 0)
+    clock = np.arange(length, dtype=np.int64) * hdf5.DT_NS
+    streams = [stream_summary(n, d, np.arange(s[0] if s else 0) * hdf5.DT_NS, s)
+               for n, d, s in rows]
+    gaps = sync_gaps(clock, {n: np.arange(s[0] if s else 0) * hdf5.DT_NS for n, _, s in rows
+                             if n != hdf5.ACTION}, tolerance_ms)
+    return {"path": str(path), "format": "hdf5", "facts": hdf5.read_sidecar(path),
+            "streams": streams, "clock": hdf5.ACTION, "sync_gaps": gaps,
+            "mappings": [{"mapping": "hdf5", "fits": True, "missing": [],
+                          "cameras": [n.rsplit("/", 1)[1] for n, _, _ in rows
+                                      if n.startswith(hdf5.IMAGES + "/")]}]}
+
+
+def inspect_dataset(path: Path, tolerance_ms: float) -> dict[str, Any]:
+    """The catalog of a dataset directory and the inspection of its first readable episode."""
+    from athena_ros.episodes.reader import list_episodes
+
+    infos = list_episodes(path)
+    episodes = [{"episode_id": i.episode_id, "kind": i.kind, "task": i.task, "label": i.label,
+                 "length": i.length, "error": i.error, "flagged": i.flagged} for i in infos]
+    first = next((i for i in infos if i.ok), None)
+    return {"path": str(path), "format": "dataset", "episodes": episodes,
+            "first_episode": inspect_path(first.path, tolerance_ms) if first else None}
+
+
+def inspect_path(path: Path | str, tolerance_ms: float = 30.0) -> dict[str, Any]:
+    """The inspection report of ``path`` (see the module docstring); EpisodeError if unknown."""
+    path = Path(path)
+    if (path / "meta" / "info.json").is_file():
+        from athena_ros.episodes.lerobot_inspect import inspect_lerobot
+
+        return inspect_lerobot(path, tolerance_ms)
+    if hdf5.is_hdf5_episode(path):
+        return inspect_hdf5(path, tolerance_ms)
+    if (path / "metadata.yaml").is_file():
+        return inspect_bag(path, tolerance_ms)
+    if path.is_dir():
+        return inspect_dataset(path, tolerance_ms)
+    raise EpisodeError(f"{path}: not a bag directory, an .hdf5 episode, a dataset directory "
+                       "or a LeRobot dataset (meta/info.json)")
+
+
+def format_report(report: Mapping[str, Any], indent: str = "") -> str:
+    """The report as text for a terminal."""
+    lines = [f"{indent}{report['path']} ({report['format']})"]
+    if report["format"] in ("dataset", "lerobot") and "episodes" in report:
+        lines.append(f"{indent}episodes: {len(report['episodes'])}")
+        for e in report["episodes"]:
+            facts = ", ".join(f"{k}={e[k]}" for k in ("kind", "task", "label", "length")
+                              if e.get(k) is not None)
+            lines.append(f"{indent}  {e['episode_id']}: {e.get('error') or facts}")
+    if report.get("facts"):
+        lines.append(f"{indent}facts: " + ", ".join(f"{k}={v}" for k, v in
+                                                    sorted(report["facts"].items())))
+    if report.get("streams"):
+        lines.append(f"{indent}{'stream':44} {'type':28} {'count':>6} {'rate Hz':>8} "
+                     f"{'dur s':>8}")
+        for s in report["streams"]:
+            rate = "-" if s["rate_hz"] is None else f"{s['rate_hz']:.2f}"
+            lines.append(f"{indent}{s['name']:44} {s['type']:28} {s['count']:>6} {rate:>8} "
+                         f"{s['duration_s']:>8.3f}")
+    if report.get("clock"):
+        tol = report.get("tolerance_ms", 30)
+        lines.append(f"{indent}sync to {report['clock']} (tolerance {tol} ms):")
+        for g in report.get("sync_gaps", []):
+            lines.append(f"{indent}  {g['stream']}: {g['before_first']} samples before its "
+                         f"first message, {g['after_last']} after its last, {g['late']} late "
+                         f"(oldest {g['max_age_ms']} ms)")
+    for f in report.get("mappings", []):
+        state = "fits" if f["fits"] else "does not fit: missing " + ", ".join(f["missing"][:4])
+        more = f" (+{len(f['missing']) - 4} more)" if len(f["missing"]) > 4 else ""
+        lines.append(f"{indent}mapping {f['mapping']}: {state}{'' if f['fits'] else more}")
+    if report.get("proposed_mapping"):
+        lines.append(f"{indent}no installed mapping fits; proposed mapping (edit, save as "
+                     "NAME.yaml, pass --mapping NAME.yaml):")
+        lines += [indent + "  " + line for line in report["proposed_mapping"].splitlines()]
+    if report.get("first_episode"):
+        lines.append(f"{indent}first readable episode:")
+        lines.append(format_report(report["first_episode"], indent + "  "))
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", type=Path, metavar="PATH",
+                        help="a bag directory, an episode_N.hdf5 file, a dataset directory or "
+                        "a LeRobot dataset root (meta/info.json)")
+    parser.add_argument("--tolerance-ms", type=float, default=30.0,
+                        help="a synchronized message older than this is counted late")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        report = inspect_path(args.path, args.tolerance_ms)
+    except (EpisodeError, OSError, ValueError) as exc:
+        print(f"athena-ros inspect: {exc}")
+        return 1
+    report["tolerance_ms"] = args.tolerance_ms
+    print(json.dumps(report, indent=1) if args.json else format_report(report))
+    return 0
