@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from athena_ros.episodes import hdf5
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.mapping import ATHENA, TopicMapping, load_mapping, mapping_names
 from athena_ros.episodes.observation import COMPRESSED_IMAGE_TYPE, IMAGE_TYPE
+from athena_ros.episodes.readers import aloha_hdf5 as hdf5
 from athena_ros.episodes.topics import JOINT_STATE_TYPE
 
 NS = 1_000_000_000
