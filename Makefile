@@ -45,7 +45,7 @@ help:
 	@echo "make lint   ruff over the package and the tests"
 	@echo "make mutate plant the bugs of tests/mutation/mutants.yaml one at a time; 0 survivors"
 
-setup: $(STAMPS)/athena_ros
+setup: $(STAMPS)/athena_ros $(STAMPS)/browser
 
 $(STAMPS)/venv:
 	@mkdir -p $(BUILD) $(STAMPS)
@@ -83,6 +83,16 @@ $(STAMPS)/athena_ros: $(STAMPS)/athena_msgs $(STAMPS)/python_deps $(PACKAGE_SOUR
 	$(call step,athena_ros,$(PIP) install --no-deps --no-build-isolation . \
 		&& test -x $(VENV)/lib/athena_ros/curator \
 		&& $(PY) -c "from ament_index_python import get_package_prefix as g; assert g('athena_ros') == '$(VENV)'")
+	@touch $@
+
+# Headless Chromium and its driver for the HTML report's browser test, from Debian's packages;
+# installed only when missing (apt needs root).
+$(STAMPS)/browser: $(STAMPS)/venv
+	$(call step,browser,if command -v chromium && command -v chromedriver; then :; \
+		elif [ "$$(id -u)" = 0 ]; then apt-get update \
+			&& DEBIAN_FRONTEND=noninteractive apt-get install -y chromium chromium-driver; \
+		else echo "chromium and chromium-driver are missing; install them as root" >&2; \
+			exit 1; fi)
 	@touch $@
 
 test: setup

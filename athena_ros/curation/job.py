@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from athena_ros.curation import baselines
+from athena_ros.curation.report_html import write_html
 from athena_ros.curation.select import select
 from athena_ros.curation.usable import CurationError, enough_rollouts, observable, usable
 from athena_ros.episodes import facts as F
@@ -54,6 +55,7 @@ class DemoResult:
     task: str
     score: float
     kept: bool
+    components: dict[str, float] = field(default_factory=dict)  # MII terms (Prop. 4.1)
 
 
 @dataclass
@@ -71,13 +73,22 @@ class CurationOutcome:
     skipped: list[str] = field(default_factory=list)  # unusable episodes: path and reason
     warnings: list[str] = field(default_factory=list)  # e.g. values outside calibrated ranges
     featurized: int = 0  # episodes featurized by this job (the others came from the cache)
+    # What the HTML report shows beside the scores (curation.report_html).
+    source: str = ""  # the dataset directory curated
+    rollouts: list[dict[str, str]] = field(default_factory=list)  # id, task, label of each used
+    config: dict[str, Any] = field(default_factory=dict)  # the InfluenceConfig used
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
+    # The episodes read (for the report's plots); never serialized.
+    episodes: list[Episode] = field(default_factory=list, repr=False, compare=False)
 
     @property
     def kept_ids(self) -> list[str]:
         return [d.episode_id for d in self.demos if d.kept]
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        out = dataclasses.asdict(dataclasses.replace(self, episodes=[]))
+        del out["episodes"]
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CurationOutcome:
@@ -225,7 +236,7 @@ def curate(
         labeled = [e for e in rollouts if e.success is not None]
         log.info("%d of %d rollouts are labeled", len(labeled), len(rollouts))
         enough_rollouts(bags, labeled, rollouts, min_rollouts)
-        featurized = 0
+        featurized, details = 0, {}
         if method == "demo_score":
             demos, labeled = observable(demos, skipped), observable(labeled, skipped)
         else:
@@ -239,10 +250,10 @@ def curate(
         else:
             scores, demos, labeled, featurized = _influence_scores(
                 model, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts,
-                reducer)
+                reducer, details)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
-        labeled, featurized = [], 0
+        labeled, featurized, details = [], 0, {}
         scores = _baseline_scores(demos, method, cfg)
     ids = [d.episode_id for d in demos]
     tasks = [d.task for d in demos]
@@ -254,7 +265,7 @@ def curate(
         ratio=float(ratio),
         checkpoint_id=ckpt_id,
         demos=[
-            DemoResult(i, t, float(s), i in kept)
+            DemoResult(i, t, float(s), i in kept, details.get("components", {}).get(i, {}))
             for i, t, s in zip(ids, tasks, scores, strict=True)
         ],
         tasks={
@@ -266,6 +277,12 @@ def curate(
         skipped=skipped,
         warnings=warnings,
         featurized=featurized,
+        source=str(bags),
+        rollouts=[{"episode_id": r.episode_id, "task": r.task, "label": r.label or ""}
+                  for r in labeled],
+        config=dataclasses.asdict(cfg),
+        timings={**details.get("timings", {}), "total": time.monotonic() - t0},
+        episodes=demos,
     )
     log.info(
         "%s at ratio %.2f kept %d of %d demos (%s) in %.1f s",
@@ -279,9 +296,12 @@ def curate(
 def _influence_scores(
     adapter: Any, checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
     cfg: InfluenceConfig, skipped: list[str], min_rollouts: int, reducer: Reducer = LOCAL,
+    details: dict[str, Any] | None = None,
 ) -> tuple[np.ndarray, list[Episode], list[Episode], int]:
     """Scores of the demos that could be featurized, those demos and rollouts, and how many
-    episodes were featurized (not found in the feature cache)."""
+    episodes were featurized (not found in the feature cache). ``details`` receives each
+    demo's MII terms (``components``: id -> local, cross, u_local, u_cross) and the stage
+    ``timings``."""
     from athena_ros.influence.pipeline import compute_influence
 
     mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
@@ -314,6 +334,12 @@ def _influence_scores(
     demos = [d for d in demos if d.episode_id in order]
     rollouts = [r for r in rollouts if r.episode_id in used]
     scores = np.array([result.scores.score[order[d.episode_id]] for d in demos])
+    if details is not None:
+        terms = {k: getattr(result.scores, k) for k in ("local", "cross", "u_local", "u_cross")}
+        details["components"] = {d.episode_id: {k: float(v[order[d.episode_id]])
+                                                for k, v in terms.items() if v is not None}
+                                 for d in demos}
+        details["timings"] = dict(result.seconds)
     return scores, demos, rollouts, result.featurized
 
 
@@ -422,4 +448,5 @@ def write_report(outcome: CurationOutcome, out_dir: Path | str) -> dict[str, Pat
     paths["kept_png"] = out_dir / f"{stem}_kept.png"
     fig.savefig(paths["kept_png"], dpi=100)
     plt.close(fig)
+    paths["html"] = write_html(outcome, out_dir)
     return paths
