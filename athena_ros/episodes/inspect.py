@@ -180,12 +180,55 @@ def inspect_dataset(path: Path, tolerance_ms: float) -> dict[str, Any]:
             "first_episode": inspect_path(first.path, tolerance_ms) if first else None}
 
 
+def inspect_lerobot(root: Path, tolerance_ms: float) -> dict[str, Any]:
+    """Columns (dtype, shape, rows, rate), episodes with their facts, the first episode's
+    synchronization (its rows' timestamps and each camera's frames against the sample clock)
+    and the mapping fits of a LeRobot dataset root."""
+    from athena_ros.episodes.reader import list_episodes
+    from athena_ros.episodes.readers import lerobot as L
+    from athena_ros.episodes.readers import lerobot_meta as M
+
+    meta = M.load_meta(root)
+    frames = sum(e.length for e in meta.episodes.values())
+    streams = [{"name": k, "type": str(f.get("dtype")), "shape": f.get("shape"),
+                "count": frames, "rate_hz": meta.fps, "duration_s": round(frames / meta.fps, 6),
+                "max_gap_s": None} for k, f in meta.features.items()]
+    report: dict[str, Any] = {
+        "path": str(root), "format": "lerobot", "streams": streams,
+        "facts": {"codebase_version": meta.version, "fps": meta.fps,
+                  "episodes": len(meta.episodes), "frames": frames,
+                  "tasks": sorted({t for e in meta.episodes.values() for t in e.tasks}),
+                  "sidecar": str(M.sidecar_path(root))},
+        "episodes": [{"episode_id": i.episode_id, "kind": i.kind, "task": i.task,
+                      "label": i.label, "length": i.length, "error": i.error}
+                     for i in list_episodes(root)]}
+    joints = {k: meta.names(k) for k, f in meta.features.items()
+              if f.get("dtype") in ("float32", "float64") and len(f.get("shape") or ()) == 1
+              and (f.get("shape") or [0])[0] > 1}
+    report["mappings"] = [mapping_fit(m, joints, meta.cameras) for m in installed_mappings()]
+    if meta.episodes:
+        ep = meta.episodes[min(meta.episodes)]
+        report["clock"] = f"timestamp of {ep.name}"
+        table = L._table(meta, ep, [])
+        clock = L.stamps_ns(table.column("timestamp").to_numpy(), meta.fps)
+        cams = {}
+        for key, video in ep.videos.items():
+            cams[key], _ = L.decode_video(video, meta.fps, (4, 4), str(root / ep.name))
+        grid = np.round(np.arange(ep.length) * (NS / meta.fps)).astype(np.int64)
+        report["sync_gaps"] = sync_gaps(clock, {"fps grid": grid, **cams}, tolerance_ms)
+    if not any(f["fits"] for f in report["mappings"]):
+        from athena_ros.episodes.propose import propose_mapping
+
+        report["proposed_mapping"] = propose_mapping(
+            {k: v for k, v in joints.items() if k in ("observation.state", "action")},
+            meta.cameras, {})
+    return report
+
+
 def inspect_path(path: Path | str, tolerance_ms: float = 30.0) -> dict[str, Any]:
     """The inspection report of ``path`` (see the module docstring); EpisodeError if unknown."""
     path = Path(path)
     if (path / "meta" / "info.json").is_file():
-        from athena_ros.episodes.lerobot_inspect import inspect_lerobot
-
         return inspect_lerobot(path, tolerance_ms)
     if hdf5.is_hdf5_episode(path):
         return inspect_hdf5(path, tolerance_ms)

@@ -39,8 +39,15 @@ ENCODINGS: dict[str, tuple[int, tuple[int, ...]]] = {
 }
 
 
+#: LeRobot's camera feature keys: ``observation.images.cam_high`` is camera ``cam_high``.
+LEROBOT_CAMERA_PREFIX = "observation.images."
+
+
 def camera_name(topic: str) -> str:
-    """``/cam_high/camera/color/image_rect_raw`` -> ``cam_high``."""
+    """``/cam_high/camera/color/image_rect_raw`` -> ``cam_high``; a LeRobot camera key
+    ``observation.images.cam_high`` -> ``cam_high``."""
+    if topic.startswith(LEROBOT_CAMERA_PREFIX) and len(topic) > len(LEROBOT_CAMERA_PREFIX):
+        return topic[len(LEROBOT_CAMERA_PREFIX):]
     parts = [p for p in topic.split("/") if p]
     if not parts:
         raise ValueError(f"camera topic {topic!r} has no name")

@@ -71,8 +71,15 @@ def _store(path: Path) -> tuple[
         from athena_ros.episodes.readers import aloha_hdf5 as hdf5
 
         return (lambda: hdf5.read_sidecar(path)), (lambda fn: hdf5.update_sidecar(path, fn))
+    from athena_ros.episodes.readers import lerobot, lerobot_meta
+
+    if lerobot.LeRobotReader().recognizes(path):  # facts in the sidecar beside the dataset
+        lerobot.episode_meta(path)  # refuses an index the dataset does not have
+        return ((lambda: lerobot_meta.read_sidecar(path.parent).get(path.name, {})),
+                (lambda fn: lerobot_meta.update_sidecar(path.parent, path.name, fn)))
     if not path.is_dir():
-        raise EpisodeError(f"{path}: not a bag directory or an .hdf5 episode")
+        raise EpisodeError(f"{path}: not a bag directory, an .hdf5 episode or a LeRobot "
+                           "episode (<dataset root>/episode_NNNNNN)")
     if not (path / "metadata.yaml").is_file():
         raise EpisodeError(f"{path}: no metadata.yaml (not a rosbag2 bag, or still recording)")
     return (

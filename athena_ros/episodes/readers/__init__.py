@@ -11,12 +11,14 @@ from pathlib import Path
 
 from athena_ros.episodes.readers.aloha_hdf5 import AlohaHdf5Reader
 from athena_ros.episodes.readers.base import EpisodeReader
+from athena_ros.episodes.readers.lerobot import LeRobotReader
 from athena_ros.episodes.readers.rosbag2 import Rosbag2Reader
 
 #: Reads the paths no reader recognizes.
 ROSBAG2 = Rosbag2Reader()
 
 READERS: tuple[EpisodeReader, ...] = (
+    LeRobotReader(),
     AlohaHdf5Reader(),
     ROSBAG2,
 )
