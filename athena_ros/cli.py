@@ -21,6 +21,8 @@ VERBS: dict[str, tuple[str, str]] = {
     "label": ("athena_ros.nodes.label_cli", "label a rollout success or failure (operator)"),
     "tag": ("athena_ros.episodes.tag", "write episode facts (task, kind, label) into bags"),
     "loop": ("athena_ros.nodes.loop_cli", "one round of the curation loop in simulation"),
+    "export": ("athena_ros.curation.export", "export a curation's kept episodes as bags, a "
+               "LeRobot dataset or a list"),
     "inspect": ("athena_ros.episodes.inspect", "streams, facts, sync gaps and fitting mapping "
                 "of a bag, HDF5 file, dataset or LeRobot dataset"),
 }

@@ -1,0 +1,239 @@
+"""``athena-ros export RESULT.json --to DIR --format rosbag2|lerobot|list``: the curated subset
+in the form a user's trainer reads. The source dataset is never modified, moved or deleted.
+
+* ``rosbag2``: a dataset directory of the kept bags, each file hard-linked (copied where the
+  destination is on another file system); HDF5 episodes with their sidecars likewise. Tools
+  that rewrite a bag's files in place would write through a hard link: ours (``athena-ros
+  tag``, the labeler) replace files atomically, which leaves the source's inode alone.
+* ``lerobot``: a LeRobot **v3.0** dataset of the kept episodes, re-indexed 0..n-1
+  (:mod:`athena_ros.curation.export_lerobot`), cameras as H.264 mp4 at their recorded size;
+  the source ids, kinds and labels in the sidecar ``DIR.athena.json`` beside it.
+* ``list``: ``DIR/episodes.txt`` (one kept id a line) and ``DIR/episodes.json`` with the ids
+  and, for a LeRobot source, their ``episode_index`` values (LeRobot's ``--dataset.episodes``).
+
+``--rollouts`` adds the labeled rollouts the curation used, so the export can be curated
+again. Everything is written into a hidden temporary directory beside ``DIR`` and renamed into
+place at the end: an export is complete or absent. ``DIR`` must not exist (or be empty) and
+must not lie inside the source.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from athena_ros.episodes.errors import EpisodeError
+
+FORMATS = ("rosbag2", "lerobot", "list")
+
+
+class ExportError(ValueError):
+    """An export that cannot be made, with the reason."""
+
+
+def _selection(result: dict[str, Any], rollouts: bool) -> list[str]:
+    ids = [d["episode_id"] for d in result.get("demos", []) if d.get("kept")]
+    if rollouts:
+        ids += [r["episode_id"] for r in result.get("rollouts", [])]
+    if not ids:
+        raise ExportError("the result keeps no episodes")
+    return ids
+
+
+def _catalog(source: Path, ids: Sequence[str]) -> list[Any]:
+    from athena_ros.episodes.reader import list_episodes
+
+    try:
+        catalog = {i.episode_id: i for i in list_episodes(source)}
+    except EpisodeError as exc:
+        raise ExportError(str(exc)) from None
+    if missing := [i for i in ids if i not in catalog or not catalog[i].ok]:
+        raise ExportError(f"{source}: kept episode(s) {', '.join(missing[:5])} are missing or "
+                          "unreadable now; curate again")
+    return [catalog[i] for i in ids]
+
+
+def _link_tree(src: Path, dst: Path) -> tuple[int, int]:
+    """Hard-link (else copy) every file of ``src`` (a file or a directory) to ``dst``."""
+    linked = copied = 0
+    files = [src] if src.is_file() else sorted(p for p in src.rglob("*") if p.is_file())
+    for f in files:
+        target = dst if src.is_file() else dst / f.relative_to(src)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(f, target)
+            linked += 1
+        except OSError:  # another file system, or links not allowed: copy
+            shutil.copy2(f, target)
+            copied += 1
+    return linked, copied
+
+
+def export_rosbag2(infos: Sequence[Any], out: Path) -> dict[str, Any]:
+    from athena_ros.episodes.readers import lerobot
+
+    linked = copied = 0
+    for info in infos:
+        path = Path(info.path)
+        if lerobot.LeRobotReader().recognizes(path):
+            raise ExportError(f"{path}: a LeRobot episode is not a bag; export a LeRobot "
+                              "dataset with --format lerobot")
+        parts = [path] + ([path.with_suffix(".json")] if path.suffix == ".hdf5"
+                          and path.with_suffix(".json").is_file() else [])
+        for p in parts:
+            n_link, n_copy = _link_tree(p, out / p.name)
+            linked, copied = linked + n_link, copied + n_copy
+    return {"episodes": len(infos), "files_linked": linked, "files_copied": copied}
+
+
+def export_list(infos: Sequence[Any], out: Path) -> dict[str, Any]:
+    from athena_ros.episodes.readers import lerobot_meta
+
+    ids = [i.episode_id for i in infos]
+    indices = [int(m.group(1)) for i in infos
+               if (m := lerobot_meta.EPISODE_RE.fullmatch(Path(i.path).name))
+               and lerobot_meta.is_root(Path(i.path).parent)]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "episodes.txt").write_text("".join(f"{i}\n" for i in ids), encoding="utf8")
+    data = {"episode_ids": ids, "episode_indices": indices if len(indices) == len(ids) else None}
+    (out / "episodes.json").write_text(json.dumps(data, indent=1) + "\n", encoding="utf8")
+    return {"episodes": len(ids)}
+
+
+def export_lerobot(infos: Sequence[Any], out: Path, final: Path, mapping: Any,
+                   cameras: Sequence[str] | None) -> dict[str, Any]:
+    """Read the kept episodes (with their cameras at the recorded size) and write them."""
+    from athena_ros.curation.export_lerobot import write_lerobot
+    from athena_ros.episodes.labels import write_atomic
+    from athena_ros.episodes.observation import ObservationSpec, camera_name
+    from athena_ros.episodes.reader import read_episode
+    from athena_ros.episodes.readers.lerobot_meta import sidecar_path
+
+    cams = tuple(cameras) if cameras is not None else tuple(camera_name(t) for t in
+                                                            mapping.cameras)
+    episodes, frames = [], {}
+    for info in infos:
+        sizes = {c: s for c in cams if (s := native_size(Path(info.path), c, mapping))}
+        spec = (ObservationSpec(object_pose=False, cameras=tuple(sizes),
+                                image_size=max(sizes.values())) if sizes else None)
+        try:
+            e = read_episode(info.path, mapping, None, spec)
+        except EpisodeError as exc:
+            raise ExportError(str(exc)) from None
+        episodes.append(e)
+        for c in sizes:
+            frames.setdefault(c, []).append(e.images[c])
+    frames = {c: v for c, v in frames.items() if len(v) == len(episodes)}
+    sidecar = write_lerobot(out, episodes, frames)
+    write_atomic(sidecar_path(final), json.dumps(sidecar, indent=1, sort_keys=True) + "\n")
+    return {"episodes": len(episodes), "cameras": sorted(frames), "layout": "LeRobot v3.0"}
+
+
+def native_size(path: Path, camera: str, mapping: Any) -> tuple[int, int] | None:
+    """(H, W) of the camera's frames in the episode at ``path``, or None without them."""
+    from athena_ros.episodes.observation import camera_name
+    from athena_ros.episodes.readers import lerobot
+    from athena_ros.episodes.readers import lerobot_meta as M
+
+    if lerobot.LeRobotReader().recognizes(path):
+        meta = M.load_meta(path.parent)
+        key = next((k for k in meta.cameras if camera_name(k) == camera), None)
+        return tuple(meta.features[key]["shape"][:2]) if key else None
+    topic = next((t for t in mapping.cameras if camera_name(t) == camera), None)
+    if topic is None or not (path / "metadata.yaml").is_file():
+        return None
+    from rosbags.highlevel import AnyReader
+
+    from athena_ros.episodes.observation import IMAGE_TYPE
+    from athena_ros.episodes.writer import TYPESTORE
+
+    with AnyReader([path], default_typestore=TYPESTORE) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:  # (an empty list would read every topic)
+            return None
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            if conn.msgtype == IMAGE_TYPE:
+                return int(msg.height), int(msg.width)
+            from athena_ros.episodes.observation import compressed_pixels
+
+            return compressed_pixels(str(msg.format), msg.data, topic).shape[:2]
+    return None
+
+
+def export(result_path: Path, to: Path, fmt: str, bags: Path | None = None,
+           mapping: Any = None, rollouts: bool = False,
+           cameras: Sequence[str] | None = None) -> dict[str, Any]:
+    """Export the result's kept episodes (and with ``rollouts`` its rollouts) to ``to``."""
+    from athena_ros.episodes.mapping import ATHENA
+
+    if fmt not in FORMATS:
+        raise ExportError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    try:
+        result = json.loads(Path(result_path).read_text(encoding="utf8"))
+    except (OSError, ValueError) as exc:
+        raise ExportError(f"{result_path}: unreadable result ({exc})") from None
+    source = Path(bags or result.get("source") or "")
+    if not str(source) or not source.is_dir():
+        raise ExportError(f"{result_path}: no dataset directory (the result names "
+                          f"{result.get('source')!r}); pass --bags DIR")
+    to = Path(to)
+    if to.resolve().is_relative_to(source.resolve()):
+        raise ExportError(f"{to} lies inside the source dataset {source}")
+    if to.exists() and (not to.is_dir() or any(to.iterdir())):
+        raise ExportError(f"{to} exists and is not an empty directory")
+    infos = _catalog(source, _selection(result, rollouts))
+    to.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{to.name}.", dir=to.parent))
+    try:
+        if fmt == "rosbag2":
+            summary = export_rosbag2(infos, tmp)
+        elif fmt == "list":
+            summary = export_list(infos, tmp)
+        else:
+            summary = export_lerobot(infos, tmp, to, mapping or ATHENA, cameras)
+        if to.exists():
+            to.rmdir()
+        os.replace(tmp, to)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"to": str(to), "format": fmt, "source": str(source), **summary}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("result", type=Path, metavar="RESULT.json",
+                        help="a curation result (curate --out, or <report>/curation_<m>.json)")
+    parser.add_argument("--to", type=Path, required=True, help="the directory to create")
+    parser.add_argument("--format", choices=FORMATS, default="rosbag2",
+                        help="rosbag2: the kept bags hard-linked; lerobot: a LeRobot v3.0 "
+                        "dataset; list: the kept ids (and LeRobot indices)")
+    parser.add_argument("--bags", type=Path, default=None,
+                        help="the source dataset (default: the one the result names)")
+    parser.add_argument("--mapping", default=None,
+                        help="topic mapping to read the source with (as for curate)")
+    parser.add_argument("--rollouts", action="store_true",
+                        help="also export the labeled rollouts the curation used")
+    parser.add_argument("--cameras", default=None,
+                        help="lerobot: comma-separated cameras to export (default: every "
+                        "camera of the mapping the episodes have; '' for none)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from athena_ros.episodes.mapping import load_mapping
+
+    cameras = None if args.cameras is None else [c for c in args.cameras.split(",") if c]
+    try:
+        summary = export(args.result, args.to, args.format, args.bags,
+                         load_mapping(args.mapping), args.rollouts, cameras)
+    except (ExportError, EpisodeError, ValueError, OSError) as exc:
+        print(f"athena-ros export: {exc}; nothing was exported")
+        return 1
+    print(json.dumps(summary))
+    return 0

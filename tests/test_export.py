@@ -1,0 +1,136 @@
+"""`athena-ros export`: the kept episodes as hard-linked bags (read by our reader and by the
+mcap and rosbags libraries), as a LeRobot v3.0 dataset (checked with pyarrow alone, read back
+and curated to the same scores) or as a list; the source is never modified."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from athena_ros.cli import main as cli
+from athena_ros.episodes.mapping import load_mapping
+from athena_ros.episodes.reader import list_episodes, load_episodes
+from tests.bad_datasets import tree_digest
+from tests.test_lerobot import data  # noqa: F401 (the datasets and the checkpoint)
+
+
+@pytest.fixture(scope="module")
+def curated(data, tmp_path_factory) -> dict:  # noqa: F811
+    out = tmp_path_factory.mktemp("export")
+    result = out / "result.json"
+    assert cli(["curate", "--bags", str(data["bags"]), "--checkpoint", str(data["ckpt"]),
+                "--config", str(data["config"]), "--method", "athena", "--ratio", "0.34",
+                "--out", str(result)]) == 0
+    return {**data, "out": out, "result": result, "digest": tree_digest(data["bags"]),
+            "kept": json.loads(result.read_text())}
+
+
+def scores(result: Path) -> dict[str, float]:
+    return {d["episode_id"]: d["score"] for d in json.loads(result.read_text())["demos"]}
+
+
+def curate_again(curated, bags: Path, out: Path, *extra: str) -> dict[str, float]:
+    assert cli(["curate", "--bags", str(bags), "--checkpoint", str(curated["ckpt"]),
+                "--config", str(curated["config"]), "--method", "athena", "--ratio", "0.34",
+                "--out", str(out), *extra]) == 0
+    return scores(out)
+
+
+def test_rosbag2_export_is_hard_linked_and_read_by_three_readers(curated) -> None:
+    from mcap.reader import make_reader
+    from rosbags.rosbag2 import Reader
+
+    to = curated["out"] / "bags_kept"
+    assert cli(["export", str(curated["result"]), "--to", str(to), "--format", "rosbag2",
+                "--rollouts"]) == 0
+    kept = [d["episode_id"] for d in curated["kept"]["demos"] if d["kept"]]
+    rollouts = [r["episode_id"] for r in curated["kept"]["rollouts"]]
+    assert len(kept) == 4 and len(rollouts) == 4
+    assert sorted(p.name for p in to.iterdir()) == sorted(kept + rollouts)
+    assert [i.episode_id for i in list_episodes(to) if i.ok] == sorted(kept + rollouts)
+    for eid in kept:
+        src, dst = curated["bags"] / eid, to / eid
+        for f in src.iterdir():
+            assert (dst / f.name).stat().st_ino == f.stat().st_ino  # a hard link
+        with Reader(dst) as bag:
+            assert bag.message_count > 0 and "/action" in {c.topic for c in bag.connections}
+        with open(next(dst.glob("*.mcap")), "rb") as fh:
+            n = sum(1 for _ in make_reader(fh).iter_messages(topics=["/action"]))
+        assert n == 30
+    assert tree_digest(curated["bags"]) == curated["digest"]
+
+
+def check_lerobot_with_pyarrow_alone(root: Path, n: int) -> None:
+    """The v3.0 layout's invariants, read with pyarrow and json only."""
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["codebase_version"] == "v3.0" and info["total_episodes"] == n
+    episodes = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pydict()
+    rows = pq.read_table(root / "data/chunk-000/file-000.parquet").to_pydict()
+    tasks = pq.read_table(root / "meta/tasks.parquet").to_pydict()
+    assert episodes["episode_index"] == list(range(n))
+    assert info["total_frames"] == len(rows["index"]) == sum(episodes["length"])
+    assert rows["index"] == list(range(len(rows["index"])))
+    for i in range(n):  # contiguous rows and video ranges, one task each
+        lo, hi = episodes["dataset_from_index"][i], episodes["dataset_to_index"][i]
+        assert hi - lo == episodes["length"][i]
+        assert lo == (episodes["dataset_to_index"][i - 1] if i else 0)
+        assert set(rows["episode_index"][lo:hi]) == {i}
+        assert rows["frame_index"][lo:hi] == list(range(hi - lo))
+        assert tasks["task"][rows["task_index"][lo]] == episodes["tasks"][i][0]
+    assert set(info["features"]) >= {"observation.state", "action", "timestamp", "index"}
+    assert all(len(v) == 14 for v in rows["action"])
+    for key, feat in info["features"].items():
+        if feat["dtype"] == "video":
+            assert (root / "videos" / key / "chunk-000/file-000.mp4").stat().st_size > 0
+            assert episodes[f"videos/{key}/to_timestamp"][-1] == pytest.approx(
+                info["total_frames"] / info["fps"])
+
+
+def test_lerobot_export_round_trips_to_the_same_scores(curated) -> None:
+    to = curated["out"] / "lerobot_kept"
+    assert cli(["export", str(curated["result"]), "--to", str(to), "--format", "lerobot",
+                "--rollouts"]) == 0
+    check_lerobot_with_pyarrow_alone(to, 8)
+    mapping = load_mapping("lerobot_aloha")
+    read, bad = load_episodes(to, mapping=mapping)
+    source, _ = load_episodes(curated["bags"], [e.episode_id for e in read])
+    assert bad == [] and [e.episode_id for e in read] == [e.episode_id for e in source]
+    for e, s in zip(read, source, strict=True):
+        assert (e.kind, e.task, e.label) == (s.kind, s.task, s.label)
+        np.testing.assert_array_equal(e.actions, s.actions)
+        np.testing.assert_array_equal(e.qpos, s.qpos)
+    assert (to / "videos/observation.images.cam_high/chunk-000/file-000.mp4").is_file()
+    bags_kept = curated["out"] / "bags_for_scores"
+    assert cli(["export", str(curated["result"]), "--to", str(bags_kept), "--format",
+                "rosbag2", "--rollouts"]) == 0
+    expected = curate_again(curated, bags_kept, curated["out"] / "a.json")
+    got = curate_again(curated, to, curated["out"] / "b.json", "--mapping", "lerobot_aloha")
+    assert got.keys() == expected.keys() and len(got) == 4
+    for eid, s in expected.items():
+        assert got[eid] == pytest.approx(s, rel=1e-6, abs=1e-9)
+    assert tree_digest(curated["bags"]) == curated["digest"]
+
+
+def test_list_export_and_refusals(curated, capsys) -> None:
+    to = curated["out"] / "ids"
+    assert cli(["export", str(curated["result"]), "--to", str(to), "--format", "list"]) == 0
+    kept = [d["episode_id"] for d in curated["kept"]["demos"] if d["kept"]]
+    assert (to / "episodes.txt").read_text().split() == kept
+    assert json.loads((to / "episodes.json").read_text())["episode_ids"] == kept
+    lerobot_result = curated["out"] / "lerobot_result.json"
+    lerobot_result.write_text(json.dumps({**curated["kept"], "source": str(curated["v21"])}))
+    assert cli(["export", str(lerobot_result), "--to", str(curated["out"] / "idx"),
+                "--format", "list"]) == 0
+    indices = json.loads((curated["out"] / "idx/episodes.json").read_text())["episode_indices"]
+    assert indices == [int(k.rsplit("_", 1)[1]) for k in kept]
+    capsys.readouterr()
+    for target in (to, curated["bags"] / "inside"):  # not empty; inside the source
+        assert cli(["export", str(curated["result"]), "--to", str(target)]) == 1
+        assert "nothing was exported" in capsys.readouterr().out
+    assert not (curated["bags"] / "inside").exists()
+    assert not [p for p in curated["out"].iterdir() if p.name.startswith(".")]
+    assert tree_digest(curated["bags"]) == curated["digest"]
