@@ -1,6 +1,6 @@
 # curator: ATHENA curation of <bag_root>/<dataset> against its labeled rollouts.
 # ros2 run athena_ros curator --ros-args --params-file config/curator.yaml
-# The keys from checkpoint to cache_dir are the fields of athena_ros.curation.request
+# The keys from checkpoint to export_to are the fields of athena_ros.curation.request
 # (the flags of `athena-ros curate`); "" stands for none. tests/test_curation_request.py
 # checks this file against them.
 curator:
@@ -21,6 +21,8 @@ curator:
     device: ""                           # cpu | cuda | cuda:N; "" = influence_config's runtime.device
     out: ""                              # report directory or FILE.json; "" = <bag_root>/<dataset>_report
     cache_dir: ""                        # feature cache; "" = store.root, else features/ in the report dir
+    export: ""                           # rosbag2 | lerobot | list: export the kept episodes too ("" none)
+    export_to: ""                        # the export directory; "" = <report>/export_<format>
     influence_config: config/influence.yaml  # "" = config/influence.yaml if present, else defaults
     curate_on_start: true                # curate the default dataset once at start-up
     result_topic: /athena/retained_demos

@@ -50,7 +50,8 @@ def test_rosbag2_export_is_hard_linked_and_read_by_three_readers(curated) -> Non
     kept = [d["episode_id"] for d in curated["kept"]["demos"] if d["kept"]]
     rollouts = [r["episode_id"] for r in curated["kept"]["rollouts"]]
     assert len(kept) == 4 and len(rollouts) == 4
-    assert sorted(p.name for p in to.iterdir()) == sorted(kept + rollouts)
+    assert sorted(p.name for p in to.iterdir() if p.name != ".athena_export.json") == sorted(
+        kept + rollouts)
     assert [i.episode_id for i in list_episodes(to) if i.ok] == sorted(kept + rollouts)
     for eid in kept:
         src, dst = curated["bags"] / eid, to / eid
@@ -133,4 +134,24 @@ def test_list_export_and_refusals(curated, capsys) -> None:
         assert "nothing was exported" in capsys.readouterr().out
     assert not (curated["bags"] / "inside").exists()
     assert not [p for p in curated["out"].iterdir() if p.name.startswith(".")]
+    assert tree_digest(curated["bags"]) == curated["digest"]
+
+
+def test_curate_exports_too_and_replaces_its_previous_export(curated, tmp_path: Path,
+                                                              capsys) -> None:
+    to = tmp_path / "for_the_trainer"
+    for _ in range(2):  # the second curation replaces the first one's export
+        assert curate_again(curated, curated["bags"], tmp_path / "r.json", "--export", "list",
+                            "--export-to", str(to))
+        kept = [d["episode_id"] for d in json.loads((tmp_path / "r.json").read_text())["demos"]
+                if d["kept"]]
+        assert (to / "episodes.txt").read_text().split() == kept
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("a user's file")
+    capsys.readouterr()
+    assert cli(["curate", "--bags", str(curated["bags"]), "--method", "tss", "--export",
+                "rosbag2", "--export-to", str(tmp_path / "mine"),
+                "--out", str(tmp_path / "t.json")]) == 1
+    assert "is not an empty directory written by an export" in capsys.readouterr().out
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
     assert tree_digest(curated["bags"]) == curated["digest"]

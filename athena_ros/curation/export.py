@@ -167,30 +167,60 @@ def native_size(path: Path, camera: str, mapping: Any) -> tuple[int, int] | None
     return None
 
 
+#: Marks a directory this module wrote: only such a directory is replaced by a new export.
+MARKER = ".athena_export.json"
+
+
+def _target(to: Path, source: Path, replace: bool) -> None:
+    if to.resolve().is_relative_to(source.resolve()):
+        raise ExportError(f"{to} lies inside the source dataset {source}")
+    if to.exists() and (not to.is_dir() or any(to.iterdir())):
+        if not (replace and (to / MARKER).is_file()):
+            raise ExportError(f"{to} exists and is not an empty directory"
+                              + (" written by an export" if replace else ""))
+
+
 def export(result_path: Path, to: Path, fmt: str, bags: Path | None = None,
            mapping: Any = None, rollouts: bool = False,
            cameras: Sequence[str] | None = None) -> dict[str, Any]:
-    """Export the result's kept episodes (and with ``rollouts`` its rollouts) to ``to``."""
-    from athena_ros.episodes.mapping import ATHENA
-
-    if fmt not in FORMATS:
-        raise ExportError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    """Export the kept episodes (with ``rollouts`` also the rollouts used) of the result at
+    ``result_path`` to ``to``."""
     try:
         result = json.loads(Path(result_path).read_text(encoding="utf8"))
     except (OSError, ValueError) as exc:
         raise ExportError(f"{result_path}: unreadable result ({exc})") from None
+    return export_result(result, to, fmt, bags, mapping, rollouts, cameras)
+
+
+def export_outcome(outcome: Any, fmt: str, to: Path, mapping: str | None = None) -> Path:
+    """The curator's export of a fresh outcome: its kept demos, replacing a previous export
+    at ``to``."""
+    from athena_ros.episodes.mapping import load_mapping
+
+    summary = export_result(outcome.to_dict(), Path(to), fmt, None, load_mapping(mapping),
+                            replace=True)
+    return Path(summary["to"])
+
+
+def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None = None,
+                  mapping: Any = None, rollouts: bool = False,
+                  cameras: Sequence[str] | None = None, replace: bool = False
+                  ) -> dict[str, Any]:
+    """:func:`export` of a result already read; ``replace`` swaps out a previous export."""
+    from athena_ros.episodes.mapping import ATHENA
+
+    if fmt not in FORMATS:
+        raise ExportError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
     source = Path(bags or result.get("source") or "")
     if not str(source) or not source.is_dir():
-        raise ExportError(f"{result_path}: no dataset directory (the result names "
-                          f"{result.get('source')!r}); pass --bags DIR")
+        raise ExportError(f"no dataset directory (the result names {result.get('source')!r});"
+                          " pass --bags DIR")
     to = Path(to)
-    if to.resolve().is_relative_to(source.resolve()):
-        raise ExportError(f"{to} lies inside the source dataset {source}")
-    if to.exists() and (not to.is_dir() or any(to.iterdir())):
-        raise ExportError(f"{to} exists and is not an empty directory")
+    _target(to, source, replace)
     infos = _catalog(source, _selection(result, rollouts))
     to.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{to.name}.", dir=to.parent))
+    old = to.parent / f"{tmp.name}.old"
     try:
         if fmt == "rosbag2":
             summary = export_rosbag2(infos, tmp)
@@ -198,13 +228,18 @@ def export(result_path: Path, to: Path, fmt: str, bags: Path | None = None,
             summary = export_list(infos, tmp)
         else:
             summary = export_lerobot(infos, tmp, to, mapping or ATHENA, cameras)
+        summary = {"to": str(to), "format": fmt, "source": str(source), **summary}
+        (tmp / MARKER).write_text(json.dumps(summary) + "\n", encoding="utf8")
         if to.exists():
-            to.rmdir()
+            os.replace(to, old)  # an empty directory, or a previous export (replace)
         os.replace(tmp, to)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if old.exists() and not to.exists():
+            os.replace(old, to)
         raise
-    return {"to": str(to), "format": fmt, "source": str(source), **summary}
+    shutil.rmtree(old, ignore_errors=True)
+    return summary
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -77,6 +77,12 @@ def run_curation(request: CurationRequest, config: InfluenceConfig) -> CurationR
         if reducer.rank != 0:
             return None
     report = write_report(outcome, request.report_dir())
+    if request.export:
+        from athena_ros.curation.export import export_outcome
+
+        report["export"] = export_outcome(outcome, request.export, request.export_to or
+                                          request.report_dir() / f"export_{request.export}",
+                                          request.mapping)
     if request.out is not None and request.out.suffix == ".json":
         request.out.write_text(json.dumps(outcome.to_dict(), indent=2), encoding="utf8")
         report["json"] = request.out

@@ -70,6 +70,13 @@ class CurationRequest:
     cache_dir: Path | None = _arg(
         None, "feature cache directory (default: the config's store.root, else features/ in "
         "the report directory); reused while episodes, checkpoint and config are unchanged")
+    export: str | None = _arg(
+        None, "also export the kept episodes (athena-ros export): rosbag2 (hard-linked bags), "
+        "lerobot (a LeRobot v3.0 dataset) or list (their ids)",
+        choices=("rosbag2", "lerobot", "list"))
+    export_to: Path | None = _arg(
+        None, "where the export goes, replaced by each curation (default: "
+        "<report>/export_<format>)")
 
     def check(self) -> None:
         """Refuse a request no curation can run, with the reason (:class:`CurationError`)."""
