@@ -68,7 +68,7 @@ def test_a_request_survives_every_door() -> None:
                           checkpoint=Path("/c"), mapping="interbotix_aloha", task="t",
                           adapter="pkg.mod:make", exclude_flagged=True, min_rollouts=3,
                           launcher="torchrun", nproc=3, device="cpu", out=Path("/o/r.json"),
-                          cache_dir=Path("/cache"))
+                          cache_dir=Path("/cache"), export="lerobot", export_to=Path("/e"))
     argv = ["curate"]
     for f in dataclasses.fields(req):
         value = getattr(req, f.name)
