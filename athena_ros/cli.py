@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
         verb_parser = sub.add_parser(verb, help=help_text, description=help_text)
         verb_parser.set_defaults(_module=module_name)
         _module(module_name).add_arguments(verb_parser)
+        if not any(a.dest == "no_progress" for a in verb_parser._actions):
+            verb_parser.add_argument("--no-progress", action="store_true",
+                                     help="no progress bars")
     return parser
 
 
@@ -51,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "verb", None):
         parser.print_help()
         return 2
+    from athena_ros import progress
+
+    progress.enable(progress.DEFAULT and not args.no_progress)
     return int(_module(args._module).run(args) or 0)
 
 

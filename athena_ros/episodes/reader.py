@@ -20,6 +20,7 @@ from athena_ros.episodes.ids import NAME_RE
 from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.observation import ObservationSpec
 from athena_ros.episodes.readers import EpisodeReader, dataset_episodes, reader_for
+from athena_ros.progress import bar
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +114,7 @@ def load_episodes(
     episodes: list[Episode] = []
     bad: list[EpisodeInfo] = []
     root = Path(dataset_dir)
-    for eid in wanted:
+    for eid in bar(wanted, desc=f"read {root.name}", unit="ep", leave=False):
         info = catalog.get(eid)
         if info is None:
             bad.append(EpisodeInfo(eid, root / eid, error=f"{root / eid}: no such episode"))

@@ -32,7 +32,8 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
+
+from athena_ros.progress import bar
 
 from .adapter import InfluenceAdapter, Sample, draw_noise, keyed_rng, objective_fn
 from .config import FeaturizeConfig, ProjectionConfig
@@ -297,7 +298,7 @@ def featurize_episodes(
     dtype = np.dtype(cfg.dtype)
     total = len(episodes) if isinstance(episodes, Mapping) else None
     stream = _episode_stream(adapter, episodes)
-    for eid, get_samples in tqdm(stream, total=total, desc=f"featurize {objective}", unit="ep"):
+    for eid, get_samples in bar(stream, total=total, desc=f"featurize {objective}", unit="ep"):
         if only is not None and eid not in only:
             ids.append(eid)
             continue

@@ -30,6 +30,7 @@ from rclpy.qos import (
 )
 from sensor_msgs.msg import JointState
 
+from athena_ros import progress
 from athena_ros.episodes.topics import JOINT_NAMES, LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
 
 #: /athena/episodes and /athena/retained_demos: late joiners get the latest state.
@@ -229,6 +230,7 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     shut down cleanly on SIGINT or SIGTERM. A node that refuses its parameters (ValueError,
     rclpy's ParameterException) exits with status 2 and one line on stderr, no traceback."""
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
+    progress.enable(False)  # a node reports through its logger, not bars on stderr
     use_dds_profile()
     rclpy.init(args=sys.argv)
     signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())

@@ -15,7 +15,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
+from athena_ros import progress as P
 
 log = logging.getLogger(__name__)
 
@@ -139,8 +139,7 @@ def evaluate(
         jobs = [(_run_one, task, seed + i, i) for task in tasks for i in range(episodes)]
     init = (str(checkpoint), None if save_rollouts is None else str(save_rollouts), 1, execute)
     results: list[dict[str, Any]] = []
-    bar = tqdm(total=len(tasks) * episodes, desc="eval", disable=not progress,
-               dynamic_ncols=True)
+    bar = P.bar(total=len(tasks) * episodes, desc="eval", disable=not progress)
 
     def collect(result: dict[str, Any] | list[dict[str, Any]]) -> None:
         rows = result if isinstance(result, list) else [result]

@@ -17,8 +17,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
+from athena_ros import progress as P
 from athena_ros.episodes import Episode
 from athena_ros.policy.checkpoint import load_train_state, load_weights, save_checkpoint
 from athena_ros.policy.config import PolicyConfig, TrainConfig
@@ -160,13 +160,12 @@ def train_policy(
     model.train()
     t0, c0 = time.monotonic(), time.process_time()
     ema = float("nan")
-    bar = tqdm(
+    bar = P.bar(
         range(start, train_cfg.steps),
         initial=start,
         total=train_cfg.steps,
         desc="train",
         disable=not progress,
-        dynamic_ncols=True,
     )
     for step in bar:
         for group in optimizer.param_groups:
