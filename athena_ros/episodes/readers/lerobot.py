@@ -77,10 +77,23 @@ def episode_meta(path: Path) -> tuple[M.LeRobotMeta, M.EpisodeMeta]:
     return meta, meta.episodes[index]
 
 
+def _index_range(path: Path) -> tuple[int, int]:
+    """[first, last + 1) of a data file's global ``index`` column, from the row groups'
+    statistics when written, else from the column itself."""
+    import pyarrow.parquet as pq
+
+    meta = pq.ParquetFile(path).metadata
+    col = meta.schema.names.index("index")
+    stats = [meta.row_group(g).column(col).statistics for g in range(meta.num_row_groups)]
+    if stats and all(s is not None and s.has_min_max for s in stats):
+        return int(min(s.min for s in stats)), int(max(s.max for s in stats)) + 1
+    index = pq.read_table(path, columns=["index"]).column("index").to_numpy()
+    return (int(index.min()), int(index.max()) + 1) if len(index) else (0, 0)
+
+
 def _table(meta: M.LeRobotMeta, ep: M.EpisodeMeta, columns: list[str]) -> Any:
     """The episode's rows of ``columns`` (pyarrow Table), checked: columns present, rows the
     episode's, a v3.0 range inside its file."""
-    import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
     where = str(ep.data_file)
@@ -92,22 +105,25 @@ def _table(meta: M.LeRobotMeta, ep: M.EpisodeMeta, columns: list[str]) -> Any:
     if missing := [c for c in (*REQUIRED, *columns) if c not in schema.names]:
         raise EpisodeError(f"{where}: missing column(s) {', '.join(missing)} (it has "
                            f"{', '.join(schema.names)})")
+    present = [c for c in wanted if c in schema.names]
     try:
-        table = pq.read_table(ep.data_file, columns=[c for c in wanted if c in schema.names])
+        if ep.rows is None:
+            table = pq.read_table(ep.data_file, columns=present)
+        else:  # v3.0: only the episode's rows, after checking they are in the file
+            if "index" not in schema.names:
+                raise EpisodeError(f"{where}: missing column index (v3.0 rows are found by it)")
+            first, end = _index_range(ep.data_file)
+            lo, hi = ep.rows
+            if hi > end or lo < first or hi <= lo:
+                raise EpisodeError(
+                    f"{where}: episode {ep.index}'s rows [{lo}, {hi}) (meta/episodes) point "
+                    f"past the file's rows [{first}, {end})")
+            table = pq.read_table(ep.data_file, columns=present,
+                                  filters=[("index", ">=", lo), ("index", "<", hi)])
+    except EpisodeError:
+        raise
     except Exception as exc:
         raise EpisodeError(f"{where}: unreadable parquet file ({exc})") from None
-    if ep.rows is not None:
-        if "index" not in table.column_names:
-            raise EpisodeError(f"{where}: missing column index (v3.0 rows are found by it)")
-        index = table.column("index").to_numpy()
-        lo, hi = ep.rows
-        if not len(index) or hi > int(index.max()) + 1 or lo < int(index.min()) or hi <= lo:
-            raise EpisodeError(
-                f"{where}: episode {ep.index}'s rows [{lo}, {hi}) (meta/episodes) point past "
-                f"the file's rows [{int(index.min()) if len(index) else 0}, "
-                f"{int(index.max()) + 1 if len(index) else 0})")
-        table = table.filter(pc.and_(pc.greater_equal(table.column("index"), lo),
-                                     pc.less(table.column("index"), hi)))
     owners = np.unique(table.column("episode_index").to_numpy())
     if list(owners) != [ep.index]:
         raise EpisodeError(f"{where}: rows of episode(s) {owners.tolist()} where episode "
