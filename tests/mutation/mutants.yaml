@@ -141,3 +141,28 @@
   replacement: '"met": a_cell["min_kept_fraction"] > 0})'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
   description: "'Every task keeps >= 30% of its demos' met by keeping any."
+
+- id: lerobot-offset-unchecked
+  file: athena_ros/episodes/readers/lerobot.py
+  original: "if hi > end or lo < first or hi <= lo:"
+  replacement: "if hi <= lo:"
+  tests: [tests/test_lerobot.py::test_bad_inputs_are_named_skips_or_refusals]
+  description: >-
+    A v3.0 episode whose row range points past its data file's end is read as the rows that
+    are there instead of being skipped with the reason.
+
+- id: lerobot-short-video-accepted
+  file: athena_ros/episodes/readers/lerobot.py
+  original: "if len(frames) < ep.length:"
+  replacement: "if len(frames) < 0:"
+  tests: [tests/test_lerobot.py::test_bad_inputs_are_named_skips_or_refusals]
+  description: >-
+    An episode whose video is shorter than its samples is read (its samples cut to the
+    frames there are) instead of being skipped with the reason.
+
+- id: report-sort-noop
+  file: athena_ros/curation/report_html.py
+  original: "rows.forEach(r=>body.appendChild(r));"
+  replacement: "rows.forEach(r=>r);"
+  tests: [tests/test_report_html.py]
+  description: Clicking a column header of the report does not reorder its rows.
