@@ -159,6 +159,13 @@ def test_bad_inputs_are_named_skips_or_refusals(data, tmp_path: Path, capsys) ->
     assert cli(["curate", "--bags", str(v21), "--method", "tss", "--out",
                 str(tmp_path / "a.json")]) == 1  # our bag topics: the mapping is named
     assert "--mapping lerobot_aloha" in capsys.readouterr().out
+    for ds in (v21, v30):  # inspect reports on broken datasets too
+        assert cli(["inspect", str(ds)]) == 0
+    (v21.parent / "ds.athena.json").write_text(json.dumps(
+        {"episode_000003": {"athena.episode_id": "../escape"}}))
+    read, bad = load_episodes(v21, mapping=mapping)
+    assert "episode_000003" in {b.episode_id for b in bad}
+    assert any("invalid episode id '../escape'" in b.error for b in bad)
     assert {p: tree_digest(p) for p in digests} == digests
 
 

@@ -209,13 +209,17 @@ def inspect_lerobot(root: Path, tolerance_ms: float) -> dict[str, Any]:
     if meta.episodes:
         ep = meta.episodes[min(meta.episodes)]
         report["clock"] = f"timestamp of {ep.name}"
-        table = L._table(meta, ep, [])
-        clock = L.stamps_ns(table.column("timestamp").to_numpy(), meta.fps)
-        cams = {}
-        for key, video in ep.videos.items():
-            cams[key], _ = L.decode_video(video, meta.fps, (4, 4), str(root / ep.name))
-        grid = np.round(np.arange(ep.length) * (NS / meta.fps)).astype(np.int64)
-        report["sync_gaps"] = sync_gaps(clock, {"fps grid": grid, **cams}, tolerance_ms)
+        try:
+            table = L._table(meta, ep, [])
+            clock = L.stamps_ns(table.column("timestamp").to_numpy(), meta.fps)
+            cams = {}
+            for key, video in ep.videos.items():
+                cams[key], _ = L.decode_video(video, meta.fps, (4, 4), str(root / ep.name))
+        except EpisodeError as exc:  # the catalog above names it too
+            report["sync_error"] = str(exc)
+        else:
+            grid = np.round(np.arange(ep.length) * (NS / meta.fps)).astype(np.int64)
+            report["sync_gaps"] = sync_gaps(clock, {"fps grid": grid, **cams}, tolerance_ms)
     if not any(f["fits"] for f in report["mappings"]):
         from athena_ros.episodes.propose import propose_mapping
 
@@ -266,6 +270,8 @@ def format_report(report: Mapping[str, Any], indent: str = "") -> str:
             lines.append(f"{indent}  {g['stream']}: {g['before_first']} samples before its "
                          f"first message, {g['after_last']} after its last, {g['late']} late "
                          f"(oldest {g['max_age_ms']} ms)")
+    if report.get("sync_error"):
+        lines.append(f"{indent}sync not checked: {report['sync_error']}")
     for f in report.get("mappings", []):
         state = "fits" if f["fits"] else "does not fit: missing " + ", ".join(f["missing"][:4])
         more = f" (+{len(f['missing']) - 4} more)" if len(f["missing"]) > 4 else ""

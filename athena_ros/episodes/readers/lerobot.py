@@ -33,7 +33,7 @@ import numpy as np
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.episode import Episode
 from athena_ros.episodes.errors import EpisodeError
-from athena_ros.episodes.ids import NAME_RE
+from athena_ros.episodes.ids import NAME_RE, validate_name
 from athena_ros.episodes.mapping import TopicMapping, episode_arrays
 from athena_ros.episodes.observation import ObservationSpec, camera_name, resize
 from athena_ros.episodes.readers import lerobot_meta as M
@@ -205,8 +205,13 @@ class LeRobotReader(EpisodeReader):
 
     def facts(self, path: Path) -> dict[str, str]:
         meta, ep = episode_meta(path)
-        custom = F.check_facts(M.read_sidecar(meta.root).get(ep.name, {}),
-                               str(M.sidecar_path(meta.root)))
+        where = str(M.sidecar_path(meta.root))
+        try:
+            custom = F.check_facts(M.read_sidecar(meta.root).get(ep.name, {}), where)
+            if F.KEY_EPISODE_ID in custom:  # ids name files of exports and caches
+                validate_name(custom[F.KEY_EPISODE_ID])
+        except ValueError as exc:
+            raise EpisodeError(f"{where}: {ep.name}: {exc}") from None
         custom.setdefault(F.KEY_TASK, task_name(ep.tasks[0] if ep.tasks else ""))
         custom[F.KEY_LENGTH] = str(ep.length)
         return custom
