@@ -123,7 +123,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "episodes. All paths are checked before any is written."
     )
     parser.add_argument("paths", nargs="+", type=Path, metavar="EPISODE",
-                        help="bag directories (with metadata.yaml) or episode_N.hdf5 files")
+                        help="bag directories (with metadata.yaml), episode_N.hdf5 files or "
+                        "LeRobot episodes (<dataset root>/episode_NNNNNN; facts go to the "
+                        "sidecar <root>.athena.json)")
     parser.add_argument("--task", default=None, help="task name (athena.task)")
     parser.add_argument("--kind", choices=sorted(F.KINDS), default=None,
                         help="demo or rollout (athena.kind; default: keep, else demo)")
