@@ -4,6 +4,7 @@ and the same episodes as rosbag2 bags for comparison."""
 
 from __future__ import annotations
 
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,13 +77,21 @@ def write_mp4(path: Path, frames: np.ndarray, fps: int = FPS) -> None:
             container.mux(packet)
 
 
-def features(named: str = "list") -> dict:
+def png(img: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def features(named: str = "list", images: str = "video") -> dict:
     names = {"list": list(JOINT_NAMES), "motors": {"motors": list(JOINT_NAMES)}}[named]
     vec = {"dtype": "float32", "shape": [14], "names": names}
     scalar = {"shape": [1], "names": None}
     return {
         "observation.state": vec, "action": vec,
-        **{f"observation.images.{c}": {"dtype": "video", "shape": [*HW, 3],
+        **{f"observation.images.{c}": {"dtype": images, "shape": [*HW, 3],
                                         "names": ["height", "width", "channels"],
                                         "info": {"video.fps": FPS, "video.codec": "h264"}}
            for c in CAMERAS},
@@ -106,29 +115,37 @@ def _rows(e: Ep, start: int, task_index: int) -> dict[str, pa.Array]:
     }
 
 
-def _info(version: str, episodes: list[Ep], tasks: list[str], **paths) -> dict:
+def _info(version: str, episodes: list[Ep], tasks: list[str], images: str = "video",
+          **paths) -> dict:
     return {"codebase_version": version, "robot_type": "aloha", "fps": FPS,
             "total_episodes": len(episodes), "total_frames": sum(len(e.state) for e in episodes),
             "total_tasks": len(tasks), "chunks_size": 1000,
             "splits": {"train": f"0:{len(episodes)}"}, **paths,
-            "features": features("motors" if version == "v2.1" else "list")}
+            "features": features("motors" if version == "v2.1" else "list", images)}
 
 
-def write_v21(root: Path, episodes: list[Ep]) -> Path:
-    """v2.1: one parquet and one mp4 per camera per episode; episodes.jsonl, tasks.jsonl."""
+def write_v21(root: Path, episodes: list[Ep], images: str = "video") -> Path:
+    """v2.1: one parquet and one mp4 per camera per episode (``images="image"``: PNG image
+    columns in the parquet instead, as LeRobot's image features); episodes.jsonl,
+    tasks.jsonl."""
     tasks = sorted({e.task for e in episodes})
     (root / "meta").mkdir(parents=True)
     start = 0
     for e in episodes:
-        table = pa.table(_rows(e, start, tasks.index(e.task)))
+        cols = _rows(e, start, tasks.index(e.task))
+        if images == "image":
+            image = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+            for cam in CAMERAS:
+                cols[f"observation.images.{cam}"] = pa.array(
+                    [{"bytes": png(f), "path": None} for f in e.frames[cam]], type=image)
         path = root / f"data/chunk-000/episode_{e.index:06d}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(table, path)
-        for cam in CAMERAS:
+        pq.write_table(pa.table(cols), path)
+        for cam in CAMERAS if images == "video" else ():
             write_mp4(root / f"videos/chunk-000/observation.images.{cam}/"
                       f"episode_{e.index:06d}.mp4", e.frames[cam])
         start += len(e.state)
-    info = _info("v2.1", episodes, tasks,
+    info = _info("v2.1", episodes, tasks, images,
                  data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
                  video_path="videos/chunk-{episode_chunk:03d}/{video_key}/"
                  "episode_{episode_index:06d}.mp4")

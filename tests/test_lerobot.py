@@ -71,6 +71,17 @@ def test_reads_the_same_episodes_as_the_bags(data, layout: str) -> None:
             assert diff.mean() < 3 and diff.max() < 40
 
 
+def test_image_columns_read_as_camera_frames(data, tmp_path: Path) -> None:
+    ds = LD.write_v21(tmp_path / "ds", data["episodes"][:3], images="image")
+    ids = ["episode_000000", "episode_000001", "episode_000002"]
+    bags, _ = load_episodes(data["bags"], ids, spec=SPEC)
+    read, bad = load_episodes(ds, mapping=load_mapping("lerobot_aloha"), spec=SPEC)
+    assert bad == [] and [e.episode_id for e in read] == ids
+    for b, e in zip(bags, read, strict=True):  # PNG is lossless: the same pixels
+        for cam in CAMERAS:
+            np.testing.assert_array_equal(e.images[cam], b.images[cam])
+
+
 def scores(path: Path) -> dict[str, float]:
     return {d["episode_id"]: d["score"] for d in json.loads(path.read_text())["demos"]}
 
