@@ -15,7 +15,7 @@ from athena_ros.cli import main as cli
 from athena_ros.episodes.mapping import load_mapping
 from athena_ros.episodes.reader import list_episodes, load_episodes
 from tests.bad_datasets import tree_digest
-from tests.test_lerobot import data  # noqa: F401 (the datasets and the checkpoint)
+from tests.test_lerobot import SPEC, data  # noqa: F401 (the datasets and the checkpoint)
 
 
 @pytest.fixture(scope="module")
@@ -155,3 +155,24 @@ def test_curate_exports_too_and_replaces_its_previous_export(curated, tmp_path: 
     assert "is not an empty directory written by an export" in capsys.readouterr().out
     assert [p.name for p in (tmp_path / "mine").iterdir()] == ["notes.txt"]
     assert tree_digest(curated["bags"]) == curated["digest"]
+
+
+def test_a_lerobot_source_exports_as_bags(curated, tmp_path: Path) -> None:
+    result = tmp_path / "r.json"
+    assert cli(["curate", "--bags", str(curated["v30"]), "--mapping", "lerobot_aloha",
+                "--method", "tss", "--ratio", "0.34", "--out", str(result)]) == 0
+    digest = tree_digest(curated["v30"])
+    to = tmp_path / "bags"
+    assert cli(["export", str(result), "--to", str(to), "--format", "rosbag2",
+                "--mapping", "lerobot_aloha"]) == 0
+    read, bad = load_episodes(to, spec=SPEC)
+    kept = [d["episode_id"] for d in json.loads(result.read_text())["demos"] if d["kept"]]
+    source, _ = load_episodes(curated["v30"], kept, mapping=load_mapping("lerobot_aloha"),
+                              spec=SPEC)
+    assert bad == [] and [e.episode_id for e in read] == kept == [e.episode_id for e in source]
+    for e, s in zip(read, source, strict=True):
+        np.testing.assert_array_equal(e.actions, s.actions)
+        np.testing.assert_array_equal(e.timestamps_ns, s.timestamps_ns)
+        for cam in s.images:  # frames decoded once from the videos, then stored raw
+            assert np.abs(e.images[cam].astype(int) - s.images[cam].astype(int)).max() <= 1
+    assert tree_digest(curated["v30"]) == digest

@@ -5,6 +5,8 @@ in the form a user's trainer reads. The source dataset is never modified, moved 
   destination is on another file system); HDF5 episodes with their sidecars likewise. Tools
   that rewrite a bag's files in place would write through a hard link: ours (``athena-ros
   tag``, the labeler) replace files atomically, which leaves the source's inode alone.
+  Episodes of a LeRobot dataset are written as bags of our topics (cameras as
+  ``/<camera>/camera/color/image_rect_raw`` at their recorded size).
 * ``lerobot``: a LeRobot **v3.0** dataset of the kept episodes, re-indexed 0..n-1
   (:mod:`athena_ros.curation.export_lerobot`), cameras as H.264 mp4 at their recorded size;
   the source ids, kinds and labels in the sidecar ``DIR.athena.json`` beside it.
@@ -75,21 +77,33 @@ def _link_tree(src: Path, dst: Path) -> tuple[int, int]:
     return linked, copied
 
 
-def export_rosbag2(infos: Sequence[Any], out: Path) -> dict[str, Any]:
+def export_rosbag2(infos: Sequence[Any], out: Path, mapping: Any,
+                   cameras: Sequence[str] | None) -> dict[str, Any]:
+    """Bags and HDF5 files hard-linked; LeRobot episodes written as bags (our topics)."""
+    from athena_ros.episodes import write_episode
     from athena_ros.episodes.readers import lerobot
 
-    linked = copied = 0
+    linked = copied = written = 0
     for info in infos:
         path = Path(info.path)
         if lerobot.LeRobotReader().recognizes(path):
-            raise ExportError(f"{path}: a LeRobot episode is not a bag; export a LeRobot "
-                              "dataset with --format lerobot")
+            e = read_native(info, mapping, cameras)
+            bag = write_episode(out, "bags", e.episode_id, kind=e.kind, task=e.task,
+                                qpos=e.qpos, qvel=e.qvel, actions=e.actions,
+                                timestamps_ns=e.timestamps_ns, images=e.images or None,
+                                success=e.success)
+            os.replace(bag, out / bag.name)
+            written += 1
+            continue
         parts = [path] + ([path.with_suffix(".json")] if path.suffix == ".hdf5"
                           and path.with_suffix(".json").is_file() else [])
         for p in parts:
             n_link, n_copy = _link_tree(p, out / p.name)
             linked, copied = linked + n_link, copied + n_copy
-    return {"episodes": len(infos), "files_linked": linked, "files_copied": copied}
+    if written:
+        (out / "bags").rmdir()
+    return {"episodes": len(infos), "files_linked": linked, "files_copied": copied,
+            "bags_written": written}
 
 
 def export_list(infos: Sequence[Any], out: Path) -> dict[str, Any]:
@@ -111,28 +125,35 @@ def export_lerobot(infos: Sequence[Any], out: Path, final: Path, mapping: Any,
     """Read the kept episodes (with their cameras at the recorded size) and write them."""
     from athena_ros.curation.export_lerobot import write_lerobot
     from athena_ros.episodes.labels import write_atomic
-    from athena_ros.episodes.observation import ObservationSpec, camera_name
-    from athena_ros.episodes.reader import read_episode
     from athena_ros.episodes.readers.lerobot_meta import sidecar_path
 
-    cams = tuple(cameras) if cameras is not None else tuple(camera_name(t) for t in
-                                                            mapping.cameras)
     episodes, frames = [], {}
     for info in infos:
-        sizes = {c: s for c in cams if (s := native_size(Path(info.path), c, mapping))}
-        spec = (ObservationSpec(object_pose=False, cameras=tuple(sizes),
-                                image_size=max(sizes.values())) if sizes else None)
-        try:
-            e = read_episode(info.path, mapping, None, spec)
-        except EpisodeError as exc:
-            raise ExportError(str(exc)) from None
+        e = read_native(info, mapping, cameras)
         episodes.append(e)
-        for c in sizes:
-            frames.setdefault(c, []).append(e.images[c])
+        for c, v in e.images.items():
+            frames.setdefault(c, []).append(v)
     frames = {c: v for c, v in frames.items() if len(v) == len(episodes)}
     sidecar = write_lerobot(out, episodes, frames)
     write_atomic(sidecar_path(final), json.dumps(sidecar, indent=1, sort_keys=True) + "\n")
     return {"episodes": len(episodes), "cameras": sorted(frames), "layout": "LeRobot v3.0"}
+
+
+def read_native(info: Any, mapping: Any, cameras: Sequence[str] | None) -> Any:
+    """The episode of catalog row ``info`` with its cameras (``cameras``, default the
+    mapping's that it has) at their recorded size."""
+    from athena_ros.episodes.observation import ObservationSpec, camera_name
+    from athena_ros.episodes.reader import read_episode
+
+    cams = tuple(cameras) if cameras is not None else tuple(camera_name(t) for t in
+                                                            mapping.cameras)
+    sizes = {c: s for c in cams if (s := native_size(Path(info.path), c, mapping))}
+    spec = (ObservationSpec(object_pose=False, cameras=tuple(sizes),
+                            image_size=max(sizes.values())) if sizes else None)
+    try:
+        return read_episode(info.path, mapping, None, spec)
+    except EpisodeError as exc:
+        raise ExportError(str(exc)) from None
 
 
 def native_size(path: Path, camera: str, mapping: Any) -> tuple[int, int] | None:
@@ -223,7 +244,7 @@ def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None 
     old = to.parent / f"{tmp.name}.old"
     try:
         if fmt == "rosbag2":
-            summary = export_rosbag2(infos, tmp)
+            summary = export_rosbag2(infos, tmp, mapping or ATHENA, cameras)
         elif fmt == "list":
             summary = export_list(infos, tmp)
         else:
