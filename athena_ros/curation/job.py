@@ -277,7 +277,7 @@ def curate(
         skipped=skipped,
         warnings=warnings,
         featurized=featurized,
-        source=str(bags),
+        source=str(bags.resolve()),
         rollouts=[{"episode_id": r.episode_id, "task": r.task, "label": r.label or ""}
                   for r in labeled],
         config=dataclasses.asdict(cfg),

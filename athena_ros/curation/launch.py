@@ -22,6 +22,7 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+from athena_ros import progress
 from athena_ros.curation.job import CurationError, CurationOutcome, curate, write_report
 from athena_ros.curation.request import CurationRequest
 from athena_ros.influence import distributed
@@ -116,7 +117,8 @@ def curate_torchrun(request: CurationRequest, config: InfluenceConfig) -> Curati
         cmd = distributed.torchrun_command(nproc, __name__, [str(job), str(out)])
         log.info("launching %d ranks: %s", nproc, " ".join(cmd))
         try:
-            proc = subprocess.run(cmd, env=distributed.torchrun_env(), check=False)
+            quiet = {} if progress.enabled() else {"ATHENA_NO_PROGRESS": "1"}  # as this process
+            proc = subprocess.run(cmd, env={**distributed.torchrun_env(), **quiet}, check=False)
         except OSError as exc:
             raise CurationError(f"cannot start torchrun: {exc}") from None
         if proc.returncode != 0:

@@ -224,6 +224,29 @@ def use_dds_profile() -> str | None:
     return None
 
 
+class NodeLogHandler(logging.Handler):
+    """Sends the core's ``logging`` records (reading, featurizing, curating) to a node's
+    logger, so they reach ``/rosout`` and the ROS log files with the node's name."""
+
+    def __init__(self, node: Node) -> None:
+        super().__init__()
+        self._logger = node.get_logger()
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = f"{record.name}: {record.getMessage()}"
+            if record.levelno >= logging.ERROR:
+                self._logger.error(text)
+            elif record.levelno >= logging.WARNING:
+                self._logger.warning(text)
+            elif record.levelno >= logging.INFO:
+                self._logger.info(text)
+            else:
+                self._logger.debug(text)
+        except Exception:  # a log line never takes a node down
+            self.handleError(record)
+
+
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
     spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
@@ -240,6 +263,9 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
         print(f"{Path(sys.argv[0]).stem}: bad parameter: {exc}", file=sys.stderr)
         rclpy.try_shutdown()
         sys.exit(2)
+    core = logging.getLogger("athena_ros")
+    core.addHandler(NodeLogHandler(node))
+    core.propagate = False  # once, through the node's logger
     executor = (
         MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
     )
