@@ -21,6 +21,10 @@ VERBS: dict[str, tuple[str, str]] = {
     "label": ("athena_ros.nodes.label_cli", "label a rollout success or failure (operator)"),
     "tag": ("athena_ros.episodes.tag", "write episode facts (task, kind, label) into bags"),
     "loop": ("athena_ros.nodes.loop_cli", "one round of the curation loop in simulation"),
+    "export": ("athena_ros.curation.export", "export a curation's kept episodes as bags, a "
+               "LeRobot dataset or a list"),
+    "inspect": ("athena_ros.episodes.inspect", "streams, facts, sync gaps and fitting mapping "
+                "of a bag, HDF5 file, dataset or LeRobot dataset"),
 }
 
 
@@ -34,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
         verb_parser = sub.add_parser(verb, help=help_text, description=help_text)
         verb_parser.set_defaults(_module=module_name)
         _module(module_name).add_arguments(verb_parser)
+        if not any(a.dest == "no_progress" for a in verb_parser._actions):
+            verb_parser.add_argument("--no-progress", action="store_true",
+                                     help="no progress bars")
     return parser
 
 
@@ -47,6 +54,9 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "verb", None):
         parser.print_help()
         return 2
+    from athena_ros import progress
+
+    progress.enable(progress.DEFAULT and not args.no_progress)
     return int(_module(args._module).run(args) or 0)
 
 

@@ -33,7 +33,7 @@ ALLOWED: dict[str, set[str]] = {
 
 
 # Top-level modules every package may import: small helpers that import nothing of the project.
-LEAVES = ("atomic",)
+LEAVES = ("atomic", "progress")
 
 
 def _module_name(path: Path, root: Path) -> list[str]:

@@ -20,7 +20,6 @@ again.
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
 import time
 from dataclasses import dataclass, field
@@ -31,7 +30,6 @@ import numpy as np
 
 from athena_ros.curation import baselines
 from athena_ros.curation.checkpoints import checkpoint_id, checkpoint_spec
-from athena_ros.curation.report_files import figure_bytes, write_files
 from athena_ros.curation.select import select
 from athena_ros.curation.usable import CurationError, enough_rollouts, observable, usable
 from athena_ros.episodes import facts as F
@@ -55,6 +53,7 @@ class DemoResult:
     task: str
     score: float
     kept: bool
+    components: dict[str, float] = field(default_factory=dict)  # MII terms (Prop. 4.1)
 
 
 @dataclass
@@ -75,13 +74,22 @@ class CurationOutcome:
     # rollout id -> the label state this job read: label, source, facts digest (a labeler may
     # be relabeling during the job; episodes.snapshot.label_state)
     labels: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # What the HTML report shows beside the scores (curation.report_html).
+    source: str = ""  # the dataset directory curated
+    rollouts: list[dict[str, str]] = field(default_factory=list)  # id, task, label of each used
+    config: dict[str, Any] = field(default_factory=dict)  # the InfluenceConfig used
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
+    # The episodes read (for the report's plots); never serialized.
+    episodes: list[Episode] = field(default_factory=list, repr=False, compare=False)
 
     @property
     def kept_ids(self) -> list[str]:
         return [d.episode_id for d in self.demos if d.kept]
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        out = dataclasses.asdict(dataclasses.replace(self, episodes=[]))
+        del out["episodes"]
+        return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CurationOutcome:
@@ -159,17 +167,19 @@ def curate(
     for reason in skipped:
         log.warning("skipping %s", reason)
     demos = _demos(bags, episodes, len(bad), skipped, exclude_flagged)
+    details: dict[str, Any] = {}  # MII terms and stage timings, for the HTML report
     if method in ROLLOUT_METHODS:
         if checkpoint is None and method in INFLUENCE_METHODS:
             raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         scores, demos, labeled, featurized = _rollout_scores(
             bags, episodes, demos, method, checkpoint, cfg, adapter, skipped, min_rollouts,
-            reducer)
+            reducer, details)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled, featurized = [], 0
         scores = _baseline_scores(demos, method, cfg)
+    components = details.get("components", {})
     selection = select([d.episode_id for d in demos], scores, [d.task for d in demos], ratio)
     kept = set(selection.kept)
     outcome = CurationOutcome(
@@ -177,7 +187,8 @@ def curate(
         method=method,
         ratio=float(ratio),
         checkpoint_id=ckpt_id,
-        demos=[DemoResult(d.episode_id, d.task, float(s), d.episode_id in kept)
+        demos=[DemoResult(d.episode_id, d.task, float(s), d.episode_id in kept,
+                          components.get(d.episode_id, {}))
                for d, s in zip(demos, scores, strict=True)],
         tasks={t: {"total": selection.per_task_total[t], "kept": selection.per_task_kept[t]}
                for t in selection.per_task_total},
@@ -187,6 +198,12 @@ def curate(
         warnings=[w for e in episodes for w in e.warnings],
         featurized=featurized,
         labels={e.episode_id: label_state(e.custom_data) for e in labeled},
+        source=str(bags.resolve()),
+        rollouts=[{"episode_id": r.episode_id, "task": r.task, "label": r.label or ""}
+                  for r in labeled],
+        config=dataclasses.asdict(cfg),
+        timings={**details.get("timings", {}), "total": time.monotonic() - t0},
+        episodes=demos,
     )
     log.info(
         "%s at ratio %.2f kept %d of %d demos (%s) in %.1f s",
@@ -226,10 +243,11 @@ def _demos(bags: Path, episodes: list[Episode], n_bad: int, skipped: list[str],
 def _rollout_scores(
     bags: Path, episodes: list[Episode], demos: list[Episode], method: str,
     checkpoint: Path | str | None, cfg: InfluenceConfig, adapter: str | None,
-    skipped: list[str], min_rollouts: int, reducer: Reducer,
+    skipped: list[str], min_rollouts: int, reducer: Reducer, details: dict[str, Any],
 ) -> tuple[np.ndarray, list[Episode], list[Episode], int]:
     """Scores of a method that needs labeled rollouts (:data:`ROLLOUT_METHODS`): the scores,
-    the demos and rollouts they cover, and how many episodes were featurized."""
+    the demos and rollouts they cover, and how many episodes were featurized; ``details``
+    receives what the influence methods report beside the scores."""
     rollouts = [e for e in episodes if e.kind == F.KIND_ROLLOUT]
     labeled = [e for e in rollouts if e.success is not None]
     log.info("%d of %d rollouts are labeled", len(labeled), len(rollouts))
@@ -244,15 +262,18 @@ def _rollout_scores(
     if method == "demo_score":
         return _demo_score(demos, labeled, cfg), demos, labeled, 0
     return _influence_scores(model, Path(checkpoint), demos, labeled, method, cfg, skipped,
-                             min_rollouts, reducer)
+                             min_rollouts, reducer, details)
 
 
 def _influence_scores(
     adapter: Any, checkpoint: Path, demos: list[Episode], rollouts: list[Episode], method: str,
     cfg: InfluenceConfig, skipped: list[str], min_rollouts: int, reducer: Reducer = LOCAL,
+    details: dict[str, Any] | None = None,
 ) -> tuple[np.ndarray, list[Episode], list[Episode], int]:
     """Scores of the demos that could be featurized, those demos and rollouts, and how many
-    episodes were featurized (not found in the feature cache)."""
+    episodes were featurized (not found in the feature cache). ``details`` receives each
+    demo's MII terms (``components``: id -> local, cross, u_local, u_cross) and the stage
+    ``timings``."""
     from athena_ros.influence.pipeline import compute_influence
 
     mii = dataclasses.replace(cfg.mii, method=INFLUENCE_METHODS[method])
@@ -287,6 +308,12 @@ def _influence_scores(
     demos = [d for d in demos if d.episode_id in order]
     rollouts = [r for r in rollouts if r.episode_id in used]
     scores = np.array([result.scores.score[order[d.episode_id]] for d in demos])
+    if details is not None:
+        terms = {k: getattr(result.scores, k) for k in ("local", "cross", "u_local", "u_cross")}
+        details["components"] = {d.episode_id: {k: float(v[order[d.episode_id]])
+                                                for k, v in terms.items() if v is not None}
+                                 for d in demos}
+        details["timings"] = dict(result.seconds)
     return scores, demos, rollouts, result.featurized
 
 
@@ -353,46 +380,3 @@ def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) ->
     if method == "tss":
         return baselines.tss_scores(actions, c.tss_gamma, c.tss_aggregate)
     return baselines.distillation_scores(actions, [d.task for d in demos], c.resample_length)
-
-
-def write_report(outcome: CurationOutcome, out_dir: Path | str) -> dict[str, Path]:
-    """``curation_<method>.json`` plus PNG plots of scores per task and demos kept per task,
-    each replaced atomically, under a lock, the JSON last (:func:`write_files`)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    stem = f"curation_{outcome.method}"
-    paths = {"json": out_dir / f"{stem}.json"}
-
-    tasks = sorted(outcome.tasks)
-    fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(tasks)), 3.5))
-    for k, task in enumerate(tasks):
-        rows = [d for d in outcome.demos if d.task == task]
-        jitter = np.linspace(-0.2, 0.2, max(len(rows), 1))
-        for x, d in zip(jitter, rows, strict=False):
-            ax.scatter(k + x, d.score, c="tab:green" if d.kept else "tab:red", s=14)
-    ax.set_xticks(range(len(tasks)), tasks, rotation=20)
-    ax.set_ylabel(f"{outcome.method} score")
-    ax.set_title(f"{outcome.dataset}: scores per task (green kept, red removed)")
-    fig.tight_layout()
-    paths["scores_png"] = out_dir / f"{stem}_scores.png"
-    scores_png = figure_bytes(fig)
-
-    fig, ax = plt.subplots(figsize=(max(4, 1.6 * len(tasks)), 3.0))
-    totals = [outcome.tasks[t]["total"] for t in tasks]
-    kept = [outcome.tasks[t]["kept"] for t in tasks]
-    ax.bar(tasks, totals, color="lightgray", label="total")
-    ax.bar(tasks, kept, color="tab:blue", label="kept")
-    ax.set_ylabel("demos")
-    ax.set_title(f"demos kept per task ({outcome.method}, ratio {outcome.ratio:g})")
-    ax.legend()
-    fig.tight_layout()
-    paths["kept_png"] = out_dir / f"{stem}_kept.png"
-    write_files(out_dir / f".{stem}.lock", [
-        (paths["scores_png"], scores_png), (paths["kept_png"], figure_bytes(fig)),
-        (paths["json"], json.dumps(outcome.to_dict(), indent=2))])  # the result last
-    return paths

@@ -22,8 +22,9 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-from athena_ros.curation.job import CurationError, CurationOutcome, curate, write_report
-from athena_ros.curation.report_files import write_files
+from athena_ros import progress
+from athena_ros.curation.job import CurationError, CurationOutcome, curate
+from athena_ros.curation.report_files import write_files, write_report
 from athena_ros.curation.request import CurationRequest
 from athena_ros.influence import distributed
 from athena_ros.influence.config import InfluenceConfig
@@ -79,6 +80,12 @@ def run_curation(request: CurationRequest, config: InfluenceConfig) -> CurationR
         if reducer.rank != 0:
             return None
     report = write_report(outcome, request.report_dir())
+    if request.export:
+        from athena_ros.curation.export import export_outcome
+
+        report["export"] = export_outcome(outcome, request.export, request.export_to or
+                                          request.report_dir() / f"export_{request.export}",
+                                          request.mapping)
     if request.out is not None and request.out.suffix == ".json":
         out = request.out
         write_files(out.with_name(f".{out.name}.lock"),
@@ -114,7 +121,8 @@ def curate_torchrun(request: CurationRequest, config: InfluenceConfig) -> Curati
         cmd = distributed.torchrun_command(nproc, __name__, [str(job), str(out)])
         log.info("launching %d ranks: %s", nproc, " ".join(cmd))
         try:
-            proc = subprocess.run(cmd, env=distributed.torchrun_env(), check=False)
+            quiet = {} if progress.enabled() else {"ATHENA_NO_PROGRESS": "1"}  # as this process
+            proc = subprocess.run(cmd, env={**distributed.torchrun_env(), **quiet}, check=False)
         except OSError as exc:
             raise CurationError(f"cannot start torchrun: {exc}") from None
         if proc.returncode != 0:

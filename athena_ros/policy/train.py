@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
+from athena_ros import progress as P
 from athena_ros.episodes import Episode
 from athena_ros.policy.checkpoint import load_train_state, load_weights, save_checkpoint
 from athena_ros.policy.config import PolicyConfig, TrainConfig
@@ -200,13 +200,12 @@ def train_policy(
     model.train()
     t0, c0 = time.monotonic(), time.process_time()
     ema = float("nan")
-    bar = tqdm(
+    bar = P.bar(
         range(run.start, train_cfg.steps),
         initial=run.start,
         total=train_cfg.steps,
         desc="train",
         disable=not progress,
-        dynamic_ncols=True,
     )
     for step in bar:
         value = run.step(data, full, train_cfg, step)

@@ -160,7 +160,7 @@
     Two curations on one store featurize the same episodes twice, racing on one entry.
 
 - id: digest-ignores-qvel
-  file: athena_ros/episodes/reader.py
+  file: athena_ros/episodes/episode.py
   original: "for a in (self.timestamps_ns, self.qpos, self.qvel, self.actions, self.object_pose,"
   replacement: "for a in (self.timestamps_ns, self.qpos, self.actions, self.object_pose,"
   tests: [tests/test_store_key.py]
@@ -173,3 +173,27 @@
   replacement: "if False:"
   tests: [tests/test_curate_live.py]
   description: An episode the recorder is still finishing is read and curated.
+- id: lerobot-offset-unchecked
+  file: athena_ros/episodes/readers/lerobot.py
+  original: "if hi > end or lo < first or hi <= lo:"
+  replacement: "if hi <= lo:"
+  tests: [tests/test_lerobot.py::test_bad_inputs_are_named_skips_or_refusals]
+  description: >-
+    A v3.0 episode whose row range points past its data file's end is read as the rows that
+    are there instead of being skipped with the reason.
+
+- id: lerobot-short-video-accepted
+  file: athena_ros/episodes/readers/lerobot.py
+  original: "if len(frames) < ep.length:"
+  replacement: "if len(frames) < 0:"
+  tests: [tests/test_lerobot.py::test_bad_inputs_are_named_skips_or_refusals]
+  description: >-
+    An episode whose video is shorter than its samples is read (its samples cut to the
+    frames there are) instead of being skipped with the reason.
+
+- id: report-sort-noop
+  file: athena_ros/curation/report_html.py
+  original: "rows.forEach(r=>body.appendChild(r));"
+  replacement: "rows.forEach(r=>r);"
+  tests: [tests/test_report_html.py]
+  description: Clicking a column header of the report does not reorder its rows.
