@@ -1,8 +1,8 @@
 """Writing a curation's report files so that crashes and concurrent runs never tear them.
 
 The files of one report (``curation_<method>.json``, its plots and ``index.html``) are written
-under an exclusive lock of the report directory (``.curation_<method>.lock``, an ``fcntl.flock`` that
-the kernel releases if the writer dies), each replaced atomically
+under an exclusive lock of the report directory (``.curation_<method>.lock``, an
+``fcntl.flock`` that the kernel releases if the writer dies), each replaced atomically
 (:func:`athena_ros.atomic.write_atomic`), the result JSON last. Two runs writing the
 same report at once therefore leave the set of one of them; a run killed midway leaves each
 file old or new, never partial, and a rerun rewrites them. A full disk is a
