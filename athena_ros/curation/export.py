@@ -123,8 +123,8 @@ def export_list(infos: Sequence[Any], out: Path) -> dict[str, Any]:
 def export_lerobot(infos: Sequence[Any], out: Path, final: Path, mapping: Any,
                    cameras: Sequence[str] | None) -> dict[str, Any]:
     """Read the kept episodes (with their cameras at the recorded size) and write them."""
+    from athena_ros.atomic import write_atomic
     from athena_ros.curation.export_lerobot import write_lerobot
-    from athena_ros.episodes.labels import write_atomic
     from athena_ros.episodes.readers.lerobot_meta import sidecar_path
 
     episodes, frames = [], {}

@@ -233,7 +233,7 @@ def update_sidecar(root: Path | str, episode: str,
                    update: Callable[[dict[str, str]], dict[str, str]]) -> dict[str, str]:
     """Rewrite the facts of ``episode`` as ``update(facts)`` under a lock on the directory
     holding the dataset, atomically (the other episodes' facts are kept)."""
-    from athena_ros.episodes.labels import write_atomic
+    from athena_ros.atomic import write_atomic
 
     root = Path(root)
     fd = os.open(root.parent, os.O_RDONLY)
