@@ -133,7 +133,9 @@ def test_list_export_and_refusals(curated, capsys) -> None:
         assert cli(["export", str(curated["result"]), "--to", str(target)]) == 1
         assert "nothing was exported" in capsys.readouterr().out
     assert not (curated["bags"] / "inside").exists()
-    assert not [p for p in curated["out"].iterdir() if p.name.startswith(".")]
+    # no export temporaries left (the report's .lock files are the report writer's flocks)
+    assert not [p for p in curated["out"].iterdir()
+                if p.name.startswith(".") and p.suffix != ".lock"]
     assert tree_digest(curated["bags"]) == curated["digest"]
 
 

@@ -39,7 +39,7 @@ from . import common
 
 logger = logging.getLogger(__name__)
 HEADING = "Curation under faults"
-VOLATILE = ("seconds", "featurized")  # describe the run, not its result
+VOLATILE = ("seconds", "featurized", "timings")  # describe the run, not its result
 SMALL_CONFIG = ("projection: {k_in: 8, k_out: 8}\nfeaturize: {num_draws: 2}\n"
                 "hessian: {rank: 16, oversampling: 8}\n")
 

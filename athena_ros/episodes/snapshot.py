@@ -39,7 +39,11 @@ def recording_reason(path: Path) -> str | None:
 
 def data_fingerprint(path: Path) -> tuple[tuple[str, int, int, int], ...]:
     """(name, inode, size, mtime) of the episode's data files: its bag files (not
-    ``metadata.yaml`` nor hidden files) or its HDF5 file."""
+    ``metadata.yaml`` nor hidden files) or its HDF5 file. An episode that is no file of its
+    own (a LeRobot dataset's ``ROOT/episode_NNNNNN``) has none: its reader checks the
+    dataset's files itself."""
+    if not path.exists():
+        return ()
     files = [path] if path.is_file() else sorted(  # hidden: a labeler's temporaries
         p for p in path.iterdir() if p.is_file() and p.name != METADATA
         and not p.name.startswith("."))
