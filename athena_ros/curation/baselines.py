@@ -14,12 +14,18 @@ ARM_DIMS = (0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12)
 GRIPPER_DIMS = (6, 13)
 
 
-def _check(actions: Sequence[np.ndarray], min_len: int = 1) -> list[np.ndarray]:
-    out = []
+def check_actions(
+    actions: Sequence[np.ndarray], min_len: int = 1, width: int | None = 14
+) -> list[np.ndarray]:
+    """The demos' actions as float64 (T_i >= ``min_len``, ``width``) arrays (``width`` None:
+    any, the same for all); a bad shape or a non-finite value is refused, naming the demo."""
+    out: list[np.ndarray] = []
     for i, a in enumerate(actions):
         a = np.asarray(a, dtype=np.float64)
-        if a.ndim != 2 or a.shape[1] != 14 or a.shape[0] < min_len:
-            raise ValueError(f"demo {i}: actions of shape {a.shape}; expected (T>={min_len}, 14)")
+        want = width if width is not None else (out[0].shape[1] if out else None)
+        if a.ndim != 2 or a.shape[0] < min_len or (want is not None and a.shape[1] != want):
+            raise ValueError(f"demo {i}: actions of shape {a.shape}; expected (T>={min_len}, "
+                             f"{want if want is not None else 'd'})")
         if not np.isfinite(a).all():
             raise FloatingPointError(f"demo {i}: non-finite action values")
         out.append(a)
@@ -33,7 +39,7 @@ def random_scores(n: int, seed: int) -> np.ndarray:
 
 def oracle_scores(actions: Sequence[np.ndarray]) -> np.ndarray:
     """Oracle: ``S = -T(xi_i)``, shorter demos first."""
-    return -np.array([a.shape[0] for a in _check(actions)], dtype=np.float64)
+    return -np.array([a.shape[0] for a in check_actions(actions)], dtype=np.float64)
 
 
 def _cosine_distance(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -51,7 +57,7 @@ def tss_frame_scores(actions: np.ndarray, gamma: float = 1.0) -> np.ndarray:
 
     ``S(t) = D_cos(m_t, m_{t-1}) + gamma (|g^L_t - g^L_{t-1}| + |g^R_t - g^R_{t-1}|)``.
     """
-    a = _check([actions], min_len=2)[0]
+    a = check_actions([actions], min_len=2)[0]
     m = a[:, ARM_DIMS]
     g = a[:, GRIPPER_DIMS]
     return _cosine_distance(m[1:], m[:-1]) + gamma * np.abs(np.diff(g, axis=0)).sum(axis=1)
@@ -81,7 +87,7 @@ def distillation_scores(
     actions: Sequence[np.ndarray], tasks: Sequence[str], length: int = 100
 ) -> np.ndarray:
     """Distillation: ``||Resample(xi_i) - mu_task(i)||_F``, mu the task's mean resampled demo."""
-    acts = _check(actions)
+    acts = check_actions(actions)
     if len(tasks) != len(acts):
         raise ValueError(f"{len(acts)} demos but {len(tasks)} task labels")
     res = np.stack([resample(a, length) for a in acts])

@@ -7,8 +7,10 @@ Demos and labeled rollouts are read from ``<bags>``; ``athena`` (MII, Prop. 4.1)
 variant); ``cupid`` is CUPID-style per-task influence (own task's rollouts only, no rank
 normalization, R = +-1, the rollouts' loss on their executed chunks as test quantity);
 ``demo_score`` is Demo-SCORE's rollout-state classifier (``curation.demo_score``); ``random``,
-``oracle``, ``tss`` and ``distillation`` are the App. B.3 baselines on the demos' actions. The
-top ``(1 - ratio)`` demos are kept.
+``oracle``, ``tss`` and ``distillation`` are the App. B.3 baselines on the demos' actions;
+``jerk`` and ``sparc`` (``curation.smoothness``) and ``outlier`` (``curation.outlier``) are the
+offline scorers of the actions, ``self_influence`` (``curation.self_influence``) needs a
+checkpoint but no rollouts. The top ``(1 - ratio)`` demos are kept.
 
 One bad episode never aborts a job: an episode that cannot be read or scored is listed in
 ``skipped`` with its path and the reason (``curation.usable``), and the job fails only when too
@@ -45,7 +47,11 @@ log = logging.getLogger(__name__)
 
 INFLUENCE_METHODS = {"athena": "mii", "global": "global", "cupid": "local"}
 ROLLOUT_METHODS = (*INFLUENCE_METHODS, "demo_score")  # need a checkpoint's labeled rollouts
-METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation")
+SELF_INFLUENCE = "self_influence"  # needs a checkpoint, no rollouts
+CHECKPOINT_METHODS = (*INFLUENCE_METHODS, SELF_INFLUENCE)
+OFFLINE_SCORERS = ("jerk", "sparc", "outlier")  # curation.smoothness, curation.outlier
+METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation",
+           *OFFLINE_SCORERS, SELF_INFLUENCE)
 
 
 @dataclass
@@ -187,7 +193,7 @@ def curate(
     cache = feature_cache(cfg, Path(report) if report else report_dir(bags), cache_dir)
     cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, root=str(cache)))
     spec = None
-    if method in INFLUENCE_METHODS and checkpoint is not None and not adapter:
+    if method in CHECKPOINT_METHODS and checkpoint is not None and not adapter:
         spec = checkpoint_spec(Path(checkpoint), mapping)  # ours; a plug-in reads its own
     try:
         episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task, spec=spec)
@@ -240,6 +246,14 @@ def curate(
             scores, demos, labeled, featurized = _influence_scores(
                 model, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts,
                 reducer)
+    elif method == SELF_INFLUENCE:
+        if checkpoint is None:
+            raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
+        from athena_ros.curation.self_influence import self_influence_scores
+
+        ckpt_id, labeled = checkpoint_id(Path(checkpoint)), []
+        scores, demos, featurized = self_influence_scores(Path(checkpoint), demos, cfg, adapter,
+                                                          skipped)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled, featurized = [], 0
@@ -379,6 +393,12 @@ def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) ->
         return baselines.oracle_scores(actions)
     if method == "tss":
         return baselines.tss_scores(actions, c.tss_gamma, c.tss_aggregate)
+    if method in OFFLINE_SCORERS:
+        from athena_ros.curation import outlier, smoothness
+
+        score = {"jerk": smoothness.jerk_scores, "sparc": smoothness.sparc_scores,
+                 "outlier": outlier.outlier_scores}[method]
+        return score(actions, [d.task for d in demos])
     return baselines.distillation_scores(actions, [d.task for d in demos], c.resample_length)
 
 
