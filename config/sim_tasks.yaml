@@ -27,6 +27,9 @@ defect_params:
     direction_spread_deg: 20.0  # per-episode spread around it
     height: [0.005, 0.025]  # m, how much too high the gripper closes
   mode_mix: {}
+  blind:                 # moves to where the cube usually is (centre of the task's range)
+    spread: 0.01         # m, per-episode uniform spread of the memorized point in x and y
+  drop: {}               # the holding gripper opens during the motion after the grasp
 
 # Per-task updates of defect_params.
 task_defect_params:

@@ -10,7 +10,8 @@ import time
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", nargs="+", default=None, help="tasks (default: all)")
     parser.add_argument("--seeds", type=int, default=50, help="seeds 0..N-1 per task")
-    parser.add_argument("--defect", default="clean", help="clean|jitter|hesitation|sloppy|mode_mix")
+    parser.add_argument("--defect", default="clean",
+                        help="clean|jitter|hesitation|sloppy|mode_mix|blind|drop")
     parser.add_argument("--config", default=None, help="defect strengths (config/sim_tasks.yaml)")
     parser.add_argument("--json", default=None, metavar="OUT", help="also write results as JSON")
 

@@ -30,7 +30,7 @@ class ExpertEpisode:
 
     task: str
     seed: int
-    defect: str  # "clean" | "jitter" | "hesitation" | "sloppy" | "mode_mix"
+    defect: str  # one of defects.DEFECTS
     observations: list[Observation]
     actions: np.ndarray  # (T, 14) recorded action labels (the leader arm's readings)
     success: bool  # success predicate after the last action

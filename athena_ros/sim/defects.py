@@ -16,6 +16,13 @@ Each defect edits one stage of the expert and records what it did as ground trut
   cube were held. Sometimes it still works.
 - ``mode_mix``: the task's other valid strategy (grasp rotated 90 degrees with a higher
   approach; for the handover, another meeting point), the multi-peak case.
+- ``blind``: the operator moves from memory, not from what they see: every motion goes to
+  where the cube usually is (the centre of the task's cube range, a small per-episode spread),
+  not where it is, and goes on as if the cube were held. Smooth, plausible actions at the
+  normal length -- they look like a clean demo of a cube at the centre -- that teach the
+  policy to ignore the cube's pose; the episode fails unless the cube happens to lie there.
+- ``drop``: the operator lets go too early: the holding gripper opens during the motion after
+  the grasp (the lift, or the carry of the handover), so the cube falls and the episode fails.
 """
 
 from __future__ import annotations
@@ -24,9 +31,12 @@ from typing import Any
 
 import numpy as np
 
-from athena_ros.sim.experts import PlanOptions, Segment
+from athena_ros.sim.experts import OPEN, PlanOptions, Segment
 
-DEFECTS = ("clean", "jitter", "hesitation", "sloppy", "mode_mix")
+GRIPPERS = (6, 13)  # action dims of the left and right gripper
+
+# new kinds are appended: a defect's index seeds its episodes' random draws
+DEFECTS = ("clean", "jitter", "hesitation", "sloppy", "mode_mix", "blind", "drop")
 
 
 def check_defect(defect: str) -> None:
@@ -48,6 +58,11 @@ def plan_options(
         return PlanOptions(grasp_offset=offset), {"grasp_offset": offset.round(5).tolist()}
     if defect == "mode_mix":
         return PlanOptions(mode=1), {"mode": 1}
+    if defect == "blind":
+        spread = float(params.get("spread", 0.0))
+        where = rng.uniform(-spread, spread, size=2)
+        return PlanOptions(blind=True, blind_offset=where), {
+            "memorized_offset": where.round(5).tolist()}
     return PlanOptions(), {}
 
 
@@ -58,7 +73,10 @@ def edit_segments(
     rng: np.random.Generator,
     max_steps: int,
 ) -> tuple[list[Segment], dict[str, Any]]:
-    """Hesitation: pauses after random segments and slowed segments, within ``max_steps``."""
+    """Hesitation: pauses after random segments and slowed segments, within ``max_steps``;
+    drop: the holding gripper opens from the first motion after the grasp on."""
+    if defect == "drop":
+        return _drop(segments)
     if defect != "hesitation":
         return segments, {}
     out = [Segment(s.phase, s.steps, s.target) for s in segments]
@@ -80,6 +98,17 @@ def edit_segments(
         out.insert(i + 1, Segment("pause", steps, out[i].target.copy()))
         pauses.append({"after_phase": segments[i].phase, "steps": steps})
     return out, {"pauses": pauses[::-1], "slowed_phases": [segments[i].phase for i in slowed]}
+
+
+def _drop(segments: list[Segment]) -> tuple[list[Segment], dict[str, Any]]:
+    """Open every gripper that is closed at the end of the first ``settle`` pause (the one
+    holding the cube) over the next segment, and keep it open."""
+    out = [Segment(s.phase, s.steps, s.target.copy()) for s in segments]
+    settle = next(i for i, s in enumerate(out) if s.phase == "settle")
+    held = [d for d in GRIPPERS if out[settle].target[d] < 0.5]
+    for seg in out[settle + 1:]:
+        seg.target[held] = OPEN
+    return out, {"released_during": out[settle + 1].phase}
 
 
 def edit_actions(

@@ -17,6 +17,7 @@ import numpy as np
 
 from athena_ros.sim import assets
 from athena_ros.sim.env import ARM_JOINTS, AlohaSim
+from athena_ros.sim.tasks import TASKS
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +44,8 @@ class PlanOptions:
     mode: int = 0  # 0: fingers close along world y; 1: along world x (wrist rotated 90 deg)
     grasp_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))  # sloppy grasps
     close_lead: int = 0  # steps the gripper closes before the descent ends (sloppy)
+    blind: bool = False  # plan for the centre of the task's cube range, not the cube (blind)
+    blind_offset: np.ndarray = field(default_factory=lambda: np.zeros(2))  # xy from the centre
 
 
 class Kinematics:
@@ -137,6 +140,15 @@ class Planner:
     def pause(self, phase: str, steps: int) -> None:
         self.segments.append(Segment(phase, steps, self.q.copy()))
 
+    @property
+    def cube(self) -> np.ndarray:
+        """Where the plan takes the cube to be: where it is, or (blind) where it usually is."""
+        if not self.opt.blind:
+            return self.sim.cube_pos
+        spec = TASKS[self.sim.task]
+        centre = [np.mean(spec.cube_x), np.mean(spec.cube_y)] + self.opt.blind_offset
+        return np.array([*centre, self.sim.cube_pos[2]])
+
     def pick(self, arm: str, cube: np.ndarray) -> np.ndarray:
         """Open, approach above the cube, descend, close: returns the grasp frame."""
         mode = self.opt.mode if self.sim.task != "transfer_cube" else 0
@@ -155,7 +167,7 @@ class Planner:
         return rot
 
     def lift(self, arm: str) -> None:
-        cube = self.sim.cube_pos
+        cube = self.cube
         rot = self.pick(arm, cube)
         self.pause("settle", 8)
         self.move("lift", 40, **{arm: (cube + [0.0, 0.0, 0.16], rot)})
@@ -164,7 +176,7 @@ class Planner:
     def transfer(self) -> None:
         """ACT's handover: the right arm picks the cube by its +x half and brings it to the
         meeting point; the left arm, horizontal, grips the free -x half and the right lets go."""
-        cube = self.sim.cube_pos
+        cube = self.cube
         meet = MEET if self.opt.mode == 0 else MEET_ALT
         hold_x = np.array([HANDOVER_HOLD, 0.0, 0.0])
         rot_r = self.pick("right", cube + hold_x)
@@ -186,7 +198,7 @@ class Planner:
         self.pause("hold", 15)
 
     def place(self, arm: str) -> None:
-        cube = self.sim.cube_pos
+        cube = self.cube
         rot = self.pick(arm, cube)
         self.pause("settle", 8)
         self.move("lift", 25, **{arm: (cube + [0.0, 0.0, 0.10], rot)})
