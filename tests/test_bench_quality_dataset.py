@@ -29,20 +29,65 @@ def _args(bags: Path, truth: Path, tmp: Path) -> list[str]:
             "--results", str(tmp / "RESULTS.md")]
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda m: {**m, "demo-nope-0001": "clean"}, "not demos of"),
-    (lambda m: dict(list(m.items())[1:]), "missing from"),
-    (lambda m: {k: "clean" for k in m}, "no demo harmful"),
-    (lambda m: {**m, next(iter(m)): "wobbly"}, "unknown defect names"),
-    (lambda m: list(m), "JSON object"),
+@pytest.mark.parametrize("edit, harmful, message", [
+    (lambda m: {**m, "demo-nope-0001": "clean"}, [], "not demos of"),
+    (lambda m: dict(list(m.items())[1:]), [], "missing from"),
+    (lambda m: {k: "clean" for k in m}, [], r"--harmful jitter: not a defect name of .*"
+                                            r"\(it has clean\)"),
+    (lambda m: {k: "ok" if d == "clean" else "bad" for k, d in m.items()},
+     ["--harmful", "bad", "wobbly"], "--harmful wobbly: not a defect name"),
+    (lambda m: {k: "bad" for k in m}, ["--harmful", "bad"], "every demo harmful"),
+    (lambda m: list(m), [], "JSON object"),
 ])
-def test_bad_truth_maps_are_refused(dataset, tmp_path, edit, message):
+def test_bad_truth_maps_are_refused(dataset, tmp_path, edit, harmful, message):
     bags, truth = dataset
     path = tmp_path / "truth.json"
     path.write_text(json.dumps(edit(truth)))
     with pytest.raises(SystemExit, match=message):
-        main(_args(bags, path, tmp_path))
+        main([*_args(bags, path, tmp_path), *harmful])
     assert not (tmp_path / "work").exists()  # refused before any work
+
+
+def test_harmful_names_of_a_simulated_mix_must_be_simulator_defects(tmp_path):
+    with pytest.raises(SystemExit, match="--harmful wobbly: not simulator defects"):
+        main(["bench", "quality", "--tiny", "--harmful", "jitter", "wobbly", "--work",
+              str(tmp_path / "work"), "--out", str(tmp_path / "q.json")])
+    assert not (tmp_path / "work").exists()
+
+
+#: the simulator's defect names -> a user's own names for them
+OWN_NAMES = {"clean": "fine", "jitter": "shaky_leader", "hesitation": "slow", "sloppy": "offgrasp",
+             "mode_mix": "other_way"}
+
+
+@pytest.mark.slow
+def test_a_dataset_with_its_own_defect_names(dataset, tmp_path, monkeypatch):
+    """Any names, --harmful saying which; the tables go to --out and OUT.md, never RESULTS.md
+    (the run starts in a directory that has one, as from a checkout)."""
+    bags, truth = dataset
+    own = {k: OWN_NAMES[d] for k, d in truth.items()}
+    path = tmp_path / "truth.json"
+    path.write_text(json.dumps(own))
+    checkout = tmp_path / "checkout"
+    checkout.mkdir()
+    (checkout / "RESULTS.md").write_text("# results\n\n## Curation quality in simulation\n\nx\n")
+    monkeypatch.chdir(checkout)
+    out = tmp_path / "mine" / "q.json"
+    assert main(["bench", "quality", "--tiny", "--jobs", "1", "--dataset", str(bags), "--truth",
+                 str(path), "--harmful", "shaky_leader", "offgrasp", "--work", str(tmp_path / "w"),
+                 "--out", str(out), "--signal-only", "--methods", "jerk", "outlier",
+                 "oracle", "random", "--influence",
+                 str(Path(__file__).parents[1] / "config" / "influence.yaml")]) == 0
+    assert (checkout / "RESULTS.md").read_text().endswith("\n\nx\n")  # untouched
+    q = json.loads(out.read_text())
+    assert q["settings"]["harmful"] == ["shaky_leader", "offgrasp"]
+    share = sum(d in ("shaky_leader", "offgrasp") for d in own.values()) / len(own)
+    assert q["signal"]["harmful_share"] == pytest.approx(share)
+    by_defect = q["methods"]["jerk"]["0.5"]["removed_fraction_by_defect"]
+    assert set(by_defect) == set(own.values())
+    assert by_defect["shaky_leader"] == 1.0  # the noisy labels are the jerkiest demos
+    report = (tmp_path / "mine" / "q.md").read_text()
+    assert "shaky_leader" in report and "removed offgrasp" in report and str(bags) in report
 
 
 @pytest.mark.slow

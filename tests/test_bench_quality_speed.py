@@ -55,8 +55,8 @@ def expected_targets(methods: dict, full: dict | None, study: dict,
             low = np.mean(diffs) - half / np.sqrt(len(diffs))
         out["ATHENA at rho=0.5 >= Random"] = (a5["mean"] >= r5["mean"] + 0.05
                                               and low is not None and low > 0)
-    others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation")
-              if cell(m)]
+    others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation",
+                          "jerk", "sparc", "outlier", "self_influence") if cell(m)]
     if a5 and others:
         out["ATHENA >= "] = all(a5["mean"] >= cell(m)["mean"] for m in others)
     auc = study.get("methods", {}).get("athena", {}).get("auc_strata")

@@ -11,7 +11,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from .quality_defs import HARMFUL
+from .quality_defs import harmful_of
 from .signal import ranking_quality
 
 logger = logging.getLogger(__name__)
@@ -73,9 +73,9 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
                 row = ranking_quality([d.score for d in outcome.demos],
                                       [info[i]["defect"] for i in ids],
                                       [info[i]["length"] for i in ids],
-                                      [info[i]["task"] for i in ids])
+                                      [info[i]["task"] for i in ids], harmful_of(s))
                 removed = [d.episode_id for d in outcome.demos if not d.kept]
-                row["precision_0.5"] = (sum(info[i]["defect"] in HARMFUL for i in removed)
+                row["precision_0.5"] = (sum(info[i]["defect"] in harmful_of(s) for i in removed)
                                         / max(1, len(removed)))
                 row["rollouts"] = outcome.rollouts_used
                 out.setdefault(name, {}).setdefault(method, {})[str(seed)] = row

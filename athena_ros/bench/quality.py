@@ -111,10 +111,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Defect mix YAML (default config/sim_tasks.yaml).")
     parser.add_argument("--dataset", default=None,
                         help="Run the protocol on the demos of this dataset directory (recorded "
-                             "elsewhere) instead of recording the defect mix; needs --truth.")
+                             "elsewhere) instead of recording the defect mix; needs --truth. "
+                             "Its tables go to --out and a report beside it (OUT.md), never "
+                             "into --results.")
     parser.add_argument("--truth", default=None,
-                        help="JSON map episode_id -> defect name ('clean' for clean) of every "
-                             f"demo of --dataset; known names: {', '.join(DEFECT_ORDER)}.")
+                        help="JSON map episode_id -> defect name of every demo of --dataset; "
+                             "any names (say which are harmful with --harmful).")
+    parser.add_argument("--harmful", nargs="+", default=None, metavar="NAME",
+                        help="Defect names counted as harmful by the signal study and the "
+                             f"removal tables (default: {', '.join(HARMFUL)}); each must occur "
+                             "in --truth, or be a simulator defect "
+                             f"({', '.join(DEFECT_ORDER[1:])}) without --dataset.")
     parser.add_argument("--signal-only", action="store_true",
                         help="Stop after the signal study: no retraining (as --quick).")
     parser.add_argument("--ablations", nargs="*", default=None, choices=list(ablate.VARIANTS),
@@ -150,9 +157,13 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
     s.update(mode=mode, methods=list(args.methods), jobs=args.jobs,
              mix=os.path.relpath(args.mix or default_config_path()), influence=str(args.influence),
              work=str(args.work or f"build/bench/quality{'' if mode == 'full' else '_' + mode}"),
-             dataset=getattr(args, "dataset", None), truth=getattr(args, "truth", None))
+             dataset=getattr(args, "dataset", None), truth=getattr(args, "truth", None),
+             harmful=list(getattr(args, "harmful", None) or HARMFUL))
     if s["dataset"] or s["truth"]:
-        s.update(external_dataset(s["dataset"], s["truth"]))
+        s.update(external_dataset(s["dataset"], s["truth"], s["harmful"]))
+    elif off := sorted(set(s["harmful"]) - set(DEFECT_ORDER[1:])):
+        raise SystemExit(f"bench quality: --harmful {' '.join(off)}: not simulator defects "
+                         f"({', '.join(DEFECT_ORDER[1:])})")
     # the content, not only the path: an edited config must not reuse stale curations
     if not Path(s["influence"]).is_file():
         raise SystemExit(f"bench quality: influence config {s['influence']} not found")
@@ -160,12 +171,14 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
     return s
 
 
-def external_dataset(dataset: str | None, truth: str | None) -> dict[str, Any]:
-    """Check ``--dataset`` / ``--truth``; the tasks and demo count they imply.
+def external_dataset(dataset: str | None, truth: str | None,
+                     harmful: list[str] | tuple[str, ...] = HARMFUL) -> dict[str, Any]:
+    """Check ``--dataset`` / ``--truth`` / ``--harmful``; the tasks and demo count they imply.
 
-    Refused with a message naming the problem: a missing flag, an unreadable or non-object
-    map, ids that are not demos of the dataset, demos missing from the map, unknown defect
-    names, no harmful demo, or tasks the simulator cannot run."""
+    The map may use any defect names. Refused with a message naming the problem: a missing
+    flag, an unreadable or non-object map, ids that are not demos of the dataset, demos missing
+    from the map, a ``harmful`` name the map does not contain, or tasks the simulator cannot
+    run."""
     from collections import Counter
 
     from athena_ros.episodes import load_episodes
@@ -194,12 +207,14 @@ def external_dataset(dataset: str | None, truth: str | None) -> dict[str, Any]:
     if missing := sorted(ids - set(mapping)):
         raise SystemExit(f"bench quality: {len(missing)} demos of {dataset} are missing from "
                          f"{truth}: {missing[:5]}")
-    if names := sorted(set(mapping.values()) - set(DEFECT_ORDER)):
-        raise SystemExit(f"bench quality: unknown defect names {names} in {truth}; known: "
-                         f"{', '.join(DEFECT_ORDER)}")
-    if not any(v in HARMFUL for v in mapping.values()):
-        raise SystemExit(f"bench quality: {truth} marks no demo harmful ({', '.join(HARMFUL)}): "
-                         "there is nothing for curation to find")
+    names = sorted(set(mapping.values()))
+    if absent := [h for h in harmful if h not in names]:
+        raise SystemExit(f"bench quality: --harmful {' '.join(absent)}: not a defect name of "
+                         f"{truth} (it has {', '.join(names)}); name the harmful ones with "
+                         "--harmful NAME...")
+    if set(names) <= set(harmful):
+        raise SystemExit(f"bench quality: {truth} marks every demo harmful "
+                         f"({', '.join(harmful)}): there is nothing to compare them with")
     counts = Counter(d.task for d in demos)
     if off := sorted(set(counts) - set(TASKS)):
         raise SystemExit(f"bench quality: tasks {off} of {dataset} are not simulator tasks "
@@ -212,7 +227,9 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
                         "%(message)s", datefmt="%H:%M:%S")
     s = settings(args)
-    if args.out == "build/bench/quality.json" and s["mode"] != "full":
+    if args.out == "build/bench/quality.json" and s["dataset"]:
+        args.out = "build/bench/quality_dataset.json"  # never a mode's JSON (RESULTS.md's)
+    elif args.out == "build/bench/quality.json" and s["mode"] != "full":
         args.out = f"build/bench/quality_{s['mode']}.json"
     work = Path(s["work"])
     work.mkdir(parents=True, exist_ok=True)
@@ -232,7 +249,11 @@ def run(args: argparse.Namespace) -> int:
         payload["ablations"] = json.loads(abl_path.read_text())
     payload["plots"] = plots(payload, Path(args.out).with_suffix(""))
     common.write_json(args.out, payload)
-    if args.results:
+    if s["dataset"]:  # the user's data: its own report beside --out, never RESULTS.md
+        report = Path(args.out).with_suffix(".md")
+        report.write_text(f"# {HEADING}: {s['dataset']}\n\n{markdown(payload).strip()}\n")
+        logging.getLogger(__name__).info("wrote %s (%s untouched)", report, args.results)
+    elif args.results:
         sections.update_mode_sections(
             args.results, HEADING, args.out,
             {"full": "build/bench/quality.json", "quick": "build/bench/quality_quick.json"},

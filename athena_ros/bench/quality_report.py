@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from . import ablate, common, signal
-from .quality_defs import DEFECT_ORDER, EVAL_SEED, HARMFUL, METHODS
+from .quality_defs import EVAL_SEED, METHODS, defect_order, harmful_of
 from .quality_jobs import retrained
 
 
@@ -20,6 +20,7 @@ def plots(p: dict[str, Any], stem: Path) -> list[str]:
     import matplotlib.pyplot as plt
 
     s, methods, full = p["settings"], p["methods"], p["full"]
+    harmful = harmful_of(s)
     stem.parent.mkdir(parents=True, exist_ok=True)
     paths = []
     rhos = s["rhos"]
@@ -76,14 +77,14 @@ def plots(p: dict[str, Any], stem: Path) -> list[str]:
     counts = list(p["defect_counts"].values())
     total = sum(sum(c.values()) for c in counts)
     if total:  # what a random removal's precision is expected to be
-        share = sum(c.get(d, 0) for c in counts for d in HARMFUL) / total
+        share = sum(c.get(d, 0) for c in counts for d in harmful) / total
         axes[0].axhline(share, ls="--", c="gray", label="harmful share (random)")
     for ax, what in zip(axes, ("precision", "recall"), strict=True):
         ax.set_xlabel("rho")
         ax.set_ylabel(what)
         ax.set_ylim(0, 1)
         ax.set_xticks(rhos)
-        ax.set_title(f"{what} of removing harmful demos ({', '.join(HARMFUL)})")
+        ax.set_title(f"{what} of removing harmful demos ({', '.join(harmful)})")
     axes[0].legend(fontsize=7)
     axes[1].legend(fontsize=8)
     fig.tight_layout()
@@ -119,6 +120,8 @@ def _diff(d: dict[str, Any] | None) -> str:
 
 def markdown(p: dict[str, Any]) -> str:
     s, methods, full = p["settings"], p["methods"], p["full"]
+    harmful = harmful_of(s)
+    defects = defect_order(d for c in p["defect_counts"].values() for d in c)
     rhos = [f"{r:g}" for r in s["rhos"]]
     done_seeds = full["seeds"] if full else 0
     success_rows = [["full data (rho=0)", *[_pct(full)] * len(rhos)]]
@@ -137,7 +140,7 @@ def markdown(p: dict[str, Any]) -> str:
                               f"{c['min_kept_fraction']:.2f}"])
             removal_rows.append([f"{m} @ {r}", f"{c['precision']:.2f}", f"{c['recall']:.2f}",
                                  *[_frac(c["removed_fraction_by_defect"].get(d))
-                                   for d in DEFECT_ORDER]])
+                                   for d in defects]])
     paired_rows = [[m, *[_diff(methods.get(m, {}).get(r, {}).get("minus_athena")) for r in rhos]]
                    for m in s["methods"] if m != "athena"]
     paired_rows.insert(0, ["full data", *[
@@ -171,8 +174,9 @@ def markdown(p: dict[str, Any]) -> str:
            or "-") + ".",
         "",
         "Signal study (before retraining; mean over seeds): how well each ranking puts the "
-        f"harmful demos ({', '.join(HARMFUL)}) first for removal, against the simulator's "
-        "ground truth. ROC-AUC = P(a harmful demo scores below a benign one); with length "
+        f"harmful demos ({', '.join(harmful)}) first for removal, against the "
+        f"{'given' if s.get('dataset') else 'simulator' + chr(39) + 's'} ground truth. "
+        "ROC-AUC = P(a harmful demo scores below a benign one); with length "
         "controlled: only pairs within the same task and length tercile, or after regressing "
         "length out of the scores within each task:",
         "",
@@ -203,12 +207,12 @@ def markdown(p: dict[str, Any]) -> str:
         "",
         common.markdown_table(["method @ rho", *s["tasks"], "min kept fraction"], kept_rows),
         "",
-        f"Removal of the harmful demos ({', '.join(HARMFUL)}) against the simulator's ground "
+        f"Removal of the harmful demos ({', '.join(harmful)}) against the ground "
         "truth: precision = harmful among removed, recall = removed among harmful; then the "
         "fraction of each defect's demos removed:",
         "",
         common.markdown_table(["method @ rho", "precision", "recall",
-                               *[f"removed {d}" for d in DEFECT_ORDER]], removal_rows),
+                               *[f"removed {d}" for d in defects]], removal_rows),
         "",
         "Targets:",
         "",

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from . import signal
-from .quality_defs import DEFECT_ORDER, HARMFUL, tag
+from .quality_defs import HARMFUL, defect_order, harmful_of, tag
 
 
 def wilson(successes: int, n: int) -> list[float]:
@@ -55,13 +55,14 @@ def paired_difference(a: dict[str, float], b: dict[str, float]) -> dict[str, Any
     return {"seeds": len(seeds), "mean": sum(diffs) / len(diffs), "t95": seed_interval(diffs)}
 
 
-def removal_stats(outcome: dict[str, Any], truth: dict[str, str]) -> dict[str, Any]:
+def removal_stats(outcome: dict[str, Any], truth: dict[str, str],
+                  harmful_names: tuple[str, ...] = HARMFUL) -> dict[str, Any]:
     """Precision / recall of the removed set against the harmful demos (ground truth)."""
     removed = {d["episode_id"] for d in outcome["demos"] if not d["kept"]}
-    harmful = {e for e, d in truth.items() if d in HARMFUL}
+    harmful = {e for e, d in truth.items() if d in harmful_names}
     hit = len(removed & harmful)
     by_defect = {}
-    for defect in DEFECT_ORDER:
+    for defect in defect_order(truth.values()):
         ids = {e for e, d in truth.items() if d == defect}
         if ids:
             by_defect[defect] = len(removed & ids) / len(ids)
@@ -105,7 +106,7 @@ def aggregate(work: Path, s: dict[str, Any]) -> dict[str, Any]:
                     "kept_per_task": {t: c["kept"] for t, c in outcome["tasks"].items()},
                     "total_per_task": {t: c["total"] for t, c in outcome["tasks"].items()},
                     "curation_seconds": outcome["seconds"],
-                    **removal_stats(outcome, truth),
+                    **removal_stats(outcome, truth, harmful_of(s)),
                 }
                 e = _read(seed_dir / "eval" / f"{tag(method, rho)}.json")
                 if e:
@@ -135,8 +136,8 @@ def aggregate(work: Path, s: dict[str, Any]) -> dict[str, Any]:
                 "removed_fraction_by_defect": {
                     d: _mean([r["removed_fraction_by_defect"][d] for r in rows
                               if d in r["removed_fraction_by_defect"]])
-                    for d in DEFECT_ORDER
-                    if any(d in r["removed_fraction_by_defect"] for r in rows)},
+                    for d in defect_order(k for r in rows
+                                          for k in r["removed_fraction_by_defect"])},
                 "kept_per_task": {t: _mean([r["kept_per_task"].get(t, 0) for r in rows])
                                   for t in tasks},
                 "total_per_task": {t: _mean([r["total_per_task"].get(t, 0) for r in rows])
@@ -207,8 +208,8 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
                     "figures": f"{100 * a5['mean']:.1f}% vs {100 * r5['mean']:.1f}%, paired "
                                + (f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]" if ci else "-"),
                     "met": a5["mean"] >= r5["mean"] + 0.05 and bool(ci) and ci[0] > 0})
-    others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation")
-              if success(m)]
+    others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation",
+                          "jerk", "sparc", "outlier", "self_influence") if success(m)]
     if a5 and others:
         out.append({"target": "ATHENA >= " + ", ".join(others) + " at rho=0.5 (mean over seeds)",
                     "figures": ", ".join(f"{m} {100 * success(m)['mean']:.1f}%" for m in others)

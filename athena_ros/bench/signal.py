@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .quality_defs import HARMFUL, tag
+from .quality_defs import HARMFUL, harmful_of, tag
 
 STRATA = 3  # length strata per task
 
@@ -65,10 +65,12 @@ def length_residuals(scores: Sequence[float], lengths: Sequence[float],
 
 
 def ranking_quality(scores: Sequence[float], defects: Sequence[str], lengths: Sequence[float],
-                    tasks: Sequence[str]) -> dict[str, float | None]:
-    """Raw, stratified and length-regressed AUC of one ranking."""
+                    tasks: Sequence[str], harmful: Sequence[str] = HARMFUL
+                    ) -> dict[str, float | None]:
+    """Raw, stratified and length-regressed AUC of one ranking (``harmful``: the defect names
+    counted as harmful)."""
     s = np.asarray(scores, dtype=np.float64)
-    h = np.isin(np.asarray(defects, dtype=object), HARMFUL)
+    h = np.isin(np.asarray(defects, dtype=object), list(harmful))
     st = strata(lengths, tasks)
     return {"auc": auc(s, h), "auc_strata": auc(s, h, st[:, None] == st[None, :]),
             "auc_resid": auc(length_residuals(s, lengths, tasks), h)}
@@ -79,6 +81,7 @@ def _seed_rows(seed_dir: Path, s: dict[str, Any]) -> dict[str, dict[str, Any]]:
     if not info_path.exists():
         return {}
     info = json.loads(info_path.read_text())
+    harmful = harmful_of(s)
     rows: dict[str, dict[str, Any]] = {}
     for method in s["methods"]:
         outcomes = {rho: seed_dir / "curation" / f"{tag(method, rho)}.json" for rho in s["rhos"]}
@@ -90,10 +93,10 @@ def _seed_rows(seed_dir: Path, s: dict[str, Any]) -> dict[str, dict[str, Any]]:
         row: dict[str, Any] = ranking_quality([d["score"] for d in demos],
                                               [info[i]["defect"] for i in ids],
                                               [info[i]["length"] for i in ids],
-                                              [info[i]["task"] for i in ids])
+                                              [info[i]["task"] for i in ids], harmful)
         for rho, out in outcomes.items():
             removed = [d["episode_id"] for d in out["demos"] if not d["kept"]]
-            hit = sum(info[i]["defect"] in HARMFUL for i in removed)
+            hit = sum(info[i]["defect"] in harmful for i in removed)
             row[f"precision_{rho:g}"] = hit / len(removed) if removed else None
         rows[method] = row
     return rows
@@ -116,7 +119,8 @@ def study(work: Path, s: dict[str, Any]) -> dict[str, Any]:
     shares = []
     for seed in per_seed:
         info = json.loads((work / f"seed{seed}" / "demos.json").read_text())
-        shares.append(sum(v["defect"] in HARMFUL for v in info.values()) / max(1, len(info)))
+        shares.append(sum(v["defect"] in harmful_of(s) for v in info.values())
+                      / max(1, len(info)))
     if shares:
         harmful_share = sum(shares) / len(shares)
     return {"methods": methods, "per_seed": per_seed, "harmful_share": harmful_share}
