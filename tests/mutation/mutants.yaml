@@ -141,3 +141,40 @@
   replacement: '"met": a_cell["min_kept_fraction"] > 0})'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
   description: "'Every task keeps >= 30% of its demos' met by keeping any."
+
+- id: self-influence-not-length-normalized
+  file: athena_ros/influence/self_influence.py
+  original: "values = quadratic_diagonal(hessian, store.summed(ids) / lengths[:, None])"
+  replacement: "values = quadratic_diagonal(hessian, store.summed(ids))"
+  tests: [tests/test_curation_scorers.py]
+  description: >-
+    Self-influence of the summed instead of the mean feature: long demos score high for
+    their length.
+
+- id: jerk-second-difference
+  file: athena_ros/curation/smoothness.py
+  original: "np.diff(a, n=3, axis=0)"
+  replacement: "np.diff(a, n=2, axis=0)"
+  tests: [tests/test_curation_scorers.py]
+  description: Jerk computed from the acceleration (second difference) instead.
+
+- id: outlier-sign-flipped
+  file: athena_ros/curation/outlier.py
+  original: "out[idx] = -(d / med if med > 0 else d)"
+  replacement: "out[idx] = (d / med if med > 0 else d)"
+  tests: [tests/test_curation_scorers.py]
+  description: The most outlying demos are kept first instead of removed first.
+
+- id: blind-sees-the-cube
+  file: athena_ros/sim/experts.py
+  original: "        if not self.opt.blind:"
+  replacement: "        if True:"
+  tests: [tests/test_sim_defects_harmful.py]
+  description: The blind defect plans for the real cube, so its demos succeed.
+
+- id: harmful-flag-ignored
+  file: athena_ros/bench/quality_defs.py
+  original: 'return tuple(s.get("harmful") or HARMFUL)'
+  replacement: "return tuple(HARMFUL)"
+  tests: [tests/test_bench_quality_dataset.py]
+  description: The signal study and removal tables ignore --harmful.
