@@ -65,3 +65,14 @@ def test_drop_demos_open_the_gripper_and_fail(sim):
         assert len(e) == len(clean) and e.ground_truth["released_during"] == "lift"
         assert e.actions[-1, 6] == pytest.approx(1.0)  # the left gripper ends open
     assert clean.actions[-1, 6] == pytest.approx(0.0)
+
+
+def test_the_offline_scorer_study_sees_jitter_and_drop_but_not_blind():
+    from athena_ros.bench.offline_scorers import study
+
+    row = study(1, MIX, ["lift_right"], 20, ("jitter", "blind", "drop"))
+    assert row["expert_success"]["clean"] == 1.0 and row["expert_success"]["drop"] == 0.0
+    assert row["jerk/jitter"]["auc"] == 1.0  # the noisy labels are the jerkiest
+    assert row["outlier/drop"]["auc"] == 1.0  # a gripper that opens when it should hold
+    assert row["outlier/blind"]["auc"] <= 0.6 and row["jerk/blind"]["auc"] <= 0.6
+    assert 0.0 <= row["sparc/jitter+blind+drop"]["auc"] <= 1.0
