@@ -11,12 +11,20 @@ With rollouts of one class only there is nothing to learn and every demo gets th
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import nn
+
+if TYPE_CHECKING:
+    from athena_ros.episodes import Episode
+    from athena_ros.influence.config import CurationConfig
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -134,3 +142,29 @@ def demo_score(
                                  .astype(np.float32))
             scores.append(float(torch.sigmoid(model(x)[:, 0]).mean()))
     return DemoScoreResult(np.array(scores), best, [float(v) for v in cv])
+
+
+def episode_scores(demos: list[Episode], rollouts: list[Episode], c: CurationConfig
+                   ) -> np.ndarray:
+    """Demo-SCORE of ``demos`` over states ``[observation, task one-hot]`` of the labeled
+    ``rollouts``, with the settings of ``c``."""
+    tasks = sorted({e.task for e in demos + rollouts})
+
+    def states(e: Episode) -> np.ndarray:
+        obs = e.observations()
+        onehot = np.zeros((len(obs), len(tasks)))
+        onehot[:, tasks.index(e.task)] = 1.0
+        return np.concatenate([obs, onehot], axis=1)
+
+    settings = DemoScoreSettings(hidden=c.demo_score_hidden, epochs=c.demo_score_epochs,
+                                 folds=c.demo_score_folds, lr=c.demo_score_lr,
+                                 weight_decay=c.demo_score_weight_decay, seed=c.seed)
+    result = demo_score([states(e) for e in rollouts], [bool(e.success) for e in rollouts],
+                        [states(d) for d in demos], settings)
+    if result.epochs == 0:
+        log.warning("demo_score: the rollouts are all %s; every demo scores the same",
+                    "successes" if rollouts[0].success else "failures")
+    else:
+        log.info("demo_score: classifier trained for %d epochs (chosen by %d-fold CV)",
+                 result.epochs, c.demo_score_folds)
+    return result.scores

@@ -7,8 +7,10 @@ Demos and labeled rollouts are read from ``<bags>``; ``athena`` (MII, Prop. 4.1)
 variant); ``cupid`` is CUPID-style per-task influence (own task's rollouts only, no rank
 normalization, R = +-1, the rollouts' loss on their executed chunks as test quantity);
 ``demo_score`` is Demo-SCORE's rollout-state classifier (``curation.demo_score``); ``random``,
-``oracle``, ``tss`` and ``distillation`` are the App. B.3 baselines on the demos' actions. The
-top ``(1 - ratio)`` demos are kept.
+``oracle``, ``tss`` and ``distillation`` are the App. B.3 baselines on the demos' actions;
+``jerk`` and ``sparc`` (``curation.smoothness``) and ``outlier`` (``curation.outlier``) are the
+offline scorers of the actions, ``self_influence`` (``curation.self_influence``) needs a
+checkpoint but no rollouts. The top ``(1 - ratio)`` demos are kept.
 
 One bad episode never aborts a job: an episode that cannot be read or scored is listed in
 ``skipped`` with its path and the reason (``curation.usable``), and the job fails only when too
@@ -44,7 +46,11 @@ log = logging.getLogger(__name__)
 
 INFLUENCE_METHODS = {"athena": "mii", "global": "global", "cupid": "local"}
 ROLLOUT_METHODS = (*INFLUENCE_METHODS, "demo_score")  # need a checkpoint's labeled rollouts
-METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation")
+SELF_INFLUENCE = "self_influence"  # needs a checkpoint, no rollouts
+CHECKPOINT_METHODS = (*INFLUENCE_METHODS, SELF_INFLUENCE)
+OFFLINE_SCORERS = ("jerk", "sparc", "outlier")  # curation.smoothness, curation.outlier
+METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation",
+           *OFFLINE_SCORERS, SELF_INFLUENCE)
 
 
 @dataclass
@@ -157,7 +163,7 @@ def curate(
     cache = feature_cache(cfg, Path(report) if report else report_dir(bags), cache_dir)
     cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, root=str(cache)))
     spec = None
-    if method in INFLUENCE_METHODS and checkpoint is not None and not adapter:
+    if method in CHECKPOINT_METHODS and checkpoint is not None and not adapter:
         spec = checkpoint_spec(Path(checkpoint), mapping)  # ours; a plug-in reads its own
     try:
         episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task, spec=spec)
@@ -175,6 +181,14 @@ def curate(
         scores, demos, labeled, featurized = _rollout_scores(
             bags, episodes, demos, method, checkpoint, cfg, adapter, skipped, min_rollouts,
             reducer, details)
+    elif method == SELF_INFLUENCE:
+        if checkpoint is None:
+            raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
+        from athena_ros.curation.self_influence import self_influence_scores
+
+        ckpt_id, labeled = checkpoint_id(Path(checkpoint)), []
+        scores, demos, featurized = self_influence_scores(Path(checkpoint), demos, cfg, adapter,
+                                                          skipped)
     else:
         ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
         labeled, featurized = [], 0
@@ -260,7 +274,9 @@ def _rollout_scores(
         raise CurationError(f"{bags}: no usable demos left: {'; '.join(skipped[-3:])}")
     enough_rollouts(bags, labeled, rollouts, min_rollouts, skipped)
     if method == "demo_score":
-        return _demo_score(demos, labeled, cfg), demos, labeled, 0
+        from athena_ros.curation.demo_score import episode_scores
+
+        return episode_scores(demos, labeled, cfg.curation), demos, labeled, 0
     return _influence_scores(model, Path(checkpoint), demos, labeled, method, cfg, skipped,
                              min_rollouts, reducer, details)
 
@@ -342,34 +358,6 @@ def _adapter(
     return FlowMatchingAdapter(policy), demos, rollouts
 
 
-def _demo_score(demos: list[Episode], rollouts: list[Episode], cfg: InfluenceConfig
-                ) -> np.ndarray:
-    """Demo-SCORE over states ``[observation, task one-hot]`` of the labeled rollouts."""
-    from athena_ros.curation.demo_score import DemoScoreSettings, demo_score
-
-    tasks = sorted({e.task for e in demos + rollouts})
-
-    def states(e: Episode) -> np.ndarray:
-        obs = e.observations()
-        onehot = np.zeros((len(obs), len(tasks)))
-        onehot[:, tasks.index(e.task)] = 1.0
-        return np.concatenate([obs, onehot], axis=1)
-
-    c = cfg.curation
-    settings = DemoScoreSettings(hidden=c.demo_score_hidden, epochs=c.demo_score_epochs,
-                                 folds=c.demo_score_folds, lr=c.demo_score_lr,
-                                 weight_decay=c.demo_score_weight_decay, seed=c.seed)
-    result = demo_score([states(e) for e in rollouts], [bool(e.success) for e in rollouts],
-                        [states(d) for d in demos], settings)
-    if result.epochs == 0:
-        log.warning("demo_score: the rollouts are all %s; every demo scores the same",
-                    "successes" if rollouts[0].success else "failures")
-    else:
-        log.info("demo_score: classifier trained for %d epochs (chosen by %d-fold CV)",
-                 result.epochs, c.demo_score_folds)
-    return result.scores
-
-
 def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) -> np.ndarray:
     actions = [d.actions for d in demos]
     c = cfg.curation
@@ -379,4 +367,10 @@ def _baseline_scores(demos: list[Episode], method: str, cfg: InfluenceConfig) ->
         return baselines.oracle_scores(actions)
     if method == "tss":
         return baselines.tss_scores(actions, c.tss_gamma, c.tss_aggregate)
+    if method in OFFLINE_SCORERS:
+        from athena_ros.curation import outlier, smoothness
+
+        score = {"jerk": smoothness.jerk_scores, "sparc": smoothness.sparc_scores,
+                 "outlier": outlier.outlier_scores}[method]
+        return score(actions, [d.task for d in demos])
     return baselines.distillation_scores(actions, [d.task for d in demos], c.resample_length)
