@@ -61,6 +61,7 @@ def result_digest(result_json: Path) -> str:
     data = json.loads(result_json.read_text(encoding="utf8"))
     for key in VOLATILE:
         data.pop(key, None)
+    data.get("config", {}).get("store", {}).pop("root", None)  # where this run's cache is
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()
 
 
