@@ -147,12 +147,13 @@ class RidgeAdapter:
 def test_self_influence_equals_the_dense_computation(tmp_path, hessian):
     rng = np.random.default_rng(0)
     d = 4
+    torch.manual_seed(0)  # the known answer below must not depend on the tests run before
     model = torch.nn.Linear(d, 2).double()
     demos = {}
     for i in range(6):
         n = 5 + i
         x = rng.standard_normal((n, d))
-        y = rng.standard_normal(n) * (4.0 if i == 3 else 0.3)  # demo 3: labels it cannot fit
+        y = rng.standard_normal(n) * (10.0 if i == 3 else 0.3)  # demo 3: labels it cannot fit
         demos[f"demo-{i}"] = [Point(f"demo-{i}:{t}", torch.from_numpy(x[t]), torch.tensor(y[t]))
                               for t in range(n)]
     proj = ProjectionConfig(k_in=2, k_out=2, seed=1)  # one Linear layer: P = 4
