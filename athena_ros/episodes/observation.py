@@ -8,7 +8,8 @@ Images are synchronized to the control samples by the nearest stamp at or before
 (never a frame from the future: the frame a live policy would have had), at most
 ``tolerance_ms`` old; samples before a camera's first frame or more than the tolerance after
 its last are dropped, and samples whose frame is older than the tolerance are counted per
-episode.
+episode. A live sample (:class:`FrameBuffer`) is matched by the same rule and waits while a
+camera has no fresh frame.
 
 The spec travels with a policy checkpoint; a dataset read with another spec is refused.
 No rclpy, no torch.
@@ -16,6 +17,7 @@ No rclpy, no torch.
 
 from __future__ import annotations
 
+import bisect
 import io
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -212,6 +214,61 @@ def latest(stamps: np.ndarray, clock: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return idx, clock - stamps[idx]
 
 
+def newest_frames(stamps: Mapping[str, np.ndarray], clock: np.ndarray,
+                  tolerance_ns: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per camera, the index of its newest frame at or before each ``clock`` time and whether
+    that frame is fresh: it exists and is at most ``tolerance_ns`` older than the sample.
+
+    The one matching rule of recorded (:func:`sync_cameras`) and live (:class:`FrameBuffer`)
+    observations, so a policy sees in the loop the frames it was trained on. ``stamps`` per
+    camera increase.
+    """
+    matched = {}
+    for name, s in stamps.items():
+        idx, age = latest(s, clock)
+        matched[name] = idx, (age >= 0) & (age <= tolerance_ns)
+    return matched
+
+
+class FrameBuffer:
+    """The last ``depth`` frames of each camera as they arrive, for a live sample.
+
+    Frames are kept in stamp order (a frame that arrives late is slotted in; one with a stamp
+    already held replaces it), and :meth:`at` matches a sample stamp with
+    :func:`newest_frames`, the rule :func:`sync_cameras` applies to a recording.
+    """
+
+    def __init__(self, depth: int = 8) -> None:
+        if depth < 1:
+            raise ValueError("depth must be at least 1")
+        self.depth = depth
+        self._frames: dict[str, list[tuple[int, Any]]] = {}
+
+    def add(self, camera: str, stamp: int, frame: Any) -> None:
+        """Hold ``frame`` (anything: a message, pixels) of ``camera`` stamped ``stamp`` (ns)."""
+        held = self._frames.setdefault(camera, [])
+        i = bisect.bisect_left(held, stamp, key=lambda f: f[0])
+        if i < len(held) and held[i][0] == stamp:
+            held[i] = (stamp, frame)
+        else:
+            held.insert(i, (stamp, frame))
+        del held[: max(0, len(held) - self.depth)]
+
+    def at(self, cameras: Sequence[str], stamp: int, tolerance_ns: int) -> list[Any] | None:
+        """The frames of ``cameras`` (in that order) a sample at ``stamp`` sees, or None while
+        some camera has no frame at or before it within ``tolerance_ns``."""
+        if any(not self._frames.get(c) for c in cameras):
+            return None
+        stamps = {c: np.array([f[0] for f in self._frames[c]], dtype=np.int64) for c in cameras}
+        matched = newest_frames(stamps, np.array([stamp], dtype=np.int64), tolerance_ns)
+        if not all(fresh[0] for _, fresh in matched.values()):
+            return None
+        return [self._frames[c][int(matched[c][0][0])][1] for c in cameras]
+
+    def clear(self) -> None:
+        self._frames.clear()
+
+
 def sync_cameras(clock: np.ndarray, frames: Mapping[str, tuple[np.ndarray, np.ndarray]],
                  tolerance_ns: int, where: str) -> CameraSync:
     """Align each camera's ``(stamps, images)`` to ``clock``: the nearest frame at or before
@@ -230,12 +287,10 @@ def sync_cameras(clock: np.ndarray, frames: Mapping[str, tuple[np.ndarray, np.nd
     start, stop = int(np.searchsorted(clock, lo)), int(np.searchsorted(clock, hi, "right"))
     if start >= stop:
         raise EpisodeError(f"{where}: the cameras and the samples do not overlap in time")
-    window = clock[start:stop]
-    images, gaps = {}, {}
-    for name, (stamps, pixels) in frames.items():
-        idx, age = latest(stamps, window)
-        images[name] = pixels[idx]
-        gaps[name] = int((age > tolerance_ns).sum())
+    matched = newest_frames({name: stamps for name, (stamps, _) in frames.items()},
+                            clock[start:stop], tolerance_ns)
+    images = {name: frames[name][1][idx] for name, (idx, _) in matched.items()}
+    gaps = {name: int((~fresh).sum()) for name, (_, fresh) in matched.items()}
     return CameraSync(start, stop, images, gaps)
 
 

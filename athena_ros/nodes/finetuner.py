@@ -11,7 +11,6 @@ the ``mapping`` parameter (``task`` for bags that name none); the policy observe
 
 from __future__ import annotations
 
-import json
 import shutil
 import threading
 import time
@@ -115,6 +114,7 @@ class Finetuner(Node):
                 msg, self._pending = self._pending, None
 
     def _train(self, msg: CurationResult) -> None:
+        from athena_ros.policy.checkpoint import read_config, read_policy_config
         from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
         from athena_ros.policy.train import train_policy
 
@@ -131,9 +131,8 @@ class Finetuner(Node):
             steps = self.steps
             if self.init == "warm_start":
                 shutil.copytree(self.base_checkpoint, out)
-                base = json.loads((out / "config.json").read_text())
-                steps += int(base["step"])
-                policy_cfg = PolicyConfig.from_dict(base["policy"])
+                steps += int(read_config(out)["step"])
+                policy_cfg = read_policy_config(out)
             else:
                 policy_cfg = PolicyConfig(**PRESETS[self.preset], observation=self._spec())
             episodes, bad = load_episodes(self.bag_root / msg.dataset, kept, kind=F.KIND_DEMO,
@@ -146,7 +145,7 @@ class Finetuner(Node):
             )
             train_policy(episodes, out, policy_cfg, train_cfg,
                          resume=self.init == "warm_start", progress=False)
-            config = json.loads((out / "config.json").read_text())
+            config = read_config(out)
         except (EpisodeError, OSError, ValueError, KeyError, RuntimeError) as exc:
             d.level, d.message = DiagnosticStatus.ERROR, f"training failed: {exc}"
             d.values = {"state": "failed", "dataset": msg.dataset}

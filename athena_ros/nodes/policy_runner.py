@@ -3,27 +3,29 @@
 For each task, ``rollouts_per_task`` times: open a rollout episode (``recorder/start_episode``),
 reset the simulator to a fresh seed, then in closed loop take the robot's observation from its
 topics as the checkpoint's observation spec names it (both follower joint states, the object
-pose if the spec has it, matched by stamp; each camera's latest frame at or before that stamp,
-at most the spec's tolerance older, decoded and resized as in training), act with
-receding-horizon
-chunks (:class:`athena_ros.policy.rollout.ChunkExecutor`), publish ``/action``; after the
+pose if the spec has it, matched by stamp; each camera's newest frame at or before that
+stamp, at most the spec's tolerance older, matched by the rule the bag reader synchronizes
+recordings with (:class:`athena_ros.episodes.observation.FrameBuffer`), decoded and resized as
+in training), act with receding-horizon chunks
+(:class:`athena_ros.policy.rollout.ChunkExecutor`), publish ``/action``; after the
 task's step budget close the episode and send the simulator's success check as an automatic
 label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round; a ``PolicyUpdate``
 switches the checkpoint for the next rollout.
 
 ``clock: realtime`` (with sim_robot's realtime clock, or a robot): a control loop publishes one
 action per wall-clock tick at ``control_hz`` from the current chunk while the next chunk is
-sampled on another thread from the latest state, ``lead_ticks`` before the current one runs
-out (inference off the control path). A tick without a fresh action repeats the last one and
-counts as missed; inference latency and missed/late ticks go to /diagnostics and the log.
+sampled on another thread from the latest state (:meth:`ChunkExecutor.sample`),
+``lead_ticks`` before the current one runs out (inference off the control path). A tick
+without a fresh action repeats the last one and counts as missed; inference latency and
+missed/late ticks go to /diagnostics and the log.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections import deque
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from athena_msgs.msg import PolicyUpdate, RolloutLabel
@@ -38,9 +40,11 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.observation import (
     COMPRESSED_IMAGE_TYPE,
     IMAGE_TYPE,
+    FrameBuffer,
     ObservationSpec,
     camera_name,
     decode_image,
+    image_stack,
     state_vector,
 )
 from athena_ros.episodes.topics import LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
@@ -60,15 +64,9 @@ def _arm(msg: JointState, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarra
     return np.asarray(msg.position)[order], velocity[order]
 
 
-def _inference():
-    import torch
-
-    return torch.inference_mode()
-
-
 class PolicyRunner(Node):
-    def __init__(self) -> None:
-        super().__init__("policy_runner")
+    def __init__(self, **node_options: Any) -> None:
+        super().__init__("policy_runner", **node_options)
         self.checkpoint = self.declare_parameter("checkpoint", "bags/sim_demo_policy").value
         self.tasks = list(self.declare_parameter("tasks", ["lift_right", "lift_left"]).value)
         self.rollouts_per_task = int(self.declare_parameter("rollouts_per_task", 5).value)
@@ -103,8 +101,7 @@ class PolicyRunner(Node):
         self._parts: dict[int, dict[str, object]] = {}
         self._state: tuple[int, np.ndarray, np.ndarray | None] | None = None
         self._pending: tuple[int, np.ndarray] | None = None  # state waiting for its images
-        # camera -> its last frames (stamp, type, msg), oldest first
-        self._frames: dict[str, deque[tuple[int, str, object]]] = {}
+        self._frames = FrameBuffer()  # camera -> its last (type, msg), matched by stamp
         self._cameras = {camera_name(t): t for t in camera_topics}
         self.spec: ObservationSpec | None = None  # the loaded checkpoint's
         self._new_state = threading.Condition()
@@ -138,8 +135,7 @@ class PolicyRunner(Node):
             return
         kind = COMPRESSED_IMAGE_TYPE if compressed else IMAGE_TYPE
         with self._new_state:
-            self._frames.setdefault(name, deque(maxlen=8)).append(
-                (to_ns(msg.header.stamp), kind, msg))
+            self._frames.add(name, to_ns(msg.header.stamp), (kind, msg))
             self._complete()
 
     def _complete(self) -> None:
@@ -149,19 +145,17 @@ class PolicyRunner(Node):
         if self._pending is None or spec is None:
             return
         stamp, obs = self._pending
-        tolerance = spec.tolerance_ms * 1e6
-        frames = [next((f for f in reversed(self._frames.get(c, ())) if f[0] <= stamp), None)
-                  for c in spec.cameras]
-        if any(f is None or stamp - f[0] > tolerance for f in frames):
+        frames = self._frames.at(spec.cameras, stamp, int(spec.tolerance_ms * 1e6))
+        if frames is None:
             return
         self._pending = None
         images = None
         if frames:
             try:
-                images = np.stack([
-                    decode_image(msg, kind, self._cameras[c], spec.image_size)
-                    for c, (_, kind, msg) in zip(spec.cameras, frames, strict=True)
-                ]).transpose(0, 3, 1, 2)
+                images = image_stack({
+                    c: decode_image(msg, kind, self._cameras[c], spec.image_size)[None]
+                    for c, (kind, msg) in zip(spec.cameras, frames, strict=True)
+                }, spec, "live cameras")[0]
             except EpisodeError as exc:
                 self.diagnostics.reject(f"camera image: {exc}")
                 return
@@ -280,9 +274,7 @@ class PolicyRunner(Node):
             stamp = -1
             for _ in range(steps):
                 stamp, obs, images = self._wait_state(stamp)
-                with _inference():
-                    action = executor.act(obs, images)
-                self.actions.publish(action_msg(action, stamp))
+                self.actions.publish(action_msg(executor.act(obs, images), stamp))
             self._wait_state(stamp)  # the state after the last action
         stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id))
         if not stopped.success:
@@ -307,17 +299,11 @@ class PolicyRunner(Node):
         latencies: list[float] = []
         result: list = []  # (tick the chunk starts at, chunk) once ready
 
-        import torch
-
         def infer(obs: np.ndarray, images: np.ndarray | None, tick: int) -> None:
             t = time.perf_counter()
-            s = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
-            pixels = None if images is None else torch.as_tensor(images)[None]
-            with _inference():
-                chunk = executor.policy.sample(s, executor.task, executor.generator,
-                                               images=pixels)[0].numpy()
+            chunk = executor.sample(obs, images)
             latencies.append(time.perf_counter() - t)
-            result.append((tick, chunk.astype(np.float64)))
+            result.append((tick, chunk))
 
         _, obs, images = self._wait_state(-1)
         infer(obs, images, 0)  # the first chunk before the clock starts (the robot holds its pose)

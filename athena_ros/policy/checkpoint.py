@@ -68,22 +68,26 @@ def read_config(directory: Path | str) -> dict[str, Any]:
         raise CheckpointError(f"{path}: cannot read checkpoint config: {exc}") from exc
 
 
-def read_spec(directory: Path | str) -> ObservationSpec:
-    """The observation spec the checkpoint's policy was trained with (config.json)."""
+def read_policy_config(directory: Path | str) -> PolicyConfig:
+    """The policy config (architecture and observation spec) of the checkpoint's config.json."""
     directory = Path(directory)
     try:
-        return PolicyConfig.from_dict(read_config(directory)["policy"]).observation
+        return PolicyConfig.from_dict(read_config(directory)["policy"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{directory / CONFIG}: invalid policy config: {exc}") from exc
+
+
+def read_spec(directory: Path | str) -> ObservationSpec:
+    """The observation spec the checkpoint's policy was trained with (config.json)."""
+    return read_policy_config(directory).observation
 
 
 def load_policy(directory: Path | str) -> FlowMatchingPolicy:
     """Build the policy from config.json and load weights.pt (eval mode, CPU)."""
     directory = Path(directory)
-    config = read_config(directory)
     try:
-        model = FlowMatchingPolicy(PolicyConfig.from_dict(config["policy"]))
-    except (KeyError, TypeError, ValueError) as exc:
+        model = FlowMatchingPolicy(read_policy_config(directory))
+    except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{directory / CONFIG}: invalid policy config: {exc}") from exc
     load_weights(model, directory / WEIGHTS)
     return model.eval()

@@ -53,16 +53,27 @@ class ChunkExecutor:
         """True when the next ``act`` samples a new chunk (and needs the camera images)."""
         return self._chunk is None or self._k >= self.execute
 
+    def sample(self, obs: np.ndarray, images: np.ndarray | None = None) -> np.ndarray:
+        """A new (horizon, 14) chunk for state ``obs`` (D,) and, for a policy with cameras,
+        ``images`` (n_cam, 3, H, W) uint8, its noise drawn from the executor's generator.
+
+        :meth:`act` re-plans through it; a caller that schedules chunks itself (a realtime
+        loop sampling the next chunk on another thread) calls it directly, so both draw the
+        same noise sequence. Inference mode is entered here because it is per thread.
+        """
+        s = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
+        pixels = None if images is None else torch.as_tensor(images)[None]
+        with torch.inference_mode():
+            chunk = self.policy.sample(s, self.task, self.generator, images=pixels)[0]
+        return chunk.numpy().astype(np.float64)
+
     def act(self, obs: np.ndarray, images: np.ndarray | None = None) -> np.ndarray:
         """The next action for state ``obs`` (D,) and, for a policy with cameras, ``images``
         (n_cam, 3, H, W) uint8 (read only when it :attr:`replans`)."""
         if self.replans:
-            s = torch.as_tensor(np.asarray(obs, dtype=np.float32)[None])
-            pixels = None if images is None else torch.as_tensor(images)[None]
-            self._chunk = self.policy.sample(s, self.task, self.generator,
-                                             images=pixels)[0].numpy()
+            self._chunk = self.sample(obs, images)
             self._k = 0
-        action = self._chunk[self._k].astype(np.float64)
+        action = self._chunk[self._k].copy()
         self._k += 1
         return action
 
