@@ -173,3 +173,21 @@
   replacement: "if False:"
   tests: [tests/test_curate_live.py]
   description: An episode the recorder is still finishing is read and curated.
+
+- id: live-frame-from-the-future
+  file: athena_ros/episodes/observation.py
+  original: "return [self._frames[c][int(matched[c][0][0])][1] for c in cameras]"
+  replacement: "return [self._frames[c][-1][1] for c in cameras]"
+  tests: [tests/test_live_observation.py]
+  description: >-
+    The live runner gives the policy each camera's last-arrived frame, which may be newer
+    than the state it is matched to, instead of the frame the offline reader would pick.
+
+- id: frames-never-stale
+  file: athena_ros/episodes/observation.py
+  original: "matched[name] = idx, (age >= 0) & (age <= tolerance_ns)"
+  replacement: "matched[name] = idx, age >= 0"
+  tests: [tests/test_live_observation.py]
+  description: >-
+    A frame older than the spec's tolerance counts as fresh: the live runner acts on stale
+    images and the reader counts no gaps.
