@@ -1,4 +1,4 @@
-"""Datasets of good episode bags plus one bad entry: the cases of issue 11 (bad input).
+"""Datasets of good episode bags plus one bad entry: the bad input the reader must survive.
 
 Every builder writes real MCAP bags with the project's writer (or rosbags' own, for the
 Interbotix layout) and then damages one entry the way a new user's data was found damaged.

@@ -1,4 +1,4 @@
-"""Issue 13 item 7: bring your own policy. A diffusion policy with a Conv1d U-Net, written in
+"""Bring your own policy. A diffusion policy with a Conv1d U-Net, written in
 the test suite (tests/plugins/diffusion_unet.py), is curated end to end through `--adapter`,
 an `athena_ros.adapters` entry point and the curator node's `adapter` parameter."""
 

@@ -1,4 +1,4 @@
-"""Issue 11: one bad episode is a named skip or a clear refusal, never a crash or a silently
+"""One bad episode is a named skip or a clear refusal, never a crash or a silently
 wrong result; the reader's alignment; ``--out``; what the curator publishes."""
 
 from __future__ import annotations

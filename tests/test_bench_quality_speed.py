@@ -36,7 +36,7 @@ HARMFUL = {"jitter"}  # the defects the benchmark calls harmful (quality_defs)
 
 def expected_targets(methods: dict, full: dict | None, study: dict,
                      rollouts: list[dict]) -> dict[str, bool]:
-    """Issue 12's verdicts, recomputed from the cells (target text prefix -> met)."""
+    """The benchmark's verdicts, recomputed from the cells (target text prefix -> met)."""
     def cell(m: str) -> dict | None:
         return methods.get(m, {}).get("0.5", {}).get("success")
 

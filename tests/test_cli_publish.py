@@ -1,4 +1,4 @@
-"""Issue 6: `athena-ros curate --publish` reaches a live graph; `athena-ros label` refuses a
+"""`athena-ros curate --publish` reaches a live graph; `athena-ros label` refuses a
 path-like id (its verdicts from a live labeler: tests/test_labels_verdict.py)."""
 
 from __future__ import annotations

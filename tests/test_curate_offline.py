@@ -1,4 +1,4 @@
-"""Issue 6: bag-replay curation offline gives what the curator node publishes."""
+"""Bag-replay curation offline gives what the curator node publishes."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 15: ``athena-ros curate --launcher torchrun --nproc 2`` equals the one-process run."""
+"""``athena-ros curate --launcher torchrun --nproc 2`` equals the one-process run."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The generic stream alignment of the reader (issue 11): window, nearest stamp, checks."""
+"""The generic stream alignment of the reader: window, nearest stamp, checks."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 13 item 6: ALOHA/ACT HDF5 episodes read through the episode interface; bad files
+"""ALOHA/ACT HDF5 episodes read through the episode interface; bad files
 skipped with reasons; facts and labels in a sidecar written by `athena-ros tag`."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 13 item 5: `athena-ros tag` turns bags recorded by other tools into a dataset."""
+"""`athena-ros tag` turns bags recorded by other tools into a dataset."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 11: the feature cache is keyed by each episode's content and lives with the report."""
+"""The feature cache is keyed by each episode's content and lives with the report."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 11: fuzzing curation with a deterministic generator of bad datasets.
+"""Fuzzing curation with a deterministic generator of bad datasets.
 
 Each case is a dataset of good bags plus one bad entry: the named cases of
 ``tests/bad_datasets.py`` and random mutations (fixed seeds) of one bag's metadata.yaml or MCAP

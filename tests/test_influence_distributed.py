@@ -1,4 +1,4 @@
-"""Issue 15: featurization + RTA + scores over 2 gloo ranks equal one process's.
+"""Featurization + RTA + scores over 2 gloo ranks equal one process's.
 
 Both runs are separate processes started the same way (torch.multiprocessing spawn, one torch
 thread), so only the number of ranks differs; ranks meet on tcp://127.0.0.1:<free port>.

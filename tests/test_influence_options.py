@@ -1,4 +1,4 @@
-"""The influence options of issue 12 against hand-computed values: class-balanced return
+"""The influence options against hand-computed values: class-balanced return
 weighting (``mii.returns``) and the rollout-loss test quantity (``featurize.test_quantity``)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 13 item 8, as a lab would do it: bags in the Interbotix ALOHA layout with four
+"""As a lab would do it: bags in the Interbotix ALOHA layout with four
 cameras and no simulator topics, written by a rosbags-only script -> episode facts tagged ->
 ``train --mapping interbotix_aloha --obs images`` -> labeled rollouts -> ``curate --method
 athena``: it works, is deterministic, refuses a mismatched checkpoint printing both specs, and

@@ -1,4 +1,4 @@
-"""Issue 11 (labels): containment by resolved path inside the dataset directory, and the
+"""Labels: containment by resolved path inside the dataset directory, and the
 journal of pending labels (core, no ROS)."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 11 (labels): `athena-ros label` reports the labeler's verdict; containment inside the
+"""Labels: `athena-ros label` reports the labeler's verdict; containment inside the
 dataset; labels for a stale recording wait in a journal that survives a restart and are written
 after recovery; bad node parameters give one line, not a traceback; a missing bag_root warns."""
 

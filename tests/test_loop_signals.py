@@ -1,4 +1,4 @@
-"""Issue 11 (processes): `athena-ros loop` stopped by SIGTERM or SIGHUP (`timeout`, systemd,
+"""Processes: `athena-ros loop` stopped by SIGTERM or SIGHUP (`timeout`, systemd,
 CI) stops every node it started, as SIGINT does; killed outright (SIGKILL), its nodes exit by
 themselves (Linux parent-death signal)."""
 

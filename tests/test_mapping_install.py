@@ -1,4 +1,4 @@
-"""Issue 13 item 4: topic mappings are installed with the package and found by name or path
+"""Topic mappings are installed with the package and found by name or path
 from any directory; a mapping that names an absent joint or topic skips the episode, naming it."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 5: the whole loop with every node as its own process on a localhost-only graph, and
+"""The whole loop with every node as its own process on a localhost-only graph, and
 the curator found and started the way `ros2 run athena_ros curator` does."""
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """Training and scoring nodes run below the recorder (nice, bounded torch threads), and every
-node uses the shipped shared-memory DDS profile unless told otherwise (issue 14)."""
+node uses the shipped shared-memory DDS profile unless told otherwise."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The recorder under camera load (issue 14), with the bench's load generator in its own process:
+"""The recorder under camera load, with the bench's load generator in its own process:
 every /action kept (sequence-checked), stop by time while the robot keeps publishing, SIGKILL
 under load recovers every message that reached the disk, a full disk (small tmpfs) keeps the
 node alive and the data."""

@@ -1,4 +1,4 @@
-"""Issue 5: sim_robot, recorder and labeler as separate processes on a localhost-only graph —
+"""sim_robot, recorder and labeler as separate processes on a localhost-only graph —
 demos recorded through the real topic path, labels, bad input, and a SIGKILL mid-episode."""
 
 from __future__ import annotations

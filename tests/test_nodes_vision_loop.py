@@ -1,4 +1,4 @@
-"""Issue 13 item 9: the loop round with the vision policy on a real graph: sim_robot renders
+"""The loop round with the vision policy on a real graph: sim_robot renders
 and publishes its cameras, the recorder records them, the policy trains on images,
 policy_runner acts from live camera frames, the curator featurizes the conv encoder, and the
 finetuner trains a vision policy on the retained demos."""

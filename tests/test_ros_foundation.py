@@ -1,4 +1,4 @@
-"""Issue 2: the ROS 2 workspace works — our interfaces cross a real DDS graph, the package is
+"""The ROS 2 workspace works — our interfaces cross a real DDS graph, the package is
 where `ros2 run` looks, and the repository builds as a colcon workspace."""
 
 from __future__ import annotations

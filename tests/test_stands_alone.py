@@ -1,4 +1,4 @@
-"""Issue 13 item 10: the repository stands alone; nothing cites a design file it lacks."""
+"""The repository stands alone; nothing cites a design file it lacks."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 6: bags recorded by other tools curate after a topic mapping (interbotix layout)."""
+"""Bags recorded by other tools curate after a topic mapping (interbotix layout)."""
 
 from __future__ import annotations
 

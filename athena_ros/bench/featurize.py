@@ -159,7 +159,7 @@ def _markdown(p: dict[str, Any]) -> str:
 
 
 def _verdict(summary: list[dict[str, Any]]) -> str:
-    """Targets of issue 3: >= 300x vs dense at ~20M params and P = 4096; <= 1.5x fwd+bwd."""
+    """Targets: >= 300x vs dense at ~20M params and P = 4096; <= 1.5x fwd+bwd."""
     mlp = [s for s in summary if s.get("model", "mlp") == "mlp"]
     vla = "".join(
         f"\nVLA ({s['params'] / 1e6:.0f}M params, P={s['dim']}): {s['speedup_vs_dense']:.0f}x "

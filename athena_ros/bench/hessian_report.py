@@ -79,8 +79,8 @@ def _cell(s: dict[str, Any], key: str, fmt: str) -> str:
 
 
 def _verdict(summary: list[dict[str, Any]]) -> str:
-    """Targets: issue 3, >= 10x faster with >= 95% top-50% agreement at the largest N, P where
-    dense ran; issue 15, >= 20x the dense stage and <= 2x one pass at P >= 16384."""
+    """Targets: >= 10x faster with >= 95% top-50% agreement at the largest N, P where
+    dense ran; at scale, >= 20x the dense stage and <= 2x one pass at P >= 16384."""
     lines = []
     measured = [s for s in summary if not s.get("dense_extrapolated")]
     if measured:

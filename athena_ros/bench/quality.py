@@ -45,7 +45,7 @@ __all__ = ["HEADING", "METHODS", "add_arguments", "aggregate", "markdown", "remo
            "reselect", "run", "settings"]
 
 #: The benchmark's tasks: transfer_cube is left out (7/50 even for a clean-data policy at this
-#: budget, RESULTS.md), three tasks keep MII's cross-task structure (issue 12).
+#: budget, RESULTS.md), three tasks keep MII's cross-task structure.
 _TASKS = ["lift_right", "lift_left", "place_on_target"]
 
 #: Mode -> settings; the CLI flags override the mode's values.

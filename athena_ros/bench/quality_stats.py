@@ -1,6 +1,6 @@
 """Aggregation of a ``bench quality`` work directory: success with pooled Wilson and seed
 t-intervals, paired differences to ATHENA over seeds, removal precision / recall against the
-simulator's ground truth, and the issue's targets."""
+simulator's ground truth, and the benchmark's targets met or missed."""
 
 from __future__ import annotations
 
@@ -181,7 +181,7 @@ def _mean(values: list[float]) -> float:
 
 def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[str, Any],
             rollouts: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Issue 12's targets, each with its figures and met / missed (absent: not measured)."""
+    """The benchmark's targets, each with its figures and met / missed (absent: not measured)."""
     out: list[dict[str, Any]] = []
 
     def success(method: str, rho: float = 0.5) -> dict[str, Any] | None:

@@ -1,4 +1,4 @@
-"""A VLA-sized action expert for benchmarking the influence engine at scale (issue 15).
+"""A VLA-sized action expert for benchmarking the influence engine at scale.
 
 pi0-style flow-matching transformer: the H actions of the noisy chunk are tokens, preceded by
 ``prefix`` conditioning tokens (a stand-in for a VLM's prefix features, here a Linear of the

@@ -9,7 +9,7 @@
   replacement: "{e.episode_id: -1 if e.success else 1 for e in rollouts}"
   tests: [tests/test_curation_direction.py]
   description: >-
-    Issue 16: a successful rollout gets R = -1 and a failure +1, so demos like the
+    A successful rollout gets R = -1 and a failure +1, so demos like the
     successes are removed first.
 
 - id: collate-raw-actions
@@ -18,7 +18,7 @@
   replacement: '"actions": actions,'
   tests: [tests/test_policy_adapter.py]
   description: >-
-    Issue 16: the adapter's batches carry raw absolute actions, not the normalized relative
+    The adapter's batches carry raw absolute actions, not the normalized relative
     chunks the policy is trained on.
 
 - id: collate-raw-obs
@@ -41,7 +41,7 @@
   replacement: out = actions + noise
   tests: [tests/test_sim_experts.py::test_jitter_labels_carry_the_station_offset]
   description: >-
-    Issue 16: jitter labels lose the station's calibration offset while the ground truth
+    Jitter labels lose the station's calibration offset while the ground truth
     still claims it.
 
 - id: crash-chunks-never-flushed
@@ -50,7 +50,7 @@
   replacement: pass
   tests: [tests/test_nodes_recording.py::test_sigkill_after_n_written_steps_recovers_them]
   description: >-
-    Issue 16's "crash journal that stores nothing", for the MCAP-chunk recorder: the open
+    A crash journal that stores nothing, for the MCAP-chunk recorder: the open
     chunk is never ended, so a SIGKILL leaves nothing on disk to recover.
 
 - id: recovered-not-marked-incomplete
