@@ -9,7 +9,7 @@
   replacement: "{e.episode_id: -1 if e.success else 1 for e in rollouts}"
   tests: [tests/test_curation_direction.py]
   description: >-
-    Issue 16: a successful rollout gets R = -1 and a failure +1, so demos like the
+    A successful rollout gets R = -1 and a failure +1, so demos like the
     successes are removed first.
 
 - id: collate-raw-actions
@@ -18,7 +18,7 @@
   replacement: '"actions": actions,'
   tests: [tests/test_policy_adapter.py]
   description: >-
-    Issue 16: the adapter's batches carry raw absolute actions, not the normalized relative
+    The adapter's batches carry raw absolute actions, not the normalized relative
     chunks the policy is trained on.
 
 - id: collate-raw-obs
@@ -41,7 +41,7 @@
   replacement: out = actions + noise
   tests: [tests/test_sim_experts.py::test_jitter_labels_carry_the_station_offset]
   description: >-
-    Issue 16: jitter labels lose the station's calibration offset while the ground truth
+    Jitter labels lose the station's calibration offset while the ground truth
     still claims it.
 
 - id: crash-chunks-never-flushed
@@ -50,7 +50,7 @@
   replacement: pass
   tests: [tests/test_nodes_recording.py::test_sigkill_after_n_written_steps_recovers_them]
   description: >-
-    Issue 16's "crash journal that stores nothing", for the MCAP-chunk recorder: the open
+    A crash journal that stores nothing, for the MCAP-chunk recorder: the open
     chunk is never ended, so a SIGKILL leaves nothing on disk to recover.
 
 - id: recovered-not-marked-incomplete
@@ -173,6 +173,7 @@
   replacement: "if False:"
   tests: [tests/test_curate_live.py]
   description: An episode the recorder is still finishing is read and curated.
+
 - id: lerobot-offset-unchecked
   file: athena_ros/episodes/readers/lerobot.py
   original: "if hi > end or lo < first or hi <= lo:"
@@ -197,6 +198,7 @@
   replacement: "rows.forEach(r=>r);"
   tests: [tests/test_report_html.py]
   description: Clicking a column header of the report does not reorder its rows.
+
 - id: self-influence-not-length-normalized
   file: athena_ros/influence/self_influence.py
   original: "values = quadratic_diagonal(hessian, store.summed(ids) / lengths[:, None])"
@@ -233,3 +235,21 @@
   replacement: "return tuple(HARMFUL)"
   tests: [tests/test_bench_quality_dataset.py]
   description: The signal study and removal tables ignore --harmful.
+
+- id: live-frame-from-the-future
+  file: athena_ros/episodes/observation.py
+  original: "return [self._frames[c][int(matched[c][0][0])][1] for c in cameras]"
+  replacement: "return [self._frames[c][-1][1] for c in cameras]"
+  tests: [tests/test_live_observation.py]
+  description: >-
+    The live runner gives the policy each camera's last-arrived frame, which may be newer
+    than the state it is matched to, instead of the frame the offline reader would pick.
+
+- id: frames-never-stale
+  file: athena_ros/episodes/observation.py
+  original: "matched[name] = idx, (age >= 0) & (age <= tolerance_ns)"
+  replacement: "matched[name] = idx, age >= 0"
+  tests: [tests/test_live_observation.py]
+  description: >-
+    A frame older than the spec's tolerance counts as fresh: the live runner acts on stale
+    images and the reader counts no gaps.
