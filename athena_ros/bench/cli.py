@@ -11,6 +11,10 @@ import argparse
 import importlib
 
 BENCHES: dict[str, tuple[str, str]] = {
+    "decompose": (
+        "athena_ros.bench.decompose",
+        "Where the influence scores' noise comes from: draws, rollouts, seeds, checkpoints.",
+    ),
     "featurize": (
         "athena_ros.bench.featurize",
         "Eq. 5 Kronecker featurization vs dense per-sample gradients x projection.",

@@ -87,6 +87,9 @@ class TrainConfig:
     ema: float = 0.0
     seed: int = 0
     checkpoint_every: int = 1000  # also written at the end
+    # K > 1: the last K checkpoints (each checkpoint_every steps) are also kept under
+    # <out>/history/step_NNNNNN, the members of a checkpoint ensemble (policy.history)
+    keep_checkpoints: int = 1
     threads: int = 1  # torch intra-op threads (1: the machine's other work keeps a core)
 
     def to_dict(self) -> dict[str, Any]:

@@ -24,6 +24,7 @@ from athena_ros.policy.checkpoint import load_train_state, load_weights, save_ch
 from athena_ros.policy.config import PolicyConfig, TrainConfig
 from athena_ros.policy.data import TrainingSet
 from athena_ros.policy.flow import flow_matching_loss
+from athena_ros.policy.history import keep_history
 from athena_ros.policy.model import FlowMatchingPolicy
 
 log = logging.getLogger(__name__)
@@ -156,6 +157,8 @@ def train_policy(
             },
             train_state,
         )
+        if train_cfg.keep_checkpoints > 1:
+            keep_history(out, step, train_cfg.keep_checkpoints)
 
     model.train()
     t0, c0 = time.monotonic(), time.process_time()
