@@ -48,5 +48,9 @@ curation:
   demo_score_folds: 3
   demo_score_lr: 0.003
   demo_score_weight_decay: 0.001
+ensemble:
+  checkpoints: 1     # K: average the within-task standardized scores of the checkpoint and the
+                     # K - 1 before it kept by `train --keep-checkpoints K` (TracIn / TRAK
+                     # style); 1 = the checkpoint alone (the paper)
 runtime:
   device: cpu        # cpu | cuda | cuda:N (featurizer, RTA products, S[j, i])

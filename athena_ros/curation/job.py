@@ -290,21 +290,24 @@ def _influence_scores(
         cfg = dataclasses.replace(
             cfg, featurize=dataclasses.replace(cfg.featurize, test_quantity="rollout_loss"),
             mii=dataclasses.replace(cfg.mii, returns="paper"))
-    try:
-        result = compute_influence(
-            adapter,
-            {e.episode_id: e for e in demos},
-            {e.episode_id: e for e in rollouts},
-            {e.episode_id: e.task for e in demos},
-            {e.episode_id: e.task for e in rollouts},
-            {e.episode_id: 1 if e.success else -1 for e in rollouts},
-            cfg,
-            checkpoint=checkpoint_id(checkpoint),
-            reducer=reducer,
-            min_rollouts=min_rollouts,
-        )
-    except ValueError as exc:  # nothing usable left after per-episode failures
-        raise CurationError(f"{checkpoint}: {exc}") from None
+    def run(model: Any, ckpt: Path, demos: list[Episode], rollouts: list[Episode]) -> Any:
+        try:
+            return compute_influence(
+                model,
+                {e.episode_id: e for e in demos},
+                {e.episode_id: e for e in rollouts},
+                {e.episode_id: e.task for e in demos},
+                {e.episode_id: e.task for e in rollouts},
+                {e.episode_id: 1 if e.success else -1 for e in rollouts},
+                cfg,
+                checkpoint=checkpoint_id(ckpt),
+                reducer=reducer,
+                min_rollouts=min_rollouts,
+            )
+        except ValueError as exc:  # nothing usable left after per-episode failures
+            raise CurationError(f"{ckpt}: {exc}") from None
+
+    result = run(adapter, checkpoint, demos, rollouts)
     paths = {e.episode_id: e.path for e in demos + rollouts}
     for eid, reason in result.skipped.items():
         skipped.append(f"{paths[eid]}: {reason}")
@@ -314,7 +317,33 @@ def _influence_scores(
     demos = [d for d in demos if d.episode_id in order]
     rollouts = [r for r in rollouts if r.episode_id in used]
     scores = np.array([result.scores.score[order[d.episode_id]] for d in demos])
-    return scores, demos, rollouts, result.featurized
+    featurized = result.featurized
+    if cfg.ensemble.checkpoints > 1 and method != "cupid":
+        scores, more = _ensemble(scores, checkpoint, demos, rollouts, cfg, run)
+        featurized += more
+    return scores, demos, rollouts, featurized
+
+
+def _ensemble(scores: np.ndarray, checkpoint: Path, demos: list[Episode],
+              rollouts: list[Episode], cfg: InfluenceConfig, run: Any) -> tuple[np.ndarray, int]:
+    """The checkpoint ensemble of ``scores`` (``curation.ensemble``) and the episodes its
+    members featurized."""
+    from athena_ros.curation.ensemble import ensemble_members, member_scores
+    from athena_ros.influence.ensemble import ensemble_scores
+
+    own = checkpoint_id(checkpoint)
+    members, featurized = [scores], 0
+    for member in ensemble_members(checkpoint, cfg.ensemble.checkpoints,
+                                   lambda p: checkpoint_id(p) == own):
+        def score(model: Any, ckpt: Path) -> tuple[np.ndarray, list[str], int]:
+            r = run(model, ckpt, demos, rollouts)
+            return r.scores.score, r.demo_ids, r.featurized
+
+        values, more = member_scores(member, demos, rollouts, cfg, score)
+        members.append(values)
+        featurized += more
+    log.info("checkpoint ensemble of %d members", len(members))
+    return ensemble_scores(members, [d.task for d in demos]), featurized
 
 
 def _adapter(

@@ -184,6 +184,25 @@ class CurationConfig:
 
 
 @dataclass
+class EnsembleConfig:
+    """Checkpoint ensembles (TracIn / TRAK style, ``influence.ensemble``)."""
+
+    checkpoints: int = field(
+        default=1,
+        metadata=_help(
+            "K: score the demos with the checkpoint and the K - 1 before it that training kept "
+            "(<checkpoint>/history, `train --keep-checkpoints K`), standardize each member's "
+            "scores within each task and average them; 1 = the checkpoint alone (the paper). "
+            "ATHENA and Global only (CUPID-style keeps its own form)."
+        ),
+    )
+
+    def __post_init__(self) -> None:
+        if self.checkpoints < 1:
+            raise ValueError(f"ensemble.checkpoints must be >= 1, got {self.checkpoints}")
+
+
+@dataclass
 class RuntimeConfig:
     """Where the stages run (the feature store stays on disk whatever the device)."""
 
@@ -213,6 +232,9 @@ class InfluenceConfig:
     mii: MIIConfig = field(default_factory=MIIConfig, metadata=_help("Scoring (Sec. 4.2)."))
     curation: CurationConfig = field(
         default_factory=CurationConfig, metadata=_help("Selection and baselines.")
+    )
+    ensemble: EnsembleConfig = field(
+        default_factory=EnsembleConfig, metadata=_help("Checkpoint ensembles.")
     )
     runtime: RuntimeConfig = field(
         default_factory=RuntimeConfig, metadata=_help("Device of the computation.")

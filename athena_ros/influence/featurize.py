@@ -190,12 +190,18 @@ class KroneckerFeaturizer:
         objective: str,
         num_draws: int,
         seed: int,
+        noise: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """(B, P) features of ``samples`` for ``objective``, noise drawn by ``draw_noise``."""
+        """(B, P) features of ``samples`` for ``objective``, noise drawn by ``draw_noise``.
+
+        All M draws of the batch go through the model in one pass (B * M rows, each sample's
+        draws contiguous). ``noise``: explicit ``(tau (B, M), eps (B, M, ...))`` instead; the
+        feature is the gradient of the mean over the draws, so it is the mean of the features
+        of any split of the draws into equal parts."""
         fn = objective_fn(adapter, objective)
         w = self.layers[0].module.weight
         batch = {k: v.to(w.device) for k, v in adapter.collate(samples).items()}
-        tau, eps = draw_noise(
+        tau, eps = noise if noise is not None else draw_noise(
             [s.sample_id for s in samples], num_draws, tuple(adapter.noise_shape), seed,
             dtype=w.dtype, device=w.device,
         )

@@ -48,6 +48,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--execute", type=int, default=None, help="actions executed per chunk")
     parser.add_argument("--hidden", type=int, default=None, help="override the preset's width")
     parser.add_argument("--blocks", type=int, default=None, help="override the preset's depth")
+    parser.add_argument("--keep-checkpoints", type=int, default=None,
+                        help="K: also keep the last K checkpoints (one each --checkpoint-every "
+                             "steps) under OUT/history, for ensembles (influence.yaml "
+                             "ensemble.checkpoints)")
+    parser.add_argument("--checkpoint-every", type=int, default=None,
+                        help="steps between checkpoints (default 1000)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--resume", action="store_true", help="continue the checkpoint in --out")
@@ -132,6 +138,8 @@ def run(args: argparse.Namespace) -> int:
             ("lr", args.lr),
             ("state_noise", args.state_noise),
             ("ema", args.ema),
+            ("keep_checkpoints", args.keep_checkpoints),
+            ("checkpoint_every", args.checkpoint_every),
         )
         if v is not None
     }
