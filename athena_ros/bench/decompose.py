@@ -118,7 +118,7 @@ def _train(data: Path, out: Path, s: dict[str, Any], seed: int, keep: int) -> fl
 
 
 def prepare(seed_dir: Path, s: dict[str, Any], seed: int) -> dict[str, Any]:
-    """Dataset, the full-data policy (last K checkpoints kept), two rollout sets, other seeds."""
+    """Dataset, the full-data policy (its last K checkpoints kept) and two rollout sets."""
     from athena_ros.policy.evaluate import evaluate
 
     from .quality_defs import ROLLOUT_SEED_BASE
@@ -131,9 +131,6 @@ def prepare(seed_dir: Path, s: dict[str, Any], seed: int) -> dict[str, Any]:
     _dataset({**s, "seed": seed, "dataset": None}, data)
     times = {"record": time.monotonic() - t0}
     times["train_full"] = _train(data, seed_dir / "ckpt" / "full", s, seed, s["checkpoints"])
-    for k in range(1, s["train_seeds"]):
-        times[f"train_seed{k}"] = _train(data, seed_dir / "ckpt" / f"seed{k}", s,
-                                         seed + TRAIN_SEED_OFFSET * k, 1)
     if not (seed_dir / "rollouts.json").exists():
         for old in data.glob("rollout-*"):  # an interrupted earlier attempt
             shutil.rmtree(old)
@@ -155,10 +152,10 @@ def models(seed_dir: Path, s: dict[str, Any]) -> dict[str, tuple[Path, list[int]
 
     full = seed_dir / "ckpt" / "full"
     out = {"full": (full, list(range(s["draw_sets"])))}
-    for k in range(1, s["train_seeds"]):
-        out[f"seed{k}"] = (seed_dir / "ckpt" / f"seed{k}", [0])
     for path in history(full, s["checkpoints"])[:-1]:  # the newest copy is ``full`` itself
         out[path.name] = (path, [0])
+    for k in range(1, s["train_seeds"]):
+        out[f"seed{k}"] = (seed_dir / "ckpt" / f"seed{k}", [0])
     return out
 
 
@@ -191,6 +188,10 @@ def run_seed(work: Path, s: dict[str, Any], seed: int) -> dict[str, Any]:
     times = prepare(seed_dir, s, seed)
     for name, (ckpt, sets) in models(seed_dir, s).items():
         t0 = time.monotonic()
+        if name.startswith("seed"):  # the other training seeds: the same data and budget
+            k = int(name[len("seed"):])
+            times[f"train_{name}"] = _train(seed_dir / "data", ckpt, s,
+                                            seed + TRAIN_SEED_OFFSET * k, 1)
         score_matrices(seed_dir, s, name, ckpt, sets)
         logger.info("seed %d: model %s scored in %.0f s", seed, name, time.monotonic() - t0)
     result = {"seed": seed, "prepare_seconds": times, **seed_study(seed_dir, s, seed)}
@@ -226,7 +227,13 @@ def run(args: argparse.Namespace) -> int:
                 per_seed[seed] = json.loads(path.read_text())
             continue
         per_seed[seed] = run_seed(work, s, seed)
+    costs = work / "draw_costs.json"
+    if not costs.exists() and not args.report_only and per_seed:
+        from .decompose_scores import draw_costs
+
+        common.write_json(costs, draw_costs(work / f"seed{s['seeds'][0]}", s))
     payload = {**common.header(common.command_line()), "settings": s,
+               "draw_costs": json.loads(costs.read_text()) if costs.exists() else None,
                "wall_seconds": time.monotonic() - t0, "per_seed": per_seed,
                **aggregate(per_seed)}
     common.write_json(args.out, payload)

@@ -150,3 +150,28 @@ def union_s(parts: Sequence[Featurized], s: dict[str, Any], out: Path) -> None:
     _save(out, s_matrix, lengths, demos, rollouts,
           {"union_of": [p.meta["draw_seed"] for p in parts], "draws": s["draws"] * len(parts),
            "hessian_and_scores_seconds": time.monotonic() - t0})
+
+
+def draw_costs(seed_dir: Path, s: dict[str, Any], draws: Sequence[int] = (4, 8, 16, 32),
+               episodes: int = 6) -> dict[str, Any]:
+    """CPU seconds per 1000 samples of featurizing demos with M draws in one pass (the first
+    ``episodes`` demos on the full-data policy; process CPU time, robust to a shared machine)."""
+    import torch
+
+    from athena_ros.influence.featurize import KroneckerFeaturizer
+    from athena_ros.policy.adapter import FlowMatchingAdapter
+
+    demos, _ = _episodes(str(seed_dir / "data"))
+    cfg = _config(s, seed_dir / "unused", 0)
+    adapter = FlowMatchingAdapter.from_checkpoint(str(seed_dir / "ckpt" / "full"))
+    featurizer = KroneckerFeaturizer(adapter.model, cfg.projection)
+    samples = [x for d in demos[:episodes] for x in adapter.episode_samples(d)]
+    out: dict[str, Any] = {"samples": len(samples), "batch_size": cfg.featurize.batch_size,
+                           "threads": torch.get_num_threads()}
+    for m in draws:
+        c0 = time.process_time()
+        for start in range(0, len(samples), cfg.featurize.batch_size):
+            featurizer.features(adapter, samples[start:start + cfg.featurize.batch_size],
+                                "training_loss", m, 0)
+        out[f"M={m}"] = 1000 * (time.process_time() - c0) / len(samples)
+    return out

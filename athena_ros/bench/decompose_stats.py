@@ -210,4 +210,11 @@ def markdown(payload: dict[str, Any]) -> str:
     text += "\n\n" + markdown_table(
         ["seed", "samples featurized (demos + all rollouts)", "featurize s (one model, one draw "
          "set)", "rollouts s (both sets)", "rollout success"], cost_rows)
+    costs = payload.get("draw_costs")
+    if costs:
+        ms = sorted((k for k in costs if k.startswith("M=")), key=lambda k: int(k[2:]))
+        text += "\n\n" + markdown_table(
+            ["draws per sample (one pass)", *ms],
+            [["CPU s per 1000 samples", *[f"{costs[k]:.1f}" for k in ms]],
+             ["relative to M=4", *[f"{costs[k] / costs['M=4']:.2f}x" for k in ms]]])
     return text
