@@ -211,8 +211,9 @@ def run(args: argparse.Namespace) -> int:
     work = Path(s["work"])
     work.mkdir(parents=True, exist_ok=True)
     stored = work / "decompose_settings.json"
-    # more seeds, draw sets or resamples only add outputs; the rest shapes the stored ones
-    free = ("seeds", "draw_sets", "bootstrap")
+    # more seeds, draw sets, resamples or training seeds only add outputs; the rest shapes
+    # the stored ones
+    free = ("seeds", "draw_sets", "bootstrap", "train_seeds")
     old = json.loads(stored.read_text()) if stored.exists() else {}
     if diff := {k: (old.get(k), s[k]) for k in s if old and k not in free and old.get(k) != s[k]}:
         raise SystemExit(f"{work} holds a study with other settings {diff}; choose another "

@@ -132,9 +132,10 @@ def seed_study(seed_dir: Path, s: dict[str, Any], seed: int) -> dict[str, Any]:
                 f"checkpoint ensemble K={len(ckpts)}": ensemble_scores(
                     [sc(k, a) for k in ckpts], tasks),
                 f"checkpoint ensemble K={len(ckpts)}, {2 * s['rollouts']} rollouts":
-                    ensemble_scores([sc(k, ab) for k in ckpts], tasks),
-                f"seed ensemble ({len(seeds_)} policies)": ensemble_scores(
-                    [sc(k, a) for k in seeds_], tasks)}
+                    ensemble_scores([sc(k, ab) for k in ckpts], tasks)}
+        if len(seeds_) > 1:
+            opts[f"seed ensemble ({len(seeds_)} policies)"] = ensemble_scores(
+                [sc(k, a) for k in seeds_], tasks)
         for u in dict.fromkeys([unions[0], unions[-1]] if unions else []):  # 2M and D*M
             m = s["draws"] * len(u)
             opts[f"M={m} draws"] = sc(f"full_d{u}", a)
@@ -162,17 +163,20 @@ def aggregate(per_seed: dict[int, dict[str, Any]]) -> dict[str, Any]:
     sources: dict[str, Any] = {}
     options: dict[str, Any] = {}
     for method in METHODS:
-        for name in seeds[0]["sources"][method]:
+        for name in dict.fromkeys(n for r in seeds for n in r["sources"][method]):
             rows = [r["sources"][method][name] for r in seeds if name in r["sources"][method]]
             sources.setdefault(method, {})[name] = {
                 k: float(np.mean([r[k] for r in rows if r[k] is not None]))
                 for k in ("spearman", "auc_range", "auc_std") if any(r[k] is not None
                                                                      for r in rows)}
-            sources[method][name]["members"] = rows[0]["members"]
-        for name in seeds[0]["options"][method]:
-            aucs = [r["options"][method][name]["auc_strata"] for r in seeds]
+            sources[method][name]["members"] = max(r["members"] for r in rows)
+        names = dict.fromkeys(n for r in seeds for n in r["options"][method])
+        for name in names:
+            aucs = [r["options"][method][name]["auc_strata"] for r in seeds
+                    if name in r["options"][method]]
             options.setdefault(method, {})[name] = {
-                "per_seed": aucs, "mean": float(np.mean(aucs)), "worst": float(min(aucs))}
+                "per_seed": aucs, "mean": float(np.mean(aucs)), "worst": float(min(aucs)),
+                "seeds": len(aucs)}
     return {"sources": sources, "options": options}
 
 
@@ -184,19 +188,28 @@ def markdown(payload: dict[str, Any]) -> str:
 
     per_seed = payload["per_seed"]
     seeds = sorted(per_seed, key=int)
+
+    def each(method: str, name: str, key: str) -> str:
+        vals = [per_seed[k]["sources"][method].get(name, {}).get(key) for k in seeds]
+        return " / ".join(f(v) for v in vals)
+
     rows = []
     for name, row in payload["sources"].get("athena", {}).items():
         g = payload["sources"]["global"][name]
-        rows.append([name, str(row["members"]), f(row.get("spearman")), f(g.get("spearman")),
-                     f(row.get("auc_range")), f(g.get("auc_range")),
-                     " / ".join(f(per_seed[k]["sources"]["athena"][name]["auc_mean"])
-                                for k in seeds)])
+        rows.append([name, str(row["members"]),
+                     f"{f(row.get('spearman'))} ({each('athena', name, 'spearman')})",
+                     f"{f(g.get('spearman'))} ({each('global', name, 'spearman')})",
+                     f"{f(row.get('auc_range'))} ({each('athena', name, 'auc_range')})",
+                     f"{f(g.get('auc_range'))} ({each('global', name, 'auc_range')})"])
     text = markdown_table(
-        ["noise source", "members", "Spearman ATHENA", "Spearman Global",
-         "AUC range ATHENA", "AUC range Global",
-         f"ATHENA mean AUC per seed ({' / '.join(map(str, seeds))})"], rows)
+        ["noise source", "members", "Spearman ATHENA: mean (per seed)", "Spearman Global",
+         "AUC range ATHENA: mean (per seed)", "AUC range Global"], rows)
+    text += (f"\n\nSeeds {' / '.join(map(str, seeds))}; Spearman: mean over the pairs of "
+             "members; AUC range: largest minus smallest member's harmful-demo AUC within "
+             "length strata; '-': a single member on that seed.")
     rows = []
-    for name, row in payload["options"].get("athena", {}).items():
+    options = payload["options"].get("athena", {})
+    for name, row in sorted(options.items(), key=lambda kv: not kv[0].startswith("current")):
         g = payload["options"]["global"][name]
         rows.append([name, " / ".join(map(f, row["per_seed"])), f(row["mean"]), f(row["worst"]),
                      " / ".join(map(f, g["per_seed"])), f(g["mean"]), f(g["worst"])])
