@@ -181,3 +181,24 @@ def test_an_ensemble_without_the_kept_checkpoints_is_refused(two_checkpoints) ->
         curate(bags, "athena", 0.5, checkpoint=ckpt, config=c, min_rollouts=1)
     with pytest.raises(ValueError, match="ensemble.checkpoints"):
         EnsembleConfig(checkpoints=0)
+
+
+def test_a_union_of_one_draw_set_reproduces_the_pipelines_scores(two_checkpoints,
+                                                                    tmp_path: Path) -> None:
+    """``bench decompose`` scores unions of draw sets from stored features; with one set it
+    must give the influence pipeline's own S[j, i] exactly."""
+    import yaml
+
+    from athena_ros.bench.decompose_scores import featurized_s, union_s
+
+    bags, ckpt, cfg = two_checkpoints
+    seed_dir = tmp_path / "seed"
+    seed_dir.mkdir()
+    (seed_dir / "data").symlink_to(bags)
+    influence = tmp_path / "influence.yaml"
+    influence.write_text(yaml.safe_dump(dataclasses.asdict(cfg)))
+    s = {"influence": str(influence), "draws": 2}
+    part = featurized_s(seed_dir, s, ckpt, 3, tmp_path / "features", seed_dir / "S" / "d3.npz")
+    union_s([part], s, seed_dir, seed_dir / "S" / "u3.npz")
+    pipeline, union = (np.load(seed_dir / "S" / f"{n}.npz")["s"] for n in ("d3", "u3"))
+    assert union == pytest.approx(pipeline, rel=1e-9, abs=1e-12)

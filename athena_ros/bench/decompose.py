@@ -176,7 +176,7 @@ def score_matrices(seed_dir: Path, s: dict[str, Any], name: str, ckpt: Path,
     for k in draw_sets:
         stores[k] = featurized_s(seed_dir, s, ckpt, k, root, seed_dir / "S" / f"{name}_d{k}.npz")
     for u in union_names(draw_sets):
-        union_s([stores[int(c)] for c in u], s, seed_dir / "S" / f"{name}_d{u}.npz")
+        union_s([stores[int(c)] for c in u], s, seed_dir, seed_dir / "S" / f"{name}_d{u}.npz")
     shutil.rmtree(root, ignore_errors=True)
 
 

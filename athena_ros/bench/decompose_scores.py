@@ -128,7 +128,7 @@ def featurized_s(seed_dir: Path, s: dict[str, Any], ckpt: Path, draw_seed: int, 
                       {**meta, "influence": s["influence"]})
 
 
-def union_s(parts: Sequence[Featurized], s: dict[str, Any], out: Path) -> None:
+def union_s(parts: Sequence[Featurized], s: dict[str, Any], seed_dir: Path, out: Path) -> None:
     """S of the union of the parts' draw sets, from their stored features; saved to ``out``."""
     from athena_ros.influence.config import InfluenceConfig
     from athena_ros.influence.rta import fit_hessian
@@ -145,7 +145,10 @@ def union_s(parts: Sequence[Featurized], s: dict[str, Any], out: Path) -> None:
     # the pipeline's sign: rollout_loss scores the decrease of the rollouts' own loss
     sign = 1.0 if cfg.featurize.test_quantity == "rollout_loss" else -1.0
     s_matrix = sign * episode_scores(hessian, test.summed(rollout_ids), train.summed(demo_ids))
-    demos, rollouts = _episodes(str(out.parent.parent / "data"))
+    demos, rollouts = _episodes(str(seed_dir / "data"))
+    if [d.episode_id for d in demos] != demo_ids or [r.episode_id for r in rollouts] != (
+            rollout_ids):
+        raise RuntimeError(f"{seed_dir}: the draw sets hold other episodes than the dataset")
     lengths = np.array([parts[0].train.rows(e).shape[0] for e in demo_ids], dtype=np.float64)
     _save(out, s_matrix, lengths, demos, rollouts,
           {"union_of": [p.meta["draw_seed"] for p in parts], "draws": s["draws"] * len(parts),
