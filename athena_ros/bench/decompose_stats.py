@@ -200,10 +200,11 @@ def markdown(payload: dict[str, Any]) -> str:
                      f"{f(row.get('spearman'))} ({each('athena', name, 'spearman')})",
                      f"{f(g.get('spearman'))} ({each('global', name, 'spearman')})",
                      f"{f(row.get('auc_range'))} ({each('athena', name, 'auc_range')})",
+                     f"{f(row.get('auc_std'))} ({each('athena', name, 'auc_std')})",
                      f"{f(g.get('auc_range'))} ({each('global', name, 'auc_range')})"])
     text = markdown_table(
         ["noise source", "members", "Spearman ATHENA: mean (per seed)", "Spearman Global",
-         "AUC range ATHENA: mean (per seed)", "AUC range Global"], rows)
+         "AUC range ATHENA: mean (per seed)", "AUC std ATHENA", "AUC range Global"], rows)
     text += (f"\n\nSeeds {' / '.join(map(str, seeds))}; Spearman: mean over the pairs of "
              "members; AUC range: largest minus smallest member's harmful-demo AUC within "
              "length strata; '-': a single member on that seed.")
@@ -217,12 +218,12 @@ def markdown(payload: dict[str, Any]) -> str:
         ["option", "ATHENA AUC per seed", "mean", "worst", "Global AUC per seed", "mean",
          "worst"], rows)
     cost_rows = [[str(k), f"{per_seed[k]['costs']['samples']}",
-                  f"{per_seed[k]['costs']['featurize_seconds']:.0f}",
+                  f"{per_seed[k]['costs']['featurize_cpu_seconds']:.0f}",
                   f"{per_seed[k]['costs']['rollout_seconds_all_sets']:.0f}",
                   f"{100 * per_seed[k]['costs']['rollout_success']:.0f}%"] for k in seeds]
     text += "\n\n" + markdown_table(
-        ["seed", "samples featurized (demos + all rollouts)", "featurize s (one model, one draw "
-         "set)", "rollouts s (both sets)", "rollout success"], cost_rows)
+        ["seed", "samples featurized (demos + all rollouts)", "featurize + score CPU s (one model, "
+         "one draw set)", "rollouts s (both sets)", "rollout success"], cost_rows)
     costs = payload.get("draw_costs")
     if costs:
         ms = sorted((k for k in costs if k.startswith("M=")), key=lambda k: int(k[2:]))
