@@ -223,8 +223,12 @@ def run(args: argparse.Namespace) -> int:
     per_seed = {}
     for seed in s["seeds"]:
         path = work / f"seed{seed}" / "decompose.json"
-        if args.report_only:
-            if path.exists():
+        if args.report_only:  # the statistics of whatever score matrices exist
+            from .decompose_stats import seed_study
+
+            if (work / f"seed{seed}" / "S" / "full_d0.npz").exists():
+                per_seed[seed] = {"seed": seed, **seed_study(work / f"seed{seed}", s, seed)}
+            elif path.exists():
                 per_seed[seed] = json.loads(path.read_text())
             continue
         per_seed[seed] = run_seed(work, s, seed)
