@@ -11,6 +11,10 @@ import argparse
 import importlib
 
 BENCHES: dict[str, tuple[str, str]] = {
+    "decompose": (
+        "athena_ros.bench.decompose",
+        "Where the influence scores' noise comes from: draws, rollouts, seeds, checkpoints.",
+    ),
     "faults": (
         "athena_ros.bench.faults",
         "Curation under SIGKILLs at random points and concurrent runs: reruns identical?",

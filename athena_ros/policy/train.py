@@ -25,6 +25,7 @@ from athena_ros.policy.checkpoint import load_train_state, load_weights, save_ch
 from athena_ros.policy.config import PolicyConfig, TrainConfig
 from athena_ros.policy.data import TrainingSet
 from athena_ros.policy.flow import flow_matching_loss
+from athena_ros.policy.history import keep_history
 from athena_ros.policy.model import FlowMatchingPolicy
 
 log = logging.getLogger(__name__)
@@ -214,6 +215,8 @@ def train_policy(
         done = step + 1
         if done % train_cfg.checkpoint_every == 0 or done == train_cfg.steps:
             run.save(meta, done, ema, t0, c0)
+            if train_cfg.keep_checkpoints > 1:
+                keep_history(out, done, train_cfg.keep_checkpoints)
     bar.close()
     if run.start >= train_cfg.steps:
         log.info("%s already trained for %d steps", out, run.start)
