@@ -20,6 +20,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/Curate.srv"
   "srv/ResetSim.srv"
   "srv/LabelRollout.srv"
+  "srv/CancelCuration.srv"
   DEPENDENCIES builtin_interfaces std_msgs
 )
 

@@ -15,8 +15,7 @@ from ament_index_python.packages import get_package_prefix
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from athena_ros.nodes.common import param_args
-from tests.rosgraph import spin_until
+from athena_ros.nodes.common import call_service, param_args
 
 
 def executable(name: str) -> Path:
@@ -64,14 +63,14 @@ class NodeProcess:
 
 
 def call(node: Node, executor: SingleThreadedExecutor, srv_type, name: str, request,
-         timeout: float = 60.0):
-    """Call service ``name`` and return the response (waits for the service to appear)."""
+         timeout: float = 20.0):
+    """The response of service ``name`` through the product's :func:`call_service` (waits 60 s
+    for the service to appear, then ``timeout`` s per attempt, retried with the request's id)."""
     client = node.create_client(srv_type, name)
     try:
-        assert spin_until(executor, client.service_is_ready, timeout), f"{name} never appeared"
-        future = client.call_async(request)
-        assert spin_until(executor, future.done, timeout), f"{name} did not answer"
-        return future.result()
+        return call_service(client, request, timeout_s=timeout, wait_s=60.0,
+                            spin=lambda s: executor.spin_once(timeout_sec=s),
+                            logger=node.get_logger())
     finally:
         node.destroy_client(client)
 

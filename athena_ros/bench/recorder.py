@@ -120,19 +120,12 @@ def _read_bag(path: Path) -> tuple[dict[str, list[int]], dict[str, str], int]:
 
 
 def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
+    from athena_ros.nodes.common import call_service
+
     client = node.create_client(srv_type, name)
     try:
-        deadline = time.monotonic() + timeout
-        while not client.service_is_ready():
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"service {name} never appeared")
-            executor.spin_once(timeout_sec=0.05)
-        future = client.call_async(request)
-        while not future.done():
-            if time.monotonic() > deadline + timeout:
-                raise RuntimeError(f"service {name} did not answer")
-            executor.spin_once(timeout_sec=0.01)
-        return future.result()
+        return call_service(client, request, timeout_s=timeout, wait_s=timeout,
+                            spin=lambda s: executor.spin_once(timeout_sec=s))
     finally:
         node.destroy_client(client)
 

@@ -7,13 +7,19 @@ import logging
 import os
 import signal
 import sys
+import threading
+import time
+import uuid
+from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.client import Client
 from rclpy.exceptions import ParameterException
 from rclpy.executors import (
     ExternalShutdownException,
@@ -198,6 +204,98 @@ def bound_work(node: Node) -> tuple[int, int]:
     torch.set_num_threads(threads)
     node.get_logger().info(f"{threads} torch thread(s), nice {nice}")
     return threads, nice
+
+
+class ServiceCallError(RuntimeError):
+    """A service that did not appear, or did not answer, within its deadline (named)."""
+
+
+def new_request_id() -> str:
+    """A fresh client-chosen request id: its retries are answered once (:class:`ReplyCache`)."""
+    return uuid.uuid4().hex
+
+
+def _until(condition: Callable[[], bool], seconds: float,
+           spin: Callable[[float], None] | None) -> bool:
+    """Whether ``condition`` came true within ``seconds``; ``spin(s)`` advances the caller's
+    executor for at most ``s`` (None: another thread spins the node, so just poll)."""
+    deadline = time.monotonic() + seconds
+    while not condition():
+        left = deadline - time.monotonic()
+        if left <= 0:
+            return False
+        if spin is None:
+            time.sleep(min(0.01, left))
+        else:
+            spin(min(0.05, left))
+    return True
+
+
+def call_service(client: Client, request: Any, *, timeout_s: float = 10.0, attempts: int = 3,
+                 wait_s: float | None = None, spin: Callable[[float], None] | None = None,
+                 logger: Any = None) -> Any:
+    """The response of ``client``'s service to ``request``, or :class:`ServiceCallError`.
+
+    Waits at most ``wait_s`` (default ``timeout_s``) for the service to appear, then sends the
+    request and waits ``timeout_s`` for its answer, at most ``attempts`` times. A retry is what
+    recovers a lost reply: a freshly started server may answer before its reply writer has
+    matched this client's reply reader, and Fast DDS then drops the reply. Retries are safe
+    because every request is idempotent: a request with an empty ``request_id`` field gets a
+    fresh id here (the same for all its attempts), and servers answer a repeated id with their
+    first answer (:class:`ReplyCache`); requests without the field must be idempotent as they
+    are (a stop names its episode). ``spin(seconds)`` advances the caller's executor; None when
+    another thread spins the client's node.
+    """
+    name = client.srv_name
+    if getattr(request, "request_id", None) == "":
+        request.request_id = new_request_id()
+    wait_s = timeout_s if wait_s is None else wait_s
+    if not _until(client.service_is_ready, wait_s, spin):
+        raise ServiceCallError(
+            f"service {name} did not appear within {wait_s:g} s: is its node running, on this "
+            "ROS_DOMAIN_ID?")
+    for attempt in range(1, attempts + 1):
+        future = client.call_async(request)
+        if _until(future.done, timeout_s, spin):
+            return future.result()
+        client.remove_pending_request(future)  # a late reply to it is then ignored
+        future.cancel()
+        if logger is not None and attempt < attempts:
+            logger.warning(f"service {name}: no answer within {timeout_s:g} s (attempt "
+                           f"{attempt} of {attempts}); asking again")
+    raise ServiceCallError(
+        f"service {name} did not answer: {attempts} attempt(s) of {timeout_s:g} s each "
+        f"({wait_s + attempts * timeout_s:g} s in all, with the wait for it to appear)")
+
+
+class ReplyCache:
+    """The answers to the last ``size`` requests by key (a request id, or the episode a stop
+    names), so that a retried request whose reply was lost is answered again, not run twice."""
+
+    def __init__(self, key: Callable[[Any], str], size: int = 256, logger: Any = None) -> None:
+        self._key, self._size, self._logger = key, size, logger
+        self._answers: OrderedDict[str, Any] = OrderedDict()
+        self._lock = threading.Lock()  # a retry arriving during the first call waits for it
+
+    def wrap(self, callback: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+        """``callback(request, response)`` answering repeated keys from the cache; an empty
+        key is always served afresh."""
+        def serve(request: Any, response: Any) -> Any:
+            key = self._key(request)
+            if not key:
+                return callback(request, response)
+            with self._lock:
+                if key in self._answers:
+                    if self._logger is not None:
+                        self._logger.info(f"repeated request {key}: answered as before")
+                    return self._answers[key]
+                answer = callback(request, response)
+                self._answers[key] = answer
+                while len(self._answers) > self._size:
+                    self._answers.popitem(last=False)
+                return answer
+
+        return serve
 
 
 DDS_PROFILE_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"

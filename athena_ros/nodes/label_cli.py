@@ -66,14 +66,17 @@ def run(args: argparse.Namespace) -> int:
 
 
 def call_labeler(request, service: str, timeout: float):
-    """The labeler's response to ``request``, or None if none answered within ``timeout``."""
+    """The labeler's response to ``request``, or None if none answered: the service may take
+    ``timeout`` s to appear, then two attempts of ``timeout / 2`` s each (the request id makes
+    the retry of a lost reply harmless: the labeler writes the label once)."""
     import os
-    import time
 
     import rclpy
     from athena_msgs.srv import LabelRollout
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
+
+    from athena_ros.nodes.common import ServiceCallError, call_service
 
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     context = Context()
@@ -81,14 +84,13 @@ def call_labeler(request, service: str, timeout: float):
     try:
         node = rclpy.create_node("athena_label_cli", context=context)
         client = node.create_client(LabelRollout, service)
-        deadline = time.monotonic() + timeout
-        if not client.wait_for_service(timeout_sec=timeout):
-            return None
-        future = client.call_async(request)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
-        while not future.done() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.1)
-        return future.result() if future.done() else None
+        try:
+            return call_service(client, request, timeout_s=timeout / 2, attempts=2,
+                                wait_s=timeout,
+                                spin=lambda s: executor.spin_once(timeout_sec=s))
+        except ServiceCallError:
+            return None
     finally:
         rclpy.try_shutdown(context=context)

@@ -34,7 +34,7 @@ from athena_ros.episodes.ids import InvalidNameError, episode_dir, validate_name
 from athena_ros.episodes.labels import read_metadata, set_label
 from athena_ros.episodes.pending import PendingLabel, PendingLabels, episode_state, recording_kind
 from athena_ros.episodes.recording import MARKER
-from athena_ros.nodes.common import Diagnostics, events_qos, run, to_ns, to_time
+from athena_ros.nodes.common import Diagnostics, ReplyCache, events_qos, run, to_ns, to_time
 
 WRITTEN, PENDING, REJECTED = (
     LabelRollout.Response.STATUS_WRITTEN,
@@ -67,7 +67,9 @@ class Labeler(Node):
             self.get_logger().warning(problem)
         self.recording_seen: dict[str, float] = {}  # episode id -> when a recorder reported it
         self.applied = 0
-        self.create_service(LabelRollout, "~/label", self._on_request)
+        # A retried label (its reply lost) is written once, not twice into the label history.
+        self.create_service(LabelRollout, "~/label", ReplyCache(
+            lambda r: r.request_id, logger=self.get_logger()).wrap(self._on_request))
         self.create_subscription(RolloutLabel, labels_topic, self._on_label, 50)
         self.create_subscription(EpisodeEvent, events_topic, self._on_event, events_qos())
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)

@@ -34,7 +34,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
-from athena_ros.nodes.common import CONTROL, LATCHED, events_qos, param_args
+from athena_ros.nodes.common import CONTROL, LATCHED, call_service, events_qos, param_args
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
@@ -199,19 +199,23 @@ class CurationLoop:
                 next_report = now + report_s
             if now > deadline:
                 raise TimeoutError(f"timed out waiting for {what}; logs in {self.cfg.log_dir}")
-            for name, proc in self.procs.items():
-                if proc.poll() is not None:
-                    raise RuntimeError(f"{name} exited ({proc.returncode}); see "
-                                       f"{self.cfg.log_dir / (name + '.log')}")
-            self.executor.spin_once(timeout_sec=0.05)
+            self._step(0.05)
 
-    def call(self, srv_type, name: str, request, timeout: float = 60.0):
+    def _step(self, seconds: float) -> None:
+        """Spin the client node once, failing at once if a node process has exited."""
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited ({proc.returncode}); see "
+                                   f"{self.cfg.log_dir / (name + '.log')}")
+        self.executor.spin_once(timeout_sec=seconds)
+
+    def call(self, srv_type, name: str, request, timeout: float = 20.0, wait: float = 60.0):
+        """The answer of service ``name``: :func:`call_service` (deadline ``timeout`` per
+        attempt, retried, idempotent requests) after waiting ``wait`` s for it to appear."""
         client = self.node.create_client(srv_type, name)
         try:
-            self.wait(client.service_is_ready, f"service {name}", timeout)
-            future = client.call_async(request)
-            self.wait(future.done, f"answer of {name}", timeout)
-            return future.result()
+            return call_service(client, request, timeout_s=timeout, wait_s=wait,
+                                spin=self._step, logger=self.node.get_logger())
         finally:
             self.node.destroy_client(client)
 
@@ -240,7 +244,7 @@ class CurationLoop:
             self.wait(lambda t=task, s=seed, n=reset.steps: self._teleop_done(t, s, n),
                       "teleop demo")
             stopped = self.call(StopEpisode, "/recorder/stop_episode",
-                                StopEpisode.Request(episode_id=started.episode_id))
+                                StopEpisode.Request(episode_id=started.episode_id), timeout=40.0)
             if not stopped.success:
                 raise RuntimeError(stopped.message)
             ids.append(started.episode_id)

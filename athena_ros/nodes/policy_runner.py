@@ -8,8 +8,9 @@ at most the spec's tolerance older, decoded and resized as in training), act wit
 receding-horizon
 chunks (:class:`athena_ros.policy.rollout.ChunkExecutor`), publish ``/action``; after the
 task's step budget close the episode and send the simulator's success check as an automatic
-label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round; a ``PolicyUpdate``
-switches the checkpoint for the next rollout.
+label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round (one already running,
+it says so and succeeds: a retried call is harmless); a ``PolicyUpdate`` switches the
+checkpoint for the next rollout.
 
 ``clock: realtime`` (with sim_robot's realtime clock, or a robot): a control loop publishes one
 action per wall-clock tick at ``control_hz`` from the current chunk while the next chunk is
@@ -44,7 +45,15 @@ from athena_ros.episodes.observation import (
     state_vector,
 )
 from athena_ros.episodes.topics import LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
-from athena_ros.nodes.common import CONTROL, LATCHED, Diagnostics, action_msg, run, to_ns
+from athena_ros.nodes.common import (
+    CONTROL,
+    LATCHED,
+    Diagnostics,
+    action_msg,
+    call_service,
+    run,
+    to_ns,
+)
 
 #: Camera topics of sim_robot (and of the Interbotix stack's RealSense drivers).
 CAMERA_TOPICS = [f"/{c}/camera/color/image_rect_raw"
@@ -202,10 +211,13 @@ class PolicyRunner(Node):
         self.policy = None  # loaded before the next rollout
 
     def _on_run(self, request: Trigger.Request, response: Trigger.Response):
-        response.success = self._start_round()
+        # Idempotent, so that a client may retry a call whose reply was lost: the answer is
+        # that a round is running, whether this call started it or an earlier one did.
+        started = self._start_round()
+        response.success = True
         response.message = (
-            f"running {self.rollouts_per_task} rollouts of {self.tasks}"
-            if response.success else "a round of rollouts is already running"
+            f"running {self.rollouts_per_task} rollouts of {self.tasks}" if started
+            else "a round of rollouts is already running"
         )
         return response
 
@@ -230,10 +242,11 @@ class PolicyRunner(Node):
             self.diagnostics.reject(f"rollouts stopped: {exc}")
             self.get_logger().error(f"rollouts stopped: {exc}")
 
-    def _call(self, client, request):
-        if not client.wait_for_service(timeout_sec=10.0):
-            raise RuntimeError(f"service {client.srv_name} is not available")
-        return client.call(request, timeout_sec=30.0)
+    def _call(self, client, request, timeout_s: float = 15.0):
+        """The answer of ``client``'s service (the executor spins on the main thread); a
+        :class:`ServiceCallError` naming the service if it does not come."""
+        return call_service(client, request, timeout_s=timeout_s, wait_s=10.0,
+                            logger=self.get_logger())
 
     def _wait_state(self, after: int) -> tuple[int, np.ndarray, np.ndarray | None]:
         with self._new_state:
@@ -284,7 +297,8 @@ class PolicyRunner(Node):
                     action = executor.act(obs, images)
                 self.actions.publish(action_msg(action, stamp))
             self._wait_state(stamp)  # the state after the last action
-        stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id))
+        stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id),
+                             timeout_s=40.0)
         if not stopped.success:
             raise RuntimeError(f"recorder could not save {started.episode_id}: {stopped.message}")
         success = self._call(self.success_client, Trigger.Request()).success

@@ -50,6 +50,7 @@ from athena_ros.episodes.recording import (
 )
 from athena_ros.nodes.common import (
     Diagnostics,
+    ReplyCache,
     events_qos,
     message_type,
     qos_by_name,
@@ -130,10 +131,15 @@ class Recorder(Node):
         if nice:
             set_nice(self, nice)
         services = MutuallyExclusiveCallbackGroup()
-        self.create_service(StartEpisode, "~/start_episode", self._start, callback_group=services)
-        self.create_service(StopEpisode, "~/stop_episode", self._stop, callback_group=services)
-        self.create_service(DiscardEpisode, "~/discard_episode", self._discard,
-                            callback_group=services)
+        # A retried request (its reply lost) gets the first answer: one episode per request id,
+        # one stop or discard per episode.
+        log = self.get_logger()
+        self.create_service(StartEpisode, "~/start_episode", ReplyCache(
+            lambda r: r.request_id, logger=log).wrap(self._start), callback_group=services)
+        self.create_service(StopEpisode, "~/stop_episode", ReplyCache(
+            lambda r: r.episode_id, logger=log).wrap(self._stop), callback_group=services)
+        self.create_service(DiscardEpisode, "~/discard_episode", ReplyCache(
+            lambda r: r.episode_id, logger=log).wrap(self._discard), callback_group=services)
         self._recover()
         self._update_diagnostics()
         self.create_timer(1.0, self._tick, callback_group=MutuallyExclusiveCallbackGroup())

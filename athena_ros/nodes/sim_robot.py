@@ -34,6 +34,7 @@ from std_srvs.srv import Trigger
 from athena_ros.nodes.common import (
     CONTROL,
     Diagnostics,
+    ReplyCache,
     action_from_msg,
     action_msg,
     arm_msgs,
@@ -85,7 +86,9 @@ class SimRobot(Node):
             for cam in (CAMERAS if self.publish_images else ())
         }
         self.create_subscription(JointState, action, self._on_action, CONTROL)
-        self.create_service(ResetSim, "~/reset", self._reset)
+        # A retried reset (its reply lost) must not restart a teleop replay being recorded.
+        self.create_service(ResetSim, "~/reset", ReplyCache(
+            lambda r: r.request_id, logger=self.get_logger()).wrap(self._reset))
         self.create_service(Trigger, "~/check_success", self._check_success)
         self.teleop_actions: np.ndarray | None = None
         self.teleop_executed: np.ndarray | None = None
