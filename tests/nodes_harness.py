@@ -11,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from ament_index_python.packages import get_package_prefix
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -110,3 +111,41 @@ def first_curation_result(curator: NodeProcess, timeout: float = 300.0):
     finally:
         curator.stop()
     return received[0]
+
+
+def recorded_actions(bag: Path) -> np.ndarray:
+    """Every ``/action`` message of an episode bag, in recording order (positions as sent),
+    before the reader aligns the streams."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import JointState
+
+    from athena_ros.episodes.mcap_bag import mcap_path
+
+    with open(mcap_path(bag), "rb") as f:
+        rows = [list(deserialize_message(m.data, JointState).position)
+                for _, c, m in make_reader(f).iter_messages() if c.topic == "/action"]
+    return np.asarray(rows, dtype=np.float64).reshape(-1, 14)
+
+
+def assert_every_action_recorded(bag: Path, expected: np.ndarray):
+    """What the recorder and reader promise whatever the timing across processes, checked on
+    the episode bag ``bag`` whose ``/action`` samples were ``expected``; returns the episode.
+
+    Every sample is in the bag, in order. The reader matches the streams by reception time, so
+    a sample whose joint state arrived (a few ms) after it, at the start, or before it, at the
+    end, is cut: at most one at each end, and the reader says so in a warning.
+    """
+    from athena_ros.episodes.reader import read_episode
+
+    np.testing.assert_array_equal(recorded_actions(bag), expected)
+    episode = read_episode(bag)
+    n, length = len(expected), episode.length
+    starts = [k for k in (0, 1) if k + length <= n
+              and np.array_equal(episode.actions, expected[k:k + length])]
+    assert starts and n - length - starts[0] <= 1, (
+        f"{bag.name}: the reader used {length} of the {n} recorded actions, not a window "
+        f"missing at most one at each end")
+    if length < n:
+        assert any("trimmed" in w for w in episode.warnings), episode.warnings
+    return episode

@@ -85,8 +85,9 @@ def test_realtime_rollout_is_recorded_and_reports_missed_ticks(tmp_path: Path) -
     with AnyReader([Path(saved.path)], default_typestore=TYPESTORE) as bag:
         assert sum(c.msgcount for c in bag.connections if c.topic == "/action") == STEPS
     ep = read_episode(saved.path)
-    # The reader keeps the samples where every topic has data: an action after the robot's
-    # last state published before the stop is trimmed, nothing else.
+    # The reader keeps the samples where every topic has data; the runner waits for the
+    # robot's state after its last action before it stops the episode, so at most one action
+    # at the start (before the robot's first state of the episode arrived) is trimmed.
     assert ep.kind == "rollout" and STEPS - 1 <= ep.length <= STEPS
     assert ep.custom_data[lost_key("/action")] == "0"
     runner, sim = _values(diags, "policy_runner"), _values(diags, "sim_robot")

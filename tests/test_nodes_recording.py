@@ -8,7 +8,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from tests.ros_required import require
@@ -28,7 +27,12 @@ from athena_ros.episodes.reader import list_episodes, read_episode  # noqa: E402
 from athena_ros.episodes.recording import KEY_INCOMPLETE  # noqa: E402
 from athena_ros.nodes.common import CONTROL, action_msg, events_qos  # noqa: E402
 from athena_ros.sim import run_expert  # noqa: E402
-from tests.nodes_harness import NodeProcess, call, wait_for  # noqa: E402
+from tests.nodes_harness import (  # noqa: E402
+    NodeProcess,
+    assert_every_action_recorded,
+    call,
+    wait_for,
+)
 from tests.rosgraph import ros_context  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -115,15 +119,14 @@ def test_demo_and_rollout_recorded_and_labeled(graph) -> None:
     demo_id, steps = record(node, executor, procs, state, "lift_right", "demo", seed=3)
     rollout_id, _ = record(node, executor, procs, state, "lift_right", "rollout", seed=4)
 
-    demo = read_episode(bags / DATASET / demo_id)
-    assert demo.kind == "demo" and demo.task == "lift_right"
-    assert demo.length == steps  # every teleop action crossed the graph and was recorded
     # The teleop publishes the scripted expert's actions; the follower's states are the
-    # simulator's answers to them: the bag holds exactly those arrays.
+    # simulator's answers to them: the bag holds exactly those arrays, every action of them.
     expert = run_expert("lift_right", 3, "clean")
-    np.testing.assert_array_equal(demo.actions, expert.actions)
+    assert len(expert.actions) == steps
     sent = state["published_in"][demo_id]
-    assert [list(m.position) for m in sent["/action"]] == demo.actions.tolist()
+    assert [list(m.position) for m in sent["/action"]] == expert.actions.tolist()
+    demo = assert_every_action_recorded(bags / DATASET / demo_id, expert.actions)
+    assert demo.kind == "demo" and demo.task == "lift_right"
     for topic, half in zip(PUBLISHED[1:], (slice(0, 7), slice(7, 14)), strict=True):
         published = [list(m.position) for m in sent[topic]]
         rows = demo.qpos[:, half].tolist()
@@ -230,8 +233,9 @@ def test_sigkill_after_n_written_steps_recovers_them(graph, tmp_path: Path) -> N
     recovers a bag of the interrupted episode with those N steps, actions equal to the
     expert's, marked incomplete; saved episodes stay byte for byte as they were."""
     node, executor, procs, state, bags = graph
-    saved_id, saved_steps = record(node, executor, procs, state, "lift_right", "demo", seed=5)
+    saved_id, _ = record(node, executor, procs, state, "lift_right", "demo", seed=5)
     saved_before = file_hashes(bags / DATASET / saved_id)
+    saved_length = read_episode(bags / DATASET / saved_id).length
     started = call(node, executor, StartEpisode, "/recorder/start_episode",
                    StartEpisode.Request(task="lift_right", kind="demo"))
     assert started.success, started.message
@@ -265,14 +269,13 @@ def test_sigkill_after_n_written_steps_recovers_them(graph, tmp_path: Path) -> N
     wait_for(executor, lambda: (interrupted / "metadata.yaml").exists() or lost.exists(),
              "recovery on restart", 60, list(procs.values()))
     assert not lost.exists(), "the interrupted episode was not recovered"
-    recovered = read_episode(interrupted)
+    # the N published actions, nothing after them
+    recovered = assert_every_action_recorded(interrupted, expert.actions[:n])
     assert recovered.custom_data[KEY_INCOMPLETE] == "true"
     assert recovered.kind == "demo" and recovered.task == "lift_right"
-    assert n <= recovered.length <= n  # nothing after the N published actions exists
-    np.testing.assert_array_equal(recovered.actions, expert.actions[:recovered.length])
     infos = {i.episode_id: i for i in list_episodes(bags / DATASET)}
     assert infos[saved_id].ok and infos[started.episode_id].ok
-    assert read_episode(bags / DATASET / saved_id).length == saved_steps
+    assert read_episode(bags / DATASET / saved_id).length == saved_length
     assert file_hashes(bags / DATASET / saved_id) == saved_before
 
 

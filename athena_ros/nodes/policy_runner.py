@@ -288,7 +288,9 @@ class PolicyRunner(Node):
         executor = ChunkExecutor(self.policy, task, seed=seed)
         steps = self.max_steps or TASKS[task].max_steps
         if self.clock == "realtime":
-            self._drive_realtime(executor, steps)
+            # The robot's state after the last action before the episode stops: else an
+            # action after the last state (the robot missed ticks under load) is trimmed.
+            self._wait_state(self._drive_realtime(executor, steps))
         else:
             stamp = -1
             for _ in range(steps):
@@ -315,8 +317,9 @@ class PolicyRunner(Node):
         )
 
 
-    def _drive_realtime(self, executor, steps: int) -> None:
-        """``steps`` wall-clock ticks; chunks sampled on a thread from the latest state."""
+    def _drive_realtime(self, executor, steps: int) -> int:
+        """``steps`` wall-clock ticks; chunks sampled on a thread from the latest state.
+        Returns the stamp of the last action."""
         period = 1.0 / self.control_hz
         latencies: list[float] = []
         result: list = []  # (tick the chunk starts at, chunk) once ready
@@ -339,6 +342,7 @@ class PolicyRunner(Node):
         chunk_t0, chunk = result.pop()
         last = chunk[0]
         missed = late = 0
+        stamp = time.time_ns()
         start = time.monotonic()
         for tick in range(steps):
             wait = start + tick * period - time.monotonic()
@@ -358,7 +362,8 @@ class PolicyRunner(Node):
                 last = chunk[idx]
             else:
                 missed += 1  # no fresh action this tick: the last one is repeated
-            self.actions.publish(action_msg(last, time.time_ns()))
+            stamp = time.time_ns()
+            self.actions.publish(action_msg(last, stamp))
         if worker is not None:
             worker.join()
         self.timing = {
@@ -367,6 +372,7 @@ class PolicyRunner(Node):
             "missed_ticks": missed, "late_ticks": late, "ticks": steps,
         }
         self.get_logger().info(f"realtime rollout: {self.timing}")
+        return stamp
 
 
 def main() -> None:
