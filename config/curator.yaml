@@ -20,3 +20,4 @@ curator:
     result_topic: /athena/retained_demos
     threads: 0                           # torch threads; 0: the free cores' share (1 on 2 cores)
     nice: 10                             # below the recorder and the robot (nice 0)
+    max_queued: 4                        # waiting requests; more are refused "busy: N queued"

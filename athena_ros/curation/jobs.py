@@ -140,10 +140,12 @@ def _child(conn, fn: Callable[..., Any], args: tuple, kwargs: dict, threads: int
 
 
 def _end(proc: multiprocessing.process.BaseProcess, grace_s: float = 3.0) -> None:
-    """End the worker's process group: SIGTERM, then SIGKILL after ``grace_s``."""
+    """End the worker and its process group: SIGTERM, then SIGKILL after ``grace_s`` (the
+    worker itself too: it may not have made its group yet)."""
     for sig, wait in ((signal.SIGTERM, grace_s), (signal.SIGKILL, 10.0)):
-        with contextlib.suppress(ProcessLookupError, PermissionError):
-            os.killpg(proc.pid, sig)
+        for kill in (os.killpg, os.kill):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                kill(proc.pid, sig)
         proc.join(wait)
         if proc.exitcode is not None:
             return

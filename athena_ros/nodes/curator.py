@@ -119,6 +119,7 @@ class Curator(Node):
             lambda r: r.request_id, logger=self.get_logger()).wrap(self._on_curate))
         self.create_service(CancelCuration, "~/cancel", self._on_cancel)
         self._status("idle")
+        self.create_timer(0.5, self._status)  # the queue and the worker process, as they are
         self._worker = threading.Thread(target=self._serve, name="curator-jobs", daemon=True)
         self._worker.start()
         # After the service exists (importing torch takes a while): threads, nice.
@@ -163,14 +164,14 @@ class Curator(Node):
         return response
 
     def _on_cancel(self, request: CancelCuration.Request, response: CancelCuration.Response):
-        state = self.queue.cancel(request.request_id)
+        state = self.queue.cancel(request.curation_id)
         if state is None:
             response.success = False
-            response.message = (f"no request {request.request_id!r} is queued or running"
-                                if request.request_id else "no curation is running")
+            response.message = (f"no request {request.curation_id!r} is queued or running"
+                                if request.curation_id else "no curation is running")
         else:
             response.success = True
-            response.message = f"cancelled {request.request_id or 'the running request'} " \
+            response.message = f"cancelled {request.curation_id or 'the running request'} " \
                                f"({state})"
             self.get_logger().info(response.message)
         self._status()
@@ -232,7 +233,8 @@ class Curator(Node):
             d.level, d.message = DiagnosticStatus.OK, f"cancelled {job.request_id}"
             d.values = {"state": "cancelled", "dataset": dataset, "method": method}
             self.get_logger().info(f"{d.message}: {job.what}; nothing published or written")
-            d.publish()
+            if not self.queue.closed:  # shutting down: the node's publishers may be gone
+                d.publish()
             return
         except (CurationError, ValueError, OSError, RuntimeError) as exc:
             d.level, d.message = DiagnosticStatus.ERROR, f"curation failed: {exc}"
