@@ -77,13 +77,13 @@ def record(node, executor, procs, state, task: str, kind: str, seed: int) -> tup
                    StartEpisode.Request(task=task, kind=kind))
     assert started.success, started.message
     state["status"] = None
-    # The sim's publishers and the recorder's subscriptions discovered (under load the first
-    # teleop could otherwise run before the recorder's /action subscription is matched):
-    # /action has the sim, the recorder and this client as subscribers, joint states two.
-    wait_for(executor, lambda: all(node.count_publishers(topic) > 0 for topic in PUBLISHED)
-             and node.count_subscribers("/action") >= 3
-             and all(node.count_subscribers(topic) >= 2 for topic in PUBLISHED[1:]),
-             "the sim's publishers and the recorder's subscriptions")
+    # The sim's publishers have matched the recorder's subscriptions (under load the first
+    # teleop could otherwise run before, and its messages reach nobody): the sim reports
+    # /action matched by itself, the recorder and this client, joint states by two.
+    wanted = {"/action": 3, **{topic: 2 for topic in PUBLISHED[1:]}}
+    wait_for(executor, lambda: all(
+        int(sim_values(state).get(f"subscribers {t}", 0)) >= n for t, n in wanted.items()),
+        "the sim's publishers matched by the recorder", 60, list(procs.values()))
     for messages in state["published"].values():  # from here on: what this episode publishes
         messages.clear()
     reset = call(node, executor, ResetSim, "/sim_robot/reset",
@@ -101,6 +101,15 @@ def record(node, executor, procs, state, task: str, kind: str, seed: int) -> tup
     assert stopped.success, stopped.message
     state["published_in"][started.episode_id] = {k: list(v) for k, v in state["published"].items()}
     return started.episode_id, reset.steps
+
+
+def sim_values(state) -> dict[str, str]:
+    """The latest /diagnostics values of sim_robot."""
+    for array in reversed(state["diagnostics"]):
+        for status in array.status:
+            if status.name.endswith("/sim_robot") and not status.message.startswith("rejected"):
+                return {kv.key: kv.value for kv in status.values}
+    return {}
 
 
 def file_hashes(root: Path) -> dict[str, str]:

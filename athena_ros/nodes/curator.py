@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from athena_msgs.msg import CurationResult, DemoScore, TaskCount
@@ -224,7 +225,7 @@ class Curator(Node):
         d.level, d.message = DiagnosticStatus.OK, f"curating {job.what}"
         d.values = {"state": "running", "dataset": dataset, "method": method, "ratio": ratio}
         self._status()
-        d.publish()
+        self._publish(d.publish)
         self.get_logger().info(f"{d.message} [{job.request_id}]")
         try:
             outcome = self._run(job, dataset, method, ratio)
@@ -233,18 +234,18 @@ class Curator(Node):
             d.level, d.message = DiagnosticStatus.OK, f"cancelled {job.request_id}"
             d.values = {"state": "cancelled", "dataset": dataset, "method": method}
             self.get_logger().info(f"{d.message}: {job.what}; nothing published or written")
-            if not self.queue.closed:  # shutting down: the node's publishers may be gone
-                d.publish()
+            self._publish(d.publish)
             return
         except (CurationError, ValueError, OSError, RuntimeError) as exc:
             d.level, d.message = DiagnosticStatus.ERROR, f"curation failed: {exc}"
             d.values = {"state": "failed", "dataset": dataset, "method": method}
             self.get_logger().error(d.message)
-            d.publish()
+            self._publish(d.publish)
             return
         for reason in outcome.skipped:
             self.get_logger().warning(f"skipped {reason}")
-        self.publisher.publish(result_msg(outcome, self.get_clock().now().to_msg()))
+        self._publish(lambda: self.publisher.publish(
+            result_msg(outcome, self.get_clock().now().to_msg())))
         d.level, d.message = DiagnosticStatus.OK, (
             f"kept {len(outcome.kept_ids)} of {len(outcome.demos)} demos of {dataset}"
         )
@@ -252,8 +253,20 @@ class Curator(Node):
                     "report": str(report["json"]), "seconds": f"{outcome.seconds:.1f}",
                     "request_id": job.request_id}
         self._status()
-        d.publish()
+        self._publish(d.publish)
         self.get_logger().info(f"{d.message}; report {report['json']}")
+
+    def _publish(self, publish: Callable[[], None]) -> None:
+        """Publish from the worker thread unless the node is shutting down: a signal ends the
+        ROS context before :meth:`close` has stopped the worker."""
+        if not self.context.ok():
+            return
+        try:
+            publish()
+        except Exception as exc:  # noqa: BLE001 - the context ended between check and publish
+            if self.context.ok():
+                raise
+            self.get_logger().info(f"not published, shutting down: {exc}")
 
     def close(self) -> None:
         """On shutdown: queued requests are dropped and the running one ends (its worker

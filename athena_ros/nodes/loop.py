@@ -110,6 +110,7 @@ class CurationLoop:
         self.context = Context()
         self.state: dict = {"status": None, "events": [], "results": [], "updates": []}
         self.health: dict[str, str] = {}  # node -> latest /diagnostics message
+        self.sim_values: dict[str, str] = {}  # sim_robot's latest /diagnostics values
         self.checkpoint = cfg.bag_root / f"{cfg.dataset}_policy"
         self.defects: dict[str, str] = {}  # demo id -> scripted defect (ground truth)
 
@@ -184,7 +185,10 @@ class CurationLoop:
     # ---- helpers ---------------------------------------------------------------------
     def _on_diagnostics(self, array: DiagnosticArray) -> None:
         for status in array.status:
-            self.health[status.name.removeprefix("athena_ros: /")] = status.message
+            name = status.name.removeprefix("athena_ros: /")
+            self.health[name] = status.message
+            if name == "sim_robot" and not status.message.startswith("rejected"):
+                self.sim_values = {kv.key: kv.value for kv in status.values}
 
     def wait(self, condition, what: str, timeout: float = 600.0, report_s: float = 30.0) -> None:
         """Spin until ``condition``; every ``report_s`` say what the nodes are doing."""
@@ -230,6 +234,13 @@ class CurationLoop:
 
         plan = plan_dataset(self.cfg.tasks, self.cfg.demos_per_task, load_task_mix(),
                             self.cfg.seed)
+        # The sim's publishers matched by the recorder before the first teleop (/action by the
+        # sim itself too), as sim_robot reports: else the first messages reach nobody.
+        wanted = {"/action": 2, "/follower_left/joint_states": 1,
+                  "/follower_right/joint_states": 1}
+        self.wait(lambda: all(int(self.sim_values.get(f"subscribers {t}", 0)) >= k
+                              for t, k in wanted.items()),
+                  "the recorder matching the sim's topics", 120)
         ids = []
         for k, (task, seed, defect) in enumerate(plan, 1):
             started = self.call(StartEpisode, "/recorder/start_episode",

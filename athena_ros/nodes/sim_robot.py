@@ -90,6 +90,7 @@ class SimRobot(Node):
         self.create_service(ResetSim, "~/reset", ReplyCache(
             lambda r: r.request_id, logger=self.get_logger()).wrap(self._reset))
         self.create_service(Trigger, "~/check_success", self._check_success)
+        self.create_timer(0.5, self._refresh_matched)
         self.teleop_actions: np.ndarray | None = None
         self.teleop_executed: np.ndarray | None = None
         self.teleop_next = 0
@@ -261,8 +262,18 @@ class SimRobot(Node):
         self.diagnostics.values = {
             "task": self.sim.task, "seed": self.seed, "step": self.sim.steps, "clock": self.clock,
             "ticks": self.ticks, "missed_ticks": self.missed_ticks,
-            "actions_received": self.actions_received,
+            "actions_received": self.actions_received, **self.matched(),
         }
+
+    def matched(self) -> dict[str, int]:
+        """Subscriptions each control publisher has matched (``subscribers <topic>``): a
+        client waits for the recorder's before a teleop, or its first messages go to nobody
+        (discovery between processes can take seconds on a loaded machine)."""
+        return {f"subscribers {p.topic_name}": p.get_subscription_count()
+                for p in (self.pub_left, self.pub_right, self.pub_pose, self.pub_action)}
+
+    def _refresh_matched(self) -> None:
+        self.diagnostics.values = {**self.diagnostics.values, **self.matched()}
 
 
 def main() -> None:
