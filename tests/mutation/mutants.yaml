@@ -141,3 +141,19 @@
   replacement: '"met": a_cell["min_kept_fraction"] > 0})'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
   description: "'Every task keeps >= 30% of its demos' met by keeping any."
+
+- id: curator-queue-unbounded
+  file: athena_ros/curation/jobs.py
+  original: "if len(self._waiting) >= self.max_queued and (self.running or self._waiting):"
+  replacement: "if False:"
+  tests: [tests/test_curation_jobs.py]
+  description: >-
+    The curator's queue takes every request of a flood: memory grows with it and nothing is
+    refused "busy: N queued".
+
+- id: curator-cancel-ignored
+  file: athena_ros/curation/jobs.py
+  original: "            if job.cancel.is_set():\n                _end(proc)"
+  replacement: "            if False:\n                _end(proc)"
+  tests: [tests/test_curation_jobs.py]
+  description: A cancelled job's worker process runs on to its end.
