@@ -83,6 +83,12 @@ def test_a_flood_of_requests_is_answered_bounded_and_cancellable(tmp_path: Path)
                                      LATCHED)
             wait_for(executor, lambda: "curator ready" in curator.output(), "curator ready",
                      120, [curator])
+            # One curation first: what a first job loads for good (matplotlib for the report)
+            # is not counted as growth under the flood.
+            warm = call(node, executor, Curate, "/curator/curate",
+                        Curate.Request(dataset="flood", method="random", ratio=0.25))
+            assert warm.success, warm.message
+            wait_for(executor, lambda: bool(results), "the first result", 120, [curator])
             rss_before = _rss_mb(curator.proc.pid)
             began = time.monotonic()
             got = flood(node, executor, dataset="flood", n=50, seconds=10.0, malformed_every=5)
@@ -123,6 +129,10 @@ def test_a_flood_of_requests_is_answered_bounded_and_cancellable(tmp_path: Path)
             frozen = call(node, executor, Curate, "/curator/curate",
                           Curate.Request(dataset="flood", method="random", ratio=0.25))
             assert frozen.success, frozen.message
+            # A retry of that request (same id) gets the same answer and is not queued again.
+            again = call(node, executor, Curate, "/curator/curate", Curate.Request(
+                dataset="flood", method="random", ratio=0.25, request_id=frozen.request_id))
+            assert again == frozen
             wait_for(executor, lambda: _worker_pid(diagnostics, frozen.request_id) > 0,
                      "its worker process", 30, [curator])
             worker = _worker_pid(diagnostics, frozen.request_id)
@@ -136,6 +146,11 @@ def test_a_flood_of_requests_is_answered_bounded_and_cancellable(tmp_path: Path)
             assert not Path(f"/proc/{worker}").exists(), "the worker process outlived its cancel"
             executor.spin_once(timeout_sec=0.5)
             assert len(results) == published
+            assert f"repeated request {frozen.request_id}: answered as before" in curator.output()
+            # and nothing runs after it: the retry was not queued behind it
+            settle = time.monotonic() + 2.0
+            wait_for(executor, lambda: time.monotonic() > settle, "diagnostics after the cancel")
+            assert _state(diagnostics) == "cancelled", diagnostics[-1]
 
             # Shutdown in the middle of a job: the node ends cleanly, the worker with it, and
             # nothing of the job is written (the report directory is as it was).
