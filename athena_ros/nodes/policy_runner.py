@@ -9,8 +9,9 @@ recordings with (:class:`athena_ros.episodes.observation.FrameBuffer`), decoded 
 in training), act with receding-horizon chunks
 (:class:`athena_ros.policy.rollout.ChunkExecutor`), publish ``/action``; after the
 task's step budget close the episode and send the simulator's success check as an automatic
-label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round; a ``PolicyUpdate``
-switches the checkpoint for the next rollout.
+label on ``/athena/rollout_labels``. ``~/run_rollouts`` starts a round (one already running,
+it says so and succeeds: a retried call is harmless); a ``PolicyUpdate`` switches the
+checkpoint for the next rollout.
 
 ``clock: realtime`` (with sim_robot's realtime clock, or a robot): a control loop publishes one
 action per wall-clock tick at ``control_hz`` from the current chunk while the next chunk is
@@ -48,7 +49,15 @@ from athena_ros.episodes.observation import (
     state_vector,
 )
 from athena_ros.episodes.topics import LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES
-from athena_ros.nodes.common import CONTROL, LATCHED, Diagnostics, action_msg, run, to_ns
+from athena_ros.nodes.common import (
+    CONTROL,
+    LATCHED,
+    Diagnostics,
+    action_msg,
+    call_service,
+    run,
+    to_ns,
+)
 
 #: Camera topics of sim_robot (and of the Interbotix stack's RealSense drivers).
 CAMERA_TOPICS = [f"/{c}/camera/color/image_rect_raw"
@@ -196,10 +205,13 @@ class PolicyRunner(Node):
         self.policy = None  # loaded before the next rollout
 
     def _on_run(self, request: Trigger.Request, response: Trigger.Response):
-        response.success = self._start_round()
+        # Idempotent, so that a client may retry a call whose reply was lost: the answer is
+        # that a round is running, whether this call started it or an earlier one did.
+        started = self._start_round()
+        response.success = True
         response.message = (
-            f"running {self.rollouts_per_task} rollouts of {self.tasks}"
-            if response.success else "a round of rollouts is already running"
+            f"running {self.rollouts_per_task} rollouts of {self.tasks}" if started
+            else "a round of rollouts is already running"
         )
         return response
 
@@ -224,10 +236,11 @@ class PolicyRunner(Node):
             self.diagnostics.reject(f"rollouts stopped: {exc}")
             self.get_logger().error(f"rollouts stopped: {exc}")
 
-    def _call(self, client, request):
-        if not client.wait_for_service(timeout_sec=10.0):
-            raise RuntimeError(f"service {client.srv_name} is not available")
-        return client.call(request, timeout_sec=30.0)
+    def _call(self, client, request, timeout_s: float = 15.0):
+        """The answer of ``client``'s service (the executor spins on the main thread); a
+        :class:`ServiceCallError` naming the service if it does not come."""
+        return call_service(client, request, timeout_s=timeout_s, wait_s=10.0,
+                            logger=self.get_logger())
 
     def _wait_state(self, after: int) -> tuple[int, np.ndarray, np.ndarray | None]:
         with self._new_state:
@@ -269,14 +282,17 @@ class PolicyRunner(Node):
         executor = ChunkExecutor(self.policy, task, seed=seed)
         steps = self.max_steps or TASKS[task].max_steps
         if self.clock == "realtime":
-            self._drive_realtime(executor, steps)
+            # The robot's state after the last action before the episode stops: else an
+            # action after the last state (the robot missed ticks under load) is trimmed.
+            self._wait_state(self._drive_realtime(executor, steps))
         else:
             stamp = -1
             for _ in range(steps):
                 stamp, obs, images = self._wait_state(stamp)
                 self.actions.publish(action_msg(executor.act(obs, images), stamp))
             self._wait_state(stamp)  # the state after the last action
-        stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id))
+        stopped = self._call(self.stop_client, StopEpisode.Request(episode_id=started.episode_id),
+                             timeout_s=40.0)
         if not stopped.success:
             raise RuntimeError(f"recorder could not save {started.episode_id}: {stopped.message}")
         success = self._call(self.success_client, Trigger.Request()).success
@@ -293,8 +309,9 @@ class PolicyRunner(Node):
         )
 
 
-    def _drive_realtime(self, executor, steps: int) -> None:
-        """``steps`` wall-clock ticks; chunks sampled on a thread from the latest state."""
+    def _drive_realtime(self, executor, steps: int) -> int:
+        """``steps`` wall-clock ticks; chunks sampled on a thread from the latest state.
+        Returns the stamp of the last action."""
         period = 1.0 / self.control_hz
         latencies: list[float] = []
         result: list = []  # (tick the chunk starts at, chunk) once ready
@@ -311,6 +328,7 @@ class PolicyRunner(Node):
         chunk_t0, chunk = result.pop()
         last = chunk[0]
         missed = late = 0
+        stamp = time.time_ns()
         start = time.monotonic()
         for tick in range(steps):
             wait = start + tick * period - time.monotonic()
@@ -330,7 +348,8 @@ class PolicyRunner(Node):
                 last = chunk[idx]
             else:
                 missed += 1  # no fresh action this tick: the last one is repeated
-            self.actions.publish(action_msg(last, time.time_ns()))
+            stamp = time.time_ns()
+            self.actions.publish(action_msg(last, stamp))
         if worker is not None:
             worker.join()
         self.timing = {
@@ -339,6 +358,7 @@ class PolicyRunner(Node):
             "missed_ticks": missed, "late_ticks": late, "ticks": steps,
         }
         self.get_logger().info(f"realtime rollout: {self.timing}")
+        return stamp
 
 
 def main() -> None:

@@ -253,3 +253,19 @@
   description: >-
     A frame older than the spec's tolerance counts as fresh: the live runner acts on stale
     images and the reader counts no gaps.
+
+- id: curator-queue-unbounded
+  file: athena_ros/curation/jobs.py
+  original: "if len(self._waiting) >= self.max_queued and (self.running or self._waiting):"
+  replacement: "if False:"
+  tests: [tests/test_curation_jobs.py]
+  description: >-
+    The curator's queue takes every request of a flood: memory grows with it and nothing is
+    refused "busy: N queued".
+
+- id: curator-cancel-ignored
+  file: athena_ros/curation/jobs.py
+  original: "            if job.cancel.is_set():\n                _end(proc)"
+  replacement: "            if False:\n                _end(proc)"
+  tests: [tests/test_curation_jobs.py]
+  description: A cancelled job's worker process runs on to its end.
