@@ -4,8 +4,13 @@ Publishes pre-serialized messages: 4 cameras (``/cam_high`` ``/cam_low`` ``/cam_
 ``/cam_right_wrist``, rgb8) at ``--rate`` Hz, both follower joint states and ``/action`` at
 ``--control-hz``. Every message carries its sequence number (per topic, from 0) as a fixed-width
 ``header.frame_id`` and its publication time in ``header.stamp``, patched into a CDR template,
-so the bench can tell from the bag alone which messages were lost. Writes, per topic, how many
-were published and the publication time of each (JSON, ``--out``).
+so the bench can tell from the bag alone which messages were lost and how late each arrived.
+Writes, per topic, how many were published and the publication time of each (JSON, ``--out``).
+
+Its DDS settings are the bench's ``--publishers`` (:func:`publisher_env`): ``stock`` (what a
+camera driver's launch gives it: Jazzy's Fast DDS defaults), ``profile`` (the shipped
+``config/fastdds_shm.xml``), ``large_data`` (``FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA``) or a
+profile XML file.
 
     python -m athena_ros.bench.loadgen --rate 30 --qos reliable --seconds 20 --out pub.json
 """
@@ -14,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import struct
 import sys
 import time
@@ -21,6 +27,40 @@ import time
 CAMERAS = ("/cam_high", "/cam_low", "/cam_left_wrist", "/cam_right_wrist")
 CONTROL = ("/follower_left/joint_states", "/follower_right/joint_states", "/action")
 SEQ_DIGITS = 10
+#: ``--publishers`` presets besides a profile XML file.
+PUBLISHERS = ("stock", "profile", "large_data")
+DDS_ENV = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
+           "FASTDDS_BUILTIN_TRANSPORTS", "RMW_FASTRTPS_USE_QOS_FROM_XML")
+
+
+def publisher_env(env: dict[str, str], publishers: str) -> dict[str, str]:
+    """``env`` with the publishers' DDS settings: ``stock`` (no profile, no transport
+    variable: Jazzy's defaults, as a driver's launch file leaves them), ``profile`` (the shipped
+    shared-memory profile), ``large_data`` (stock plus ``FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA``)
+    or the path of a Fast DDS profile XML file. ValueError for anything else."""
+    out = {k: v for k, v in env.items() if k not in DDS_ENV}
+    out["ATHENA_DDS_PROFILE"] = "off"  # our nodes' own default (use_dds_profile) stays off
+    if publishers == "stock":
+        return out
+    if publishers == "large_data":
+        return {**out, "FASTDDS_BUILTIN_TRANSPORTS": "LARGE_DATA"}
+    if publishers == "profile":
+        from athena_ros.nodes.common import DDS_PROFILE_ENV, shipped_dds_profile
+
+        path = shipped_dds_profile()
+        if path is None:
+            raise ValueError("the shipped DDS profile config/fastdds_shm.xml is not installed")
+        return {**out, DDS_PROFILE_ENV: path}
+    if publishers.endswith(".xml") and os.path.isfile(publishers):
+        return {**out, "FASTRTPS_DEFAULT_PROFILES_FILE": os.path.abspath(publishers)}
+    raise ValueError(f"--publishers must be one of {', '.join(PUBLISHERS)} or a profile XML "
+                     f"file, got {publishers!r}")
+
+
+def header_stamp_ns(cdr: bytes | memoryview) -> int:
+    """``header.stamp`` of a CDR message whose first field is a std_msgs/Header."""
+    sec, nanosec = struct.unpack_from("<iI", cdr, 4)
+    return sec * 1_000_000_000 + nanosec
 
 
 def frame_seq(cdr: bytes | memoryview) -> int:

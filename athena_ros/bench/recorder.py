@@ -4,12 +4,15 @@ For each camera rate x camera QoS x (with / without a curate + fine-tune job bes
 :mod:`athena_ros.bench.beside`): start
 the recorder node as ``ros2 run`` would (default parameters, the shipped DDS profile), a load
 generator in its own process (:mod:`athena_ros.bench.loadgen`: 4 x 480x640 rgb8 cameras,
-both joint states and ``/action`` at 50 Hz, pre-serialized, sequence-numbered), record one
+both joint states and ``/action`` at 50 Hz, pre-serialized, sequence-numbered, with the DDS
+settings of ``--publishers``: stock, our profile, LARGE_DATA or a profile file), record one
 episode of ``--seconds`` and stop it while the load keeps coming. Ground truth comes from the
-bag itself (read with the mcap library): a message published at least 20 ms before the stop
-request that is not in the bag is lost. Reports per topic published/recorded/lost, what the
-recorder itself reported lost (``athena.lost.<topic>``), MB/s kept, the recorder's CPU, the
-stop latency, and in the same run the ceilings: the mcap writer in-process and the disk.
+bag itself (read with the mcap library, :mod:`athena_ros.bench.recorder_topics`): a message
+published at least 20 ms before the stop request that is not in the bag is lost; latency is
+header stamp (publication) to reception. Reports per topic published/recorded/lost, latency
+percentiles, what the recorder itself reported (``athena.lost.<topic>``,
+``athena.latency_ms.<topic>``), MB/s kept, the recorder's CPU, the stop latency, and in the
+same run the ceilings: the mcap writer in-process and the disk.
 Each run's bag is deleted once read; a run that would not fit on the disk is refused.
 """
 
@@ -26,11 +29,13 @@ from pathlib import Path
 
 from . import beside as beside_job
 from . import common
+from .recorder_topics import read_bag, render_topics, topic_truth
 
 HEADING = "Recorder capacity (`athena-ros bench recorder`)"
+#: Runs whose publishers are not on our profile (a real robot's drivers).
+HEADING_PUBLISHERS = "Recorder with stock publishers"
 CAMERAS = ("/cam_high", "/cam_low", "/cam_left_wrist", "/cam_right_wrist")
 CONTROL = ("/follower_left/joint_states", "/follower_right/joint_states", "/action")
-MARGIN_NS = 20_000_000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -50,6 +55,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-ceilings", action="store_true", help="skip writer/disk ceilings")
     parser.add_argument("--recorder-nice", type=int, default=0,
                         help="the recorder's nice parameter (default 0: as `ros2 run` starts it)")
+    parser.add_argument("--publishers", default="profile",
+                        help="the load generator's DDS settings, comma-separated runs: stock "
+                        "(Jazzy's defaults, as a driver's launch leaves them), profile "
+                        "(config/fastdds_shm.xml), large_data (FASTDDS_BUILTIN_TRANSPORTS="
+                        "LARGE_DATA) or a Fast DDS profile XML file")
 
 
 def _cpu_s(pid: int) -> float:
@@ -102,23 +112,6 @@ def _threads_of_group(pgid: int) -> dict[str, list[int]]:
     return {"nice": sorted(nices), "policy": sorted(policies)}
 
 
-def _read_bag(path: Path) -> tuple[dict[str, list[int]], dict[str, str], int]:
-    """Sequence numbers per topic, custom_data and payload bytes of a recorded bag."""
-    from mcap.reader import make_reader
-
-    from athena_ros.bench.loadgen import frame_seq
-    from athena_ros.episodes.labels import read_metadata
-    from athena_ros.episodes.mcap_bag import mcap_path
-
-    seqs: dict[str, list[int]] = {}
-    size = 0
-    with open(mcap_path(path), "rb") as f:
-        for _, channel, message in make_reader(f).iter_messages():
-            seqs.setdefault(channel.topic, []).append(frame_seq(message.data))
-            size += len(message.data)
-    return seqs, dict(read_metadata(path).get("custom_data") or {}), size
-
-
 def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
     client = node.create_client(srv_type, name)
     try:
@@ -137,12 +130,21 @@ def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
         node.destroy_client(client)
 
 
+def _run_name(rate: float, qos: str, beside: bool, nice: int, publishers: str) -> str:
+    pubs = "" if publishers == "profile" else "_" + Path(publishers).stem
+    return (f"r{rate:g}_{qos}_{'beside' if beside else 'alone'}" + (f"_nice{nice}" if nice else "")
+            + pubs)
+
+
 def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: dict,
-         node, executor, nice: int = 0, beside_opts: tuple[int, str] = (10, "other")) -> dict:
+         node, executor, nice: int = 0, beside_opts: tuple[int, str] = (10, "other"),
+         publishers: str = "profile") -> dict:
     from ament_index_python.packages import get_package_prefix
     from athena_msgs.srv import StartEpisode, StopEpisode
 
-    name = f"r{rate:g}_{qos}_{'beside' if beside else 'alone'}" + (f"_nice{nice}" if nice else "")
+    from .loadgen import publisher_env
+
+    name = _run_name(rate, qos, beside, nice, publishers)
     bags, logs = work / "bags", work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(bags, ignore_errors=True)  # a killed earlier run's bags
@@ -172,7 +174,8 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         gen = subprocess.Popen(
             [sys.executable, "-m", "athena_ros.bench.loadgen", "--rate", str(rate), "--qos", qos,
              "--seconds", str(seconds + 3.0), "--out", str(pub_json)],
-            env=env, stdout=subprocess.PIPE, text=True, start_new_session=True)
+            env=publisher_env(env, publishers), stdout=subprocess.PIPE, text=True,
+            start_new_session=True)
         assert gen.stdout is not None
         if gen.stdout.readline().strip() != "publishing":
             raise RuntimeError("the load generator did not start")
@@ -196,7 +199,7 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         if not stopped.success:
             raise RuntimeError(f"stop_episode: {stopped.message}")
         published = json.loads(pub_json.read_text())["published"]
-        seqs, custom, size = _read_bag(Path(stopped.message))
+        seqs, latency, custom, size = read_bag(Path(stopped.message))
     finally:
         for proc in (gen, job, recorder):
             if proc is not None and proc.poll() is None:
@@ -204,20 +207,11 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
                 proc.wait(timeout=30)
         rec_log.close()
         shutil.rmtree(bags / name, ignore_errors=True)
-    topics = {}
-    for topic, times in published.items():
-        expected = {k for k, t in enumerate(times) if t <= request_ns - MARGIN_NS}
-        got = set(seqs.get(topic, []))
-        last = max((times[k] for k in got if k < len(times)), default=request_ns)
-        topics[topic] = {
-            "published": len(expected), "recorded": len(got & expected),
-            "lost": len(expected - got), "recorder_reported_lost": int(
-                custom.get(f"athena.lost.{topic}", "0")),
-            "recorded_after_request_ms": round(max(0, last - request_ns) / 1e6, 1),
-        }
+    topics = topic_truth(published, seqs, latency, custom, request_ns)
     return {
         "name": name, "rate_hz": rate, "qos": qos, "beside": beside, "seconds": seconds,
-        "recorder_nice": nice,
+        "recorder_nice": nice, "publishers": publishers,
+        "recorder_warnings": custom.get("athena.warnings", ""),
         "topics": topics, "lost_total": sum(t["lost"] for t in topics.values()),
         "MB_per_s": round(size / 1e6 / seconds, 1), "recorder_cpu": round(
             (cpu1 - cpu0) / (t1 - t0), 2), "stop_s": round(stop_s, 2),
@@ -267,8 +261,9 @@ def _ceilings(work: Path, megabytes: int) -> dict:
             "megabytes": megabytes}
 
 
-def subheading(seconds: float, qoses: list[str]) -> str:
-    return f"{seconds:g} s per run, camera QoS {', '.join(qoses)}"
+def subheading(seconds: float, qoses: list[str], publishers: list[str] = ("profile",)) -> str:
+    pubs = "" if list(publishers) == ["profile"] else f", publishers {', '.join(publishers)}"
+    return f"{seconds:g} s per run, camera QoS {', '.join(qoses)}{pubs}"
 
 
 def _beside_cell(r: dict) -> str:
@@ -314,7 +309,9 @@ def render(payload: dict) -> str:
         "labeled rollouts, no feature cache) then `athena-ros train` (preset small, 300 steps) "
         "on the kept demos, 1 torch thread, niced as the curator/finetuner nodes; its threads' "
         "niceness and scheduling policy (0 normal, 3 batch, 5 idle) were read from /proc during "
-        "the run.\n\n" + table + ceil
+        "the run.\n\n" + table + ceil + "\n\nPer topic (latency: header stamp, i.e. publication, "
+        "to the recorder's reception; the recorder's own p99 is publication to its taking the "
+        "message):\n\n" + render_topics(payload["runs"])
     )
 
 
@@ -337,15 +334,20 @@ def run(args: argparse.Namespace) -> int:
     rates = [float(x) for x in args.rates.split(",")]
     qoses = args.qos.split(",")
     besides = {"no": [False], "yes": [True], "both": [False, True]}[args.beside_curation]
+    publishers = args.publishers.split(",")
     shutil.rmtree(work / "bags", ignore_errors=True)  # a killed earlier bench's bags
     try:
+        from .loadgen import publisher_env
+
+        for p in publishers:
+            publisher_env(env, p)  # refuses a bad --publishers before anything starts
         check_free_space(work, _bytes_per_run(max(rates), args.seconds),
                          f"the longest run ({max(rates):g} Hz, {args.seconds:g} s)")
         if True in besides:
             print("bench recorder: preparing the curate + fine-tune job ...", flush=True)
             (work / "beside").mkdir(exist_ok=True)
             beside_job.prepare(work / "beside", env)
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError) as exc:
         print(f"bench recorder: {exc}")
         return 2
     rclpy.init(args=[])
@@ -354,13 +356,15 @@ def run(args: argparse.Namespace) -> int:
     executor.add_node(node)
     runs, failed = [], None
     try:
-        for beside, qos, rate in ((b, q, r) for b in besides for q in qoses for r in rates):
-            print(f"bench recorder: {rate:g} Hz {qos} beside={beside} ...", flush=True)
+        for beside, qos, rate, pubs in ((b, q, r, p) for b in besides for q in qoses
+                                        for r in rates for p in publishers):
+            what = f"{rate:g} Hz {qos} beside={beside} publishers={pubs}"
+            print(f"bench recorder: {what} ...", flush=True)
             try:
                 result = _one(rate, qos, beside, args.seconds, work, env, node, executor,
-                              args.recorder_nice, (args.beside_nice, args.beside_sched))
+                              args.recorder_nice, (args.beside_nice, args.beside_sched), pubs)
             except RuntimeError as exc:  # refused for space, a failed service, a dead job
-                failed = f"bench recorder: {rate:g} Hz {qos} beside={beside}: {exc}"
+                failed = f"bench recorder: {what}: {exc}"
                 print(failed, flush=True)
                 break
             print(json.dumps(result), flush=True)
@@ -381,6 +385,7 @@ def run(args: argparse.Namespace) -> int:
     if failed:
         return 1  # the partial runs are in --out; RESULTS.md is left alone
     if args.results:  # one subsection per episode length and QoS set: runs of both stay
-        common.update_subsection(args.results, HEADING, subheading(args.seconds, qoses),
-                                 render(payload))
+        heading = HEADING if publishers == ["profile"] else HEADING_PUBLISHERS
+        common.update_subsection(args.results, heading,
+                                 subheading(args.seconds, qoses, publishers), render(payload))
     return 0

@@ -210,6 +210,14 @@ def use_dds_profile() -> str | None:
         return os.environ.get(DDS_PROFILE_ENV)
     if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
         return None
+    path = shipped_dds_profile()
+    if path is not None:
+        os.environ[DDS_PROFILE_ENV] = path
+    return path
+
+
+def shipped_dds_profile() -> str | None:
+    """The installed config/fastdds_shm.xml, None if it is not installed."""
     from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 
     try:
@@ -217,10 +225,7 @@ def use_dds_profile() -> str | None:
     except (PackageNotFoundError, OSError):  # OSError: no AMENT_PREFIX_PATH
         share = os.path.join(sys.prefix, "share", "athena_ros")
     path = os.path.join(share, "config", "fastdds_shm.xml")
-    if os.path.isfile(path):
-        os.environ[DDS_PROFILE_ENV] = path
-        return path
-    return None
+    return path if os.path.isfile(path) else None
 
 
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:

@@ -1,0 +1,94 @@
+"""Per-topic truth of one ``bench recorder`` run: loss and latency from the bag itself.
+
+The load generator stamps every message's ``header.stamp`` with its publication time and
+carries its sequence number in ``header.frame_id`` (:mod:`athena_ros.bench.loadgen`); the bag
+(read with the mcap library) holds each message with the recorder's reception time as its log
+time. So per topic: which published messages are missing (lost), and how long each kept one
+took from publication to the recorder (latency percentiles), beside what the recorder itself
+wrote into ``custom_data`` (``athena.lost.<topic>``, ``athena.latency_ms.<topic>``).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+#: A message published this long before the stop request must be in the bag.
+MARGIN_NS = 20_000_000
+QUANTILES = (50, 90, 99)
+
+
+def read_bag(path: Path) -> tuple[dict[str, list[int]], dict[str, list[int]], dict[str, str], int]:
+    """Sequence numbers and latencies (ns, header stamp -> log time) per topic, custom_data
+    and payload bytes of a recorded bag."""
+    from mcap.reader import make_reader
+
+    from athena_ros.bench.loadgen import frame_seq, header_stamp_ns
+    from athena_ros.episodes.labels import read_metadata
+    from athena_ros.episodes.mcap_bag import mcap_path
+
+    seqs: dict[str, list[int]] = {}
+    latency: dict[str, list[int]] = {}
+    size = 0
+    with open(mcap_path(path), "rb") as f:
+        for _, channel, message in make_reader(f).iter_messages():
+            seqs.setdefault(channel.topic, []).append(frame_seq(message.data))
+            latency.setdefault(channel.topic, []).append(
+                message.log_time - header_stamp_ns(message.data))
+            size += len(message.data)
+    return seqs, latency, dict(read_metadata(path).get("custom_data") or {}), size
+
+
+def percentiles_ms(values_ns: list[int]) -> dict[str, float]:
+    """p50 / p90 / p99 / max of ``values_ns`` in ms (empty: {})."""
+    if not values_ns:
+        return {}
+    a = np.asarray(values_ns, dtype=np.float64) / 1e6
+    out = {f"p{q}": round(float(np.percentile(a, q)), 2) for q in QUANTILES}
+    return {**out, "max": round(float(a.max()), 2)}
+
+
+def topic_truth(published: dict[str, list[int]], seqs: dict[str, list[int]],
+                latency: dict[str, list[int]], custom: dict[str, str], request_ns: int) -> dict:
+    """Per topic: published before the stop request (less :data:`MARGIN_NS`), recorded, lost;
+    lost within the episode's own span (``athena.start_ns`` .. ``athena.stop_ns``, the
+    recorder's clock), which is what its ``athena.lost.<topic>`` counts; latency percentiles."""
+    start = int(custom.get("athena.start_ns", "0"))
+    stop = int(custom.get("athena.stop_ns", str(request_ns)))
+    out = {}
+    for topic, times in published.items():
+        expected = {k for k, t in enumerate(times) if t <= request_ns - MARGIN_NS}
+        in_span = {k for k, t in enumerate(times) if start <= t <= stop}
+        got = set(seqs.get(topic, []))
+        last = max((times[k] for k in got if 0 <= k < len(times)), default=request_ns)
+        own = custom.get(f"athena.latency_ms.{topic}")
+        out[topic] = {
+            "published": len(expected), "recorded": len(got & expected),
+            "lost": len(expected - got), "lost_in_span": len(in_span - got),
+            "recorder_reported_lost": int(custom.get(f"athena.lost.{topic}", "0")),
+            "recorded_after_request_ms": round(max(0, last - request_ns) / 1e6, 1),
+            "latency_ms": percentiles_ms(latency.get(topic, [])),
+            "recorder_latency_ms": json.loads(own) if own else {},
+        }
+    return out
+
+
+def render_topics(runs: list[dict]) -> str:
+    """One row per run and topic: loss (truth and the recorder's count) and latency."""
+    from . import common
+
+    rows = []
+    for r in runs:
+        for topic, t in r["topics"].items():
+            lat, own = t.get("latency_ms") or {}, t.get("recorder_latency_ms") or {}
+            rows.append([
+                r.get("publishers", "profile"), r["name"], topic, t["published"], t["lost"],
+                t.get("lost_in_span", "-"), t["recorder_reported_lost"],
+                *(lat.get(k, "-") for k in ("p50", "p90", "p99", "max")), own.get("p99", "-"),
+            ])
+    return common.markdown_table(
+        ["publishers", "run", "topic", "published", "lost (truth)", "lost in the episode's span "
+         "(truth)", "recorder's count", "latency p50 (ms)", "p90", "p99", "max",
+         "recorder's own p99 (ms)"], rows)
