@@ -20,7 +20,6 @@ from athena_ros.episodes.reader import list_episodes, read_episode
 from athena_ros.episodes.recording import (
     MARKER,
     RecordingSession,
-    SequenceTracker,
     lost_key,
     recover_interrupted,
 )
@@ -31,6 +30,7 @@ from athena_ros.episodes.topics import (
     LEFT_JOINT_STATES,
     RIGHT_JOINT_STATES,
 )
+from athena_ros.episodes.watch import SequenceTracker
 from athena_ros.episodes.writer import EpisodeWriter, joint_state_cdr
 
 IMAGE = "/cam_high"

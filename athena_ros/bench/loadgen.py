@@ -9,8 +9,8 @@ Writes, per topic, how many were published and the publication time of each (JSO
 
 Its DDS settings are the bench's ``--publishers`` (:func:`publisher_env`): ``stock`` (what a
 camera driver's launch gives it: Jazzy's Fast DDS defaults), ``profile`` (the shipped
-``config/fastdds_shm.xml``), ``large_data`` (``FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA``) or a
-profile XML file.
+``config/fastdds_shm.xml``), ``drivers`` (``config/fastdds_drivers.xml``), ``large_data``
+(``FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA``) or a profile XML file.
 
     python -m athena_ros.bench.loadgen --rate 30 --qos reliable --seconds 20 --out pub.json
 """
@@ -27,29 +27,32 @@ import time
 CAMERAS = ("/cam_high", "/cam_low", "/cam_left_wrist", "/cam_right_wrist")
 CONTROL = ("/follower_left/joint_states", "/follower_right/joint_states", "/action")
 SEQ_DIGITS = 10
-#: ``--publishers`` presets besides a profile XML file.
-PUBLISHERS = ("stock", "profile", "large_data")
+#: ``--publishers`` presets besides a profile XML file; the shipped profiles they name.
+PUBLISHERS = ("stock", "profile", "drivers", "large_data")
+SHIPPED = {"profile": "fastdds_shm.xml", "drivers": "fastdds_drivers.xml"}
 DDS_ENV = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE",
            "FASTDDS_BUILTIN_TRANSPORTS", "RMW_FASTRTPS_USE_QOS_FROM_XML")
 
 
 def publisher_env(env: dict[str, str], publishers: str) -> dict[str, str]:
     """``env`` with the publishers' DDS settings: ``stock`` (no profile, no transport
-    variable: Jazzy's defaults, as a driver's launch file leaves them), ``profile`` (the shipped
-    shared-memory profile), ``large_data`` (stock plus ``FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA``)
-    or the path of a Fast DDS profile XML file. ValueError for anything else."""
+    variable: Jazzy's defaults, as a driver's launch file leaves them), ``profile`` (the
+    nodes' shared-memory-only profile), ``drivers`` (the profile for drivers' launch files:
+    config/fastdds_drivers.xml), ``large_data`` (stock plus
+    ``FASTDDS_BUILTIN_TRANSPORTS=LARGE_DATA``) or the path of a Fast DDS profile XML file.
+    ValueError for anything else."""
     out = {k: v for k, v in env.items() if k not in DDS_ENV}
     out["ATHENA_DDS_PROFILE"] = "off"  # our nodes' own default (use_dds_profile) stays off
     if publishers == "stock":
         return out
     if publishers == "large_data":
         return {**out, "FASTDDS_BUILTIN_TRANSPORTS": "LARGE_DATA"}
-    if publishers == "profile":
+    if publishers in SHIPPED:
         from athena_ros.nodes.common import DDS_PROFILE_ENV, shipped_dds_profile
 
-        path = shipped_dds_profile()
+        path = shipped_dds_profile(SHIPPED[publishers])
         if path is None:
-            raise ValueError("the shipped DDS profile config/fastdds_shm.xml is not installed")
+            raise ValueError(f"the DDS profile config/{SHIPPED[publishers]} is not installed")
         return {**out, DDS_PROFILE_ENV: path}
     if publishers.endswith(".xml") and os.path.isfile(publishers):
         return {**out, "FASTRTPS_DEFAULT_PROFILES_FILE": os.path.abspath(publishers)}
@@ -70,7 +73,7 @@ def frame_seq(cdr: bytes | memoryview) -> int:
     return int(text) if size - 1 == SEQ_DIGITS and text.isdigit() else -1
 
 
-def _templates(height: int, width: int) -> dict[str, bytearray]:
+def _templates(height: int, width: int, cameras: int = 4) -> dict[str, bytearray]:
     """CDR templates (rosbags' serializer: exact sizes; rclpy's serialize_message pads)."""
     import numpy as np
 
@@ -86,7 +89,8 @@ def _templates(height: int, width: int) -> dict[str, bytearray]:
     image = ts.types["sensor_msgs/msg/Image"](
         header=header(), height=height, width=width, encoding="rgb8", is_bigendian=0,
         step=width * 3, data=pixels)
-    out = {cam: bytearray(ts.serialize_cdr(image, "sensor_msgs/msg/Image")) for cam in CAMERAS}
+    out = {cam: bytearray(ts.serialize_cdr(image, "sensor_msgs/msg/Image"))
+           for cam in CAMERAS[:cameras]}
     empty = np.zeros(0)
     for topic, names in zip(CONTROL, (LEFT_JOINT_NAMES, RIGHT_JOINT_NAMES, JOINT_NAMES),
                             strict=True):
@@ -112,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--cameras", type=int, default=4, choices=range(5),
+                    help="how many of the 4 cameras publish")
     ap.add_argument("--wait-subscribers", type=int, default=1,
                     help="wait until every topic has this many subscribers")
     ap.add_argument("--out", required=True, help="JSON with what was published")
@@ -130,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                if args.qos == "reliable" else qos_profile_sensor_data)
     from sensor_msgs.msg import Image, JointState
 
-    templates = _templates(args.height, args.width)
+    templates = _templates(args.height, args.width, args.cameras)
     pubs = {t: node.create_publisher(Image if t in CAMERAS else JointState, t,
                                      cam_qos if t in CAMERAS else CONTROL_QOS)
             for t in templates}

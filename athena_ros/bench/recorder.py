@@ -60,6 +60,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(Jazzy's defaults, as a driver's launch leaves them), profile "
                         "(config/fastdds_shm.xml), large_data (FASTDDS_BUILTIN_TRANSPORTS="
                         "LARGE_DATA) or a Fast DDS profile XML file")
+    parser.add_argument("--recorder-dds", default="profile",
+                        help="the recorder's DDS settings, as --publishers (default: profile, "
+                        "what the node loads by itself)")
 
 
 def _cpu_s(pid: int) -> float:
@@ -112,22 +115,29 @@ def _threads_of_group(pgid: int) -> dict[str, list[int]]:
     return {"nice": sorted(nices), "policy": sorted(policies)}
 
 
-def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
-    client = node.create_client(srv_type, name)
-    try:
-        deadline = time.monotonic() + timeout
-        while not client.service_is_ready():
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"service {name} never appeared")
-            executor.spin_once(timeout_sec=0.05)
-        future = client.call_async(request)
-        while not future.done():
-            if time.monotonic() > deadline + timeout:
-                raise RuntimeError(f"service {name} did not answer")
-            executor.spin_once(timeout_sec=0.01)
-        return future.result()
-    finally:
-        node.destroy_client(client)
+def _clients(node, executor, services: dict[str, type], timeout: float = 30.0) -> dict:
+    """Clients of ``services`` (name -> type), once every one is ready and a second more: Fast
+    DDS drops a response whose client reader the server has not matched yet."""
+    clients = {name: node.create_client(t, name) for name, t in services.items()}
+    deadline = time.monotonic() + timeout
+    while not all(c.service_is_ready() for c in clients.values()):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"services {sorted(services)} never appeared")
+        executor.spin_once(timeout_sec=0.05)
+    end = time.monotonic() + 1.0
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
+    return clients
+
+
+def _call(executor, client, request, timeout: float = 30.0):
+    future = client.call_async(request)
+    deadline = time.monotonic() + timeout
+    while not future.done():
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"service {client.srv_name} did not answer")
+        executor.spin_once(timeout_sec=0.01)
+    return future.result()
 
 
 def _run_name(rate: float, qos: str, beside: bool, nice: int, publishers: str) -> str:
@@ -138,13 +148,14 @@ def _run_name(rate: float, qos: str, beside: bool, nice: int, publishers: str) -
 
 def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: dict,
          node, executor, nice: int = 0, beside_opts: tuple[int, str] = (10, "other"),
-         publishers: str = "profile") -> dict:
+         publishers: str = "profile", recorder_dds: str = "profile") -> dict:
     from ament_index_python.packages import get_package_prefix
     from athena_msgs.srv import StartEpisode, StopEpisode
 
     from .loadgen import publisher_env
 
-    name = _run_name(rate, qos, beside, nice, publishers)
+    name = _run_name(rate, qos, beside, nice, publishers) + (
+        "" if recorder_dds == "profile" else "_rec_" + Path(recorder_dds).stem)
     bags, logs = work / "bags", work / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(bags, ignore_errors=True)  # a killed earlier run's bags
@@ -153,7 +164,8 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
     exe = Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / "recorder"
     rec_log = open(logs / f"{name}_recorder.log", "w")  # noqa: SIM115
     recorder = subprocess.Popen([str(exe), "--ros-args", *_recorder_params(bags, name, qos, nice)],
-                                env=env, stdout=rec_log, stderr=subprocess.STDOUT,
+                                env=publisher_env(env, recorder_dds), stdout=rec_log,
+                                stderr=subprocess.STDOUT,
                                 start_new_session=True)
     job = beside_job.start(work / "beside", env, *beside_opts) if beside else None
     if job is not None:
@@ -163,8 +175,11 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
                                f"(see {work / 'beside' / 'beside.log'})")
     threads = None
     gen = None
+    clients: dict = {}
     try:
-        started = _call(node, executor, StartEpisode, "/recorder/start_episode",
+        clients = _clients(node, executor, {"/recorder/start_episode": StartEpisode,
+                                            "/recorder/stop_episode": StopEpisode})
+        started = _call(executor, clients["/recorder/start_episode"],
                         StartEpisode.Request(task="bench", kind="demo"))
         if not started.success:
             raise RuntimeError(f"start_episode: {started.message}")
@@ -188,7 +203,7 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
                 raise RuntimeError("the job beside the recorder failed during the run (see "
                                    f"{work / 'beside' / 'beside.log'})")
             threads = _threads_of_group(job.pid)
-        stopped = _call(node, executor, StopEpisode, "/recorder/stop_episode",
+        stopped = _call(executor, clients["/recorder/stop_episode"],
                         StopEpisode.Request(episode_id=started.episode_id), timeout=120)
         stop_s = time.monotonic() - t1
         gen.wait(timeout=60)
@@ -201,6 +216,8 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         published = json.loads(pub_json.read_text())["published"]
         seqs, latency, custom, size = read_bag(Path(stopped.message))
     finally:
+        for client in clients.values():
+            node.destroy_client(client)
         for proc in (gen, job, recorder):
             if proc is not None and proc.poll() is None:
                 os.killpg(proc.pid, 2 if proc is recorder else 9)
@@ -210,7 +227,7 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
     topics = topic_truth(published, seqs, latency, custom, request_ns)
     return {
         "name": name, "rate_hz": rate, "qos": qos, "beside": beside, "seconds": seconds,
-        "recorder_nice": nice, "publishers": publishers,
+        "recorder_nice": nice, "publishers": publishers, "recorder_dds": recorder_dds,
         "recorder_warnings": custom.get("athena.warnings", ""),
         "topics": topics, "lost_total": sum(t["lost"] for t in topics.values()),
         "MB_per_s": round(size / 1e6 / seconds, 1), "recorder_cpu": round(
@@ -310,8 +327,9 @@ def render(payload: dict) -> str:
         "on the kept demos, 1 torch thread, niced as the curator/finetuner nodes; its threads' "
         "niceness and scheduling policy (0 normal, 3 batch, 5 idle) were read from /proc during "
         "the run.\n\n" + table + ceil + "\n\nPer topic (latency: header stamp, i.e. publication, "
-        "to the recorder's reception; the recorder's own p99 is publication to its taking the "
-        "message):\n\n" + render_topics(payload["runs"])
+        "to the recorder's reception as the bag's log time; the recorder's own p99, in "
+        "`athena.latency_ms.<topic>`, is DDS source timestamp to reception):\n\n"
+        + render_topics(payload["runs"])
     )
 
 
@@ -339,7 +357,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         from .loadgen import publisher_env
 
-        for p in publishers:
+        for p in [*publishers, args.recorder_dds]:
             publisher_env(env, p)  # refuses a bad --publishers before anything starts
         check_free_space(work, _bytes_per_run(max(rates), args.seconds),
                          f"the longest run ({max(rates):g} Hz, {args.seconds:g} s)")
@@ -362,7 +380,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"bench recorder: {what} ...", flush=True)
             try:
                 result = _one(rate, qos, beside, args.seconds, work, env, node, executor,
-                              args.recorder_nice, (args.beside_nice, args.beside_sched), pubs)
+                              args.recorder_nice, (args.beside_nice, args.beside_sched), pubs,
+                              args.recorder_dds)
             except RuntimeError as exc:  # refused for space, a failed service, a dead job
                 failed = f"bench recorder: {what}: {exc}"
                 print(failed, flush=True)

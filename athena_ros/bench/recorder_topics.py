@@ -13,11 +13,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
+from athena_ros.episodes.watch import percentiles_ms
 
 #: A message published this long before the stop request must be in the bag.
 MARGIN_NS = 20_000_000
-QUANTILES = (50, 90, 99)
 
 
 def read_bag(path: Path) -> tuple[dict[str, list[int]], dict[str, list[int]], dict[str, str], int]:
@@ -41,15 +40,6 @@ def read_bag(path: Path) -> tuple[dict[str, list[int]], dict[str, list[int]], di
     return seqs, latency, dict(read_metadata(path).get("custom_data") or {}), size
 
 
-def percentiles_ms(values_ns: list[int]) -> dict[str, float]:
-    """p50 / p90 / p99 / max of ``values_ns`` in ms (empty: {})."""
-    if not values_ns:
-        return {}
-    a = np.asarray(values_ns, dtype=np.float64) / 1e6
-    out = {f"p{q}": round(float(np.percentile(a, q)), 2) for q in QUANTILES}
-    return {**out, "max": round(float(a.max()), 2)}
-
-
 def topic_truth(published: dict[str, list[int]], seqs: dict[str, list[int]],
                 latency: dict[str, list[int]], custom: dict[str, str], request_ns: int) -> dict:
     """Per topic: published before the stop request (less :data:`MARGIN_NS`), recorded, lost;
@@ -69,6 +59,8 @@ def topic_truth(published: dict[str, list[int]], seqs: dict[str, list[int]],
             "lost": len(expected - got), "lost_in_span": len(in_span - got),
             "recorder_reported_lost": int(custom.get(f"athena.lost.{topic}", "0")),
             "recorded_after_request_ms": round(max(0, last - request_ns) / 1e6, 1),
+            "out_of_order": sum(b < a for a, b in zip(seqs.get(topic, []),
+                                                      seqs.get(topic, [])[1:], strict=False)),
             "latency_ms": percentiles_ms(latency.get(topic, [])),
             "recorder_latency_ms": json.loads(own) if own else {},
         }

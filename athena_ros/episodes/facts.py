@@ -11,6 +11,9 @@ values (label history, simulator ground truth) are JSON. Keys:
   curation never reads it, only evaluation of curation does.
 - ``athena.lost.<topic>``: messages of the topic the recorder lost (never received, dropped,
   not written); ``athena.incomplete``: the recording ended by a crash or a write error.
+- ``athena.latency_ms.<topic>``: JSON latency percentiles (publication to reception, ms);
+  ``athena.warnings``: what the recorder warned of (losses, control topics arriving late:
+  latency p99 past its ``latency_warn_ms``); ``athena.start_ns`` / ``athena.stop_ns``: the span.
 """
 
 from __future__ import annotations
@@ -27,10 +30,12 @@ KEY_SIM_GROUND_TRUTH = "athena.sim_ground_truth"
 
 KEY_LOST_ACTION = "athena.lost./action"
 KEY_INCOMPLETE = "athena.incomplete"
+KEY_WARNINGS = "athena.warnings"
 
 
 def flag_reason(custom_data: dict[str, str]) -> str | None:
-    """Why an episode is flagged (``/action`` messages lost, recording cut short), or None."""
+    """Why an episode is flagged (``/action`` messages lost, recording cut short, the
+    recorder's warnings: losses on any topic, late control topics), or None."""
     try:
         lost = int(custom_data.get(KEY_LOST_ACTION, "0"))
     except ValueError:
@@ -40,6 +45,8 @@ def flag_reason(custom_data: dict[str, str]) -> str | None:
         reasons.append("recording stopped behind the robot")
     if custom_data.get(KEY_INCOMPLETE) == "true":
         reasons.append("incomplete recording")
+    if custom_data.get(KEY_WARNINGS):
+        reasons.append(f"recorder warned: {custom_data[KEY_WARNINGS]}")
     return "; ".join(reasons) or None
 
 

@@ -16,9 +16,13 @@ crash left behind (a marker); a recovery that fails (still no space) leaves the 
 is retried later with the same result; an episode with nothing usable moves to
 ``<dataset>/.incomplete/``, which no catalog lists.
 
-Loss accounting: ``lose(topic, n)`` counts messages a publisher sent that never arrived (from
-its sequence numbers, see :class:`SequenceTracker`); the bag stores, per topic, everything
-lost or dropped as ``athena.lost.<topic>`` in ``custom_data``.
+Loss accounting: ``lose(topic, n)`` counts messages a publisher sent that never arrived
+(sequence gaps, :class:`~athena_ros.episodes.watch.SequenceTracker`). The bag's
+``custom_data`` holds per topic everything lost or dropped (``athena.lost.<topic>``) and the
+latency percentiles (``athena.latency_ms.<topic>``), losses and late control topics
+(``athena.warnings``) and the span (``athena.start_ns`` / ``athena.stop_ns``). A message
+belongs to the episode when it was published (DDS source timestamp, else its reception time)
+within that span, however late it arrives.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from athena_ros.episodes.ids import episode_dir
 from athena_ros.episodes.mcap_bag import TopicInfo, bag_metadata, mcap_path, write_metadata_yaml
 from athena_ros.episodes.mcap_repair import RepairError, repair
 from athena_ros.episodes.topics import ACTION, reliable_qos, sensor_data_qos
+from athena_ros.episodes.watch import KEY_WARNINGS, LatencyWatch, warnings_text
 from athena_ros.episodes.writer import TYPESTORE, EpisodeWriter
 
 log = logging.getLogger(__name__)
@@ -54,6 +59,8 @@ KEY_LOST_PREFIX = "athena.lost."
 #: Seconds of a topic's messages before the stop time that the recorder never took (it was
 #: behind when ``stop_timeout_s`` ran out); their estimated count is in ``athena.lost.``.
 KEY_TAIL_CUT_PREFIX = "athena.tail_cut."
+KEY_START_NS = "athena.start_ns"
+KEY_STOP_NS = "athena.stop_ns"
 
 QOS_PRESETS = {"reliable": reliable_qos, "sensor_data": sensor_data_qos}
 
@@ -61,32 +68,6 @@ QOS_PRESETS = {"reliable": reliable_qos, "sensor_data": sensor_data_qos}
 def lost_key(topic: str) -> str:
     """``custom_data`` key of the messages of ``topic`` lost in an episode."""
     return KEY_LOST_PREFIX + topic
-
-
-class SequenceTracker:
-    """Messages lost between publishers and us, from their publication sequence numbers.
-
-    rclpy's message info carries each publisher's sequence number but not who published, so
-    a topic keeps up to ``streams`` runs of numbers: a message continues the run whose last
-    number is the closest below its own (``observe`` returns the numbers skipped), or, with
-    none below, starts a new run (a new or restarted publisher: no loss).
-    """
-
-    def __init__(self, streams: int = 8) -> None:
-        self._runs: dict[str, list[int]] = {}
-        self._streams = streams
-
-    def observe(self, topic: str, sequence: int) -> int:
-        runs = self._runs.setdefault(topic, [])
-        below = [i for i, last in enumerate(runs) if last < sequence]
-        if not below:
-            runs.insert(0, sequence)
-            del runs[self._streams:]
-            return 0
-        i = max(below, key=lambda j: runs[j])
-        gap = sequence - runs.pop(i) - 1
-        runs.insert(0, sequence)  # most recently used first
-        return gap
 
 
 @dataclass
@@ -130,7 +111,8 @@ class RecordingStats:
 class RecordingSession:
     """Record one episode: ``start()``, ``offer()`` from any thread, ``end_at()``, then
     ``stop()`` or ``discard()``. ``qos`` maps topic -> QoS preset name (:data:`QOS_PRESETS`);
-    ``control`` topics are never dropped for lack of queue space."""
+    ``control`` topics are never dropped for lack of queue space, and warned about (``watch``)
+    when their latency p99 passes ``latency_warn_ms``."""
 
     bag_root: Path
     dataset: str
@@ -141,7 +123,8 @@ class RecordingSession:
     control: frozenset[str] = frozenset()
     max_queue_mb: float = 512.0
     flush_s: float = 0.2
-    start_ns: int = 0  # messages received before this are not part of the episode
+    start_ns: int = 0  # messages published before this are not part of the episode
+    latency_warn_ms: float = 30.0
     stats: RecordingStats = field(default_factory=RecordingStats)
 
     def __post_init__(self) -> None:
@@ -156,6 +139,8 @@ class RecordingSession:
         self._thread: threading.Thread | None = None
         self.cutoff_ns: int | None = None
         self.failed: str | None = None  # the write error that ended the episode
+        self.watch = LatencyWatch(self.control, self.latency_warn_ms)
+        self.tail_estimates: dict[str, int] = {}  # topic -> lost estimated by cut_tail
 
     @property
     def length(self) -> int:
@@ -181,16 +166,20 @@ class RecordingSession:
         self, topic: str, msgtype: str, data: bytes, stamp_ns: int, publish_ns: int = 0,
         sequence: int = 0,
     ) -> bool:
-        """Queue one serialized message received at ``stamp_ns``; False if it is not recorded
-        (before the start or after the stop time: not counted; queue full or writing failed:
+        """Queue one serialized message received at ``stamp_ns``, published at ``publish_ns``
+        (0: unknown, the reception time stands for it); False if it is not recorded (published
+        before the start or after the stop time: not counted; queue full or writing failed:
         counted dropped)."""
-        if stamp_ns < self.start_ns or (self.cutoff_ns is not None and stamp_ns > self.cutoff_ns):
+        when = publish_ns or stamp_ns
+        if not self.in_span(when):
             return False
+        if publish_ns:  # publication to the middleware's reception: the transport's latency
+            self.watch.add(topic, stamp_ns - publish_ns)
         self.stats.offered += 1
         st = self.stats.topic(topic)
         st.received += 1
-        st.first_ns = st.first_ns or stamp_ns
-        st.last_ns = stamp_ns
+        st.first_ns = st.first_ns or when
+        st.last_ns = when
         size = len(data)
         with self._cond:
             full = self._queued_bytes + size > self.max_queue_mb * 1e6 and topic not in self.control
@@ -202,6 +191,11 @@ class RecordingSession:
             self._queued_bytes += size
             self._cond.notify()
         return True
+
+    def in_span(self, publish_ns: int) -> bool:
+        """Whether a message published at ``publish_ns`` belongs to the episode."""
+        return self.start_ns <= publish_ns and (self.cutoff_ns is None
+                                                or publish_ns <= self.cutoff_ns)
 
     def lose(self, topic: str, count: int) -> None:
         """Count ``count`` messages of ``topic`` that were published but never received."""
@@ -219,6 +213,7 @@ class RecordingSession:
         behind_s = max(0.0, (self.cutoff_ns - st.last_ns) / 1e9) if st.last_ns else 0.0
         estimate = round(behind_s * st.rate_hz())
         st.lost += estimate
+        self.tail_estimates[topic] = estimate
         self._writer.set_fact(KEY_TAIL_CUT_PREFIX + topic, f"{behind_s:.3f}")
         log.warning("episode %s: %s was %.2f s behind at the stop (about %d messages lost)",
                     self.episode_id, topic, behind_s, estimate)
@@ -238,6 +233,8 @@ class RecordingSession:
         self._finish_thread()
         for topic, stats in sorted(self.stats.topics.items()):
             self._writer.set_fact(lost_key(topic), str(stats.missing))
+        for key, value in self.summary_facts().items():
+            self._writer.set_fact(key, value)
         if self.failed is None:
             try:
                 path = self._writer.close()
@@ -256,6 +253,20 @@ class RecordingSession:
                 f"episode {self.episode_id} hit a write error ({self.failed}) and could not be "
                 f"finished ({exc}); it is kept at {self.path} and recovered at the next start"
             ) from exc
+
+    def summary_facts(self) -> dict[str, str]:
+        """The span, the latency percentiles and, when any, the warnings (losses; control
+        topics whose episode latency p99 passed ``latency_warn_ms``) for ``custom_data``."""
+        facts = {KEY_START_NS: str(self.start_ns), **self.watch.percentiles()}
+        if self.cutoff_ns is not None:
+            facts[KEY_STOP_NS] = str(self.cutoff_ns)
+        late = {t: p for t in sorted(self.control)
+                if (p := self.watch.episode_p99_ms(t)) > self.latency_warn_ms}
+        text = warnings_text({t: v.missing for t, v in self.stats.topics.items()}, late,
+                             self.latency_warn_ms)
+        if text:
+            facts[KEY_WARNINGS] = text
+        return facts
 
     def discard(self) -> None:
         """Stop and delete the episode."""

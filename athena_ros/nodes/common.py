@@ -216,15 +216,15 @@ def use_dds_profile() -> str | None:
     return path
 
 
-def shipped_dds_profile() -> str | None:
-    """The installed config/fastdds_shm.xml, None if it is not installed."""
+def shipped_dds_profile(name: str = "fastdds_shm.xml") -> str | None:
+    """The installed config/``name`` (a Fast DDS profile), None if it is not installed."""
     from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 
     try:
         share = get_package_share_directory("athena_ros")
     except (PackageNotFoundError, OSError):  # OSError: no AMENT_PREFIX_PATH
         share = os.path.join(sys.prefix, "share", "athena_ros")
-    path = os.path.join(share, "config", "fastdds_shm.xml")
+    path = os.path.join(share, "config", name)
     return path if os.path.isfile(path) else None
 
 

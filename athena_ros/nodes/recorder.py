@@ -8,15 +8,19 @@ first so that in every wait cycle joint states and ``/action`` are taken before 
 frames; services, diagnostics and the stop wait run beside it on this node's executor. The
 core :class:`RecordingSession` writes on a third thread. Every message is
 stamped with its middleware reception time, and gaps in each publisher's sequence numbers
-are counted as lost (on /diagnostics and in the bag's ``athena.lost.<topic>``).
+are counted as lost (on /diagnostics and in the bag's ``athena.lost.<topic>``). Each
+message's latency (publication to taking it) is watched: a control topic whose p99 over the
+last second passes ``latency_warn_ms``, or any loss, turns /diagnostics to WARN during the
+episode and is written into the bag's ``athena.warnings`` (which flags it in the catalog).
 
-An episode spans the times of the start and stop requests: messages received (middleware
-reception time) between them belong to it, others do not, however late the recorder takes
-them. ``stop_episode`` waits (at most ``stop_timeout_s``) until every topic has delivered a
-message from after its time or been quiet ``stop_settle_s``; a topic still behind then has
-its cut-off tail estimated and recorded (``athena.tail_cut.<topic>``); messages of the
-episode's span taken only after it was saved are added to its ``athena.lost.<topic>``. A
-write error
+An episode spans the times of the start and stop requests: messages published (their DDS
+source timestamp) between them belong to it, others do not, however late they arrive (a
+publisher on a slow transport can be seconds behind). ``stop_episode`` waits (at most
+``stop_timeout_s``) until every topic has delivered a message published after its time or
+been quiet ``stop_settle_s`` while fresh; lost messages around the stop are placed in time by
+their neighbours' publication times. A topic still behind at ``stop_timeout_s`` has its
+cut-off tail estimated and recorded (``athena.tail_cut.<topic>``); messages of the episode's
+span taken only after it was saved are added to its ``athena.lost.<topic>``. A write error
 (full disk) ends the episode, keeping what was written; start refuses below ``min_free_mb``.
 On start-up (and before each start) episodes left by a crash are recovered.
 """
@@ -41,12 +45,13 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
 from athena_ros.episodes.labels import update_custom_data
-from athena_ros.episodes.recording import (
-    KEY_TAIL_CUT_PREFIX,
-    RecordingSession,
+from athena_ros.episodes.recording import RecordingSession, recover_interrupted
+from athena_ros.episodes.watch import (
+    ClosedSpan,
     SequenceTracker,
-    lost_key,
-    recover_interrupted,
+    add_late_losses,
+    missing_in_span,
+    status_problems,
 )
 from athena_ros.nodes.common import (
     Diagnostics,
@@ -71,6 +76,9 @@ DEFAULT_TYPES = [
     "geometry_msgs/msg/PoseStamped",
 ]
 DEFAULT_CONTROL = DEFAULT_TOPICS[:3]
+NEVER = 2**63 - 1
+DOCTOR_HINT = ("publishers' DDS transport? run `athena-ros doctor`; README 'Recording an "
+               "ALOHA'")
 
 
 class Recorder(Node):
@@ -90,6 +98,7 @@ class Recorder(Node):
         events_topic = p("events_topic", "/athena/episodes").value
         self.settle_s = float(p("stop_settle_s", 0.3).value)
         self.stop_timeout_s = float(p("stop_timeout_s", 10.0).value)
+        self.latency_warn_ms = float(p("latency_warn_ms", 30.0).value)
         if not (len(topics) == len(types) == len(qos)):
             raise ValueError("parameters topics, types and qos must have the same length")
 
@@ -99,16 +108,14 @@ class Recorder(Node):
         self.session: RecordingSession | None = None
         self.sequences = SequenceTracker()
         self._last_rx: dict[str, float] = {}  # monotonic time of the last message per topic
-        self._last_stamp: dict[str, int] = {}  # reception stamp of the last message per topic
-        self._lag_s = 0.0
+        self._last_stamp: dict[str, int] = {}  # publication stamp of the last message per topic
+        self._lag_s: dict[str, float] = {}  # its latency
         self._last_any_rx = 0.0
         self.lost_outside = 0  # lost while no episode was recording
         self.last_episode: dict[str, object] = {}
-        # The episode saved last (id, path, start, stop stamp) and the messages of its time
-        # span that the recorder only took after saving it (it was behind): added to the
-        # bag's athena.lost.<topic> by the timer.
-        self._closed: tuple[str, Path, int, int] | None = None
-        self._late: dict[str, int] = {}
+        # The episode ended last: messages of its span taken only after it ended (the recorder
+        # was behind) are added to the bag's athena.lost.<topic> by the timer once it is saved.
+        self._closed: ClosedSpan | None = None
         self._late_lock = threading.Lock()
         self.qos = dict(zip(topics, qos, strict=True))
         self.topics_node = Node("recorder_topics", context=self.context)
@@ -161,23 +168,29 @@ class Recorder(Node):
 
     def _on_message(self, topic: str, msgtype: str, data: bytes, info: dict) -> None:
         stamp = int(info.get("received_timestamp") or 0) or self.get_clock().now().nanoseconds
-        gap = self.sequences.observe(topic, int(info.get("publication_sequence_number", 0)))
-        self._last_rx[topic] = time.monotonic()
-        self._last_stamp[topic] = stamp
-        self._lag_s = (time.time_ns() - stamp) / 1e9  # how far behind the middleware we are
-        self._last_any_rx = self._last_rx[topic]
+        source = int(info.get("source_timestamp") or 0)
+        when = source or stamp  # publication time: what decides the episode it belongs to
+        sequence = int(info.get("publication_sequence_number", 0))
+        gap, prev, new_run = self.sequences.observe_span(topic, sequence, when)
+        self._last_rx[topic] = self._last_any_rx = time.monotonic()
+        self._last_stamp[topic] = when
+        self._lag_s[topic] = (time.time_ns() - when) / 1e9  # how far behind the publisher
         session = self.session
-        if session is None:
-            self.lost_outside += gap
-            closed = self._closed
-            if closed is not None and closed[2] <= stamp <= closed[3]:
-                with self._late_lock:  # belonged to that episode
-                    self._late[topic] = self._late.get(topic, 0) + 1
+        if new_run:  # a publisher's first messages: lost only if it started in the episode
+            gap = gap if session is not None and session.in_span(when) else 0
+        if session is not None:
+            inside = missing_in_span(gap, prev, when, session.start_ns,
+                                     session.cutoff_ns if session.cutoff_ns is not None else NEVER)
+            if inside:
+                session.lose(topic, inside)
+            self.lost_outside += gap - inside
+            session.offer(topic, msgtype, data, stamp, source, sequence)
             return
-        if gap:
-            session.lose(topic, gap)
-        session.offer(topic, msgtype, data, stamp, int(info.get("source_timestamp") or 0),
-                      int(info.get("publication_sequence_number", 0)))
+        inside = 0
+        with self._late_lock:
+            if self._closed is not None:  # lost or late messages of the episode just ended
+                inside = self._closed.observe(topic, gap, prev, when)
+        self.lost_outside += gap - inside
 
     # ---- services --------------------------------------------------------------------
     def _start(self, request: StartEpisode.Request, response: StartEpisode.Response):
@@ -194,6 +207,7 @@ class Recorder(Node):
                 Path(self.bag_root), self.dataset, new_episode_id(request.kind, task),
                 request.kind, task, qos=self.qos, control=self.control,
                 max_queue_mb=self.max_queue_mb, flush_s=self.flush_s, start_ns=start_ns,
+                latency_warn_ms=self.latency_warn_ms,
             )
             session.start()
             with self._lock:
@@ -226,17 +240,21 @@ class Recorder(Node):
         return session
 
     def _await_tail(self, cutoff_ns: int) -> tuple[float, list[str]]:
-        """Wait until every topic delivered a message received after ``cutoff_ns`` or was
-        quiet ``settle_s`` while the recorder was keeping up with the middleware (at most
-        ``stop_timeout_s``); returns the seconds waited and the topics still behind."""
+        """Wait until every topic delivered a message published after ``cutoff_ns`` or was
+        quiet ``settle_s`` after a fresh message (at most ``stop_timeout_s``); returns the
+        seconds waited and the topics still behind."""
         begin = time.monotonic()
         while True:
             now = time.monotonic()
-            # The last message taken was fresh, or nothing at all came for a second (the backlog
-            # is drained): silence on a topic then means the topic is quiet, not that we lag.
-            caught_up = self._lag_s < self.settle_s or now - self._last_any_rx >= 1.0
-            behind = [t for t in self.qos if self._last_stamp.get(t, 0) <= cutoff_ns
-                      and (now - self._last_rx.get(t, -1e9) < self.settle_s or not caught_up)]
+            # A topic's last message was fresh, or nothing at all came for a second (the backlog
+            # is drained): its silence then means the topic is quiet, not that it lags.
+            # A control topic (never quiet on a running robot) whose last message is older than
+            # settle_s at the stop is stalled, not quiet.
+            drained = now - self._last_any_rx >= 1.0
+            behind = [t for t in self.qos if (last := self._last_stamp.get(t, 0)) <= cutoff_ns
+                      and (now - self._last_rx.get(t, -1e9) < self.settle_s
+                           or (t in self.control and 0 < cutoff_ns - last > self.settle_s * 1e9)
+                           or not (drained or self._lag_s.get(t, 0.0) < self.settle_s))]
             if not behind or now - begin >= self.stop_timeout_s:
                 return now - begin, behind
             time.sleep(0.01)
@@ -245,6 +263,11 @@ class Recorder(Node):
         with self._lock:
             if self.session is not session:
                 return False
+            with self._late_lock:  # from now on, its messages count as late
+                self._closed = ClosedSpan(
+                    session.episode_id, session.path, session.start_ns,
+                    session.cutoff_ns if session.cutoff_ns is not None else NEVER,
+                    estimates=dict(session.tail_estimates))
             self.session = None
             return True
 
@@ -276,9 +299,9 @@ class Recorder(Node):
                 response.success, response.message = False, str(exc)
             return response
         self._remember(session, "saved incomplete" if session.failed else "saved")
-        self._late = {}
-        self._closed = (session.episode_id, Path(path), session.start_ns,
-                        session.cutoff_ns if session.cutoff_ns is not None else 2**63 - 1)
+        with self._late_lock:
+            if self._closed is not None and self._closed.episode_id == session.episode_id:
+                self._closed.path, self._closed.saved = Path(path), True
         self._announce(session, EpisodeEvent.EVENT_SAVED, str(path))
         s = session.stats
         lost = {t: v.missing for t, v in sorted(s.topics.items()) if v.missing}
@@ -317,25 +340,21 @@ class Recorder(Node):
     def _account_late(self) -> None:
         """Messages of the last episode's span taken after it was saved count as lost in it."""
         with self._late_lock:
-            late, self._late = self._late, {}
-        if not late or self._closed is None:
+            if self._closed is None or not self._closed.saved:  # not saved yet: keep counting
+                return
+            late = self._closed.due()
+            episode_id, path = self._closed.episode_id, self._closed.path
+        if not late:
             return
-        episode_id, path, _, _ = self._closed
-
-        def add(custom: dict[str, str]) -> dict[str, str]:
-            for topic, n in late.items():
-                if KEY_TAIL_CUT_PREFIX + topic not in custom:  # an estimate covers these already
-                    custom[lost_key(topic)] = str(int(custom.get(lost_key(topic), "0")) + n)
-            return custom
 
         try:
-            update_custom_data(path, add)
+            update_custom_data(path, functools.partial(add_late_losses, late=late))
         except (OSError, EpisodeError, ValueError) as exc:
             self.get_logger().error(f"cannot update the losses of {episode_id}: {exc}")
             return
         self.get_logger().warning(
-            f"episode {episode_id}: {late} message(s) from before its stop arrived after it was "
-            "saved (the recorder was behind); counted as lost in its bag"
+            f"episode {episode_id}: losses corrected by {late} message(s) from before its stop "
+            "that arrived after it was saved (the recorder was behind)"
         )
         for topic, n in late.items():
             key = f"last_lost {topic}"
@@ -347,7 +366,19 @@ class Recorder(Node):
         if session is not None and session.failed and self._take(session):
             self.get_logger().error(f"write error, ending {session.episode_id}: {session.failed}")
             self._close(session)
+        if session is not None:
+            self._watch(session)
         self._update_diagnostics()
+
+    def _watch(self, session: RecordingSession) -> None:
+        """Latency of the last second: warn (once per topic and episode) of late control."""
+        warned = set(session.watch.worst_ms)
+        for topic in session.watch.check():
+            if topic not in warned:
+                self.get_logger().warning(
+                    f"episode {session.episode_id}: {topic} latency p99 "
+                    f"{session.watch.last_p99_ms[topic]:g} ms > {self.latency_warn_ms:g} ms "
+                    f"({DOCTOR_HINT})")
 
     def _remember(self, session: RecordingSession, outcome: str) -> None:
         s = session.stats
@@ -364,20 +395,21 @@ class Recorder(Node):
                         **self.last_episode}
             d.message, d.level = "idle", DiagnosticStatus.OK
             return
-        s = session.stats
+        s, w = session.stats, session.watch
         missing = sum(v.missing for v in s.topics.values())
         d.values = {
             "recording": session.episode_id, "samples": session.length, "written": s.written,
             "MB_written": round(s.bytes_written / 1e6, 1), "lost": missing,
             "queued_MB": round(session.queued_bytes / 1e6, 1),
             **{f"lost {t}": v.missing for t, v in sorted(s.topics.items())},
+            **{f"latency_p99_ms {t}": v for t, v in sorted(w.last_p99_ms.items())},
             "write_errors": s.write_errors, "last_error": s.last_error, **self.last_episode,
         }
-        bad = missing or s.write_errors
-        d.level = DiagnosticStatus.WARN if bad else DiagnosticStatus.OK
+        problems = status_problems(missing, s.write_errors, w)
+        d.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
         d.message = f"recording {session.episode_id}" + (
-            f" ({missing} lost, {s.write_errors} write errors)" if bad else ""
-        )
+            f": {'; '.join(problems)} ({DOCTOR_HINT})" if w.worst_ms or missing else
+            f" ({'; '.join(problems)})" if problems else "")
 
     def close(self) -> None:
         """On shutdown, a recording in progress is saved, not lost."""

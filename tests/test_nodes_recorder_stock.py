@@ -1,0 +1,128 @@
+"""The recorder beside publishers that we do not configure: a load generator on the stock Jazzy
+Fast DDS settings (as a camera driver's launch leaves them) in its own process, the recorder
+as `ros2 run` starts it. With the stock settings the recorder warns on /diagnostics and the
+loss in the bag equals the truth from the generator's sequence numbers (the episode's tail
+included); with the documented publisher step (README "Recording an ALOHA") nothing is lost
+and the control topics arrive within 20 ms (p99)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.ros_required import require
+
+require("rclpy")
+
+import rclpy  # noqa: E402
+from athena_msgs.srv import StartEpisode, StopEpisode  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+
+from athena_ros.bench.loadgen import CAMERAS, CONTROL, publisher_env  # noqa: E402
+from athena_ros.bench.recorder_topics import read_bag  # noqa: E402
+from athena_ros.episodes.reader import list_episodes  # noqa: E402
+from athena_ros.episodes.recording import lost_key  # noqa: E402
+from athena_ros.episodes.watch import latency_key  # noqa: E402
+from tests.nodes_harness import NodeProcess, call, wait_for  # noqa: E402
+from tests.rosgraph import ros_context  # noqa: E402
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+DATASET = "stock"
+N_CAMERAS = 2
+#: The publisher step the README documents for camera drivers' launch files.
+DOCUMENTED_STEP = "drivers"
+
+
+def _params(bags: Path, cam_qos: str, **extra) -> dict:
+    cams = list(CAMERAS[:N_CAMERAS])
+    return {"bag_root": str(bags), "dataset": DATASET, "topics": [*CONTROL, *cams],
+            "types": ["sensor_msgs/msg/JointState"] * 3 + ["sensor_msgs/msg/Image"] * len(cams),
+            "qos": ["reliable"] * 3 + [cam_qos] * len(cams), "min_free_mb": 1.0, **extra}
+
+
+def _record(tmp_path: Path, publishers: str, cam_qos: str = "reliable", seconds: float = 7.0,
+            **params) -> tuple[dict, dict, list]:
+    """One episode of ``seconds`` while the generator (``publishers``' DDS settings) keeps
+    publishing 3 s past the stop: (what was published, the bag, the recorder's statuses)."""
+    out = tmp_path / "published.json"
+    statuses: list[DiagnosticStatus] = []
+    with ros_context() as context:
+        node = rclpy.create_node("stock_client", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda a: statuses.extend(s for s in a.status if "recorder" in s.name), 100)
+        recorder = NodeProcess("recorder", tmp_path, _params(tmp_path / "bags", cam_qos,
+                                                             **params))
+        gen = None
+        try:
+            wait_for(executor, lambda: "recording 5 topics" in recorder.output(), "recorder",
+                     60, [recorder])
+            time.sleep(1.0)  # discovery settles: the first response is matched
+            started = call(node, executor, StartEpisode, "/recorder/start_episode",
+                           StartEpisode.Request(task="stock", kind="demo"))
+            assert started.success, started.message
+            gen = subprocess.Popen(
+                [sys.executable, "-m", "athena_ros.bench.loadgen", "--rate", "30", "--qos",
+                 cam_qos, "--cameras", str(N_CAMERAS), "--seconds", str(seconds + 3.0),
+                 "--out", str(out)],
+                stdout=subprocess.PIPE, text=True, env=publisher_env(dict(os.environ),
+                                                                     publishers))
+            assert gen.stdout.readline().strip() == "publishing", "load generator did not start"
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+            stopped = call(node, executor, StopEpisode, "/recorder/stop_episode",
+                           StopEpisode.Request(episode_id=started.episode_id))
+            assert stopped.success, stopped.message
+            assert gen.wait(timeout=60) == 0
+        finally:
+            if gen is not None and gen.poll() is None:
+                gen.kill()
+            recorder.stop()
+            executor.shutdown()
+    seqs, latency, custom, _ = read_bag(Path(stopped.message))
+    bag = {"path": Path(stopped.message), "seqs": seqs, "latency": latency, "custom": custom}
+    return json.loads(out.read_text())["published"], bag, statuses
+
+
+def _truth(published: dict, bag: dict) -> dict[str, int]:
+    """Per topic: messages published within the episode's span that are not in the bag."""
+    start, stop = int(bag["custom"]["athena.start_ns"]), int(bag["custom"]["athena.stop_ns"])
+    return {topic: len({k for k, t in enumerate(times) if start <= t <= stop}
+                       - set(bag["seqs"].get(topic, [])))
+            for topic, times in published.items()}
+
+
+def test_stock_publishers_are_warned_of_and_their_loss_counted_to_the_message(tmp_path):
+    published, bag, statuses = _record(tmp_path, "stock", "sensor_data")
+    truth = _truth(published, bag)
+    counted = {t: int(bag["custom"].get(lost_key(t), "0")) for t in published}
+    assert counted == truth
+    late = {t: json.loads(bag["custom"][latency_key(t)])["p99"] for t in CONTROL}
+    # Stock settings cost messages or control latency: warned of during the episode ...
+    warns = [s for s in statuses if s.level == DiagnosticStatus.WARN and "recording" in s.message]
+    assert warns, f"no WARN on /diagnostics; lost {truth}, control p99 {late} ms"
+    assert "latency p99" in warns[-1].message or "lost" in warns[-1].message
+    # ... and in the bag, which the catalog flags
+    assert bag["custom"]["athena.warnings"]
+    (info,) = list_episodes(tmp_path / "bags" / DATASET)
+    assert info.flagged and "recorder warned" in info.flagged
+
+
+def test_documented_publisher_step_loses_nothing_and_control_is_on_time(tmp_path):
+    published, bag, _ = _record(tmp_path, DOCUMENTED_STEP)
+    assert _truth(published, bag) == dict.fromkeys(published, 0)
+    for topic in CONTROL:  # header stamp (publication) -> the recorder's reception
+        lat = sorted(bag["latency"][topic])
+        p99_ms = lat[int(0.99 * (len(lat) - 1))] / 1e6
+        assert p99_ms < 20.0, f"{topic}: latency p99 {p99_ms:.1f} ms"
+    assert all(bag["custom"][lost_key(t)] == "0" for t in published)
