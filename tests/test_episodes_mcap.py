@@ -167,8 +167,9 @@ def test_session_stop_time_losses_and_queue_limit_spare_control(tmp_path: Path) 
     assert ep.length == 10 and list(ep.timestamps_ns) == list(range(100, 110))
     assert ep.custom_data[lost_key(ACTION)] == "2"
     assert ep.custom_data[lost_key(IMAGE)] == "1"
-    assert ep.flagged == "2 /action messages lost"
-    assert [i.flagged for i in list_episodes(tmp_path / "ds")] == ["2 /action messages lost"]
+    flagged = "2 /action messages lost; recorder warned: /cam_high: 1 lost"
+    assert ep.flagged == flagged  # any loss flags the demo
+    assert [i.flagged for i in list_episodes(tmp_path / "ds")] == [flagged]
     assert not (path / MARKER).exists()
 
 

@@ -126,7 +126,9 @@ def test_camera_burst_keeps_every_action_and_stop_ends_at_the_request(tmp_path, 
         # stamp); on a loaded machine that can be a few hundred ms after it was sent.
         assert all(times[topic][k] <= request_ns + 1_000_000_000 for k in got), topic
     ep = read_episode(Path(stopped.message))
-    assert ep.custom_data[lost_key("/action")] == "0" and ep.flagged is None
+    # (camera frames lost or control late on a loaded machine would flag it: not this test's)
+    assert ep.custom_data[lost_key("/action")] == "0"
+    assert "athena.tail_cut./action" not in ep.custom_data
     assert sum(len(seqs.get(c, [])) for c in CAMERAS) > 0
 
 

@@ -45,8 +45,11 @@ def flag_reason(custom_data: dict[str, str]) -> str | None:
         reasons.append("recording stopped behind the robot")
     if custom_data.get(KEY_INCOMPLETE) == "true":
         reasons.append("incomplete recording")
-    if custom_data.get(KEY_WARNINGS):
-        reasons.append(f"recorder warned: {custom_data[KEY_WARNINGS]}")
+    # the /action losses are said above already
+    warned = [w for w in custom_data.get(KEY_WARNINGS, "").split("; ")
+              if w and not (w.startswith("/action: ") and w.endswith(("lost", "save)")))]
+    if warned:
+        reasons.append(f"recorder warned: {'; '.join(warned)}")
     return "; ".join(reasons) or None
 
 
