@@ -84,6 +84,7 @@ def _record(tmp_path: Path, publishers: str, cam_qos: str = "reliable", seconds:
                            StopEpisode.Request(episode_id=started.episode_id))
             assert stopped.success, stopped.message
             assert gen.wait(timeout=60) == 0
+            time.sleep(1.5)  # the recorder's 1 Hz timer adds what came after the save
         finally:
             if gen is not None and gen.poll() is None:
                 gen.kill()
@@ -107,6 +108,9 @@ def test_stock_publishers_are_warned_of_and_their_loss_counted_to_the_message(tm
     truth = _truth(published, bag)
     counted = {t: int(bag["custom"].get(lost_key(t), "0")) for t in published}
     assert counted == truth
+    # Control topics are reliable: all of them published before the stop request are there,
+    # though they arrive up to seconds late (the stop waited for them)
+    assert all(truth[t] == 0 for t in CONTROL), truth
     late = {t: json.loads(bag["custom"][latency_key(t)])["p99"] for t in CONTROL}
     # Stock settings cost messages or control latency: warned of during the episode ...
     warns = [s for s in statuses if s.level == DiagnosticStatus.WARN and "recording" in s.message]
@@ -126,3 +130,13 @@ def test_documented_publisher_step_loses_nothing_and_control_is_on_time(tmp_path
         p99_ms = lat[int(0.99 * (len(lat) - 1))] / 1e6
         assert p99_ms < 20.0, f"{topic}: latency p99 {p99_ms:.1f} ms"
     assert all(bag["custom"][lost_key(t)] == "0" for t in published)
+
+
+def test_a_stop_that_cannot_wait_counts_the_rest_as_lost_exactly(tmp_path):
+    published, bag, _ = _record(tmp_path, "stock", "sensor_data", seconds=5.0,
+                                stop_timeout_s=0.0)
+    # Every topic was behind at once: its tail was estimated at the save, then recounted
+    # from the messages of the episode's span that arrived after it.
+    assert f"athena.tail_cut.{CONTROL[2]}" in bag["custom"]
+    truth = _truth(published, bag)
+    assert {t: int(bag["custom"].get(lost_key(t), "0")) for t in published} == truth
