@@ -113,3 +113,26 @@ def test_an_episode_on_time_and_complete_is_not_flagged(tmp_path: Path) -> None:
         _offer(s, 10**9 + k * 20 * MS, 2.0)
     custom = read_metadata(s.stop())["custom_data"]
     assert F.KEY_WARNINGS not in custom and F.flag_reason(custom) is None
+
+
+def test_the_curation_report_shows_flagged_demos_and_can_leave_them_out(tmp_path: Path) -> None:
+    from athena_ros.curation.job import curate
+    from athena_ros.episodes.writer import EpisodeWriter
+    from tests.policy_helpers import write_synthetic_dataset
+
+    dataset = write_synthetic_dataset(tmp_path, "late", per_task=3)
+    late = EpisodeWriter(tmp_path, "late", "demo-lift_left-late", kind="demo",
+                         task="lift_left").open()
+    for k in range(30):
+        t = 10**9 + k * 20 * MS
+        late.write_step(t, np.zeros(14), np.zeros(14), np.zeros(14), np.array([0, 0, 0, 1.0, 0,
+                                                                               0, 0]))
+    late.set_fact(F.KEY_WARNINGS, "/action: latency p99 850 ms > 30 ms")
+    late.close()
+    every = {d.episode_id: d for d in curate(dataset, "random", 0.0).demos}
+    assert every["demo-lift_left-late"].flagged == (
+        "recorder warned: /action: latency p99 850 ms > 30 ms")
+    assert sum(bool(d.flagged) for d in every.values()) == 1
+    kept = curate(dataset, "random", 0.0, exclude_flagged=True)
+    assert "demo-lift_left-late" not in {d.episode_id for d in kept.demos}
+    assert any("latency p99 850 ms" in s for s in kept.skipped)

@@ -117,6 +117,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{task}: kept {counts['kept']} of {counts['total']}")
     for reason in outcome.skipped:
         print(f"skipped {reason}")
+    for d in (d for d in outcome.demos if d.flagged):
+        print(f"flagged {d.episode_id} ({'kept' if d.kept else 'removed'}): {d.flagged} "
+              "(--exclude-flagged leaves it out)")
     print(f"result: {out}\nplots: {report['scores_png']}, {report['kept_png']}")
     if args.publish:
         from athena_ros.nodes.publish import publish_result

@@ -54,6 +54,7 @@ class DemoResult:
     task: str
     score: float
     kept: bool
+    flagged: str = ""  # why the recorder flagged it (F.flag_reason), "" when not
 
 
 @dataclass
@@ -246,6 +247,7 @@ def curate(
         scores = _baseline_scores(demos, method, cfg)
     ids = [d.episode_id for d in demos]
     tasks = [d.task for d in demos]
+    flags = [d.flagged or "" for d in demos]
     selection = select(ids, scores, tasks, ratio)
     kept = set(selection.kept)
     outcome = CurationOutcome(
@@ -254,8 +256,8 @@ def curate(
         ratio=float(ratio),
         checkpoint_id=ckpt_id,
         demos=[
-            DemoResult(i, t, float(s), i in kept)
-            for i, t, s in zip(ids, tasks, scores, strict=True)
+            DemoResult(i, t, float(s), i in kept, f)
+            for i, t, s, f in zip(ids, tasks, scores, flags, strict=True)
         ],
         tasks={
             t: {"total": selection.per_task_total[t], "kept": selection.per_task_kept[t]}

@@ -175,6 +175,8 @@ class Curator(Node):
             return
         for reason in outcome.skipped:
             self.get_logger().warning(f"skipped {reason}")
+        for demo in (d for d in outcome.demos if d.flagged):
+            self.get_logger().warning(f"flagged {demo.episode_id}: {demo.flagged}")
         self.publisher.publish(result_msg(outcome, self.get_clock().now().to_msg()))
         d.level, d.message = DiagnosticStatus.OK, (
             f"kept {len(outcome.kept_ids)} of {len(outcome.demos)} demos of {dataset}"
