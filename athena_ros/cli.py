@@ -21,6 +21,8 @@ VERBS: dict[str, tuple[str, str]] = {
     "label": ("athena_ros.nodes.label_cli", "label a rollout success or failure (operator)"),
     "tag": ("athena_ros.episodes.tag", "write episode facts (task, kind, label) into bags"),
     "loop": ("athena_ros.nodes.loop_cli", "one round of the curation loop in simulation"),
+    "doctor": ("athena_ros.nodes.doctor", "check a live graph's topics: publishers' QoS, rate, "
+               "latency, loss, and the fix"),
 }
 
 

@@ -14,9 +14,14 @@ recorder:
     max_queue_mb: 512.0          # bytes waiting for the writer thread; beyond: non-control dropped
     flush_s: 0.2                 # end the open MCAP chunk this often (what a crash can lose)
     min_free_mb: 1024.0          # start_episode refuses with less free space under bag_root
-    # stop_episode ends the episode at the request's time; it waits until every topic has sent
-    # a message from after it or been quiet stop_settle_s, at most stop_timeout_s
+    # A message belongs to the episode when it was published between the start and stop
+    # requests; stop_episode waits for those still in flight (a publisher behind a slow
+    # transport can be seconds late) until every topic has sent a message from after the stop
+    # or been quiet stop_settle_s, at most stop_timeout_s; the rest is counted as lost.
     stop_settle_s: 0.3
     stop_timeout_s: 10.0
+    # A control topic whose latency (publication to reception) p99 passes this, or any loss,
+    # is a WARN on /diagnostics and flags the episode (athena.warnings)
+    latency_warn_ms: 50.0
     nice: 0                      # e.g. -5 to stay ahead of other work (needs CAP_SYS_NICE)
     events_topic: /athena/episodes

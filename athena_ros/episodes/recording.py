@@ -124,7 +124,7 @@ class RecordingSession:
     max_queue_mb: float = 512.0
     flush_s: float = 0.2
     start_ns: int = 0  # messages published before this are not part of the episode
-    latency_warn_ms: float = 30.0
+    latency_warn_ms: float = 50.0
     stats: RecordingStats = field(default_factory=RecordingStats)
 
     def __post_init__(self) -> None:

@@ -98,7 +98,7 @@ class Recorder(Node):
         events_topic = p("events_topic", "/athena/episodes").value
         self.settle_s = float(p("stop_settle_s", 0.3).value)
         self.stop_timeout_s = float(p("stop_timeout_s", 10.0).value)
-        self.latency_warn_ms = float(p("latency_warn_ms", 30.0).value)
+        self.latency_warn_ms = float(p("latency_warn_ms", 50.0).value)
         if not (len(topics) == len(types) == len(qos)):
             raise ValueError("parameters topics, types and qos must have the same length")
 
