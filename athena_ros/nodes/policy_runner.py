@@ -142,6 +142,18 @@ class PolicyRunner(Node):
                 (to_ns(msg.header.stamp), kind, msg))
             self._complete()
 
+    def _frame_age(self, stamp: int, frames: list) -> None:
+        """Log the age of the camera frames acted on (from the wall clock on a live robot, from
+        the state's stamp in lockstep); warn when older than one control period."""
+        now = time.time_ns() if self.clock == "realtime" else stamp
+        age_ms = max(now - f[0] for f in frames) / 1e6
+        self.timing["camera_frame_age_ms"] = round(age_ms, 1)
+        if age_ms > 1e3 / self.control_hz:
+            self.get_logger().warning(
+                f"acting on camera frames {age_ms:.0f} ms old (control period "
+                f"{1e3 / self.control_hz:g} ms): the cameras' DDS transport? run `athena-ros "
+                "doctor`", throttle_duration_sec=5.0)
+
     def _complete(self) -> None:
         """Publish the pending state once every camera has a frame within the tolerance
         (caller holds ``_new_state``)."""
@@ -157,6 +169,7 @@ class PolicyRunner(Node):
         self._pending = None
         images = None
         if frames:
+            self._frame_age(stamp, frames)
             try:
                 images = np.stack([
                     decode_image(msg, kind, self._cameras[c], spec.image_size)
