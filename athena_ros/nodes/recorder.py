@@ -6,23 +6,21 @@ deserialization) by a second node, ``recorder_topics``, on its own single-thread
 thread (a third of the multi-threaded executor's CPU per message), control topics subscribed
 first so that in every wait cycle joint states and ``/action`` are taken before camera
 frames; services, diagnostics and the stop wait run beside it on this node's executor. The
-core :class:`RecordingSession` writes on a third thread. Every message is
-stamped with its middleware reception time, and gaps in each publisher's sequence numbers
-are counted as lost (on /diagnostics and in the bag's ``athena.lost.<topic>``). Each
-message's latency (publication to taking it) is watched: a control topic whose p99 over the
-last second passes ``latency_warn_ms``, or any loss, turns /diagnostics to WARN during the
-episode and is written into the bag's ``athena.warnings`` (which flags it in the catalog).
+core :class:`RecordingSession` writes on a third thread. Messages are stamped with their
+middleware reception time; gaps in each publisher's sequence numbers count as lost
+(/diagnostics, the bag's ``athena.lost.<topic>``). A control topic whose latency (publication
+to reception) p99 over the last second passes ``latency_warn_ms``, or any loss, turns
+/diagnostics to WARN during the episode and goes into the bag's ``athena.warnings`` (which
+flags it in the catalog; :mod:`~athena_ros.episodes.watch`).
 
-An episode spans the times of the start and stop requests: messages published (their DDS
-source timestamp) between them belong to it, others do not, however late they arrive (a
-publisher on a slow transport can be seconds behind). ``stop_episode`` waits (at most
-``stop_timeout_s``) until every topic has delivered a message published after its time or
-been quiet ``stop_settle_s`` while fresh; lost messages around the stop are placed in time by
-their neighbours' publication times. A topic still behind at ``stop_timeout_s`` has its
-cut-off tail estimated and recorded (``athena.tail_cut.<topic>``); messages of the episode's
-span taken only after it was saved are added to its ``athena.lost.<topic>``. A write error
-(full disk) ends the episode, keeping what was written; start refuses below ``min_free_mb``.
-On start-up (and before each start) episodes left by a crash are recovered.
+An episode holds the messages published (DDS source timestamp) between the start and stop
+requests, however late they arrive (a publisher on a slow transport can be seconds behind):
+``stop_episode`` waits (at most ``stop_timeout_s``) until every topic has delivered a message
+published after the stop or been quiet ``stop_settle_s`` while fresh; lost messages around it
+are placed in time by their neighbours'. A topic still behind then has its tail estimated
+(``athena.tail_cut.<topic>``), recounted exactly from what arrives after the save. A write
+error (full disk) ends the episode, keeping what was written; start refuses below
+``min_free_mb``. On start-up (and before each start) crashed episodes are recovered.
 """
 
 from __future__ import annotations
@@ -63,18 +61,9 @@ from athena_ros.nodes.common import (
     to_time,
 )
 
-DEFAULT_TOPICS = [
-    "/follower_left/joint_states",
-    "/follower_right/joint_states",
-    "/action",
-    "/sim/object_pose",
-]
-DEFAULT_TYPES = [
-    "sensor_msgs/msg/JointState",
-    "sensor_msgs/msg/JointState",
-    "sensor_msgs/msg/JointState",
-    "geometry_msgs/msg/PoseStamped",
-]
+DEFAULT_TOPICS = ["/follower_left/joint_states", "/follower_right/joint_states", "/action",
+                  "/sim/object_pose"]
+DEFAULT_TYPES = ["sensor_msgs/msg/JointState"] * 3 + ["geometry_msgs/msg/PoseStamped"]
 DEFAULT_CONTROL = DEFAULT_TOPICS[:3]
 NEVER = 2**63 - 1
 DOCTOR_HINT = ("publishers' DDS transport? run `athena-ros doctor`; README 'Recording an "
