@@ -141,3 +141,20 @@
   replacement: '"met": a_cell["min_kept_fraction"] > 0})'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
   description: "'Every task keeps >= 30% of its demos' met by keeping any."
+
+- id: recorder-tail-not-recounted
+  file: athena_ros/episodes/watch.py
+  original: "out[topic] = self.late.pop(topic) - self.estimates.pop(topic)"
+  replacement: "out[topic] = 0 * self.late.pop(topic) * self.estimates.pop(topic)"
+  tests: [tests/test_episodes_watch.py]
+  description: >-
+    A tail cut at the stop keeps its estimate: the bag's loss count is not recounted from the
+    messages that arrive after the save, so it no longer equals the publishers' truth.
+
+- id: recorder-gap-not-placed-in-time
+  file: athena_ros/episodes/watch.py
+  original: "last = min(gap, int(np.floor((hi - prev_ns) / step)))"
+  replacement: "last = gap"
+  tests: [tests/test_episodes_watch.py]
+  description: >-
+    Messages lost across the stop all count in the episode, also those published after it.
