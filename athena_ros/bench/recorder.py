@@ -29,7 +29,7 @@ from pathlib import Path
 
 from . import beside as beside_job
 from . import common
-from .recorder_topics import read_bag, render_topics, topic_truth
+from .recorder_topics import read_bag, render, topic_truth
 
 HEADING = "Recorder capacity (`athena-ros bench recorder`)"
 #: Runs whose publishers are not on our profile (a real robot's drivers).
@@ -140,6 +140,23 @@ def _call(executor, client, request, timeout: float = 30.0):
     return future.result()
 
 
+def _await_recount(path: Path, recorder: subprocess.Popen, quiet_s: float = 3.0,
+                   limit_s: float = 30.0) -> None:
+    """Wait until the recorder stopped correcting the bag's losses (messages of the episode
+    that arrive after the save are added by its 1 Hz timer): custom_data unchanged for
+    ``quiet_s``, at most ``limit_s``."""
+    from athena_ros.episodes.labels import read_metadata
+
+    last, since, end = None, time.monotonic(), time.monotonic() + limit_s
+    while time.monotonic() < end and recorder.poll() is None:
+        custom = read_metadata(path).get("custom_data")
+        if custom != last:
+            last, since = custom, time.monotonic()
+        elif time.monotonic() - since >= quiet_s:
+            return
+        time.sleep(0.5)
+
+
 def _run_name(rate: float, qos: str, beside: bool, nice: int, publishers: str) -> str:
     pubs = "" if publishers == "profile" else "_" + Path(publishers).stem
     return (f"r{rate:g}_{qos}_{'beside' if beside else 'alone'}" + (f"_nice{nice}" if nice else "")
@@ -214,6 +231,7 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         if not stopped.success:
             raise RuntimeError(f"stop_episode: {stopped.message}")
         published = json.loads(pub_json.read_text())["published"]
+        _await_recount(Path(stopped.message), recorder)
         seqs, latency, custom, size = read_bag(Path(stopped.message))
     finally:
         for client in clients.values():
@@ -281,56 +299,6 @@ def _ceilings(work: Path, megabytes: int) -> dict:
 def subheading(seconds: float, qoses: list[str], publishers: list[str] = ("profile",)) -> str:
     pubs = "" if list(publishers) == ["profile"] else f", publishers {', '.join(publishers)}"
     return f"{seconds:g} s per run, camera QoS {', '.join(qoses)}{pubs}"
-
-
-def _beside_cell(r: dict) -> str:
-    if not r["beside"]:
-        return "-"
-    c, t = r.get("beside_cycles") or {}, r.get("beside_threads") or {}
-    return (f"{c.get('curate', '?')} / {c.get('train', '?')} (nice "
-            f"{','.join(map(str, t.get('nice', [])))}, policy "
-            f"{','.join(map(str, t.get('policy', [])))})")
-
-
-def render(payload: dict) -> str:
-    rows = []
-    for r in payload["runs"]:
-        t = r["topics"]
-        cams = [t[c] for c in CAMERAS if c in t]
-        pub = sum(c["published"] for c in cams)
-        lost = sum(c["lost"] for c in cams)
-        ctrl = " / ".join(f"{t[c]['lost']}" for c in CONTROL if c in t)
-        rows.append([
-            f"{r['rate_hz']:g} Hz", r["qos"], "yes" if r["beside"] else "no",
-            r.get("recorder_nice", 0),
-            f"{lost} of {pub}", ctrl, t.get("/action", {}).get("recorder_reported_lost", "-"),
-            r["MB_per_s"], r["recorder_cpu"], r["stop_s"],
-            " / ".join(f"{x:g}" for x in r["loadavg"]), _beside_cell(r),
-        ])
-    table = common.markdown_table(
-        ["cameras", "camera QoS", "curate + fine-tune beside", "recorder nice",
-         "camera frames lost", "lost L/R joints / /action", "recorder's own /action lost",
-         "MB/s kept", "recorder CPU (cores)", "stop_episode (s)", "load avg before / after",
-         "beside: curations / fine-tunings done (threads' nice, policy)"], rows)
-    c = payload.get("ceilings") or {}
-    ceil = (f"\n\nCeilings in the same run ({c['megabytes']} MB): the recorder's writer "
-            f"(mcap library, flushed every 0.2 s) in-process {c['mcap_writer_MB_per_s']} MB/s "
-            f"({c.get('mcap_writer_fsync_MB_per_s', '-')} MB/s including the closing fsync); "
-            f"the disk (8 MiB writes + fsync) {c['disk_MB_per_s']} MB/s.") if c else ""
-    return (
-        f"`{payload['command']}` ({payload['date']}, {payload['machine']}; "
-        f"{payload['seconds']:g} s per run; {payload['note']})\n\n"
-        "Lost = published at least 20 ms before the stop request and not in the bag (sequence "
-        "numbers read back with the mcap library); control topics are reliable. The job beside "
-        "(`athena_ros.bench.beside`) loops `athena-ros curate --method athena` (8 sim demos, 4 "
-        "labeled rollouts, no feature cache) then `athena-ros train` (preset small, 300 steps) "
-        "on the kept demos, 1 torch thread, niced as the curator/finetuner nodes; its threads' "
-        "niceness and scheduling policy (0 normal, 3 batch, 5 idle) were read from /proc during "
-        "the run.\n\n" + table + ceil + "\n\nPer topic (latency: header stamp, i.e. publication, "
-        "to the recorder's reception as the bag's log time; the recorder's own p99, in "
-        "`athena.latency_ms.<topic>`, is DDS source timestamp to reception):\n\n"
-        + render_topics(payload["runs"])
-    )
 
 
 def run(args: argparse.Namespace) -> int:

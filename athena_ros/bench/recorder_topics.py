@@ -1,4 +1,4 @@
-"""Per-topic truth of one ``bench recorder`` run: loss and latency from the bag itself.
+"""Reading ``bench recorder`` runs: per-topic truth from the bag itself, and the tables.
 
 The load generator stamps every message's ``header.stamp`` with its publication time and
 carries its sequence number in ``header.frame_id`` (:mod:`athena_ros.bench.loadgen`); the bag
@@ -15,6 +15,9 @@ from pathlib import Path
 
 from athena_ros.episodes.watch import percentiles_ms
 
+from . import common
+
+CONTROL = ("/follower_left/joint_states", "/follower_right/joint_states", "/action")
 #: A message published this long before the stop request must be in the bag.
 MARGIN_NS = 20_000_000
 
@@ -69,8 +72,6 @@ def topic_truth(published: dict[str, list[int]], seqs: dict[str, list[int]],
 
 def render_topics(runs: list[dict]) -> str:
     """One row per run and topic: loss (truth and the recorder's count) and latency."""
-    from . import common
-
     rows = []
     for r in runs:
         for topic, t in r["topics"].items():
@@ -84,3 +85,53 @@ def render_topics(runs: list[dict]) -> str:
         ["publishers", "run", "topic", "published", "lost (truth)", "lost in the episode's span "
          "(truth)", "recorder's count", "latency p50 (ms)", "p90", "p99", "max",
          "recorder's own p99 (ms)"], rows)
+
+
+def _beside_cell(r: dict) -> str:
+    if not r["beside"]:
+        return "-"
+    c, t = r.get("beside_cycles") or {}, r.get("beside_threads") or {}
+    return (f"{c.get('curate', '?')} / {c.get('train', '?')} (nice "
+            f"{','.join(map(str, t.get('nice', [])))}, policy "
+            f"{','.join(map(str, t.get('policy', [])))})")
+
+
+def render(payload: dict) -> str:
+    rows = []
+    for r in payload["runs"]:
+        t = r["topics"]
+        cams = [v for k, v in t.items() if k.startswith("/cam")]
+        pub = sum(c["published"] for c in cams)
+        lost = sum(c["lost"] for c in cams)
+        ctrl = " / ".join(f"{t[c]['lost']}" for c in CONTROL if c in t)
+        rows.append([
+            f"{r['rate_hz']:g} Hz", r["qos"], "yes" if r["beside"] else "no",
+            r.get("recorder_nice", 0),
+            f"{lost} of {pub}", ctrl, t.get("/action", {}).get("recorder_reported_lost", "-"),
+            r["MB_per_s"], r["recorder_cpu"], r["stop_s"],
+            " / ".join(f"{x:g}" for x in r["loadavg"]), _beside_cell(r),
+        ])
+    table = common.markdown_table(
+        ["cameras", "camera QoS", "curate + fine-tune beside", "recorder nice",
+         "camera frames lost", "lost L/R joints / /action", "recorder's own /action lost",
+         "MB/s kept", "recorder CPU (cores)", "stop_episode (s)", "load avg before / after",
+         "beside: curations / fine-tunings done (threads' nice, policy)"], rows)
+    c = payload.get("ceilings") or {}
+    ceil = (f"\n\nCeilings in the same run ({c['megabytes']} MB): the recorder's writer "
+            f"(mcap library, flushed every 0.2 s) in-process {c['mcap_writer_MB_per_s']} MB/s "
+            f"({c.get('mcap_writer_fsync_MB_per_s', '-')} MB/s including the closing fsync); "
+            f"the disk (8 MiB writes + fsync) {c['disk_MB_per_s']} MB/s.") if c else ""
+    return (
+        f"`{payload['command']}` ({payload['date']}, {payload['machine']}; "
+        f"{payload['seconds']:g} s per run; {payload['note']})\n\n"
+        "Lost = published at least 20 ms before the stop request and not in the bag (sequence "
+        "numbers read back with the mcap library); control topics are reliable. The job beside "
+        "(`athena_ros.bench.beside`) loops `athena-ros curate --method athena` (8 sim demos, 4 "
+        "labeled rollouts, no feature cache) then `athena-ros train` (preset small, 300 steps) "
+        "on the kept demos, 1 torch thread, niced as the curator/finetuner nodes; its threads' "
+        "niceness and scheduling policy (0 normal, 3 batch, 5 idle) were read from /proc during "
+        "the run.\n\n" + table + ceil + "\n\nPer topic (latency: header stamp, i.e. publication, "
+        "to the recorder's reception as the bag's log time; the recorder's own p99, in "
+        "`athena.latency_ms.<topic>`, is DDS source timestamp to reception):\n\n"
+        + render_topics(payload["runs"])
+    )
