@@ -242,7 +242,7 @@ class Recorder(Node):
             drained = now - self._last_any_rx >= 1.0
             behind = [t for t in self.qos if (last := self._last_stamp.get(t, 0)) <= cutoff_ns
                       and (now - self._last_rx.get(t, -1e9) < self.settle_s
-                           or (t in self.control and 0 < cutoff_ns - last > self.settle_s * 1e9)
+                           or (t in self.control and 0 < last < cutoff_ns - self.settle_s * 1e9)
                            or not (drained or self._lag_s.get(t, 0.0) < self.settle_s))]
             if not behind or now - begin >= self.stop_timeout_s:
                 return now - begin, behind
