@@ -105,6 +105,20 @@ def test_a_late_control_topic_flags_the_episode_in_the_catalog(tmp_path: Path) -
     assert [i.flagged for i in list_episodes(tmp_path / "ds")] == [flagged]
 
 
+def test_the_stop_keeps_messages_published_before_it_that_arrive_after_it(tmp_path: Path):
+    s = RecordingSession(tmp_path, "ds", "demo-lift_left-tail", "demo", "lift_left",
+                         control=frozenset({ACTION}), start_ns=10**9)
+    s.start()
+    for k in range(10):
+        _offer(s, 10**9 + k * 20 * MS, 2.0)
+    s.end_at(10**9 + 300 * MS)
+    for k in range(10, 15):  # published before the stop, received up to 1.2 s after it
+        _offer(s, 10**9 + k * 20 * MS, 1200.0)
+    _offer(s, 10**9 + 301 * MS, 1.0)  # published after it: not part of the episode
+    custom = read_metadata(s.stop())["custom_data"]
+    assert custom[F.KEY_LENGTH] == "15" and custom["athena.stop_ns"] == str(10**9 + 300 * MS)
+
+
 def test_an_episode_on_time_and_complete_is_not_flagged(tmp_path: Path) -> None:
     s = RecordingSession(tmp_path, "ds", "demo-lift_left-ok", "demo", "lift_left",
                          control=frozenset({ACTION}), start_ns=10**9)

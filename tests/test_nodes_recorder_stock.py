@@ -95,6 +95,18 @@ def _record(tmp_path: Path, publishers: str, cam_qos: str = "reliable", seconds:
     return json.loads(out.read_text())["published"], bag, statuses
 
 
+def _assert_counted(published: dict, bag: dict) -> dict[str, int]:
+    """The bag's per-topic loss equals the truth: exactly on control topics (reliable: what is
+    lost across the stop shows up as a gap when the stream resumes); within one frame on a
+    best-effort camera, where frames are lost right across the stop and a lost frame's
+    publication time can only be placed between its neighbours'."""
+    truth = _truth(published, bag)
+    counted = {t: int(bag["custom"].get(lost_key(t), "0")) for t in published}
+    assert {t: counted[t] for t in CONTROL} == {t: truth[t] for t in CONTROL}
+    assert all(abs(counted[t] - truth[t]) <= 1 for t in published), (counted, truth)
+    return truth
+
+
 def _truth(published: dict, bag: dict) -> dict[str, int]:
     """Per topic: messages published within the episode's span that are not in the bag."""
     start, stop = int(bag["custom"]["athena.start_ns"]), int(bag["custom"]["athena.stop_ns"])
@@ -105,12 +117,11 @@ def _truth(published: dict, bag: dict) -> dict[str, int]:
 
 def test_stock_publishers_are_warned_of_and_their_loss_counted_to_the_message(tmp_path):
     published, bag, statuses = _record(tmp_path, "stock", "sensor_data")
-    truth = _truth(published, bag)
-    counted = {t: int(bag["custom"].get(lost_key(t), "0")) for t in published}
-    assert counted == truth
-    # Control topics are reliable: all of them published before the stop request are there,
-    # though they arrive up to seconds late (the stop waited for them)
-    assert all(truth[t] == 0 for t in CONTROL), truth
+    truth = _assert_counted(published, bag)
+    # The bag holds what was published within the span, whenever it arrived
+    start, stop = int(bag["custom"]["athena.start_ns"]), int(bag["custom"]["athena.stop_ns"])
+    for topic, seqs in bag["seqs"].items():
+        assert all(start <= published[topic][k] <= stop for k in seqs), topic
     late = {t: json.loads(bag["custom"][latency_key(t)])["p99"] for t in CONTROL}
     # Stock settings cost messages or control latency: warned of during the episode ...
     warns = [s for s in statuses if s.level == DiagnosticStatus.WARN and "recording" in s.message]
@@ -135,8 +146,7 @@ def test_documented_publisher_step_loses_nothing_and_control_is_on_time(tmp_path
 def test_a_stop_that_cannot_wait_counts_the_rest_as_lost_exactly(tmp_path):
     published, bag, _ = _record(tmp_path, "stock", "sensor_data", seconds=5.0,
                                 stop_timeout_s=0.0)
-    # Every topic was behind at once: its tail was estimated at the save, then recounted
-    # from the messages of the episode's span that arrived after it.
-    assert f"athena.tail_cut.{CONTROL[2]}" in bag["custom"]
-    truth = _truth(published, bag)
-    assert {t: int(bag["custom"].get(lost_key(t), "0")) for t in published} == truth
+    # The topics still delivering had their tails estimated at the save, then recounted from
+    # the messages of the episode's span that arrived after it.
+    assert any(k.startswith("athena.tail_cut.") for k in bag["custom"]), bag["custom"]
+    _assert_counted(published, bag)

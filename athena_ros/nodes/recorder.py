@@ -66,7 +66,7 @@ DEFAULT_TOPICS = ["/follower_left/joint_states", "/follower_right/joint_states",
 DEFAULT_TYPES = ["sensor_msgs/msg/JointState"] * 3 + ["geometry_msgs/msg/PoseStamped"]
 DEFAULT_CONTROL = DEFAULT_TOPICS[:3]
 NEVER = 2**63 - 1
-STALLED_NS = 2_000_000_000  # a control topic this far behind the stop is stalled, not done
+STALLED_NS = 1_000_000_000
 DOCTOR_HINT = ("publishers' DDS transport? run `athena-ros doctor`; README 'Recording an "
                "ALOHA'")
 
@@ -238,8 +238,8 @@ class Recorder(Node):
             now = time.monotonic()
             # A topic's last message was fresh, or nothing at all came for a second (the backlog
             # is drained): its silence then means the topic is quiet, not that it lags.
-            # A control topic (never quiet on a running robot) whose last message is older than
-            # STALLED_NS at the stop is stalled, not quiet.
+            # A control topic whose last message was published a second before the stop is
+            # stalled (a publisher's whole process can stall), not quiet.
             drained = now - self._last_any_rx >= 1.0
             behind = [t for t in self.qos if (last := self._last_stamp.get(t, 0)) <= cutoff_ns
                       and (now - self._last_rx.get(t, -1e9) < self.settle_s
