@@ -105,6 +105,7 @@ def render(payload: dict) -> str:
         lost = sum(c["lost"] for c in cams)
         ctrl = " / ".join(f"{t[c]['lost']}" for c in CONTROL if c in t)
         rows.append([
+            r.get("publishers", "profile"), r.get("recorder_dds", "profile"),
             f"{r['rate_hz']:g} Hz", r["qos"], "yes" if r["beside"] else "no",
             r.get("recorder_nice", 0),
             f"{lost} of {pub}", ctrl, t.get("/action", {}).get("recorder_reported_lost", "-"),
@@ -112,7 +113,7 @@ def render(payload: dict) -> str:
             " / ".join(f"{x:g}" for x in r["loadavg"]), _beside_cell(r),
         ])
     table = common.markdown_table(
-        ["cameras", "camera QoS", "curate + fine-tune beside", "recorder nice",
+        ["publishers' DDS", "recorder's DDS", "cameras", "camera QoS", "curate + fine-tune beside", "recorder nice",
          "camera frames lost", "lost L/R joints / /action", "recorder's own /action lost",
          "MB/s kept", "recorder CPU (cores)", "stop_episode (s)", "load avg before / after",
          "beside: curations / fine-tunings done (threads' nice, policy)"], rows)
