@@ -113,7 +113,8 @@ def render(payload: dict) -> str:
             " / ".join(f"{x:g}" for x in r["loadavg"]), _beside_cell(r),
         ])
     table = common.markdown_table(
-        ["publishers' DDS", "recorder's DDS", "cameras", "camera QoS", "curate + fine-tune beside", "recorder nice",
+        ["publishers' DDS", "recorder's DDS", "cameras", "camera QoS",
+         "curate + fine-tune beside", "recorder nice",
          "camera frames lost", "lost L/R joints / /action", "recorder's own /action lost",
          "MB/s kept", "recorder CPU (cores)", "stop_episode (s)", "load avg before / after",
          "beside: curations / fine-tunings done (threads' nice, policy)"], rows)
