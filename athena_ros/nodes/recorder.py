@@ -67,6 +67,9 @@ DEFAULT_TYPES = ["sensor_msgs/msg/JointState"] * 3 + ["geometry_msgs/msg/PoseSta
 DEFAULT_CONTROL = DEFAULT_TOPICS[:3]
 NEVER = 2**63 - 1
 STALLED_NS = 1_000_000_000
+# A new publisher's first number counts what it published before: as lost only when that many
+# could have been sent since the start at this rate (else it was matched late, not lossy).
+NEW_PUBLISHER_HZ = 100.0
 DOCTOR_HINT = ("publishers' DDS transport? run `athena-ros doctor`; README 'Recording an "
                "ALOHA'")
 
@@ -167,7 +170,8 @@ class Recorder(Node):
         self._lag_s[topic] = (time.time_ns() - when) / 1e9  # how far behind the publisher
         session = self.session
         if new_run:  # a publisher's first messages: lost only if it started in the episode
-            gap = gap if session is not None and session.in_span(when) else 0
+            gap = gap if session is not None and session.in_span(when) and (
+                gap <= (when - session.start_ns) * NEW_PUBLISHER_HZ / 1e9) else 0
         if session is not None:
             inside = missing_in_span(gap, prev, when, session.start_ns,
                                      session.cutoff_ns if session.cutoff_ns is not None else NEVER)
