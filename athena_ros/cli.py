@@ -25,6 +25,8 @@ VERBS: dict[str, tuple[str, str]] = {
                "LeRobot dataset or a list"),
     "inspect": ("athena_ros.episodes.inspect", "streams, facts, sync gaps and fitting mapping "
                 "of a bag, HDF5 file, dataset or LeRobot dataset"),
+    "doctor": ("athena_ros.nodes.doctor", "check a live graph's topics: publishers' QoS, rate, "
+               "latency, loss, and the fix"),
 }
 
 

@@ -20,7 +20,6 @@ from athena_ros.episodes.reader import list_episodes, read_episode
 from athena_ros.episodes.recording import (
     MARKER,
     RecordingSession,
-    SequenceTracker,
     lost_key,
     recover_interrupted,
 )
@@ -31,6 +30,7 @@ from athena_ros.episodes.topics import (
     LEFT_JOINT_STATES,
     RIGHT_JOINT_STATES,
 )
+from athena_ros.episodes.watch import SequenceTracker
 from athena_ros.episodes.writer import EpisodeWriter, joint_state_cdr
 
 IMAGE = "/cam_high"
@@ -167,8 +167,9 @@ def test_session_stop_time_losses_and_queue_limit_spare_control(tmp_path: Path) 
     assert ep.length == 10 and list(ep.timestamps_ns) == list(range(100, 110))
     assert ep.custom_data[lost_key(ACTION)] == "2"
     assert ep.custom_data[lost_key(IMAGE)] == "1"
-    assert ep.flagged == "2 /action messages lost"
-    assert [i.flagged for i in list_episodes(tmp_path / "ds")] == ["2 /action messages lost"]
+    flagged = "2 /action messages lost; recorder warned: /cam_high: 1 lost"
+    assert ep.flagged == flagged  # any loss flags the demo
+    assert [i.flagged for i in list_episodes(tmp_path / "ds")] == [flagged]
     assert not (path / MARKER).exists()
 
 

@@ -60,6 +60,7 @@ class DemoResult:
     score: float
     kept: bool
     components: dict[str, float] = field(default_factory=dict)  # MII terms (Prop. 4.1)
+    flagged: str = ""  # why the recorder flagged it (F.flag_reason), "" when not
 
 
 @dataclass
@@ -202,7 +203,7 @@ def curate(
         ratio=float(ratio),
         checkpoint_id=ckpt_id,
         demos=[DemoResult(d.episode_id, d.task, float(s), d.episode_id in kept,
-                          components.get(d.episode_id, {}))
+                          components.get(d.episode_id, {}), d.flagged or "")
                for d, s in zip(demos, scores, strict=True)],
         tasks={t: {"total": selection.per_task_total[t], "kept": selection.per_task_kept[t]}
                for t in selection.per_task_total},

@@ -309,17 +309,22 @@ def use_dds_profile() -> str | None:
         return os.environ.get(DDS_PROFILE_ENV)
     if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") != "rmw_fastrtps_cpp":
         return None
+    path = shipped_dds_profile()
+    if path is not None:
+        os.environ[DDS_PROFILE_ENV] = path
+    return path
+
+
+def shipped_dds_profile(name: str = "fastdds_shm.xml") -> str | None:
+    """The installed config/``name`` (a Fast DDS profile), None if it is not installed."""
     from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 
     try:
         share = get_package_share_directory("athena_ros")
     except (PackageNotFoundError, OSError):  # OSError: no AMENT_PREFIX_PATH
         share = os.path.join(sys.prefix, "share", "athena_ros")
-    path = os.path.join(share, "config", "fastdds_shm.xml")
-    if os.path.isfile(path):
-        os.environ[DDS_PROFILE_ENV] = path
-        return path
-    return None
+    path = os.path.join(share, "config", name)
+    return path if os.path.isfile(path) else None
 
 
 class NodeLogHandler(logging.Handler):

@@ -269,3 +269,20 @@
   replacement: "            if False:\n                _end(proc)"
   tests: [tests/test_curation_jobs.py]
   description: A cancelled job's worker process runs on to its end.
+
+- id: recorder-tail-not-recounted
+  file: athena_ros/episodes/watch.py
+  original: "out[topic] = self.late.pop(topic) - self.estimates.pop(topic)"
+  replacement: "out[topic] = 0 * self.late.pop(topic) * self.estimates.pop(topic)"
+  tests: [tests/test_episodes_watch.py]
+  description: >-
+    A tail cut at the stop keeps its estimate: the bag's loss count is not recounted from the
+    messages that arrive after the save, so it no longer equals the publishers' truth.
+
+- id: recorder-gap-not-placed-in-time
+  file: athena_ros/episodes/watch.py
+  original: "last = min(gap, int(np.floor((hi - prev_ns) / step)))"
+  replacement: "last = gap"
+  tests: [tests/test_episodes_watch.py]
+  description: >-
+    Messages lost across the stop all count in the episode, also those published after it.
