@@ -21,7 +21,7 @@ from athena_ros.influence.config import InfluenceConfig
 YAML = Path(__file__).resolve().parents[1] / "config" / "curator.yaml"
 # The node's own parameters, beside the request's fields.
 NODE_ONLY = {"bag_root", "dataset", "influence_config", "curate_on_start", "result_topic",
-             "threads", "nice"}
+             "threads", "nice", "max_queued"}
 
 
 def _curate_parser():

@@ -7,6 +7,7 @@ scores are standardized within each task and averaged (``influence.ensemble``).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -14,6 +15,8 @@ from typing import Any
 import numpy as np
 
 from athena_ros.curation.usable import CurationError
+
+log = logging.getLogger(__name__)
 
 
 def ensemble_members(checkpoint: Path, k: int, same: Callable[[Path], bool]) -> list[Path]:
@@ -47,3 +50,28 @@ def member_scores(member: Path, demos: list[Any], rollouts: list[Any], cfg: Any,
     if missing := [d.episode_id for d in demos if d.episode_id not in where]:
         raise CurationError(f"ensemble member {member} could not score demos {missing[:3]}")
     return np.array([values[where[d.episode_id]] for d in demos]), featurized
+
+
+def checkpoint_ensemble(scores: np.ndarray, checkpoint: Path, demos: list[Any],
+                        rollouts: list[Any], cfg: Any, run: Callable[..., Any]
+                        ) -> tuple[np.ndarray, int]:
+    """The checkpoint ensemble of ``scores`` (the final checkpoint's): each member's scores by
+    ``run(model, checkpoint, demos, rollouts)``, standardized within the task and averaged
+    (:func:`athena_ros.influence.ensemble.ensemble_scores`); and the episodes the members
+    featurized."""
+    from athena_ros.curation.checkpoints import checkpoint_id
+    from athena_ros.influence.ensemble import ensemble_scores
+
+    own = checkpoint_id(checkpoint)
+    members, featurized = [scores], 0
+    for member in ensemble_members(checkpoint, cfg.ensemble.checkpoints,
+                                   lambda p: checkpoint_id(p) == own):
+        def score(model: Any, ckpt: Path) -> tuple[np.ndarray, list[str], int]:
+            r = run(model, ckpt, demos, rollouts)
+            return r.scores.score, r.demo_ids, r.featurized
+
+        values, more = member_scores(member, demos, rollouts, cfg, score)
+        members.append(values)
+        featurized += more
+    log.info("checkpoint ensemble of %d members", len(members))
+    return ensemble_scores(members, [d.task for d in demos]), featurized

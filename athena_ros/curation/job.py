@@ -220,13 +220,17 @@ def curate(
         timings={**details.get("timings", {}), "total": time.monotonic() - t0},
         episodes=demos,
     )
+    _log_kept(outcome)
+    return outcome
+
+
+def _log_kept(outcome: CurationOutcome) -> None:
     log.info(
         "%s at ratio %.2f kept %d of %d demos (%s) in %.1f s",
-        method, ratio, len(kept), len(demos),
+        outcome.method, outcome.ratio, len(outcome.kept_ids), len(outcome.demos),
         ", ".join(f"{t} {c['kept']}/{c['total']}" for t, c in outcome.tasks.items()),
         outcome.seconds,
     )
-    return outcome
 
 
 def _demos(bags: Path, episodes: list[Episode], n_bad: int, skipped: list[str],
@@ -336,31 +340,11 @@ def _influence_scores(
         details["timings"] = dict(result.seconds)
     featurized = result.featurized
     if cfg.ensemble.checkpoints > 1 and method != "cupid":
-        scores, more = _ensemble(scores, checkpoint, demos, rollouts, cfg, run)
+        from athena_ros.curation.ensemble import checkpoint_ensemble
+
+        scores, more = checkpoint_ensemble(scores, checkpoint, demos, rollouts, cfg, run)
         featurized += more
     return scores, demos, rollouts, featurized
-
-
-def _ensemble(scores: np.ndarray, checkpoint: Path, demos: list[Episode],
-              rollouts: list[Episode], cfg: InfluenceConfig, run: Any) -> tuple[np.ndarray, int]:
-    """The checkpoint ensemble of ``scores`` (``curation.ensemble``) and the episodes its
-    members featurized."""
-    from athena_ros.curation.ensemble import ensemble_members, member_scores
-    from athena_ros.influence.ensemble import ensemble_scores
-
-    own = checkpoint_id(checkpoint)
-    members, featurized = [scores], 0
-    for member in ensemble_members(checkpoint, cfg.ensemble.checkpoints,
-                                   lambda p: checkpoint_id(p) == own):
-        def score(model: Any, ckpt: Path) -> tuple[np.ndarray, list[str], int]:
-            r = run(model, ckpt, demos, rollouts)
-            return r.scores.score, r.demo_ids, r.featurized
-
-        values, more = member_scores(member, demos, rollouts, cfg, score)
-        members.append(values)
-        featurized += more
-    log.info("checkpoint ensemble of %d members", len(members))
-    return ensemble_scores(members, [d.task for d in demos]), featurized
 
 
 def _adapter(
