@@ -12,8 +12,10 @@ episodes the rerun reused from the killed run. Then ``--concurrent`` times two r
 once on one store and one report directory: both must finish with the reference's result, and
 the lock must let each episode be featurized once.
 
-The curator node's request flood is measured by its own benchmark, not here:
-:data:`SCENARIOS` is where a further scenario adds its rows.
+Last, ``--flood`` Curate requests within ``--flood-seconds`` go to a curator node started as
+``ros2 run`` does on the same dataset (every fifth one malformed;
+:func:`athena_ros.bench.flood.run_flood`): how many were answered, accepted, refused as busy or
+malformed, and the worst and median time to an answer.
 """
 
 from __future__ import annotations
@@ -51,6 +53,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Trials of two runs at once on one store and report directory.")
     parser.add_argument("--episodes", type=int, default=3, help="Demos per task (2 tasks).")
     parser.add_argument("--method", default="athena", help="Curation method.")
+    parser.add_argument("--flood", type=int, default=50,
+                        help="Curate requests sent to a curator node (0: no flood).")
+    parser.add_argument("--flood-seconds", type=float, default=10.0,
+                        help="Seconds over which the flood's requests are sent.")
     parser.add_argument("--seed", type=int, default=0, help="Seed of the kill moments.")
     parser.add_argument("--work-dir", default="build/bench/faults",
                         help="Dataset (kept and reused) and the runs' stores and reports.")
@@ -210,15 +216,29 @@ def _concurrent_trial(k: int, bags: Path, ckpt: Path, config: Path, work: Path,
     return row
 
 
-#: Further fault scenarios: name -> function(args, work) returning table rows (e.g. a request
-#: flood of the curator node, measured where the node's queue is built).
-SCENARIOS: dict[str, Callable[[argparse.Namespace, Path], list[dict[str, Any]]]] = {}
+def _flood(args: argparse.Namespace, bags: Path, work: Path) -> dict[str, Any] | None:
+    """The request flood of a curator node on ``bags`` (``random``: no checkpoint needed),
+    on a localhost-only ROS domain of this process's own."""
+    if args.flood <= 0:
+        return None
+    from athena_ros.bench.flood import run_flood
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+    os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_log"))
+    result = run_flood(bags.parent, bags.name, work / "flood", n=args.flood,
+                       seconds=args.flood_seconds)
+    row = result.to_dict()
+    row.pop("accepted_ids", None)
+    logger.info("flood: %s", row)
+    return row
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.quick:  # a smoke run: its figures do not replace the section's
         args.kills, args.concurrent, args.episodes, args.results = 2, 1, 2, ""
+        args.flood, args.flood_seconds = min(args.flood, 10), 2.0
         args.work_dir = str(Path(args.out).parent / "faults_quick")
     work = Path(args.work_dir).resolve()
     work.mkdir(parents=True, exist_ok=True)
@@ -234,17 +254,29 @@ def run(args: argparse.Namespace) -> int:
     kills = [_kill_trial(k, rng, cmd, work, ref, args.method) for k in range(args.kills)]
     concurrent = [_concurrent_trial(k, bags, ckpt, config, work, ref, args.method)
                   for k in range(args.concurrent)]
-    extra = {name: fn(args, work) for name, fn in SCENARIOS.items()}
+    flood = _flood(args, bags, work)
     payload = {**common.header(common.command_line()), "method": args.method,
                "dataset": str(bags), "reference_wall_s": round(ref["wall_s"], 2),
                "write_points": ref["points"], "feature_files": len(ref["files"]),
-               "kills": kills, "concurrent": concurrent, "scenarios": extra,
+               "kills": kills, "concurrent": concurrent, "flood": flood,
                "bench_s": round(time.monotonic() - t0, 1)}
     common.write_json(args.out, payload)
     if args.results:
         common.update_section(args.results, HEADING, report(payload))
     ok = all(r["identical"] for r in kills + concurrent)
+    if flood is not None:
+        ok = ok and flood["answered"] == flood["sent"] and not flood["unexpected"]
     return 0 if ok else 1
+
+
+def _flood_line(f: dict[str, Any] | None) -> str:
+    if not f:
+        return "- Request flood of the curator node: not run (`--flood 0`)."
+    return (f"- Request flood of the curator node: {f['answered']} of {f['sent']} requests "
+            f"answered ({f['accepted']} queued, {f['refused_busy']} refused as busy, "
+            f"{f['refused_malformed']} malformed ones refused); worst time to an answer "
+            f"{f['worst_answer_s']} s, median {f['median_answer_s']} s"
+            + (f"; unexpected: {f['unexpected']}" if f["unexpected"] else "") + ".")
 
 
 def report(p: dict[str, Any]) -> str:
@@ -267,8 +299,7 @@ def report(p: dict[str, Any]) -> str:
         f"- Concurrent: {sum(r['identical'] for r in conc)} of {len(conc)} pairs of runs on "
         "one store and one report directory both finished with the reference's result; "
         f"episodes featurized per pair (a, b): {[r['featurized'] for r in conc]}.",
-        "- Request flood of the curator node: not measured by this benchmark (it belongs "
-        "with the node's request queue; `athena_ros.bench.faults.SCENARIOS` takes its rows).",
+        _flood_line(p.get("flood")),
         "",
         "Per kill: mode (a random time in s, or the k-th write point), whether the kill landed, "
         "store entries and temporaries it left, episodes the rerun featurized (the rest it "
