@@ -226,6 +226,7 @@ def _flood(args: argparse.Namespace, bags: Path, work: Path) -> dict[str, Any] |
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     os.environ.setdefault("ROS_LOG_DIR", str(work / "ros_log"))
+    os.environ.setdefault("AMENT_PREFIX_PATH", sys.prefix)  # where `ros2 run` finds the node
     result = run_flood(bags.parent, bags.name, work / "flood", n=args.flood,
                        seconds=args.flood_seconds)
     row = result.to_dict()
