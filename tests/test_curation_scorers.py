@@ -3,8 +3,6 @@ values and cases with a known answer."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
 import scipy.integrate
@@ -22,6 +20,7 @@ from athena_ros.influence.dense import dense_features
 from athena_ros.influence.featurize import KroneckerFeaturizer
 from athena_ros.influence.self_influence import compute_self_influence
 from athena_ros.sim.experts import Segment, interpolate
+from tests.test_influence_bruteforce import Point, RidgeAdapter
 
 
 def _demos(n: int, seed: int, dims: int = 14) -> list[np.ndarray]:
@@ -110,33 +109,6 @@ def test_a_demo_with_correlated_action_noise_scores_worst_on_the_outlier_score(s
     scores = outlier.outlier_scores(demos, tasks)
     assert int(np.argmin(scores)) == k
     assert scores[k] < clean.min()  # beyond every clean demo's score
-
-
-@dataclass(frozen=True)
-class Point:
-    sample_id: str
-    x: torch.Tensor
-    y: torch.Tensor
-
-
-class RidgeAdapter:
-    """Squared loss of a linear model (tests/test_influence_bruteforce.py's reference)."""
-
-    noise_shape = (1,)
-
-    def __init__(self, model):
-        self.model = model
-
-    def episode_samples(self, episode):
-        return episode
-
-    def collate(self, samples):
-        return {"x": torch.stack([s.x for s in samples]), "y": torch.stack([s.y for s in samples])}
-
-    def training_loss(self, batch, tau, eps):
-        return 0.5 * (self.model(batch["x"])[:, 0] - batch["y"]) ** 2
-
-    test_quantity = training_loss
 
 
 @pytest.mark.parametrize("hessian", [
