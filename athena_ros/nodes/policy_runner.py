@@ -147,11 +147,11 @@ class PolicyRunner(Node):
             self._frames.add(name, to_ns(msg.header.stamp), (kind, msg))
             self._complete()
 
-    def _frame_age(self, stamp: int, frames: list) -> None:
+    def _frame_age(self, stamp: int, frames: list[tuple[str, Any]]) -> None:
         """Log the age of the camera frames acted on (from the wall clock on a live robot, from
         the state's stamp in lockstep); warn when older than one control period."""
         now = time.time_ns() if self.clock == "realtime" else stamp
-        age_ms = max(now - f[0] for f in frames) / 1e6
+        age_ms = max(now - to_ns(msg.header.stamp) for _, msg in frames) / 1e6
         self.timing["camera_frame_age_ms"] = round(age_ms, 1)
         if age_ms > 1e3 / self.control_hz:
             self.get_logger().warning(
