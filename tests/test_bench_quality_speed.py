@@ -164,6 +164,10 @@ def test_removal_stats_by_hand() -> None:
     outcome = {"demos": [{"episode_id": e, "kept": e != "a"} for e in truth]}
     stats = quality.removal_stats(outcome, truth)
     assert (stats["precision"], stats["recall"]) == (0.0, 0.0)
+    # removed a, b, e: 2 of the 3 removed are harmful, both harmful removed
+    outcome = {"demos": [{"episode_id": e, "kept": e in ("c", "d")} for e in truth]}
+    stats = quality.removal_stats(outcome, truth)
+    assert (stats["precision"], stats["recall"]) == (2 / 3, 1.0)
 
 
 @pytest.mark.slow
