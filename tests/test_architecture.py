@@ -123,14 +123,10 @@ def test_a_planted_import_is_caught(tmp_path: Path, module: str, planted: str,
 
 
 # Size limits: a file over MAX_FILE lines or a function over MAX_FUNCTION lines says that
-# something else lives in it. The three entries below are over today and may not grow; split
-# them when they are next worked on, then delete the entry.
+# something else lives in it. An entry of OVER (name -> its lines today) lets one be over
+# until it is split; it may not grow.
 MAX_FILE, MAX_FUNCTION = 400, 100
-OVER: dict[str, int] = {
-    "athena_ros/episodes/recording.py": 414,
-    "athena_ros/nodes/recorder.py": 433,
-    "athena_ros/bench/quality_report.py:markdown": 104,
-}
+OVER: dict[str, int] = {}
 
 
 def sizes(root: Path = PACKAGE) -> dict[str, int]:

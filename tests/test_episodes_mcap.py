@@ -21,8 +21,8 @@ from athena_ros.episodes.recording import (
     MARKER,
     RecordingSession,
     lost_key,
-    recover_interrupted,
 )
+from athena_ros.episodes.recovery import recover_interrupted
 from athena_ros.episodes.topics import (
     ACTION,
     JOINT_NAMES,

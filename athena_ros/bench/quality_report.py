@@ -118,15 +118,9 @@ def _diff(d: dict[str, Any] | None) -> str:
     return text
 
 
-def markdown(p: dict[str, Any]) -> str:
-    s, methods, full = p["settings"], p["methods"], p["full"]
-    harmful = harmful_of(s)
-    defects = defect_order(d for c in p["defect_counts"].values() for d in c)
-    rhos = [f"{r:g}" for r in s["rhos"]]
-    done_seeds = full["seeds"] if full else 0
-    success_rows = [["full data (rho=0)", *[_pct(full)] * len(rhos)]]
-    success_rows += [[m, *[_pct(methods.get(m, {}).get(r, {}).get("success")) for r in rhos]]
-                     for m in s["methods"]]
+def _subset_rows(s: dict[str, Any], methods: dict[str, Any], rhos: list[str],
+                 defects: list[str]) -> tuple[list[list[str]], list[list[str]]]:
+    """Rows of the kept-per-task table and of the removal table, per method and rho."""
     kept_rows = []
     removal_rows = []
     for r in rhos:
@@ -141,21 +135,12 @@ def markdown(p: dict[str, Any]) -> str:
             removal_rows.append([f"{m} @ {r}", f"{c['precision']:.2f}", f"{c['recall']:.2f}",
                                  *[_frac(c["removed_fraction_by_defect"].get(d))
                                    for d in defects]])
-    paired_rows = [[m, *[_diff(methods.get(m, {}).get(r, {}).get("minus_athena")) for r in rhos]]
-                   for m in s["methods"] if m != "athena"]
-    paired_rows.insert(0, ["full data", *[
-        _diff(methods.get("athena", {}).get(r, {}).get("full_minus_athena")) for r in rhos]])
-    rollouts = [r for r in p["runs"] if r["method"] == "rollouts"]
-    evaluated = sum(1 for r in p["runs"] if r["method"] != "rollouts" and "mean_success" in r)
-    planned = len(s["seeds"]) * (1 + len(retrained(s))) if s.get("retrain", True) else 0
-    curated = sorted({r["seed"] for r in p["runs"] if r["method"] in METHODS})
-    lines = [
-        f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}  \n"
-        f"Mode: {s['mode']}; wall time of this invocation {p['wall_seconds'] / 60:.1f} min; "
-        f"policies evaluated: {evaluated} of {planned} (full-data: {done_seeds} of "
-        f"{len(s['seeds'])} seeds); seeds curated: {curated or 'none yet'}"
-        f"{'; failed jobs: ' + str(p['failed_jobs']) if p['failed_jobs'] else ''}.",
-        "",
+    return kept_rows, removal_rows
+
+
+def _setup(s: dict[str, Any], rollouts: list[dict[str, Any]]) -> str:
+    """The "Setup:" paragraph: data, policy, rollouts and evaluation of the study."""
+    return (
         f"Setup: tasks {', '.join(s['tasks'])}; "
         + (f"the demos of `{s['dataset']}` with the ground truth `{s['truth']}`"
            if s.get("dataset") else
@@ -171,7 +156,36 @@ def markdown(p: dict[str, Any]) -> str:
         f"{EVAL_SEED + s['eval_episodes'] - 1}, the same for all); rho = fraction of demos "
         f"removed. Full-data rollout success used for curation: "
         + (", ".join(f"seed {r['seed']}: {100 * r['mean_success']:.0f}%" for r in rollouts)
-           or "-") + ".",
+           or "-") + "."
+    )
+
+
+def markdown(p: dict[str, Any]) -> str:
+    s, methods, full = p["settings"], p["methods"], p["full"]
+    harmful = harmful_of(s)
+    defects = defect_order(d for c in p["defect_counts"].values() for d in c)
+    rhos = [f"{r:g}" for r in s["rhos"]]
+    done_seeds = full["seeds"] if full else 0
+    success_rows = [["full data (rho=0)", *[_pct(full)] * len(rhos)]]
+    success_rows += [[m, *[_pct(methods.get(m, {}).get(r, {}).get("success")) for r in rhos]]
+                     for m in s["methods"]]
+    kept_rows, removal_rows = _subset_rows(s, methods, rhos, defects)
+    paired_rows = [[m, *[_diff(methods.get(m, {}).get(r, {}).get("minus_athena")) for r in rhos]]
+                   for m in s["methods"] if m != "athena"]
+    paired_rows.insert(0, ["full data", *[
+        _diff(methods.get("athena", {}).get(r, {}).get("full_minus_athena")) for r in rhos]])
+    rollouts = [r for r in p["runs"] if r["method"] == "rollouts"]
+    evaluated = sum(1 for r in p["runs"] if r["method"] != "rollouts" and "mean_success" in r)
+    planned = len(s["seeds"]) * (1 + len(retrained(s))) if s.get("retrain", True) else 0
+    curated = sorted({r["seed"] for r in p["runs"] if r["method"] in METHODS})
+    lines = [
+        f"Command: `{p['command']}`  \nMachine: {p['machine']}  \nDate: {p['date']}  \n"
+        f"Mode: {s['mode']}; wall time of this invocation {p['wall_seconds'] / 60:.1f} min; "
+        f"policies evaluated: {evaluated} of {planned} (full-data: {done_seeds} of "
+        f"{len(s['seeds'])} seeds); seeds curated: {curated or 'none yet'}"
+        f"{'; failed jobs: ' + str(p['failed_jobs']) if p['failed_jobs'] else ''}.",
+        "",
+        _setup(s, rollouts),
         "",
         "Signal study (before retraining; mean over seeds): how well each ranking puts the "
         f"harmful demos ({', '.join(harmful)}) first for removal, against the "

@@ -11,10 +11,10 @@ episode facts until the bag is closed.
 
 A write error (a full disk) ends the episode: the writer stops, the file is repaired in place
 (:func:`~athena_ros.episodes.mcap_repair.repair`: keep every complete chunk) and saved with
-``athena.incomplete``. :func:`recover_interrupted` does the same at start-up for episodes a
-crash left behind (a marker); a recovery that fails (still no space) leaves the marker and
-is retried later with the same result; an episode with nothing usable moves to
-``<dataset>/.incomplete/``, which no catalog lists.
+``athena.incomplete``. :func:`~athena_ros.episodes.recovery.recover_interrupted` does the
+same at start-up for episodes a crash left behind (a marker); a recovery that fails (still no
+space) leaves the marker and is retried later with the same result; an episode with nothing
+usable moves to ``<dataset>/.incomplete/``, which no catalog lists.
 
 Loss accounting: ``lose(topic, n)`` counts messages a publisher sent that never arrived
 (sequence gaps, :class:`~athena_ros.episodes.watch.SequenceTracker`). The bag's
@@ -31,7 +31,6 @@ import collections
 import json
 import logging
 import os
-import shutil
 import threading
 import time
 from dataclasses import dataclass, field
@@ -44,6 +43,7 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import episode_dir
 from athena_ros.episodes.mcap_bag import TopicInfo, bag_metadata, mcap_path, write_metadata_yaml
 from athena_ros.episodes.mcap_repair import RepairError, repair
+from athena_ros.episodes.recording_stats import RecordingStats
 from athena_ros.episodes.topics import ACTION, reliable_qos, sensor_data_qos
 from athena_ros.episodes.watch import KEY_WARNINGS, LatencyWatch, warnings_text
 from athena_ros.episodes.writer import TYPESTORE, EpisodeWriter
@@ -68,43 +68,6 @@ QOS_PRESETS = {"reliable": reliable_qos, "sensor_data": sensor_data_qos}
 def lost_key(topic: str) -> str:
     """``custom_data`` key of the messages of ``topic`` lost in an episode."""
     return KEY_LOST_PREFIX + topic
-
-
-@dataclass
-class TopicStats:
-    """Per-topic counters of one session."""
-
-    written: int = 0
-    dropped: int = 0  # received but not written (queue full, write error)
-    lost: int = 0  # never received (publisher sequence gaps), or estimated cut off at stop
-    received: int = 0
-    first_ns: int = 0  # reception stamps of the first and last message offered
-    last_ns: int = 0
-
-    def rate_hz(self) -> float:
-        """Messages per second received so far (0 with fewer than two)."""
-        span = (self.last_ns - self.first_ns) / 1e9
-        return (self.received - 1) / span if self.received > 1 and span > 0 else 0.0
-
-    @property
-    def missing(self) -> int:
-        return self.dropped + self.lost
-
-
-@dataclass
-class RecordingStats:
-    """Counters of one session, read by the node for diagnostics."""
-
-    offered: int = 0
-    written: int = 0
-    dropped: int = 0
-    write_errors: int = 0
-    last_error: str = ""
-    bytes_written: int = 0
-    topics: dict[str, TopicStats] = field(default_factory=dict)
-
-    def topic(self, name: str) -> TopicStats:
-        return self.topics.setdefault(name, TopicStats())
 
 
 @dataclass
@@ -368,47 +331,3 @@ def _finish_repaired(path: Path, facts: dict[str, str], why: str) -> Path:
     log.warning("episode %s saved incomplete (%s): %d samples, %d bytes cut off", path, why,
                 length, done.dropped_bytes)
     return path
-
-
-def recover_interrupted(bag_root: Path | str, dataset: str) -> list[tuple[Path, str]]:
-    """Repair episodes of ``dataset`` whose recording was interrupted (a marker is left).
-
-    Returns ``(path, outcome)`` pairs: ``"recovered"`` (every complete chunk kept,
-    ``athena.incomplete`` set), ``"incomplete"`` (nothing usable: moved to
-    ``<dataset>/.incomplete/<episode_id>``) or ``"failed: <why>"`` (left as it is, retried
-    by the next call). Never raises for one bad episode.
-    """
-    root = Path(bag_root) / dataset
-    if not root.is_dir():
-        return []
-    outcomes = []
-    for marker_path in sorted(root.glob(f"*/{MARKER}")):
-        path = marker_path.parent
-        try:
-            outcomes.append((path, _recover_one(path)))
-        except (OSError, RepairError, ValueError, KeyError) as exc:
-            log.warning("could not recover %s yet: %s", path, exc)
-            outcomes.append((path, f"failed: {exc}"))
-    return outcomes
-
-
-def _recover_one(path: Path) -> str:
-    marker = json.loads((path / MARKER).read_text(encoding="utf8"))
-    facts = {
-        F.KEY_EPISODE_ID: marker["episode_id"], F.KEY_DATASET: marker["dataset"],
-        F.KEY_KIND: marker["kind"], F.KEY_TASK: marker["task"],
-    }
-    (path / "metadata.yaml.tmp").unlink(missing_ok=True)
-    try:
-        if not mcap_path(path).exists():
-            raise EpisodeError(f"{path}: no MCAP file")
-        _finish_repaired(path, facts, "crash")
-    except (EpisodeError, RepairError) as exc:
-        target = path.parent / INCOMPLETE_DIR / path.name
-        target.parent.mkdir(exist_ok=True)
-        shutil.rmtree(target, ignore_errors=True)
-        path.rename(target)
-        log.warning("episode %s could not be recovered (%s); moved to %s", path.name, exc, target)
-        return "incomplete"
-    log.warning("recovered interrupted episode %s (marked incomplete)", path)
-    return "recovered"

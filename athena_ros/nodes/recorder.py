@@ -33,7 +33,6 @@ from pathlib import Path
 
 from athena_msgs.msg import EpisodeEvent
 from athena_msgs.srv import DiscardEpisode, StartEpisode, StopEpisode
-from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
@@ -42,15 +41,9 @@ from rclpy.node import Node
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
-from athena_ros.episodes.labels import update_custom_data
-from athena_ros.episodes.recording import RecordingSession, recover_interrupted
-from athena_ros.episodes.watch import (
-    ClosedSpan,
-    SequenceTracker,
-    add_late_losses,
-    missing_in_span,
-    status_problems,
-)
+from athena_ros.episodes.recording import RecordingSession
+from athena_ros.episodes.recovery import recover_interrupted
+from athena_ros.episodes.watch import ClosedSpan, SequenceTracker, missing_in_span
 from athena_ros.nodes.common import (
     Diagnostics,
     ReplyCache,
@@ -61,6 +54,7 @@ from athena_ros.nodes.common import (
     set_nice,
     to_time,
 )
+from athena_ros.nodes.recorder_status import RecorderStatus
 
 DEFAULT_TOPICS = ["/follower_left/joint_states", "/follower_right/joint_states", "/action",
                   "/sim/object_pose"]
@@ -71,11 +65,9 @@ STALLED_NS = 1_000_000_000
 # A new publisher's first number counts what it published before: as lost only when that many
 # could have been sent since the start at this rate (else it was matched late, not lossy).
 NEW_PUBLISHER_HZ = 100.0
-DOCTOR_HINT = ("publishers' DDS transport? run `athena-ros doctor`; README 'Recording an "
-               "ALOHA'")
 
 
-class Recorder(Node):
+class Recorder(RecorderStatus, Node):
     def __init__(self) -> None:
         super().__init__("recorder")
         p = self.declare_parameter
@@ -335,81 +327,6 @@ class Recorder(Node):
             stamp=to_time(self.get_clock().now().nanoseconds),
         )
         self.events.publish(msg)
-
-    # ---- diagnostics -----------------------------------------------------------------
-    def _account_late(self) -> None:
-        """Messages of the last episode's span taken after it was saved count as lost in it."""
-        with self._late_lock:
-            if self._closed is None or not self._closed.saved:  # not saved yet: keep counting
-                return
-            late = self._closed.due()
-            episode_id, path = self._closed.episode_id, self._closed.path
-        if not late:
-            return
-
-        try:
-            update_custom_data(path, functools.partial(add_late_losses, late=late))
-        except (OSError, EpisodeError, ValueError) as exc:
-            self.get_logger().error(f"cannot update the losses of {episode_id}: {exc}")
-            return
-        self.get_logger().warning(
-            f"episode {episode_id}: losses corrected by {late} message(s) from before its stop "
-            "that arrived after it was saved (the recorder was behind)"
-        )
-        for topic, n in late.items():
-            key = f"last_lost {topic}"
-            self.last_episode[key] = int(self.last_episode.get(key, 0)) + n
-
-    def _tick(self) -> None:
-        self._account_late()
-        session = self.session
-        if session is not None and session.failed and self._take(session):
-            self.get_logger().error(f"write error, ending {session.episode_id}: {session.failed}")
-            self._close(session)
-        if session is not None:
-            self._watch(session)
-        self._update_diagnostics()
-
-    def _watch(self, session: RecordingSession) -> None:
-        """Latency of the last second: warn (once per topic and episode) of late control."""
-        warned = set(session.watch.worst_ms)
-        for topic in session.watch.check():
-            if topic not in warned:
-                self.get_logger().warning(
-                    f"episode {session.episode_id}: {topic} latency p99 "
-                    f"{session.watch.last_p99_ms[topic]:g} ms > {self.latency_warn_ms:g} ms "
-                    f"({DOCTOR_HINT})")
-
-    def _remember(self, session: RecordingSession, outcome: str) -> None:
-        s = session.stats
-        self.last_episode = {
-            "last_episode": session.episode_id, "last_outcome": outcome,
-            **{f"last_lost {t}": v.missing for t, v in sorted(s.topics.items())},
-        }
-
-    def _update_diagnostics(self) -> None:
-        session = self.session
-        d = self.diagnostics
-        if session is None:
-            d.values = {"recording": "none", "lost_between_episodes": self.lost_outside,
-                        **self.last_episode}
-            d.message, d.level = "idle", DiagnosticStatus.OK
-            return
-        s, w = session.stats, session.watch
-        missing = sum(v.missing for v in s.topics.values())
-        d.values = {
-            "recording": session.episode_id, "samples": session.length, "written": s.written,
-            "MB_written": round(s.bytes_written / 1e6, 1), "lost": missing,
-            "queued_MB": round(session.queued_bytes / 1e6, 1),
-            **{f"lost {t}": v.missing for t, v in sorted(s.topics.items())},
-            **{f"latency_p99_ms {t}": v for t, v in sorted(w.last_p99_ms.items())},
-            "write_errors": s.write_errors, "last_error": s.last_error, **self.last_episode,
-        }
-        problems = status_problems(missing, s.write_errors, w)
-        d.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
-        d.message = f"recording {session.episode_id}" + (
-            f": {'; '.join(problems)} ({DOCTOR_HINT})" if w.worst_ms or missing else
-            f" ({'; '.join(problems)})" if problems else "")
 
     def close(self) -> None:
         """On shutdown, a recording in progress is saved, not lost."""

@@ -1,0 +1,43 @@
+"""Counters of one recording session: per topic written, dropped, lost; read by the recorder
+node for /diagnostics and by the session for the bag's ``custom_data``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class TopicStats:
+    """Per-topic counters of one session."""
+
+    written: int = 0
+    dropped: int = 0  # received but not written (queue full, write error)
+    lost: int = 0  # never received (publisher sequence gaps), or estimated cut off at stop
+    received: int = 0
+    first_ns: int = 0  # reception stamps of the first and last message offered
+    last_ns: int = 0
+
+    def rate_hz(self) -> float:
+        """Messages per second received so far (0 with fewer than two)."""
+        span = (self.last_ns - self.first_ns) / 1e9
+        return (self.received - 1) / span if self.received > 1 and span > 0 else 0.0
+
+    @property
+    def missing(self) -> int:
+        return self.dropped + self.lost
+
+
+@dataclass
+class RecordingStats:
+    """Counters of one session, read by the node for diagnostics."""
+
+    offered: int = 0
+    written: int = 0
+    dropped: int = 0
+    write_errors: int = 0
+    last_error: str = ""
+    bytes_written: int = 0
+    topics: dict[str, TopicStats] = field(default_factory=dict)
+
+    def topic(self, name: str) -> TopicStats:
+        return self.topics.setdefault(name, TopicStats())
