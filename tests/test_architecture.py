@@ -1,35 +1,43 @@
 """The import graph of athena_ros: which package may import which, read from the source (ast).
 
-The core packages never import rclpy, ROS messages or the nodes package (nodes are thin
-adapters over the core, and the core runs without ROS); ``influence`` imports no other package
-of the project; the core reaches a top-level module only when it is one of ``LEAVES``, which
-import nothing of the project; and no package grows an import arrow that ``ALLOWED`` does not
-list. Imports
-inside functions count too: a lazy import is still an arrow.
+The core packages never import rclpy, ROS messages, the nodes package or the cli package
+(nodes and cli are edges: adapters over the core, which runs without ROS and without a command
+line); the nodes never import the cli; ``influence`` imports no other package of the project;
+the core reaches a top-level module only when it is one of ``LEAVES``, which import nothing of
+the project; and no package grows an import arrow that ``ALLOWED`` does not list. Imports
+inside functions count too: a lazy import is still an arrow. The cli package holds one module
+per verb of its ``VERBS`` table, and the README's Layout names every room of the tree.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
 
-PACKAGE = Path(__file__).resolve().parents[1] / "athena_ros"
+REPO = Path(__file__).resolve().parents[1]
+PACKAGE = REPO / "athena_ros"
 CORE = ("influence", "curation", "policy", "sim", "episodes")
 ROS = ("rclpy", "rcl_interfaces", "builtin_interfaces", "athena_msgs", "std_msgs", "sensor_msgs",
        "geometry_msgs", "diagnostic_msgs", "rosgraph_msgs")
 # package -> the project packages it may import (itself always). Editing this table is how a
-# new arrow is agreed on; the top-level modules (cli.py) and nodes/ may import any package.
+# new arrow is agreed on; the edges (nodes/, cli/) may import any package but each other's
+# direction is fixed: cli -> nodes, never nodes -> cli.
 ALLOWED: dict[str, set[str]] = {
     "influence": set(),
     "episodes": set(),
     "sim": {"episodes"},
     "policy": {"episodes", "sim"},
     "curation": {"episodes", "influence", "policy"},
-    "bench": {"curation", "episodes", "influence", "nodes", "policy", "sim"},
+    # A benchmark drives the verbs as a user does (record-sim, train, eval in-process).
+    "bench": {"cli", "curation", "episodes", "influence", "nodes", "policy", "sim"},
 }
+# Packages that never import the cli (the core and the nodes).
+NO_CLI = (*CORE, "nodes")
 
 
 # Top-level modules every package may import: small helpers that import nothing of the project.
@@ -68,12 +76,17 @@ def violations(root: Path = PACKAGE) -> list[str]:
     for path in sorted(root.rglob("*.py")):
         rel = path.relative_to(root)
         package = rel.parts[0] if len(rel.parts) > 1 else None
-        if package not in ALLOWED:
-            continue  # nodes/, ros_layout/, the top-level modules
+        if package not in ALLOWED and package not in NO_CLI:
+            continue  # cli/, ros_layout/, the top-level modules
         for line, name in imports(path, root):
             parts = name.split(".")
             where = f"athena_ros/{rel.as_posix()}:{line} imports {name}"
-            if package in CORE and parts[0] in ROS:
+            if package in NO_CLI and parts[:2] == ["athena_ros", "cli"]:
+                found.append(f"{where}: {'the core' if package in CORE else package} never "
+                             "imports the cli")
+            elif package not in ALLOWED:
+                continue  # nodes/ may import any other package
+            elif package in CORE and parts[0] in ROS:
                 found.append(f"{where}: the core never imports ROS")
             elif parts[0] == "athena_ros" and len(parts) > 1 and parts[1] != package:
                 target = parts[1]
@@ -109,7 +122,12 @@ def test_the_influence_engine_imports_no_other_package() -> None:
     ("influence/score.py", "from athena_ros.episodes import facts\n", "influence -> episodes"),
     ("episodes/ids.py", "from ..sim import env\n", "episodes -> sim"),
     ("atomic.py", "from athena_ros.episodes import facts\n", "a leaf imports no project"),
-    ("influence/rta.py", "from athena_ros import cli\n", "top-level module cli"),
+    ("influence/rta.py", "from athena_ros import cli\n", "the core never imports the cli"),
+    ("episodes/tag.py", "def _late():\n    from athena_ros.cli import main\n",
+     "the core never imports the cli"),
+    ("nodes/loop.py", "from athena_ros.cli import loop\n", "nodes never imports the cli"),
+    ("nodes/doctor.py", "from ..cli.doctor import run\n", "nodes never imports the cli"),
+    ("sim/survey.py", "from athena_ros.policy import model\n", "sim -> policy"),
 ])
 def test_a_planted_import_is_caught(tmp_path: Path, module: str, planted: str,
                                     reason: str) -> None:
@@ -120,6 +138,31 @@ def test_a_planted_import_is_caught(tmp_path: Path, module: str, planted: str,
         fh.write("\n" + planted)
     found = violations(copy)
     assert len(found) >= 1 and all(module in v and reason in v for v in found), found
+
+
+def test_a_planted_top_level_module_is_caught(tmp_path: Path) -> None:
+    copy = tmp_path / "athena_ros"
+    shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__", "lib"))
+    (copy / "extra.py").write_text("")
+    with open(copy / "curation" / "select.py", "a", encoding="utf8") as fh:
+        fh.write("\nfrom athena_ros import extra\n")
+    found = violations(copy)
+    assert len(found) == 1 and "the top-level module extra" in found[0], found
+
+
+def test_every_verb_is_one_module_of_the_cli_package() -> None:
+    """``athena_ros/cli/`` holds one module per verb of ``VERBS`` (``record-sim`` ->
+    ``record_sim.py``) and nothing else; a verb module defines ``add_arguments`` and ``run``,
+    and no other public function or class (the work lives in the core or the nodes)."""
+    from athena_ros.cli import VERBS, module_name
+
+    modules = {p.stem for p in (PACKAGE / "cli").glob("*.py")} - {"__init__", "__main__"}
+    assert modules == {module_name(v).rsplit(".", 1)[1] for v in VERBS}
+    for stem in sorted(modules):
+        tree = ast.parse((PACKAGE / "cli" / f"{stem}.py").read_text(encoding="utf8"))
+        public = {n.name for n in tree.body
+                  if isinstance(n, ast.FunctionDef | ast.ClassDef) and not n.name.startswith("_")}
+        assert public == {"add_arguments", "run"}, (stem, public)
 
 
 # Size limits: a file over MAX_FILE lines or a function over MAX_FUNCTION lines says that
@@ -149,3 +192,30 @@ def test_no_file_over_400_lines_and_no_function_over_100() -> None:
                 if n > (MAX_FUNCTION if ":" in name else MAX_FILE) and n > OVER.get(name, 0)}
     assert too_long == {}
     assert all(name in measured for name in OVER), "an entry of OVER names nothing: delete it"
+
+
+def layout_paths(readme: str) -> set[str]:
+    """The paths in the first column of the README's Layout table, each from the repo root."""
+    section = readme.split("\n## Layout\n", 1)[1].split("\n## ", 1)[0]
+    rows = [line.split("|")[1] for line in section.splitlines() if line.startswith("| `")]
+    return {path for cell in rows for path in re.findall(r"`([^`]+)`", cell)}
+
+
+def test_the_readme_layout_matches_the_tree() -> None:
+    """Every room of the repository (a top-level entry, a package or module of athena_ros/)
+    has a line in the README's Layout, and every path there is in ``git ls-files``."""
+    files = subprocess.run(["git", "ls-files", "--cached", "--others", "--exclude-standard"],
+                           cwd=REPO, capture_output=True, text=True, check=True).stdout.split()
+    files = [f for f in files if (REPO / f).exists()]
+    named = layout_paths((REPO / "README.md").read_text(encoding="utf8"))
+    missing = sorted(p for p in named if not any(
+        f == p.rstrip("/") or f.startswith(p.rstrip("/") + "/") for f in files))
+    assert missing == [], f"the README Layout names what is not in the tree: {missing}"
+    rooms = {f.split("/")[0] + ("/" if "/" in f else "") for f in files}
+    rooms -= {"README.md", ".gitignore", "athena_ros/"}
+    rooms |= {"/".join(f.split("/")[:2]) + ("/" if f.count("/") > 1 else "")
+              for f in files if f.startswith("athena_ros/")}
+    rooms -= {"athena_ros/__init__.py", "athena_ros/py.typed"}
+    unnamed = sorted(r for r in rooms
+                     if not any(n == r or (r.endswith("/") and n.startswith(r)) for n in named))
+    assert unnamed == [], f"rooms without a line in the README Layout: {unnamed}"

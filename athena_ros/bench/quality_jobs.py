@@ -7,7 +7,6 @@ skipped, so an interrupted run resumes where it stopped.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import logging
@@ -154,12 +153,10 @@ def _dataset(s: dict[str, Any], data: Path) -> None:
     rollouts are written next to them, never into the user's dataset)."""
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
-    from athena_ros.sim import record as record_sim
+    from athena_ros.sim.record import record_dataset
 
     if not s.get("dataset"):
-        record_sim.run(argparse.Namespace(tasks=s["tasks"], episodes=s["demos"], out=data,
-                                          mix=s["mix"], seed=s["seed"], cameras=None,
-                                          image_size="24x32"))
+        record_dataset(data, s["tasks"], s["demos"], s["mix"], s["seed"])
         return
     demos, _ = load_episodes(s["dataset"], kind=KIND_DEMO)
     data.mkdir(parents=True, exist_ok=True)

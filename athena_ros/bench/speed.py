@@ -81,8 +81,8 @@ def run(args: argparse.Namespace) -> int:
     from athena_ros.episodes.facts import KIND_DEMO
     from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
     from athena_ros.policy.train import train_policy
-    from athena_ros.sim import record as record_sim
     from athena_ros.sim.dataset import default_config_path
+    from athena_ros.sim.record import record_dataset
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
                         "%(message)s", datefmt="%H:%M:%S")
@@ -96,8 +96,7 @@ def run(args: argparse.Namespace) -> int:
              mix=os.path.relpath(args.mix or default_config_path()), train_steps=args.train_steps)
     tasks = list(ALL_TASKS[: max(s["task_counts"])])
     data, ckpt = work / "data", work / f"ckpt_{s['preset']}"
-    record_sim.run(argparse.Namespace(tasks=tasks, episodes=s["demos"], out=data, mix=s["mix"],
-                                      seed=0, cameras=None, image_size="24x32"))
+    record_dataset(data, tasks, s["demos"], s["mix"], seed=0)
     if not (ckpt / "config.json").exists():
         episodes, _ = load_episodes(data, kind=KIND_DEMO)
         train_policy(episodes, ckpt, PolicyConfig(**PRESETS[s["preset"]], tasks=tuple(tasks)),

@@ -1,5 +1,6 @@
-"""``athena-ros export RESULT.json --to DIR --format rosbag2|lerobot|list``: the curated subset
-in the form a user's trainer reads. The source dataset is never modified, moved or deleted.
+"""A curation's kept episodes in the form a user's trainer reads (``athena-ros export
+RESULT.json --to DIR --format rosbag2|lerobot|list``). The source dataset is never modified,
+moved or deleted.
 
 * ``rosbag2``: a dataset directory of the kept bags, each file hard-linked (copied where the
   destination is on another file system); HDF5 episodes with their sidecars likewise. Tools
@@ -21,7 +22,6 @@ must not lie inside the source.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import shutil
@@ -261,35 +261,3 @@ def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None 
         raise
     shutil.rmtree(old, ignore_errors=True)
     return summary
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("result", type=Path, metavar="RESULT.json",
-                        help="a curation result (curate --out, or <report>/curation_<m>.json)")
-    parser.add_argument("--to", type=Path, required=True, help="the directory to create")
-    parser.add_argument("--format", choices=FORMATS, default="rosbag2",
-                        help="rosbag2: the kept bags hard-linked; lerobot: a LeRobot v3.0 "
-                        "dataset; list: the kept ids (and LeRobot indices)")
-    parser.add_argument("--bags", type=Path, default=None,
-                        help="the source dataset (default: the one the result names)")
-    parser.add_argument("--mapping", default=None,
-                        help="topic mapping to read the source with (as for curate)")
-    parser.add_argument("--rollouts", action="store_true",
-                        help="also export the labeled rollouts the curation used")
-    parser.add_argument("--cameras", default=None,
-                        help="lerobot: comma-separated cameras to export (default: every "
-                        "camera of the mapping the episodes have; '' for none)")
-
-
-def run(args: argparse.Namespace) -> int:
-    from athena_ros.episodes.mapping import load_mapping
-
-    cameras = None if args.cameras is None else [c for c in args.cameras.split(",") if c]
-    try:
-        summary = export(args.result, args.to, args.format, args.bags,
-                         load_mapping(args.mapping), args.rollouts, cameras)
-    except (ExportError, EpisodeError, ValueError, OSError) as exc:
-        print(f"athena-ros export: {exc}; nothing was exported")
-        return 1
-    print(json.dumps(summary))
-    return 0

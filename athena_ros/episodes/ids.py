@@ -43,3 +43,9 @@ def new_episode_id(kind: str, task: str) -> str:
     """A fresh id ``<kind>-<task>-<UTC time>-<random hex>`` for a live recording."""
     stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
     return validate_name(f"{kind}-{task}-{stamp}-{secrets.token_hex(3)}")
+
+
+def read_ids(path: Path) -> list[str]:
+    """Episode ids from a file: one a line, blank lines and '#' comments ignored."""
+    lines = (line.split("#", 1)[0].strip() for line in path.read_text().splitlines())
+    return [line for line in lines if line]

@@ -1,4 +1,4 @@
-"""``athena-ros inspect PATH``: what a bag, an HDF5 episode, a dataset or a LeRobot dataset holds.
+"""What a bag, an HDF5 episode, a dataset or a LeRobot dataset holds (``athena-ros inspect``).
 
 For each stream (a bag's topic, an HDF5 dataset, a LeRobot column) its type, message count,
 rate and duration; the episode facts; the gaps found when the streams are synchronized to the
@@ -11,8 +11,6 @@ facts and inspects the first readable one. ``--json`` prints the same as one JSO
 
 from __future__ import annotations
 
-import argparse
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -284,23 +282,3 @@ def format_report(report: Mapping[str, Any], indent: str = "") -> str:
         lines.append(f"{indent}first readable episode:")
         lines.append(format_report(report["first_episode"], indent + "  "))
     return "\n".join(lines)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("path", type=Path, metavar="PATH",
-                        help="a bag directory, an episode_N.hdf5 file, a dataset directory or "
-                        "a LeRobot dataset root (meta/info.json)")
-    parser.add_argument("--tolerance-ms", type=float, default=30.0,
-                        help="a synchronized message older than this is counted late")
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-def run(args: argparse.Namespace) -> int:
-    try:
-        report = inspect_path(args.path, args.tolerance_ms)
-    except (EpisodeError, OSError, ValueError) as exc:
-        print(f"athena-ros inspect: {exc}")
-        return 1
-    report["tolerance_ms"] = args.tolerance_ms
-    print(json.dumps(report, indent=1) if args.json else format_report(report))
-    return 0

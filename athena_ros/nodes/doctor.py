@@ -1,4 +1,4 @@
-"""``athena-ros doctor``: check a live graph's recorded and subscribed topics, and say the fix.
+"""The checks of a live graph's recorded and subscribed topics, and the fix (``athena-ros doctor``).
 
 For each topic (``--topics``, else every topic some node other than this one subscribes to):
 its publishers (node, QoS: reliability, history depth, durability, from
@@ -18,7 +18,6 @@ fine, 1 when one is not.
 
 from __future__ import annotations
 
-import argparse
 import functools
 import os
 import time
@@ -30,20 +29,6 @@ from athena_ros.episodes.watch import SequenceTracker, percentiles_ms
 STOCK_SEGMENT = 512 * 1024
 CONTROL_DEFAULT = ("/follower_left/joint_states", "/follower_right/joint_states", "/action")
 PROFILE = "config/fastdds_drivers.xml"
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--topics", default="",
-                        help="comma-separated topics (default: every topic another node "
-                        "subscribes to, e.g. the recorder's)")
-    parser.add_argument("--control", default=",".join(CONTROL_DEFAULT),
-                        help="control topics: late past --warn-ms is a problem")
-    parser.add_argument("--seconds", type=float, default=3.0, help="measurement window")
-    parser.add_argument("--wait", type=float, default=10.0,
-                        help="seconds to wait for the topics' publishers and first messages")
-    parser.add_argument("--warn-ms", type=float, default=50.0,
-                        help="control topics' latency p99 threshold (the recorder's "
-                        "latency_warn_ms)")
 
 
 @dataclass
@@ -164,7 +149,10 @@ def _topics(node, wanted: list[str]) -> dict[str, str]:
     return out
 
 
-def _measure(args: argparse.Namespace) -> list[TopicCheck]:
+def measure(topics: list[str], wait: float, seconds: float) -> list[TopicCheck]:
+    """The checks of ``topics`` (empty: every topic another node subscribes to), after
+    waiting at most ``wait`` s for their publishers and first messages, measured over
+    ``seconds``."""
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
@@ -174,8 +162,8 @@ def _measure(args: argparse.Namespace) -> list[TopicCheck]:
     rclpy.init(args=[])
     node = rclpy.create_node("athena_doctor")
     try:
-        wanted = [t for t in args.topics.split(",") if t]
-        deadline = time.monotonic() + args.wait
+        wanted = list(topics)
+        deadline = time.monotonic() + wait
         while True:  # discovery: until the topics (and their publishers) are known
             rclpy.spin_once(node, timeout_sec=0.2)
             topics = _topics(node, wanted)
@@ -202,12 +190,12 @@ def _measure(args: argparse.Namespace) -> list[TopicCheck]:
             node.create_subscription(message_type(check.type_name), topic,
                                      functools.partial(check.on_message, sequences), qos,
                                      raw=True)
-        first = time.monotonic() + args.wait
+        first = time.monotonic() + wait
         while not any(c.sizes for c in checks.values()) and time.monotonic() < first:
             rclpy.spin_once(node, timeout_sec=0.05)
         for c in checks.values():  # the window starts now
             c.latencies, c.sizes, c.lost, c.first = [], [], 0, 0.0
-        end = time.monotonic() + args.seconds
+        end = time.monotonic() + seconds
         while time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.05)
         return list(checks.values())
@@ -216,31 +204,22 @@ def _measure(args: argparse.Namespace) -> list[TopicCheck]:
         rclpy.try_shutdown()
 
 
-def run(args: argparse.Namespace) -> int:
-    checks = _measure(args)
-    if not checks:
-        print("athena-ros doctor: no recorded or subscribed topic found on the graph "
-              "(ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE?); name them with --topics")
-        return 1
-    control = {t for t in args.control.split(",") if t}
+def report(checks: list[TopicCheck], control: set[str], warn_ms: float) -> tuple[list[str], int]:
+    """The lines that describe each topic, its publishers and its problems with their fix, and
+    how many topics have a problem."""
     large = {p.split(" (")[0] for c in checks if c.sizes and max(c.sizes) > STOCK_SEGMENT
              for p in c.publishers}
-    bad = 0
+    lines, bad = [], 0
     for c in sorted(checks, key=lambda c: c.topic):
         lat = percentiles_ms(c.latencies)
         size = f"{max(c.sizes) / 1024:.0f} KiB" if c.sizes else "-"
-        print(f"{c.topic} [{c.type_name or '?'}] {c.rate_hz():.1f} Hz, {size}, latency "
-              + (f"p50 {lat['p50']:g} / p99 {lat['p99']:g} / max {lat['max']:g} ms"
-                 if lat else "-") + f", {c.lost} lost")
-        for p in c.publishers:
-            print(f"    published by {p}")
-        for p in c.processes:
-            print(f"    process of {p}")
-        problems = diagnose(c, control, args.warn_ms, large)
+        lines.append(f"{c.topic} [{c.type_name or '?'}] {c.rate_hz():.1f} Hz, {size}, latency "
+                     + (f"p50 {lat['p50']:g} / p99 {lat['p99']:g} / max {lat['max']:g} ms"
+                        if lat else "-") + f", {c.lost} lost")
+        lines += [f"    published by {p}" for p in c.publishers]
+        lines += [f"    process of {p}" for p in c.processes]
+        problems = diagnose(c, control, warn_ms, large)
         bad += bool(problems)
-        for line in problems:
-            print(f"    {'FIX' if line.startswith('fix:') else 'PROBLEM'}: "
-                  f"{line.removeprefix('fix: ')}")
-    print(f"athena-ros doctor: {len(checks) - bad} of {len(checks)} topics fine "
-          f"({args.seconds:g} s measured)")
-    return 1 if bad else 0
+        lines += [f"    {'FIX' if line.startswith('fix:') else 'PROBLEM'}: "
+                  f"{line.removeprefix('fix: ')}" for line in problems]
+    return lines, bad

@@ -34,7 +34,16 @@ from athena_ros.episodes.ids import InvalidNameError, episode_dir, validate_name
 from athena_ros.episodes.labels import read_metadata, set_label
 from athena_ros.episodes.pending import PendingLabel, PendingLabels, episode_state, recording_kind
 from athena_ros.episodes.recording import MARKER
-from athena_ros.nodes.common import Diagnostics, ReplyCache, events_qos, run, to_ns, to_time
+from athena_ros.nodes.common import (
+    Diagnostics,
+    ReplyCache,
+    ServiceCallError,
+    call_service,
+    events_qos,
+    run,
+    to_ns,
+    to_time,
+)
 
 WRITTEN, PENDING, REJECTED = (
     LabelRollout.Response.STATUS_WRITTEN,
@@ -235,6 +244,35 @@ def _int(value) -> int:
         return min(max(0, int(value)), 2**32 - 1)
     except (TypeError, ValueError):
         return 0
+
+
+def call_labeler(request, service: str, timeout: float):
+    """The labeler's response to ``request`` (``athena-ros label``), or None if none answered:
+    the service may take ``timeout`` s to appear, then two attempts of ``timeout / 2`` s each
+    (the request id makes the retry of a lost reply harmless: the labeler writes the label
+    once)."""
+    import os
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        node = rclpy.create_node("athena_label_cli", context=context)
+        client = node.create_client(LabelRollout, service)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        try:
+            return call_service(client, request, timeout_s=timeout / 2, attempts=2,
+                                wait_s=timeout,
+                                spin=lambda s: executor.spin_once(timeout_sec=s))
+        except ServiceCallError:
+            return None
+    finally:
+        rclpy.try_shutdown(context=context)
 
 
 def main() -> None:

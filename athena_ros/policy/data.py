@@ -19,6 +19,17 @@ from athena_ros.episodes.observation import ObservationSpec
 from athena_ros.policy.model import FlowMatchingPolicy
 
 
+def check_demos(episodes: Sequence[Episode], spec: ObservationSpec) -> None:
+    """Raise ValueError, naming an example, when a demo names no task (the policy is
+    conditioned on it) or lacks the object pose that ``spec`` observes."""
+    if untasked := [e.path.name for e in episodes if not e.task]:
+        raise ValueError(f"{len(untasked)} demos name no task (e.g. {untasked[0]}); bags "
+                         "recorded by other tools need --task TASK")
+    if spec.object_pose and (nopose := [e.path.name for e in episodes if e.object_pose is None]):
+        raise ValueError(f"--obs asks for the object pose; {nopose[0]} (and {len(nopose) - 1} "
+                         "more) has none; use --obs proprio or images")
+
+
 @dataclass(frozen=True)
 class PolicySample:
     """One training or rollout sample; ``sample_id`` is ``f"{episode_id}:{t}"``."""

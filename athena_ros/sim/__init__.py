@@ -1,6 +1,6 @@
 """MuJoCo ALOHA simulator, tasks, scripted experts and defect injectors (no rclpy).
 
-Names are loaded on first use (PEP 562), so importing :mod:`athena_ros.sim.cli` for
+Names are loaded on first use (PEP 562), so importing :mod:`athena_ros.sim.record` for
 ``athena-ros --help`` does not import mujoco.
 """
 

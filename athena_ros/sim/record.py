@@ -1,4 +1,4 @@
-"""``athena-ros record-sim``: scripted simulator demonstrations written as episode bags.
+"""Scripted simulator demonstrations written as episode bags (``athena-ros record-sim``).
 
 Episode ``i`` of a task is ``demo-<task>-<i:04d>``; its defect and seed go into the bag's
 simulator ground truth only. Re-running into the same directory skips complete episodes.
@@ -12,33 +12,15 @@ stamp, the topics ``sim_robot`` publishes and ``train --obs images`` reads.
 
 from __future__ import annotations
 
-import argparse
-import json
 import logging
 import os
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
 
 log = logging.getLogger(__name__)
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="task names")
-    parser.add_argument("--episodes", type=int, required=True, help="episodes per task")
-    parser.add_argument("--out", type=Path, required=True, help="dataset directory bags/<name>")
-    parser.add_argument(
-        "--mix", default=None, help="defect mix YAML (e.g. config/sim_tasks.yaml); default clean"
-    )
-    parser.add_argument("--seed", type=int, default=0, help="dataset seed (episode seeds, order)")
-    parser.add_argument(
-        "--cameras", nargs="*", default=None, metavar="CAM",
-        help="also record these simulator cameras (no names: all of cam_high, cam_left_wrist, "
-        "cam_right_wrist), for training a policy with --obs images",
-    )
-    parser.add_argument("--image-size", default="24x32",
-                        help="HxW the recorded camera frames are downsampled to")
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -63,7 +45,16 @@ def camera_frames(cameras: tuple[str, ...], size: tuple[int, int]):
     return observe
 
 
-def run(args: argparse.Namespace) -> int:
+def record_dataset(out: Path, tasks: Sequence[str], episodes: int, mix: str | None = None,
+                   seed: int = 0, cameras: Sequence[str] | None = None,
+                   image_size: tuple[int, int] = (24, 32)) -> dict:
+    """Record ``episodes`` scripted demos per task into the dataset directory ``out``.
+
+    ``mix`` is a defect-mix YAML (None: clean demos); ``cameras`` the simulator cameras also
+    recorded (None: none; empty: all). Returns the summary: the dataset, per task the episodes
+    written and the expert's successes, and how many complete episodes were skipped.
+    Raises ValueError for an unknown camera.
+    """
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless camera rendering, before mujoco loads
     from tqdm import tqdm
 
@@ -72,27 +63,21 @@ def run(args: argparse.Namespace) -> int:
     from athena_ros.sim import AlohaSim, load_defect_params, load_task_mix, plan_dataset, run_expert
     from athena_ros.sim.env import CAMERAS
 
-    logging.basicConfig(level=logging.WARNING)
-    cameras = () if args.cameras is None else tuple(args.cameras or CAMERAS)
+    cameras = () if cameras is None else tuple(cameras or CAMERAS)
     if unknown := [c for c in cameras if c not in CAMERAS]:
-        print(f"record-sim: unknown camera(s) {unknown}; known: {sorted(CAMERAS)}")
-        return 2
-    try:
-        size = parse_size(args.image_size)
-    except ValueError as exc:
-        print(f"record-sim: {exc}")
-        return 2
-    observe = camera_frames(cameras, size) if cameras else None
-    mix = {t: {"clean": 1.0} for t in args.tasks} if args.mix is None else load_task_mix(args.mix)
-    params = {t: load_defect_params(args.mix, t) for t in args.tasks}  # per-task strengths
-    plan = plan_dataset(args.tasks, args.episodes, mix, args.seed)
-    out: Path = args.out
+        raise ValueError(f"unknown camera(s) {unknown}; known: {sorted(CAMERAS)}")
+    observe = camera_frames(cameras, image_size) if cameras else None
+    tasks = list(tasks)
+    mix_of = {t: {"clean": 1.0} for t in tasks} if mix is None else load_task_mix(mix)
+    params = {t: load_defect_params(mix, t) for t in tasks}  # per-task strengths
+    plan = plan_dataset(tasks, episodes, mix_of, seed)
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     done = {i.episode_id for i in list_episodes(out) if i.ok}
     sim = AlohaSim(render=False)
     counts: dict[str, int] = {}
     summary: dict[str, dict[str, int]] = {}
-    for task, seed, defect in tqdm(plan, desc=f"record {out.name}", dynamic_ncols=True):
+    for task, episode_seed, defect in tqdm(plan, desc=f"record {out.name}", dynamic_ncols=True):
         index = counts.get(task, 0)
         counts[task] = index + 1
         episode_id = f"demo-{task}-{index:04d}"
@@ -100,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         if episode_id in done:
             continue
         shutil.rmtree(out / episode_id, ignore_errors=True)  # an incomplete earlier attempt
-        ep = run_expert(task, seed, defect, sim, params[task][defect], observe)
+        ep = run_expert(task, episode_seed, defect, sim, params[task][defect], observe)
         row["episodes"] += 1
         row["expert_success"] += int(ep.success)
         obs = ep.observations
@@ -119,5 +104,4 @@ def run(args: argparse.Namespace) -> int:
             images={c: [f[c] for f in ep.frames] for c in cameras},
         )
     sim.close()
-    print(json.dumps({"dataset": str(out), "written": summary, "skipped": len(done)}, indent=2))
-    return 0
+    return {"dataset": str(out), "written": summary, "skipped": len(done)}

@@ -108,7 +108,7 @@
   description: A checkpoint observing an object pose the bags lack is not refused with its message.
 
 - id: publish-does-nothing
-  file: athena_ros/nodes/curate_cli.py
+  file: athena_ros/cli/curate.py
   original: "publish_result(outcome)\n"
   replacement: "pass\n"
   tests: [tests/test_curate_offline.py::test_curate_publish_reaches_a_live_subscriber]

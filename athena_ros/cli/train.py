@@ -60,13 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def read_ids(path: Path) -> list[str]:
-    """Episode ids from a file: one a line, blank lines and '#' comments ignored."""
-    lines = (line.split("#", 1)[0].strip() for line in path.read_text().splitlines())
-    return [line for line in lines if line]
-
-
-def observation_spec(args: argparse.Namespace, mapping):
+def _observation_spec(args: argparse.Namespace, mapping):
     """The observation spec of ``--obs`` / ``--image-size`` / ``--sync-tolerance-ms``."""
     import dataclasses
 
@@ -88,8 +82,10 @@ def run(args: argparse.Namespace) -> int:
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.errors import EpisodeError
     from athena_ros.episodes.facts import KIND_DEMO
+    from athena_ros.episodes.ids import read_ids
     from athena_ros.episodes.mapping import load_mapping
     from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
+    from athena_ros.policy.data import check_demos
     from athena_ros.policy.train import train_policy
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -98,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         mapping = load_mapping(args.mapping)
-        spec = observation_spec(args, mapping)
+        spec = _observation_spec(args, mapping)
         ids = read_ids(args.episodes) if args.episodes else None
         episodes, bad = load_episodes(args.bags, ids, kind=KIND_DEMO, mapping=mapping,
                                       task=args.task, spec=spec)
@@ -110,13 +106,10 @@ def run(args: argparse.Namespace) -> int:
     if not episodes:
         print(f"no readable demo episodes in {args.bags}")
         return 1
-    if untasked := [e.path.name for e in episodes if not e.task]:
-        print(f"{len(untasked)} demos name no task (e.g. {untasked[0]}); bags recorded by other "
-              "tools need --task TASK")
-        return 2
-    if spec.object_pose and (nopose := [e.path.name for e in episodes if e.object_pose is None]):
-        print(f"--obs asks for the object pose; {nopose[0]} (and {len(nopose) - 1} more) has "
-              "none; use --obs proprio or images")
+    try:
+        check_demos(episodes, spec)
+    except ValueError as exc:
+        print(exc)
         return 2
     logging.getLogger(__name__).info("observation: %s", spec.describe())
     overrides = {

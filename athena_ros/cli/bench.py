@@ -1,8 +1,9 @@
 """``athena-ros bench BENCH``: run one benchmark; each writes JSON and its RESULTS.md table.
 
-Benchmarks register in ``BENCHES`` (name -> (module, help)); a module exposes
-``add_arguments(parser)`` and ``run(args) -> int`` and is imported lazily, like the verbs of
-``athena_ros.cli``, so it must not import torch at module level.
+The benchmarks live in :mod:`athena_ros.bench` and register here in ``BENCHES`` (name ->
+(module, help)); a benchmark module exposes ``add_arguments(parser)`` and ``run(args) -> int``
+and is imported when the parser is built, like the verbs of :mod:`athena_ros.cli`, so it must
+not import torch at module level.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ import logging
 import os
 from pathlib import Path
 
-ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
+from athena_ros.sim.record import ALL_TASKS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,11 +1,12 @@
 """``athena-ros label``: an operator's success/failure label for one rollout, and the labeler's
 verdict on it.
 
-Calls the labeler's ``/labeler/label`` service (athena_msgs/srv/LabelRollout) and prints its
-answer. Exit status: 0 the label was written into the bag; 1 the labeler rejected it (unknown
-episode, a demo, unreadable metadata, ...; the reason is printed); 2 invalid episode id;
-3 pending (the episode is still recording, or its recorder is gone and the bag awaits recovery:
-the label is journaled and written later); 4 no labeler answered within ``--timeout``.
+Calls the labeler's ``/labeler/label`` service (athena_msgs/srv/LabelRollout,
+:func:`athena_ros.nodes.labeler.call_labeler`) and prints its answer. Exit status: 0 the label
+was written into the bag; 1 the labeler rejected it (unknown episode, a demo, unreadable
+metadata, ...; the reason is printed); 2 invalid episode id; 3 pending (the episode is still
+recording, or its recorder is gone and the bag awaits recovery: the label is journaled and
+written later); 4 no labeler answered within ``--timeout``.
 (`ros2 topic pub /athena/rollout_labels athena_msgs/msg/RolloutLabel ...` labels without an
 answer; the verdict is then only in the labeler's log and on /diagnostics.)
 """
@@ -44,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
     from athena_msgs.msg import RolloutLabel
     from athena_msgs.srv import LabelRollout
 
+    from athena_ros.nodes.labeler import call_labeler
+
     request = LabelRollout.Request(
         episode_id=args.episode_id, success=bool(args.success),
         source=RolloutLabel.SOURCE_OPERATOR, note=args.note, dataset=args.dataset,
@@ -63,34 +66,3 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_PENDING
     print(f"athena-ros label: {verdict} for {args.episode_id} rejected: {response.reason}")
     return EXIT_REJECTED
-
-
-def call_labeler(request, service: str, timeout: float):
-    """The labeler's response to ``request``, or None if none answered: the service may take
-    ``timeout`` s to appear, then two attempts of ``timeout / 2`` s each (the request id makes
-    the retry of a lost reply harmless: the labeler writes the label once)."""
-    import os
-
-    import rclpy
-    from athena_msgs.srv import LabelRollout
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-
-    from athena_ros.nodes.common import ServiceCallError, call_service
-
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    context = Context()
-    rclpy.init(context=context)
-    try:
-        node = rclpy.create_node("athena_label_cli", context=context)
-        client = node.create_client(LabelRollout, service)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        try:
-            return call_service(client, request, timeout_s=timeout / 2, attempts=2,
-                                wait_s=timeout,
-                                spin=lambda s: executor.spin_once(timeout_sec=s))
-        except ServiceCallError:
-            return None
-    finally:
-        rclpy.try_shutdown(context=context)

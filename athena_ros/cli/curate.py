@@ -1,8 +1,9 @@
 """``athena-ros curate``: bag-replay curation offline, the same core as the curator node.
 
 The flags are the fields of :class:`~athena_ros.curation.request.CurationRequest`, plus
-``--config``, ``--threads`` and ``--publish``. The verb lives beside the nodes because
-``--publish`` puts the result on a live ROS graph; without it nothing imports rclpy.
+``--config``, ``--threads`` and ``--publish``; :func:`~athena_ros.curation.launch.run_curation`
+does the work. ``--publish`` puts the result on a live ROS graph through
+:mod:`athena_ros.nodes.publish`; without it nothing imports rclpy.
 """
 
 from __future__ import annotations
