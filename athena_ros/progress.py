@@ -3,12 +3,14 @@ with one switch for all of them.
 
 Bars are tqdm's, on stderr. ``athena-ros VERB --no-progress`` turns them off for that command,
 the nodes turn them off for good (a node reports through its logger and ``/diagnostics``),
-and ``ATHENA_NO_PROGRESS=1`` in the environment starts with them off.
+and ``ATHENA_NO_PROGRESS=1`` in the environment starts with them off. When stderr is not a
+terminal (a log file, a pipe, CI) a bar redraws at most every 30 s, so logs stay readable.
 """
 
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Iterable
 from typing import Any
 
@@ -33,4 +35,6 @@ def bar(iterable: Iterable[Any] | None = None, **kwargs: Any) -> Any:
 
     kwargs["disable"] = bool(kwargs.get("disable")) or not _enabled
     kwargs.setdefault("dynamic_ncols", True)
+    if not getattr(sys.stderr, "isatty", lambda: False)():
+        kwargs.setdefault("mininterval", 30.0)
     return tqdm(iterable, **kwargs)
