@@ -13,6 +13,7 @@ from tests.ros_required import require
 
 require("rclpy")
 
+from athena_ros.nodes.autogroup import session_nice  # noqa: E402
 from athena_ros.nodes.common import DDS_PROFILE_ENV, default_threads, use_dds_profile  # noqa: E402
 from tests.nodes_harness import NodeProcess  # noqa: E402
 
@@ -50,6 +51,9 @@ def test_finetuner_runs_niced_with_bounded_threads(tmp_path: Path) -> None:
             assert node.alive() and time.monotonic() < deadline, node.output()[-3000:]
             time.sleep(0.2)
         assert _nice_of_threads(node.proc.pid) == {10}  # every thread, DDS ones included
+        if session_nice() is not None:  # alone in its session: the session is niced too
+            with open(f"/proc/{node.proc.pid}/autogroup") as f:
+                assert f.read().split()[-1] == "10"
     finally:
         node.stop()
     assert default_threads() == max(1, (len(os.sched_getaffinity(0)) - 1) // 2)

@@ -80,8 +80,12 @@ def cycles(work: Path) -> dict[str, int]:
 
 
 def lower_priority(nice: int, sched: str) -> None:
-    """This thread's (hence every later thread's and child's) niceness and policy."""
+    """This thread's (hence every later thread's and child's) niceness and policy, and this
+    session's autogroup nice, as the curator and finetuner nodes set theirs."""
+    from athena_ros.nodes.autogroup import lower_session_priority
+
     os.nice(nice)
+    print(json.dumps({"stage": "priority", "session": lower_session_priority(nice)}), flush=True)
     if sched != "other":
         os.sched_setscheduler(0, SCHEDULERS[sched], os.sched_param(0))
 

@@ -53,6 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work", default="build/bench/recorder_work",
                         help="bags and logs (each bag is deleted once read)")
     parser.add_argument("--no-ceilings", action="store_true", help="skip writer/disk ceilings")
+    parser.add_argument("--keep-bags", action="store_true",
+                        help="keep each run's bag under --work/bags (to study it)")
     parser.add_argument("--recorder-nice", type=int, default=0,
                         help="the recorder's nice parameter (default 0: as `ros2 run` starts it)")
     parser.add_argument("--publishers", default="profile",
@@ -149,7 +151,8 @@ def _run_name(rate: float, qos: str, beside: bool, nice: int, publishers: str) -
 
 def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: dict,
          node, executor, nice: int = 0, beside_opts: tuple[int, str] = (10, "other"),
-         publishers: str = "profile", recorder_dds: str = "profile") -> dict:
+         publishers: str = "profile", recorder_dds: str = "profile",
+         keep_bags: bool = False) -> dict:
     from ament_index_python.packages import get_package_prefix
     from athena_msgs.srv import StartEpisode, StopEpisode
 
@@ -220,7 +223,8 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
                 os.killpg(proc.pid, 2 if proc is recorder else 9)
                 proc.wait(timeout=30)
         rec_log.close()
-        shutil.rmtree(bags / name, ignore_errors=True)
+        if not keep_bags:
+            shutil.rmtree(bags / name, ignore_errors=True)
     topics = topic_truth(published, seqs, latency, custom, request_ns)
     return {
         "name": name, "rate_hz": rate, "qos": qos, "beside": beside, "seconds": seconds,
@@ -328,7 +332,7 @@ def run(args: argparse.Namespace) -> int:
             try:
                 result = _one(rate, qos, beside, args.seconds, work, env, node, executor,
                               args.recorder_nice, (args.beside_nice, args.beside_sched), pubs,
-                              args.recorder_dds)
+                              args.recorder_dds, args.keep_bags)
             except RuntimeError as exc:  # refused for space, a failed service, a dead job
                 failed = f"bench recorder: {what}: {exc}"
                 print(failed, flush=True)

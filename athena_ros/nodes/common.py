@@ -195,15 +195,20 @@ def set_nice(node: Node, nice: int) -> None:
 
 def bound_work(node: Node) -> tuple[int, int]:
     """Declare and apply ``threads`` (torch intra-op threads; 0 = :func:`default_threads`) and
-    ``nice`` (every thread of this process, default 10: below the recorder and the robot).
+    ``nice`` (every thread of this process, default 10: below the recorder and the robot; and
+    this session's autogroup when the process is alone in it,
+    :func:`~athena_ros.nodes.autogroup.lower_session_priority`).
     Returns ``(threads, nice)``."""
     threads = int(node.declare_parameter("threads", 0).value) or default_threads()
     nice = int(node.declare_parameter("nice", 10).value)
     set_nice(node, nice)
+    from athena_ros.nodes.autogroup import lower_session_priority
+
+    session = lower_session_priority(nice)  # niceness alone ranks only within a session
     import torch
 
     torch.set_num_threads(threads)
-    node.get_logger().info(f"{threads} torch thread(s), nice {nice}")
+    node.get_logger().info(f"{threads} torch thread(s), nice {nice} ({session})")
     return threads, nice
 
 
