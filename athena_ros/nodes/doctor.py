@@ -164,6 +164,13 @@ def _topics(node, wanted: list[str]) -> dict[str, str]:
     return out
 
 
+def _publishers_named(node, topics) -> bool:
+    """Every topic has publishers, each with its node's name: a publisher's endpoint can be
+    discovered before the node information its process sends (named _NODE_NAME_UNKNOWN_)."""
+    pubs = [node.get_publishers_info_by_topic(t) for t in topics]
+    return all(pubs) and all(p.node_name != "_NODE_NAME_UNKNOWN_" for ps in pubs for p in ps)
+
+
 def _measure(args: argparse.Namespace) -> list[TopicCheck]:
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
@@ -179,8 +186,7 @@ def _measure(args: argparse.Namespace) -> list[TopicCheck]:
         while True:  # discovery: until the topics (and their publishers) are known
             rclpy.spin_once(node, timeout_sec=0.2)
             topics = _topics(node, wanted)
-            if (topics and all(topics.values()) and all(node.get_publishers_info_by_topic(t)
-                                                         for t in topics)) \
+            if (topics and all(topics.values()) and _publishers_named(node, topics)) \
                     or time.monotonic() > deadline:
                 break
         checks = {t: TopicCheck(t, ty) for t, ty in topics.items()}
