@@ -22,8 +22,10 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -53,6 +55,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work", default="build/bench/recorder_work",
                         help="bags and logs (each bag is deleted once read)")
     parser.add_argument("--no-ceilings", action="store_true", help="skip writer/disk ceilings")
+    parser.add_argument("--stall-recorder", default="",
+                        help="EVERY,SECONDS: freeze the recorder's process (SIGSTOP) for SECONDS "
+                        "every EVERY seconds of the episode (a recorder without CPU, on purpose)")
     parser.add_argument("--keep-bags", action="store_true",
                         help="keep each run's bag under --work/bags (to study it)")
     parser.add_argument("--recorder-nice", type=int, default=0,
@@ -134,6 +139,16 @@ def _await_recount(path: Path, recorder: subprocess.Popen, quiet_s: float = 3.0,
         time.sleep(0.5)
 
 
+def _stall(pid: int, every_s: float, for_s: float, done: threading.Event) -> None:
+    """Freeze process ``pid`` for ``for_s`` every ``every_s`` until ``done``."""
+    while not done.wait(every_s):
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            done.wait(for_s)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+
+
 def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
     from athena_ros.nodes.common import call_service
 
@@ -152,7 +167,7 @@ def _run_name(rate: float, qos: str, beside: bool, nice: int, publishers: str) -
 def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: dict,
          node, executor, nice: int = 0, beside_opts: tuple[int, str] = (10, "other"),
          publishers: str = "profile", recorder_dds: str = "profile",
-         keep_bags: bool = False) -> dict:
+         keep_bags: bool = False, stall: tuple[float, float] | None = None) -> dict:
     from ament_index_python.packages import get_package_prefix
     from athena_msgs.srv import StartEpisode, StopEpisode
 
@@ -179,6 +194,7 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
                                f"(see {work / 'beside' / 'beside.log'})")
     threads = None
     gen = None
+    stalls = threading.Event()
     try:
         started = _call(node, executor, StartEpisode, "/recorder/start_episode",
                         StartEpisode.Request(task="bench", kind="demo"))
@@ -196,7 +212,11 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         if gen.stdout.readline().strip() != "publishing":
             raise RuntimeError("the load generator did not start")
         load0, cpu0, t0 = os.getloadavg()[0], _cpu_s(recorder.pid), time.monotonic()
+        if stall:
+            threading.Thread(target=_stall, args=(recorder.pid, *stall, stalls),
+                             daemon=True).start()
         time.sleep(seconds)
+        stalls.set()  # the stop request finds the recorder running
         request_ns = time.time_ns()
         cpu1, t1 = _cpu_s(recorder.pid), time.monotonic()
         if job is not None:
@@ -218,6 +238,7 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         _await_recount(Path(stopped.message), recorder)
         seqs, latency, custom, size = read_bag(Path(stopped.message))
     finally:
+        stalls.set()
         for proc in (gen, job, recorder):
             if proc is not None and proc.poll() is None:
                 os.killpg(proc.pid, 2 if proc is recorder else 9)
@@ -229,6 +250,7 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
     return {
         "name": name, "rate_hz": rate, "qos": qos, "beside": beside, "seconds": seconds,
         "recorder_nice": nice, "publishers": publishers, "recorder_dds": recorder_dds,
+        "recorder_stalls": list(stall or ()),
         "recorder_warnings": custom.get("athena.warnings", ""),
         "topics": topics, "lost_total": sum(t["lost"] for t in topics.values()),
         "MB_per_s": round(size / 1e6 / seconds, 1), "recorder_cpu": round(
@@ -304,6 +326,8 @@ def run(args: argparse.Namespace) -> int:
     qoses = args.qos.split(",")
     besides = {"no": [False], "yes": [True], "both": [False, True]}[args.beside_curation]
     publishers = args.publishers.split(",")
+    stall = tuple(float(x) for x in args.stall_recorder.split(",")) if args.stall_recorder \
+        else None
     shutil.rmtree(work / "bags", ignore_errors=True)  # a killed earlier bench's bags
     try:
         from .loadgen import publisher_env
@@ -332,7 +356,7 @@ def run(args: argparse.Namespace) -> int:
             try:
                 result = _one(rate, qos, beside, args.seconds, work, env, node, executor,
                               args.recorder_nice, (args.beside_nice, args.beside_sched), pubs,
-                              args.recorder_dds, args.keep_bags)
+                              args.recorder_dds, args.keep_bags, stall)
             except RuntimeError as exc:  # refused for space, a failed service, a dead job
                 failed = f"bench recorder: {what}: {exc}"
                 print(failed, flush=True)
