@@ -148,6 +148,13 @@ def process_dds(gid: bytes) -> tuple[str, bool]:
     return "", False
 
 
+def _publishers_named(node, topics) -> bool:
+    """Every topic has publishers, each with its node's name: a publisher's endpoint can be
+    discovered before the node information its process sends (named _NODE_NAME_UNKNOWN_)."""
+    pubs = [node.get_publishers_info_by_topic(t) for t in topics]
+    return all(pubs) and all(p.node_name != "_NODE_NAME_UNKNOWN_" for ps in pubs for p in ps)
+
+
 def _topics(node, wanted: list[str]) -> dict[str, str]:
     """Topic -> type of ``wanted``, or of every topic another node subscribes to."""
     types = {name: kinds[0] for name, kinds in node.get_topic_names_and_types() if kinds}
@@ -162,13 +169,6 @@ def _topics(node, wanted: list[str]) -> dict[str, str]:
         if subs:
             out[name] = type_name
     return out
-
-
-def _publishers_named(node, topics) -> bool:
-    """Every topic has publishers, each with its node's name: a publisher's endpoint can be
-    discovered before the node information its process sends (named _NODE_NAME_UNKNOWN_)."""
-    pubs = [node.get_publishers_info_by_topic(t) for t in topics]
-    return all(pubs) and all(p.node_name != "_NODE_NAME_UNKNOWN_" for ps in pubs for p in ps)
 
 
 def _measure(args: argparse.Namespace) -> list[TopicCheck]:
