@@ -33,7 +33,7 @@ step = @echo "[setup] $(1)"; ( $(2) ) > $(STAMPS)/$(1).log 2>&1 \
 	|| { echo "[setup] step '$(1)' FAILED; its output:" >&2; tail -n 40 $(STAMPS)/$(1).log >&2; exit 1; }
 
 PACKAGE_SOURCES := pyproject.toml setup.py package.xml $(shell find athena_ros config -type f \
-	\( -name '*.py' -o -name '*.yaml' -o -path '*/ros_layout/*' \) -not -path '*/__pycache__/*' 2>/dev/null)
+	\( -name '*.py' -o -name '*.yaml' -o -name '*.xml' -o -path '*/ros_layout/*' \) -not -path '*/__pycache__/*' 2>/dev/null)
 MSG_SOURCES := $(wildcard msgs/*.xml msgs/CMakeLists.txt msgs/msg/*.msg msgs/srv/*.srv)
 
 .PHONY: help setup test demo lint clean mutate

@@ -12,6 +12,7 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.labels import read_metadata
 from athena_ros.episodes.reader import list_episodes
 from athena_ros.episodes.recording import RecordingSession, lost_key
+from athena_ros.episodes.recording_stats import TopicStats
 from athena_ros.episodes.topics import ACTION, JOINT_NAMES, JOINT_STATE_TYPE
 from athena_ros.episodes.watch import (
     ClosedSpan,
@@ -57,6 +58,20 @@ def test_a_cut_tail_is_recounted_exactly_once_its_topic_passes_the_stop() -> Non
     quiet = ClosedSpan("ep", Path("x"), 0, 1000)  # no estimate: late ones add up at once
     quiet.observe("/j", 0, 990, 995)
     assert quiet.due() == {"/j": 1}
+
+
+def test_the_middleware_reports_are_the_floor_of_a_topic_whose_gaps_do_not_show() -> None:
+    st = TopicStats(lost=3, dropped=1, reported_lost=10)  # 10 reported, 3 shown by gaps
+    assert st.missing == 1 + 10 and st.reported_surplus == 7
+    assert TopicStats(lost=12, reported_lost=10).missing == 12  # the gaps saw more
+    # Gaps shown after the save are among the reported losses the bag counted already.
+    span = ClosedSpan("ep", Path("x"), 0, 1000, surplus={"/cam": 7})
+    span.saved = True
+    assert span.observe("/cam", 4, 100, 600) == 4  # lost at 200-500; 600 itself taken late
+    assert span.due() == {"/cam": 1} and span.surplus["/cam"] == 3
+    assert span.observe("/cam", 4, 600, 1100) == 4  # lost at 700, 800, 900, 1000: 3 reported
+    assert span.due() == {"/cam": 1} and span.surplus["/cam"] == 0
+    assert span.observe("/cam", 1, 1100, 1300) == 0  # past the span: not this episode's
 
 
 def test_late_losses_add_to_the_bag_and_its_warnings() -> None:

@@ -8,6 +8,7 @@ and the control topics arrive within 20 ms (p99)."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -28,7 +29,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from athena_ros.bench.loadgen import CAMERAS, CONTROL, publisher_env  # noqa: E402
 from athena_ros.bench.recorder_topics import read_bag  # noqa: E402
 from athena_ros.episodes.reader import list_episodes  # noqa: E402
-from athena_ros.episodes.recording import lost_key  # noqa: E402
+from athena_ros.episodes.recording import KEY_REPORTED_PREFIX, lost_key  # noqa: E402
 from athena_ros.episodes.watch import latency_key  # noqa: E402
 from tests.nodes_harness import NodeProcess, call, wait_for  # noqa: E402
 from tests.rosgraph import ros_context  # noqa: E402
@@ -99,11 +100,19 @@ def _assert_counted(published: dict, bag: dict) -> dict[str, int]:
     """The bag's per-topic loss equals the truth: exactly on control topics (reliable: what is
     lost across the stop shows up as a gap when the stream resumes); within one frame on a
     best-effort camera, where frames are lost right across the stop and a lost frame's
-    publication time can only be placed between its neighbours'."""
+    publication time can only be placed between its neighbours'. A camera that delivered
+    nothing (or nothing more) has no later frame to show the gap: its count is what the
+    middleware reported, marked as such, and the reports of the last frames before the stop
+    come after it (within 5%)."""
     truth = _truth(published, bag)
     counted = {t: int(bag["custom"].get(lost_key(t), "0")) for t in published}
     assert {t: counted[t] for t in CONTROL} == {t: truth[t] for t in CONTROL}
-    assert all(abs(counted[t] - truth[t]) <= 1 for t in published), (counted, truth)
+
+    def tolerance(topic: str) -> int:
+        reported = KEY_REPORTED_PREFIX + topic in bag["custom"]
+        return max(2, math.ceil(0.05 * truth[topic])) if reported else 1
+
+    assert all(abs(counted[t] - truth[t]) <= tolerance(t) for t in published), (counted, truth)
     return truth
 
 

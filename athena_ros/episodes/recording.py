@@ -59,6 +59,11 @@ KEY_LOST_PREFIX = "athena.lost."
 #: Seconds of a topic's messages before the stop time that the recorder never took (it was
 #: behind when ``stop_timeout_s`` ran out); their estimated count is in ``athena.lost.``.
 KEY_TAIL_CUT_PREFIX = "athena.tail_cut."
+#: Messages of a topic that the middleware reported lost where no later message showed the gap
+#: (a camera that delivered nothing, or nothing more): ``athena.lost.`` is then this count, an
+#: estimate (reports carry no publication time; those of the last frames before the stop come
+#: after it).
+KEY_REPORTED_PREFIX = "athena.lost_reported."
 KEY_START_NS = "athena.start_ns"
 KEY_STOP_NS = "athena.stop_ns"
 
@@ -164,6 +169,12 @@ class RecordingSession:
         """Count ``count`` messages of ``topic`` that were published but never received."""
         self.stats.topic(topic).lost += count
 
+    def report_lost(self, topic: str, count: int, now_ns: int) -> None:
+        """The middleware lost ``count`` messages of ``topic`` (reported at ``now_ns``, before
+        the stop): the topic's loss is at least what it reported."""
+        if self.cutoff_ns is None or now_ns <= self.cutoff_ns:
+            self.stats.topic(topic).reported_lost += count
+
     def end_at(self, cutoff_ns: int) -> None:
         """The episode ends at ``cutoff_ns``: messages received later are not part of it."""
         self.cutoff_ns = cutoff_ns
@@ -196,6 +207,8 @@ class RecordingSession:
         self._finish_thread()
         for topic, stats in sorted(self.stats.topics.items()):
             self._writer.set_fact(lost_key(topic), str(stats.missing))
+            if stats.reported_surplus:
+                self._writer.set_fact(KEY_REPORTED_PREFIX + topic, str(stats.reported_lost))
         for key, value in self.summary_facts().items():
             self._writer.set_fact(key, value)
         if self.failed is None:

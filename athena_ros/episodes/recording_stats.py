@@ -13,6 +13,9 @@ class TopicStats:
     written: int = 0
     dropped: int = 0  # received but not written (queue full, write error)
     lost: int = 0  # never received (publisher sequence gaps), or estimated cut off at stop
+    # lost as the middleware reported it (no sequence numbers): the floor of ``lost`` when no
+    # later message reveals the gap (a camera that delivers nothing, or nothing more)
+    reported_lost: int = 0
     received: int = 0
     first_ns: int = 0  # reception stamps of the first and last message offered
     last_ns: int = 0
@@ -24,7 +27,13 @@ class TopicStats:
 
     @property
     def missing(self) -> int:
-        return self.dropped + self.lost
+        return self.dropped + max(self.lost, self.reported_lost)
+
+    @property
+    def reported_surplus(self) -> int:
+        """Reported losses beyond those the sequence numbers showed: later gaps revealed in the
+        same span are among them."""
+        return max(0, self.reported_lost - self.lost)
 
 
 @dataclass

@@ -146,7 +146,10 @@ class ClosedSpan:
     """The episode saved last, while its late messages still come in: those of its span taken
     after it ended (the recorder was behind) and gaps inside its span count as lost in its bag
     (:meth:`due`). A topic whose tail was cut at the stop (``estimates``: the estimated count
-    written then) is counted exactly once it delivers a message published after the stop."""
+    written then) is counted exactly once it delivers a message published after the stop.
+    ``surplus``: per topic, the middleware's reported losses that the bag counted beyond the
+    sequence numbers' (its floor); gaps revealed later are among them, so they are not added
+    twice."""
 
     episode_id: str
     path: Path
@@ -156,11 +159,15 @@ class ClosedSpan:
     estimates: dict[str, int] = field(default_factory=dict)
     passed: set[str] = field(default_factory=set)
     late: dict[str, int] = field(default_factory=dict)
+    surplus: dict[str, int] = field(default_factory=dict)
 
     def observe(self, topic: str, gap: int, prev_ns: int, stamp_ns: int) -> int:
         """One message taken (``gap`` skipped before it); returns the skipped ones inside."""
         inside = missing_in_span(gap, prev_ns, stamp_ns, self.start_ns, self.stop_ns)
-        n = inside + (self.start_ns <= stamp_ns <= self.stop_ns)
+        counted = min(self.surplus.get(topic, 0), inside)  # in the bag already, as reported
+        if counted:
+            self.surplus[topic] -= counted
+        n = inside - counted + (self.start_ns <= stamp_ns <= self.stop_ns)
         if n:
             self.late[topic] = self.late.get(topic, 0) + n
         if stamp_ns > self.stop_ns:

@@ -98,6 +98,7 @@ class Recorder(RecorderStatus, Node):
         self._lag_s: dict[str, float] = {}  # its latency
         self._last_any_rx = 0.0
         self.lost_outside = 0  # lost while no episode was recording
+        self._middleware_lost: dict[str, int] = {}  # reported by the middleware, per topic
         self.last_episode: dict[str, object] = {}
         # The episode ended last: messages of its span taken only after it ended (the recorder
         # was behind) are added to the bag's athena.lost.<topic> by the timer once it is saved.
@@ -152,10 +153,16 @@ class Recorder(RecorderStatus, Node):
 
     # ---- messages --------------------------------------------------------------------
     def _on_lost(self, topic: str, status) -> None:
-        """The middleware reports messages it lost; the sequence numbers count them too."""
+        """The middleware reports messages it lost. The sequence numbers count them exactly once
+        a later message arrives; where none does, the reports are the episode's floor."""
+        count = int(status.total_count_change)
+        session = self.session
+        if session is not None:
+            session.report_lost(topic, count, self.get_clock().now().nanoseconds)
+        self._middleware_lost[topic] = self._middleware_lost.get(topic, 0) + count
         self.get_logger().warning(
-            f"{status.total_count_change} message(s) of {topic} lost by the middleware"
-        )
+            f"{self._middleware_lost[topic]} message(s) of {topic} lost by the middleware so far",
+            throttle_duration_sec=5.0)
 
     def _on_message(self, topic: str, msgtype: str, data: bytes, info: dict) -> None:
         stamp = int(info.get("received_timestamp") or 0) or self.get_clock().now().nanoseconds
@@ -259,7 +266,9 @@ class Recorder(RecorderStatus, Node):
                 self._closed = ClosedSpan(
                     session.episode_id, session.path, session.start_ns,
                     session.cutoff_ns if session.cutoff_ns is not None else NEVER,
-                    estimates=dict(session.tail_estimates))
+                    estimates=dict(session.tail_estimates),
+                    surplus={t: v.reported_surplus for t, v in session.stats.topics.items()
+                             if v.reported_surplus})
             self.session = None
             return True
 
