@@ -8,14 +8,9 @@ set -u
 runs=$1 out=$(realpath -m "$2") repo=${3:-$(git rev-parse --show-toplevel)} rev=${4:-HEAD}
 rev=$(git -C "$repo" rev-parse "$rev")
 mkdir -p "$out"
-nice -n 19 sh -c 'while :; do :; done' &
-busy=$!
-trap 'kill $busy' EXIT
+. "$(dirname "$0")/busy_loop.sh"
 for k in $(seq 1 "$runs"); do
-  if [ -n "${STOP_AT:-}" ] && [ "$(date -u +%H%M)" -ge "$STOP_AT" ]; then
-    echo "$(date -u +%H:%M:%S) not starting run $k (STOP_AT $STOP_AT)" >> "$out/summary.txt"
-    break
-  fi
+  past_stop_at "$k" "$out/summary.txt" "fresh" && break
   clone=$(mktemp -d /tmp/athena_fresh_XXXXXX)
   git clone -q "$repo" "$clone" && git -C "$clone" checkout -q "$rev"
   t0=$(date +%s)

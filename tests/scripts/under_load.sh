@@ -9,14 +9,9 @@ runs=$1 out=$2 name=$3; shift 3
 files=("$@")
 [ ${#files[@]} -gt 0 ] || mapfile -t files < <(grep -l "nodes_harness\|rclpy" tests/test_*.py)
 mkdir -p "$out"
-nice -n 19 sh -c 'while :; do :; done' &
-busy=$!
-trap 'kill $busy' EXIT
+. "$(dirname "$0")/busy_loop.sh"
 for k in $(seq 1 "$runs"); do
-  if [ -n "${STOP_AT:-}" ] && [ "$(date -u +%H%M)" -ge "$STOP_AT" ]; then
-    echo "$(date -u +%H:%M:%S) $name: not starting run $k (STOP_AT $STOP_AT)" >> "$out/summary.txt"
-    break
-  fi
+  past_stop_at "$k" "$out/summary.txt" "$name" && break
   t0=$(date +%s)
   echo "$(date -u +%H:%M:%S) $name $k start, load $(cut -d' ' -f1-3 /proc/loadavg)" >> "$out/summary.txt"
   nice -n 10 .venv/bin/python -m pytest -q -p no:cacheprovider -rf "${files[@]}" \
