@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.labels import read_metadata
@@ -134,6 +135,44 @@ def test_the_stop_keeps_messages_published_before_it_that_arrive_after_it(tmp_pa
     assert custom[F.KEY_LENGTH] == "15" and custom["athena.stop_ns"] == str(10**9 + 300 * MS)
 
 
+def test_a_topic_that_goes_silent_before_the_stop_is_marked_and_warned(tmp_path: Path) -> None:
+    cam = "/cam_high"
+    s = RecordingSession(tmp_path, "ds", "demo-lift_left-quiet", "demo", "lift_left",
+                         qos={ACTION: "reliable", cam: "sensor_data", "/cam_low": "sensor_data"},
+                         control=frozenset({ACTION}), start_ns=10**9)
+    s.start()
+    for k in range(100):  # /action at 50 Hz for 2 s
+        _offer(s, 10**9 + k * 20 * MS, 2.0)
+    image = joint_state_cdr(JOINT_NAMES, np.zeros(14), 0)
+    for k in range(10):  # the camera at 25 Hz for 0.4 s, then nothing
+        s.offer(cam, JOINT_STATE_TYPE, image, 10**9 + k * 40 * MS + MS, 10**9 + k * 40 * MS)
+    s.end_at(10**9 + 99 * 20 * MS)
+    custom = read_metadata(s.stop())["custom_data"]
+    # last frame at 0.36 s, stop at 1.98 s; /cam_low delivered nothing since the start
+    assert custom["athena.silent_s./cam_high"] == "1.620"
+    assert custom["athena.silent_s./cam_low"] == "1.980"
+    assert "athena.silent_s./action" not in custom
+    assert "/cam_high: nothing in the last 1.6 s" in custom[F.KEY_WARNINGS]
+    assert "recorder warned" in F.flag_reason(custom)
+
+
+def test_a_slow_topic_is_not_silent_within_its_own_pauses(tmp_path: Path) -> None:
+    s = RecordingSession(tmp_path, "ds", "demo-lift_left-slow", "demo", "lift_left",
+                         qos={ACTION: "reliable", "/slow": "reliable"},
+                         control=frozenset({ACTION}), start_ns=10**9)
+    s.start()
+    for k in range(250):  # 5 s of /action
+        _offer(s, 10**9 + k * 20 * MS, 2.0)
+    slow = joint_state_cdr(JOINT_NAMES, np.zeros(14), 0)
+    for k in range(3):  # 2 Hz: 5 periods are 2.5 s, longer than its last pause before the stop
+        s.offer("/slow", JOINT_STATE_TYPE, slow, 10**9 + k * 500 * MS, 10**9 + k * 500 * MS)
+    s.end_at(10**9 + 249 * 20 * MS)  # 3.98 s after the last /slow message: silent
+    assert s.silent_topics() == {"/slow": pytest.approx(3.98)}
+    s.end_at(10**9 + 3000 * MS)  # 2 s after it: within its pauses
+    assert s.silent_topics() == {}
+    s.discard()
+
+
 def test_an_episode_on_time_and_complete_is_not_flagged(tmp_path: Path) -> None:
     s = RecordingSession(tmp_path, "ds", "demo-lift_left-ok", "demo", "lift_left",
                          control=frozenset({ACTION}), start_ns=10**9)
@@ -165,3 +204,13 @@ def test_the_curation_report_shows_flagged_demos_and_can_leave_them_out(tmp_path
     kept = curate(dataset, "random", 0.0, exclude_flagged=True)
     assert "demo-lift_left-late" not in {d.episode_id for d in kept.demos}
     assert any("latency p99 850 ms" in s for s in kept.skipped)
+
+
+def test_a_lossy_topics_rate_is_what_its_publisher_sent() -> None:
+    # 3 of 31 frames received over 1 s: the sequence numbers say 30 Hz went out
+    lossy = TopicStats(received=3, first_ns=0, last_ns=10**9, first_seq=1, last_seq=31)
+    assert lossy.rate_hz() == 30.0
+    assert TopicStats(received=3, first_ns=0, last_ns=10**9).rate_hz() == 2.0  # no numbers
+    # two publishers' interleaved numbers say less than was received: the receptions count
+    assert TopicStats(received=21, first_ns=0, last_ns=10**9, first_seq=9, last_seq=12
+                      ).rate_hz() == 20.0

@@ -2,8 +2,9 @@
 Fast DDS settings (as a camera driver's launch leaves them) in its own process, the recorder
 as `ros2 run` starts it. With the stock settings the recorder warns on /diagnostics and the
 loss in the bag equals the truth from the generator's sequence numbers (the episode's tail
-included); with the documented publisher step (README "Recording an ALOHA") nothing is lost
-and the control topics arrive within 20 ms (p99)."""
+included), or is marked as a floor where a camera went silent; with the documented publisher
+step (README "Recording an ALOHA") nothing is lost and the control topics arrive within 20 ms
+(p99)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,12 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from athena_ros.bench.loadgen import CAMERAS, CONTROL, publisher_env  # noqa: E402
 from athena_ros.bench.recorder_topics import read_bag  # noqa: E402
 from athena_ros.episodes.reader import list_episodes  # noqa: E402
-from athena_ros.episodes.recording import KEY_REPORTED_PREFIX, lost_key  # noqa: E402
+from athena_ros.episodes.recording import (  # noqa: E402
+    KEY_REPORTED_PREFIX,
+    KEY_SILENT_PREFIX,
+    SILENT_MIN_S,
+    lost_key,
+)
 from athena_ros.episodes.watch import latency_key  # noqa: E402
 from tests.nodes_harness import NodeProcess, call, wait_for  # noqa: E402
 from tests.rosgraph import ros_context  # noqa: E402
@@ -97,22 +103,32 @@ def _record(tmp_path: Path, publishers: str, cam_qos: str = "reliable", seconds:
 
 
 def _assert_counted(published: dict, bag: dict) -> dict[str, int]:
-    """The bag's per-topic loss equals the truth: exactly on control topics (reliable: what is
-    lost across the stop shows up as a gap when the stream resumes); within one frame on a
-    best-effort camera, where frames are lost right across the stop and a lost frame's
-    publication time can only be placed between its neighbours'. A camera that delivered
-    nothing (or nothing more) has no later frame to show the gap: its count is what the
-    middleware reported, marked as such, and the reports of the last frames before the stop
-    come after it (within 5%)."""
+    """The bag's per-topic loss equals the truth where the recorder had evidence of it, and
+    says where it is a floor. Exactly on control topics (reliable: what is lost across the stop
+    shows up as a gap when the stream resumes); within one frame on a best-effort camera, where
+    frames are lost right across the stop and a lost frame's publication time can only be
+    placed between its neighbours'; within 5% where the count came from the middleware's
+    reports (those of the last frames before the stop come after it). A camera that went
+    silent (on a loaded machine the stock publisher's frames may stop arriving at all) leaves
+    no gap for what it published since: the bag marks the silence, its length is right, and
+    what the count misses was published within it. No count exceeds the truth."""
     truth = _truth(published, bag)
-    counted = {t: int(bag["custom"].get(lost_key(t), "0")) for t in published}
+    custom = bag["custom"]
+    counted = {t: int(custom.get(lost_key(t), "0")) for t in published}
     assert {t: counted[t] for t in CONTROL} == {t: truth[t] for t in CONTROL}
-
-    def tolerance(topic: str) -> int:
-        reported = KEY_REPORTED_PREFIX + topic in bag["custom"]
-        return max(2, math.ceil(0.05 * truth[topic])) if reported else 1
-
-    assert all(abs(counted[t] - truth[t]) <= tolerance(t) for t in published), (counted, truth)
+    start, stop = int(custom["athena.start_ns"]), int(custom["athena.stop_ns"])
+    for topic, times in published.items():
+        tolerance = (max(2, math.ceil(0.05 * truth[topic]))
+                     if KEY_REPORTED_PREFIX + topic in custom else 1)
+        assert counted[topic] <= truth[topic] + tolerance, (topic, counted, truth)
+        unexplained = truth[topic] - counted[topic]
+        if (silent := custom.get(KEY_SILENT_PREFIX + topic)) is not None:
+            received = [times[k] for k in bag["seqs"].get(topic, []) if start <= times[k] <= stop]
+            quiet_ns = stop - max(received, default=start)
+            assert SILENT_MIN_S <= float(silent) <= quiet_ns / 1e9 + 0.01, (topic, silent)
+            unexplained -= sum(stop - float(silent) * 1e9 < t <= stop for t in times)
+        assert unexplained <= tolerance, (topic, counted, truth, custom.get(KEY_SILENT_PREFIX
+                                                                             + topic))
     return truth
 
 

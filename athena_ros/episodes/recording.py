@@ -64,6 +64,13 @@ KEY_TAIL_CUT_PREFIX = "athena.tail_cut."
 #: estimate (reports carry no publication time; those of the last frames before the stop come
 #: after it).
 KEY_REPORTED_PREFIX = "athena.lost_reported."
+#: Seconds before the stop in which nothing the topic published reached the recorder, where
+#: that is longer than the topic's own pauses (:data:`SILENT_MIN_S`, :data:`SILENT_PERIODS`):
+#: what it published then and never delivered leaves no gap to count, so ``athena.lost.`` is a
+#: floor. A configured topic that delivered nothing is silent for the whole episode.
+KEY_SILENT_PREFIX = "athena.silent_s."
+SILENT_MIN_S = 1.0
+SILENT_PERIODS = 5
 KEY_START_NS = "athena.start_ns"
 KEY_STOP_NS = "athena.stop_ns"
 
@@ -146,8 +153,8 @@ class RecordingSession:
         self.stats.offered += 1
         st = self.stats.topic(topic)
         st.received += 1
-        st.first_ns = st.first_ns or when
-        st.last_ns = when
+        st.first_ns, st.first_seq = (st.first_ns, st.first_seq) if st.first_ns else (when, sequence)
+        st.last_ns, st.last_seq = when, sequence
         size = len(data)
         with self._cond:
             full = self._queued_bytes + size > self.max_queue_mb * 1e6 and topic not in self.control
@@ -179,6 +186,24 @@ class RecordingSession:
         """The episode ends at ``cutoff_ns``: messages received later are not part of it."""
         self.cutoff_ns = cutoff_ns
 
+    def silent_topics(self) -> dict[str, float]:
+        """Per topic (configured, or seen), the seconds before the stop without a message
+        published in them, where longer than ``SILENT_PERIODS`` of its own periods and
+        ``SILENT_MIN_S``; a topic whose tail was cut is behind, not silent."""
+        if self.cutoff_ns is None:
+            return {}
+        silent = {}
+        for topic in sorted(set(self.qos) | set(self.stats.topics)):
+            st = self.stats.topics.get(topic)
+            if topic in self.tail_estimates:
+                continue
+            last = st.last_ns if st is not None and st.last_ns else self.start_ns
+            rate = st.rate_hz() if st is not None else 0.0
+            quiet_s = (self.cutoff_ns - last) / 1e9
+            if quiet_s > max(SILENT_MIN_S, SILENT_PERIODS / rate if rate else 0.0):
+                silent[topic] = quiet_s
+        return silent
+
     def cut_tail(self, topic: str) -> int:
         """The stop could not wait for ``topic`` to catch up with the stop time: count the
         messages it would have sent since its last one (at its rate so far) as lost, and mark
@@ -209,6 +234,11 @@ class RecordingSession:
             self._writer.set_fact(lost_key(topic), str(stats.missing))
             if stats.reported_surplus:
                 self._writer.set_fact(KEY_REPORTED_PREFIX + topic, str(stats.reported_lost))
+        for topic, quiet_s in self.silent_topics().items():
+            self._writer.set_fact(KEY_SILENT_PREFIX + topic, f"{quiet_s:.3f}")
+            log.warning("episode %s: nothing of %s published in the last %.2f s before the stop "
+                        "reached the recorder; its lost count is a floor", self.episode_id,
+                        topic, quiet_s)
         for key, value in self.summary_facts().items():
             self._writer.set_fact(key, value)
         if self.failed is None:
@@ -239,7 +269,7 @@ class RecordingSession:
         late = {t: p for t in sorted(self.control)
                 if (p := self.watch.episode_p99_ms(t)) > self.latency_warn_ms}
         text = warnings_text({t: v.missing for t, v in self.stats.topics.items()}, late,
-                             self.latency_warn_ms)
+                             self.latency_warn_ms, self.silent_topics())
         if text:
             facts[KEY_WARNINGS] = text
         return facts

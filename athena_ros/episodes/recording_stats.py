@@ -17,13 +17,19 @@ class TopicStats:
     # later message reveals the gap (a camera that delivers nothing, or nothing more)
     reported_lost: int = 0
     received: int = 0
-    first_ns: int = 0  # reception stamps of the first and last message offered
+    first_ns: int = 0  # publication stamps of the first and last message offered
     last_ns: int = 0
+    first_seq: int = 0  # their publisher's sequence numbers (0: unknown)
+    last_seq: int = 0
 
     def rate_hz(self) -> float:
-        """Messages per second received so far (0 with fewer than two)."""
+        """Messages per second published so far (0 with fewer than two received): what the
+        sequence numbers say went out, which a lossy topic's receptions understate, unless
+        fewer (several publishers' numbers interleave)."""
         span = (self.last_ns - self.first_ns) / 1e9
-        return (self.received - 1) / span if self.received > 1 and span > 0 else 0.0
+        if self.received < 2 or span <= 0:
+            return 0.0
+        return max(self.received - 1, self.last_seq - self.first_seq) / span
 
     @property
     def missing(self) -> int:

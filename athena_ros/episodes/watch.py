@@ -134,10 +134,13 @@ class LatencyWatch:
         return percentiles_ms(values).get("p99", 0.0)
 
 
-def warnings_text(lost: dict[str, int], worst_ms: dict[str, float], warn_ms: float) -> str:
-    """The ``athena.warnings`` text: losses and control topics late past ``warn_ms``."""
+def warnings_text(lost: dict[str, int], worst_ms: dict[str, float], warn_ms: float,
+                  silent_s: dict[str, float] | None = None) -> str:
+    """The ``athena.warnings`` text: losses, control topics late past ``warn_ms``, topics
+    silent for ``silent_s`` seconds before the stop."""
     parts = [f"{t}: {n} lost" for t, n in sorted(lost.items()) if n]
     parts += [f"{t}: latency p99 {ms:g} ms > {warn_ms:g} ms" for t, ms in sorted(worst_ms.items())]
+    parts += [f"{t}: nothing in the last {s:.1f} s" for t, s in sorted((silent_s or {}).items())]
     return "; ".join(parts)
 
 
