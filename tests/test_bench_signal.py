@@ -38,3 +38,28 @@ def test_a_pure_length_score_has_no_signal_once_length_is_controlled():
     assert q["auc"] > 0.8
     assert q["auc_resid"] == pytest.approx(0.5)  # residuals all 0: every pair ties
     np.testing.assert_allclose(signal.length_residuals(scores, lengths, tasks), 0, atol=1e-12)
+
+
+def test_each_harmful_kind_is_judged_against_the_benign_demos_alone():
+    # one ranking removes jitter first and keeps blind first: "all harmful" averages that to
+    # chance, the per-kind view shows both
+    defects = ["clean"] * 6 + ["jitter"] * 3 + ["blind"] * 3
+    lengths = [10, 10, 20, 20, 30, 30] + [10, 20, 30] * 2
+    scores = [5.0, 6.0] * 3 + [1.0] * 3 + [9.0] * 3
+    tasks = ["a"] * 12
+    assert signal.ranking_quality(scores, defects, lengths, tasks, ("jitter", "blind"))[
+        "auc_strata"] == pytest.approx(0.5)
+    assert signal.kind_quality(scores, defects, lengths, tasks, ("jitter", "blind")) == {
+        "jitter": 1.0, "blind": 0.0}
+
+
+def test_the_per_seed_table_shows_every_seed_and_the_worst():
+    study = {"methods": {"athena": {}, "jerk": {}}, "per_seed": {
+        "101": {"athena": {"auc_strata": 0.4, "auc_strata/jitter": 0.5, "auc_strata/blind": 0.3},
+                "jerk": {"auc_strata": 0.6}},
+        "100": {"athena": {"auc_strata": 0.9, "auc_strata/jitter": 1.0, "auc_strata/blind": 0.8}}}}
+    text = signal.per_seed_markdown(study, ("jitter", "blind"))
+    assert text.startswith("Per seed (100 / 101)")
+    assert "| athena | 0.90 / 0.40 (worst 0.40) | 1.00 / 0.50 (worst 0.50) | 0.80 / 0.30 " in text
+    assert "| jerk | - / 0.60 | - / - | - / - |" in text
+    assert signal.per_seed_markdown({"methods": {}, "per_seed": {}}, ("jitter",)) == ""

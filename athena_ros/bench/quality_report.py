@@ -196,6 +196,8 @@ def markdown(p: dict[str, Any]) -> str:
         "",
         signal.markdown(p["signal"], s["rhos"]),
         "",
+        signal.per_seed_markdown(p["signal"], harmful),
+        "",
     ]
     if p.get("ablations"):
         lines += ["Influence ablations (`--ablations`; ATHENA's ranking under each option of "

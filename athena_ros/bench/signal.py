@@ -76,6 +76,21 @@ def ranking_quality(scores: Sequence[float], defects: Sequence[str], lengths: Se
             "auc_resid": auc(length_residuals(s, lengths, tasks), h)}
 
 
+def kind_quality(scores: Sequence[float], defects: Sequence[str], lengths: Sequence[float],
+                 tasks: Sequence[str], harmful: Sequence[str]) -> dict[str, float | None]:
+    """Per harmful kind, the AUC within length strata of that kind's demos against the benign
+    ones (the other harmful kinds left out): which defects a ranking sees."""
+    d = np.asarray(defects, dtype=object)
+    benign = ~np.isin(d, list(harmful))
+    out = {}
+    for kind in harmful:
+        keep = benign | (d == kind)
+        out[kind] = ranking_quality(np.asarray(scores, dtype=np.float64)[keep], d[keep],
+                                    np.asarray(lengths)[keep], np.asarray(tasks)[keep],
+                                    (kind,))["auc_strata"]
+    return out
+
+
 def _seed_rows(seed_dir: Path, s: dict[str, Any]) -> dict[str, dict[str, Any]]:
     info_path = seed_dir / "demos.json"
     if not info_path.exists():
@@ -90,10 +105,11 @@ def _seed_rows(seed_dir: Path, s: dict[str, Any]) -> dict[str, dict[str, Any]]:
             continue
         demos = next(iter(outcomes.values()))["demos"]  # scores do not depend on rho
         ids = [d["episode_id"] for d in demos]
-        row: dict[str, Any] = ranking_quality([d["score"] for d in demos],
-                                              [info[i]["defect"] for i in ids],
-                                              [info[i]["length"] for i in ids],
-                                              [info[i]["task"] for i in ids], harmful)
+        facts = ([d["score"] for d in demos], [info[i]["defect"] for i in ids],
+                 [info[i]["length"] for i in ids], [info[i]["task"] for i in ids])
+        row: dict[str, Any] = ranking_quality(*facts, harmful)
+        if len(harmful) > 1:
+            row.update({f"auc_strata/{k}": v for k, v in kind_quality(*facts, harmful).items()})
         for rho, out in outcomes.items():
             removed = [d["episode_id"] for d in out["demos"] if not d["kept"]]
             hit = sum(info[i]["defect"] in harmful for i in removed)
@@ -146,3 +162,25 @@ def markdown(study_: dict[str, Any], rhos: Sequence[float]) -> str:
                             *[f"precision @ rho={r:g}" for r in rhos]], rows)
             + ("" if share is None else
                f"\n\nChance: AUC 0.5; precision {share:.2f} (the harmful share of the demos)."))
+
+
+def per_seed_markdown(study_: dict[str, Any], harmful: Sequence[str]) -> str:
+    """Per method, the AUC within length strata on each seed (all harmful kinds, then each
+    kind when there are several), and the worst seed."""
+    from .common import markdown_table
+
+    seeds = sorted(study_["per_seed"], key=int)
+    if not seeds:
+        return ""
+    keys = ["auc_strata"] + ([f"auc_strata/{k}" for k in harmful] if len(harmful) > 1 else [])
+
+    def cell(method: str, key: str) -> str:
+        vals = [study_["per_seed"][seed].get(method, {}).get(key) for seed in seeds]
+        shown = " / ".join("-" if v is None else f"{v:.2f}" for v in vals)
+        known = [v for v in vals if v is not None]
+        return f"{shown} (worst {min(known):.2f})" if len(known) > 1 else shown
+
+    rows = [[m, *[cell(m, k) for k in keys]] for m in study_["methods"]]
+    heads = ["all harmful"] + [f"{k} only" for k in harmful][: len(keys) - 1]
+    return (f"Per seed ({' / '.join(seeds)}), AUC within length strata:\n\n"
+            + markdown_table(["method", *heads], rows))
