@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from .quality_defs import harmful_of
-from .signal import ranking_quality
+from .signal import kind_quality, ranking_quality
 
 logger = logging.getLogger(__name__)
 
@@ -32,6 +32,8 @@ VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
     "draws8": ({"featurize": {"num_draws": 8}}, 1.0),  # M = 8 (tau, eps) draws per sample
     "damping_x10": ({"hessian": {"damping_scale": 1.0}}, 1.0),
     "half_rollouts": ({}, 0.5),  # half of each task's curation rollouts
+    # the curation policy's last 3 checkpoints, 500 steps apart, standardized and averaged
+    "checkpoints3": ({"ensemble": {"checkpoints": 3}}, 1.0),
 }
 
 
@@ -70,10 +72,12 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
                 outcome = curate(seed_dir / "data", method, 0.5, seed_dir / "ckpt" / "full",
                                  _config(base, overrides), loaded=(eps, bad))
                 ids = [d.episode_id for d in outcome.demos]
-                row = ranking_quality([d.score for d in outcome.demos],
-                                      [info[i]["defect"] for i in ids],
-                                      [info[i]["length"] for i in ids],
-                                      [info[i]["task"] for i in ids], harmful_of(s))
+                facts = ([d.score for d in outcome.demos], [info[i]["defect"] for i in ids],
+                         [info[i]["length"] for i in ids], [info[i]["task"] for i in ids])
+                row = ranking_quality(*facts, harmful_of(s))
+                if len(harmful_of(s)) > 1:
+                    row.update({f"auc_strata/{k}": v
+                                for k, v in kind_quality(*facts, harmful_of(s)).items()})
                 removed = [d.episode_id for d in outcome.demos if not d.kept]
                 row["precision_0.5"] = (sum(info[i]["defect"] in harmful_of(s) for i in removed)
                                         / max(1, len(removed)))
@@ -90,15 +94,25 @@ def markdown(ablations: dict[str, Any]) -> str:
         vals = [r[key] for r in rows.values() if r.get(key) is not None]
         return f"{sum(vals) / len(vals):.2f}" if vals else "-"
 
+    def per_seed(rows: dict[str, Any], key: str) -> str:
+        return " / ".join("-" if rows[k].get(key) is None else f"{rows[k][key]:.2f}"
+                          for k in sorted(rows, key=int))
+
     def change(name: str) -> str:
         overrides, fraction = VARIANTS.get(name, ({}, 1.0))
         parts = [f"{sec}.{k} = {v}" for sec, fields in overrides.items() for k, v in fields.items()]
         parts += [f"{fraction:g} of the rollouts"] if fraction != 1.0 else []
         return "; ".join(parts) or "none"
 
+    kinds = sorted({k.split("/", 1)[1] for methods in ablations.values()
+                    for seeds in methods.values() for r in seeds.values() for k in r
+                    if k.startswith("auc_strata/")})
     rows = [[name, change(name), method, str(len(seeds)), mean(seeds, "auc"),
-             mean(seeds, "auc_strata"), mean(seeds, "auc_resid"), mean(seeds, "precision_0.5")]
+             mean(seeds, "auc_strata"), per_seed(seeds, "auc_strata"),
+             *[mean(seeds, f"auc_strata/{k}") for k in kinds], mean(seeds, "auc_resid"),
+             mean(seeds, "precision_0.5")]
             for name, methods in ablations.items() for method, seeds in methods.items()]
     return markdown_table(["variant", "change", "method", "seeds", "harmful ROC-AUC",
-                           "AUC within length strata", "AUC, length regressed out",
-                           "precision @ rho=0.5"], rows)
+                           "AUC within length strata", "per seed (strata)",
+                           *[f"{k} only (strata)" for k in kinds],
+                           "AUC, length regressed out", "precision @ rho=0.5"], rows)

@@ -125,8 +125,15 @@ def write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any]) -> float:
-    """Train (or finish training) one policy with the shared budget; returns train seconds."""
+#: The curation policy keeps its last checkpoints, 500 steps apart (as ``bench decompose``),
+#: for the checkpoint-ensemble ablation; writing them does not change the weights.
+ENSEMBLE_KEEP, ENSEMBLE_EVERY = 3, 500
+
+
+def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any],
+           keep: int = 1) -> float:
+    """Train (or finish training) one policy with the shared budget, keeping its last ``keep``
+    checkpoints; returns train seconds."""
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
     from athena_ros.policy.checkpoint import read_config
@@ -142,8 +149,10 @@ def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any]) -> f
         raise RuntimeError(f"{data}: unreadable demos {[b.error for b in bad][:3]}")
     # The full task vocabulary for every subset, so a subset that lost a task still has it.
     policy_cfg = PolicyConfig(**PRESETS[s["preset"]], tasks=tuple(s["tasks"]))
+    spacing = min(ENSEMBLE_EVERY, max(1, s["steps"] // keep))  # a tiny budget still has K
+    every = {"keep_checkpoints": keep, "checkpoint_every": spacing} if keep > 1 else {}
     train_cfg = TrainConfig(steps=s["steps"], batch_size=s["batch_size"], seed=s["seed"],
-                            state_noise=s["state_noise"], ema=s["ema"], threads=1)
+                            state_noise=s["state_noise"], ema=s["ema"], threads=1, **every)
     train_policy(episodes, out, policy_cfg, train_cfg, resume=True, progress=False)
     return float(read_config(out)["train_seconds"])
 
@@ -181,7 +190,7 @@ def prep_job(s: dict[str, Any]) -> dict[str, Any]:
     data, full = seed_dir / "data", seed_dir / "ckpt" / "full"
     t0 = time.monotonic()
     _dataset(s, data)
-    train_seconds = _train(data, None, full, s)
+    train_seconds = _train(data, None, full, s, keep=ENSEMBLE_KEEP)
     marker = seed_dir / "rollouts.json"
     if not marker.exists():
         for old in data.glob("rollout-*"):  # an interrupted earlier attempt
