@@ -21,7 +21,8 @@ recorder:
     stop_settle_s: 0.3
     stop_timeout_s: 10.0
     # A control topic whose latency (publication to reception) p99 passes this, or any loss,
-    # is a WARN on /diagnostics and flags the episode (athena.warnings)
+    # is a WARN on /diagnostics and flags the episode (athena.warnings), as does a topic
+    # silent before the stop (longer than 1 s and 5 of its periods)
     latency_warn_ms: 50.0
     nice: 0                      # e.g. -5 to stay ahead of other work (needs CAP_SYS_NICE)
     events_topic: /athena/episodes
