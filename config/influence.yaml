@@ -52,5 +52,8 @@ ensemble:
   checkpoints: 1     # K: average the within-task standardized scores of the checkpoint and the
                      # K - 1 before it kept by `train --keep-checkpoints K` (TracIn / TRAK
                      # style); 1 = the checkpoint alone (the paper)
+  policies: []       # other policies trained on the same demos with other seeds (checkpoint
+                     # directories) whose standardized scores join the average; the scores
+                     # vary most across training seeds (RESULTS.md, bench decompose)
 runtime:
   device: cpu        # cpu | cuda | cuda:N (featurizer, RTA products, S[j, i])

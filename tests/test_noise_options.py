@@ -174,6 +174,34 @@ def test_checkpoint_ensemble_equals_the_mean_of_its_members_standardized_scores(
     assert [final[i][1] for i in ids] != pytest.approx([first[i][1] for i in ids])
 
 
+def test_a_seed_ensemble_averages_the_standardized_scores_of_every_policy(
+        two_checkpoints, tmp_path) -> None:
+    bags, ckpt, cfg = two_checkpoints
+    demos = [e for e in load_episodes(bags)[0] if e.kind == "demo"]
+    other = tmp_path / "seed1"
+    train_policy(demos, other, PolicyConfig(tasks=TASKS, **PRESETS["tiny"]),
+                 TrainConfig(steps=60, batch_size=16, threads=1, seed=1), progress=False)
+
+    def scores(checkpoint: Path, **ensemble) -> dict[str, tuple[str, float]]:
+        c = dataclasses.replace(cfg, ensemble=EnsembleConfig(**ensemble))
+        out = curate(bags, "athena", 0.5, checkpoint=checkpoint, config=c, min_rollouts=1)
+        return {d.episode_id: (d.task, d.score) for d in out.demos}
+
+    own, alone = scores(ckpt), scores(other)
+    ids = sorted(own)
+    tasks = [own[i][0] for i in ids]
+    expected = ensemble_scores([[own[i][1] for i in ids], [alone[i][1] for i in ids]], tasks)
+    both = scores(ckpt, policies=[str(other)])
+    assert [both[i][1] for i in ids] == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    # with the kept checkpoint too: three members
+    older = scores(history(ckpt)[0])
+    three = scores(ckpt, checkpoints=2, policies=[str(other)])
+    expected = ensemble_scores([[m[i][1] for i in ids] for m in (own, older, alone)], tasks)
+    assert [three[i][1] for i in ids] == pytest.approx(expected, rel=1e-9, abs=1e-12)
+    with pytest.raises(CurationError, match="ensemble.policies: no checkpoint directory"):
+        scores(ckpt, policies=[str(tmp_path / "none")])
+
+
 def test_an_ensemble_without_the_kept_checkpoints_is_refused(two_checkpoints) -> None:
     bags, ckpt, cfg = two_checkpoints
     c = dataclasses.replace(cfg, ensemble=EnsembleConfig(checkpoints=3))

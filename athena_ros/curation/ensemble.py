@@ -1,7 +1,8 @@
-"""Checkpoint ensembles for the influence methods (``InfluenceConfig.ensemble``).
+"""Ensembles for the influence methods (``InfluenceConfig.ensemble``).
 
-The demos are scored with the checkpoint and with the K - 1 checkpoints before it that
-training kept (``policy.history``), each against the same labeled rollouts, and the members'
+The demos are scored with the checkpoint, with the K - 1 checkpoints before it that training
+kept (``policy.history``) and with the other policies listed (``ensemble.policies``: other
+training seeds on the same demos), each against the same labeled rollouts, and the members'
 scores are standardized within each task and averaged (``influence.ensemble``).
 """
 
@@ -55,17 +56,23 @@ def member_scores(member: Path, demos: list[Any], rollouts: list[Any], cfg: Any,
 def checkpoint_ensemble(scores: np.ndarray, checkpoint: Path, demos: list[Any],
                         rollouts: list[Any], cfg: Any, run: Callable[..., Any]
                         ) -> tuple[np.ndarray, int]:
-    """The checkpoint ensemble of ``scores`` (the final checkpoint's): each member's scores by
-    ``run(model, checkpoint, demos, rollouts)``, standardized within the task and averaged
+    """The ensemble of ``scores`` (the checkpoint's) with the kept checkpoints before it and
+    the other policies: each member's scores by ``run(model, checkpoint, demos, rollouts)``,
+    standardized within the task and averaged
     (:func:`athena_ros.influence.ensemble.ensemble_scores`); and the episodes the members
     featurized."""
     from athena_ros.curation.checkpoints import checkpoint_id
     from athena_ros.influence.ensemble import ensemble_scores
 
     own = checkpoint_id(checkpoint)
+    kept = (ensemble_members(checkpoint, cfg.ensemble.checkpoints,
+                             lambda p: checkpoint_id(p) == own)
+            if cfg.ensemble.checkpoints > 1 else [])
+    others = [Path(p) for p in cfg.ensemble.policies]
+    if missing := [str(p) for p in others if not p.is_dir()]:
+        raise CurationError(f"ensemble.policies: no checkpoint directory {missing}")
     members, featurized = [scores], 0
-    for member in ensemble_members(checkpoint, cfg.ensemble.checkpoints,
-                                   lambda p: checkpoint_id(p) == own):
+    for member in kept + others:
         def score(model: Any, ckpt: Path) -> tuple[np.ndarray, list[str], int]:
             r = run(model, ckpt, demos, rollouts)
             return r.scores.score, r.demo_ids, r.featurized
@@ -73,5 +80,6 @@ def checkpoint_ensemble(scores: np.ndarray, checkpoint: Path, demos: list[Any],
         values, more = member_scores(member, demos, rollouts, cfg, score)
         members.append(values)
         featurized += more
-    log.info("checkpoint ensemble of %d members", len(members))
+    log.info("ensemble of %d members (%d kept checkpoints, %d other policies)", len(members),
+             len(kept), len(others))
     return ensemble_scores(members, [d.task for d in demos]), featurized

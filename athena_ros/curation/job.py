@@ -339,7 +339,7 @@ def _influence_scores(
                                  for d in demos}
         details["timings"] = dict(result.seconds)
     featurized = result.featurized
-    if cfg.ensemble.checkpoints > 1 and method != "cupid":
+    if (cfg.ensemble.checkpoints > 1 or cfg.ensemble.policies) and method != "cupid":
         from athena_ros.curation.ensemble import checkpoint_ensemble
 
         scores, more = checkpoint_ensemble(scores, checkpoint, demos, rollouts, cfg, run)

@@ -185,7 +185,8 @@ class CurationConfig:
 
 @dataclass
 class EnsembleConfig:
-    """Checkpoint ensembles (TracIn / TRAK style, ``influence.ensemble``)."""
+    """Ensembles over checkpoints and training seeds (TracIn / TRAK style,
+    ``influence.ensemble``)."""
 
     checkpoints: int = field(
         default=1,
@@ -197,9 +198,22 @@ class EnsembleConfig:
         ),
     )
 
+    policies: list[str] = field(
+        default_factory=list,
+        metadata=_help(
+            "Other policies trained on the same demos (other training seeds): checkpoint "
+            "directories, absolute or relative to the working directory, whose scores join the "
+            "ensemble, standardized and averaged in the same way. Across training seeds is "
+            "where the scores vary most (RESULTS.md, `bench decompose`); each member costs "
+            "one featurization."
+        ),
+    )
+
     def __post_init__(self) -> None:
         if self.checkpoints < 1:
             raise ValueError(f"ensemble.checkpoints must be >= 1, got {self.checkpoints}")
+        if not all(isinstance(p, str) and p for p in self.policies):
+            raise ValueError(f"ensemble.policies must be checkpoint paths, got {self.policies!r}")
 
 
 @dataclass
