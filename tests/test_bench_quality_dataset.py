@@ -98,8 +98,8 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
     path = tmp_path / "truth.json"
     path.write_text(json.dumps(truth))
     assert main([*_args(bags, path, tmp_path), "--signal-only", "--ablations", "as_given",
-                 "balanced", "rollout_loss", "half_rollouts", "checkpoints3", "--methods", "athena",
-                 "demo_score", "oracle"]) == 0
+                 "balanced", "rollout_loss", "half_rollouts", "checkpoints3", "seeds2",
+                 "--methods", "athena", "demo_score", "oracle"]) == 0
     q = json.loads((tmp_path / "q.json").read_text())
     assert q["settings"]["tasks"] == sorted(TASKS) and q["failed_jobs"] == 0
     assert json.loads((tmp_path / "work" / "seed0" / "truth.json").read_text()) == truth
@@ -108,12 +108,14 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
         assert all(0.0 <= cell[k] <= 1.0 for k in ("auc", "precision_0.5") if cell.get(k)
                    is not None)
     assert sorted(q["ablations"]) == ["as_given", "balanced", "checkpoints3", "half_rollouts",
-                                      "rollout_loss"]
+                                      "rollout_loss", "seeds2"]
     # the curation policy kept its last 3 checkpoints (tiny: 30 steps, every 10) for the
     # checkpoint ensemble
     kept = sorted(p.name for p in (tmp_path / "work" / "seed0" / "ckpt" / "full" / "history"
                                    ).iterdir())
     assert kept == ["step_000010", "step_000020", "step_000030"]
+    twin = tmp_path / "work" / "seed0" / "ckpt" / "full_seed2" / "config.json"
+    assert json.loads(twin.read_text())["train"]["seed"] == 1  # the seed ensemble's member
     for name, by_method in q["ablations"].items():
         row = by_method["athena"]["0"]
         assert row["rollouts"] == 4, name  # tiny: 2 per task, the floor of the half variant

@@ -34,6 +34,8 @@ VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
     "half_rollouts": ({}, 0.5),  # half of each task's curation rollouts
     # the curation policy's last 3 checkpoints, 500 steps apart, standardized and averaged
     "checkpoints3": ({"ensemble": {"checkpoints": 3}}, 1.0),
+    # with a second policy on the same demos (training seed + 1), trained on first use
+    "seeds2": ({"ensemble": {"policies": ["<second seed>"]}}, 1.0),
 }
 
 
@@ -65,6 +67,11 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
         episodes, bad = load_episodes(seed_dir / "data")
         for name in names or list(VARIANTS):
             overrides, fraction = VARIANTS[name]
+            if name == "seeds2":
+                from .quality_jobs import second_seed_policy
+
+                twin = second_seed_policy(seed_dir, s, seed)
+                overrides = {"ensemble": {"policies": [str(twin.resolve())]}}
             per_task = max(2, int(s["rollouts"] * fraction))  # rollout-<task>-<index>
             eps = [e for e in episodes if e.kind != KIND_ROLLOUT
                    or int(e.episode_id.rsplit("-", 1)[1]) < per_task]

@@ -157,6 +157,14 @@ def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any],
     return float(read_config(out)["train_seconds"])
 
 
+def second_seed_policy(seed_dir: Path, s: dict[str, Any], seed: int) -> Path:
+    """The curation policy's twin: trained on the same demos with training seed ``seed`` + 1
+    (for the seed-ensemble ablation); trained on first use, reused after."""
+    out = seed_dir / "ckpt" / "full_seed2"
+    _train(seed_dir / "data", None, out, {**s, "seed": seed + 1})
+    return out
+
+
 def _dataset(s: dict[str, Any], data: Path) -> None:
     """The seed's demos: recorded from the defect mix, or copied from ``--dataset`` (the
     rollouts are written next to them, never into the user's dataset)."""
