@@ -219,3 +219,11 @@ def test_the_readme_layout_matches_the_tree() -> None:
     unnamed = sorted(r for r in rooms
                      if not any(n == r or (r.endswith("/") and n.startswith(r)) for n in named))
     assert unnamed == [], f"rooms without a line in the README Layout: {unnamed}"
+
+
+def test_every_progress_bar_goes_through_the_progress_switch() -> None:
+    # a bar made with tqdm directly ignores --no-progress and redraws every step into a log
+    direct = [f"athena_ros/{p.relative_to(PACKAGE).as_posix()}:{line}"
+              for p in sorted(PACKAGE.rglob("*.py")) if p.name != "progress.py"
+              for line, name in imports(p, PACKAGE) if name.split(".")[0] == "tqdm"]
+    assert direct == [], direct

@@ -29,11 +29,11 @@ def run_jobs(s: dict[str, Any]) -> int:
     """Per-seed preparation, then every subset's train + eval, in one process pool."""
     import multiprocessing as mp
 
-    from tqdm import tqdm
+    from athena_ros import progress
 
     work = Path(s["work"])
     failures = 0
-    bar = tqdm(desc="quality jobs", unit="job", dynamic_ncols=True)
+    bar = progress.bar(desc="quality jobs", unit="job")
     with ProcessPoolExecutor(s["jobs"], mp_context=mp.get_context("spawn"),
                              initializer=_init_pool) as pool:
         pending: dict[Future, str] = {}

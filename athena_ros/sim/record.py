@@ -56,8 +56,7 @@ def record_dataset(out: Path, tasks: Sequence[str], episodes: int, mix: str | No
     Raises ValueError for an unknown camera.
     """
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless camera rendering, before mujoco loads
-    from tqdm import tqdm
-
+    from athena_ros import progress
     from athena_ros.episodes import list_episodes, write_episode
     from athena_ros.episodes.facts import KIND_DEMO
     from athena_ros.sim import AlohaSim, load_defect_params, load_task_mix, plan_dataset, run_expert
@@ -77,7 +76,7 @@ def record_dataset(out: Path, tasks: Sequence[str], episodes: int, mix: str | No
     sim = AlohaSim(render=False)
     counts: dict[str, int] = {}
     summary: dict[str, dict[str, int]] = {}
-    for task, episode_seed, defect in tqdm(plan, desc=f"record {out.name}", dynamic_ncols=True):
+    for task, episode_seed, defect in progress.bar(plan, desc=f"record {out.name}"):
         index = counts.get(task, 0)
         counts[task] = index + 1
         episode_id = f"demo-{task}-{index:04d}"
