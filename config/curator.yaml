@@ -8,7 +8,7 @@ curator:
     bag_root: bags
     dataset: sim_demo
     checkpoint: bags/sim_demo_policy     # policy checkpoint directory used for influence
-    method: athena                       # athena | global | cupid | demo_score | random | oracle | tss | distillation | jerk | sparc | outlier | self_influence
+    method: athena                       # athena | global | cupid | demo_score | random | oracle | tss | distillation | jerk | sparc | outlier | self_influence | athena_outlier
     ratio: 0.25                          # fraction of demos removed
     mapping: ""                          # other tools' bags: mapping name or YAML; "": ours
     task: ""                             # task of bags that name none in their custom_data

@@ -44,15 +44,21 @@ def expected_targets(methods: dict, full: dict | None, study: dict,
     if rollouts:
         out["full-data policy success"] = all(0.3 <= r["mean_success"] <= 0.7 for r in rollouts)
     a5, r5 = cell("athena"), cell("random")
+
+    def paired_low(other: dict) -> float | None:
+        diffs = [a5["by_seed"][s] - other["by_seed"][s] for s in sorted(a5["by_seed"])
+                 if s in other["by_seed"]]
+        if len(diffs) < 2:
+            return None
+        half = scipy.stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1)
+        return np.mean(diffs) - half / np.sqrt(len(diffs))
+
     if a5 and full:
-        out["ATHENA at rho=0.5 >= full"] = a5["mean"] >= full["mean"] + 0.05
+        low = paired_low(full)
+        out["ATHENA at rho=0.5 >= full"] = (a5["mean"] >= full["mean"] + 0.05
+                                            and low is not None and low > 0)
     if a5 and r5:
-        diffs = [a5["by_seed"][s] - r5["by_seed"][s] for s in sorted(a5["by_seed"])
-                 if s in r5["by_seed"]]
-        low = None
-        if len(diffs) >= 2:
-            half = scipy.stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1)
-            low = np.mean(diffs) - half / np.sqrt(len(diffs))
+        low = paired_low(r5)
         out["ATHENA at rho=0.5 >= Random"] = (a5["mean"] >= r5["mean"] + 0.05
                                               and low is not None and low > 0)
     others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation",
@@ -133,7 +139,8 @@ def _scenario(athena: list[float], random: list[float], oracle: float, rollouts:
                "oracle": {"0.5": _cell([oracle] * 3)}, "global": {"0.5": _cell([0.1] * 3)}}
     study = {"methods": {"athena": {"auc_strata": auc, "auc_resid": auc, "auc": auc}}}
     runs = [{"seed": s, "mean_success": x} for s, x in enumerate(rollouts)]
-    return methods, {"mean": 0.3}, study, runs
+    full = {"mean": 0.3, "by_seed": {"0": 0.3, "1": 0.31, "2": 0.29}}
+    return methods, full, study, runs
 
 
 def test_target_verdicts_by_hand() -> None:
@@ -151,6 +158,27 @@ def test_target_verdicts_by_hand() -> None:
     assert not verdicts(quality_stats.targets(*noisy))["ATHENA at rho=0.5 >= Random"]
     for scenario in (met, missed, noisy):
         assert verdicts(quality_stats.targets(*scenario)) == expected_targets(*scenario)
+
+
+def test_targets_at_pre_registered_ratios() -> None:
+    """With a pre-registration each method is judged at its own rho: ATHENA and Random at
+    0.3, Global at 0.1; cells at other ratios are not looked at."""
+    methods, full, study, runs = _scenario([0.34] * 3, [0.3] * 3, 0.3, [0.4, 0.6], 0.8, 0.3)
+    methods["athena"]["0.3"] = _cell([0.5, 0.52, 0.48])
+    methods["random"]["0.3"] = _cell([0.3, 0.31, 0.29])
+    methods["global"]["0.1"] = _cell([0.6] * 3)
+    fixed = {"athena": 0.3, "random": 0.3, "global": 0.1, "oracle": 0.5}
+    got = {t["target"]: t for t in quality_stats.targets(methods, full, study, runs, fixed)}
+    assert got["ATHENA at rho=0.3 >= full data + 5 points, paired 95% interval of ATHENA - "
+               "full excluding 0"]["met"]
+    assert got["ATHENA at rho=0.3 >= Random + 5 points, paired 95% interval of ATHENA - "
+               "Random excluding 0"]["met"]
+    (others,) = [t for t in got.values() if t["target"].startswith("ATHENA >= ")]
+    assert "pre-registered" in others["target"] and "global 60.0%" in others["figures"]
+    assert not others["met"]  # Global at its 0.1 beats ATHENA at 0.3
+    quality_stats._add_paired(methods, full, fixed)
+    assert methods["global"]["0.1"]["minus_athena"]["mean"] == pytest.approx(0.1)
+    assert methods["athena"]["0.3"]["full_minus_athena"]["mean"] == pytest.approx(-0.2)
 
 
 def test_removal_stats_by_hand() -> None:

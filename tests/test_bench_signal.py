@@ -63,3 +63,21 @@ def test_the_per_seed_table_shows_every_seed_and_the_worst():
     assert "| athena | 0.90 / 0.40 (worst 0.40) | 1.00 / 0.50 (worst 0.50) | 0.80 / 0.30 " in text
     assert "| jerk | - / 0.60 | - / - | - / - |" in text
     assert signal.per_seed_markdown({"methods": {}, "per_seed": {}}, ("jitter",)) == ""
+
+
+def test_the_seed_rows_give_precision_and_youden_j_of_each_cut(tmp_path):
+    import json
+
+    seed = tmp_path / "seed7"
+    (seed / "curation").mkdir(parents=True)
+    info = {"h1": "jitter", "h2": "blind", "b1": "clean", "b2": "clean", "b3": "mode_mix"}
+    (seed / "demos.json").write_text(json.dumps(
+        {e: {"task": "a", "length": 10, "defect": d} for e, d in info.items()}))
+    # removed at 0.4: h1, b1 -> 1 of 2 harmful, 1 of 3 benign: J = 1/2 - 1/3
+    kept = {"h1": False, "h2": True, "b1": False, "b2": True, "b3": True}
+    (seed / "curation" / "athena_0.4.json").write_text(json.dumps({"demos": [
+        {"episode_id": e, "score": float(k), "kept": kept[e]} for k, e in enumerate(info)]}))
+    s = {"methods": ["athena"], "rhos": [0.4], "harmful": ["jitter", "blind"]}
+    row = signal._seed_rows(seed, s)["athena"]
+    assert row["precision_0.4"] == pytest.approx(0.5)
+    assert row["youden_0.4"] == pytest.approx(1 / 2 - 1 / 3)

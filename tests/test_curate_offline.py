@@ -201,6 +201,27 @@ def test_curate_baselines_and_bad_inputs(dataset, tmp_path: Path, capsys) -> Non
     assert "weights.pt" in capsys.readouterr().out
 
 
+def test_athena_outlier_is_athena_screened_by_the_outlier_score(dataset, tmp_path) -> None:
+    """The screened ranking is ``min_rank`` of ATHENA's and the outlier score's, on one run."""
+    from athena_ros.curation.outlier import outlier_scores
+    from athena_ros.curation.screen import min_rank
+
+    bags, ckpt = dataset
+    (tmp_path / "small.yaml").write_text(SMALL)
+    cfg = InfluenceConfig.from_yaml(tmp_path / "small.yaml")
+    athena = curate(bags, "athena", 0.5, checkpoint=ckpt, config=cfg, cache_dir=tmp_path)
+    screened = curate(bags, "athena_outlier", 0.5, checkpoint=ckpt, config=cfg,
+                      cache_dir=tmp_path)
+    demos = {d.episode_id: d for d in load_episodes(bags)[0]}
+    ids = [d.episode_id for d in athena.demos]
+    assert [d.episode_id for d in screened.demos] == ids and screened.featurized == 0
+    tasks = [d.task for d in athena.demos]
+    expected = min_rank([np.array([d.score for d in athena.demos]),
+                         outlier_scores([demos[i].actions for i in ids], tasks)], tasks)
+    np.testing.assert_allclose([d.score for d in screened.demos], expected)
+    assert screened.rollouts_used == athena.rollouts_used > 0
+
+
 def _policy_checkpoint(path: Path, tasks: tuple[str, ...]) -> Path:
     torch.manual_seed(0)
     model = FlowMatchingPolicy(PolicyConfig(tasks=tasks, **PRESETS["tiny"]))

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from . import ablate, common, sections
+from . import ablate, common, preregister, sections
 from .quality_defs import (
     DEFECT_ORDER,
     DEV_SEEDS,
@@ -122,6 +122,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f"removal tables (default: {', '.join(HARMFUL)}); each must occur "
                              "in --truth, or be a simulator defect "
                              f"({', '.join(DEFECT_ORDER[1:])}) without --dataset.")
+    parser.add_argument("--preregister", default=None, metavar="FILE",
+                        help="Write each method's rho, chosen on these seeds' signal study "
+                             "(bench.preregister), to FILE (YAML); refused on evaluation seeds.")
+    parser.add_argument("--rho-file", default=None, metavar="FILE",
+                        help="Retrain each method at its pre-registered rho from FILE (a "
+                             "--preregister output; full mode: config/quality_rho.yaml); a "
+                             "method the file does not name is curated but not retrained.")
     parser.add_argument("--signal-only", action="store_true",
                         help="Stop after the signal study: no retraining (as --quick).")
     parser.add_argument("--ablations", nargs="*", default=None, choices=list(ablate.VARIANTS),
@@ -154,11 +161,22 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
             s[key] = getattr(TrainConfig(), key)
     if getattr(args, "signal_only", False):
         s["retrain"] = False
+    mode_rho_file, mode_mix, mode_harmful = (s.pop(k, None) for k in ("rho_file", "mix",
+                                                                        "harmful"))
+    rho_file = getattr(args, "rho_file", None) or mode_rho_file
+    if rho_file:
+        s["method_rho"] = {m: r for m, r in preregister.load(rho_file).items()
+                           if m in args.methods}
+        s["rho_file"] = str(rho_file)
+        s["rhos"] = sorted(set(s["rhos"]) | set(s["method_rho"].values()))
     s.update(mode=mode, methods=list(args.methods), jobs=args.jobs,
-             mix=os.path.relpath(args.mix or default_config_path()), influence=str(args.influence),
+             mix=os.path.relpath(args.mix or mode_mix or default_config_path()),
+             influence=str(args.influence),
              work=str(args.work or f"build/bench/quality{'' if mode == 'full' else '_' + mode}"),
-             dataset=getattr(args, "dataset", None), truth=getattr(args, "truth", None),
-             harmful=list(getattr(args, "harmful", None) or HARMFUL))
+             dataset=getattr(args, "dataset", None), truth=getattr(args, "truth", None))
+    # a user's dataset names its own defects: the mode's harmful names are the simulator's
+    s["harmful"] = list(getattr(args, "harmful", None)
+                        or (None if s["dataset"] else mode_harmful) or HARMFUL)
     if s["dataset"] or s["truth"]:
         s.update(external_dataset(s["dataset"], s["truth"], s["harmful"]))
     elif off := sorted(set(s["harmful"]) - set(DEFECT_ORDER[1:])):
@@ -247,6 +265,8 @@ def run(args: argparse.Namespace) -> int:
         abl_path.write_text(json.dumps({**old, **new}, indent=1) + "\n")
     if abl_path.exists():
         payload["ablations"] = json.loads(abl_path.read_text())
+    if args.preregister:
+        write_preregistration(args.preregister, s, payload)
     payload["plots"] = plots(payload, Path(args.out).with_suffix(""))
     common.write_json(args.out, payload)
     if s["dataset"]:  # the user's data: its own report beside --out, never RESULTS.md
@@ -259,6 +279,17 @@ def run(args: argparse.Namespace) -> int:
             {"full": "build/bench/quality.json", "quick": "build/bench/quality_quick.json"},
             markdown, payload)
     return 1 if failures else 0
+
+
+def write_preregistration(path: str, s: dict[str, Any], payload: dict[str, Any]) -> None:
+    """Each method's rho from this run's signal study (development seeds only)."""
+    if on_eval := sorted(set(s["seeds"]) & set(MODES["full"]["seeds"])):
+        raise SystemExit(f"bench quality: --preregister on evaluation seeds {on_eval}: choose "
+                         f"on development seeds ({', '.join(map(str, DEV_SEEDS))})")
+    chosen = preregister.choose(payload["signal"]["per_seed"], s["rhos"], s["methods"])
+    preregister.write(path, chosen, s["seeds"], common.command_line())
+    logging.getLogger(__name__).info("pre-registered %s in %s", ", ".join(
+        f"{m} {c['rho']:g}" for m, c in chosen.items()), path)
 
 
 #: Settings that shape the stored datasets, checkpoints and evaluations of a work directory.

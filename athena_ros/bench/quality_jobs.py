@@ -109,10 +109,14 @@ def subset_specs(work: Path, s: dict[str, Any], seed: int) -> list[dict[str, Any
 
 
 def retrained(s: dict[str, Any]) -> list[tuple[float, str]]:
-    """The (rho, method) subsets retrained: every method at the primary rho (the last of
+    """The (rho, method) subsets retrained: with pre-registered ratios (``method_rho``) each
+    method named there at its own rho; else every method at the primary rho (the last of
     ``rhos``), only ``secondary_methods`` (all when unset) at the other ratios; only
-    ``retrain_methods`` (all when unset) at any."""
+    ``retrain_methods`` (all when unset) in either case."""
     second, only = s.get("secondary_methods"), s.get("retrain_methods")
+    if (fixed := s.get("method_rho")) is not None:
+        return sorted((fixed[m], m) for m in s["methods"]
+                      if m in fixed and (only is None or m in only))
     return [(r, m) for r in s["rhos"] for m in s["methods"]
             if (r == s["rhos"][-1] or second is None or m in second)
             and (only is None or m in only)]

@@ -149,7 +149,7 @@ def aggregate(work: Path, s: dict[str, Any]) -> dict[str, Any]:
             if tag(method, rho) in evals:
                 cell["success"] = _success_cell(evals[tag(method, rho)], tasks)
             methods.setdefault(method, {})[f"{rho:g}"] = cell
-    _add_paired(methods, full)
+    _add_paired(methods, full, s.get("method_rho"))
     rollouts = [r for r in runs if r["method"] == "rollouts"]
     study = signal.study(work, s)
     return {
@@ -159,19 +159,23 @@ def aggregate(work: Path, s: dict[str, Any]) -> dict[str, Any]:
         "rollout_success": _mean([r["mean_success"] for r in rollouts]) if rollouts else None,
         "methods": methods,
         "signal": study,
-        "targets": targets(methods, full, study, rollouts),
+        "targets": targets(methods, full, study, rollouts, s.get("method_rho")),
     }
 
 
-def _add_paired(methods: dict[str, Any], full: dict[str, Any] | None) -> None:
-    """Per method and rho: the paired difference of its success to ATHENA's over seeds."""
+def _add_paired(methods: dict[str, Any], full: dict[str, Any] | None,
+                method_rho: dict[str, float] | None = None) -> None:
+    """Per method and rho: the paired difference of its success to ATHENA's over seeds, at
+    the same rho, or at ATHENA's pre-registered rho when there is one (``method_rho``)."""
+    fixed = f"{method_rho['athena']:g}" if method_rho and "athena" in method_rho else None
     for cells in methods.values():
         for rho, cell in cells.items():
-            athena = methods.get("athena", {}).get(rho, {}).get("success")
+            a_cell = methods.get("athena", {}).get(fixed or rho, {})
+            athena = a_cell.get("success")
             if "success" in cell and athena:
                 cell["minus_athena"] = paired_difference(cell["success"]["by_seed"],
                                                          athena["by_seed"])
-            if full and athena and cell is methods.get("athena", {}).get(rho):
+            if full and athena and cell is a_cell:
                 cell["full_minus_athena"] = paired_difference(full["by_seed"],
                                                               athena["by_seed"])
 
@@ -181,12 +185,19 @@ def _mean(values: list[float]) -> float:
 
 
 def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[str, Any],
-            rollouts: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The benchmark's targets, each with its figures and met / missed (absent: not measured)."""
+            rollouts: list[dict[str, Any]], method_rho: dict[str, float] | None = None
+            ) -> list[dict[str, Any]]:
+    """The benchmark's targets, each with its figures and met / missed (absent: not measured);
+    success at each method's pre-registered rho (``method_rho``), else at rho = 0.5."""
     out: list[dict[str, Any]] = []
 
-    def success(method: str, rho: float = 0.5) -> dict[str, Any] | None:
-        return methods.get(method, {}).get(f"{rho:g}", {}).get("success")
+    def rho_of(method: str) -> float:
+        return (method_rho or {}).get(method, 0.5)
+
+    def success(method: str) -> dict[str, Any] | None:
+        return methods.get(method, {}).get(f"{rho_of(method):g}", {}).get("success")
+
+    at = f"rho={rho_of('athena'):g}"
 
     if rollouts:
         rates = [r["mean_success"] for r in rollouts]
@@ -196,14 +207,18 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
                     "met": all(0.3 <= x <= 0.7 for x in rates)})
     a5 = success("athena")
     if a5 and full:
-        out.append({"target": "ATHENA at rho=0.5 >= full data + 5 points",
-                    "figures": f"{100 * a5['mean']:.1f}% vs {100 * full['mean']:.1f}%",
-                    "met": a5["mean"] >= full["mean"] + 0.05})
+        d = paired_difference(a5["by_seed"], full["by_seed"])
+        ci = d["t95"] if d else None
+        out.append({"target": f"ATHENA at {at} >= full data + 5 points, paired 95% interval "
+                              "of ATHENA - full excluding 0",
+                    "figures": f"{100 * a5['mean']:.1f}% vs {100 * full['mean']:.1f}%, paired "
+                               + (f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]" if ci else "-"),
+                    "met": a5["mean"] >= full["mean"] + 0.05 and bool(ci) and ci[0] > 0})
     r5 = success("random")
     if a5 and r5:
         d = paired_difference(a5["by_seed"], r5["by_seed"])
         ci = d["t95"] if d else None
-        out.append({"target": "ATHENA at rho=0.5 >= Random + 5 points, paired 95% interval "
+        out.append({"target": f"ATHENA at {at} >= Random + 5 points, paired 95% interval "
                               "of ATHENA - Random excluding 0",
                     "figures": f"{100 * a5['mean']:.1f}% vs {100 * r5['mean']:.1f}%, paired "
                                + (f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]" if ci else "-"),
@@ -211,7 +226,9 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
     others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation",
                           "jerk", "sparc", "outlier", "self_influence") if success(m)]
     if a5 and others:
-        out.append({"target": "ATHENA >= " + ", ".join(others) + " at rho=0.5 (mean over seeds)",
+        where = "their pre-registered rho" if method_rho else "rho=0.5"
+        out.append({"target": "ATHENA >= " + ", ".join(others) + f" at {where} (mean over "
+                              "seeds)",
                     "figures": ", ".join(f"{m} {100 * success(m)['mean']:.1f}%" for m in others)
                                + f" vs ATHENA {100 * a5['mean']:.1f}%",
                     "met": all(a5["mean"] >= success(m)["mean"] for m in others)})

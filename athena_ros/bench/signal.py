@@ -4,9 +4,10 @@ Per method and seed, from the curation scores and the simulator's ground truth (
 curator never reads): the ROC-AUC of "harmful demos score lower" (1 = every harmful demo is
 removed before any other, 0.5 = chance), the same AUC with episode length controlled --
 (a) only pairs of demos of the same task and length stratum (length terciles within a task),
-(b) after regressing length out of the scores within each task -- and the precision of the
-removed set at each rho. Length control matters: a curation benchmark must not be winnable by
-episode length (the Oracle baseline *is* length).
+(b) after regressing length out of the scores within each task -- and, at each rho, the
+precision of the removed set and Youden's J of the cut (the harmful demos' share removed minus
+the benign demos' share removed; 0 for any rho at chance). Length control matters: a curation
+benchmark must not be winnable by episode length (the Oracle baseline *is* length).
 """
 
 from __future__ import annotations
@@ -110,10 +111,14 @@ def _seed_rows(seed_dir: Path, s: dict[str, Any]) -> dict[str, dict[str, Any]]:
         row: dict[str, Any] = ranking_quality(*facts, harmful)
         if len(harmful) > 1:
             row.update({f"auc_strata/{k}": v for k, v in kind_quality(*facts, harmful).items()})
+        n_harmful = sum(info[i]["defect"] in harmful for i in ids)
         for rho, out in outcomes.items():
             removed = [d["episode_id"] for d in out["demos"] if not d["kept"]]
             hit = sum(info[i]["defect"] in harmful for i in removed)
             row[f"precision_{rho:g}"] = hit / len(removed) if removed else None
+            if 0 < n_harmful < len(ids):  # Youden's J of the cut: recall - benign removed
+                row[f"youden_{rho:g}"] = (hit / n_harmful
+                                          - (len(removed) - hit) / (len(ids) - n_harmful))
         rows[method] = row
     return rows
 

@@ -10,7 +10,8 @@ normalization, R = +-1, the rollouts' loss on their executed chunks as test quan
 ``oracle``, ``tss`` and ``distillation`` are the App. B.3 baselines on the demos' actions;
 ``jerk`` and ``sparc`` (``curation.smoothness``) and ``outlier`` (``curation.outlier``) are the
 offline scorers of the actions, ``self_influence`` (``curation.self_influence``) needs a
-checkpoint but no rollouts. The top ``(1 - ratio)`` demos are kept.
+checkpoint but no rollouts; ``athena_outlier`` is ATHENA screened by the outlier score (a demo
+low in either is removed first, ``curation.screen``). The top ``(1 - ratio)`` demos are kept.
 
 One bad episode never aborts a job: an episode that cannot be read or scored is listed in
 ``skipped`` with its path and the reason (``curation.usable``), and the job fails only when too
@@ -44,13 +45,15 @@ from athena_ros.influence.distributed import LOCAL, Reducer
 
 log = logging.getLogger(__name__)
 
-INFLUENCE_METHODS = {"athena": "mii", "global": "global", "cupid": "local"}
+#: ``athena_outlier``: ATHENA's scores screened by the action-outlier score (curation.screen)
+SCREENED = "athena_outlier"
+INFLUENCE_METHODS = {"athena": "mii", "global": "global", "cupid": "local", SCREENED: "mii"}
 ROLLOUT_METHODS = (*INFLUENCE_METHODS, "demo_score")  # need a checkpoint's labeled rollouts
 SELF_INFLUENCE = "self_influence"  # needs a checkpoint, no rollouts
 CHECKPOINT_METHODS = (*INFLUENCE_METHODS, SELF_INFLUENCE)
 OFFLINE_SCORERS = ("jerk", "sparc", "outlier")  # curation.smoothness, curation.outlier
 METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation",
-           *OFFLINE_SCORERS, SELF_INFLUENCE)
+           *OFFLINE_SCORERS, SELF_INFLUENCE, SCREENED)
 
 
 @dataclass
@@ -282,8 +285,16 @@ def _rollout_scores(
         from athena_ros.curation.demo_score import episode_scores
 
         return episode_scores(demos, labeled, cfg.curation), demos, labeled, 0
-    return _influence_scores(model, Path(checkpoint), demos, labeled, method, cfg, skipped,
-                             min_rollouts, reducer, details)
+    scores, demos, labeled, featurized = _influence_scores(
+        model, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts, reducer,
+        details)
+    if method == SCREENED:
+        from athena_ros.curation.outlier import outlier_scores
+        from athena_ros.curation.screen import min_rank
+
+        tasks = [d.task for d in demos]
+        scores = min_rank([scores, outlier_scores([d.actions for d in demos], tasks)], tasks)
+    return scores, demos, labeled, featurized
 
 
 def _influence_scores(

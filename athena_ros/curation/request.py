@@ -40,10 +40,13 @@ class CurationRequest:
         "node": "the node curates <bag_root>/<dataset>, the dataset named per request"})
     method: str = _arg(
         "athena", "athena (MII), global (no MII), cupid (per-task influence), demo_score "
-        "(rollout-state classifier) or an App. B.3 baseline", choices=METHODS)
+        "(rollout-state classifier), athena_outlier (athena screened by the action-outlier "
+        "score), an offline scorer (jerk, sparc, outlier, self_influence) or an App. B.3 "
+        "baseline", choices=METHODS)
     ratio: float = _arg(0.25, "filtering ratio rho: fraction of demos REMOVED, in [0, 1)")
     checkpoint: Path | None = _arg(
-        None, "policy checkpoint directory (needed by athena, global, cupid and demo_score)",
+        None, "policy checkpoint directory (needed by athena, global, cupid, athena_outlier "
+        "and self_influence)",
         node_default="bags/sim_demo_policy")
     mapping: str | None = _arg(
         None, "topic mapping for bags recorded by other tools: an installed mapping's name "

@@ -1,0 +1,79 @@
+"""Pre-registered filtering ratios: each method's rho, fixed on development seeds before an
+evaluation run (``bench quality --preregister FILE``, then ``--rho-file FILE``).
+
+From the signal study of the development seeds (``bench.signal``), for method m, seed s and
+each rho of the grid, Youden's J of the cut:
+
+    J_s(rho) = (harmful demos removed) / (harmful demos) - (benign removed) / (benign demos)
+
+    rho*_m = argmax_rho  mean_s J_s(rho),  ties to the higher min_s J_s(rho), then the lower rho
+
+J is the removal's gain over chance at that cut (0 for any rho of a random ranking), so it
+needs no retraining; it says nothing of what a removed benign demo costs the policy, which
+only the retrained success shows. Methods with no J on every seed (none of them removes a
+demo) get no rho. ``random`` is given ATHENA's rho, because the benchmark's target compares
+the two at the same rho.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+#: The method whose rho Random gets.
+ANCHOR = "athena"
+
+
+def choose(per_seed: dict[str, dict[str, dict[str, Any]]], rhos: list[float],
+           methods: list[str]) -> dict[str, dict[str, Any]]:
+    """Per method: its rho* and the mean and worst J there, from the study's ``per_seed`` rows
+    (seed -> method -> ``youden_<rho>``)."""
+    out: dict[str, dict[str, Any]] = {}
+    for method in methods:
+        best = None
+        for rho in sorted(rhos):
+            js = [rows[method].get(f"youden_{rho:g}") for rows in per_seed.values()
+                  if method in rows]
+            if not js or any(j is None for j in js):
+                continue
+            key = (round(sum(js) / len(js), 12), round(min(js), 12), -rho)
+            if best is None or key > best[0]:
+                best = (key, {"rho": rho, "mean_j": sum(js) / len(js), "worst_j": min(js),
+                              "seeds": len(js)})
+        if best is not None:
+            out[method] = best[1]
+    if "random" in methods and ANCHOR in out:
+        out["random"] = {**out.get("random", {}), "rho": out[ANCHOR]["rho"],
+                         "note": f"{ANCHOR}'s rho (compared at the same rho)"}
+    return out
+
+
+def write(path: Path | str, chosen: dict[str, dict[str, Any]], seeds: list[int],
+          command: str) -> None:
+    """The pre-registration as YAML: ``rho: {method: rho}`` and how each was chosen."""
+    doc = {"rho": {m: float(c["rho"]) for m, c in chosen.items()},
+           "chosen_on": {"seeds": [int(s) for s in seeds], "command": command,
+                         "rule": "argmax over rho of the mean Youden J over the seeds, ties "
+                                 "to the higher worst seed, then the lower rho "
+                                 "(athena_ros.bench.preregister)"},
+           "figures": {m: {k: (round(v, 4) if isinstance(v, float) else v)
+                           for k, v in c.items() if k != "rho"} for m, c in chosen.items()}}
+    Path(path).write_text("# Written by `athena-ros bench quality --preregister`; do not edit "
+                          "after an evaluation run has read it.\n"
+                          + yaml.safe_dump(doc, sort_keys=False))
+
+
+def load(path: Path | str) -> dict[str, float]:
+    """``method -> rho`` of a pre-registration file; refused when malformed."""
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise SystemExit(f"bench quality: cannot read the pre-registration {path}: {exc}") from None
+    rho = doc.get("rho") if isinstance(doc, dict) else None
+    if not isinstance(rho, dict) or not rho or not all(
+            isinstance(m, str) and isinstance(r, (int, float)) and 0 < r < 1
+            for m, r in rho.items()):
+        raise SystemExit(f"bench quality: {path} needs `rho: {{method: ratio in (0, 1)}}`")
+    return {m: float(r) for m, r in rho.items()}
