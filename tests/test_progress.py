@@ -24,3 +24,12 @@ def test_bars_show_and_no_progress_silences_them(tmp_path: Path, capsys) -> None
                 "--execute", "4", "--no-progress"]) == 0
     assert "%|" not in capsys.readouterr().err
     assert cli(["inspect", str(ds)]) == 0 and progress.enabled() == progress.DEFAULT
+
+
+def test_a_benchmark_takes_no_progress_before_or_after_its_name() -> None:
+    from athena_ros.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["bench", "quality", "--tiny", "--no-progress"]).no_progress
+    assert parser.parse_args(["bench", "--no-progress", "quality", "--tiny"]).no_progress
+    assert not parser.parse_args(["bench", "quality", "--tiny"]).no_progress

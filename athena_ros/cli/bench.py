@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_bench_module=module_name)
         importlib.import_module(module_name).add_arguments(p)
+        if not any(a.dest == "no_progress" for a in p._actions):  # also after the bench's name
+            p.add_argument("--no-progress", action="store_true", default=argparse.SUPPRESS,
+                           help="no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:
