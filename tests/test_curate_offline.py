@@ -90,6 +90,13 @@ def _node_results(params: dict, methods: tuple[str, ...], log_dir: Path) -> dict
     return results
 
 
+def _atol(outcome: dict) -> float:
+    """Scores summed in another order (two ranks against one process) agree to float32's
+    precision of the largest score; a score near 0 from cancelling terms has no relative
+    precision (CUPID-style: 2.3638e-05 against 2.3675e-05, beside scores of 0.15)."""
+    return 1e-5 * max((abs(d["score"]) for d in outcome["demos"]), default=0.0) + 1e-12
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("exclude_flagged", [False, True])
 def test_cli_node_and_torchrun_agree_on_every_method(dataset, tmp_path: Path, monkeypatch,
@@ -136,7 +143,7 @@ def test_cli_node_and_torchrun_agree_on_every_method(dataset, tmp_path: Path, mo
         assert [(d.episode_id, d.kept) for d in got.demos] == [
             (d["episode_id"], d["kept"]) for d in expected["demos"]], method
         assert [d.score for d in got.demos] == pytest.approx(
-            [d["score"] for d in expected["demos"]], rel=1e-4, abs=1e-12), method
+            [d["score"] for d in expected["demos"]], rel=1e-4, abs=_atol(expected)), method
         assert (got.checkpoint_id, got.rollouts_used, list(got.skipped)) == (
             expected["checkpoint_id"], expected["rollouts_used"], expected["skipped"]), method
         assert (tmp_path / "node" / f"curation_{method}.json").is_file()
@@ -144,7 +151,8 @@ def test_cli_node_and_torchrun_agree_on_every_method(dataset, tmp_path: Path, mo
         assert [(d["episode_id"], d["kept"]) for d in got["demos"]] == [
             (d["episode_id"], d["kept"]) for d in offline[method]["demos"]], method
         assert [d["score"] for d in got["demos"]] == pytest.approx(
-            [d["score"] for d in offline[method]["demos"]], rel=1e-4, abs=1e-12), method
+            [d["score"] for d in offline[method]["demos"]], rel=1e-4,
+            abs=_atol(offline[method])), method
         assert got["skipped"] == offline[method]["skipped"]
 
 

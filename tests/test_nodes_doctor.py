@@ -6,6 +6,7 @@ fix is fine."""
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 
@@ -51,4 +52,5 @@ def test_doctor_passes_a_driver_with_the_fix(tmp_path):
     done = _doctor(tmp_path, "drivers", 0)  # control topics only: no load to be late behind
     assert done.returncode == 0, done.stdout + done.stderr
     assert "3 of 3 topics fine" in done.stdout
-    assert "/action [sensor_msgs/msg/JointState] 5" in done.stdout  # ~50 Hz
+    rate = re.search(r"/action \[sensor_msgs/msg/JointState\] ([\d.]+) Hz", done.stdout)
+    assert rate and 40 <= float(rate.group(1)) <= 60, done.stdout  # the generator's 50 Hz
