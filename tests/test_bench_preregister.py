@@ -66,7 +66,7 @@ def test_quality_retrains_each_method_at_its_rho(tmp_path) -> None:
     s = quality.settings(_args(tmp_path, argv=["--rho-file", str(path), "--methods", "athena",
                                                "random", "jerk", "tss"]))
     assert s["method_rho"] == {"athena": 0.3, "random": 0.3, "jerk": 0.1}
-    assert s["rhos"] == [0.1, 0.25, 0.3, 0.5]  # the mode's, with the pre-registered ones
+    assert s["rhos"] == [0.1, 0.3, 0.5]  # the mode's, with the pre-registered ones
     assert retrained(s) == [(0.1, "jerk"), (0.3, "athena"), (0.3, "random")]
     assert retrained({**s, "retrain_methods": ["athena"]}) == [(0.3, "athena")]
 
@@ -76,3 +76,11 @@ def test_preregister_is_refused_on_evaluation_seeds(tmp_path) -> None:
     with pytest.raises(SystemExit, match=r"evaluation seeds \[3\]"):
         quality.write_preregistration(str(tmp_path / "x.yaml"), s, {"signal": {}})
     assert not (tmp_path / "x.yaml").exists()
+
+
+def test_the_table_shows_mean_and_worst_j_and_the_choice() -> None:
+    per_seed = {"100": _rows(athena={0.1: 0.2, 0.3: 0.6}), "101": _rows(athena={0.1: 0.4,
+                                                                            0.3: 0.2})}
+    chosen = preregister.choose(per_seed, [0.1, 0.3], ["athena"])
+    text = preregister.markdown(chosen, per_seed, [0.3, 0.1])
+    assert "| athena | 0.30 (0.20) | 0.40 (0.20) | **0.3** |" in text

@@ -77,3 +77,21 @@ def load(path: Path | str) -> dict[str, float]:
             for m, r in rho.items()):
         raise SystemExit(f"bench quality: {path} needs `rho: {{method: ratio in (0, 1)}}`")
     return {m: float(r) for m, r in rho.items()}
+
+
+def markdown(chosen: dict[str, dict[str, Any]], per_seed: dict[str, dict[str, dict[str, Any]]],
+             rhos: list[float]) -> str:
+    """Mean (worst) J over the seeds at each rho, and the rho each method gets."""
+    from .common import markdown_table
+
+    rows = []
+    for method in sorted({m for rows_ in per_seed.values() for m in rows_}):
+        cells = []
+        for rho in sorted(rhos):
+            js = [r[method].get(f"youden_{rho:g}") for r in per_seed.values() if method in r]
+            js = [j for j in js if j is not None]
+            cells.append(f"{sum(js) / len(js):.2f} ({min(js):.2f})" if js else "-")
+        rho = chosen.get(method, {}).get("rho")
+        rows.append([method, *cells, "-" if rho is None else f"**{rho:g}**"])
+    return markdown_table(["method", *[f"J @ rho={r:g}" for r in sorted(rhos)],
+                           "pre-registered rho"], rows)

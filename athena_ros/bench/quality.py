@@ -1,18 +1,21 @@
 """``athena-ros bench quality``: curated subsets against full data in simulation (Sec. 5, Fig. 4).
 
-Per seed: record the defect mix of ``config/sim_tasks.yaml`` (``record-sim``) or copy the demos
-of ``--dataset``, train the full-data multi-task policy, run labeled rollouts of it (the
-simulator's success check), curate with every method of ``curation.job`` (ATHENA = MII, Global
-= Eq. 2 without MII, CUPID-style per-task influence, Demo-SCORE and the App. B.3 baselines) at
+Per seed: record the defect mix (full and quick mode: ``config/sim_tasks_harmful.yaml``, 100
+demos per task, 35% harmful; ``--mix`` another) or copy the demos of ``--dataset``, train the
+full-data multi-task policy, run labeled rollouts of it (the simulator's success check),
+curate with every method of ``curation.job`` (ATHENA = MII, Global = Eq. 2 without MII,
+CUPID-style per-task influence, Demo-SCORE, the offline scorers and the App. B.3 baselines) at
 each filtering ratio rho (fraction removed), then
 
 * the signal study (``bench.signal``): each ranking's ROC-AUC for the harmful demos, also with
-  episode length controlled, and its precision at each rho -- no retraining; ``--quick`` stops
-  here, on one development seed;
-* retrain every subset with the same budget (steps, batch, seed), evaluate it on the same
-  evaluation seeds, and report success per method and rho (mean over seeds, pooled 95% Wilson
-  interval, seed t-interval, paired difference to ATHENA), demos kept per task (Fig. 9) and the
-  removal precision / recall per defect.
+  episode length controlled, and its precision and Youden's J at each rho -- no retraining;
+  ``--quick`` stops here, on one development seed; ``--preregister FILE`` writes each
+  method's rho from it (``bench.preregister``);
+* retrain every subset with the same budget (steps, batch, seed) -- in full mode each method
+  at its pre-registered rho (``--rho-file``) -- evaluate it on the same evaluation episodes,
+  and report success per method and rho (mean over seeds, pooled 95% Wilson interval, seed
+  t-interval, paired difference to ATHENA), demos kept per task (Fig. 9) and the removal
+  precision / recall per defect.
 
 Everything lands in a work directory and a stage is skipped when its output exists, so an
 interrupted run resumes where it stopped (``bench.quality_jobs``).
@@ -48,19 +51,29 @@ __all__ = ["HEADING", "METHODS", "add_arguments", "aggregate", "markdown", "remo
 #: budget, RESULTS.md), three tasks keep MII's cross-task structure.
 _TASKS = ["lift_right", "lift_left", "place_on_target"]
 
+#: The pool where curation matters: 100 demos per task, 35% harmful in three kinds (jitter,
+#: blind, drop; config/sim_tasks_harmful.yaml, each kind harmful by leave-one-out, RESULTS.md).
+_POOL = {"tasks": _TASKS, "demos": 100, "mix": "config/sim_tasks_harmful.yaml",
+         "harmful": ["jitter", "blind", "drop"]}
+#: Every method of a target, retrained in full mode at its pre-registered rho.
+_TARGET_METHODS = ["athena", "athena_outlier", "random", "global", "cupid", "demo_score",
+                   "jerk", "sparc", "outlier", "self_influence"]
+EVAL_SEEDS = [0, 1, 2, 3, 4, 5]
+
 #: Mode -> settings; the CLI flags override the mode's values.
 MODES: dict[str, dict[str, Any]] = {
-    # full: evaluation seeds 0-4; every method retrained at rho = 0.5, ATHENA and Random also
-    # at 0.25: 5 x (1 + 8 + 2) = 55 policies, about 2.3 h on 2 idle cores (RESULTS.md)
-    "full": {"tasks": _TASKS, "demos": 50, "rollouts": 20, "eval_episodes": 50,
-             "seeds": [0, 1, 2, 3, 4], "rhos": [0.25, 0.5], "preset": "small", "steps": 6000,
-             "batch_size": 128, "state_noise": None, "ema": None, "retrain": True,
-             "secondary_methods": ["athena", "random"], "retrain_methods": None},
-    # quick: the signal study only, one development seed, the full mode's preparation
-    "quick": {"tasks": _TASKS, "demos": 50, "rollouts": 20, "eval_episodes": 50,
-              "seeds": [DEV_SEEDS[0]], "rhos": [0.1, 0.25, 0.5], "preset": "small",
-              "steps": 6000, "batch_size": 128, "state_noise": None, "ema": None,
-              "retrain": False, "secondary_methods": None, "retrain_methods": None},
+    # full: evaluation seeds 0-5, each method retrained at its rho pre-registered on the
+    # development seeds (config/quality_rho.yaml, written by a --preregister run)
+    "full": {**_POOL, "rollouts": 20, "eval_episodes": 50, "seeds": EVAL_SEEDS, "rhos": [0.5],
+             "preset": "small", "steps": 6000, "batch_size": 128, "state_noise": None,
+             "ema": None, "retrain": True, "secondary_methods": None,
+             "retrain_methods": _TARGET_METHODS, "rho_file": "config/quality_rho.yaml"},
+    # quick: the signal study only, one development seed, the full mode's preparation, at the
+    # ratios a pre-registration chooses from
+    "quick": {**_POOL, "rollouts": 20, "eval_episodes": 50, "seeds": [DEV_SEEDS[0]],
+              "rhos": [0.1, 0.2, 0.3, 0.4, 0.5], "preset": "small", "steps": 6000,
+              "batch_size": 128, "state_noise": None, "ema": None, "retrain": False,
+              "secondary_methods": None, "retrain_methods": None},
     "tiny": {"tasks": ["lift_right", "lift_left"], "demos": 4, "rollouts": 2, "eval_episodes": 2,
              "seeds": [0], "rhos": [0.5], "preset": "tiny", "steps": 30, "batch_size": 32,
              "state_noise": None, "ema": None, "retrain": True, "secondary_methods": None,
@@ -85,7 +98,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Evaluation episodes per task of every trained policy.")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="Seeds: dataset, training and Random baseline seed of a repetition "
-                             f"(evaluation 0-4; choose settings on development seeds such as "
+                             f"(evaluation 0-5; choose settings on development seeds such as "
                              f"{', '.join(map(str, DEV_SEEDS))}).")
     parser.add_argument("--rhos", type=float, nargs="+", default=None,
                         help="Filtering ratios (fraction of demos removed).")
@@ -283,9 +296,10 @@ def run(args: argparse.Namespace) -> int:
 
 def write_preregistration(path: str, s: dict[str, Any], payload: dict[str, Any]) -> None:
     """Each method's rho from this run's signal study (development seeds only)."""
-    if on_eval := sorted(set(s["seeds"]) & set(MODES["full"]["seeds"])):
-        raise SystemExit(f"bench quality: --preregister on evaluation seeds {on_eval}: choose "
-                         f"on development seeds ({', '.join(map(str, DEV_SEEDS))})")
+    if on_eval := sorted(x for x in s["seeds"] if x < 100):  # as bench decompose
+        raise SystemExit(f"bench quality: --preregister on evaluation seeds {on_eval} (0-99 "
+                         f"are kept for evaluation): choose on development seeds "
+                         f"({', '.join(map(str, DEV_SEEDS))})")
     chosen = preregister.choose(payload["signal"]["per_seed"], s["rhos"], s["methods"])
     preregister.write(path, chosen, s["seeds"], common.command_line())
     logging.getLogger(__name__).info("pre-registered %s in %s", ", ".join(

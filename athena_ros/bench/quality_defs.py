@@ -14,7 +14,7 @@ ROLLOUT_SEED_BASE = 500_000  # curation rollouts: far from eval seeds 0.. and de
 EVAL_SEED = 0  # every policy is evaluated on the same episodes (paired comparison)
 EVAL_BATCH = 25  # evaluation episodes of a task run in lockstep, chunks sampled in one batch
 ALL_TASKS = ("lift_right", "lift_left", "transfer_cube", "place_on_target")
-DEV_SEEDS = (100, 101, 102)  # for choosing settings; evaluation seeds are 0..4
+DEV_SEEDS = (100, 101, 102)  # for choosing settings; evaluation seeds are 0..5
 
 
 def harmful_of(s: dict) -> tuple[str, ...]:

@@ -7,7 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from . import ablate, common, signal
+from . import ablate, common, preregister, signal
 from .quality_defs import EVAL_SEED, METHODS, defect_order, harmful_of
 from .quality_jobs import retrained
 
@@ -199,6 +199,13 @@ def markdown(p: dict[str, Any]) -> str:
         signal.per_seed_markdown(p["signal"], harmful),
         "",
     ]
+    if p["signal"].get("per_seed"):
+        chosen = preregister.choose(p["signal"]["per_seed"], s["rhos"], s["methods"])
+        lines += ["Youden's J of each cut (harmful share removed - benign share removed), mean "
+                  "(worst) over the seeds, and the rho `--preregister` picks from them"
+                  + (f" (this run retrains at `{s['rho_file']}`'s)" if s.get("rho_file")
+                     else "") + ":", "", preregister.markdown(chosen, p["signal"]["per_seed"],
+                                                              s["rhos"]), ""]
     if p.get("ablations"):
         lines += ["Influence ablations (`--ablations`; ATHENA's ranking under each option of "
                   "the influence config, the same prepared seeds):", "",
