@@ -289,11 +289,9 @@ def _rollout_scores(
         model, Path(checkpoint), demos, labeled, method, cfg, skipped, min_rollouts, reducer,
         details)
     if method == SCREENED:
-        from athena_ros.curation.outlier import outlier_scores
-        from athena_ros.curation.screen import min_rank
+        from athena_ros.curation.screen import screened
 
-        tasks = [d.task for d in demos]
-        scores = min_rank([scores, outlier_scores([d.actions for d in demos], tasks)], tasks)
+        scores = screened(scores, demos)
     return scores, demos, labeled, featurized
 
 

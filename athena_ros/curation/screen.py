@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from scipy.stats import rankdata
@@ -44,3 +45,12 @@ def min_rank(scores: Sequence[np.ndarray], tasks: Sequence[str]) -> np.ndarray:
     counts = Counter(str(t) for t in tasks)
     n_task = np.array([counts[str(t)] for t in tasks], dtype=np.float64)
     return u.min(axis=0) + u.mean(axis=0) / (4.0 * n_task)
+
+
+def screened(athena: np.ndarray, demos: Sequence[Any]) -> np.ndarray:
+    """``S_i`` of ATHENA's scores and the outlier score (``curation.outlier``) of the demos'
+    actions (episodes with ``task`` and ``actions``, in the order of ``athena``)."""
+    from athena_ros.curation.outlier import outlier_scores
+
+    tasks = [d.task for d in demos]
+    return min_rank([athena, outlier_scores([d.actions for d in demos], tasks)], tasks)
