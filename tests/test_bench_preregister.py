@@ -32,6 +32,7 @@ def test_choice_is_the_best_mean_j_ties_to_the_worst_seed_then_the_lower_rho() -
     # jerk: mean 0.3 at both, worst 0.3 vs 0.1 -> 0.1; no J at 0.5 -> not a candidate
     assert got["jerk"]["rho"] == 0.1
     assert got["random"]["rho"] == 0.5 and "athena" in got["random"]["note"]
+    assert got["random"]["mean_j"] == pytest.approx(0.0)  # its J at athena's rho
     assert "tss" not in got  # never curated: no rho
 
 
@@ -84,3 +85,15 @@ def test_the_table_shows_mean_and_worst_j_and_the_choice() -> None:
     chosen = preregister.choose(per_seed, [0.1, 0.3], ["athena"])
     text = preregister.markdown(chosen, per_seed, [0.3, 0.1])
     assert "| athena | 0.30 (0.20) | 0.40 (0.20) | **0.3** |" in text
+
+
+def test_full_mode_retrains_the_target_methods_at_the_shipped_pre_registration(tmp_path) -> None:
+    shipped = preregister.load("config/quality_rho.yaml")
+    s = quality.settings(_args(tmp_path))
+    assert s["seeds"] == [0, 1, 2, 3, 4, 5] and s["rho_file"] == "config/quality_rho.yaml"
+    assert s["mix"] == "config/sim_tasks_harmful.yaml" and s["demos"] == 100
+    assert s["harmful"] == ["jitter", "blind", "drop"]
+    got = dict((m, r) for r, m in retrained(s))
+    assert set(got) == set(quality.MODES["full"]["retrain_methods"]) and all(
+        got[m] == shipped[m] for m in got)
+    assert got["random"] == got["athena"]  # the target compares them at the same rho

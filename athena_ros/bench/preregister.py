@@ -45,8 +45,13 @@ def choose(per_seed: dict[str, dict[str, dict[str, Any]]], rhos: list[float],
         if best is not None:
             out[method] = best[1]
     if "random" in methods and ANCHOR in out:
-        out["random"] = {**out.get("random", {}), "rho": out[ANCHOR]["rho"],
-                         "note": f"{ANCHOR}'s rho (compared at the same rho)"}
+        rho = out[ANCHOR]["rho"]
+        js = [rows["random"].get(f"youden_{rho:g}") for rows in per_seed.values()
+              if "random" in rows]
+        js = [j for j in js if j is not None]
+        out["random"] = {"rho": rho, "note": f"{ANCHOR}'s rho (compared at the same rho)",
+                         **({"mean_j": sum(js) / len(js), "worst_j": min(js),
+                             "seeds": len(js)} if js else {})}
     return out
 
 
