@@ -97,3 +97,20 @@ def test_full_mode_retrains_the_target_methods_at_the_shipped_pre_registration(t
     assert set(got) == set(quality.MODES["full"]["retrain_methods"]) and all(
         got[m] == shipped[m] for m in got)
     assert got["random"] == got["athena"]  # the target compares them at the same rho
+
+
+def test_a_users_dataset_is_not_retrained_at_the_simulators_ratios(tmp_path) -> None:
+    from athena_ros.cli import main
+
+    bags = tmp_path / "bags"
+    assert main(["record-sim", "--tasks", "lift_right", "lift_left", "--episodes", "2",
+                 "--out", str(bags), "--seed", "5"]) == 0
+    truth = tmp_path / "truth.json"
+    from athena_ros.episodes.reader import list_episodes
+
+    ids = sorted(i.episode_id for i in list_episodes(bags))
+    truth.write_text("{" + ", ".join(f'"{e}": "{"bad" if k % 2 else "ok"}"'
+                                     for k, e in enumerate(ids)) + "}")
+    s = quality.settings(_args(tmp_path, argv=["--dataset", str(bags), "--truth", str(truth),
+                                               "--harmful", "bad"]))
+    assert "method_rho" not in s and s["rhos"] == [0.5] and s["harmful"] == ["bad"]

@@ -140,8 +140,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(bench.preregister), to FILE (YAML); refused on evaluation seeds.")
     parser.add_argument("--rho-file", default=None, metavar="FILE",
                         help="Retrain each method at its pre-registered rho from FILE (a "
-                             "--preregister output; full mode: config/quality_rho.yaml); a "
-                             "method the file does not name is curated but not retrained.")
+                             "--preregister output; full mode on the simulator's pool: "
+                             "config/quality_rho.yaml); a method the file does not name is "
+                             "curated but not retrained.")
     parser.add_argument("--signal-only", action="store_true",
                         help="Stop after the signal study: no retraining (as --quick).")
     parser.add_argument("--ablations", nargs="*", default=None, choices=list(ablate.VARIANTS),
@@ -176,7 +177,9 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
         s["retrain"] = False
     mode_rho_file, mode_mix, mode_harmful = (s.pop(k, None) for k in ("rho_file", "mix",
                                                                         "harmful"))
-    rho_file = getattr(args, "rho_file", None) or mode_rho_file
+    # the shipped ratios were chosen on the simulator's pool, not on a user's dataset
+    rho_file = getattr(args, "rho_file", None) or (
+        None if getattr(args, "dataset", None) else mode_rho_file)
     if rho_file:
         s["method_rho"] = {m: r for m, r in preregister.load(rho_file).items()
                            if m in args.methods}
