@@ -382,6 +382,11 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # SIGTERM's shutdown can invalidate the context while spin builds its wait set
+        # (RCLError "the given context is not valid"): that is the shutdown, not a fault
+        if rclpy.ok():
+            raise
     finally:
         close = getattr(node, "close", None)
         if close is not None:
