@@ -207,22 +207,10 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
                     "met": all(0.3 <= x <= 0.7 for x in rates)})
     a5 = success("athena")
     if a5 and full:
-        d = paired_difference(a5["by_seed"], full["by_seed"])
-        ci = d["t95"] if d else None
-        out.append({"target": f"ATHENA at {at} >= full data + 5 points, paired 95% interval "
-                              "of ATHENA - full excluding 0",
-                    "figures": f"{100 * a5['mean']:.1f}% vs {100 * full['mean']:.1f}%, paired "
-                               + (f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]" if ci else "-"),
-                    "met": a5["mean"] >= full["mean"] + 0.05 and bool(ci) and ci[0] > 0})
+        out.append(_five_points_over(a5, full, f"ATHENA at {at}", "full data", "full"))
     r5 = success("random")
     if a5 and r5:
-        d = paired_difference(a5["by_seed"], r5["by_seed"])
-        ci = d["t95"] if d else None
-        out.append({"target": f"ATHENA at {at} >= Random + 5 points, paired 95% interval "
-                              "of ATHENA - Random excluding 0",
-                    "figures": f"{100 * a5['mean']:.1f}% vs {100 * r5['mean']:.1f}%, paired "
-                               + (f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]" if ci else "-"),
-                    "met": a5["mean"] >= r5["mean"] + 0.05 and bool(ci) and ci[0] > 0})
+        out.append(_five_points_over(a5, r5, f"ATHENA at {at}", "Random", "Random"))
     others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation",
                           "jerk", "sparc", "outlier", "self_influence") if success(m)]
     if a5 and others:
@@ -248,3 +236,15 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
                                   if g_cell else ""),
                     "met": a_cell["min_kept_fraction"] >= 0.3})
     return out
+
+
+def _five_points_over(a: dict[str, Any], b: dict[str, Any], who: str, other: str,
+                      short: str) -> dict[str, Any]:
+    """The target "``a`` >= ``b`` + 5 points with the paired 95% interval of a - b above 0"."""
+    d = paired_difference(a["by_seed"], b["by_seed"])
+    ci = d["t95"] if d else None
+    return {"target": f"{who} >= {other} + 5 points, paired 95% interval of ATHENA - {short} "
+                      "excluding 0",
+            "figures": f"{100 * a['mean']:.1f}% vs {100 * b['mean']:.1f}%, paired "
+                       + (f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]" if ci else "-"),
+            "met": a["mean"] >= b["mean"] + 0.05 and bool(ci) and ci[0] > 0}
