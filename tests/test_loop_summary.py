@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from athena_msgs.msg import CurationResult, DemoScore, PolicyUpdate, TaskCount
 
 from athena_ros.nodes.loop import LoopConfig, summary
@@ -19,23 +21,66 @@ def test_summary_counts_removed_demos_per_defect() -> None:
         tasks=[TaskCount(task="lift_left", total=5, kept=3)],
     )
     update = PolicyUpdate(checkpoint_path="bags/checkpoints/x")
+    before = {"lift_left": [True] + [False] * 9}
+    after = {"lift_left": [True, True, True, True] + [False] * 6}
     out = summary(LoopConfig(bag_root=Path("bags"), dataset="sim_demo"), defects,
-                  Path("bags/sim_demo_policy"), result, update, {"lift_left": "1/10"},
-                  {"lift_left": "4/10"})
+                  Path("bags/sim_demo_policy"), result, update, before, after)
     assert out["kept_per_task"] == {"lift_left": "3/5"}
     assert out["removed_per_defect"] == {"clean": "1/2", "jitter": "1/2", "sloppy": "0/1"}
     assert (out["success_before"], out["success_after"]) == ({"lift_left": "1/10"},
                                                              {"lift_left": "4/10"})
     assert out["curated_checkpoint"] == "bags/checkpoints/x"
-    assert out["success_change"].startswith("1/10 -> 4/10: +30.0 points, 95% interval [")
+    assert out["success_change"].startswith("1/10 -> 4/10: +30.0 points, paired 95% interval [")
 
 
-def test_success_change_interval_is_newcombes() -> None:
+def test_paired_interval_is_newcombes() -> None:
+    from athena_ros.policy.evaluate import difference_interval, paired_difference_interval
+
+    # Newcombe (1998b), Stat. Med. 17:2635, example (a): 36 pairs succeed in both, 12 only
+    # in the first, 2 only in the second, 0 in neither; method 10 gives 0.0569 to 0.3404
+    first = [True] * 36 + [True] * 12 + [False] * 2
+    second = [True] * 36 + [False] * 12 + [True] * 2
+    lo, hi = paired_difference_interval(second, first)
+    assert (round(lo, 4), round(hi, 4)) == (0.0569, 0.3404)
+    # the other way round: the same interval, negated
+    lo2, hi2 = paired_difference_interval(first, second)
+    assert (lo2, hi2) == pytest.approx((-hi, -lo))
+    # phi = 0 (ad - bc between 0 and n/2 after the correction): the two intervals combine as
+    # for independent samples of the same size
+    before = [True] * 5 + [False] * 5 + [True] * 5 + [False] * 5
+    after = [True] * 5 + [True] * 5 + [False] * 5 + [False] * 5
+    assert paired_difference_interval(before, after) == pytest.approx(
+        difference_interval(10, 20, 10, 20))
+    with pytest.raises(ValueError):
+        paired_difference_interval([True], [True, False])
+
+
+def test_success_change_pairs_the_rounds_episode_by_episode() -> None:
     from athena_ros.nodes.loop import success_change
-    from athena_ros.policy.evaluate import difference_interval
+    from athena_ros.policy.evaluate import paired_difference_interval
 
-    # Newcombe (1998), Stat. Med. 17:873, example (a): 56/70 - 48/80 = 0.2, method 10
-    lo, hi = difference_interval(48, 80, 56, 70)
-    assert (round(lo, 4), round(hi, 4)) == (0.0524, 0.3339)
-    text = success_change({"a": "20/40", "b": "28/40"}, {"a": "30/35", "b": "26/35"})
-    assert text == "48/80 -> 56/70: +20.0 points, 95% interval [+5.2, +33.4]"
+    before = {"a": [False, False, True, False], "b": [True, False]}
+    after = {"a": [True, True, True, False], "b": [True, True, False]}  # b's third: no pair
+    lo, hi = paired_difference_interval([False, False, True, False, True, False],
+                                        [True, True, True, False, True, True])
+    assert success_change(before, after) == (
+        f"2/6 -> 5/6: +50.0 points, paired 95% interval [{100 * lo:+.1f}, {100 * hi:+.1f}]")
+    # rounds that agree on most episodes: a narrower interval than independent samples'
+    from athena_ros.policy.evaluate import difference_interval
+    lo, hi = paired_difference_interval([True] * 6 + [False] * 14,
+                                        [True] * 10 + [False] * 10)
+    ind_lo, ind_hi = difference_interval(6, 20, 10, 20)
+    assert hi - lo < 0.9 * (ind_hi - ind_lo)
+    assert success_change({"a": [True]}, {}) == "no rollout ran in both rounds"
+
+
+def test_the_loop_takes_the_methods_preregistered_ratio(tmp_path: Path) -> None:
+    from athena_ros.bench import preregister
+    from athena_ros.cli.loop import study_ratio
+
+    rho = tmp_path / "rho.yaml"
+    rho.write_text("rho: {athena: 0.3, jerk: 0.1}\n")
+    assert study_ratio("jerk", str(rho)) == 0.1
+    assert study_ratio("global", str(rho)) == 0.25  # not pre-registered
+    shipped = preregister.load("config/quality_rho.yaml")
+    assert study_ratio("athena_outlier", None) == shipped["athena_outlier"]

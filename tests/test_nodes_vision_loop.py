@@ -36,7 +36,7 @@ def test_loop_round_with_the_vision_policy(tmp_path: Path) -> None:
         loop.start_curation_nodes()
         before = loop.run_rollouts()
         result, update = loop.curate_and_finetune()
-    assert sum(int(v.split("/")[1]) for v in before.values()) == 2
+    assert sum(len(v) for v in before.values()) == 2
     rollout = read_episode(loop.labeled()[0].path, ATHENA, spec=spec)
     assert rollout.image_stack(spec).shape[1:] == (3, 3, 12, 16)  # policy_runner's rollouts
     assert len(result.demos) == 3 and result.rollouts_used == 2

@@ -1,4 +1,9 @@
-"""``athena-ros loop`` (``make demo``): one round of the curation loop in simulation."""
+"""``athena-ros loop`` (``make demo``): one round of the curation loop in simulation.
+
+Its defaults are the quality study's (RESULTS.md, "Pre-registered ratios"): the harmful pool's
+defect mix, the curation rollouts and training budget of ``bench quality``, and the method's
+ratio pre-registered on the development seeds (config/quality_rho.yaml).
+"""
 
 from __future__ import annotations
 
@@ -10,13 +15,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bags", type=Path, default=Path("bags"), help="bag root")
     parser.add_argument("--dataset", default="sim_demo", help="dataset name under the bag root")
     parser.add_argument("--tasks", nargs="+", default=["lift_right", "lift_left"])
-    parser.add_argument("--demos", type=int, default=20, help="demos per task (scripted teleop)")
-    parser.add_argument("--rollouts", type=int, default=10, help="rollouts per task and round")
-    parser.add_argument("--method", default="athena")
-    parser.add_argument("--ratio", type=float, default=0.25, help="fraction of demos removed")
+    parser.add_argument("--demos", type=int, default=50, help="demos per task (scripted teleop)")
+    parser.add_argument("--mix", default=None,
+                        help="defect mix YAML of the demos (default: the quality study's pool, "
+                        "config/sim_tasks_harmful.yaml: 35%% harmful in three kinds)")
+    parser.add_argument("--rollouts", type=int, default=20,
+                        help="rollouts per task and round (the same seeds in both rounds)")
+    parser.add_argument("--method", default="athena_outlier",
+                        help="curation method (default: the best ranking on the study's "
+                        "development seeds)")
+    parser.add_argument("--ratio", type=float, default=None,
+                        help="fraction of demos removed (default: the method's ratio in "
+                        "--rho-file)")
+    parser.add_argument("--rho-file", default=None,
+                        help="pre-registered ratios per method (default config/quality_rho.yaml)")
     parser.add_argument("--preset", default="small", help="policy size: tiny, small, large")
-    parser.add_argument("--train-steps", type=int, default=3000)
-    parser.add_argument("--finetune-steps", type=int, default=3000,
+    parser.add_argument("--train-steps", type=int, default=6000)
+    parser.add_argument("--finetune-steps", type=int, default=6000,
                         help="steps of the curated policy, from scratch: the same budget")
     parser.add_argument("--batch-size", type=int, default=128,
                         help="batch of the initial training and the fine-tuning (smaller "
@@ -35,10 +50,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="delete the dataset first (the demo always starts fresh)")
 
 
+def study_ratio(method: str, rho_file: str | None) -> float:
+    """The method's ratio pre-registered on the development seeds (``bench quality
+    --preregister``); 0.25 for a method the file does not name."""
+    from athena_ros.bench import preregister
+    from athena_ros.sim.dataset import default_config_path
+
+    rho = preregister.load(rho_file or default_config_path("quality_rho.yaml"))
+    return rho.get(method, 0.25)
+
+
 def run(args: argparse.Namespace) -> int:
     import shutil
 
     from athena_ros.nodes.loop import LoopConfig, run_loop
+    from athena_ros.sim.dataset import HARMFUL_MIX_NAME, default_config_path
 
     dataset = args.bags / args.dataset
     if args.fresh:
@@ -51,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
     cfg = LoopConfig(
         bag_root=args.bags, dataset=args.dataset, tasks=tuple(args.tasks),
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
-        ratio=args.ratio, preset=args.preset, train_steps=args.train_steps,
+        ratio=args.ratio if args.ratio is not None else study_ratio(args.method, args.rho_file),
+        mix=args.mix or default_config_path(HARMFUL_MIX_NAME), preset=args.preset,
+        train_steps=args.train_steps,
         finetune_steps=args.finetune_steps, batch_size=args.batch_size, seed=args.seed,
         clock=args.clock,
         log_dir=Path("build/loop_logs"), obs=args.obs,

@@ -91,6 +91,7 @@ class LoopConfig:
     log_dir: Path = Path("build/loop_logs")
     obs: str = "state"  # what the policy observes (as train --obs); images: the sim's cameras
     image_size: tuple[int, int] = (24, 32)  # the policy's image size (rendered at twice that)
+    mix: str | None = None  # defect mix YAML of the demos; None: config/sim_tasks.yaml
 
     def spec(self):
         """The observation spec of ``obs`` over our topic layout."""
@@ -228,12 +229,12 @@ class CurationLoop:
 
     # ---- the round -------------------------------------------------------------------
     def record_demos(self) -> list[str]:
-        """Scripted teleop through /action, recorded by the recorder; the defect mix of
-        config/sim_tasks.yaml decides each demo's quality."""
+        """Scripted teleop through /action, recorded by the recorder; the defect mix
+        (``mix``) decides each demo's quality."""
         from athena_ros.sim.dataset import load_task_mix, plan_dataset
 
-        plan = plan_dataset(self.cfg.tasks, self.cfg.demos_per_task, load_task_mix(),
-                            self.cfg.seed)
+        plan = plan_dataset(self.cfg.tasks, self.cfg.demos_per_task,
+                            load_task_mix(self.cfg.mix), self.cfg.seed)
         # The sim's publishers matched by the recorder before the first teleop (/action by the
         # sim itself too), as sim_robot reports: else the first messages reach nobody.
         wanted = {"/action": 2, "/follower_left/joint_states": 1,
@@ -296,8 +297,9 @@ class CurationLoop:
                    rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed,
                    clock=self.cfg.clock)
 
-    def run_rollouts(self) -> dict[str, str]:
-        """One round of policy_runner rollouts; returns ``"successes/rollouts"`` per task."""
+    def run_rollouts(self) -> dict[str, list[bool]]:
+        """One round of policy_runner rollouts; returns each task's outcomes in order (rollout
+        k of a task starts from policy_runner's seed + k in every round: paired rounds)."""
         before = len(self.labeled())
         answer = self.call(Trigger, "/policy_runner/run_rollouts", Trigger.Request())
         if not answer.success:
@@ -310,7 +312,7 @@ class CurationLoop:
         for event in self.labeled()[before:before + n]:
             episode = read_episode(event.path)
             outcomes.setdefault(episode.task, []).append(bool(episode.success))
-        return {t: f"{sum(v)}/{len(v)}" for t, v in sorted(outcomes.items())}
+        return dict(sorted(outcomes.items()))
 
     def curate_and_finetune(self) -> tuple[CurationResult, PolicyUpdate]:
         answer = self.call(Curate, "/curator/curate", Curate.Request(
@@ -341,23 +343,30 @@ def run_loop(cfg: LoopConfig) -> dict:
     return out
 
 
-def success_change(before: dict[str, str], after: dict[str, str]) -> str:
-    """Pooled ``k/n`` before -> after, the change in points and its 95% interval (Newcombe)."""
-    from athena_ros.policy.evaluate import difference_interval
+def tally(outcomes: dict[str, list[bool]]) -> dict[str, str]:
+    """``"successes/rollouts"`` per task."""
+    return {t: f"{sum(v)}/{len(v)}" for t, v in outcomes.items()}
 
-    def pooled(counts: dict[str, str]) -> tuple[int, int]:
-        pairs = [tuple(int(x) for x in v.split("/")) for v in counts.values()]
-        return sum(k for k, _ in pairs), sum(n for _, n in pairs)
 
-    (k1, n1), (k2, n2) = pooled(before), pooled(after)
-    lo, hi = difference_interval(k1, n1, k2, n2)
-    change = 100 * (k2 / max(n2, 1) - k1 / max(n1, 1))
-    return (f"{k1}/{n1} -> {k2}/{n2}: {change:+.1f} points, 95% interval "
+def success_change(before: dict[str, list[bool]], after: dict[str, list[bool]]) -> str:
+    """Pooled successes before -> after, the change in points and its paired 95% interval
+    (Newcombe's, over the episodes both rounds ran: rollout k of a task on the same seed)."""
+    from athena_ros.policy.evaluate import paired_difference_interval
+
+    # a task's rollouts beyond the shorter round have no pair
+    pairs = [pair for task in before
+             for pair in zip(before[task], after.get(task, []), strict=False)]
+    k1, k2, n = sum(b for b, _ in pairs), sum(a for _, a in pairs), len(pairs)
+    if not n:
+        return "no rollout ran in both rounds"
+    lo, hi = paired_difference_interval([b for b, _ in pairs], [a for _, a in pairs])
+    return (f"{k1}/{n} -> {k2}/{n}: {100 * (k2 - k1) / n:+.1f} points, paired 95% interval "
             f"[{100 * lo:+.1f}, {100 * hi:+.1f}]")
 
 
 def summary(cfg: LoopConfig, defects: dict[str, str], checkpoint: Path, result: CurationResult,
-            update: PolicyUpdate, before: dict[str, str], after: dict[str, str]) -> dict:
+            update: PolicyUpdate, before: dict[str, list[bool]],
+            after: dict[str, list[bool]]) -> dict:
     """What the round did: demos kept per task, the scripted defects of the removed demos
     (ground truth the curator never sees), success before and after, where things are."""
     removed = {d.episode_id for d in result.demos if not d.kept}
@@ -368,10 +377,11 @@ def summary(cfg: LoopConfig, defects: dict[str, str], checkpoint: Path, result: 
         counts[1] += 1
     return {
         "dataset": str(cfg.bag_root / cfg.dataset),
+        "mix": Path(cfg.mix).name if cfg.mix else "sim_tasks.yaml",
         "method": result.method, "ratio": result.ratio,
         "kept_per_task": {t.task: f"{t.kept}/{t.total}" for t in result.tasks},
         "removed_per_defect": {d: f"{r}/{n}" for d, (r, n) in sorted(by_defect.items())},
-        "success_before": before, "success_after": after,
+        "success_before": tally(before), "success_after": tally(after),
         "success_change": success_change(before, after),
         "initial_checkpoint": str(checkpoint), "curated_checkpoint": update.checkpoint_path,
         "report": str(cfg.bag_root / f"{cfg.dataset}_report"), "logs": str(cfg.log_dir),

@@ -47,6 +47,33 @@ def difference_interval(k_before: int, n_before: int, k_after: int, n_after: int
             d + math.sqrt((u2 - p2) ** 2 + (p1 - l1) ** 2))
 
 
+def paired_difference_interval(before: Sequence[bool], after: Sequence[bool],
+                               z: float = 1.959964) -> tuple[float, float]:
+    """Newcombe's interval (1998b, Stat. Med. 17:2635, method 10) of ``p_after - p_before``
+    when outcome i of both lists is on the same episode: the two Wilson intervals combined
+    with the correlation phi of the paired 2x2 table, continuity-corrected toward 0."""
+    if len(before) != len(after) or not before:
+        raise ValueError("paired outcomes need two lists of one non-zero length")
+    n = len(before)
+    pairs = list(zip(before, after, strict=True))
+    both = sum(b and a for b, a in pairs)
+    only_b = sum(b and not a for b, a in pairs)
+    only_a = sum(a and not b for b, a in pairs)
+    neither = n - both - only_b - only_a
+    k_b, k_a = both + only_b, both + only_a
+    p_b, p_a = k_b / n, k_a / n
+    l_b, u_b = wilson_interval(k_b, n, z)
+    l_a, u_a = wilson_interval(k_a, n, z)
+    margins = k_b * (n - k_b) * k_a * (n - k_a)
+    cross = both * neither - only_b * only_a
+    cross = cross - n / 2 if cross > n / 2 else min(cross, 0)
+    phi = cross / math.sqrt(margins) if margins else 0.0
+    down_a, up_a, down_b, up_b = p_a - l_a, u_a - p_a, p_b - l_b, u_b - p_b
+    d = p_a - p_b
+    return (d - math.sqrt(down_a ** 2 - 2 * phi * down_a * up_b + up_b ** 2),
+            d + math.sqrt(up_a ** 2 - 2 * phi * up_a * down_b + down_b ** 2))
+
+
 def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: int | None) -> None:
     import torch
 

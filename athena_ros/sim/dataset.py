@@ -20,6 +20,8 @@ from athena_ros.sim.tasks import TASKS
 log = logging.getLogger(__name__)
 
 CONFIG_NAME = "sim_tasks.yaml"
+#: The pool of the quality study: three harmful kinds, 35% of the demos.
+HARMFUL_MIX_NAME = "sim_tasks_harmful.yaml"
 # Demo seeds start here, so evaluation on seeds below it never replays a demo's cube pose.
 DEMO_SEED_BASE = 1_000_000
 
@@ -45,17 +47,18 @@ class ExpertEpisode:
         return len(self.actions)
 
 
-def default_config_path() -> str:
-    """config/sim_tasks.yaml of the source tree, else the installed share/athena_ros/config."""
+def default_config_path(name: str = CONFIG_NAME) -> str:
+    """config/<name> (default sim_tasks.yaml) of the source tree, else the installed
+    share/athena_ros/config."""
     here = os.path.dirname(os.path.abspath(__file__))
     candidates = [
-        os.path.join(here, "..", "..", "config", CONFIG_NAME),
-        os.path.join(sys.prefix, "share", "athena_ros", "config", CONFIG_NAME),
+        os.path.join(here, "..", "..", "config", name),
+        os.path.join(sys.prefix, "share", "athena_ros", "config", name),
     ]
     for path in candidates:
         if os.path.isfile(path):
             return os.path.normpath(path)
-    raise FileNotFoundError(f"{CONFIG_NAME} not found in {candidates}")
+    raise FileNotFoundError(f"{name} not found in {candidates}")
 
 
 def _load_config(path: str) -> dict[str, Any]:
