@@ -212,7 +212,7 @@ def test_curate_baselines_and_bad_inputs(dataset, tmp_path: Path, capsys) -> Non
 def test_athena_outlier_is_athena_screened_by_the_outlier_score(dataset, tmp_path) -> None:
     """The screened ranking is ``min_rank`` of ATHENA's and the outlier score's, on one run."""
     from athena_ros.curation.outlier import outlier_scores
-    from athena_ros.curation.screen import min_rank
+    from athena_ros.curation.screen import min_rank, task_ranks
 
     bags, ckpt = dataset
     (tmp_path / "small.yaml").write_text(SMALL)
@@ -228,6 +228,12 @@ def test_athena_outlier_is_athena_screened_by_the_outlier_score(dataset, tmp_pat
                          outlier_scores([demos[i].actions for i in ids], tasks)], tasks)
     np.testing.assert_allclose([d.score for d in screened.demos], expected)
     assert screened.rollouts_used == athena.rollouts_used > 0
+    # the report's components say which screen put a demo low, beside ATHENA's MII terms
+    outlier = outlier_scores([demos[i].actions for i in ids], tasks)
+    for name, sc in (("athena_rank", [d.score for d in athena.demos]), ("outlier_rank", outlier)):
+        np.testing.assert_allclose([d.components[name] for d in screened.demos],
+                                   task_ranks(np.array(sc), tasks))
+    assert all({"u_local", "u_cross"} <= set(d.components) for d in screened.demos)
 
 
 def _policy_checkpoint(path: Path, tasks: tuple[str, ...]) -> Path:

@@ -291,7 +291,7 @@ def _rollout_scores(
     if method == SCREENED:
         from athena_ros.curation.screen import screened
 
-        scores = screened(scores, demos)
+        scores = screened(scores, demos, details)
     return scores, demos, labeled, featurized
 
 

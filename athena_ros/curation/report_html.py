@@ -26,7 +26,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 #: Columns of the MII terms, in the order of Prop. 4.1.
-COMPONENTS = ("local", "cross", "u_local", "u_cross")
+COMPONENTS = ("local", "cross", "u_local", "u_cross", "athena_rank", "outlier_rank")
 PLOT_W, PLOT_H, PLOT_POINTS = 180, 60, 90  # ~10 kB of SVG a demo
 THUMB_H, THUMB_W = 48, 64
 

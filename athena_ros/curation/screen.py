@@ -47,10 +47,23 @@ def min_rank(scores: Sequence[np.ndarray], tasks: Sequence[str]) -> np.ndarray:
     return u.min(axis=0) + u.mean(axis=0) / (4.0 * n_task)
 
 
-def screened(athena: np.ndarray, demos: Sequence[Any]) -> np.ndarray:
+#: The names of ``screened``'s ranks in a curation's report, in the order of its scorers.
+SCREENS = ("athena_rank", "outlier_rank")
+
+
+def screened(athena: np.ndarray, demos: Sequence[Any],
+             details: dict[str, Any] | None = None) -> np.ndarray:
     """``S_i`` of ATHENA's scores and the outlier score (``curation.outlier``) of the demos'
-    actions (episodes with ``task`` and ``actions``, in the order of ``athena``)."""
+    actions (episodes with ``task`` and ``actions``, in the order of ``athena``). Each
+    screen's ``u_ik`` goes into ``details["components"]`` beside ATHENA's MII terms, so that
+    the report shows which screen put a demo low."""
     from athena_ros.curation.outlier import outlier_scores
 
     tasks = [d.task for d in demos]
-    return min_rank([athena, outlier_scores([d.actions for d in demos], tasks)], tasks)
+    scores = [athena, outlier_scores([d.actions for d in demos], tasks)]
+    if details is not None:
+        components = details.setdefault("components", {})
+        for name, sc in zip(SCREENS, scores, strict=True):
+            for d, u in zip(demos, task_ranks(sc, tasks), strict=True):
+                components.setdefault(d.episode_id, {})[name] = float(u)
+    return min_rank(scores, tasks)
