@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
 from athena_msgs.msg import CurationResult, DemoScore, PolicyUpdate, TaskCount
 
 from athena_ros.nodes.loop import LoopConfig, summary
@@ -76,11 +75,10 @@ def test_success_change_pairs_the_rounds_episode_by_episode() -> None:
 
 def test_the_loop_takes_the_methods_preregistered_ratio(tmp_path: Path) -> None:
     from athena_ros.bench import preregister
-    from athena_ros.cli.loop import study_ratio
 
     rho = tmp_path / "rho.yaml"
     rho.write_text("rho: {athena: 0.3, jerk: 0.1}\n")
-    assert study_ratio("jerk", str(rho)) == 0.1
-    assert study_ratio("global", str(rho)) == 0.25  # not pre-registered
+    assert preregister.method_ratio("jerk", str(rho)) == 0.1
+    assert preregister.method_ratio("global", str(rho)) == 0.25  # not pre-registered
     shipped = preregister.load("config/quality_rho.yaml")
-    assert study_ratio("athena_outlier", None) == shipped["athena_outlier"]
+    assert preregister.method_ratio("athena_outlier", None) == shipped["athena_outlier"]

@@ -84,6 +84,14 @@ def load(path: Path | str) -> dict[str, float]:
     return {m: float(r) for m, r in rho.items()}
 
 
+def method_ratio(method: str, path: Path | str | None = None, default: float = 0.25) -> float:
+    """The method's pre-registered rho in ``path`` (the shipped config/quality_rho.yaml when
+    None); ``default`` for a method the file does not name."""
+    from athena_ros.sim.dataset import default_config_path
+
+    return load(path or default_config_path("quality_rho.yaml")).get(method, default)
+
+
 def markdown(chosen: dict[str, dict[str, Any]], per_seed: dict[str, dict[str, dict[str, Any]]],
              rhos: list[float]) -> str:
     """Mean (worst) J over the seeds at each rho, and the rho each method gets."""

@@ -50,19 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="delete the dataset first (the demo always starts fresh)")
 
 
-def study_ratio(method: str, rho_file: str | None) -> float:
-    """The method's ratio pre-registered on the development seeds (``bench quality
-    --preregister``); 0.25 for a method the file does not name."""
-    from athena_ros.bench import preregister
-    from athena_ros.sim.dataset import default_config_path
-
-    rho = preregister.load(rho_file or default_config_path("quality_rho.yaml"))
-    return rho.get(method, 0.25)
-
-
 def run(args: argparse.Namespace) -> int:
     import shutil
 
+    from athena_ros.bench import preregister
     from athena_ros.nodes.loop import LoopConfig, run_loop
     from athena_ros.sim.dataset import HARMFUL_MIX_NAME, default_config_path
 
@@ -77,7 +68,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = LoopConfig(
         bag_root=args.bags, dataset=args.dataset, tasks=tuple(args.tasks),
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
-        ratio=args.ratio if args.ratio is not None else study_ratio(args.method, args.rho_file),
+        ratio=(args.ratio if args.ratio is not None
+               else preregister.method_ratio(args.method, args.rho_file)),
         mix=args.mix or default_config_path(HARMFUL_MIX_NAME), preset=args.preset,
         train_steps=args.train_steps,
         finetune_steps=args.finetune_steps, batch_size=args.batch_size, seed=args.seed,
