@@ -1,8 +1,10 @@
 """``athena-ros loop`` (``make demo``): one round of the curation loop in simulation.
 
-Its defaults are the quality study's (RESULTS.md, "Pre-registered ratios"): the harmful pool's
-defect mix, the curation rollouts and training budget of ``bench quality``, and the method's
-ratio pre-registered on the development seeds (config/quality_rho.yaml).
+Its defaults are the quality study's (RESULTS.md, "Pre-registered ratios"): the method with the
+best ranking on the development seeds at its pre-registered ratio (config/quality_rho.yaml),
+and ``bench quality``'s curation rollouts and training budget. The demos follow the default
+mix (config/sim_tasks.yaml): on the study's harmful pool a policy of the demo's size wins
+none of its rollouts (0/80, RESULTS.md), and leaves curation no success to learn from.
 """
 
 from __future__ import annotations
@@ -17,8 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", nargs="+", default=["lift_right", "lift_left"])
     parser.add_argument("--demos", type=int, default=50, help="demos per task (scripted teleop)")
     parser.add_argument("--mix", default=None,
-                        help="defect mix YAML of the demos (default: the quality study's pool, "
-                        "config/sim_tasks_harmful.yaml: 35%% harmful in three kinds)")
+                        help="defect mix YAML of the demos (default config/sim_tasks.yaml; the "
+                        "quality study's pool: config/sim_tasks_harmful.yaml)")
     parser.add_argument("--rollouts", type=int, default=20,
                         help="rollouts per task and round (the same seeds in both rounds)")
     parser.add_argument("--method", default="athena_outlier",
@@ -55,7 +57,6 @@ def run(args: argparse.Namespace) -> int:
 
     from athena_ros.bench import preregister
     from athena_ros.nodes.loop import LoopConfig, run_loop
-    from athena_ros.sim.dataset import HARMFUL_MIX_NAME, default_config_path
 
     dataset = args.bags / args.dataset
     if args.fresh:
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
         ratio=(args.ratio if args.ratio is not None
                else preregister.method_ratio(args.method, args.rho_file)),
-        mix=args.mix or default_config_path(HARMFUL_MIX_NAME), preset=args.preset,
+        mix=args.mix, preset=args.preset,
         train_steps=args.train_steps,
         finetune_steps=args.finetune_steps, batch_size=args.batch_size, seed=args.seed,
         clock=args.clock,

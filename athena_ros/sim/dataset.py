@@ -20,8 +20,6 @@ from athena_ros.sim.tasks import TASKS
 log = logging.getLogger(__name__)
 
 CONFIG_NAME = "sim_tasks.yaml"
-#: The pool of the quality study: three harmful kinds, 35% of the demos.
-HARMFUL_MIX_NAME = "sim_tasks_harmful.yaml"
 # Demo seeds start here, so evaluation on seeds below it never replays a demo's cube pose.
 DEMO_SEED_BASE = 1_000_000
 
