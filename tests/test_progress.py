@@ -33,3 +33,16 @@ def test_a_benchmark_takes_no_progress_before_or_after_its_name() -> None:
     assert parser.parse_args(["bench", "quality", "--tiny", "--no-progress"]).no_progress
     assert parser.parse_args(["bench", "--no-progress", "quality", "--tiny"]).no_progress
     assert not parser.parse_args(["bench", "quality", "--tiny"]).no_progress
+
+
+def test_the_quality_benchmarks_job_processes_take_the_parents_switch() -> None:
+    """`bench quality --no-progress` reaches its spawned jobs (their bars were on before)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from athena_ros.bench.quality_jobs import _init_pool
+
+    for bars in (False, True):
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_init_pool,
+                                 initargs=(bars,)) as pool:
+            assert pool.submit(progress.enabled).result(timeout=120) is bars

@@ -35,7 +35,7 @@ def run_jobs(s: dict[str, Any]) -> int:
     failures = 0
     bar = progress.bar(desc="quality jobs", unit="job")
     with ProcessPoolExecutor(s["jobs"], mp_context=mp.get_context("spawn"),
-                             initializer=_init_pool) as pool:
+                             initializer=_init_pool, initargs=(progress.enabled(),)) as pool:
         pending: dict[Future, str] = {}
 
         def submit_subsets(seed: int) -> None:
@@ -83,9 +83,13 @@ def run_jobs(s: dict[str, Any]) -> int:
     return failures
 
 
-def _init_pool() -> None:
+def _init_pool(bars: bool) -> None:
+    """A job process: the parent's progress switch (``--no-progress``), one torch thread."""
     import torch
 
+    from athena_ros import progress
+
+    progress.enable(bars)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: "
                         "%(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
