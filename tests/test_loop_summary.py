@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import pytest
@@ -32,8 +33,24 @@ def test_summary_counts_removed_demos_per_defect() -> None:
     assert out["success_change"].startswith("1/10 -> 4/10: +30.0 points, paired 95% interval [")
 
 
+def difference_interval(k1: int, n1: int, k2: int, n2: int) -> tuple[float, float]:
+    """Newcombe's (1998a, method 10) interval of k2/n2 - k1/n1 for independent samples: the
+    paired interval's reference where the correlation term is 0."""
+    from athena_ros.policy.evaluate import wilson_interval
+
+    p1, p2 = k1 / n1, k2 / n2
+    (l1, u1), (l2, u2) = wilson_interval(k1, n1), wilson_interval(k2, n2)
+    d = p2 - p1
+    return (d - math.sqrt((p2 - l2) ** 2 + (u1 - p1) ** 2),
+            d + math.sqrt((u2 - p2) ** 2 + (p1 - l1) ** 2))
+
+
 def test_paired_interval_is_newcombes() -> None:
-    from athena_ros.policy.evaluate import difference_interval, paired_difference_interval
+    from athena_ros.policy.evaluate import paired_difference_interval
+
+    # the reference itself: Newcombe (1998a), Stat. Med. 17:873, example (a), 56/70 - 48/80
+    lo, hi = difference_interval(48, 80, 56, 70)
+    assert (round(lo, 4), round(hi, 4)) == (0.0524, 0.3339)
 
     # Newcombe (1998b), Stat. Med. 17:2635, example (a): 36 pairs succeed in both, 12 only
     # in the first, 2 only in the second, 0 in neither; method 10 gives 0.0569 to 0.3404
@@ -65,7 +82,6 @@ def test_success_change_pairs_the_rounds_episode_by_episode() -> None:
     assert success_change(before, after) == (
         f"2/6 -> 5/6: +50.0 points, paired 95% interval [{100 * lo:+.1f}, {100 * hi:+.1f}]")
     # rounds that agree on most episodes: a narrower interval than independent samples'
-    from athena_ros.policy.evaluate import difference_interval
     lo, hi = paired_difference_interval([True] * 6 + [False] * 14,
                                         [True] * 10 + [False] * 10)
     ind_lo, ind_hi = difference_interval(6, 20, 10, 20)

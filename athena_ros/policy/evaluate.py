@@ -35,18 +35,6 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def difference_interval(k_before: int, n_before: int, k_after: int, n_after: int,
-                        z: float = 1.959964) -> tuple[float, float]:
-    """Newcombe's hybrid Wilson interval (his method 10) of ``k_after/n_after -
-    k_before/n_before`` for two independent binomial proportions (95% for the default z)."""
-    p1, p2 = k_before / max(n_before, 1), k_after / max(n_after, 1)
-    l1, u1 = wilson_interval(k_before, n_before, z)
-    l2, u2 = wilson_interval(k_after, n_after, z)
-    d = p2 - p1
-    return (d - math.sqrt((p2 - l2) ** 2 + (u1 - p1) ** 2),
-            d + math.sqrt((u2 - p2) ** 2 + (p1 - l1) ** 2))
-
-
 def paired_difference_interval(before: Sequence[bool], after: Sequence[bool],
                                z: float = 1.959964) -> tuple[float, float]:
     """Newcombe's interval (1998b, Stat. Med. 17:2635, method 10) of ``p_after - p_before``
