@@ -282,3 +282,25 @@ def test_retrained_subsets_by_hand() -> None:
     assert retrained({**s, "retrain_methods": ["athena", "tss"]}) == [
         (0.25, "athena"), (0.5, "athena"), (0.5, "tss")]
     assert len(retrained({**s, "secondary_methods": None})) == 6
+
+
+@pytest.mark.slow
+def test_a_one_seed_run_on_two_cores_curates_as_one_core_does(tmp_path):
+    """The one-seed run spreads its rollouts and curations over the pool's second worker
+    (``bench.quality_curations``); every rollout and every method's scores stay the same."""
+    common = ["bench", "quality", "--tiny", "--signal-only", "--results", ""]
+    runs = {}
+    for jobs in (1, 2):
+        work = tmp_path / f"jobs{jobs}"
+        assert main([*common, "--jobs", str(jobs), "--work", str(work),
+                     "--out", str(tmp_path / f"q{jobs}.json")]) == 0
+        seed_dir = work / "seed0"
+        rollouts = json.loads((seed_dir / "rollouts.json").read_text())["tasks"]
+        scores = {p.name: [(d["episode_id"], d["score"], d["kept"])
+                           for d in json.loads(p.read_text())["demos"]]
+                  for p in sorted((seed_dir / "curation").glob("*.json"))}
+        runs[jobs] = rollouts, scores
+    (rollouts1, scores1), (rollouts2, scores2) = runs[1], runs[2]
+    assert rollouts1 == rollouts2
+    assert sorted(scores1) == sorted(f"{m}_0.5.json" for m in quality.METHODS)
+    assert scores1 == scores2

@@ -40,9 +40,9 @@ def test_the_quality_benchmarks_job_processes_take_the_parents_switch() -> None:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    from athena_ros.bench.quality_jobs import _init_pool
+    from athena_ros.bench.quality_curations import init_process
 
     for bars in (False, True):
-        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=_init_pool,
+        with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init_process,
                                  initargs=(bars,)) as pool:
             assert pool.submit(progress.enabled).result(timeout=120) is bars

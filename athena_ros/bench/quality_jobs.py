@@ -17,6 +17,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .quality_curations import curate_seed, init_process, write_json
 from .quality_defs import EVAL_BATCH, EVAL_SEED, ROLLOUT_SEED_BASE, tag
 
 if TYPE_CHECKING:
@@ -35,7 +36,7 @@ def run_jobs(s: dict[str, Any]) -> int:
     failures = 0
     bar = progress.bar(desc="quality jobs", unit="job")
     with ProcessPoolExecutor(s["jobs"], mp_context=mp.get_context("spawn"),
-                             initializer=_init_pool, initargs=(progress.enabled(),)) as pool:
+                             initializer=init_process, initargs=(progress.enabled(),)) as pool:
         pending: dict[Future, str] = {}
 
         def submit_subsets(seed: int) -> None:
@@ -58,7 +59,10 @@ def run_jobs(s: dict[str, Any]) -> int:
         def submit_prep() -> None:
             if queue:
                 seed = queue.pop(0)
-                pending[pool.submit(prep_job, {**s, "seed": seed})] = f"prep seed {seed}"
+                # The only job of the run (a one-seed signal study) may use every core.
+                spare = s["jobs"] if not queue and not pending else 1
+                pending[pool.submit(prep_job, {**s, "seed": seed, "prep_workers": spare})] = \
+                    f"prep seed {seed}"
 
         for _ in range(min(s["jobs"], len(queue))):
             submit_prep()
@@ -81,18 +85,6 @@ def run_jobs(s: dict[str, Any]) -> int:
                     submit_prep()
     bar.close()
     return failures
-
-
-def _init_pool(bars: bool) -> None:
-    """A job process: the parent's progress switch (``--no-progress``), one torch thread."""
-    import torch
-
-    from athena_ros import progress
-
-    progress.enable(bars)
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: "
-                        "%(message)s", datefmt="%H:%M:%S")
-    torch.set_num_threads(1)
 
 
 def prepared(seed_dir: Path, s: dict[str, Any]) -> bool:
@@ -124,13 +116,6 @@ def retrained(s: dict[str, Any]) -> list[tuple[float, str]]:
     return [(r, m) for r in s["rhos"] for m in s["methods"]
             if (r == s["rhos"][-1] or second is None or m in second)
             and (only is None or m in only)]
-
-
-def write_json(path: Path, data: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
 
 
 #: The curation policy keeps its last checkpoints, 500 steps apart (as ``bench decompose``),
@@ -195,13 +180,12 @@ def _dataset(s: dict[str, Any], data: Path) -> None:
 
 def prep_job(s: dict[str, Any]) -> dict[str, Any]:
     """Get the seed's dataset, train on all of it, label rollouts, curate with every method."""
-    from athena_ros.curation.job import curate
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
     from athena_ros.influence.config import InfluenceConfig
     from athena_ros.policy.evaluate import evaluate
 
-    seed = s["seed"]
+    seed, workers = s["seed"], s.get("prep_workers", 1)
     seed_dir = Path(s["work"]) / f"seed{seed}"
     data, full = seed_dir / "data", seed_dir / "ckpt" / "full"
     t0 = time.monotonic()
@@ -212,22 +196,15 @@ def prep_job(s: dict[str, Any]) -> dict[str, Any]:
         for old in data.glob("rollout-*"):  # an interrupted earlier attempt
             shutil.rmtree(old)
         result = evaluate(full, s["tasks"], s["rollouts"], seed=ROLLOUT_SEED_BASE + 1000 * seed,
-                          workers=1, save_rollouts=data, progress=False)
+                          workers=workers, save_rollouts=data, progress=False)
         write_json(marker, result)
     cfg = InfluenceConfig.from_yaml(s["influence"])
     cfg = dataclasses.replace(
         cfg, store=dataclasses.replace(cfg.store, root=str((seed_dir / "features").resolve())),
         curation=dataclasses.replace(cfg.curation, seed=seed))
     loaded = load_episodes(data)  # read once for every method
-    timings = {}
-    for method in s["methods"]:
-        paths = {rho: seed_dir / "curation" / f"{tag(method, rho)}.json" for rho in s["rhos"]}
-        missing = [rho for rho, path in paths.items() if not path.exists()]
-        if missing:
-            outcome = curate(data, method, missing[0], checkpoint=full, config=cfg, loaded=loaded)
-            timings[method] = outcome.seconds
-            for rho in missing:
-                write_json(paths[rho], reselect(outcome, rho).to_dict())
+    timings = curate_seed(seed_dir, data, full, cfg, list(s["methods"]), list(s["rhos"]), loaded,
+                          workers)
     demos = [e for e in loaded[0] if e.kind == KIND_DEMO]
     truth = (json.loads(Path(s["truth"]).read_text()) if s.get("truth")
              else {d.episode_id: d.ground_truth.get("defect") for d in demos})

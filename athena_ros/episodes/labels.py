@@ -63,9 +63,14 @@ def label_facts(
     return out, applied
 
 
+#: libyaml's parser where PyYAML was built with it: a dataset read parses every bag's
+#: metadata.yaml, and the pure-Python parser took most of a 300-bag read.
+_SAFE_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def _parse_metadata(text: str, path: Path) -> dict[str, Any]:
     try:
-        info = yaml.safe_load(text)["rosbag2_bagfile_information"]
+        info = yaml.load(text, Loader=_SAFE_LOADER)["rosbag2_bagfile_information"]
     except (yaml.YAMLError, KeyError, TypeError) as exc:
         raise EpisodeError(f"{path}: unreadable bag metadata: {exc}") from exc
     if not isinstance(info, dict):
