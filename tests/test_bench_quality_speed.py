@@ -67,7 +67,9 @@ def expected_targets(methods: dict, full: dict | None, study: dict,
         out["ATHENA >= "] = all(a5["mean"] >= cell(m)["mean"] for m in others)
     auc = study.get("methods", {}).get("athena", {}).get("auc_strata")
     if auc is not None:
-        out["harmful-demo ROC-AUC"] = auc >= 0.75
+        seeds = [r["athena"]["auc_strata"] for r in study.get("per_seed", {}).values()
+                 if "athena" in r]
+        out["harmful-demo ROC-AUC"] = auc >= 0.80 and min(seeds, default=auc) >= 0.65
     if methods.get("athena", {}).get("0.5"):
         out["MII keeps every task"] = methods["athena"]["0.5"]["min_kept_fraction"] >= 0.3
     return out
@@ -75,7 +77,7 @@ def expected_targets(methods: dict, full: dict | None, study: dict,
 
 PREFIXES = ("full-data policy success", "ATHENA at rho=0.5 >= full",
             "ATHENA at rho=0.5 >= Random", "ATHENA >= ", "harmful-demo ROC-AUC",
-            "MII keeps every task")
+            "MII keeps every task", "on the clean-looking kind")
 
 
 def verdicts(targets: list[dict]) -> dict[str, bool]:
@@ -149,15 +151,40 @@ def test_target_verdicts_by_hand() -> None:
     interval above 0)."""
     met = _scenario([0.5, 0.5, 0.5], [0.3, 0.31, 0.29], 0.5, [0.4, 0.6], 0.8, 0.3)
     got = verdicts(quality_stats.targets(*met))
-    assert got == dict.fromkeys(PREFIXES, True)
+    assert got == dict.fromkeys(PREFIXES[:-1], True)
     missed = _scenario([0.34, 0.34, 0.34], [0.3, 0.3, 0.3], 0.36, [0.2, 0.6], 0.74, 0.29)
     got = verdicts(quality_stats.targets(*missed))
-    assert got == dict.fromkeys(PREFIXES, False)
+    assert got == dict.fromkeys(PREFIXES[:-1], False)
     noisy = _scenario([0.6, 0.4, 0.5], [0.3, 0.5, 0.2], 0.5, [0.4, 0.6], 0.8, 0.3)
     assert np.mean([0.6, 0.4, 0.5]) >= np.mean([0.3, 0.5, 0.2]) + 0.05  # mean alone would pass
     assert not verdicts(quality_stats.targets(*noisy))["ATHENA at rho=0.5 >= Random"]
     for scenario in (met, missed, noisy):
         assert verdicts(quality_stats.targets(*scenario)) == expected_targets(*scenario)
+
+
+def _signal_verdicts(seed_aucs: list[float], blind: dict[str, float]) -> dict[str, bool]:
+    """The two signal targets on a study with per-seed AUCs and per-method `blind` AUCs."""
+    per_seed = {str(k): {"athena": {"auc_strata": v}} for k, v in enumerate(seed_aucs)}
+    mean = float(np.mean(seed_aucs))
+    methods = {m: {"auc_strata/blind": v} for m, v in blind.items()}
+    methods["athena"].update(auc_strata=mean, auc_resid=mean, auc=mean)
+    return verdicts(quality_stats.targets({}, None, {"methods": methods, "per_seed": per_seed},
+                                          []))
+
+
+def test_signal_targets_by_hand() -> None:
+    """AUC: a mean >= 0.80 is not enough when one seed is below 0.65; the clean-looking kind
+    needs ATHENA >= 0.75 and every offline scorer <= 0.60 (those not run are not judged)."""
+    blind_ok = {"athena": 0.8, "jerk": 0.4, "sparc": 0.5, "outlier": 0.1,
+                "self_influence": 0.6}
+    assert _signal_verdicts([0.86, 0.82, 0.75], blind_ok) == {
+        "harmful-demo ROC-AUC": True, "on the clean-looking kind": True}
+    assert _signal_verdicts([0.95, 0.9, 0.62], {**blind_ok, "self_influence": 0.61}) == {
+        "harmful-demo ROC-AUC": False, "on the clean-looking kind": False}
+    assert _signal_verdicts([0.78, 0.79, 0.8], {"athena": 0.74, "jerk": 0.3}) == {
+        "harmful-demo ROC-AUC": False, "on the clean-looking kind": False}
+    assert _signal_verdicts([0.8, 0.8], {"athena": 0.75, "outlier": 0.6})[
+        "on the clean-looking kind"]
 
 
 def test_targets_at_pre_registered_ratios() -> None:

@@ -220,13 +220,7 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
                     "figures": ", ".join(f"{m} {100 * success(m)['mean']:.1f}%" for m in others)
                                + f" vs ATHENA {100 * a5['mean']:.1f}%",
                     "met": all(a5["mean"] >= success(m)["mean"] for m in others)})
-    athena_auc = study.get("methods", {}).get("athena", {})
-    if athena_auc.get("auc_strata") is not None:
-        out.append({"target": "harmful-demo ROC-AUC of ATHENA >= 0.75 with length controlled",
-                    "figures": f"within length strata {athena_auc['auc_strata']:.2f}, length "
-                               f"regressed out {athena_auc['auc_resid']:.2f}, raw "
-                               f"{athena_auc['auc']:.2f}",
-                    "met": athena_auc["auc_strata"] >= 0.75})
+    out += _signal_targets(study)
     a_cell = methods.get("athena", {}).get("0.5")
     if a_cell:
         g_cell = methods.get("global", {}).get("0.5")
@@ -235,6 +229,40 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
                                + (f", Global {g_cell['min_kept_fraction']:.2f}"
                                   if g_cell else ""),
                     "met": a_cell["min_kept_fraction"] >= 0.3})
+    return out
+
+
+#: The harmful kind that looks clean (smooth actions at normal length, the wrong target): only
+#: the rollouts can show it, so the offline scorers should stay blind to it.
+CLEAN_LOOKING = "blind"
+#: The scorers that need no rollouts (``curation.job``): at most 0.60 on the clean-looking kind.
+OFFLINE = ("jerk", "sparc", "outlier", "self_influence")
+
+
+def _signal_targets(study: dict[str, Any]) -> list[dict[str, Any]]:
+    """ATHENA's harmful-demo AUC within length strata: mean >= 0.80 and >= 0.65 on every seed;
+    on the clean-looking kind >= 0.75 where each offline scorer stays <= 0.60."""
+    means = study.get("methods", {})
+    athena = means.get("athena", {})
+    if athena.get("auc_strata") is None:
+        return []
+    per_seed = [row["athena"]["auc_strata"] for row in study.get("per_seed", {}).values()
+                if row.get("athena", {}).get("auc_strata") is not None]
+    worst = min(per_seed, default=athena["auc_strata"])
+    out = [{"target": "harmful-demo ROC-AUC of ATHENA with length controlled: mean >= 0.80 "
+                      "and >= 0.65 on every seed",
+            "figures": f"within length strata mean {athena['auc_strata']:.2f}, worst seed "
+                       f"{worst:.2f}; length regressed out {athena['auc_resid']:.2f}, raw "
+                       f"{athena['auc']:.2f}",
+            "met": athena["auc_strata"] >= 0.80 and worst >= 0.65}]
+    key = f"auc_strata/{CLEAN_LOOKING}"
+    if athena.get(key) is not None:
+        offline = {m: means[m][key] for m in OFFLINE if means.get(m, {}).get(key) is not None}
+        out.append({"target": f"on the clean-looking kind ({CLEAN_LOOKING}) ATHENA's AUC >= 0.75, "
+                              "each offline scorer's <= 0.60",
+                    "figures": f"ATHENA {athena[key]:.2f}; " + ", ".join(
+                        f"{m} {v:.2f}" for m, v in offline.items()),
+                    "met": athena[key] >= 0.75 and all(v <= 0.60 for v in offline.values())})
     return out
 
 
