@@ -45,8 +45,9 @@ def expected_targets(methods: dict, full: dict | None, study: dict,
         out["full-data policy success"] = all(0.3 <= r["mean_success"] <= 0.7 for r in rollouts)
     a5, r5 = cell("athena"), cell("random")
 
-    def paired_low(other: dict) -> float | None:
-        diffs = [a5["by_seed"][s] - other["by_seed"][s] for s in sorted(a5["by_seed"])
+    def paired_low(other: dict, a: dict | None = None) -> float | None:
+        a = a or a5
+        diffs = [a["by_seed"][s] - other["by_seed"][s] for s in sorted(a["by_seed"])
                  if s in other["by_seed"]]
         if len(diffs) < 2:
             return None
@@ -60,6 +61,12 @@ def expected_targets(methods: dict, full: dict | None, study: dict,
     if a5 and r5:
         low = paired_low(r5)
         out["ATHENA at rho=0.5 >= Random"] = (a5["mean"] >= r5["mean"] + 0.05
+                                              and low is not None and low > 0)
+    s5 = cell("athena_outlier")
+    for other, name in ((full, "full"), (r5, "Random")):
+        if s5 and other:
+            low = paired_low(other, s5)
+            out[f"{SCREENED_AT} >= {name}"] = (s5["mean"] >= other["mean"] + 0.05
                                               and low is not None and low > 0)
     others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation",
                           "jerk", "sparc", "outlier", "self_influence") if cell(m)]
@@ -75,13 +82,16 @@ def expected_targets(methods: dict, full: dict | None, study: dict,
     return out
 
 
+SCREENED_AT = "the screened ranking (athena_outlier) at rho=0.5"
 PREFIXES = ("full-data policy success", "ATHENA at rho=0.5 >= full",
             "ATHENA at rho=0.5 >= Random", "ATHENA >= ", "harmful-demo ROC-AUC",
-            "MII keeps every task", "on the clean-looking kind")
+            "MII keeps every task")
+ALL_PREFIXES = (*PREFIXES, "on the clean-looking kind", f"{SCREENED_AT} >= full",
+                f"{SCREENED_AT} >= Random")
 
 
 def verdicts(targets: list[dict]) -> dict[str, bool]:
-    found = {prefix: t["met"] for t in targets for prefix in PREFIXES
+    found = {prefix: t["met"] for t in targets for prefix in ALL_PREFIXES
              if t["target"].startswith(prefix)}
     assert len(found) == len(targets), [t["target"] for t in targets]
     return found
@@ -151,10 +161,10 @@ def test_target_verdicts_by_hand() -> None:
     interval above 0)."""
     met = _scenario([0.5, 0.5, 0.5], [0.3, 0.31, 0.29], 0.5, [0.4, 0.6], 0.8, 0.3)
     got = verdicts(quality_stats.targets(*met))
-    assert got == dict.fromkeys(PREFIXES[:-1], True)
+    assert got == dict.fromkeys(PREFIXES, True)
     missed = _scenario([0.34, 0.34, 0.34], [0.3, 0.3, 0.3], 0.36, [0.2, 0.6], 0.74, 0.29)
     got = verdicts(quality_stats.targets(*missed))
-    assert got == dict.fromkeys(PREFIXES[:-1], False)
+    assert got == dict.fromkeys(PREFIXES, False)
     noisy = _scenario([0.6, 0.4, 0.5], [0.3, 0.5, 0.2], 0.5, [0.4, 0.6], 0.8, 0.3)
     assert np.mean([0.6, 0.4, 0.5]) >= np.mean([0.3, 0.5, 0.2]) + 0.05  # mean alone would pass
     assert not verdicts(quality_stats.targets(*noisy))["ATHENA at rho=0.5 >= Random"]
@@ -200,6 +210,15 @@ def test_targets_at_pre_registered_ratios() -> None:
                "full excluding 0"]["met"]
     assert got["ATHENA at rho=0.3 >= Random + 5 points, paired 95% interval of ATHENA - "
                "Random excluding 0"]["met"]
+    assert not any(t.startswith("the screened ranking") for t in got)  # not retrained
+    methods["athena_outlier"] = {"0.3": _cell([0.36, 0.5, 0.34])}  # 0.40, noisy
+    fixed["athena_outlier"] = 0.3
+    got = {t["target"]: t for t in quality_stats.targets(methods, full, study, runs, fixed)}
+    screened = "the screened ranking (athena_outlier) at rho=0.3 >= "
+    assert not got[screened + "full data + 5 points, paired 95% interval of athena_outlier - "
+                   "full excluding 0"]["met"]  # +10 points on average, but the interval has 0
+    assert "40.0% vs 30.0%" in got[screened + "Random + 5 points, paired 95% interval of "
+                                   "athena_outlier - Random excluding 0"]["figures"]
     (others,) = [t for t in got.values() if t["target"].startswith("ATHENA >= ")]
     assert "pre-registered" in others["target"] and "global 60.0%" in others["figures"]
     assert not others["met"]  # Global at its 0.1 beats ATHENA at 0.3

@@ -12,6 +12,9 @@ from typing import Any
 from . import signal
 from .quality_defs import HARMFUL, defect_order, harmful_of, tag
 
+#: The screened ranking (``curation.screen``), the loop's default method.
+SCREENED = "athena_outlier"
+
 
 def wilson(successes: int, n: int) -> list[float]:
     from athena_ros.policy.evaluate import wilson_interval
@@ -211,6 +214,13 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
     r5 = success("random")
     if a5 and r5:
         out.append(_five_points_over(a5, r5, f"ATHENA at {at}", "Random", "Random"))
+    screened = success(SCREENED)
+    if screened:  # the ranking `make demo` ships, by the same bars as ATHENA
+        who = f"the screened ranking ({SCREENED}) at rho={rho_of(SCREENED):g}"
+        if full:
+            out.append(_five_points_over(screened, full, who, "full data", "full", SCREENED))
+        if r5 and rho_of(SCREENED) == rho_of("random"):
+            out.append(_five_points_over(screened, r5, who, "Random", "Random", SCREENED))
     others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation",
                           "jerk", "sparc", "outlier", "self_influence") if success(m)]
     if a5 and others:
@@ -267,11 +277,11 @@ def _signal_targets(study: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _five_points_over(a: dict[str, Any], b: dict[str, Any], who: str, other: str,
-                      short: str) -> dict[str, Any]:
+                      short: str, name: str = "ATHENA") -> dict[str, Any]:
     """The target "``a`` >= ``b`` + 5 points with the paired 95% interval of a - b above 0"."""
     d = paired_difference(a["by_seed"], b["by_seed"])
     ci = d["t95"] if d else None
-    return {"target": f"{who} >= {other} + 5 points, paired 95% interval of ATHENA - {short} "
+    return {"target": f"{who} >= {other} + 5 points, paired 95% interval of {name} - {short} "
                       "excluding 0",
             "figures": f"{100 * a['mean']:.1f}% vs {100 * b['mean']:.1f}%, paired "
                        + (f"[{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]" if ci else "-"),
