@@ -46,3 +46,49 @@ def test_the_quality_benchmarks_job_processes_take_the_parents_switch() -> None:
         with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init_process,
                                  initargs=(bars,)) as pool:
             assert pool.submit(progress.enabled).result(timeout=120) is bars
+
+
+_ORPHAN_SCRIPT = """
+import multiprocessing as mp, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from athena_ros.bench.quality_curations import init_process
+
+def job(path):
+    open(path, "w").write(str(os.getpid()))
+    time.sleep(120)
+
+if __name__ == "__main__":
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init_process,
+                             initargs=(False,)) as pool:
+        pool.submit(job, sys.argv[1]).result()
+"""
+
+
+def test_a_killed_quality_benchmark_leaves_no_job_running(tmp_path) -> None:
+    """SIGTERM to `bench quality`'s process ends its job processes too (they used to run on,
+    training into the work directory beside a resumed run)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script, pid_file = tmp_path / "bench.py", tmp_path / "job.pid"
+    script.write_text(_ORPHAN_SCRIPT)
+    repo = str(Path(__file__).resolve().parents[1])
+    parent = subprocess.Popen([sys.executable, str(script), str(pid_file)],
+                              env={**os.environ, "PYTHONPATH": repo})
+    deadline = time.monotonic() + 120
+    while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    job = int(pid_file.read_text())
+    parent.send_signal(signal.SIGTERM)
+    parent.wait(timeout=30)
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{job}").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    alive = Path(f"/proc/{job}").exists() and "Z" not in Path(f"/proc/{job}/stat").read_text(
+        ).split()[2]
+    if alive:
+        os.kill(job, signal.SIGKILL)
+    assert not alive, "the job process outlived its killed parent"
