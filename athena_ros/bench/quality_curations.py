@@ -82,13 +82,13 @@ def curate_method(seed_dir: Path, data: Path, method: str, rhos: list[float], ch
 
     from .quality_jobs import reselect
 
-    missing = [rho for rho, p in _paths(seed_dir, method, rhos).items() if not p.exists()]
+    missing = {rho: p for rho, p in _paths(seed_dir, method, rhos).items() if not p.exists()}
     if not missing:
         return 0.0
-    outcome = curate(data, method, missing[0], checkpoint=checkpoint, config=cfg,
+    outcome = curate(data, method, next(iter(missing)), checkpoint=checkpoint, config=cfg,
                      loaded=loaded or _loaded)
-    for rho in missing:
-        write_json(_paths(seed_dir, method, [rho])[rho], reselect(outcome, rho).to_dict())
+    for rho, path in missing.items():
+        write_json(path, reselect(outcome, rho).to_dict())
     return outcome.seconds
 
 

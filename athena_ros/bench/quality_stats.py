@@ -12,9 +12,6 @@ from typing import Any
 from . import signal
 from .quality_defs import HARMFUL, defect_order, harmful_of, tag
 
-#: The screened ranking (``curation.screen``), the loop's default method.
-SCREENED = "athena_outlier"
-
 
 def wilson(successes: int, n: int) -> list[float]:
     from athena_ros.policy.evaluate import wilson_interval
@@ -214,6 +211,8 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
     r5 = success("random")
     if a5 and r5:
         out.append(_five_points_over(a5, r5, f"ATHENA at {at}", "Random", "Random"))
+    from athena_ros.curation.job import SCREENED
+
     screened = success(SCREENED)
     if screened:  # the ranking `make demo` ships, by the same bars as ATHENA
         who = f"the screened ranking ({SCREENED}) at rho={rho_of(SCREENED):g}"
@@ -245,13 +244,13 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
 #: The harmful kind that looks clean (smooth actions at normal length, the wrong target): only
 #: the rollouts can show it, so the offline scorers should stay blind to it.
 CLEAN_LOOKING = "blind"
-#: The scorers that need no rollouts (``curation.job``): at most 0.60 on the clean-looking kind.
-OFFLINE = ("jerk", "sparc", "outlier", "self_influence")
 
 
 def _signal_targets(study: dict[str, Any]) -> list[dict[str, Any]]:
     """ATHENA's harmful-demo AUC within length strata: mean >= 0.80 and >= 0.65 on every seed;
-    on the clean-looking kind >= 0.75 where each offline scorer stays <= 0.60."""
+    on the clean-looking kind >= 0.75 where each scorer without rollouts stays <= 0.60."""
+    from athena_ros.curation.job import OFFLINE_SCORERS, SELF_INFLUENCE
+
     means = study.get("methods", {})
     athena = means.get("athena", {})
     if athena.get("auc_strata") is None:
@@ -267,7 +266,8 @@ def _signal_targets(study: dict[str, Any]) -> list[dict[str, Any]]:
             "met": athena["auc_strata"] >= 0.80 and worst >= 0.65}]
     key = f"auc_strata/{CLEAN_LOOKING}"
     if athena.get(key) is not None:
-        offline = {m: means[m][key] for m in OFFLINE if means.get(m, {}).get(key) is not None}
+        offline = {m: means[m][key] for m in (*OFFLINE_SCORERS, SELF_INFLUENCE)
+                   if means.get(m, {}).get(key) is not None}
         out.append({"target": f"on the clean-looking kind ({CLEAN_LOOKING}) ATHENA's AUC >= 0.75, "
                               "each offline scorer's <= 0.60",
                     "figures": f"ATHENA {athena[key]:.2f}; " + ", ".join(
