@@ -41,7 +41,7 @@ NO_CLI = (*CORE, "nodes")
 
 
 # Top-level modules every package may import: small helpers that import nothing of the project.
-LEAVES = ("atomic", "progress")
+LEAVES = ("atomic", "lifetime", "progress")
 
 
 def _module_name(path: Path, root: Path) -> list[str]:

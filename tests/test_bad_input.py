@@ -164,6 +164,27 @@ def test_gripper_outside_its_calibrated_range_warns(good: Path, tmp_path: Path) 
     assert outcome.warnings == [warning]
 
 
+def test_a_warning_on_every_rollout_is_logged_once(good: Path, tmp_path: Path, caplog,
+                                                   monkeypatch) -> None:
+    from athena_ros.episodes.readers import rosbag2
+
+    monkeypatch.setattr(rosbag2, "_warned", set())
+
+    def two_bad(root: Path) -> None:
+        for name, step, value in (("demo-bad1", 3, 2.02), ("demo-bad2", 7, 1.5)):
+            a = B.arrays(99)
+            a["qpos"][step, 6] = value
+            B.demo(root, name, B.TASKS[0], 99, arrays=a)
+
+    ds = _with_bad(good, tmp_path, two_bad)
+    with caplog.at_level("DEBUG", logger=rosbag2.__name__):
+        first, second = read_episode(ds / "demo-bad1"), read_episode(ds / "demo-bad2")
+    levels = {r.getMessage().split(" (episode")[0]: r.levelname for r in caplog.records
+              if "calibrated range" in r.getMessage()}
+    assert levels == {str(ds / "demo-bad1"): "WARNING", str(ds / "demo-bad2"): "DEBUG"}
+    assert "1.5 at sample 7" in second.warnings[0] and "2.02 at sample 3" in first.warnings[0]
+
+
 def _late_stream_bag(root: Path, late_steps: int, early_steps: int = 0) -> tuple[Path, dict]:
     """The right arm's joint states start ``late_steps`` late and end ``early_steps`` early."""
     a = B.arrays(5)

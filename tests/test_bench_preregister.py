@@ -49,9 +49,9 @@ def test_written_file_loads_and_bad_files_are_refused(tmp_path) -> None:
     assert "seeds: 3" in path.read_text() and "0.5123" in path.read_text()
     for text in ("rho: {athena: 1.5}\n", "rho: []\n", "- 1\n", ": :\n"):
         path.write_text(text)
-        with pytest.raises(SystemExit, match="rho"):
+        with pytest.raises(SystemExit, match=r"^(cannot read the )?pre-registration "):
             preregister.load(path)
-    with pytest.raises(SystemExit, match="cannot read"):
+    with pytest.raises(SystemExit, match="^cannot read"):
         preregister.load(tmp_path / "absent.yaml")
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from athena_ros import progress
 from athena_ros.cli import main as cli
 from tests.policy_helpers import write_synthetic_dataset
@@ -52,21 +54,33 @@ _ORPHAN_SCRIPT = """
 import multiprocessing as mp, os, sys, time
 from concurrent.futures import ProcessPoolExecutor
 from athena_ros.bench.quality_curations import init_process
+from athena_ros.policy import evaluate
+from athena_ros.policy.checkpoint import save_checkpoint
+from athena_ros.policy.config import PolicyConfig
+from athena_ros.policy.model import FlowMatchingPolicy
 
 def job(path):
     open(path, "w").write(str(os.getpid()))
     time.sleep(120)
 
 if __name__ == "__main__":
-    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init_process,
-                             initargs=(False,)) as pool:
-        pool.submit(job, sys.argv[1]).result()
+    pid_file, kind = sys.argv[1:]
+    if kind == "job":
+        init, args = init_process, (False,)
+    else:  # an evaluation worker, as evaluate() starts it, of an untrained checkpoint
+        ckpt = save_checkpoint(pid_file + ".ckpt", FlowMatchingPolicy(
+            PolicyConfig(tasks=["lift_left"])), {})
+        init, args = evaluate._init_worker, (str(ckpt), None, 1, None)
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=init,
+                             initargs=args) as pool:
+        pool.submit(job, pid_file).result()
 """
 
 
-def test_a_killed_quality_benchmark_leaves_no_job_running(tmp_path) -> None:
-    """SIGTERM to `bench quality`'s process ends its job processes too (they used to run on,
-    training into the work directory beside a resumed run)."""
+@pytest.mark.parametrize("kind", ["job", "evaluation"])
+def test_a_killed_quality_benchmark_leaves_no_job_running(tmp_path, kind: str) -> None:
+    """SIGTERM to `bench quality`'s process ends its job processes and an evaluation's workers
+    too (they used to run on, training or rolling out beside a resumed run)."""
     import os
     import signal
     import subprocess
@@ -76,7 +90,7 @@ def test_a_killed_quality_benchmark_leaves_no_job_running(tmp_path) -> None:
     script, pid_file = tmp_path / "bench.py", tmp_path / "job.pid"
     script.write_text(_ORPHAN_SCRIPT)
     repo = str(Path(__file__).resolve().parents[1])
-    parent = subprocess.Popen([sys.executable, str(script), str(pid_file)],
+    parent = subprocess.Popen([sys.executable, str(script), str(pid_file), kind],
                               env={**os.environ, "PYTHONPATH": repo})
     deadline = time.monotonic() + 120
     while not (pid_file.exists() and pid_file.read_text()) and time.monotonic() < deadline:

@@ -75,12 +75,12 @@ def load(path: Path | str) -> dict[str, float]:
     try:
         doc = yaml.safe_load(Path(path).read_text())
     except (OSError, yaml.YAMLError) as exc:
-        raise SystemExit(f"bench quality: cannot read the pre-registration {path}: {exc}") from None
+        raise SystemExit(f"cannot read the pre-registration {path}: {exc}") from None
     rho = doc.get("rho") if isinstance(doc, dict) else None
     if not isinstance(rho, dict) or not rho or not all(
             isinstance(m, str) and isinstance(r, (int, float)) and 0 < r < 1
             for m, r in rho.items()):
-        raise SystemExit(f"bench quality: {path} needs `rho: {{method: ratio in (0, 1)}}`")
+        raise SystemExit(f"pre-registration {path} needs `rho: {{method: ratio in (0, 1)}}`")
     return {m: float(r) for m, r in rho.items()}
 
 

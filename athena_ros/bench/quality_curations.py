@@ -18,6 +18,8 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from athena_ros.lifetime import die_with_parent
+
 from .quality_defs import tag
 
 if TYPE_CHECKING:
@@ -30,22 +32,6 @@ FEATURIZER = "athena"
 _loaded: tuple[list[Any], list[Any]] | None = None
 
 
-def _die_with_parent() -> None:
-    """Linux: the kernel sends this process SIGTERM when its parent exits, so a benchmark killed
-    with SIGTERM leaves no job training or writing into its work directory (where a resumed
-    run would then train the same checkpoint twice at once)."""
-    import ctypes
-    import signal
-
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):  # not Linux: the job finishes on its own
-        return
-    parent = mp.parent_process()
-    if parent is not None and os.getppid() != parent.pid:  # it died before the call
-        os._exit(1)
-
-
 def init_process(bars: bool, loaded: tuple[list[Any], list[Any]] | None = None) -> None:
     """A job process: it dies with its parent, takes the parent's progress switch
     (``--no-progress``), one torch thread, and the episodes the parent already read
@@ -54,7 +40,7 @@ def init_process(bars: bool, loaded: tuple[list[Any], list[Any]] | None = None) 
 
     from athena_ros import progress
 
-    _die_with_parent()
+    die_with_parent()
     global _loaded
     _loaded = loaded
     progress.enable(bars)

@@ -65,9 +65,12 @@ def paired_difference_interval(before: Sequence[bool], after: Sequence[bool],
 def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: int | None) -> None:
     import torch
 
+    from athena_ros.lifetime import die_with_parent
     from athena_ros.policy.checkpoint import load_policy
     from athena_ros.sim import AlohaSim
 
+    if mp.parent_process() is not None:  # a pool worker, not the caller's own process
+        die_with_parent()
     torch.set_num_threads(threads)
     _worker.update(
         policy=load_policy(checkpoint),

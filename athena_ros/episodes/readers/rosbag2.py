@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import mmap
+import re
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,24 @@ from athena_ros.episodes.writer import TYPESTORE
 log = logging.getLogger(__name__)
 
 Frames = dict[str, tuple[list[int], list[np.ndarray]]]
+
+#: The kinds of warning this process has logged at WARNING (later ones go to DEBUG).
+_warned: set[str] = set()
+
+
+def log_warnings(where: str, warnings: tuple[str, ...] | list[str]) -> None:
+    """Log each warning at WARNING the first time its kind (the text without the episode and
+    the numbers) appears in this process, and at DEBUG after that: a policy that pushes its
+    gripper past the calibrated range does so in every rollout, and the log would drown.
+    Every warning still travels with its episode (``Episode.warnings``, the curation report)."""
+    for warning in warnings:
+        kind = re.sub(r"-?\d[\d.e+-]*", "#", warning.removeprefix(where))
+        if kind in _warned:
+            log.debug("%s", warning)
+            continue
+        _warned.add(kind)
+        log.warning("%s (the same warning on later episodes is logged at DEBUG; the curation "
+                    "report lists every one)", warning)
 
 
 class Rosbag2Reader(EpisodeReader):
@@ -55,12 +74,12 @@ class Rosbag2Reader(EpisodeReader):
         clock_topic = mapping.action[0].topic
         if not msgs.get(clock_topic):
             raise EpisodeError(f"{path}: episode of length zero (no {clock_topic} messages)")
-        arrays = episode_arrays(mapping, stamps, msgs, f"{path} (episode {episode_id})")
+        where = f"{path} (episode {episode_id})"
+        arrays = episode_arrays(mapping, stamps, msgs, where)
         series = {"qpos": arrays.qpos, "qvel": arrays.qvel, "actions": arrays.actions,
                   "object_pose": arrays.object_pose}
         check_finite(series, episode_id, path)
-        for warning in arrays.warnings:
-            log.warning("%s", warning)
+        log_warnings(where, arrays.warnings)
         clock, images, gaps = arrays.clock, {}, {}
         if cameras:
             if empty := [t for t, (ts, _) in frames.items() if not ts]:
