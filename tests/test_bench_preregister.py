@@ -85,6 +85,10 @@ def test_the_table_shows_mean_and_worst_j_and_the_choice() -> None:
     chosen = preregister.choose(per_seed, [0.1, 0.3], ["athena"])
     text = preregister.markdown(chosen, per_seed, [0.3, 0.1])
     assert "| athena | 0.30 (0.20) | 0.40 (0.20) | **0.3** |" in text
+    # An evaluation run shows its seeds' pick beside the rho it retrained at.
+    text = preregister.markdown(chosen, per_seed, [0.3, 0.1], {"athena": 0.1})
+    assert "rho these seeds pick | pre-registered rho (retrained at) |" in text
+    assert "| athena | 0.30 (0.20) | 0.40 (0.20) | **0.3** | 0.1 |" in text
 
 
 def test_full_mode_retrains_the_target_methods_at_the_shipped_pre_registration(tmp_path) -> None:

@@ -93,8 +93,10 @@ def method_ratio(method: str, path: Path | str | None = None, default: float = 0
 
 
 def markdown(chosen: dict[str, dict[str, Any]], per_seed: dict[str, dict[str, dict[str, Any]]],
-             rhos: list[float]) -> str:
-    """Mean (worst) J over the seeds at each rho, and the rho each method gets."""
+             rhos: list[float], registered: dict[str, float] | None = None) -> str:
+    """Mean (worst) J over the seeds at each rho, and the rho the rule picks from them; with
+    ``registered`` (a run that retrains at a pre-registration) that rho beside it, so the
+    seeds' own pick is not mistaken for the pre-registered one."""
     from .common import markdown_table
 
     rows = []
@@ -105,6 +107,12 @@ def markdown(chosen: dict[str, dict[str, Any]], per_seed: dict[str, dict[str, di
             js = [j for j in js if j is not None]
             cells.append(f"{sum(js) / len(js):.2f} ({min(js):.2f})" if js else "-")
         rho = chosen.get(method, {}).get("rho")
-        rows.append([method, *cells, "-" if rho is None else f"**{rho:g}**"])
-    return markdown_table(["method", *[f"J @ rho={r:g}" for r in sorted(rhos)],
-                           "pre-registered rho"], rows)
+        cells.append("-" if rho is None else f"**{rho:g}**")
+        if registered is not None:
+            cells.append(f"{registered[method]:g}" if method in registered else "-")
+        rows.append([method, *cells])
+    header = ["method", *[f"J @ rho={r:g}" for r in sorted(rhos)]]
+    if registered is None:
+        return markdown_table([*header, "pre-registered rho"], rows)
+    return markdown_table([*header, "rho these seeds pick", "pre-registered rho (retrained at)"],
+                          rows)

@@ -201,11 +201,13 @@ def markdown(p: dict[str, Any]) -> str:
     ]
     if p["signal"].get("per_seed"):
         chosen = preregister.choose(p["signal"]["per_seed"], s["rhos"], s["methods"])
+        registered = s.get("method_rho") if s.get("rho_file") else None
         lines += ["Youden's J of each cut (harmful share removed - benign share removed), mean "
                   "(worst) over the seeds, and the rho `--preregister` picks from them"
-                  + (f" (this run retrains at `{s['rho_file']}`'s)" if s.get("rho_file")
-                     else "") + ":", "", preregister.markdown(chosen, p["signal"]["per_seed"],
-                                                              s["rhos"]), ""]
+                  + (f" (this run retrains at `{s['rho_file']}`'s, chosen on the development "
+                     "seeds)" if registered else "") + ":", "",
+                  preregister.markdown(chosen, p["signal"]["per_seed"], s["rhos"], registered),
+                  ""]
     if p.get("ablations"):
         lines += ["Influence ablations (`--ablations`; ATHENA's ranking under each option of "
                   "the influence config, the same prepared seeds):", "",
