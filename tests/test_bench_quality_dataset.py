@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from athena_ros.bench.quality_jobs import reselect
 from athena_ros.cli import main
+from athena_ros.curation.job import CurationOutcome
 from athena_ros.episodes import load_episodes
 
 TASKS = ["lift_right", "lift_left"]
@@ -99,16 +101,17 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
     path.write_text(json.dumps(truth))
     assert main([*_args(bags, path, tmp_path), "--signal-only", "--ablations", "as_given",
                  "balanced", "rollout_loss", "half_rollouts", "checkpoints3", "seeds2",
-                 "--methods", "athena", "demo_score", "oracle"]) == 0
+                 "screened_policy", "--methods", "athena", "demo_score", "oracle",
+                 "athena_outlier"]) == 0
     q = json.loads((tmp_path / "q.json").read_text())
     assert q["settings"]["tasks"] == sorted(TASKS) and q["failed_jobs"] == 0
     assert json.loads((tmp_path / "work" / "seed0" / "truth.json").read_text()) == truth
-    assert sorted(q["signal"]["methods"]) == ["athena", "demo_score", "oracle"]
+    assert sorted(q["signal"]["methods"]) == ["athena", "athena_outlier", "demo_score", "oracle"]
     for cell in q["signal"]["methods"].values():
         assert all(0.0 <= cell[k] <= 1.0 for k in ("auc", "precision_0.5") if cell.get(k)
                    is not None)
     assert sorted(q["ablations"]) == ["as_given", "balanced", "checkpoints3", "half_rollouts",
-                                      "rollout_loss", "seeds2"]
+                                      "rollout_loss", "screened_policy", "seeds2"]
     # the curation policy kept its last 3 checkpoints (tiny: 30 steps, every 10) for the
     # checkpoint ensemble
     kept = sorted(p.name for p in (tmp_path / "work" / "seed0" / "ckpt" / "full" / "history"
@@ -116,6 +119,16 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
     assert kept == ["step_000010", "step_000020", "step_000030"]
     twin = tmp_path / "work" / "seed0" / "ckpt" / "full_seed2" / "config.json"
     assert json.loads(twin.read_text())["train"]["seed"] == 1  # the seed ensemble's member
+    # the second stage's policy learned from exactly the demos the screened ranking keeps at
+    # its pre-registered rho, and rolled out on the first policy's rollout seeds
+    seed0 = tmp_path / "work" / "seed0"
+    screened = reselect(CurationOutcome.from_dict(json.loads(
+        (seed0 / "curation" / "athena_outlier_0.5.json").read_text())), 0.3)
+    stage2 = json.loads((seed0 / "ckpt" / "screened_0.3" / "config.json").read_text())
+    assert sorted(stage2["episodes"]) == sorted(d.episode_id for d in screened.demos if d.kept)
+    assert len(stage2["episodes"]) < len(screened.demos)
+    assert (json.loads((seed0 / "screened_rollouts.json").read_text())["seed"]
+            == json.loads((seed0 / "rollouts.json").read_text())["seed"])
     for name, by_method in q["ablations"].items():
         row = by_method["athena"]["0"]
         assert row["rollouts"] == 4, name  # tiny: 2 per task, the floor of the half variant

@@ -36,6 +36,9 @@ VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
     "checkpoints3": ({"ensemble": {"checkpoints": 3}}, 1.0),
     # with a second policy on the same demos (training seed + 1), trained on first use
     "seeds2": ({"ensemble": {"policies": ["<second seed>"]}}, 1.0),
+    # two stages: a policy trained on the screened ranking's kept demos, and its own rollouts,
+    # score every demo (a stronger policy wins more rollouts to learn the contrast from)
+    "screened_policy": ({}, 1.0),
 }
 
 
@@ -50,7 +53,7 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
     """Per variant (``names``, default all) and method: ranking quality per prepared seed."""
     from athena_ros.curation.job import curate
     from athena_ros.episodes import load_episodes
-    from athena_ros.episodes.facts import KIND_ROLLOUT
+    from athena_ros.episodes.facts import KIND_ROLLOUT, LABEL_SUCCESS
     from athena_ros.influence.config import InfluenceConfig
 
     out: dict[str, Any] = {}
@@ -72,11 +75,19 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
 
                 twin = second_seed_policy(seed_dir, s, seed)
                 overrides = {"ensemble": {"policies": [str(twin.resolve())]}}
+            checkpoint, pool = seed_dir / "ckpt" / "full", episodes
+            if name == "screened_policy":
+                from athena_ros.episodes.facts import KIND_DEMO
+
+                from .quality_jobs import screened_policy
+
+                checkpoint, rollouts = screened_policy(seed_dir, s, seed)
+                pool = [e for e in episodes if e.kind == KIND_DEMO] + load_episodes(rollouts)[0]
             per_task = max(2, int(s["rollouts"] * fraction))  # rollout-<task>-<index>
-            eps = [e for e in episodes if e.kind != KIND_ROLLOUT
+            eps = [e for e in pool if e.kind != KIND_ROLLOUT
                    or int(e.episode_id.rsplit("-", 1)[1]) < per_task]
             for method in methods:
-                outcome = curate(seed_dir / "data", method, 0.5, seed_dir / "ckpt" / "full",
+                outcome = curate(seed_dir / "data", method, 0.5, checkpoint,
                                  _config(base, overrides), loaded=(eps, bad))
                 ids = [d.episode_id for d in outcome.demos]
                 facts = ([d.score for d in outcome.demos], [info[i]["defect"] for i in ids],
@@ -89,6 +100,8 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
                 row["precision_0.5"] = (sum(info[i]["defect"] in harmful_of(s) for i in removed)
                                         / max(1, len(removed)))
                 row["rollouts"] = outcome.rollouts_used
+                row["rollout_success"] = (sum(r["label"] == LABEL_SUCCESS for r in outcome.rollouts)
+                                          / max(1, len(outcome.rollouts)))
                 out.setdefault(name, {}).setdefault(method, {})[str(seed)] = row
                 logger.info("ablation %s / %s seed %d: %s", name, method, seed, row)
     return out
@@ -106,6 +119,8 @@ def markdown(ablations: dict[str, Any]) -> str:
                           for k in sorted(rows, key=int))
 
     def change(name: str) -> str:
+        if name == "screened_policy":
+            return "curation policy trained on the screened ranking's kept demos; its rollouts"
         overrides, fraction = VARIANTS.get(name, ({}, 1.0))
         parts = [f"{sec}.{k} = {v}" for sec, fields in overrides.items() for k, v in fields.items()]
         parts += [f"{fraction:g} of the rollouts"] if fraction != 1.0 else []
@@ -117,9 +132,10 @@ def markdown(ablations: dict[str, Any]) -> str:
     rows = [[name, change(name), method, str(len(seeds)), mean(seeds, "auc"),
              mean(seeds, "auc_strata"), per_seed(seeds, "auc_strata"),
              *[mean(seeds, f"auc_strata/{k}") for k in kinds], mean(seeds, "auc_resid"),
-             mean(seeds, "precision_0.5")]
+             mean(seeds, "precision_0.5"), per_seed(seeds, "rollout_success")]
             for name, methods in ablations.items() for method, seeds in methods.items()]
     return markdown_table(["variant", "change", "method", "seeds", "harmful ROC-AUC",
                            "AUC within length strata", "per seed (strata)",
                            *[f"{k} only (strata)" for k in kinds],
-                           "AUC, length regressed out", "precision @ rho=0.5"], rows)
+                           "AUC, length regressed out", "precision @ rho=0.5",
+                           "rollouts won per seed"], rows)

@@ -158,6 +158,38 @@ def second_seed_policy(seed_dir: Path, s: dict[str, Any], seed: int) -> Path:
     return out
 
 
+#: The screened ranking whose kept demos train the second-stage curation policy.
+SCREEN = "athena_outlier"
+
+
+def screened_policy(seed_dir: Path, s: dict[str, Any], seed: int) -> tuple[Path, Path]:
+    """A second-stage curation policy and its rollouts: trained on the demos the screened
+    ranking keeps at its pre-registered rho (the shipped ``config/quality_rho.yaml``), with
+    the shared budget, then rolled out on the same rollout seeds as the first policy; both
+    made on first use, reused after. Returns (checkpoint, rollout dataset directory)."""
+    from athena_ros.curation.job import CurationOutcome
+    from athena_ros.policy.evaluate import evaluate
+
+    from .preregister import method_ratio
+
+    rho = method_ratio(SCREEN, s.get("rho_file"))
+    curated = sorted((seed_dir / "curation").glob(f"{SCREEN}_*.json"))
+    if not curated:
+        raise SystemExit(f"the screened_policy ablation needs the {SCREEN} curation: add "
+                         f"{SCREEN} to --methods")
+    outcome = reselect(CurationOutcome.from_dict(json.loads(curated[0].read_text())), rho)
+    out = seed_dir / "ckpt" / f"screened_{rho:g}"
+    _train(seed_dir / "data", [d.episode_id for d in outcome.demos if d.kept], out,
+           {**s, "seed": seed})
+    rollouts, marker = seed_dir / "screened_rollouts", seed_dir / "screened_rollouts.json"
+    if not marker.exists():
+        shutil.rmtree(rollouts, ignore_errors=True)  # an interrupted earlier attempt
+        result = evaluate(out, s["tasks"], s["rollouts"], seed=ROLLOUT_SEED_BASE + 1000 * seed,
+                          workers=1, save_rollouts=rollouts, progress=False)
+        write_json(marker, result)
+    return out, rollouts
+
+
 def _dataset(s: dict[str, Any], data: Path) -> None:
     """The seed's demos: recorded from the defect mix, or copied from ``--dataset`` (the
     rollouts are written next to them, never into the user's dataset)."""
