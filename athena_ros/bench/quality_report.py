@@ -219,8 +219,11 @@ def markdown(p: dict[str, Any]) -> str:
             "",
             common.markdown_table(["method", *[f"rho={r}" for r in rhos]], success_rows),
             "",
-            "Paired difference to ATHENA at the same rho, points (mean over seeds) [95% "
-            "t-interval over seeds]; negative = below ATHENA:",
+            ("Paired difference to ATHENA at its pre-registered rho "
+             f"({s['method_rho']['athena']:g}), each method at its own"
+             if s.get("method_rho") and "athena" in s["method_rho"]
+             else "Paired difference to ATHENA at the same rho")
+            + ", points (mean over seeds) [95% t-interval over seeds]; negative = below ATHENA:",
             "",
             common.markdown_table(["method - ATHENA", *[f"rho={r}" for r in rhos]],
                                   paired_rows),
