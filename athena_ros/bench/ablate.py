@@ -50,12 +50,16 @@ def _config(base: Any, overrides: dict[str, dict[str, Any]]) -> Any:
 
 def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
         methods: tuple[str, ...] = ("athena",)) -> dict[str, Any]:
-    """Per variant (``names``, default all) and method: ranking quality per prepared seed."""
+    """Per variant (``names``, default all) and method: ranking quality per prepared seed.
+    One torch thread, as the benchmark's jobs: two threads on two busy cores are slower."""
+    import torch
+
     from athena_ros.curation.job import curate
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_ROLLOUT, LABEL_SUCCESS
     from athena_ros.influence.config import InfluenceConfig
 
+    torch.set_num_threads(1)
     out: dict[str, Any] = {}
     for seed in s["seeds"]:
         seed_dir = work / f"seed{seed}"
