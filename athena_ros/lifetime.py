@@ -10,7 +10,8 @@ def die_with_parent() -> None:
     """Linux: the kernel sends this process SIGTERM when its parent exits, so a killed benchmark
     or evaluation leaves no worker training, rolling out or writing into its work directory
     (where a resumed run would then do the same work twice at once). Elsewhere a no-op: the
-    worker finishes its task on its own."""
+    worker finishes its task on its own. The kernel watches the thread that started the
+    worker, so a pool must live in the thread that creates it (a ``with`` block does)."""
     import ctypes
     import signal
 
