@@ -101,7 +101,7 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
     path.write_text(json.dumps(truth))
     assert main([*_args(bags, path, tmp_path), "--signal-only", "--ablations", "as_given",
                  "balanced", "rollout_loss", "half_rollouts", "checkpoints3", "seeds2",
-                 "screened_policy", "--methods", "athena", "demo_score", "oracle",
+                 "seeds3", "screened_policy", "--methods", "athena", "demo_score", "oracle",
                  "athena_outlier"]) == 0
     q = json.loads((tmp_path / "q.json").read_text())
     assert q["settings"]["tasks"] == sorted(TASKS) and q["failed_jobs"] == 0
@@ -111,14 +111,15 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
         assert all(0.0 <= cell[k] <= 1.0 for k in ("auc", "precision_0.5") if cell.get(k)
                    is not None)
     assert sorted(q["ablations"]) == ["as_given", "balanced", "checkpoints3", "half_rollouts",
-                                      "rollout_loss", "screened_policy", "seeds2"]
+                                      "rollout_loss", "screened_policy", "seeds2", "seeds3"]
     # the curation policy kept its last 3 checkpoints (tiny: 30 steps, every 10) for the
     # checkpoint ensemble
     kept = sorted(p.name for p in (tmp_path / "work" / "seed0" / "ckpt" / "full" / "history"
                                    ).iterdir())
     assert kept == ["step_000010", "step_000020", "step_000030"]
-    twin = tmp_path / "work" / "seed0" / "ckpt" / "full_seed2" / "config.json"
-    assert json.loads(twin.read_text())["train"]["seed"] == 1  # the seed ensemble's member
+    for k in (2, 3):  # the seed ensembles' members: training seeds 1 and 2 (dataset seed 0)
+        twin = tmp_path / "work" / "seed0" / "ckpt" / f"full_seed{k}" / "config.json"
+        assert json.loads(twin.read_text())["train"]["seed"] == k - 1
     # the second stage's policy learned from exactly the demos the screened ranking keeps at
     # its pre-registered rho, and rolled out on the first policy's rollout seeds
     seed0 = tmp_path / "work" / "seed0"

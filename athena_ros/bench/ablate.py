@@ -34,12 +34,15 @@ VARIANTS: dict[str, tuple[dict[str, dict[str, Any]], float]] = {
     "half_rollouts": ({}, 0.5),  # half of each task's curation rollouts
     # the curation policy's last 3 checkpoints, 500 steps apart, standardized and averaged
     "checkpoints3": ({"ensemble": {"checkpoints": 3}}, 1.0),
-    # with a second policy on the same demos (training seed + 1), trained on first use
-    "seeds2": ({"ensemble": {"policies": ["<second seed>"]}}, 1.0),
+    # with other policies on the same demos (training seeds + 1, + 2), trained on first use
+    "seeds2": ({"ensemble": {"policies": ["<seed + 1>"]}}, 1.0),
+    "seeds3": ({"ensemble": {"policies": ["<seed + 1>", "<seed + 2>"]}}, 1.0),
     # two stages: a policy trained on the screened ranking's kept demos, and its own rollouts,
     # score every demo (a stronger policy wins more rollouts to learn the contrast from)
     "screened_policy": ({}, 1.0),
 }
+#: The seed-ensemble variants: name -> policies in the ensemble.
+SEED_ENSEMBLES = {"seeds2": 2, "seeds3": 3}
 
 
 def _config(base: Any, overrides: dict[str, dict[str, Any]]) -> Any:
@@ -74,11 +77,11 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
         episodes, bad = load_episodes(seed_dir / "data")
         for name in names or list(VARIANTS):
             overrides, fraction = VARIANTS[name]
-            if name == "seeds2":
-                from .quality_jobs import second_seed_policy
+            if name in SEED_ENSEMBLES:
+                from .quality_jobs import seed_twins
 
-                twin = second_seed_policy(seed_dir, s, seed)
-                overrides = {"ensemble": {"policies": [str(twin.resolve())]}}
+                twins = seed_twins(seed_dir, s, seed, SEED_ENSEMBLES[name])
+                overrides = {"ensemble": {"policies": [str(t.resolve()) for t in twins]}}
             checkpoint, pool = seed_dir / "ckpt" / "full", episodes
             if name == "screened_policy":
                 from athena_ros.episodes.facts import KIND_DEMO

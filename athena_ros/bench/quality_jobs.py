@@ -150,12 +150,16 @@ def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any],
     return float(read_config(out)["train_seconds"])
 
 
-def second_seed_policy(seed_dir: Path, s: dict[str, Any], seed: int) -> Path:
-    """The curation policy's twin: trained on the same demos with training seed ``seed`` + 1
-    (for the seed-ensemble ablation); trained on first use, reused after."""
-    out = seed_dir / "ckpt" / "full_seed2"
-    _train(seed_dir / "data", None, out, {**s, "seed": seed + 1})
-    return out
+def seed_twins(seed_dir: Path, s: dict[str, Any], seed: int, count: int) -> list[Path]:
+    """The curation policy's ``count`` - 1 twins, for the seed-ensemble ablations: trained on
+    the same demos with training seeds ``seed`` + 1, + 2, ... (``ckpt/full_seed2``, ...);
+    trained on first use, reused after."""
+    twins = []
+    for k in range(2, count + 1):
+        out = seed_dir / "ckpt" / f"full_seed{k}"
+        _train(seed_dir / "data", None, out, {**s, "seed": seed + k - 1})
+        twins.append(out)
+    return twins
 
 
 #: The screened ranking whose kept demos train the second-stage curation policy.
