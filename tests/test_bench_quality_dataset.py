@@ -134,8 +134,9 @@ def test_the_protocol_runs_on_an_external_dataset(dataset, tmp_path):
         row = by_method["athena"]["0"]
         assert row["rollouts"] == 4, name  # tiny: 2 per task, the floor of the half variant
         assert all(row[k] is None or 0.0 <= row[k] <= 1.0 for k in ("auc", "auc_resid"))
-    # the config as given reproduces the benchmark's own ATHENA ranking
-    assert (q["ablations"]["as_given"]["athena"]["0"]["auc"]
-            == q["signal"]["per_seed"]["0"]["athena"]["auc"])
+    # the config as given reproduces the benchmark's own rankings, the screened one included
+    for method in ("athena", "athena_outlier"):
+        assert (q["ablations"]["as_given"][method]["0"]["auc"]
+                == q["signal"]["per_seed"]["0"][method]["auc"])
     assert "eval" not in {p.name for p in (tmp_path / "work" / "seed0").iterdir()}
     assert sorted(p.name for p in bags.iterdir()) == before  # the user's dataset untouched

@@ -51,6 +51,12 @@ def _config(base: Any, overrides: dict[str, dict[str, Any]]) -> Any:
         for section, fields in overrides.items()})
 
 
+def methods_of(s: dict[str, Any]) -> tuple[str, ...]:
+    """The rankings an ablation scores: ATHENA, and the screened ranking when the run has it
+    (the options change its ATHENA half)."""
+    return ("athena",) + (("athena_outlier",) if "athena_outlier" in s["methods"] else ())
+
+
 def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
         methods: tuple[str, ...] = ("athena",)) -> dict[str, Any]:
     """Per variant (``names``, default all) and method: ranking quality per prepared seed.

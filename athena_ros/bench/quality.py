@@ -146,8 +146,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--signal-only", action="store_true",
                         help="Stop after the signal study: no retraining (as --quick).")
     parser.add_argument("--ablations", nargs="*", default=None, choices=list(ablate.VARIANTS),
-                        help="Also score ATHENA under these influence options (bench.ablate; "
-                             "none named: all) on the prepared seeds: the signal study's "
+                        help="Also score ATHENA (and the screened ranking, when --methods "
+                             "names athena_outlier) under these influence options (bench.ablate;"
+                             " none named: all) on the prepared seeds: the signal study's "
                              "ablation table.")
     parser.add_argument("--influence", default="config/influence.yaml",
                         help="Influence engine config (projection, draws, RTA, MII, options).")
@@ -277,7 +278,7 @@ def run(args: argparse.Namespace) -> int:
     abl_path = work / "ablations.json"
     if args.ablations is not None and not args.report_only:
         old = json.loads(abl_path.read_text()) if abl_path.exists() else {}
-        new = ablate.run(work, s, args.ablations or None)
+        new = ablate.run(work, s, args.ablations or None, ablate.methods_of(s))
         abl_path.write_text(json.dumps({**old, **new}, indent=1) + "\n")
     if abl_path.exists():
         payload["ablations"] = json.loads(abl_path.read_text())
