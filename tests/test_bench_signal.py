@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -81,3 +83,17 @@ def test_the_seed_rows_give_precision_and_youden_j_of_each_cut(tmp_path):
     row = signal._seed_rows(seed, s)["athena"]
     assert row["precision_0.4"] == pytest.approx(0.5)
     assert row["youden_0.4"] == pytest.approx(1 / 2 - 1 / 3)
+
+
+def test_ablation_rows_of_later_runs_join_the_table(tmp_path):
+    from athena_ros.bench.ablate import record
+
+    path = tmp_path / "ablations.json"
+    record(path, {"seeds3": {"athena": {"0": {"auc": 0.5}}}})
+    record(path, {"seeds3": {"athena": {"1": {"auc": 0.6}}, "athena_outlier": {"1": {"auc": 0.7}}},
+                  "as_given": {"athena": {"1": {"auc": 0.4}}}})
+    table = record(path, {"seeds3": {"athena": {"0": {"auc": 0.55}}}})  # seed 0 again
+    assert table == json.loads(path.read_text()) == {
+        "seeds3": {"athena": {"0": {"auc": 0.55}, "1": {"auc": 0.6}},
+                   "athena_outlier": {"1": {"auc": 0.7}}},
+        "as_given": {"athena": {"1": {"auc": 0.4}}}}

@@ -120,6 +120,21 @@ def run(work: Path, s: dict[str, Any], names: list[str] | None = None,
     return out
 
 
+def record(path: Path, new: dict[str, Any]) -> dict[str, Any]:
+    """Merge ``new`` rows (variant -> method -> seed -> row) into the table at ``path`` and
+    return it: a later run on other seeds or variants adds its rows, and replaces only the
+    rows it computed again. Under a lock, so runs on different seeds may end together."""
+    from athena_ros.atomic import locked, write_atomic
+
+    with locked(path.with_name(f".{path.name}.lock")):
+        table = json.loads(path.read_text()) if path.exists() else {}
+        for variant, methods in new.items():
+            for method, seeds in methods.items():
+                table.setdefault(variant, {}).setdefault(method, {}).update(seeds)
+        write_atomic(path, json.dumps(table, indent=1) + "\n")
+    return table
+
+
 def markdown(ablations: dict[str, Any]) -> str:
     from .common import markdown_table
 

@@ -277,9 +277,8 @@ def run(args: argparse.Namespace) -> int:
                **aggregate(work, s)}
     abl_path = work / "ablations.json"
     if args.ablations is not None and not args.report_only:
-        old = json.loads(abl_path.read_text()) if abl_path.exists() else {}
-        new = ablate.run(work, s, args.ablations or None, ablate.methods_of(s))
-        abl_path.write_text(json.dumps({**old, **new}, indent=1) + "\n")
+        ablate.record(abl_path, ablate.run(work, s, args.ablations or None,
+                                           ablate.methods_of(s)))
     if abl_path.exists():
         payload["ablations"] = json.loads(abl_path.read_text())
     if args.preregister:
