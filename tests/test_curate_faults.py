@@ -13,7 +13,6 @@ import contextlib
 import json
 import shutil
 import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -156,20 +155,6 @@ def test_two_concurrent_curations_on_one_store_and_report_dir(setup: dict,
     for p in own:
         p.unlink()
     _assert_like_reference(tmp_path, setup)
-
-
-@pytest.fixture()
-def tmpfs(tmp_path: Path):
-    small = tmp_path / "small"
-    small.mkdir()
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(small)],
-                          capture_output=True, text=True)
-    if proc.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs (needs root and mount rights): {proc.stderr.strip()}")
-    try:
-        yield small
-    finally:
-        subprocess.run(["umount", "-l", str(small)], check=False)
 
 
 def test_a_full_disk_during_featurization_is_a_clear_error_and_the_rerun_succeeds(

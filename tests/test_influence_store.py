@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,7 @@ from test_influence_adapters import make_setup
 
 from athena_ros.influence.config import FeaturizeConfig, ProjectionConfig
 from athena_ros.influence.featurize import KroneckerFeaturizer, featurize_episodes
-from athena_ros.influence.store import FeatureStore, checkpoint_hash
+from athena_ros.influence.store import FeatureStore, StoreFullError, checkpoint_hash
 
 PROJ = ProjectionConfig(k_in=3, k_out=2, seed=4)
 FEAT = FeaturizeConfig(num_draws=2, batch_size=2, seed=3, dtype="float64")
@@ -105,3 +107,15 @@ def test_non_finite_rows_are_rejected_with_the_episode(tmp_path):
         store.put("short", ["s:0"], np.ones((1, 3)))
     with pytest.raises(KeyError, match="not in feature store"):
         store.rows("missing")
+
+
+def test_a_full_disk_under_a_large_entry_is_named_full(tmpfs):
+    # numpy writes a large array to a real file directly, and a full disk then shows as a
+    # short write without an errno; the store must still say that the disk is full
+    store = FeatureStore(tmpfs, "abc", "training_loss", PROJ, FEAT, 1000)
+    store.put("small", ["small:0"], np.ones((1, 1000)))
+    (tmpfs / "filler").write_bytes(b"\0" * (shutil.disk_usage(tmpfs).free - 100_000))
+    with pytest.raises(StoreFullError, match="no space left on the device writing episode 'big'"):
+        store.put("big", [f"big:{i}" for i in range(50)], np.ones((50, 1000)))  # 400 kB
+    assert store.rows("small").shape == (1, 1000)  # complete entries are kept
+    assert not store.has("big") and not list(store.path.glob(".*.tmp"))

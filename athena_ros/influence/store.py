@@ -53,6 +53,15 @@ logger = logging.getLogger(__name__)
 _FULL = (errno.ENOSPC, errno.EDQUOT)
 
 
+class _Writes:
+    """A file seen through its ``write`` alone, so ``np.save`` writes with it: on a real file
+    numpy writes directly, and a short write on a full disk then comes back as an OSError
+    with no errno ("N requested and M written"), which would not be recognized as full."""
+
+    def __init__(self, fh: Any) -> None:
+        self.write = fh.write
+
+
 class StoreFullError(OSError):
     """The store's disk is full (or over quota): what failed, with the way out."""
 
@@ -219,7 +228,7 @@ class FeatureStore:
                 "sample_ids": list(sample_ids), "dtype": str(rows.dtype),
                 "sha256": _checksum(rows)}
         try:
-            write_atomic(self._file(episode_id, ".npy"), lambda fh: np.save(fh, rows),
+            write_atomic(self._file(episode_id, ".npy"), lambda fh: np.save(_Writes(fh), rows),
                          "store.npy")
             write_atomic(self._file(episode_id, ".json"), json.dumps(meta), "store.json")
         except OSError as exc:
