@@ -4,6 +4,7 @@ Set before anything imports rclpy (README "Stack notes": DDS discovery multicast
 network by default): ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST keeps discovery on loopback,
 ROS_DOMAIN_ID is unique per test session (derived from the pid, so two sessions on one machine
 do not see each other), ROS_LOG_DIR lives in the build tree, and the venv is the ament prefix.
+Shared fixture: ``tmpfs``, a 1 MiB disk for the full-disk tests.
 """
 
 from __future__ import annotations
