@@ -14,6 +14,7 @@ import pytest
 from athena_ros.cli import main as cli
 from athena_ros.episodes.mapping import load_mapping
 from athena_ros.episodes.reader import list_episodes, load_episodes
+from tests import lerobot_rules
 from tests.bad_datasets import tree_digest
 from tests.test_lerobot import SPEC, data  # noqa: F401 (the datasets and the checkpoint)
 
@@ -96,6 +97,7 @@ def test_lerobot_export_round_trips_to_the_same_scores(curated) -> None:
     assert cli(["export", str(curated["result"]), "--to", str(to), "--format", "lerobot",
                 "--rollouts"]) == 0
     check_lerobot_with_pyarrow_alone(to, 8)
+    assert lerobot_rules.violations(to) == []
     mapping = load_mapping("lerobot_aloha")
     read, bad = load_episodes(to, mapping=mapping)
     source, _ = load_episodes(curated["bags"], [e.episode_id for e in read])
@@ -114,6 +116,29 @@ def test_lerobot_export_round_trips_to_the_same_scores(curated) -> None:
     for eid, s in expected.items():
         assert got[eid] == pytest.approx(s, rel=1e-6, abs=1e-9)
     assert tree_digest(curated["bags"]) == curated["digest"]
+
+
+def test_lerobot_reads_the_task_text_not_its_row_number(curated, tmp_path: Path) -> None:
+    """LeRobot reads a sample's task as meta.tasks.iloc[task_index].name: the export's text
+    is that index; the earlier form (the text in a plain column) is refused by the rules."""
+    import shutil
+
+    import pandas as pd
+    import pyarrow as pa
+
+    to = tmp_path / "lerobot"
+    assert cli(["export", str(curated["result"]), "--to", str(to), "--format", "lerobot"]) == 0
+    tasks = pd.read_parquet(to / "meta/tasks.parquet")
+    rows = pd.read_parquet(to / "data/chunk-000/file-000.parquet")
+    texts = {tasks.iloc[int(i)].name for i in rows["task_index"]}
+    kept_tasks = {d["task"] for d in curated["kept"]["demos"] if d["kept"]}
+    assert texts == kept_tasks and all(isinstance(t, str) for t in texts)
+    plain = tmp_path / "plain"
+    shutil.copytree(to, plain)
+    pq.write_table(pa.table({"task_index": list(range(len(tasks))), "task": list(tasks.index)}),
+                   plain / "meta/tasks.parquet")
+    found = lerobot_rules.violations(plain)
+    assert found and all(v.startswith("tasks_index") for v in found), found
 
 
 def test_list_export_and_refusals(curated, capsys) -> None:

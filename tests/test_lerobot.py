@@ -18,7 +18,7 @@ from athena_ros.cli import main as cli
 from athena_ros.episodes.mapping import load_mapping
 from athena_ros.episodes.observation import ObservationSpec
 from athena_ros.episodes.reader import load_episodes
-from athena_ros.episodes.readers.lerobot import task_name
+from athena_ros.episodes.readers.lerobot.read import task_name
 from tests import lerobot_datasets as LD
 from tests.bad_datasets import tree_digest
 from tests.lerobot_datasets import CAMERAS, make_episodes, write_bags, write_mp4

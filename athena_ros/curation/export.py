@@ -9,7 +9,7 @@ moved or deleted.
   Episodes of a LeRobot dataset are written as bags of our topics (cameras as
   ``/<camera>/camera/color/image_rect_raw`` at their recorded size).
 * ``lerobot``: a LeRobot **v3.0** dataset of the kept episodes, re-indexed 0..n-1
-  (:mod:`athena_ros.curation.export_lerobot`), cameras as H.264 mp4 at their recorded size;
+  (:mod:`athena_ros.episodes.readers.lerobot.write`), cameras as H.264 mp4 at their recorded size;
   the source ids, kinds and labels in the sidecar ``DIR.athena.json`` beside it.
 * ``list``: ``DIR/episodes.txt`` (one kept id a line) and ``DIR/episodes.json`` with the ids
   and, for a LeRobot source, their ``episode_index`` values (LeRobot's ``--dataset.episodes``).
@@ -81,7 +81,7 @@ def export_rosbag2(infos: Sequence[Any], out: Path, mapping: Any,
                    cameras: Sequence[str] | None) -> dict[str, Any]:
     """Bags and HDF5 files hard-linked; LeRobot episodes written as bags (our topics)."""
     from athena_ros.episodes import write_episode
-    from athena_ros.episodes.readers import lerobot
+    from athena_ros.episodes.readers.lerobot import read as lerobot
 
     linked = copied = written = 0
     for info in infos:
@@ -107,7 +107,7 @@ def export_rosbag2(infos: Sequence[Any], out: Path, mapping: Any,
 
 
 def export_list(infos: Sequence[Any], out: Path) -> dict[str, Any]:
-    from athena_ros.episodes.readers import lerobot_meta
+    from athena_ros.episodes.readers.lerobot import meta as lerobot_meta
 
     ids = [i.episode_id for i in infos]
     indices = [int(m.group(1)) for i in infos
@@ -124,8 +124,8 @@ def export_lerobot(infos: Sequence[Any], out: Path, final: Path, mapping: Any,
                    cameras: Sequence[str] | None) -> dict[str, Any]:
     """Read the kept episodes (with their cameras at the recorded size) and write them."""
     from athena_ros.atomic import write_atomic
-    from athena_ros.curation.export_lerobot import write_lerobot
-    from athena_ros.episodes.readers.lerobot_meta import sidecar_path
+    from athena_ros.episodes.readers.lerobot.meta import sidecar_path
+    from athena_ros.episodes.readers.lerobot.write import write_lerobot
 
     episodes, frames = [], {}
     for info in infos:
@@ -159,8 +159,8 @@ def read_native(info: Any, mapping: Any, cameras: Sequence[str] | None) -> Any:
 def native_size(path: Path, camera: str, mapping: Any) -> tuple[int, int] | None:
     """(H, W) of the camera's frames in the episode at ``path``, or None without them."""
     from athena_ros.episodes.observation import camera_name
-    from athena_ros.episodes.readers import lerobot
-    from athena_ros.episodes.readers import lerobot_meta as M
+    from athena_ros.episodes.readers.lerobot import meta as M
+    from athena_ros.episodes.readers.lerobot import read as lerobot
 
     if lerobot.LeRobotReader().recognizes(path):
         meta = M.load_meta(path.parent)

@@ -111,7 +111,7 @@ def first_frame(episode: Any) -> np.ndarray | None:
             return _bag_frame(path)
         if path.suffix == ".hdf5" and path.is_file():
             return _hdf5_frame(path)
-        from athena_ros.episodes.readers.lerobot import first_frame as lerobot_frame
+        from athena_ros.episodes.readers.lerobot.read import first_frame as lerobot_frame
 
         return lerobot_frame(path)
     except Exception as exc:  # a thumbnail is decoration: never fail a report for one

@@ -183,8 +183,8 @@ def inspect_lerobot(root: Path, tolerance_ms: float) -> dict[str, Any]:
     synchronization (its rows' timestamps and each camera's frames against the sample clock)
     and the mapping fits of a LeRobot dataset root."""
     from athena_ros.episodes.reader import list_episodes
-    from athena_ros.episodes.readers import lerobot as L
-    from athena_ros.episodes.readers import lerobot_meta as M
+    from athena_ros.episodes.readers.lerobot import meta as M
+    from athena_ros.episodes.readers.lerobot import read as L
 
     meta = M.load_meta(root)
     frames = sum(e.length for e in meta.episodes.values())

@@ -70,7 +70,8 @@ def _store(path: Path) -> tuple[
         from athena_ros.episodes.readers import aloha_hdf5 as hdf5
 
         return (lambda: hdf5.read_sidecar(path)), (lambda fn: hdf5.update_sidecar(path, fn))
-    from athena_ros.episodes.readers import lerobot, lerobot_meta
+    from athena_ros.episodes.readers.lerobot import meta as lerobot_meta
+    from athena_ros.episodes.readers.lerobot import read as lerobot
 
     if lerobot.LeRobotReader().recognizes(path):  # facts in the sidecar beside the dataset
         lerobot.episode_meta(path)  # refuses an index the dataset does not have

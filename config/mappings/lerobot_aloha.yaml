@@ -1,5 +1,5 @@
 # LeRobot datasets of ALOHA (lerobot/aloha_* and datasets recorded or converted the same way)
-# -> athena_ros (athena_ros.episodes.readers.lerobot). Use:
+# -> athena_ros (athena_ros.episodes.readers.lerobot.read). Use:
 #   athena-ros curate --bags DATASET_ROOT --mapping lerobot_aloha ...
 # In a LeRobot dataset a "topic" is a column and the joints are the names info.json gives its
 # entries (features.<column>.names). LeRobot's ALOHA columns are already in ALOHA order with

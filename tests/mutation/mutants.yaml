@@ -175,7 +175,7 @@
   description: An episode the recorder is still finishing is read and curated.
 
 - id: lerobot-offset-unchecked
-  file: athena_ros/episodes/readers/lerobot.py
+  file: athena_ros/episodes/readers/lerobot/read.py
   original: "if hi > end or lo < first or hi <= lo:"
   replacement: "if hi <= lo:"
   tests: [tests/test_lerobot.py::test_bad_inputs_are_named_skips_or_refusals]
@@ -184,7 +184,7 @@
     are there instead of being skipped with the reason.
 
 - id: lerobot-short-video-accepted
-  file: athena_ros/episodes/readers/lerobot.py
+  file: athena_ros/episodes/readers/lerobot/read.py
   original: "if len(frames) < ep.length:"
   replacement: "if len(frames) < 0:"
   tests: [tests/test_lerobot.py::test_bad_inputs_are_named_skips_or_refusals]

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from athena_ros.episodes.readers.aloha_hdf5 import AlohaHdf5Reader
 from athena_ros.episodes.readers.base import EpisodeReader
-from athena_ros.episodes.readers.lerobot import LeRobotReader
+from athena_ros.episodes.readers.lerobot.read import LeRobotReader
 from athena_ros.episodes.readers.rosbag2 import Rosbag2Reader
 
 #: Reads the paths no reader recognizes.

@@ -39,12 +39,17 @@ from athena_ros.episodes.errors import EpisodeError
 INFO = Path("meta") / "info.json"
 V2, V3 = ("v2.0", "v2.1"), ("v3.0",)
 VERSIONS = (*V2, *V3)
+#: The version :mod:`.write` produces (and :mod:`.read` reads back).
+WRITTEN = V3[0]
 #: Episodes are named ``episode_<index, 6 digits>`` as LeRobot names their files.
 EPISODE_RE = re.compile(r"^episode_(\d{6,})$")
 V2_DATA = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V2_VIDEO = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
 V3_DATA = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V3_VIDEO = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+V3_EPISODES = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+TASKS = "meta/tasks.parquet"
+STATS = "meta/stats.json"
 
 
 @dataclass(frozen=True)

@@ -36,8 +36,8 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import NAME_RE, validate_name
 from athena_ros.episodes.mapping import TopicMapping, episode_arrays
 from athena_ros.episodes.observation import ObservationSpec, camera_name, resize
-from athena_ros.episodes.readers import lerobot_meta as M
 from athena_ros.episodes.readers.base import ARRAYS, EpisodeReader, check_finite, synchronize
+from athena_ros.episodes.readers.lerobot import meta as M
 
 #: LeRobot's tolerance between a timestamp and its frame time (``tolerance_s``).
 TOLERANCE_S = 1e-4
