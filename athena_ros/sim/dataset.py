@@ -47,16 +47,10 @@ class ExpertEpisode:
 
 def default_config_path(name: str = CONFIG_NAME) -> str:
     """config/<name> (default sim_tasks.yaml) of the source tree, else the installed
-    share/athena_ros/config."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    candidates = [
-        os.path.join(here, "..", "..", "config", name),
-        os.path.join(sys.prefix, "share", "athena_ros", "config", name),
-    ]
-    for path in candidates:
-        if os.path.isfile(path):
-            return os.path.normpath(path)
-    raise FileNotFoundError(f"{name} not found in {candidates}")
+    share/athena_ros/config (:func:`athena_ros.config_files.config_path`)."""
+    from athena_ros.config_files import config_path
+
+    return config_path(name)
 
 
 def _load_config(path: str) -> dict[str, Any]:
@@ -120,7 +114,7 @@ def run_expert(
     sim = sim or AlohaSim()
     obs = sim.reset(task, seed)
     rng = np.random.default_rng([int(seed), TASKS[task].seed_salt, defects.DEFECTS.index(defect)])
-    options, truth = defects.plan_options(defect, params, rng)
+    options, truth = defects.plan_options(defect, params, rng, TASKS[task])
     segments = build_plan(task, sim, options)
     segments, more = defects.edit_segments(defect, segments, params, rng, TASKS[task].max_steps)
     truth.update(more)
