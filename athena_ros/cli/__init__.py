@@ -18,6 +18,7 @@ VERBS: dict[str, str] = {
     "bench": "Benchmarks (results as JSON and a markdown table in RESULTS.md).",
     "experts": "success of the scripted sim experts per task",
     "record-sim": "record scripted sim demos as episode bags",
+    "pretrain": "build (or find) the cached multitask base of a pretraining recipe",
     "train": "train the flow-matching policy on demo bags",
     "eval": "success per task of a checkpoint in the simulator",
     "curate": "curate a dataset of episode bags offline",

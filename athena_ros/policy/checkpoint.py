@@ -8,9 +8,11 @@ temporary name and ``os.replace`` so a crash never leaves a half-written checkpo
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -133,3 +135,32 @@ def load_train_state(directory: Path | str) -> dict[str, Any] | None:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise CheckpointError(f"{path}: cannot load training state: {exc}") from exc
+
+
+def weights_digest(directory: Path | str) -> str:
+    """SHA-256 (hex) of the checkpoint's ``weights.pt``: a base's checksum."""
+    return hashlib.sha256((Path(directory) / WEIGHTS).read_bytes()).hexdigest()
+
+
+def lineage_of(init: Path | str | None) -> Callable[[int], dict[str, Any]]:
+    """``steps -> lineage`` of a checkpoint trained ``steps`` steps from ``init``: ``base`` (the
+    id of the pretrained base it descends from, None from scratch), ``steps_from_base`` (all
+    steps since that base, over a chain of fine-tunes), ``init`` (the start checkpoint, its
+    weights' SHA-256 prefix and its step). A base (``meta["base"]``) is its own lineage's
+    root."""
+    if init is None:
+        return lambda steps: {"base": None, "steps_from_base": None, "init": "scratch"}
+    parent = read_config(init)
+    if "base" in parent:  # a base built by athena_ros.policy.base
+        base, before = parent["base"]["id"], 0
+    else:
+        inherited = parent.get("lineage") or {}
+        base, before = inherited.get("base"), inherited.get("steps_from_base")
+    start = {"path": str(Path(init).resolve()), "weights": weights_digest(init)[:16],
+             "step": parent.get("step")}
+
+    def lineage(steps: int) -> dict[str, Any]:
+        return {"base": base, "steps_from_base": None if before is None else before + steps,
+                "init": start}
+
+    return lineage

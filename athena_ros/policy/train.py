@@ -21,7 +21,13 @@ import torch
 
 from athena_ros import progress as P
 from athena_ros.episodes import Episode
-from athena_ros.policy.checkpoint import load_train_state, load_weights, save_checkpoint
+from athena_ros.policy.checkpoint import (
+    lineage_of,
+    load_train_state,
+    load_weights,
+    read_policy_config,
+    save_checkpoint,
+)
 from athena_ros.policy.config import PolicyConfig, TrainConfig
 from athena_ros.policy.data import TrainingSet
 from athena_ros.policy.flow import flow_matching_loss
@@ -152,6 +158,31 @@ class _Run:
         return loss.detach().item()
 
 
+def _start(episodes: Sequence[Episode], policy_cfg: PolicyConfig, init: Path | None,
+           seed: int) -> tuple[FlowMatchingPolicy, TrainingSet]:
+    """The model training starts from and its data: random weights (seed ``seed``) with the
+    data's normalization, or exactly the weights of checkpoint ``init`` (its architecture,
+    task vocabulary, observation spec and normalization; ``policy_cfg`` is not used)."""
+    if init is not None:
+        policy_cfg = read_policy_config(init)
+        if missing := sorted({e.task for e in episodes} - set(policy_cfg.tasks)):
+            raise ValueError(f"tasks {missing} are not in the vocabulary of {init} "
+                             f"({list(policy_cfg.tasks)}); fine-tune from a base that names "
+                             "them or train from scratch")
+    elif not policy_cfg.tasks:
+        policy_cfg = PolicyConfig(
+            **{**policy_cfg.to_dict(), "tasks": sorted({e.task for e in episodes})}
+        )
+    data = TrainingSet.from_episodes(episodes, policy_cfg.horizon, policy_cfg.observation)
+    torch.manual_seed(seed)
+    model = FlowMatchingPolicy(policy_cfg)
+    if init is None:
+        model.set_normalization(*data.statistics(model))
+    else:
+        load_weights(model, Path(init) / "weights.pt")
+    return model, data
+
+
 def train_policy(
     episodes: Sequence[Episode],
     out: Path | str,
@@ -159,23 +190,25 @@ def train_policy(
     train_cfg: TrainConfig,
     resume: bool = False,
     progress: bool = True,
+    init: Path | str | None = None,
+    meta: dict | None = None,
 ) -> FlowMatchingPolicy:
     """Train on ``episodes`` and write the checkpoint directory ``out``.
 
     With ``resume`` and a ``train_state.pt`` in ``out``, training continues from its step with
     the saved optimizer and random-generator state: the result equals an uninterrupted run.
     The policy's task vocabulary is ``policy_cfg.tasks`` or, when empty, the episodes' tasks.
+    With ``init`` (a checkpoint directory, e.g. a base of :mod:`athena_ros.policy.base`) the
+    policy starts from exactly its weights with a fresh optimizer (fine-tuning); the
+    checkpoint's ``lineage`` names the base and counts the steps from it. ``meta`` joins the
+    checkpoint's config.json.
     """
     out = Path(out)
+    init = None if init is None else Path(init)
     torch.set_num_threads(train_cfg.threads)
-    if not policy_cfg.tasks:
-        policy_cfg = PolicyConfig(
-            **{**policy_cfg.to_dict(), "tasks": sorted({e.task for e in episodes})}
-        )
-    data = TrainingSet.from_episodes(episodes, policy_cfg.horizon, policy_cfg.observation)
-    torch.manual_seed(train_cfg.seed)
-    model = FlowMatchingPolicy(policy_cfg)
-    model.set_normalization(*data.statistics(model))
+    model, data = _start(episodes, policy_cfg, init, train_cfg.seed)
+    policy_cfg = model.config
+    lineage = lineage_of(init)
     optimizer = torch.optim.Adam(
         model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
     )
@@ -185,6 +218,7 @@ def train_policy(
     run.resume(resume, train_cfg.steps)
     full = data.normalized(model)
     meta = {
+        **(meta or {}),
         "train": train_cfg.to_dict(),
         "episodes": [e.episode_id for e in episodes],
         "datasets": sorted({str(e.path.parent) for e in episodes}),
@@ -192,11 +226,12 @@ def train_policy(
         "num_parameters": sum(p.numel() for p in model.parameters()),
     }
     log.info(
-        "training on %d samples from %d episodes, %d parameters, observing %s",
+        "training on %d samples from %d episodes, %d parameters, observing %s, from %s",
         len(data),
         len(episodes),
         meta["num_parameters"],
         policy_cfg.observation.describe(),
+        "scratch" if init is None else init,
     )
     model.train()
     t0, c0 = time.monotonic(), time.process_time()
@@ -214,10 +249,12 @@ def train_policy(
         bar.set_postfix(loss=f"{ema:.4f}", refresh=False)
         done = step + 1
         if done % train_cfg.checkpoint_every == 0 or done == train_cfg.steps:
-            run.save(meta, done, ema, t0, c0)
+            run.save({**meta, "lineage": lineage(done)}, done, ema, t0, c0)
             if train_cfg.keep_checkpoints > 1:
                 keep_history(out, done, train_cfg.keep_checkpoints)
     bar.close()
-    if run.start >= train_cfg.steps:
+    if train_cfg.steps == 0 and run.start == 0:  # zero steps: the start point, with lineage
+        run.save({**meta, "lineage": lineage(0)}, 0, ema, t0, c0)
+    elif run.start >= train_cfg.steps:
         log.info("%s already trained for %d steps", out, run.start)
     return (run.average or model).eval()
