@@ -43,7 +43,8 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import episode_dir
 from athena_ros.episodes.mcap_bag import TopicInfo, bag_metadata, mcap_path, write_metadata_yaml
 from athena_ros.episodes.mcap_repair import RepairError, repair
-from athena_ros.episodes.recording_stats import RecordingStats
+from athena_ros.episodes.recording_stamps import apply_stamp_counts, gaps_so_far
+from athena_ros.episodes.recording_stats import OFFSETS_KEPT, RecordingStats
 from athena_ros.episodes.topics import ACTION, reliable_qos, sensor_data_qos
 from athena_ros.episodes.watch import KEY_WARNINGS, LatencyWatch, warnings_text
 from athena_ros.episodes.writer import TYPESTORE, EpisodeWriter
@@ -71,6 +72,20 @@ KEY_REPORTED_PREFIX = "athena.lost_reported."
 KEY_SILENT_PREFIX = "athena.silent_s."
 SILENT_MIN_S = 1.0
 SILENT_PERIODS = 5
+#: Which count ``athena.lost.<topic>`` is: ``exact`` (sequence numbers, the recorder's own
+#: drops, the middleware's reports) or ``stamps`` (slots of a steady stream's header stamps
+#: without a message: frames a publisher's writer dropped before numbering them, or a tail
+#: that never arrived); the larger of the two is the count. Where the stamps were counted, both
+#: counts are kept: ``athena.lost_exact.<topic>`` and ``athena.lost_stamps.<topic>``.
+KEY_METHOD_PREFIX = "athena.lost_method."
+KEY_EXACT_PREFIX = "athena.lost_exact."
+KEY_STAMPS_PREFIX = "athena.lost_stamps."
+#: Seconds of a camera's frames lost in one stretch (the longest), from its stamps; more than
+#: ``max_camera_gap_s`` flags the episode.
+KEY_GAP_PREFIX = "athena.max_gap_s."
+#: Messages of a topic published before the stop that had not arrived when the stop ended
+#: its wait (counted from the stamps' cadence, in ``athena.lost.``).
+KEY_TAIL_PREFIX = "athena.lost_tail."
 KEY_START_NS = "athena.start_ns"
 KEY_STOP_NS = "athena.stop_ns"
 
@@ -100,7 +115,10 @@ class RecordingSession:
     flush_s: float = 0.2
     start_ns: int = 0  # messages published before this are not part of the episode
     latency_warn_ms: float = 50.0
+    max_camera_gap_s: float = 0.5  # a camera that lost more in one stretch flags the episode
     stats: RecordingStats = field(default_factory=RecordingStats)
+    # per topic the header stamp of the last message seen before the start (stamp count)
+    stamps_before: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.path = episode_dir(self.bag_root, self.dataset, self.episode_id)
@@ -116,6 +134,11 @@ class RecordingSession:
         self.failed: str | None = None  # the write error that ended the episode
         self.watch = LatencyWatch(self.control, self.latency_warn_ms)
         self.tail_estimates: dict[str, int] = {}  # topic -> lost estimated by cut_tail
+        self.images: set[str] = set()  # camera topics (their gaps are watched)
+        self.tails: dict[str, int] = {}  # topic -> missing after its last message at the stop
+        self.gaps_seen: dict[str, float] = {}  # camera -> longest stretch lost, once past the limit
+        for topic, stamp in self.stamps_before.items():
+            self.stats.topic(topic).before_ns = stamp
 
     @property
     def length(self) -> int:
@@ -139,14 +162,21 @@ class RecordingSession:
 
     def offer(
         self, topic: str, msgtype: str, data: bytes, stamp_ns: int, publish_ns: int = 0,
-        sequence: int = 0,
+        sequence: int = 0, header_ns: int = 0,
     ) -> bool:
         """Queue one serialized message received at ``stamp_ns``, published at ``publish_ns``
-        (0: unknown, the reception time stands for it); False if it is not recorded (published
-        before the start or after the stop time: not counted; queue full or writing failed:
-        counted dropped)."""
+        (0: unknown, the reception time stands for it), with ``header_ns`` its header stamp (0:
+        none; counted by :mod:`~athena_ros.episodes.recording_stamps`); False if it is not
+        recorded (published before the start or after the stop time: not counted; queue full
+        or writing failed: counted dropped)."""
         when = publish_ns or stamp_ns
         if not self.in_span(when):
+            if header_ns:  # a neighbour of the span: places the losses across its ends
+                st = self.stats.topic(topic)
+                if when < self.start_ns:
+                    st.before_ns = max(st.before_ns, header_ns)
+                elif not st.after_ns or header_ns < st.after_ns:
+                    st.after_ns = header_ns
             return False
         if publish_ns:  # publication to the middleware's reception: the transport's latency
             self.watch.add(topic, stamp_ns - publish_ns)
@@ -155,6 +185,12 @@ class RecordingSession:
         st.received += 1
         st.first_ns, st.first_seq = (st.first_ns, st.first_seq) if st.first_ns else (when, sequence)
         st.last_ns, st.last_seq = when, sequence
+        if header_ns:
+            st.stamps.append(header_ns)
+            if len(st.offsets) < OFFSETS_KEPT:
+                st.offsets.append(when - header_ns)
+            if "Image" in msgtype:
+                self.images.add(topic)
         size = len(data)
         with self._cond:
             full = self._queued_bytes + size > self.max_queue_mb * 1e6 and topic not in self.control
@@ -218,6 +254,18 @@ class RecordingSession:
                     self.episode_id, topic, behind_s, estimate)
         return estimate
 
+    def camera_gaps(self) -> dict[str, float]:
+        """Cameras that lost more than ``max_camera_gap_s`` in one stretch so far (their
+        stamps): topic -> seconds."""
+        return gaps_so_far(self.stats.topics, self.start_ns, self.images, self.max_camera_gap_s)
+
+    def count_stamps(self) -> None:
+        """At the stop: each steady topic's count from its stamps (the larger count wins)."""
+        self.tails = apply_stamp_counts(self.stats.topics, self.start_ns, self.cutoff_ns)
+        for topic, n in sorted(self.tails.items()):
+            log.warning("episode %s: %d message(s) of %s published before the stop had not "
+                        "arrived (counted lost from its stamps)", self.episode_id, n, topic)
+
     @property
     def queued_bytes(self) -> int:
         return self._queued_bytes
@@ -230,8 +278,18 @@ class RecordingSession:
         if the bag could not be finished (it stays, marked, for :func:`recover_interrupted`).
         """
         self._finish_thread()
+        self.count_stamps()
         for topic, stats in sorted(self.stats.topics.items()):
             self._writer.set_fact(lost_key(topic), str(stats.missing))
+            self._writer.set_fact(KEY_METHOD_PREFIX + topic, stats.method)
+            if stats.stamp_lost is not None:
+                self._writer.set_fact(KEY_EXACT_PREFIX + topic, str(stats.exact_missing))
+                self._writer.set_fact(KEY_STAMPS_PREFIX + topic,
+                                      str(stats.dropped + stats.stamp_lost))
+                if topic in self.images:
+                    self._writer.set_fact(KEY_GAP_PREFIX + topic, f"{stats.max_gap_s:.3f}")
+            if topic in self.tails:
+                self._writer.set_fact(KEY_TAIL_PREFIX + topic, str(self.tails[topic]))
             if stats.reported_surplus:
                 self._writer.set_fact(KEY_REPORTED_PREFIX + topic, str(stats.reported_lost))
         for topic, quiet_s in self.silent_topics().items():
@@ -270,6 +328,12 @@ class RecordingSession:
                 if (p := self.watch.episode_p99_ms(t)) > self.latency_warn_ms}
         text = warnings_text({t: v.missing for t, v in self.stats.topics.items()}, late,
                              self.latency_warn_ms, self.silent_topics())
+        gaps = [f"{t}: {v.max_gap_s:.2f} s lost in one stretch > max_camera_gap_s "
+                f"{self.max_camera_gap_s:g} s" for t, v in sorted(self.stats.topics.items())
+                if t in self.images and v.max_gap_s > self.max_camera_gap_s]
+        tails = [f"{t}: {n} published before the stop never arrived"
+                 for t, n in sorted(self.tails.items())]
+        text = "; ".join(filter(None, [text, *gaps, *tails]))
         if text:
             facts[KEY_WARNINGS] = text
         return facts

@@ -5,6 +5,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+#: Publication-to-stamp offsets kept per topic to tell whether its stamps are on our clock.
+OFFSETS_KEPT = 64
+
 
 @dataclass
 class TopicStats:
@@ -21,6 +24,16 @@ class TopicStats:
     last_ns: int = 0
     first_seq: int = 0  # their publisher's sequence numbers (0: unknown)
     last_seq: int = 0
+    # header stamps of the messages offered (the stamp count, recording_stamps), a sample of
+    # their publication times' offsets from them, and the stamps of the stream's neighbours:
+    # its last message published before the span and first after it (0: none seen)
+    stamps: list[int] = field(default_factory=list)
+    offsets: list[int] = field(default_factory=list)
+    before_ns: int = 0
+    after_ns: int = 0
+    # what the stamps said at the stop (None: not a steady stream, or no stamps)
+    stamp_lost: int | None = None
+    max_gap_s: float = 0.0
 
     def rate_hz(self) -> float:
         """Messages per second published so far (0 with fewer than two received): what the
@@ -32,8 +45,21 @@ class TopicStats:
         return max(self.received - 1, self.last_seq - self.first_seq) / span
 
     @property
-    def missing(self) -> int:
+    def exact_missing(self) -> int:
+        """Dropped plus lost as the sequence numbers (or the middleware's reports) say."""
         return self.dropped + max(self.lost, self.reported_lost)
+
+    @property
+    def missing(self) -> int:
+        """Everything of the topic not in the bag: the larger of the sequence numbers' count
+        and the stamps' (frames a publisher's writer dropped before numbering them)."""
+        stamps = self.dropped + self.stamp_lost if self.stamp_lost is not None else 0
+        return max(self.exact_missing, stamps)
+
+    @property
+    def method(self) -> str:
+        """Which count ``missing`` is: ``exact`` (sequence numbers) or ``stamps``."""
+        return "stamps" if self.missing > self.exact_missing else "exact"
 
     @property
     def reported_surplus(self) -> int:

@@ -196,7 +196,14 @@ def add_late_losses(custom: dict[str, str], late: dict[str, int]) -> dict[str, s
     (:meth:`ClosedSpan.due`) added to its losses and warnings."""
     for topic, n in late.items():
         key = "athena.lost." + topic
-        custom[key] = str(max(0, int(custom.get(key, "0")) + n))
+        exact_key, stamps_key = "athena.lost_exact." + topic, "athena.lost_stamps." + topic
+        if exact_key in custom:  # the correction is the sequence numbers'; the larger count wins
+            exact = max(0, int(custom[exact_key]) + n)
+            stamps = int(custom.get(stamps_key, "0"))
+            custom[exact_key], custom[key] = str(exact), str(max(exact, stamps))
+            custom["athena.lost_method." + topic] = "stamps" if stamps > exact else "exact"
+        else:
+            custom[key] = str(max(0, int(custom.get(key, "0")) + n))
         more = (f"{topic}: {n} more lost (arrived after the save)" if n > 0 else
                 f"{topic}: cut tail recounted, {-n} fewer lost")
         custom[KEY_WARNINGS] = "; ".join(filter(None, (custom.get(KEY_WARNINGS), more)))

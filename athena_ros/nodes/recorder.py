@@ -13,12 +13,20 @@ to reception) p99 over the last second passes ``latency_warn_ms``, or any loss, 
 /diagnostics to WARN during the episode and goes into the bag's ``athena.warnings`` (which
 flags it in the catalog; :mod:`~athena_ros.episodes.watch`).
 
+On topics with a steady rate the header stamps count too (frames a publisher's writer
+dropped before numbering them leave no sequence gap): the bag's count is the larger of the two,
+``athena.lost_method.<topic>`` says which (:mod:`~athena_ros.episodes.recording_stamps`). A
+camera that lost more than ``max_camera_gap_s`` in one stretch warns and flags the episode.
+
 An episode holds the messages published (DDS source timestamp) between the start and stop
 requests, however late they arrive (a publisher on a slow transport can be seconds behind):
 ``stop_episode`` waits (at most ``stop_timeout_s``) until every topic has delivered a message
-published after the stop or been quiet ``stop_settle_s`` while fresh; lost messages around it
-are placed in time by their neighbours'. A topic still behind then has its tail estimated
-(``athena.tail_cut.<topic>``), recounted exactly from what arrives after the save. A write
+published after the stop, or the latency it has shown (its episode p99 or its last message's,
+plus a margin) has passed since the stop and it has been quiet ``stop_settle_s``; lost
+messages around it are placed in time by their neighbours'. What had not arrived by then is
+counted from the stamps' cadence (``athena.lost_tail.<topic>``); a topic still behind has its
+tail estimated (``athena.tail_cut.<topic>``), recounted exactly from what arrives after the
+save. A write
 error (full disk) ends the episode, keeping what was written; start refuses below
 ``min_free_mb``. On start-up (and before each start) crashed episodes are recovered.
 """
@@ -42,8 +50,10 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
 from athena_ros.episodes.recording import RecordingSession
+from athena_ros.episodes.recording_stamps import has_header, header_stamp_ns
 from athena_ros.episodes.recovery import recover_interrupted
 from athena_ros.episodes.watch import ClosedSpan, SequenceTracker, missing_in_span
+from athena_ros.influence.store_budget import MIN_FREE_MB
 from athena_ros.nodes.common import (
     Diagnostics,
     ReplyCache,
@@ -65,6 +75,10 @@ STALLED_NS = 1_000_000_000
 # A new publisher's first number counts what it published before: as lost only when that many
 # could have been sent since the start at this rate (else it was matched late, not lossy).
 NEW_PUBLISHER_HZ = 100.0
+#: The stop waits for a topic's backlog as long as the latency it has shown times this, plus
+#: TAIL_MARGIN_S: a reliable retransmission can come later than the p99.
+TAIL_FACTOR = 1.5
+TAIL_MARGIN_S = 0.2
 
 
 class Recorder(RecorderStatus, Node):
@@ -80,11 +94,13 @@ class Recorder(RecorderStatus, Node):
         self.max_queue_mb = float(p("max_queue_mb", 512.0).value)
         nice = int(p("nice", 0).value)
         self.flush_s = float(p("flush_s", 0.2).value)
-        self.min_free_mb = float(p("min_free_mb", 1024.0).value)
+        # the same reserve the feature store keeps free (a curation never takes it)
+        self.min_free_mb = float(p("min_free_mb", MIN_FREE_MB).value)
         events_topic = p("events_topic", "/athena/episodes").value
         self.settle_s = float(p("stop_settle_s", 0.3).value)
         self.stop_timeout_s = float(p("stop_timeout_s", 10.0).value)
         self.latency_warn_ms = float(p("latency_warn_ms", 50.0).value)
+        self.max_camera_gap_s = float(p("max_camera_gap_s", 0.5).value)
         if not (len(topics) == len(types) == len(qos)):
             raise ValueError("parameters topics, types and qos must have the same length")
 
@@ -96,6 +112,7 @@ class Recorder(RecorderStatus, Node):
         self._last_rx: dict[str, float] = {}  # monotonic time of the last message per topic
         self._last_stamp: dict[str, int] = {}  # publication stamp of the last message per topic
         self._lag_s: dict[str, float] = {}  # its latency
+        self._last_header: dict[str, int] = {}  # its header stamp (0: none)
         self._last_any_rx = 0.0
         self.lost_outside = 0  # lost while no episode was recording
         self._middleware_lost: dict[str, int] = {}  # reported by the middleware, per topic
@@ -169,6 +186,8 @@ class Recorder(RecorderStatus, Node):
         source = int(info.get("source_timestamp") or 0)
         when = source or stamp  # publication time: what decides the episode it belongs to
         sequence = int(info.get("publication_sequence_number", 0))
+        header = header_stamp_ns(data) if has_header(msgtype) else 0
+        self._last_header[topic] = header
         gap, prev, new_run = self.sequences.observe_span(topic, sequence, when)
         self._last_rx[topic] = self._last_any_rx = time.monotonic()
         self._last_stamp[topic] = when
@@ -183,7 +202,7 @@ class Recorder(RecorderStatus, Node):
             if inside:
                 session.lose(topic, inside)
             self.lost_outside += gap - inside
-            session.offer(topic, msgtype, data, stamp, source, sequence)
+            session.offer(topic, msgtype, data, stamp, source, sequence, header)
             return
         inside = 0
         with self._late_lock:
@@ -206,7 +225,8 @@ class Recorder(RecorderStatus, Node):
                 Path(self.bag_root), self.dataset, new_episode_id(request.kind, task),
                 request.kind, task, qos=self.qos, control=self.control,
                 max_queue_mb=self.max_queue_mb, flush_s=self.flush_s, start_ns=start_ns,
-                latency_warn_ms=self.latency_warn_ms,
+                latency_warn_ms=self.latency_warn_ms, max_camera_gap_s=self.max_camera_gap_s,
+                stamps_before={t: h for t, h in self._last_header.items() if h},
             )
             session.start()
             with self._lock:
@@ -238,25 +258,33 @@ class Recorder(RecorderStatus, Node):
             raise ValueError(f"episode {episode_id!r} is not recording")
         return session
 
-    def _await_tail(self, cutoff_ns: int) -> tuple[float, list[str]]:
-        """Wait until every topic delivered a message published after ``cutoff_ns`` or was
-        quiet ``settle_s`` after a fresh message (at most ``stop_timeout_s``); returns the
-        seconds waited and the topics still behind."""
+    def _await_tail(self, session: RecordingSession, cutoff_ns: int) -> tuple[float, list[str]]:
+        """Wait until every topic delivered a message published after ``cutoff_ns``, or the
+        latency it has shown passed since the stop (:meth:`_tail_wait_s`) and it was quiet
+        ``settle_s`` (at most ``stop_timeout_s``); returns the seconds waited and the topics
+        still behind."""
         begin = time.monotonic()
+        p99_s = {t: session.watch.episode_p99_ms(t) / 1e3 for t in self.qos}
         while True:
             now = time.monotonic()
-            # A topic's last message was fresh, or nothing at all came for a second (the backlog
-            # is drained): its silence then means the topic is quiet, not that it lags.
-            # A control topic whose last message was published a second before the stop is
-            # stalled (a publisher's whole process can stall), not quiet.
-            drained = now - self._last_any_rx >= 1.0
+            # A quiet topic may still have its backlog in flight: its messages so far took up
+            # to its latency to come, so silence means it is done only once that has passed
+            # since the stop. A control topic whose last message was published a second
+            # before the stop is stalled (a publisher's whole process can stall), not quiet.
             behind = [t for t in self.qos if (last := self._last_stamp.get(t, 0)) <= cutoff_ns
                       and (now - self._last_rx.get(t, -1e9) < self.settle_s
-                           or (t in self.control and 0 < last < cutoff_ns - STALLED_NS)
-                           or not (drained or self._lag_s.get(t, 0.0) < self.settle_s))]
+                           or now - begin < self._tail_wait_s(t, p99_s[t])
+                           or (t in self.control and 0 < last < cutoff_ns - STALLED_NS))]
             if not behind or now - begin >= self.stop_timeout_s:
                 return now - begin, behind
             time.sleep(0.01)
+
+    def _tail_wait_s(self, topic: str, p99_s: float) -> float:
+        """How long after the stop a quiet topic may still deliver: the larger of its episode
+        latency p99 and its last message's, times TAIL_FACTOR plus TAIL_MARGIN_S; 0 where that
+        is within ``settle_s`` (its quiet ``settle_s`` covers it)."""
+        wait = TAIL_FACTOR * max(p99_s, self._lag_s.get(topic, 0.0)) + TAIL_MARGIN_S
+        return wait if wait > self.settle_s else 0.0
 
     def _take(self, session: RecordingSession) -> bool:
         with self._lock:
@@ -281,7 +309,7 @@ class Recorder(RecorderStatus, Node):
             response.success, response.message = False, str(exc)
             return response
         session.end_at(cutoff)
-        waited, behind = self._await_tail(cutoff)
+        waited, behind = self._await_tail(session, cutoff)
         for topic in behind:  # the recorder is behind the robot: say what is cut off
             session.cut_tail(topic)
         if not self._take(session):

@@ -65,6 +65,14 @@ class RecorderStatus:
                     f"episode {session.episode_id}: {topic} latency p99 "
                     f"{session.watch.last_p99_ms[topic]:g} ms > {self.latency_warn_ms:g} ms "
                     f"({DOCTOR_HINT})")
+        gaps = session.camera_gaps()
+        for topic, gap_s in sorted(gaps.items()):
+            if topic not in session.gaps_seen:
+                self.get_logger().warning(
+                    f"episode {session.episode_id}: {topic} lost {gap_s:g} s of frames in one "
+                    f"stretch > max_camera_gap_s {session.max_camera_gap_s:g} s; the episode "
+                    "is flagged")
+        session.gaps_seen.update(gaps)
 
     def _remember(self, session: RecordingSession, outcome: str) -> None:
         s = session.stats
@@ -91,8 +99,12 @@ class RecorderStatus:
             **{f"latency_p99_ms {t}": v for t, v in sorted(w.last_p99_ms.items())},
             "write_errors": s.write_errors, "last_error": s.last_error, **self.last_episode,
         }
-        problems = status_problems(missing, s.write_errors, w)
+        problems = status_problems(missing, s.write_errors, w) + [
+            f"{t} lost {g:g} s in one stretch > max_camera_gap_s {session.max_camera_gap_s:g} s"
+            for t, g in sorted(session.gaps_seen.items())]
+        d.values.update({f"max_gap_s {t}": g for t, g in sorted(session.gaps_seen.items())})
         d.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
         d.message = f"recording {session.episode_id}" + (
-            f": {'; '.join(problems)} ({DOCTOR_HINT})" if w.worst_ms or missing else
+            f": {'; '.join(problems)} ({DOCTOR_HINT})" if w.worst_ms or missing or
+            session.gaps_seen else
             f" ({'; '.join(problems)})" if problems else "")

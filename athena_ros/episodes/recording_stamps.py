@@ -1,0 +1,199 @@
+"""Lost messages counted from ``header.stamp`` on topics with a steady rate.
+
+A publisher's sequence numbers show what its middleware lost; frames that the publisher's own
+writer drops before they get a number leave no gap in them. A camera driver, a joint-state
+publisher or a teleop leader stamps its messages at a steady rate, though, so the stamps of
+what arrived show where messages are missing: between consecutive stamps, and between the
+episode's start or stop and its first or last message.
+
+:func:`count_from_stamps` learns the period from the stream (the median step between
+consecutive stamps, refined by a least-squares fit of the stamps to their slots), counts the
+slots without a message inside the episode's span, and measures the longest stretch lost in
+one piece. A stream that is not steady (its stamps do not sit on one grid: a simulator's
+clock, several publishers, messages on demand) gives None and its count stays the sequence
+numbers'. Pure numpy: the recorder node calls it, the core never imports rclpy.
+"""
+
+from __future__ import annotations
+
+import functools
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from athena_ros.episodes.watch import missing_in_span
+
+#: Fewer stamps than this tell no rate.
+MIN_MESSAGES = 10
+#: A step counts as on the grid when it is within this fraction of a period of a whole number
+#: of periods; a steady stream has :data:`MIN_ON_GRID` of its steps so.
+ON_GRID = 0.25
+MIN_ON_GRID = 0.8
+#: Header stamps further than this from the DDS source timestamps are on another clock (a
+#: simulator's time): the episode's span cannot be placed among them.
+MAX_CLOCK_OFFSET_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class StampCount:
+    """What the stamps of one topic in one episode say."""
+
+    period_ns: float  # the stream's period, learned from it
+    lost: int  # slots inside the span without a message (never received)
+    max_gap_s: float  # the longest stretch lost in one piece (missing slots x period)
+    tail_lost: int  # of ``lost``, those after the last message (none arrived after it)
+
+
+@functools.lru_cache(maxsize=256)
+def has_header(msgtype: str) -> bool:
+    """Whether messages of ``msgtype`` start with a std_msgs/Header (known types only)."""
+    from athena_ros.episodes.writer import TYPESTORE
+
+    try:
+        fields = TYPESTORE.fielddefs[msgtype][1]
+    except KeyError:
+        return False
+    return bool(fields) and fields[0][1][1] == "std_msgs/msg/Header"
+
+
+def header_stamp_ns(cdr: bytes | memoryview) -> int:
+    """``header.stamp`` (ns) of a CDR message that starts with a std_msgs/Header; 0 if the
+    bytes are too short."""
+    if len(cdr) < 12:
+        return 0
+    fmt = "<iI" if cdr[1] == 1 else ">iI"  # CDR_LE / CDR_BE encapsulation
+    sec, nanosec = struct.unpack_from(fmt, cdr, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def same_clock(offsets_ns: list[int]) -> bool:
+    """Whether header stamps and publication times (their differences ``offsets_ns``) run on
+    one clock: only then can the span's start and stop be placed among the stamps."""
+    return bool(offsets_ns) and abs(float(np.median(offsets_ns))) < MAX_CLOCK_OFFSET_NS
+
+
+def _period(steps: np.ndarray) -> float:
+    """The smallest period the steps are multiples of: a lossy stream's median step can be
+    two periods, so a median over steps well below it replaces it while those are common."""
+    period = float(np.median(steps))
+    for _ in range(3):
+        short = steps[steps < 0.75 * period]
+        if len(short) < 0.2 * len(steps):
+            break
+        period = float(np.median(short))
+    return period
+
+
+def _slots(t: np.ndarray, period: float) -> np.ndarray:
+    """Each stamp's slot on the grid: steps rounded to whole periods, a step of none allowed
+    (a late message followed by one on time: the two roundings cancel)."""
+    return np.concatenate([[0], np.cumsum(np.rint(np.diff(t) / period))])
+
+
+def fit_grid(stamps: np.ndarray) -> tuple[float, float, np.ndarray] | None:
+    """(origin, period, slot of each stamp) of sorted unique ``stamps`` on a steady grid, or
+    None when they are too few or not steady."""
+    if len(stamps) < MIN_MESSAGES:
+        return None
+    steps = np.diff(stamps).astype(np.float64)
+    if not len(steps) or float(np.median(steps)) <= 0:
+        return None
+    period = _period(steps)
+    if period <= 0:
+        return None
+    for _ in range(2):  # slots from the rounded steps, then the period from all of them
+        k = _slots(stamps, period)
+        if k[-1] <= 0:
+            return None
+        period, origin = np.polyfit(k, stamps.astype(np.float64), 1)
+        if period <= 0:
+            return None
+    ratio = steps / period
+    on_grid = np.abs(ratio - np.rint(ratio)) < ON_GRID
+    if on_grid.mean() < MIN_ON_GRID:
+        return None
+    return float(origin), float(period), _slots(stamps, period)
+
+
+def count_from_stamps(stamps: list[int] | np.ndarray, start_ns: int, stop_ns: int,
+                      before_ns: int = 0, after_ns: int = 0,
+                      start_bound: int | None = None) -> StampCount | None:
+    """Messages missing from a steady stream within ``[start_ns, stop_ns]``.
+
+    ``stamps``: header stamps of the messages of the episode that arrived (dropped by the
+    recorder or not); ``before_ns`` / ``after_ns``: the stamps of the stream's last message
+    before the span and first after it (0: none arrived), which place the losses across the
+    span's ends. Without a message before, the slots from the start to the first stamp count,
+    at most ``start_bound`` (the publisher's own count of what it sent before: a publisher
+    that started during the episode lost nothing before its first message). Without a message
+    after, the slots from the last stamp to the stop count (the publisher stopped at the stop
+    request, or what it sent before it never came). None when the stream is not steady."""
+    t = np.unique(np.asarray(stamps, dtype=np.int64))
+    grid = fit_grid(t)
+    if grid is None:
+        return None
+    _, period, k = grid
+    steps = np.diff(k).astype(np.int64)
+    interior = steps - 1  # a step of none (-1) cancels a late message's extra slot
+    lost = int(interior.sum())
+    longest = int(interior.max(initial=0))
+    # The first message: what was missing before it, within the span.
+    if before_ns and before_ns < t[0]:
+        missing = int(np.rint((t[0] - before_ns) / period)) - 1
+        inside = missing_in_span(missing, before_ns, int(t[0]), start_ns, stop_ns)
+    else:
+        inside = max(0, int(np.floor((t[0] - start_ns) / period)))
+        if start_bound is not None:
+            inside = min(inside, max(0, start_bound))
+    lost += inside
+    longest = max(longest, inside)
+    # The last message: what was missing after it, within the span.
+    if after_ns and after_ns > t[-1]:
+        missing = int(np.rint((after_ns - t[-1]) / period)) - 1
+        tail = missing_in_span(missing, int(t[-1]), after_ns, start_ns, stop_ns)
+    else:
+        tail = max(0, int(np.floor((stop_ns - t[-1]) / period)))
+    lost += tail
+    longest = max(longest, tail)
+    return StampCount(period_ns=period, lost=max(0, lost), max_gap_s=longest * period / 1e9,
+                      tail_lost=tail)
+
+
+def _count_topic(st, start_ns: int, stop_ns: int | None) -> StampCount | None:
+    """The stamp count of one topic's :class:`~athena_ros.episodes.recording_stats.TopicStats`
+    (None: no stamps on our clock, or not steady); ``stop_ns`` None: up to its last stamp."""
+    if not st.stamps or not same_clock(st.offsets):
+        return None
+    stamps = list(st.stamps)  # appended to by the taking thread meanwhile
+    stop = stop_ns if stop_ns is not None else max(stamps)
+    # No message before the span: the publisher's first number bounds what it sent before.
+    bound = None if st.before_ns else max(0, st.first_seq - 1)
+    return count_from_stamps(stamps, start_ns, stop, st.before_ns,
+                             st.after_ns if stop_ns is not None else 0, bound)
+
+
+def apply_stamp_counts(topics: dict, start_ns: int, stop_ns: int | None) -> dict[str, int]:
+    """Set each topic's ``stamp_lost`` and ``max_gap_s`` from its stamps at the stop; returns
+    per topic the messages missing after its last one (the tail that never arrived)."""
+    tails = {}
+    for topic, st in topics.items():
+        count = _count_topic(st, start_ns, stop_ns)
+        if count is None:
+            continue
+        st.stamp_lost, st.max_gap_s = count.lost, count.max_gap_s
+        if count.tail_lost:
+            tails[topic] = count.tail_lost
+    return tails
+
+
+def gaps_so_far(topics: dict, start_ns: int, watched: set[str], limit_s: float
+                ) -> dict[str, float]:
+    """Topics of ``watched`` that lost more than ``limit_s`` seconds in one stretch so far
+    (their stamps up to the last one): topic -> that stretch's seconds."""
+    out = {}
+    for topic in sorted(watched & set(topics)):
+        count = _count_topic(topics[topic], start_ns, None)
+        if count is not None and count.max_gap_s > limit_s:
+            out[topic] = round(count.max_gap_s, 3)
+    return out
