@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import shutil
 
 import numpy as np
@@ -9,9 +10,10 @@ import pytest
 import torch
 from test_influence_adapters import make_setup
 
-from athena_ros.influence.config import FeaturizeConfig, ProjectionConfig
+from athena_ros.atomic import write_atomic
+from athena_ros.influence.config import FeaturizeConfig, ProjectionConfig, StoreConfig
 from athena_ros.influence.featurize import KroneckerFeaturizer, featurize_episodes
-from athena_ros.influence.store import FeatureStore, StoreFullError, checkpoint_hash
+from athena_ros.influence.store import FeatureStore, StoreFullError, _Writes, checkpoint_hash
 
 PROJ = ProjectionConfig(k_in=3, k_out=2, seed=4)
 FEAT = FeaturizeConfig(num_draws=2, batch_size=2, seed=3, dtype="float64")
@@ -110,12 +112,17 @@ def test_non_finite_rows_are_rejected_with_the_episode(tmp_path):
 
 
 def test_a_full_disk_under_a_large_entry_is_named_full(tmpfs):
-    # numpy writes a large array to a real file directly, and a full disk then shows as a
-    # short write without an errno; the store must still say that the disk is full
-    store = FeatureStore(tmpfs, "abc", "training_loss", PROJ, FEAT, 1000)
+    # the budget refuses an entry the disk cannot hold before writing it, naming the store
+    store = FeatureStore(tmpfs, "abc", "training_loss", PROJ, FEAT, 1000,
+                         config=StoreConfig(min_free_mb=0))
     store.put("small", ["small:0"], np.ones((1, 1000)))
     (tmpfs / "filler").write_bytes(b"\0" * (shutil.disk_usage(tmpfs).free - 100_000))
-    with pytest.raises(StoreFullError, match="no space left on the device writing episode 'big'"):
+    with pytest.raises(StoreFullError, match="no room for episode 'big'.*disk has 0.1 MB free"):
         store.put("big", [f"big:{i}" for i in range(50)], np.ones((50, 1000)))  # 400 kB
     assert store.rows("small").shape == (1, 1000)  # complete entries are kept
     assert not store.has("big") and not list(store.path.glob(".*.tmp"))
+    # a disk filled by another writer after that check: numpy writes a large array to a real
+    # file directly, and a short write without an errno must still come back as ENOSPC
+    with pytest.raises(OSError) as info:
+        write_atomic(tmpfs / "big.npy", lambda fh: np.save(_Writes(fh), np.ones((50, 1000))))
+    assert info.value.errno == errno.ENOSPC and not list(tmpfs.glob(".*.tmp"))

@@ -89,6 +89,27 @@ class StoreConfig:
     block_rows: int = field(
         default=8192, metadata=_help("Rows of G per streamed block (bounds memory).")
     )
+    max_gb: float | None = field(
+        default=50.0,
+        metadata=_help(
+            "Most GB the store root holds, never exceeded (a write makes room first): least "
+            "recently used keys are evicted whole; null: no cap."
+        ),
+    )
+    min_free_mb: float | None = field(
+        default=None,
+        metadata=_help(
+            "MB a write always leaves free on the store's disk (it evicts, else stops with a "
+            "clear error); null: the recorder's min_free_mb (config/recorder.yaml)."
+        ),
+    )
+    form: str = field(
+        default="plain",
+        metadata=_help(
+            "On-disk form of the features: 'plain' (featurize.dtype) or 'float16' (half of "
+            "float32's bytes: each entry scaled by a power of two, read back as featurize.dtype)."
+        ),
+    )
 
 
 @dataclass

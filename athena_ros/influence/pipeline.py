@@ -77,7 +77,7 @@ def compute_influence(
 
     def store(objective: str, episodes: EpisodeSource) -> FeatureStore:
         return FeatureStore(cfg.store.root, ckpt, objective, cfg.projection, cfg.featurize,
-                            featurizer.feature_dim, episode_versions(episodes))
+                            featurizer.feature_dim, episode_versions(episodes), cfg.store)
 
     if reducer.world_size > 1:  # shards need every id up front
         demos, rollouts = (e if isinstance(e, Mapping) else dict(e) for e in (demos, rollouts))

@@ -72,7 +72,7 @@ def compute_self_influence(
                 if hasattr(v, "content_digest")}
     store = FeatureStore(cfg.store.root, checkpoint or checkpoint_hash(adapter.model),
                          "training_loss", cfg.projection, cfg.featurize,
-                         featurizer.feature_dim, versions)
+                         featurizer.feature_dim, versions, cfg.store)
     t0 = time.perf_counter()
     skipped: dict[str, str] = {}
     done: list[str] = []

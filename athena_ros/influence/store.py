@@ -19,6 +19,18 @@ shape, dtype and checksum; anything else (torn, truncated, overwritten) is logge
 as missing, so the episode is featurized again. A full disk raises :class:`StoreFullError`,
 naming the store, with every complete entry kept.
 
+Budget (:mod:`.store_budget`). Every write (a new key's directory, an entry) first makes room
+under the root's ``budget.lock`` for the bytes it is about to write: ``store.max_gb`` caps the
+root, and the recorder's ``min_free_mb`` stays free on the disk; least recently used keys that
+no live process holds open are evicted whole, else :class:`StoreFullError` says why. A store
+holds its key open (a shared ``flock`` on ``use.lock``) from its creation to :meth:`close`
+(or its collection, or its process's death).
+
+Forms (``store.form``). ``plain`` keeps the rows as ``featurize.dtype``; ``float16`` keeps
+each entry as float16 scaled by a power of two (``scale_exp`` in the sidecar, so the largest
+value is near 2^15 and nothing overflows), half of float32's bytes, and reads it back as
+``featurize.dtype``. The form is part of the key (``plain`` keys keep their digests).
+
 Sharing. Several processes (two curations, the curator node and a CLI run, torchrun ranks)
 may use one store at once. Shared without a lock: reading entries (a reader sees complete
 files only, and checks them). Locked: creating ``manifest.json`` (``manifest.lock``) and
@@ -38,6 +50,7 @@ import errno
 import hashlib
 import json
 import logging
+import os
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -47,10 +60,22 @@ import torch
 
 from athena_ros.atomic import clean_temporaries, locked, write_atomic
 
-from .config import FeaturizeConfig, ProjectionConfig
+from .config import FeaturizeConfig, ProjectionConfig, StoreConfig
+from .store_budget import (
+    BLOCK,
+    StoreBudget,
+    StoreFullError,
+    allocated,
+    budget_lock,
+    hold_key,
+    make_room,
+    touch_used,
+)
 
 logger = logging.getLogger(__name__)
 _FULL = (errno.ENOSPC, errno.EDQUOT)
+FORMS = ("plain", "float16")
+__all__ = ["FORMS", "FeatureStore", "StoreFullError", "checkpoint_hash", "episode_versions"]
 
 
 class _Writes:
@@ -60,13 +85,6 @@ class _Writes:
 
     def __init__(self, fh: Any) -> None:
         self.write = fh.write
-
-
-class StoreFullError(OSError):
-    """The store's disk is full (or over quota): what failed, with the way out."""
-
-    def __str__(self) -> str:
-        return str(self.strerror)
 
 
 def checkpoint_hash(model: torch.nn.Module) -> str:
@@ -97,7 +115,9 @@ def _checksum(rows: np.ndarray) -> str:
 
 
 class FeatureStore:
-    """Features of one (checkpoint, objective, projection) key."""
+    """Features of one (checkpoint, objective, projection) key. ``config``: the budget and the
+    form (``store.max_gb``, ``store.min_free_mb``, ``store.form``; its ``root`` is unused);
+    default: no cap, the recorder's reserve, plain."""
 
     def __init__(
         self,
@@ -108,29 +128,65 @@ class FeatureStore:
         featurize: FeaturizeConfig,
         feature_dim: int,
         versions: Mapping[str, str] | None = None,
+        config: StoreConfig | None = None,
     ) -> None:
+        config = config or StoreConfig()
+        if config.form not in FORMS:
+            raise ValueError(f"store.form must be one of {FORMS}, got {config.form!r}")
+        self.form, self.budget = config.form, StoreBudget.from_config(config)
+        self.read_dtype = np.dtype(featurize.dtype)
         self.versions = dict(versions or {})  # episode id -> content version
         self.key = {
             "checkpoint": checkpoint,
             "objective": objective,
-            "projection": dataclasses.asdict(projection),
+            "projection": {k: v for k, v in dataclasses.asdict(projection).items()
+                           if k != "min_coverage"},  # a guard, not part of the features
             "noise": {"num_draws": featurize.num_draws, "seed": featurize.seed},
             "dtype": featurize.dtype,
             "feature_dim": int(feature_dim),
         }
+        if self.form != "plain":  # plain keys keep the digests they had before forms
+            self.key["form"] = self.form
         self.feature_dim = int(feature_dim)
-        self.path = Path(root) / _digest(json.dumps(self.key, sort_keys=True), 16)
+        self.root = Path(root)
+        self.path = self.root / _digest(json.dumps(self.key, sort_keys=True), 16)
         self._verified: dict[str, tuple[Any, ...]] = {}  # episode id -> file state checked
         self._held: set[str] = set()  # entries whose lock this store holds
+        self._use_fd: int | None = None
         try:
-            self.path.mkdir(parents=True, exist_ok=True)
-            for tmp in clean_temporaries(self.path):
-                logger.info("removed %s, left by a writer that died", tmp)
-            with locked(self.path / "manifest.lock"):
-                self._check_manifest()
+            with budget_lock(self.root):
+                if not (self.path / "manifest.json").exists():  # directory, manifest, marks
+                    make_room(self.root, 3 * BLOCK, self.budget, f"the new key {self.path.name}")
+                self._use_fd = hold_key(self.path)
+                for tmp in clean_temporaries(self.path):
+                    logger.info("removed %s, left by a writer that died", tmp)
+                with locked(self.path / "manifest.lock"):
+                    self._check_manifest()
+                touch_used(self.path)
         except OSError as exc:
+            self.close()
             self._raise_full(exc, "its manifest")
             raise
+        except ValueError:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Mark the key used now and let it be evicted again (idempotent)."""
+        fd, self._use_fd = getattr(self, "_use_fd", None), None
+        if fd is not None:
+            touch_used(self.path)
+            os.close(fd)
+
+    def __enter__(self) -> FeatureStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.close()
 
     def _check_manifest(self) -> None:
         manifest = self.path / "manifest.json"
@@ -149,7 +205,7 @@ class FeatureStore:
             raise ValueError(f"feature store {self.path} holds another key: {found}")
 
     def _raise_full(self, exc: OSError, what: str) -> None:
-        if exc.errno in _FULL:
+        if exc.errno in _FULL and not isinstance(exc, StoreFullError):  # budget's: as it is
             raise StoreFullError(exc.errno, (
                 f"feature store {self.path}: no space left on the device writing {what} "
                 f"({exc.strerror}); complete entries are kept: free space and run again"
@@ -191,6 +247,8 @@ class FeatureStore:
             if list(rows.shape) != shape or str(rows.dtype) != meta.get("dtype"):
                 return self._damaged(episode_id, f"{npy.name} holds {rows.dtype} "
                                      f"{list(rows.shape)}, expected {meta.get('dtype')} {shape}")
+            if (self.form == "float16") != isinstance(meta.get("scale_exp"), int):
+                return self._damaged(episode_id, f"{meta_path.name} is not of form {self.form}")
             if _checksum(rows) != meta["sha256"]:
                 return self._damaged(episode_id, f"checksum of {npy.name} differs")
             self._verified[episode_id] = state
@@ -223,25 +281,42 @@ class FeatureStore:
         if episode_id not in self._held:
             with self.writing(episode_id):
                 return self.put(episode_id, sample_ids, rows)
+        meta: dict[str, Any] = {"episode_id": episode_id,
+                                "version": self.versions.get(episode_id),
+                                "sample_ids": list(sample_ids)}
+        if self.form == "float16":
+            meta["scale_exp"], rows = _to_float16(rows)
         rows = np.ascontiguousarray(rows)
-        meta = {"episode_id": episode_id, "version": self.versions.get(episode_id),
-                "sample_ids": list(sample_ids), "dtype": str(rows.dtype),
-                "sha256": _checksum(rows)}
+        meta.update(dtype=str(rows.dtype), sha256=_checksum(rows))
+        sidecar = json.dumps(meta)
+        # .npy (its header is under 1 kB) and .json, each a temporary first: all of it comes
+        # off the budget before the first byte is written, under the root's lock
+        need = allocated(rows.nbytes + 1024) + allocated(len(sidecar.encode()))
+        what = f"episode {episode_id!r} ({rows.nbytes} bytes)"
         try:
-            write_atomic(self._file(episode_id, ".npy"), lambda fh: np.save(_Writes(fh), rows),
-                         "store.npy")
-            write_atomic(self._file(episode_id, ".json"), json.dumps(meta), "store.json")
+            with budget_lock(self.root):
+                for key in make_room(self.root, need, self.budget, what):
+                    logger.info("feature store %s: evicted the least recently used key %s "
+                                "to make room (%s)", self.root, key.name, self.budget.describe())
+                write_atomic(self._file(episode_id, ".npy"),
+                             lambda fh: np.save(_Writes(fh), rows), "store.npy")
+                write_atomic(self._file(episode_id, ".json"), sidecar, "store.json")
+                touch_used(self.path)
         except OSError as exc:
-            self._raise_full(exc, f"episode {episode_id!r} ({rows.nbytes} bytes)")
+            self._raise_full(exc, what)
             raise
         self._verified.pop(episode_id, None)
 
     def rows(self, episode_id: str) -> np.ndarray:
-        """The (H_i, P) rows of one episode, memory-mapped read-only (checksum verified)."""
+        """The (H_i, P) rows of one episode (checksum verified): memory-mapped read-only
+        (plain), or decoded into memory as ``featurize.dtype`` (float16 form)."""
         entry = self._entry(episode_id)
         if entry is None:
             raise KeyError(f"episode {episode_id!r} is not in feature store {self.path}")
-        return entry[1]
+        meta, rows = entry
+        if self.form == "float16":
+            return np.ldexp(rows.astype(self.read_dtype), meta["scale_exp"])
+        return rows
 
     def sample_ids(self, episode_id: str) -> list[str]:
         entry = self._entry(episode_id)
@@ -291,6 +366,15 @@ class FeatureStore:
                     pending, have = [], 0
         if pending:
             yield np.concatenate(pending)
+
+
+def _to_float16(rows: np.ndarray) -> tuple[int, np.ndarray]:
+    """(e, rows / 2^e as float16) with the largest magnitude below 2^15: a power of two scales
+    exactly, and float16 (largest 65504) then neither overflows nor loses the small rows to
+    its 2^-24 floor more than it must."""
+    top = float(np.max(np.abs(rows))) if rows.size else 0.0
+    exp = int(np.frexp(top)[1]) - 15 if top > 0 else 0  # top < 2^frexp exponent
+    return exp, np.ldexp(rows, -exp).astype(np.float16)
 
 
 def _check_finite(a: np.ndarray, what: str) -> None:
