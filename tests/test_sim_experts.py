@@ -21,6 +21,7 @@ from athena_ros.sim import (
     run_expert,
 )
 from athena_ros.sim.dataset import generate
+from athena_ros.sim.tasks import ORIGINAL_TASKS
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +139,7 @@ def test_bad_input(sim):
 
 def test_task_mix_and_plan(tmp_path):
     mix = load_task_mix()
-    assert set(mix) == set(TASKS)
+    assert set(mix) == set(ORIGINAL_TASKS) and set(mix) <= set(TASKS)  # the default mix
     for fractions in mix.values():
         assert set(fractions) == set(DEFECTS) and sum(fractions.values()) == pytest.approx(1)
     plan = plan_dataset(["lift_right", "transfer_cube"], 10, mix, seed=3)

@@ -76,17 +76,22 @@ def load_task_mix(path: str | None = None) -> dict[str, dict[str, float]]:
 
 
 def load_defect_params(path: str | None = None, task: str | None = None) -> dict[str, dict]:
-    """defect -> strength parameters: ``defect_params``, updated for ``task`` by its entry
-    in ``task_defect_params`` when there is one."""
+    """defect -> strength parameters: ``defect_params``, updated for ``task`` by its
+    family's entry in ``family_defect_params``, then by its own in ``task_defect_params``."""
     path = path or default_config_path()
     config = _load_config(path)
     base = config.get("defect_params") or {}
-    overrides = ((config.get("task_defect_params") or {}).get(task) or {}) if task else {}
-    for defect in [*base, *overrides]:
+    layers = []
+    if task:
+        family = TASKS[task].family if task in TASKS else None
+        layers = [(config.get("family_defect_params") or {}).get(family) or {},
+                  (config.get("task_defect_params") or {}).get(task) or {}]
+    for defect in [*base, *(d for layer in layers for d in layer)]:
         defects.check_defect(defect)
     params = {d: dict(base.get(d) or {}) for d in defects.DEFECTS}
-    for defect, values in overrides.items():
-        params[defect].update(values or {})
+    for layer in layers:
+        for defect, values in layer.items():
+            params[defect].update(values or {})
     return params
 
 

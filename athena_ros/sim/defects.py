@@ -21,6 +21,9 @@ Each defect edits one stage of the expert and records what it did as ground trut
   not where it is, and goes on as if the cube were held. Smooth, plausible actions at the
   normal length -- they look like a clean demo of a cube at the centre -- that teach the
   policy to ignore the cube's pose; the episode fails unless the cube happens to lie there.
+  With ``range_fraction`` the remembered point is anywhere in (that fraction of) the cube
+  range, so the actions are distributed like the clean demos' and only a rollout (or the
+  cube's observed pose) tells them apart.
 - ``drop``: the operator lets go too early: the holding gripper opens during the motion after
   the grasp (the lift, or the carry of the handover), so the cube falls and the episode fails.
 """
@@ -32,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from athena_ros.sim.experts import OPEN, PlanOptions, Segment
+from athena_ros.sim.tasks import TaskSpec
 
 GRIPPERS = (6, 13)  # action dims of the left and right gripper
 
@@ -45,9 +49,11 @@ def check_defect(defect: str) -> None:
 
 
 def plan_options(
-    defect: str, params: dict[str, Any], rng: np.random.Generator
+    defect: str, params: dict[str, Any], rng: np.random.Generator,
+    task: TaskSpec | None = None,
 ) -> tuple[PlanOptions, dict[str, Any]]:
-    """Planner options for ``defect`` and the ground truth they imply."""
+    """Planner options for ``defect`` and the ground truth they imply. ``task`` is needed
+    where a strength is relative to the task's cube range (blind's ``range_fraction``)."""
     check_defect(defect)
     if defect == "sloppy":
         radius = rng.uniform(*params["offset"])
@@ -59,8 +65,15 @@ def plan_options(
     if defect == "mode_mix":
         return PlanOptions(mode=1), {"mode": 1}
     if defect == "blind":
-        spread = float(params.get("spread", 0.0))
-        where = rng.uniform(-spread, spread, size=2)
+        if "range_fraction" in params:  # anywhere in (a fraction of) the task's cube range
+            if task is None:
+                raise ValueError("blind with range_fraction needs the task's cube range")
+            half = np.array([np.ptp(task.cube_x), np.ptp(task.cube_y)]) / 2
+            f = float(params["range_fraction"])
+            where = rng.uniform(-f, f, size=2) * half
+        else:
+            spread = float(params.get("spread", 0.0))
+            where = rng.uniform(-spread, spread, size=2)
         return PlanOptions(blind=True, blind_offset=where), {
             "memorized_offset": where.round(5).tolist()}
     return PlanOptions(), {}

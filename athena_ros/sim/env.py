@@ -80,6 +80,7 @@ class AlohaSim:
             for arm in assets.ARMS
         }
         self._target_site = m.site("target").id
+        self._target_body = m.body("target").id
         self._renderer: mujoco.Renderer | None = None
         if render:
             self._renderer = mujoco.Renderer(m, *self.image_size)
@@ -97,6 +98,8 @@ class AlohaSim:
         self.task = task
         rng = np.random.default_rng([int(seed), self._spec.seed_salt])
         mujoco.mj_resetDataKeyframe(self.model, self.data, 0)
+        # the marker is a static body: moving it in the model moves it for this episode
+        self.model.body_pos[self._target_body] = (*self._spec.target_xy, 0.0)
         self.data.qpos[self._box_qadr : self._box_qadr + 7] = self._spec.sample_cube(rng)
         self.data.ctrl[:] = self._ctrl(self.qpos_to_action(self.data.qpos))
         mujoco.mj_forward(self.model, self.data)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from athena_ros.sim import assets
+from athena_ros.sim import assets, tasks
 from athena_ros.sim.env import ARM_JOINTS, AlohaSim
 from athena_ros.sim.tasks import TASKS
 
@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 
 OPEN, CLOSED = 1.0, 0.0
 GRASP_Z = 0.012  # grasp site above the cube centre: fingertips 1 cm above the table
-MEET = np.array([0.0, 0.5, 0.25])  # handover point of the transfer task (ACT's meet_xyz)
+MEET = np.array(tasks.MEET)  # handover point of the transfer task (ACT's meet_xyz)
 MEET_ALT = np.array([0.03, 0.5, 0.33])  # the alternate strategy: a higher handover
 HANDOVER_HOLD = 0.03  # the right arm grips the cube this far along +x from its centre
 
@@ -98,6 +98,14 @@ class Kinematics:
         return d.qpos[qadr].copy()
 
 
+def alternate_meet(meet: tuple[float, float, float], s: float = 1.0) -> np.ndarray:
+    """The handover's other strategy (mode_mix): 3 cm towards the giver and 8 cm
+    higher, or 8 cm lower where higher would leave the arms' comfortable reach (above 26 cm).
+    ACT's meeting point gives :data:`MEET_ALT`; rounded so that it is exactly that."""
+    dz = 0.08 if meet[2] <= 0.26 else -0.08
+    return np.round(np.array(meet) + [s * 0.03, 0.0, dz], 6)
+
+
 def gripper_frame(approach: np.ndarray, close_axis: np.ndarray) -> np.ndarray:
     """Rotation whose x is the approach direction and y the finger-closing axis."""
     x = approach / np.linalg.norm(approach)
@@ -151,7 +159,8 @@ class Planner:
 
     def pick(self, arm: str, cube: np.ndarray) -> np.ndarray:
         """Open, approach above the cube, descend, close: returns the grasp frame."""
-        mode = self.opt.mode if self.sim.task != "transfer_cube" else 0
+        # the handover's other strategy is its meeting point, not the grasp
+        mode = self.opt.mode if TASKS[self.sim.task].family != "transfer" else 0
         rot = top_down(arm, mode)
         grasp = cube + np.array([0.0, 0.0, GRASP_Z]) + self.opt.grasp_offset
         above = 0.09 if mode == 0 else 0.13
@@ -170,31 +179,36 @@ class Planner:
         cube = self.cube
         rot = self.pick(arm, cube)
         self.pause("settle", 8)
-        self.move("lift", 40, **{arm: (cube + [0.0, 0.0, 0.16], rot)})
+        self.move("lift", 40, **{arm: (cube + [0.0, 0.0, TASKS[self.sim.task].lift_z], rot)})
         self.pause("hold", 25)
 
     def transfer(self) -> None:
-        """ACT's handover: the right arm picks the cube by its +x half and brings it to the
-        meeting point; the left arm, horizontal, grips the free -x half and the right lets go."""
+        """ACT's handover: the giver (right in ACT) picks the cube by its half away from the
+        meeting side and brings it to the meeting point; the receiver, horizontal, grips the
+        free half and the giver lets go. A left giver mirrors every offset along x (the arms
+        face each other), ``s`` below."""
+        spec = TASKS[self.sim.task]
+        giver, taker = spec.arm, spec.receiver
+        s = 1.0 if giver == "right" else -1.0
         cube = self.cube
-        meet = MEET if self.opt.mode == 0 else MEET_ALT
-        hold_x = np.array([HANDOVER_HOLD, 0.0, 0.0])
-        rot_r = self.pick("right", cube + hold_x)
+        meet = np.array(spec.meet) if self.opt.mode == 0 else alternate_meet(spec.meet, s)
+        hold_x = np.array([s * HANDOVER_HOLD, 0.0, 0.0])
+        rot_g = self.pick(giver, cube + hold_x)
         self.pause("settle", 8)
-        rot_l = gripper_frame(np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-        left_ready = meet + np.array([-0.12, 0.0, 0.0])
-        self.q[6] = OPEN
+        rot_t = gripper_frame(np.array([s, 0.0, 0.0]), np.array([0.0, s, 0.0]))
+        taker_ready = meet + np.array([-s * 0.12, 0.0, 0.0])
+        self.q[7 * assets.ARMS.index(taker) + 6] = OPEN
         self.move(
-            "carry", 45, right=(meet + hold_x + [0.0, 0.0, GRASP_Z], rot_r),
-            left=(left_ready, rot_l),
+            "carry", 45, **{giver: (meet + hold_x + [0.0, 0.0, GRASP_Z], rot_g),
+                            taker: (taker_ready, rot_t)},
         )
-        # left fingertips (2.6 cm past its grasp site) stop 3 mm short of the cube's centre
-        self.move("reach", 25, left=(meet + np.array([-0.029, 0.0, 0.0]), rot_l))
-        self.grip("close", 15, left=CLOSED)
+        # receiver fingertips (2.6 cm past its grasp site) stop 3 mm short of the cube's centre
+        self.move("reach", 25, **{taker: (meet + np.array([-s * 0.029, 0.0, 0.0]), rot_t)})
+        self.grip("close", 15, **{taker: CLOSED})
         self.pause("settle", 8)
-        self.grip("release", 12, right=OPEN)
-        self.move("retreat", 20, right=(meet + hold_x + [0.0, 0.0, 0.10], rot_r))
-        self.move("withdraw", 20, left=(meet + np.array([-0.08, 0.0, 0.0]), rot_l))
+        self.grip("release", 12, **{giver: OPEN})
+        self.move("retreat", 20, **{giver: (meet + hold_x + [0.0, 0.0, 0.10], rot_g)})
+        self.move("withdraw", 20, **{taker: (meet + np.array([-s * 0.08, 0.0, 0.0]), rot_t)})
         self.pause("hold", 15)
 
     def place(self, arm: str) -> None:
@@ -212,17 +226,16 @@ class Planner:
 
 def build_plan(task: str, sim: AlohaSim, options: PlanOptions | None = None) -> list[Segment]:
     """The expert's segments for ``task`` from the sim's state just after reset."""
-    planner = Planner(sim, options or PlanOptions())
-    if task == "lift_right":
-        planner.lift("right")
-    elif task == "lift_left":
-        planner.lift("left")
-    elif task == "transfer_cube":
-        planner.transfer()
-    elif task == "place_on_target":
-        planner.place("right")
-    else:
+    if task not in TASKS:
         raise ValueError(f"no scripted expert for task {task!r}")
+    planner = Planner(sim, options or PlanOptions())
+    spec = TASKS[task]
+    if spec.family == "lift":
+        planner.lift(spec.arm)
+    elif spec.family == "transfer":
+        planner.transfer()
+    else:
+        planner.place(spec.arm)
     return planner.segments
 
 

@@ -2,6 +2,8 @@
 
 Episode ``i`` of a task is ``demo-<task>-<i:04d>``; its defect and seed go into the bag's
 simulator ground truth only. Re-running into the same directory skips complete episodes.
+:func:`record_recipe` records a recipe of :mod:`athena_ros.sim.recipes` (the many-task pool,
+the pretraining corpus).
 
 ``--cameras`` also records the simulator's cameras: each is rendered at every control step
 at the simulator's resolution (240x320, what ``athena-ros eval`` renders) and downsampled to
@@ -55,21 +57,46 @@ def record_dataset(out: Path, tasks: Sequence[str], episodes: int, mix: str | No
     written and the expert's successes, and how many complete episodes were skipped.
     Raises ValueError for an unknown camera.
     """
+    from athena_ros.sim import load_task_mix, plan_dataset
+
+    tasks = list(tasks)
+    mix_of = {t: {"clean": 1.0} for t in tasks} if mix is None else load_task_mix(mix)
+    plan = plan_dataset(tasks, episodes, mix_of, seed)
+    return record_plan(out, plan, mix, cameras, image_size)
+
+
+def record_recipe(out: Path, recipe: str, cameras: Sequence[str] | None = None,
+                  image_size: tuple[int, int] = (24, 32)) -> dict:
+    """Record a recipe (:mod:`athena_ros.sim.recipes`: the benchmark pool, the pretraining
+    corpus) into ``out``, as :func:`record_dataset` does; a recipe that says
+    ``only_successful`` writes no failed expert episode (counted as ``left_out``)."""
+    from athena_ros.sim.recipes import load_recipe
+
+    r = load_recipe(recipe)
+    summary = record_plan(out, r.plan(), r.path, cameras, image_size, r.only_successful)
+    return {**summary, "recipe": r.path}
+
+
+def record_plan(out: Path, plan: Sequence[tuple[str, int, str]], mix: str | None = None,
+                cameras: Sequence[str] | None = None, image_size: tuple[int, int] = (24, 32),
+                only_successful: bool = False) -> dict:
+    """Record the planned (task, seed, defect) episodes into ``out``, strengths from the
+    defect-mix YAML ``mix`` (None: the default config). Episode ``i`` of a task in plan
+    order is ``demo-<task>-<i:04d>``; with ``only_successful`` a failed one is not written.
+    """
     os.environ.setdefault("MUJOCO_GL", "egl")  # headless camera rendering, before mujoco loads
     from athena_ros import progress
     from athena_ros.episodes import list_episodes, write_episode
     from athena_ros.episodes.facts import KIND_DEMO
-    from athena_ros.sim import AlohaSim, load_defect_params, load_task_mix, plan_dataset, run_expert
+    from athena_ros.sim import AlohaSim, load_defect_params, run_expert
     from athena_ros.sim.env import CAMERAS
 
     cameras = () if cameras is None else tuple(cameras or CAMERAS)
     if unknown := [c for c in cameras if c not in CAMERAS]:
         raise ValueError(f"unknown camera(s) {unknown}; known: {sorted(CAMERAS)}")
     observe = camera_frames(cameras, image_size) if cameras else None
-    tasks = list(tasks)
-    mix_of = {t: {"clean": 1.0} for t in tasks} if mix is None else load_task_mix(mix)
+    tasks = list(dict.fromkeys(task for task, _, _ in plan))
     params = {t: load_defect_params(mix, t) for t in tasks}  # per-task strengths
-    plan = plan_dataset(tasks, episodes, mix_of, seed)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     done = {i.episode_id for i in list_episodes(out) if i.ok}
@@ -85,6 +112,9 @@ def record_dataset(out: Path, tasks: Sequence[str], episodes: int, mix: str | No
             continue
         shutil.rmtree(out / episode_id, ignore_errors=True)  # an incomplete earlier attempt
         ep = run_expert(task, episode_seed, defect, sim, params[task][defect], observe)
+        if only_successful and not ep.success:
+            row["left_out"] = row.get("left_out", 0) + 1
+            continue
         row["episodes"] += 1
         row["expert_success"] += int(ep.success)
         obs = ep.observations
