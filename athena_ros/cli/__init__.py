@@ -29,6 +29,7 @@ VERBS: dict[str, str] = {
     "inspect": "streams, facts, sync gaps and fitting mapping of a bag, HDF5 file, dataset or "
                "LeRobot dataset",
     "doctor": "check a live graph's topics: publishers' QoS, rate, latency, loss, and the fix",
+    "cache": "the feature store: list its keys (du) or remove keys (prune)",
 }
 
 

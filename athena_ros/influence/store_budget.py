@@ -32,6 +32,7 @@ import json
 import os
 import shutil
 import sys
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -312,3 +313,41 @@ def make_room(root: Path, need: int, budget: StoreBudget, what: str) -> list[Pat
         f"evicted {len(evicted)} unused key(s), the rest are in use ({', '.join(held) or 'none'})"
         ": free space on the disk, raise store.max_gb or prune with `athena-ros cache prune`; "
         "complete entries are kept"))
+
+
+@dataclass
+class Pruned:
+    """What :func:`prune` removed (or would), and the keys it left because they are in use."""
+
+    removed: list[KeyInfo]
+    in_use: list[KeyInfo]
+    leftovers: list[Path]  # interrupted evictions finished
+
+
+def prune(root: Path, *, everything: bool = False, older_than_s: float | None = None,
+          to_bytes: int | None = None, dry_run: bool = False,
+          now: float | None = None) -> Pruned:
+    """Remove whole keys of ``root``, least recently used first: all of them, those unused for
+    ``older_than_s`` seconds, and/or as many as it takes to bring the root to ``to_bytes``.
+    Keys a live process holds open are never removed (listed in ``in_use``)."""
+    if not (everything or older_than_s is not None or to_bytes is not None):
+        raise ValueError("prune what: everything, older_than_s or to_bytes")
+    now = time.time() if now is None else now
+    with budget_lock(root):
+        leftovers = [] if dry_run else finish_evictions(root)
+        found = keys(root)
+        total = usage(root)
+        removed, busy = [], []
+        for info in found:
+            wanted = everything or (older_than_s is not None
+                                    and now - info.last_used >= older_than_s)
+            if to_bytes is not None and total > to_bytes:
+                wanted = True
+            if not wanted:
+                continue
+            if info.in_use or (not dry_run and not evict(info.path)):
+                busy.append(info)
+                continue
+            removed.append(info)
+            total -= info.bytes
+    return Pruned(removed, busy, leftovers)
