@@ -4,9 +4,11 @@
 projection:          # Kronecker projection, Eq. 5
   k_in: 32           # columns of P_in per layer
   k_out: 32          # columns of P_out per layer; P = layers * k_in * k_out
-  layers: ["*"]      # fnmatch patterns over module names selecting nn.Linear layers
+  layers: ["*"]      # fnmatch patterns over module names: nn.Linear, Conv1d/2d, Embedding and
+                     # attention's q/k/v (`<attn>.q_proj` ...) and out_proj
   exclude: []
   seed: 0
+  min_coverage: 0.9  # warn when projected layers hold less of the parameters (log, report)
 featurize:
   num_draws: 4       # M (tau, eps) draws per sample, App. A.1
   batch_size: 64     # samples per backward pass (never crossing episodes)

@@ -47,10 +47,11 @@ class CurationRun:
 def load_config(path: Path | str | None, fallback: Path | None = DEFAULT_CONFIG
                 ) -> InfluenceConfig:
     """The influence config at ``path``; without one ``fallback`` when that file exists, else
-    the built-in defaults."""
+    the shipped config/influence.yaml. A file overlays the shipped config (its keys replace
+    the shipped ones; InfluenceConfig.from_yaml)."""
     if not path and fallback is not None and fallback.is_file():
         path = fallback
-    return InfluenceConfig.from_yaml(path) if path else InfluenceConfig()
+    return InfluenceConfig.from_yaml(path) if path else InfluenceConfig.shipped()
 
 
 def with_device(config: InfluenceConfig, device: str | None) -> InfluenceConfig:

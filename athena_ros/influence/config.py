@@ -1,12 +1,17 @@
 """Configuration of every influence stage: one dataclass per stage, each field self-documenting.
 
 Fields carry ``metadata={"help": ...}`` (Kronfluence style) so a CLI or a node can print them.
-``InfluenceConfig.from_yaml`` loads ``config/influence.yaml``; unknown keys are an error.
+``InfluenceConfig.from_yaml`` loads a YAML file over the shipped ``config/influence.yaml``
+(:func:`shipped_path`): the keys a file names replace the shipped ones, the others keep the
+shipped values, never the dataclass defaults, so a partial config and the shipped one cannot
+disagree; ``InfluenceConfig.shipped()`` is the shipped file alone. Unknown keys are an error.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,13 +36,22 @@ class ProjectionConfig:
         default_factory=lambda: ["*"],
         metadata=_help(
             "fnmatch patterns over module names (model.named_modules()) selecting the nn.Linear, "
-            "nn.Conv1d and nn.Conv2d (groups 1) layers to project; '*' selects all of them."
+            "nn.Conv1d / nn.Conv2d (groups 1) and nn.Embedding layers to project, and the "
+            "q/k/v input projections of an nn.MultiheadAttention 'a' as 'a.q_proj', 'a.k_proj', "
+            "'a.v_proj' (its out_proj is 'a.out_proj'); '*' selects all of them."
         ),
     )
     exclude: list[str] = field(
         default_factory=list, metadata=_help("fnmatch patterns removed from the selection.")
     )
     seed: int = field(default=0, metadata=_help("Seed of the projection matrices."))
+    min_coverage: float = field(
+        default=0.9,
+        metadata=_help(
+            "Warn (log, report, /diagnostics) when the projected layers hold less than this "
+            "share of the model's trainable parameters (influence.coverage); not a feature key."
+        ),
+    )
 
     def feature_dim(self, n_layers: int) -> int:
         """P = n_layers * k_in * k_out."""
@@ -287,10 +301,49 @@ class InfluenceConfig:
         return cls(**kwargs)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> InfluenceConfig:
-        """Load ``path`` (YAML mapping section -> field -> value)."""
-        with open(path, encoding="utf-8") as fh:
-            return cls.from_dict(yaml.safe_load(fh) or {})
+    def from_yaml(cls, path: str | Path, overlay: bool = True) -> InfluenceConfig:
+        """Load ``path`` (YAML mapping section -> field -> value) over the shipped config
+        (``overlay``; without it, over the dataclass defaults)."""
+        data = _read_yaml(path)
+        if overlay:
+            data = overlay_dicts(_read_yaml(shipped_path()), data)
+        return cls.from_dict(data)
+
+    @classmethod
+    def shipped(cls) -> InfluenceConfig:
+        """The shipped ``config/influence.yaml``: the defaults every partial config fills from."""
+        return cls.from_dict(_read_yaml(shipped_path()))
+
+
+def shipped_path() -> Path:
+    """The shipped ``influence.yaml``: ``config/`` of the source tree, else the installed
+    ``<prefix>/share/athena_ros/config/``; FileNotFoundError naming both."""
+    here = Path(__file__).resolve().parents[2]
+    candidates = [here / "config" / "influence.yaml",
+                  Path(sys.prefix) / "share" / "athena_ros" / "config" / "influence.yaml"]
+    for path in candidates:
+        if os.path.isfile(path):
+            return path
+    raise FileNotFoundError(f"the shipped influence.yaml is in none of {candidates}")
+
+
+def overlay_dicts(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with each section's keys replaced by ``top``'s (sections merged key by key)."""
+    out = {k: dict(v or {}) for k, v in base.items()}
+    for section, values in top.items():
+        if isinstance(values, dict) and isinstance(out.get(section), dict):
+            out[section].update(values)
+        else:
+            out[section] = values
+    return out
+
+
+def _read_yaml(path: str | Path) -> dict[str, Any]:
+    with open(path, encoding="utf-8") as fh:
+        data = yaml.safe_load(fh) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: an influence config is a mapping section -> key -> value")
+    return data
 
 
 def _build(factory: Any, values: dict[str, Any], section: str) -> Any:

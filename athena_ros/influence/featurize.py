@@ -19,12 +19,21 @@ convolutions): the per-sample weight gradient is ``sum_p delta_p u_p^T`` over ou
 p, with ``u_p`` the unfolded input patch (C_in * kernel entries, the order of
 ``weight.reshape(C_out, -1)``). ``P_in^T u_p`` is itself a convolution of the input with
 ``P_in`` reshaped to k_in kernels, so the patches are never unfolded; output positions play
-the role of tokens.
+the role of tokens. ``nn.Embedding`` is a linear layer on one-hot inputs (``P_in^T x`` is a
+row of P_in) and ``nn.MultiheadAttention`` four linear layers, its q/k/v input projections and
+``out_proj``, which it applies functionally: for the pass it runs a functionally identical
+forward that calls them as modules (``influence.attention``). ``influence.layers`` has the
+layer kinds; ``influence.coverage`` the share of parameters they hold.
+
+A layer that cannot be projected (applied functionally, or weights shared or tied, so that its
+features would not be its projected gradient) is found by :meth:`KroneckerFeaturizer.check`,
+which compares the batch-summed features with ``P_out^T G P_in`` of the exact gradient G, and
+excluded with a warning naming it.
 """
 
 from __future__ import annotations
 
-import fnmatch
+import itertools
 import logging
 from collections.abc import Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -35,170 +44,112 @@ import torch
 
 from athena_ros.progress import bar
 
-from .adapter import InfluenceAdapter, Sample, draw_noise, keyed_rng, objective_fn
+from .adapter import OBJECTIVES, InfluenceAdapter, Sample, draw_noise, objective_fn
+from .attention import ProjectionSlice, linear_attention, unsupported
 from .config import FeaturizeConfig, ProjectionConfig
+from .coverage import coverage_report, log_report
+from .layers import (  # noqa: F401 - re-exported: the featurizer's public names
+    PROJECTABLE,
+    ProjectedLayer,
+    coverage,
+    kind_of,
+    layer_dims,
+    make_projections,
+    select_layers,
+    sources,
+)
 from .store import FeatureStore
 
 logger = logging.getLogger(__name__)
 
 
-#: Layer types the featurizer projects (convolutions with ``groups == 1`` only).
-PROJECTABLE = (torch.nn.Linear, torch.nn.Conv1d, torch.nn.Conv2d)
+def _attention_swaps(model: torch.nn.Module, layers: Sequence[ProjectedLayer]
+                     ) -> dict[torch.nn.MultiheadAttention, tuple[ProjectionSlice, ...]]:
+    """Every swappable attention module of ``model`` with its q/k/v projection modules: the
+    projected layers' own (their hooks) and fresh ones for those not projected."""
+    mine = {(id(layer.module._mha), layer.module.which): layer.module for layer in layers
+            if isinstance(layer.module, ProjectionSlice)}
+    return {m: tuple(mine.get((id(m), i)) or ProjectionSlice(m, i) for i in range(3))
+            for m in model.modules()
+            if isinstance(m, torch.nn.MultiheadAttention) and not unsupported(m)}
 
 
-def _projectable(module: torch.nn.Module) -> bool:
-    if isinstance(module, torch.nn.Linear):
-        return True
-    return isinstance(module, PROJECTABLE) and module.groups == 1
+@dataclass
+class _Pass:
+    """One forward and backward pass: each layer's (P_in^T x, output) records, the errors at
+    the recorded outputs, and (when verifying) the gradients of the source parameters."""
 
-
-def layer_dims(module: torch.nn.Module) -> tuple[int, int]:
-    """(d_in, d_out) of the weight-gradient matrix: a conv's d_in is C_in * kernel entries."""
-    if isinstance(module, torch.nn.Linear):
-        return module.in_features, module.out_features
-    return module.weight[0].numel(), module.out_channels
-
-
-@dataclass(frozen=True)
-class ProjectedLayer:
-    """One projected layer and its seeded Gaussian factors (entries N(0, 1/k))."""
-
-    name: str
-    module: torch.nn.Module  # nn.Linear, nn.Conv1d or nn.Conv2d
-    p_in: torch.Tensor  # (d_in + has_bias, k_in); the last row multiplies the bias input 1
-    p_out: torch.Tensor  # (d_out, k_out)
-
-    @property
-    def has_bias(self) -> bool:
-        return self.module.bias is not None
-
-    @property
-    def feature_dim(self) -> int:
-        return self.p_in.shape[1] * self.p_out.shape[1]
-
-    @property
-    def is_conv(self) -> bool:
-        return not isinstance(self.module, torch.nn.Linear)
-
-    def project_input(self, x: torch.Tensor, batch: int) -> torch.Tensor:
-        """(B, T, k_in): P_in^T [x; 1] for every token (conv: output position) of every sample."""
-        d_in = self.p_in.shape[0] - self.has_bias
-        if self.is_conv:
-            # P_in^T u_p for every output position p: a convolution with k_in kernels.
-            kernels = self.p_in[:d_in].T.reshape(-1, *self.module.weight.shape[1:])
-            xp = self.module._conv_forward(x, kernels, None).flatten(2).transpose(1, 2)
-        else:
-            xp = x @ self.p_in[:d_in]
-        xp = _per_sample(xp, batch, self.name, "input")
-        return xp + self.p_in[d_in] if self.has_bias else xp
-
-    def output_error(self, g: torch.Tensor, batch: int) -> torch.Tensor:
-        """(B, T, d_out): the error at the layer's output, tokens (positions) on dim 1."""
-        if self.is_conv:
-            g = g.flatten(2).transpose(1, 2)
-        return _per_sample(g, batch, self.name, "output error")
-
-
-def _per_sample(t: torch.Tensor, batch: int, name: str, what: str) -> torch.Tensor:
-    if t.dim() == 0 or t.shape[0] % batch:
-        raise ValueError(
-            f"layer {name!r}: {what} of shape {tuple(t.shape)} does not have the batch of "
-            f"{batch} samples on its leading dimension (see influence.adapter contract)"
-        )
-    return t.reshape(batch, -1, t.shape[-1])
-
-
-def select_layers(
-    model: torch.nn.Module, cfg: ProjectionConfig
-) -> list[tuple[str, torch.nn.Module]]:
-    """The ``nn.Linear`` / ``nn.Conv1d`` / ``nn.Conv2d`` (groups 1) modules whose names match
-    ``cfg.layers`` and not ``cfg.exclude``."""
-    chosen = [
-        (name, mod)
-        for name, mod in model.named_modules()
-        if _projectable(mod)
-        and any(fnmatch.fnmatchcase(name, p) for p in cfg.layers)
-        and not any(fnmatch.fnmatchcase(name, p) for p in cfg.exclude)
-    ]
-    if not chosen:
-        layers = [n for n, m in model.named_modules() if _projectable(m)]
-        raise ValueError(
-            f"no projectable layer: patterns {cfg.layers} (exclude {cfg.exclude}) match no "
-            f"nn.Linear/nn.Conv1d/nn.Conv2d of {type(model).__name__}; its projectable modules "
-            f"are {layers or 'none'}"
-        )
-    return chosen
-
-
-def make_projections(model: torch.nn.Module, cfg: ProjectionConfig) -> list[ProjectedLayer]:
-    """Seeded (P_in, P_out) per selected layer; seeds depend on (cfg.seed, layer name) only."""
-    layers = []
-    for name, mod in select_layers(model, cfg):
-        rng = keyed_rng(cfg.seed, name)
-        d_in, d_out = layer_dims(mod)
-        d_in += mod.bias is not None
-        p_in = torch.from_numpy(rng.standard_normal((d_in, cfg.k_in)) / cfg.k_in**0.5)
-        p_out = torch.from_numpy(rng.standard_normal((d_out, cfg.k_out)))
-        p_out /= cfg.k_out**0.5
-        w = mod.weight
-        layers.append(
-            ProjectedLayer(
-                name,
-                mod,
-                p_in.to(device=w.device, dtype=w.dtype),
-                p_out.to(device=w.device, dtype=w.dtype),
-            )
-        )
-    return layers
-
-
-def coverage(model: torch.nn.Module, layers: Sequence[ProjectedLayer]) -> tuple[int, int]:
-    """(parameters in projected layers, all trainable parameters) of ``model``."""
-    covered = sum(p.numel() for layer in layers for p in layer.module.parameters(recurse=False))
-    total = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    return covered, max(total, covered)
+    records: list[list[tuple[torch.Tensor, torch.Tensor]]]
+    output_grads: Sequence[torch.Tensor | None]
+    param_grads: dict[int, torch.Tensor]
+    silent: list[str]
 
 
 class KroneckerFeaturizer:
-    """Per-sample projected gradients phi (Eq. 5) of an adapter's objectives."""
+    """Per-sample projected gradients phi (Eq. 5) of an adapter's objectives.
+
+    ``report`` is the coverage of the model (``influence.coverage``), logged at construction;
+    :meth:`check` excludes, with a warning naming them, the layers whose features are not the
+    projection of their exact gradient (applied functionally, weights shared or tied)."""
 
     def __init__(self, model: torch.nn.Module, cfg: ProjectionConfig) -> None:
         self.model = model
         self.cfg = cfg
-        self.layers = make_projections(model, cfg)
+        self.excluded: dict[str, str] = {}
+        self.layers = make_projections(model, cfg, self.excluded)
+        self._update()
+
+    def _update(self) -> None:
+        self.attention = _attention_swaps(self.model, self.layers)
         self.feature_dim = sum(layer.feature_dim for layer in self.layers)
-        covered, total = coverage(model, self.layers)
-        uncovered = [
-            n
-            for n, m in model.named_modules()
-            if any(p.requires_grad for p in m.parameters(recurse=False))
-            and all(m is not layer.module for layer in self.layers)
-        ]
-        logger.info(
-            "projecting %d layers, P=%d; projected layers hold %d of %d parameters (%.2f%%)%s",
-            len(self.layers),
-            self.feature_dim,
-            covered,
-            total,
-            100.0 * covered / total,
-            f"; not projected: {', '.join(uncovered)}" if uncovered else "",
-        )
+        self.report = coverage_report(self.model, self.layers, self.excluded,
+                                      self.cfg.min_coverage)
+        log_report(self.report, logger)
 
-    def features(
-        self,
-        adapter: InfluenceAdapter,
-        samples: Sequence[Sample],
-        objective: str,
-        num_draws: int,
-        seed: int,
-        noise: tuple[torch.Tensor, torch.Tensor] | None = None,
-    ) -> torch.Tensor:
-        """(B, P) features of ``samples`` for ``objective``, noise drawn by ``draw_noise``.
+    def check(self, adapter: InfluenceAdapter, samples: Sequence[Sample], num_draws: int,
+              seed: int) -> dict[str, str]:
+        """Exclude the layers that cannot be projected, judged on ``samples`` for both
+        objectives: a layer not called as a module, or whose batch-summed features differ from
+        ``P_out^T G P_in`` of its exact gradient G (autograd on the same pass; weights used
+        functionally, shared or tied). Returns layer -> reason of those excluded; the
+        coverage ``report`` is updated. ValueError when no layer is left."""
+        bad: dict[str, str] = {}
+        for objective in OBJECTIVES:
+            bad.update({k: v for k, v in self._verify(adapter, samples, objective, num_draws,
+                                                      seed).items() if k not in bad})
+        if bad:
+            keep = [layer for layer in self.layers if layer.name not in bad]
+            if not keep:
+                raise ValueError(f"no layer of {type(self.model).__name__} can be projected: "
+                                 f"{bad}")
+            self.layers = keep
+            self.excluded.update(bad)
+            self._update()
+        return bad
 
-        All M draws of the batch go through the model in one pass (B * M rows, each sample's
-        draws contiguous). ``noise``: explicit ``(tau (B, M), eps (B, M, ...))`` instead; the
-        feature is the gradient of the mean over the draws, so it is the mean of the features
-        of any split of the draws into equal parts."""
+    def _verify(self, adapter: InfluenceAdapter, samples: Sequence[Sample], objective: str,
+                num_draws: int, seed: int) -> dict[str, str]:
+        p = self._pass(adapter, samples, objective, num_draws, seed, None, verify=True)
+        bad = {name: f"not called as a module during {objective} (weights applied "
+                     "functionally)" for name in p.silent}
+        for layer, acc in zip(self.layers, self._accumulate(p, len(samples)), strict=True):
+            if layer.name in bad:
+                continue
+            ref = layer.p_out.T @ layer.gradient_matrix(_zeros_for(layer, p.param_grads)) \
+                @ layer.p_in
+            ours = acc.sum(0).T
+            err = float((ours - ref).norm())
+            scale = float(ref.norm() + ours.norm())
+            if err > 1e-3 * scale + 1e-30:
+                bad[layer.name] = (
+                    f"its {objective} features are not its projected gradient (relative error "
+                    f"{err / scale:.2g}): its weights are also used outside its module call "
+                    "(shared, tied or applied functionally)")
+        return bad
+
+    def _pass(self, adapter: InfluenceAdapter, samples: Sequence[Sample], objective: str,
+              num_draws: int, seed: int,
+              noise: tuple[torch.Tensor, torch.Tensor] | None, verify: bool) -> _Pass:
         fn = objective_fn(adapter, objective)
         w = self.layers[0].module.weight
         batch = {k: v.to(w.device) for k, v in adapter.collate(samples).items()}
@@ -217,8 +168,9 @@ class KroneckerFeaturizer:
             return fwd
 
         was_training = self.model.training
-        frozen = [p for layer in self.layers for p in layer.module.parameters(recurse=False)
-                  if not p.requires_grad]
+        params = list({id(p): p for layer in self.layers
+                       for p, _ in sources(layer.module)}.values())
+        frozen = [p for p in params if not p.requires_grad]
         handles = [
             layer.module.register_forward_hook(hook(i)) for i, layer in enumerate(self.layers)
         ]
@@ -226,43 +178,98 @@ class KroneckerFeaturizer:
             self.model.eval()
             for p in frozen:
                 p.requires_grad_(True)
-            with torch.enable_grad():
+            with torch.enable_grad(), linear_attention(self.attention):
                 values = fn(batch, tau, eps)
                 if values.shape != (b,):
                     raise ValueError(
                         f"{objective} returned shape {tuple(values.shape)}; expected ({b},)"
                     )
                 silent = [self.layers[i].name for i, r in enumerate(records) if not r]
-                if silent:
+                if silent and not verify:
                     raise ValueError(
                         f"projected layer(s) {silent} were not called as modules during "
-                        f"{objective} (e.g. weights used functionally); exclude them"
+                        f"{objective} (e.g. weights used functionally); the curation excludes "
+                        "such layers itself (KroneckerFeaturizer.check), or name them in "
+                        "projection.exclude of the influence config"
                     )
                 outputs = [out for rec in records for _, out in rec]
-                grads = torch.autograd.grad(values.sum(), outputs, allow_unused=True)
+                wrt = outputs + (params if verify else [])
+                grads = torch.autograd.grad(values.sum(), wrt, allow_unused=True)
         finally:
             for h in handles:
                 h.remove()
             for p in frozen:
                 p.requires_grad_(False)
             self.model.train(was_training)
-        feats = []
-        it = iter(grads)
-        for layer, rec in zip(self.layers, records, strict=True):
-            acc = torch.zeros(b, layer.p_in.shape[1], layer.p_out.shape[1], dtype=w.dtype,
-                              device=w.device)
+        param_grads = {id(p): g for p, g in zip(params, grads[len(outputs):], strict=False)
+                       if g is not None} if verify else {}
+        return _Pass(records, grads[:len(outputs)], param_grads, silent)
+
+    def _accumulate(self, p: _Pass, b: int) -> list[torch.Tensor]:
+        """(B, k_in, k_out) per layer: sum over tokens and calls of (P_in^T x) (P_out^T delta)^T."""
+        out = []
+        it = iter(p.output_grads)
+        for layer, rec in zip(self.layers, p.records, strict=True):
+            acc = torch.zeros(b, layer.p_in.shape[1], layer.p_out.shape[1],
+                              dtype=layer.p_in.dtype, device=layer.p_in.device)
             for xp, _ in rec:
                 g = next(it)
                 if g is not None:
                     dp = layer.output_error(g, b) @ layer.p_out
                     acc += torch.einsum("bti,bto->bio", xp, dp)
-            feats.append(acc.reshape(b, -1))
-        out = torch.cat(feats, dim=1)
+            out.append(acc)
+        return out
+
+    def features(
+        self,
+        adapter: InfluenceAdapter,
+        samples: Sequence[Sample],
+        objective: str,
+        num_draws: int,
+        seed: int,
+        noise: tuple[torch.Tensor, torch.Tensor] | None = None,
+    ) -> torch.Tensor:
+        """(B, P) features of ``samples`` for ``objective``, noise drawn by ``draw_noise``.
+
+        All M draws of the batch go through the model in one pass (B * M rows, each sample's
+        draws contiguous). ``noise``: explicit ``(tau (B, M), eps (B, M, ...))`` instead; the
+        feature is the gradient of the mean over the draws, so it is the mean of the features
+        of any split of the draws into equal parts. Attention modules run with their
+        projections as modules (``influence.attention``) for the pass."""
+        b = len(samples)
+        p = self._pass(adapter, samples, objective, num_draws, seed, noise, verify=False)
+        out = torch.cat([acc.reshape(b, -1) for acc in self._accumulate(p, b)], dim=1)
         if not torch.isfinite(out).all():
             bad = [s.sample_id for s, ok in zip(samples, torch.isfinite(out).all(1), strict=True)
                    if not ok]
             raise FloatingPointError(f"non-finite {objective} features for samples {bad[:5]}")
         return out
+
+
+def _zeros_for(layer: ProjectedLayer, grads: dict[int, torch.Tensor]) -> dict[int, torch.Tensor]:
+    """``grads`` with zeros for the layer's source parameters autograd found unused."""
+    return {**{id(p): torch.zeros_like(p) for p, _ in sources(layer.module)}, **grads}
+
+
+def probe_samples(adapter: InfluenceAdapter, episodes: EpisodeSource, n: int
+                  ) -> tuple[list[Sample], EpisodeSource]:
+    """Up to ``n`` samples of the first episode that has any (for :meth:`check`), and the
+    source to use from then on (an iterator's first item is put back)."""
+    if isinstance(episodes, Mapping):
+        for ep in list(episodes.values())[:8]:
+            try:
+                samples = list(adapter.episode_samples(ep))
+            except Exception as exc:  # noqa: BLE001 - that episode fails later, named
+                logger.debug("probe: episode skipped: %s", exc)
+                continue
+            if samples:
+                return samples[:n], episodes
+        return [], episodes
+    it = iter(episodes)
+    first = next(it, None)
+    if first is None:
+        return [], episodes
+    return list(first[1])[:n], itertools.chain([first], it)
 
 
 EpisodeSource = Mapping[str, Any] | Iterable[tuple[str, Sequence[Sample]]]

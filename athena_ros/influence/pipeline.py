@@ -26,7 +26,7 @@ from .distributed import (
     shard,
     summed_features,
 )
-from .featurize import EpisodeSource, KroneckerFeaturizer, featurize_episodes
+from .featurize import EpisodeSource, KroneckerFeaturizer, featurize_episodes, probe_samples
 from .mii import DemoScores, demo_scores
 from .rta import RTA, DenseInverse, fit_hessian
 from .score import episode_scores
@@ -46,6 +46,7 @@ class InfluenceResult:
     skipped: dict[str, str] = field(default_factory=dict)  # episode id -> why it was left out
     featurized: int = 0  # episodes featurized by this call (the others came from the store)
     seconds: dict[str, float] = field(default_factory=dict)  # stage -> wall time (this rank)
+    coverage: dict = field(default_factory=dict)  # influence.coverage.coverage_report
 
 
 def compute_influence(
@@ -73,6 +74,7 @@ def compute_influence(
     device = resolve_device(cfg.runtime.device, int(os.environ.get("LOCAL_RANK", "0")))
     adapter.model.to(device)
     featurizer = KroneckerFeaturizer(adapter.model, cfg.projection)
+    demos = checked(featurizer, adapter, demos, cfg)
     ckpt = checkpoint or checkpoint_hash(adapter.model)
 
     def store(objective: str, episodes: EpisodeSource) -> FeatureStore:
@@ -125,7 +127,22 @@ def compute_influence(
     logger.info("scored %d demos against %d rollouts (%s)", len(demo_ids), len(rollout_ids),
                 cfg.mii.method)
     return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian, f.skipped,
-                           f.featurized, seconds)
+                           f.featurized, seconds, featurizer.report)
+
+
+def checked(featurizer: KroneckerFeaturizer, adapter: InfluenceAdapter, demos: EpisodeSource,
+            cfg: InfluenceConfig) -> EpisodeSource:
+    """Exclude the layers that cannot be projected (``KroneckerFeaturizer.check`` on the first
+    demo's first samples) before any store is keyed by the feature dimension; the demos to use
+    from then on (an iterator's first item put back)."""
+    samples, demos = probe_samples(adapter, demos, min(4, cfg.featurize.batch_size))
+    if samples:
+        try:
+            featurizer.check(adapter, samples, cfg.featurize.num_draws, cfg.featurize.seed)
+        except (TypeError, IndexError, KeyError, ArithmeticError, RuntimeError) as exc:
+            logger.warning("layer check skipped, the probe sample failed: %s: %s",
+                           type(exc).__name__, exc)
+    return demos
 
 
 @dataclass

@@ -73,8 +73,11 @@ def check_adapter(adapter: Any, spec: str) -> InfluenceAdapter:
     if not isinstance(getattr(adapter, "model", None), torch.nn.Module):
         missing.append("model (a torch.nn.Module)")
     shape = getattr(adapter, "noise_shape", None)
-    if not (isinstance(shape, tuple) and shape and all(isinstance(d, int) for d in shape)):
-        missing.append("noise_shape (a tuple of ints)")
+    if not (isinstance(shape, tuple) and all(isinstance(d, int) and d > 0 for d in shape)):
+        missing.append("noise_shape (a tuple of positive ints; () for a policy without draws)")
+    act = getattr(adapter, "act", None)
+    if act is not None and not callable(act):
+        missing.append("act as a method (observation -> action chunk)")
     if missing:
         raise PluginError(
             f"adapter {spec!r} returned {type(adapter).__name__}, which lacks "

@@ -28,6 +28,7 @@ from .adapter import InfluenceAdapter
 from .config import InfluenceConfig
 from .distributed import compute_device, resolve_device
 from .featurize import KroneckerFeaturizer, featurize_episodes
+from .pipeline import checked
 from .rta import RTA, DenseInverse, fit_hessian
 from .store import FeatureStore, checkpoint_hash
 
@@ -68,6 +69,7 @@ def compute_self_influence(
     device = resolve_device(cfg.runtime.device)
     adapter.model.to(device)
     featurizer = KroneckerFeaturizer(adapter.model, cfg.projection)
+    checked(featurizer, adapter, demos, cfg)
     versions = {str(k): v.content_digest for k, v in demos.items()
                 if hasattr(v, "content_digest")}
     store = FeatureStore(cfg.store.root, checkpoint or checkpoint_hash(adapter.model),
