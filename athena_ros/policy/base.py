@@ -23,7 +23,7 @@ import logging
 import os
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +35,8 @@ log = logging.getLogger(__name__)
 BASE_VERSION = 1
 RECIPE_NAME = "pretrain.yaml"
 BASE_JSON = "base.json"
+#: What a first build of the default recipe cost, measured (README, RESULTS.md).
+FIRST_BUILD_COST = "about N min on one core"
 _CORPUS_KEYS = {"tasks", "episodes_per_task", "seed", "mix"}
 _RECIPE_KEYS = {"name", "corpus", "vocabulary", "policy", "train"}
 
@@ -239,18 +241,25 @@ def build_base(recipe: Recipe, cache_dir: Path | None = None, rebuild: bool = Fa
         return Base(cache_dir / key, key, True, info)
 
 
-def resolve_init(init: str, cache_dir: Path | None = None, progress: bool = True) -> Path | None:
+def resolve_init(init: str, cache_dir: Path | None = None, progress: bool = True,
+                 say: Callable[[str], None] | None = None) -> Path | None:
     """The checkpoint directory training starts from, for a ``TrainRequest.init``: None for
     ``scratch``; the default recipe's base for ``base`` and a recipe's for ``*.yaml`` (built
-    first when not cached, the log says so and what it cost); a base key of the cache; else a
-    checkpoint directory."""
+    first when not cached: the log, and ``say`` when given, says so and what it cost); a base
+    key of the cache; else a checkpoint directory."""
     from athena_ros.policy.request import BASE, SCRATCH
 
     if init == SCRATCH:
         return None
     if init == BASE or init.endswith((".yaml", ".yml")):
-        return build_base(load_recipe(None if init == BASE else init), cache_dir,
-                          progress=progress).path
+        recipe = load_recipe(None if init == BASE else init)
+        if say is not None and cached(recipe, cache_dir) is None:
+            say(f"base {recipe.key()} of {recipe.path} is not cached: building it first "
+                f"({FIRST_BUILD_COST}); later runs reuse it")
+        built = build_base(recipe, cache_dir, progress=progress)
+        if say is not None and built.built:
+            say(f"built base {built.key} in {built.info['build_seconds']:.0f} s at {built.path}")
+        return built.path
     path = Path(init)
     if not path.is_dir() and (Path(cache_dir or default_cache_dir()) / init).is_dir():
         path = Path(cache_dir or default_cache_dir()) / init
