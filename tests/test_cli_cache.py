@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from athena_ros.cli import main as cli
-from athena_ros.cli.cache import parse_age
 from athena_ros.influence.config import FeaturizeConfig, ProjectionConfig, StoreConfig
 from athena_ros.influence.store import FeatureStore
 from athena_ros.influence.store_budget import keys, usage
@@ -82,6 +81,7 @@ def test_prune_asks_what_and_reads_ages(root: Path, capsys) -> None:
     assert cli(["cache", "prune", str(root)]) == 1
     assert "--all, --older-than AGE or --to-gb GB" in capsys.readouterr().out
     assert cli(["cache", "du", str(root / "missing")]) == 1
-    assert parse_age("7d") == 7 * DAY and parse_age("90") == 90 and parse_age("1.5h") == 5400
-    with pytest.raises(ValueError, match="e.g. 7d"):
-        parse_age("a week")
+    assert cli(["cache", "prune", str(root), "--older-than", "a week"]) == 1
+    assert "e.g. 7d" in capsys.readouterr().out and len(_names(root)) == 3
+    assert cli(["cache", "prune", str(root), "--older-than", "0.5w"]) == 0  # 3.5 days
+    assert _names(root) == ["today"]

@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     prune.add_argument("--dry-run", action="store_true", help="say what would go, remove nothing")
 
 
-def parse_age(text: str) -> float:
+def _parse_age(text: str) -> float:
     """Seconds of ``7d``, ``12h``, ``30m``, ``90s`` or a bare number of seconds."""
     m = re.fullmatch(r"\s*(\d+(?:\.\d+)?)\s*([smhdw]?)\s*", text)
     if not m:
@@ -96,7 +96,7 @@ def _prune(root: Path, args: argparse.Namespace) -> int:
     if not (args.all or args.older_than or args.to_gb is not None):
         raise ValueError("say what to remove: --all, --older-than AGE or --to-gb GB")
     done = prune(root, everything=args.all,
-                 older_than_s=None if args.older_than is None else parse_age(args.older_than),
+                 older_than_s=None if args.older_than is None else _parse_age(args.older_than),
                  to_bytes=None if args.to_gb is None else int(args.to_gb * 1e9),
                  dry_run=args.dry_run)
     verb = "would remove" if args.dry_run else "removed"
