@@ -13,7 +13,11 @@ from athena_ros.sim.record import ALL_TASKS
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", nargs="+", default=list(ALL_TASKS), help="task names")
-    parser.add_argument("--episodes", type=int, required=True, help="episodes per task")
+    parser.add_argument("--episodes", type=int, default=None,
+                        help="episodes per task (required without --recipe)")
+    parser.add_argument("--recipe", default=None, metavar="YAML",
+                        help="record a recipe instead: its tasks, episodes, mix and seed "
+                        "(config/sim_pool_multitask.yaml, config/sim_pretrain.yaml)")
     parser.add_argument("--out", type=Path, required=True, help="dataset directory bags/<name>")
     parser.add_argument(
         "--mix", default=None, help="defect mix YAML (e.g. config/sim_tasks.yaml); default clean"
@@ -29,14 +33,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from athena_ros.sim.record import parse_size, record_dataset
+    from athena_ros.sim.record import parse_size, record_dataset, record_recipe
 
     logging.basicConfig(level=logging.WARNING)
     try:
         size = parse_size(args.image_size)
-        summary = record_dataset(args.out, args.tasks, args.episodes, args.mix, args.seed,
-                                 args.cameras, size)
-    except ValueError as exc:
+        if args.recipe:
+            summary = record_recipe(args.out, args.recipe, args.cameras, size)
+        elif args.episodes is None:
+            raise ValueError("--episodes is required (or --recipe)")
+        else:
+            summary = record_dataset(args.out, args.tasks, args.episodes, args.mix, args.seed,
+                                     args.cameras, size)
+    except (ValueError, FileNotFoundError) as exc:
         print(f"record-sim: {exc}")
         return 2
     print(json.dumps(summary, indent=2))
