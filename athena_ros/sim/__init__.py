@@ -15,8 +15,15 @@ _EXPORTS = {
     "JOINT_NAMES": "env",
     "AlohaSim": "env",
     "Observation": "env",
+    "FAMILIES": "tasks",
     "TASKS": "tasks",
     "TaskSpec": "tasks",
+    "instance_key": "tasks",
+    "EpisodeSpec": "recipes",
+    "Recipe": "recipes",
+    "corpus_specs": "recipes",
+    "generate_corpus": "recipes",
+    "load_recipe": "recipes",
     "DEFECTS": "defects",
     "ExpertEpisode": "dataset",
     "load_defect_params": "dataset",
@@ -28,13 +35,20 @@ __all__ = [
     "ARM_JOINTS",
     "CONTROL_HZ",
     "DEFECTS",
+    "FAMILIES",
     "JOINT_NAMES",
     "TASKS",
     "AlohaSim",
+    "EpisodeSpec",
     "ExpertEpisode",
     "Observation",
+    "Recipe",
     "TaskSpec",
+    "corpus_specs",
+    "generate_corpus",
+    "instance_key",
     "load_defect_params",
+    "load_recipe",
     "load_task_mix",
     "plan_dataset",
     "run_expert",
@@ -50,7 +64,14 @@ if TYPE_CHECKING:
     )
     from athena_ros.sim.defects import DEFECTS
     from athena_ros.sim.env import ARM_JOINTS, CONTROL_HZ, JOINT_NAMES, AlohaSim, Observation
-    from athena_ros.sim.tasks import TASKS, TaskSpec
+    from athena_ros.sim.recipes import (
+        EpisodeSpec,
+        Recipe,
+        corpus_specs,
+        generate_corpus,
+        load_recipe,
+    )
+    from athena_ros.sim.tasks import FAMILIES, TASKS, TaskSpec, instance_key
 
 
 def __getattr__(name: str) -> Any:
