@@ -126,3 +126,32 @@ def test_a_full_disk_under_a_large_entry_is_named_full(tmpfs):
     with pytest.raises(OSError) as info:
         write_atomic(tmpfs / "big.npy", lambda fh: np.save(_Writes(fh), np.ones((50, 1000))))
     assert info.value.errno == errno.ENOSPC and not list(tmpfs.glob(".*.tmp"))
+
+
+def test_the_float16_form_halves_the_bytes_and_reads_back_close(tmp_path):
+    feat32 = FeaturizeConfig(num_draws=2, batch_size=2, seed=3, dtype="float32")
+    rng = np.random.default_rng(0)
+    rows = rng.normal(size=(30, 400)).astype(np.float32)
+    rows[0, :5] = [2.0**18, -2e5, 1e-3, 0.0, 7.0]  # past float16's 65504, and small beside it
+    stores = {form: FeatureStore(tmp_path, "abc", "training_loss", PROJ, feat32, 400,
+                                 config=StoreConfig(form=form)) for form in ("plain", "float16")}
+    for store in stores.values():
+        store.put("ep", [f"ep:{i}" for i in range(30)], rows)
+    plain, half = stores["plain"], stores["float16"]
+    assert plain.path != half.path  # the form is part of the key
+    np.testing.assert_array_equal(plain.rows("ep"), rows)
+    back = half.rows("ep")
+    assert back.dtype == np.float32 and np.isfinite(back).all()
+    # float16 keeps 11 significant bits of each value once scaled to the entry's largest
+    np.testing.assert_allclose(back, rows, rtol=2**-11, atol=2.0**18 * 2**-24)
+    assert back[0, 0] == 2.0**18 and back[0, 3] == 0.0  # a power of two, zero: exact
+    size = {f: s._file("ep", ".npy").stat().st_size for f, s in stores.items()}
+    assert size["float16"] < 0.51 * size["plain"]
+    reopened = FeatureStore(tmp_path, "abc", "training_loss", PROJ, feat32, 400,
+                            config=StoreConfig(form="float16"))
+    np.testing.assert_array_equal(reopened.rows("ep"), back)
+    np.testing.assert_allclose(reopened.summed(["ep"])[0], rows.sum(axis=0, dtype=np.float64),
+                               rtol=1e-3, atol=1.0)
+    with pytest.raises(ValueError, match="store.form must be one of"):
+        FeatureStore(tmp_path, "abc", "training_loss", PROJ, feat32, 400,
+                     config=StoreConfig(form="int8"))

@@ -38,6 +38,10 @@ BENCHES: dict[str, tuple[str, str]] = {
         "Recorder under ALOHA load: per-topic loss, MB/s, CPU, stop latency, ceilings.",
     ),
     "speed": ("athena_ros.bench.speed", "Table 1: unaccelerated vs ATHENA, time and memory."),
+    "store": (
+        "athena_ros.bench.store",
+        "The feature store's size per on-disk form; the float16 form's change of the ranking.",
+    ),
     "vision": (
         "athena_ros.bench.vision",
         "The vision policy (conv encoder): Eq. 5 vs dense featurization, training step time.",
