@@ -202,7 +202,7 @@ def test_attention_and_embedding_features_are_exact(packed, cross, batch_first,
                             "attn.v_proj", "attn.out_proj", "head"])
     assert feat.report["share"] == 1.0 and not feat.report["not_projected"]
     assert feat.report["by_type"]["MultiheadAttention"]["projected"] == sum(
-        p.numel() for p in model.attn.parameters(recurse=False))
+        p.numel() for p in model.attn.parameters())  # with out_proj
     samples = make_samples(4)
     assert not feat.check(adapter, samples, 1, 0)
     phi = feat.features(adapter, samples, objective, num_draws=3, seed=0)

@@ -27,11 +27,15 @@ class Point:
 
 class Net(nn.Module):
     """``fc`` called as a module; ``side`` applied functionally (F.linear on its weight) when
-    ``functional``; ``out`` tied to ``fc`` (its weight reused transposed) when ``tied``."""
+    ``functional``; ``out`` tied to ``fc`` (its weight reused transposed) when ``tied``;
+    ``pos`` called once for the batch when ``shared``."""
 
-    def __init__(self, functional: bool = False, tied: bool = False) -> None:
+    def __init__(self, functional: bool = False, tied: bool = False, shared: bool = False
+                 ) -> None:
         super().__init__()
-        self.functional, self.tied = functional, tied
+        self.functional, self.tied, self.shared = functional, tied, shared
+        if shared:  # learned positions: one call for the whole batch, broadcast to each sample
+            self.pos = nn.Embedding(4, 6)
         self.fc = nn.Linear(4, 6)
         self.side = nn.Linear(6, 6)
         self.out = nn.Linear(6, 1)
@@ -41,6 +45,8 @@ class Net(nn.Module):
         h = torch.tanh(self.fc(x))
         h = F.linear(h, self.side.weight, self.side.bias) if self.functional else self.side(h)
         h = self.norm(torch.tanh(h))
+        if self.shared:
+            h = h + self.pos(torch.arange(4)).sum(0)
         if self.tied:
             h = h + torch.tanh(h @ self.fc.weight)[:, :1]  # fc's weight used outside fc
         return self.out(h)[:, 0]
@@ -99,7 +105,7 @@ def test_below_min_coverage_warns_naming_what_is_left_out(caplog) -> None:
 
 
 @pytest.mark.parametrize(("net", "culprit"), [(Net(functional=True), "side"),
-                                             (Net(tied=True), "fc")])
+                                             (Net(tied=True), "fc"), (Net(shared=True), "pos")])
 def test_unprojectable_layer_is_excluded_with_a_warning(net, culprit, caplog) -> None:
     model = net.double()
     adapter = Regression(model)
@@ -112,9 +118,18 @@ def test_unprojectable_layer_is_excluded_with_a_warning(net, culprit, caplog) ->
     assert culprit not in [layer.name for layer in feat.layers]
     assert feat.report["excluded"] == bad and f"{culprit}.weight" in feat.report["not_projected"]
     assert feat.feature_dim == 4 * len(feat.layers)
-    # Features of the others are computed for every sample (no episode refused).
-    phi = feat.features(adapter, points(), "training_loss", 1, 0)
-    assert phi.shape == (5, feat.feature_dim) and torch.isfinite(phi).all()
+    # Features of the others are computed for every sample (no episode refused), and are
+    # each sample's own projected gradient.
+    pts = points()
+    phi = feat.features(adapter, pts, "training_loss", 1, 0)
+    assert phi.shape == (5, feat.feature_dim)
+    for k, p in enumerate(pts):
+        model.zero_grad()
+        adapter.training_loss(adapter.collate([p]), None, None).sum().backward()
+        ref = torch.cat([torch.cat([layer.module.weight.grad, layer.module.bias.grad[:, None]],
+                                   1).T.reshape(-1) @ torch.kron(layer.p_in, layer.p_out)
+                         for layer in feat.layers])
+        torch.testing.assert_close(phi[k], ref)
 
 
 def test_unchecked_functional_layer_names_the_fix() -> None:

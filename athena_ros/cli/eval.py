@@ -1,4 +1,8 @@
-"""``athena-ros eval``: success per task of a checkpoint in the simulator (95% Wilson CI)."""
+"""``athena-ros eval``: success per task of a checkpoint in the simulator (95% Wilson CI).
+
+``--adapter`` runs a plug-in policy (its adapter's ``act``) instead of ours, so that with
+``--save-rollouts`` the user's own policy produces the labeled rollouts ATHENA scores against.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +17,10 @@ from athena_ros.sim.record import ALL_TASKS
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", type=Path, required=True, help="checkpoint directory")
+    parser.add_argument("--adapter", default=None,
+                        help="plug-in policy (package.module:factory or an athena_ros.adapters "
+                        "entry point) whose act(observation) -> action chunk runs the "
+                        "checkpoint instead of our policy")
     parser.add_argument("--tasks", nargs="+", default=list(ALL_TASKS))
     parser.add_argument("--episodes", type=int, required=True, help="rollouts per task")
     parser.add_argument(
@@ -44,13 +52,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # a vision checkpoint renders headless cameras
+    from athena_ros.influence.plugins import PluginError
     from athena_ros.policy.evaluate import evaluate
 
     logging.basicConfig(level=logging.WARNING)
     if args.batch > 1 and args.save_rollouts is not None:
         raise SystemExit("eval: --batch > 1 does not save rollouts; drop --save-rollouts or "
                          "use --batch 1")
-    result = evaluate(
+    try:
+        result = _evaluate(evaluate, args)
+    except PluginError as exc:
+        print(f"athena-ros eval: {exc}")
+        return 1
+    text = json.dumps(result, indent=2)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    print(text)
+    return 0
+
+
+def _evaluate(evaluate, args: argparse.Namespace) -> dict:
+    return evaluate(
         args.checkpoint,
         args.tasks,
         args.episodes,
@@ -60,10 +83,5 @@ def run(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         execute=args.execute,
         batch=args.batch,
+        adapter=args.adapter,
     )
-    text = json.dumps(result, indent=2)
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
-    print(text)
-    return 0

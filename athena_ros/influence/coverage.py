@@ -42,7 +42,7 @@ def coverage_report(
             if id(p) in seen or not (p.requires_grad or id(p) in done):
                 continue
             seen.add(id(p))
-            row = by_type.setdefault(type(mod).__name__, {"projected": 0, "total": 0})
+            row = by_type.setdefault(type_name(mod), {"projected": 0, "total": 0})
             row["projected"] += done.get(id(p), 0)
             row["total"] += p.numel()
             if done.get(id(p), 0) < p.numel():
@@ -64,6 +64,13 @@ def coverage_report(
             f"the influence scores see only their gradients (Eq. 5); not projected: "
             f"{listed(missing)}")
     return report
+
+
+def type_name(module: nn.Module) -> str:
+    """The module's type; attention's ``out_proj`` (torch's NonDynamicallyQuantizableLinear)
+    counts as part of its MultiheadAttention."""
+    name = type(module).__name__
+    return "MultiheadAttention" if name == "NonDynamicallyQuantizableLinear" else name
 
 
 def listed(names: Sequence[str]) -> str:

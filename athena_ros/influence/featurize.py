@@ -83,6 +83,7 @@ class _Pass:
     output_grads: Sequence[torch.Tensor | None]
     param_grads: dict[int, torch.Tensor]
     silent: list[str]
+    errors: dict[str, str]  # layer -> why its input could not be projected (verifying only)
 
 
 class KroneckerFeaturizer:
@@ -109,14 +110,33 @@ class KroneckerFeaturizer:
     def check(self, adapter: InfluenceAdapter, samples: Sequence[Sample], num_draws: int,
               seed: int) -> dict[str, str]:
         """Exclude the layers that cannot be projected, judged on ``samples`` for both
-        objectives: a layer not called as a module, or whose batch-summed features differ from
-        ``P_out^T G P_in`` of its exact gradient G (autograd on the same pass; weights used
-        functionally, shared or tied). Returns layer -> reason of those excluded; the
-        coverage ``report`` is updated. ValueError when no layer is left."""
+        objectives against the exact counterparts: each sample alone, a layer must be called
+        as a module and its features must equal ``P_out^T G P_in`` of its autograd gradient G
+        (not so when its weights are applied functionally, shared or tied); in a batch, its
+        features must equal each sample's alone (not so when its input is shared by the
+        batch, such as learned queries computed once for all samples). Returns layer ->
+        reason of those excluded; the coverage ``report`` is updated and logged. ValueError
+        when no layer is left."""
         bad: dict[str, str] = {}
         for objective in OBJECTIVES:
-            bad.update({k: v for k, v in self._verify(adapter, samples, objective, num_draws,
-                                                      seed).items() if k not in bad})
+            singles = []
+            for sample in samples:
+                p = self._pass(adapter, [sample], objective, num_draws, seed, None, verify=True)
+                for name, why in self._mismatches(p, objective).items():
+                    bad.setdefault(name, why)
+                singles.append(self._accumulate(p, 1))
+            if len(samples) > 1:
+                p = self._pass(adapter, samples, objective, num_draws, seed, None, verify=True)
+                batch = self._accumulate(p, len(samples))
+                for i, layer in enumerate(self.layers):
+                    ref = torch.cat([one[i] for one in singles])
+                    if layer.name not in bad and (layer.name in p.errors or not torch.allclose(
+                            batch[i], ref, rtol=1e-3, atol=1e-6 * float(ref.abs().max()))):
+                        bad[layer.name] = (
+                            f"in a batch its {objective} features differ from each sample's "
+                            "alone: its input is shared by the batch (e.g. learned queries or "
+                            "positions computed once for all samples) or samples interact"
+                            + (f" ({p.errors[layer.name]})" if layer.name in p.errors else ""))
         if bad:
             keep = [layer for layer in self.layers if layer.name not in bad]
             if not keep:
@@ -127,12 +147,13 @@ class KroneckerFeaturizer:
             self._update()
         return bad
 
-    def _verify(self, adapter: InfluenceAdapter, samples: Sequence[Sample], objective: str,
-                num_draws: int, seed: int) -> dict[str, str]:
-        p = self._pass(adapter, samples, objective, num_draws, seed, None, verify=True)
+    def _mismatches(self, p: _Pass, objective: str) -> dict[str, str]:
+        """Layers of a one-sample verifying pass whose features are not its projected exact
+        gradient, with the reason."""
         bad = {name: f"not called as a module during {objective} (weights applied "
                      "functionally)" for name in p.silent}
-        for layer, acc in zip(self.layers, self._accumulate(p, len(samples)), strict=True):
+        bad.update({name: f"its input is not per-sample: {err}" for name, err in p.errors.items()})
+        for layer, acc in zip(self.layers, self._accumulate(p, 1), strict=True):
             if layer.name in bad:
                 continue
             ref = layer.p_out.T @ layer.gradient_matrix(_zeros_for(layer, p.param_grads)) \
@@ -160,9 +181,17 @@ class KroneckerFeaturizer:
         b = len(samples)
         records: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in self.layers]
 
+        errors: dict[str, str] = {}
+
         def hook(idx: int):
             def fwd(module: torch.nn.Module, inputs: tuple[Any, ...], output: torch.Tensor):
-                xp = self.layers[idx].project_input(inputs[0].detach(), b)
+                try:
+                    xp = self.layers[idx].project_input(inputs[0].detach(), b)
+                except ValueError as exc:
+                    if not verify:
+                        raise
+                    errors[self.layers[idx].name] = str(exc)
+                    return
                 records[idx].append((xp, output))
 
             return fwd
@@ -184,7 +213,8 @@ class KroneckerFeaturizer:
                     raise ValueError(
                         f"{objective} returned shape {tuple(values.shape)}; expected ({b},)"
                     )
-                silent = [self.layers[i].name for i, r in enumerate(records) if not r]
+                silent = [self.layers[i].name for i, r in enumerate(records)
+                          if not r and self.layers[i].name not in errors]
                 if silent and not verify:
                     raise ValueError(
                         f"projected layer(s) {silent} were not called as modules during "
@@ -203,7 +233,7 @@ class KroneckerFeaturizer:
             self.model.train(was_training)
         param_grads = {id(p): g for p, g in zip(params, grads[len(outputs):], strict=False)
                        if g is not None} if verify else {}
-        return _Pass(records, grads[:len(outputs)], param_grads, silent)
+        return _Pass(records, grads[:len(outputs)], param_grads, silent, errors)
 
     def _accumulate(self, p: _Pass, b: int) -> list[torch.Tensor]:
         """(B, k_in, k_out) per layer: sum over tokens and calls of (P_in^T x) (P_out^T delta)^T."""

@@ -101,3 +101,15 @@ def load_adapter(spec: str, checkpoint: Path | str, config: Any) -> InfluenceAda
             f"{type(exc).__name__}: {exc}"
         ) from None
     return check_adapter(adapter, spec)
+
+
+def load_actor(spec: str, checkpoint: Path | str, config: Any) -> InfluenceAdapter:
+    """:func:`load_adapter`, for rollouts: the adapter must offer ``act(observation) -> action
+    chunk`` (:mod:`athena_ros.influence.adapter`), else PluginError."""
+    adapter = load_adapter(spec, checkpoint, config)
+    if not callable(getattr(adapter, "act", None)):
+        raise PluginError(
+            f"adapter {spec!r} ({type(adapter).__name__}) has no act(observation) -> action "
+            "chunk method: rollouts of a plug-in policy need one (athena_ros.influence.adapter)"
+        )
+    return adapter

@@ -62,7 +62,17 @@ def paired_difference_interval(before: Sequence[bool], after: Sequence[bool],
             d + math.sqrt(up_a ** 2 - 2 * phi * up_a * down_b + down_b ** 2))
 
 
-def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: int | None) -> None:
+def load_actor(adapter: str, checkpoint: Path | str) -> Any:
+    """The plug-in ``adapter``'s policy for ``checkpoint``, with its ``act`` (given the shipped
+    influence config); PluginError naming what is missing."""
+    from athena_ros.influence.config import InfluenceConfig
+    from athena_ros.influence.plugins import load_actor as load
+
+    return load(adapter, checkpoint, InfluenceConfig.shipped())
+
+
+def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: int | None,
+                 adapter: str | None = None) -> None:
     import torch
 
     from athena_ros.lifetime import die_with_parent
@@ -73,7 +83,8 @@ def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: i
         die_with_parent()
     torch.set_num_threads(threads)
     _worker.update(
-        policy=load_policy(checkpoint),
+        policy=load_actor(adapter, checkpoint) if adapter else load_policy(checkpoint),
+        adapter=adapter,
         sim=AlohaSim(render=False),
         sims=[],
         save_dir=save_dir,
@@ -85,9 +96,10 @@ def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: i
 def _run_one(task: str, seed: int, index: int) -> dict[str, Any]:
     from athena_ros.episodes import write_episode
     from athena_ros.episodes.facts import KIND_ROLLOUT
-    from athena_ros.policy.rollout import run_rollout
+    from athena_ros.policy.rollout import run_adapter_rollout, run_rollout
 
-    r = run_rollout(_worker["policy"], _worker["sim"], task, seed, _worker["execute"])
+    run = run_adapter_rollout if _worker.get("adapter") else run_rollout
+    r = run(_worker["policy"], _worker["sim"], task, seed, _worker["execute"])
     result = {"task": task, "seed": seed, "success": r.success, "ever_succeeded": r.ever_succeeded}
     if _worker["save_dir"] is not None:
         save = Path(_worker["save_dir"])
@@ -106,6 +118,7 @@ def _run_one(task: str, seed: int, index: int) -> dict[str, Any]:
             ground_truth={
                 "seed": seed,
                 "checkpoint": _worker["checkpoint"],
+                "adapter": _worker.get("adapter") or "",
                 "ever_succeeded": r.ever_succeeded,
             },
             success=r.success,
@@ -142,20 +155,28 @@ def evaluate(
     progress: bool = True,
     execute: int | None = None,
     batch: int = 1,
+    adapter: str | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` rollouts per task; return per-task and mean success as a JSON dict.
 
     ``execute`` overrides the checkpoint's execution horizon. ``batch`` > 1 runs that many
-    episodes of a task in lockstep (not with ``save_rollouts``).
+    episodes of a task in lockstep (not with ``save_rollouts``). ``adapter``: a plug-in
+    (``package.module:factory`` or an entry point, :mod:`athena_ros.influence.plugins`) whose
+    ``act`` runs the policy of ``checkpoint`` instead of ours; it is loaded here first, so a
+    plug-in that cannot act is refused before any rollout.
     """
     if batch > 1 and save_rollouts is not None:
         raise ValueError("batched evaluation does not save rollouts; use batch=1")
+    if adapter and batch > 1:
+        raise ValueError("a plug-in policy runs its episodes one by one; use batch=1")
+    actor = load_actor(adapter, checkpoint) if adapter else None
     if batch > 1:
         jobs = [(_run_batch, task, [seed + i for i in range(k, min(k + batch, episodes))])
                 for task in tasks for k in range(0, episodes, batch)]
     else:
         jobs = [(_run_one, task, seed + i, i) for task in tasks for i in range(episodes)]
-    init = (str(checkpoint), None if save_rollouts is None else str(save_rollouts), 1, execute)
+    init = (str(checkpoint), None if save_rollouts is None else str(save_rollouts), 1, execute,
+            adapter)
     results: list[dict[str, Any]] = []
     bar = P.bar(total=len(tasks) * episodes, desc="eval", disable=not progress)
 
@@ -194,7 +215,9 @@ def evaluate(
         "checkpoint": str(checkpoint),
         "episodes_per_task": episodes,
         "seed": seed,
-        "execute": execute or _checkpoint_execute(checkpoint),
+        "execute": execute or (getattr(actor, "execute", None) if adapter
+                               else _checkpoint_execute(checkpoint)),
+        "adapter": adapter or "",
         "tasks": per_task,
         "mean_success": sum(rates) / len(rates) if rates else 0.0,
         "rollouts": None if save_rollouts is None else str(save_rollouts),

@@ -1,13 +1,23 @@
-"""Closed-loop execution: sample a chunk, execute its first ``execute`` actions, re-plan."""
+"""Closed-loop execution: sample a chunk, execute its first ``execute`` actions, re-plan.
+
+Our flow-matching policy runs through :class:`ChunkExecutor`; a user's policy through its
+influence adapter's ``act(observation) -> action chunk`` (:class:`AdapterExecutor`, the
+contract in :mod:`athena_ros.influence.adapter`), so that its own rollouts are recorded and
+labeled like ours.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from athena_ros.policy.model import FlowMatchingPolicy
+
+if TYPE_CHECKING:
+    from athena_ros.episodes.observation import ObservationSpec
 
 
 def camera_images(policy: FlowMatchingPolicy, sim) -> np.ndarray | None:
@@ -76,6 +86,98 @@ class ChunkExecutor:
         action = self._chunk[self._k].copy()
         self._k += 1
         return action
+
+
+def adapter_spec(adapter: Any) -> ObservationSpec:
+    """What an adapter's ``act`` observes: the joints and their velocities, and the cameras it
+    names (``adapter.cameras``, at ``adapter.image_size``, default 24 x 32); no object pose."""
+    from athena_ros.episodes.observation import ObservationSpec
+
+    return ObservationSpec(qvel=True, object_pose=False,
+                           cameras=tuple(getattr(adapter, "cameras", ()) or ()),
+                           image_size=tuple(getattr(adapter, "image_size", (24, 32))))
+
+
+class AdapterExecutor:
+    """Receding-horizon control with a plug-in's ``act``: the interface of
+    :class:`ChunkExecutor` (``replans``, ``sample``, ``act``, ``execute``).
+
+    ``act`` gets ``{"qpos": (14,), "qvel": (14,), "task": str}`` and, for an adapter with
+    cameras, ``"images": {camera: (H, W, 3) uint8}``; it returns an ``(H, 14)`` chunk of joint
+    targets, of which the first ``execute`` rows run (default ``adapter.execute``, else the
+    whole chunk)."""
+
+    def __init__(self, adapter: Any, task: str, seed: int = 0, execute: int | None = None
+                 ) -> None:
+        del seed  # the adapter draws its own noise, if any
+        self.adapter, self.task = adapter, task
+        self.spec = adapter_spec(adapter)
+        self._execute = execute or getattr(adapter, "execute", None)
+        self._chunk: np.ndarray | None = None
+        self._k = 0
+
+    @property
+    def execute(self) -> int:
+        """Rows executed per chunk (the chunk's length when neither caller nor adapter says)."""
+        if self._execute:
+            return int(self._execute)
+        return len(self._chunk) if self._chunk is not None else 1
+
+    @property
+    def replans(self) -> bool:
+        return self._chunk is None or self._k >= min(self.execute, len(self._chunk))
+
+    def sample(self, obs: np.ndarray, images: np.ndarray | None = None) -> np.ndarray:
+        """The adapter's chunk for state ``obs`` (qpos, qvel: 28,) and ``images`` (n_cam, 3,
+        H, W) uint8 or None; ValueError when it is not a finite (H, 14) array."""
+        observation: dict[str, Any] = {"qpos": np.asarray(obs[:14], dtype=np.float64),
+                                       "qvel": np.asarray(obs[14:28], dtype=np.float64),
+                                       "task": self.task}
+        if images is not None:
+            observation["images"] = {c: np.ascontiguousarray(images[i].transpose(1, 2, 0))
+                                     for i, c in enumerate(self.spec.cameras)}
+        with torch.inference_mode():
+            chunk = self.adapter.act(observation)
+        if isinstance(chunk, torch.Tensor):
+            chunk = chunk.detach().cpu().numpy()
+        chunk = np.asarray(chunk, dtype=np.float64)
+        if chunk.ndim == 1:
+            chunk = chunk[None]
+        if chunk.ndim != 2 or chunk.shape[1] != 14 or not len(chunk) \
+                or not np.isfinite(chunk).all():
+            raise ValueError(f"adapter act returned {chunk.shape} (finite (H, 14) expected)")
+        return chunk
+
+    def act(self, obs: np.ndarray, images: np.ndarray | None = None) -> np.ndarray:
+        if self.replans:
+            self._chunk = self.sample(obs, images)
+            self._k = 0
+        action = self._chunk[self._k].copy()
+        self._k += 1
+        return action
+
+
+def run_adapter_rollout(adapter: Any, sim, task: str, seed: int, execute: int | None = None,
+                        steps: int | None = None) -> Rollout:
+    """:func:`run_rollout` with a plug-in's ``act`` (:class:`AdapterExecutor`)."""
+    from athena_ros.episodes.observation import resize, state_vector
+    from athena_ros.sim import TASKS
+
+    executor = AdapterExecutor(adapter, task, seed=seed, execute=execute)
+    spec = executor.spec
+    obs = sim.reset(task, seed)
+    observations, actions = [obs], []
+    for _ in range(steps or TASKS[task].max_steps):
+        images = None
+        if spec.cameras and executor.replans:
+            images = np.stack([resize(sim.render(c), spec.image_size) for c in spec.cameras]
+                              ).transpose(0, 3, 1, 2)
+        state = state_vector(obs.qpos, obs.qvel, None, spec, "sim")
+        action = executor.act(state, images)
+        obs = sim.step(action)
+        observations.append(obs)
+        actions.append(action)
+    return Rollout(task, seed, observations, np.array(actions), sim.success(), sim.ever_succeeded)
 
 
 @dataclass(frozen=True)
