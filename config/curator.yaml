@@ -8,8 +8,8 @@ curator:
     bag_root: bags
     dataset: sim_demo
     checkpoint: bags/sim_demo_policy     # policy checkpoint directory used for influence
-    method: athena                       # athena | global | cupid | demo_score | random | oracle | tss | distillation | jerk | sparc | outlier | self_influence | athena_outlier
-    ratio: 0.25                          # fraction of demos removed
+    method: athena_outlier               # athena | global | cupid | demo_score | random | oracle | tss | distillation | jerk | sparc | outlier | self_influence | athena_outlier: curation/methods/
+    ratio: -1.0                          # fraction of demos removed; -1: the method's pre-registered ratio
     mapping: ""                          # other tools' bags: mapping name or YAML; "": ours
     task: ""                             # task of bags that name none in their custom_data
     adapter: ""                          # your policy: package.module:factory or an entry point

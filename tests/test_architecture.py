@@ -33,15 +33,16 @@ ALLOWED: dict[str, set[str]] = {
     "sim": {"episodes"},
     "policy": {"episodes", "sim"},
     "curation": {"episodes", "influence", "policy"},
-    # A benchmark drives the verbs as a user does (record-sim, train, eval in-process).
-    "bench": {"cli", "curation", "episodes", "influence", "nodes", "policy", "sim"},
+    # A benchmark drives the verbs as a user does (``python -m athena_ros.cli`` in a process of
+    # its own), never by importing the cli.
+    "bench": {"curation", "episodes", "influence", "nodes", "policy", "sim"},
 }
 # Packages that never import the cli (the core and the nodes).
 NO_CLI = (*CORE, "nodes")
 
 
 # Top-level modules every package may import: small helpers that import nothing of the project.
-LEAVES = ("atomic", "lifetime", "progress")
+LEAVES = ("atomic", "config_files", "lifetime", "progress")
 
 
 def _module_name(path: Path, root: Path) -> list[str]:
@@ -227,3 +228,148 @@ def test_every_progress_bar_goes_through_the_progress_switch() -> None:
               for p in sorted(PACKAGE.rglob("*.py")) if p.name != "progress.py"
               for line, name in imports(p, PACKAGE) if name.split(".")[0] == "tqdm"]
     assert direct == [], direct
+
+
+def module_graph(root: Path = PACKAGE) -> dict[str, set[str]]:
+    """Module -> the project modules it imports, lazy imports included. ``from P import m``
+    of a submodule ``m`` is an arrow to ``P.m`` alone (the package's ``__init__`` runs first
+    whatever it imports, so that is no arrow back), ``from P import name`` one to ``P``."""
+    modules = {".".join(_module_name(p, root)): p for p in sorted(root.rglob("*.py"))}
+
+    def owner(name: str) -> str:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name
+
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        pairs = imports(path, root)
+        targets = set()
+        for k, (line, imported) in enumerate(pairs):
+            children = [n for ln, n in pairs[k + 1:] if ln == line and n.startswith(imported + ".")
+                        and n.count(".") == imported.count(".") + 1]
+            if children and all(c in modules for c in children):
+                continue  # `from P import m1, m2`: the submodules' own pairs follow
+            targets.add(owner(imported))
+        graph[name] = targets - {"", name}
+    return graph
+
+
+def import_cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def package_imports(graph: dict[str, set[str]]) -> set[tuple[str, str]]:
+    """(importing module, imported module) pairs whose top packages differ."""
+    def top(m: str) -> str:
+        return m.split(".")[1] if m.count(".") else m
+
+    return {(a, b) for a, targets in graph.items() for b in targets if top(a) != top(b)}
+
+
+def test_no_import_cycle_and_nothing_but_the_bench_verb_imports_bench() -> None:
+    """No two modules of athena_ros import each other, directly or around a loop, imports
+    inside functions included; the benchmarks are a top layer: only ``cli/bench.py`` (the
+    ``bench`` verb) reaches them, and they never import the cli."""
+    graph = module_graph()
+    assert import_cycles(graph) == []
+    into_bench = sorted(a for a, b in package_imports(graph)
+                        if b.startswith("athena_ros.bench") and a != "athena_ros.cli.bench")
+    assert into_bench == []
+    assert sorted(b for a, b in package_imports(graph) if a.startswith("athena_ros.bench")
+                  and b.startswith("athena_ros.cli")) == []
+
+
+def test_a_planted_cycle_is_found(tmp_path: Path) -> None:
+    copy = tmp_path / "athena_ros"
+    shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__", "lib"))
+    with open(copy / "curation" / "select.py", "a", encoding="utf8") as fh:
+        fh.write("\ndef _late():\n    from athena_ros.curation import job\n")
+    cycles = import_cycles(module_graph(copy))
+    assert any({"athena_ros.curation.select", "athena_ros.curation.job"} <= set(c)
+               for c in cycles), cycles
+
+
+PLANTED_METHOD = '''"""``shortest_first``: a planted method (tests/test_architecture.py)."""
+
+import numpy as np
+
+from athena_ros.curation.methods.registry import Method, register
+from athena_ros.curation.scoring import ScoringInput, demo_scorer
+
+
+def score(inp: ScoringInput) -> np.ndarray:
+    return -np.array([len(a) for a in inp.actions], dtype=float)
+
+
+METHOD = register(Method("shortest_first", "planted: shorter demos first",
+                         demo_scorer(score), family="baseline", fallback_rho=0.5))
+'''
+
+
+def test_a_planted_method_reaches_every_door(tmp_path: Path) -> None:
+    """One module in curation/methods/ is a method: curate's choices and help, the node's
+    validation and the benchmark's list take it, and a curation runs with it."""
+    import json
+    import os
+    import sys
+
+    copy = tmp_path / "athena_ros"
+    shutil.copytree(PACKAGE, copy, ignore=shutil.ignore_patterns("__pycache__", "lib"))
+    (copy / "curation" / "methods" / "shortest_first.py").write_text(PLANTED_METHOD)
+    assert import_cycles(module_graph(copy)) == []
+    env = {**os.environ, "PYTHONPATH": str(tmp_path), "ATHENA_NO_PROGRESS": "1"}
+
+    def run(*argv: str) -> str:
+        done = subprocess.run([sys.executable, *argv], env=env, capture_output=True,
+                              text=True, cwd=tmp_path, timeout=300)
+        assert done.returncode == 0, done.stdout + done.stderr
+        return done.stdout
+
+    assert "shortest_first: planted" in run("-m", "athena_ros.cli", "curate", "--help")
+    probe = ("from athena_ros.curation.request import CurationRequest as R;"
+             "from athena_ros.bench.quality_defs import METHODS;"
+             "r = R.from_parameters({'method': 'shortest_first', 'ratio': -1.0}, 'd');"
+             "r.check(); print(r.resolved().ratio, 'shortest_first' in METHODS)")
+    assert run("-c", probe).split() == ["0.5", "True"]
+    bags = tmp_path / "bags"
+    run("-m", "athena_ros.cli", "record-sim", "--tasks", "lift_right", "--episodes", "4",
+        "--out", str(bags), "--no-progress")
+    run("-m", "athena_ros.cli", "curate", "--bags", str(bags), "--method", "shortest_first",
+        "--out", str(tmp_path / "r.json"))
+    result = json.loads((tmp_path / "r.json").read_text())
+    lengths = {d["episode_id"]: -d["score"] for d in result["demos"]}
+    kept = [d["episode_id"] for d in result["demos"] if d["kept"]]
+    assert result["method"] == "shortest_first" and result["ratio"] == 0.5 and len(kept) == 2
+    assert max(lengths[k] for k in kept) <= min(v for k, v in lengths.items() if k not in kept)

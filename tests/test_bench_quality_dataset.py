@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from athena_ros.bench.quality_jobs import reselect
+from athena_ros.bench.quality_curations import reselect
 from athena_ros.cli import main
 from athena_ros.curation.job import CurationOutcome
 from athena_ros.episodes import load_episodes

@@ -14,7 +14,8 @@ import torch
 
 from athena_ros.cli import main as cli
 from athena_ros.curation import baselines
-from athena_ros.curation.job import METHODS, CurationError, curate
+from athena_ros.curation.job import CurationError, curate
+from athena_ros.curation.methods import names as method_names
 from athena_ros.episodes import facts as F
 from athena_ros.episodes import write_episode
 from athena_ros.episodes.labels import update_custom_data
@@ -113,7 +114,7 @@ def test_cli_node_and_torchrun_agree_on_every_method(dataset, tmp_path: Path, mo
     config = tmp_path / "small.yaml"
     config.write_text(SMALL)
     flag = ["--config", str(config)] + (["--exclude-flagged"] if exclude_flagged else [])
-    methods = ("athena", "tss") if exclude_flagged else METHODS
+    methods = ("athena", "tss") if exclude_flagged else method_names()
     offline = {}
     for method in methods:
         out = tmp_path / "cli" / f"{method}.json"

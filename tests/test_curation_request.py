@@ -12,8 +12,8 @@ import yaml
 
 from athena_ros.cli import build_parser
 from athena_ros.curation import request as R
-from athena_ros.curation.job import METHODS
 from athena_ros.curation.launch import rank_job
+from athena_ros.curation.methods import names as method_names
 from athena_ros.curation.request import CurationRequest
 from athena_ros.curation.usable import CurationError
 from athena_ros.influence.config import InfluenceConfig
@@ -50,7 +50,7 @@ def test_the_yaml_lists_the_node_parameters_with_their_defaults_and_choices() ->
         if "choices" in f.metadata:  # every choice, in order, and nothing else
             listed = comments[f.name].split(":")[0].split(" | ")
             assert listed == list(f.metadata["choices"]), f.name
-    assert R.LAUNCHERS == ("none", "torchrun") and "cupid" in METHODS
+    assert R.LAUNCHERS == ("none", "torchrun") and "cupid" in method_names()
 
 
 def test_every_field_reaches_every_door() -> None:

@@ -17,7 +17,8 @@ def test_keeps_top_one_minus_rho():
     assert sel.removed == ["d2", "d1", "d0"]
     assert sel.per_task_kept == {"A": 2, "B": 5} and sel.per_task_total == {"A": 5, "B": 5}
     assert select(ids, scores, tasks, rho=0.0).removed == []
-    assert select(ids, scores, tasks, rho=1.0).kept == []
+    with pytest.raises(ValueError, match=r"in \[0, 1\)"):  # the one bound of every door
+        select(ids, scores, tasks, rho=1.0)
     assert len(select(ids, scores, tasks, rho=0.25).removed) == 3  # 2.5 rounds half up
 
 
@@ -32,7 +33,7 @@ def test_ties_break_by_id_independent_of_input_order():
 
 
 def test_bad_input():
-    with pytest.raises(ValueError, match="rho"):
+    with pytest.raises(ValueError, match="ratio"):
         select(["a"], np.ones(1), ["t"], rho=1.5)
     with pytest.raises(ValueError, match="not unique"):
         select(["a", "a"], np.ones(2), ["t", "t"], rho=0.5)

@@ -87,14 +87,3 @@ def test_success_change_pairs_the_rounds_episode_by_episode() -> None:
     ind_lo, ind_hi = difference_interval(6, 20, 10, 20)
     assert hi - lo < 0.9 * (ind_hi - ind_lo)
     assert success_change({"a": [True]}, {}) == "no rollout ran in both rounds"
-
-
-def test_the_loop_takes_the_methods_preregistered_ratio(tmp_path: Path) -> None:
-    from athena_ros.bench import preregister
-
-    rho = tmp_path / "rho.yaml"
-    rho.write_text("rho: {athena: 0.3, jerk: 0.1}\n")
-    assert preregister.method_ratio("jerk", str(rho)) == 0.1
-    assert preregister.method_ratio("global", str(rho)) == 0.25  # not pre-registered
-    shipped = preregister.load("config/quality_rho.yaml")
-    assert preregister.method_ratio("athena_outlier", None) == shipped["athena_outlier"]

@@ -120,9 +120,8 @@ def store_state(run_dir: Path) -> dict[str, int]:
 
 
 def _prepare(work: Path, episodes: int) -> tuple[Path, Path, Path]:
-    """The dataset, checkpoint and config (made once; reused while the work dir is kept)."""
-    from athena_ros.cli import main as cli
-
+    """The dataset, checkpoint and config (made once; reused while the work dir is kept),
+    made by the verbs as a user runs them (``python -m athena_ros.cli``)."""
     bags, ckpt, config = work / "bags" / "faults", work / "policy", work / "influence.yaml"
     done = work / "prepared.json"
     if not done.exists():
@@ -135,7 +134,8 @@ def _prepare(work: Path, episodes: int) -> tuple[Path, Path, Path]:
                  ["eval", "--checkpoint", str(ckpt), "--tasks", *tasks, "--episodes", "2",
                   "--workers", "1", "--save-rollouts", str(bags), "--no-progress"]]
         for argv in steps:
-            if cli(argv) != 0:
+            if subprocess.run([sys.executable, "-m", "athena_ros.cli", *argv],
+                              check=False).returncode != 0:
                 raise RuntimeError(f"bench faults: preparing the dataset failed at {argv[0]}")
         config.write_text(SMALL_CONFIG)
         done.write_text(json.dumps({"bags": str(bags), "checkpoint": str(ckpt)}))

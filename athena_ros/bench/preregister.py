@@ -71,25 +71,15 @@ def write(path: Path | str, chosen: dict[str, dict[str, Any]], seeds: list[int],
 
 
 def load(path: Path | str) -> dict[str, float]:
-    """``method -> rho`` of a pre-registration file; refused when malformed."""
+    """``method -> rho`` of a pre-registration file (:func:`athena_ros.curation.methods.
+    registry.load_rhos`); refused (SystemExit) when malformed."""
+    from athena_ros.curation.methods.registry import load_rhos
+    from athena_ros.curation.usable import CurationError
+
     try:
-        doc = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise SystemExit(f"cannot read the pre-registration {path}: {exc}") from None
-    rho = doc.get("rho") if isinstance(doc, dict) else None
-    if not isinstance(rho, dict) or not rho or not all(
-            isinstance(m, str) and isinstance(r, (int, float)) and 0 < r < 1
-            for m, r in rho.items()):
-        raise SystemExit(f"pre-registration {path} needs `rho: {{method: ratio in (0, 1)}}`")
-    return {m: float(r) for m, r in rho.items()}
-
-
-def method_ratio(method: str, path: Path | str | None = None, default: float = 0.25) -> float:
-    """The method's pre-registered rho in ``path`` (the shipped config/quality_rho.yaml when
-    None); ``default`` for a method the file does not name."""
-    from athena_ros.sim.dataset import default_config_path
-
-    return load(path or default_config_path("quality_rho.yaml")).get(method, default)
+        return load_rhos(path)
+    except CurationError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def markdown(chosen: dict[str, dict[str, Any]], per_seed: dict[str, dict[str, dict[str, Any]]],

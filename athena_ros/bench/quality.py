@@ -32,7 +32,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from athena_ros.curation import methods as registry
+
 from . import ablate, common, preregister, sections
+from .quality_curations import reselect
 from .quality_defs import (
     DEFECT_ORDER,
     DEV_SEEDS,
@@ -40,7 +43,7 @@ from .quality_defs import (
     HEADING,
     METHODS,
 )
-from .quality_jobs import reselect, run_jobs
+from .quality_jobs import run_jobs
 from .quality_report import markdown, plots
 from .quality_stats import aggregate, removal_stats
 
@@ -56,8 +59,7 @@ _TASKS = ["lift_right", "lift_left", "place_on_target"]
 _POOL = {"tasks": _TASKS, "demos": 100, "mix": "config/sim_tasks_harmful.yaml",
          "harmful": ["jitter", "blind", "drop"]}
 #: Every method of a target, retrained in full mode at its pre-registered rho.
-_TARGET_METHODS = ["athena", "athena_outlier", "random", "global", "cupid", "demo_score",
-                   "jerk", "sparc", "outlier", "self_influence"]
+_TARGET_METHODS = [m for m in METHODS if m == "random" or registry.get(m).family != "baseline"]
 EVAL_SEEDS = [0, 1, 2, 3, 4, 5]
 
 #: Mode -> settings; the CLI flags override the mode's values.

@@ -10,6 +10,7 @@ checkpoint and the store's content, so the outcomes are the same in either order
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import multiprocessing as mp
@@ -23,6 +24,7 @@ from athena_ros.lifetime import die_with_parent
 from .quality_defs import tag
 
 if TYPE_CHECKING:
+    from athena_ros.curation.job import CurationOutcome
     from athena_ros.influence.config import InfluenceConfig
 
 #: The method whose curation fills the feature store that the other checkpoint methods read.
@@ -66,7 +68,6 @@ def curate_method(seed_dir: Path, data: Path, method: str, rhos: list[float], ch
     """Curate with ``method`` once and write its outcome at every missing rho; seconds."""
     from athena_ros.curation.job import curate
 
-    from .quality_jobs import reselect
 
     missing = {rho: p for rho, p in _paths(seed_dir, method, rhos).items() if not p.exists()}
     if not missing:
@@ -83,13 +84,13 @@ def curate_seed(seed_dir: Path, data: Path, checkpoint: Path, cfg: InfluenceConf
                 workers: int = 1) -> dict[str, float]:
     """Every method not yet curated at every rho; returns each one's seconds."""
     from athena_ros import progress
-    from athena_ros.curation.job import CHECKPOINT_METHODS
+    from athena_ros.curation import methods as registry
 
     todo = [m for m in methods
             if any(not p.exists() for p in _paths(seed_dir, m, rhos).values())]
     if workers <= 1 or len(todo) < 2:
         return {m: curate_method(seed_dir, data, m, rhos, checkpoint, cfg, loaded) for m in todo}
-    readers = [m for m in todo if m in CHECKPOINT_METHODS and m != FEATURIZER]
+    readers = [m for m in todo if "policy" in registry.get(m).needs and m != FEATURIZER]
     first = [m for m in todo if m not in readers]  # the featurizer first, then the free ones
     first.sort(key=lambda m: m != FEATURIZER)
     seconds: dict[str, float] = {}
@@ -109,3 +110,21 @@ def curate_seed(seed_dir: Path, data: Path, checkpoint: Path, cfg: InfluenceConf
                 if name == FEATURIZER:
                     pending.update(submit(readers))
     return seconds
+
+
+def reselect(outcome: CurationOutcome, rho: float) -> CurationOutcome:
+    """The outcome at another ratio: scores do not depend on rho, so ``curate``'s own
+    ``select`` over the same scores gives what ``curate(..., rho)`` would."""
+    import numpy as np
+
+    from athena_ros.curation.select import select
+
+    sel = select([d.episode_id for d in outcome.demos],
+                 np.array([d.score for d in outcome.demos]),
+                 [d.task for d in outcome.demos], rho)
+    kept = set(sel.kept)
+    return dataclasses.replace(
+        outcome, ratio=float(rho),
+        demos=[dataclasses.replace(d, kept=d.episode_id in kept) for d in outcome.demos],
+        tasks={t: {"total": sel.per_task_total[t], "kept": sel.per_task_kept[t]}
+               for t in sel.per_task_total})

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from athena_ros.curation.methods import names as _method_names
+
 HEADING = "Curation quality in simulation"
-METHODS = ("athena", "global", "cupid", "demo_score", "random", "oracle", "tss", "distillation",
-           "jerk", "sparc", "outlier", "self_influence", "athena_outlier")
+METHODS = _method_names()  # every registered method (athena_ros.curation.methods)
 #: The defects whose demos cost the policy success: leave-one-defect-out training on dev seed
 #: 100 at execute 20 (RESULTS.md): without jitter 44% vs 33% with all demos; without sloppy
 #: 25% and without mode_mix 34% (those demos help or do not matter); hesitation is longer.

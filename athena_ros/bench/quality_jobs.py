@@ -15,13 +15,10 @@ import shutil
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from .quality_curations import curate_seed, init_process, write_json
+from .quality_curations import curate_seed, init_process, reselect, write_json
 from .quality_defs import EVAL_BATCH, EVAL_SEED, ROLLOUT_SEED_BASE, tag
-
-if TYPE_CHECKING:
-    from athena_ros.curation.job import CurationOutcome
 
 logger = logging.getLogger(__name__)
 
@@ -172,11 +169,10 @@ def screened_policy(seed_dir: Path, s: dict[str, Any], seed: int) -> tuple[Path,
     the shared budget, then rolled out on the same rollout seeds as the first policy; both
     made on first use, reused after. Returns (checkpoint, rollout dataset directory)."""
     from athena_ros.curation.job import CurationOutcome
+    from athena_ros.curation.methods.registry import ratio_of
     from athena_ros.policy.evaluate import evaluate
 
-    from .preregister import method_ratio
-
-    rho = method_ratio(SCREEN, s.get("rho_file"))
+    rho = ratio_of(SCREEN, s.get("rho_file"))
     curated = sorted((seed_dir / "curation").glob(f"{SCREEN}_*.json"))
     if not curated:
         raise SystemExit(f"the screened_policy ablation needs the {SCREEN} curation: add "
@@ -250,24 +246,6 @@ def prep_job(s: dict[str, Any]) -> dict[str, Any]:
                                          for d in demos})
     return {"seed": seed, "train_seconds": train_seconds, "curation_seconds": timings,
             "seconds": time.monotonic() - t0}
-
-
-def reselect(outcome: CurationOutcome, rho: float) -> CurationOutcome:
-    """The outcome at another ratio: scores do not depend on rho, so ``curate``'s own
-    ``select`` over the same scores gives what ``curate(..., rho)`` would."""
-    import numpy as np
-
-    from athena_ros.curation.select import select
-
-    sel = select([d.episode_id for d in outcome.demos],
-                 np.array([d.score for d in outcome.demos]),
-                 [d.task for d in outcome.demos], rho)
-    kept = set(sel.kept)
-    return dataclasses.replace(
-        outcome, ratio=float(rho),
-        demos=[dataclasses.replace(d, kept=d.episode_id in kept) for d in outcome.demos],
-        tasks={t: {"total": sel.per_task_total[t], "kept": sel.per_task_kept[t]}
-               for t in sel.per_task_total})
 
 
 def subset_job(s: dict[str, Any]) -> dict[str, Any]:

@@ -211,8 +211,9 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
     r5 = success("random")
     if a5 and r5:
         out.append(_five_points_over(a5, r5, f"ATHENA at {at}", "Random", "Random"))
-    from athena_ros.curation.job import SCREENED
+    from athena_ros.curation.methods import names as method_names
 
+    SCREENED = method_names("screened")[0]
     screened = success(SCREENED)
     if screened:  # the ranking `make demo` ships, by the same bars as ATHENA
         who = f"the screened ranking ({SCREENED}) at rho={rho_of(SCREENED):g}"
@@ -220,8 +221,8 @@ def targets(methods: dict[str, Any], full: dict[str, Any] | None, study: dict[st
             out.append(_five_points_over(screened, full, who, "full data", "full", SCREENED))
         if r5 and rho_of(SCREENED) == rho_of("random"):
             out.append(_five_points_over(screened, r5, who, "Random", "Random", SCREENED))
-    others = [m for m in ("global", "demo_score", "cupid", "oracle", "tss", "distillation",
-                          "jerk", "sparc", "outlier", "self_influence") if success(m)]
+    others = [m for m in method_names() if m not in ("athena", "random", SCREENED)
+              and success(m)]
     if a5 and others:
         where = "their pre-registered rho" if method_rho else "rho=0.5"
         out.append({"target": "ATHENA >= " + ", ".join(others) + f" at {where} (mean over "
@@ -249,7 +250,7 @@ CLEAN_LOOKING = "blind"
 def _signal_targets(study: dict[str, Any]) -> list[dict[str, Any]]:
     """ATHENA's harmful-demo AUC within length strata: mean >= 0.80 and >= 0.65 on every seed;
     on the clean-looking kind >= 0.75 where each scorer without rollouts stays <= 0.60."""
-    from athena_ros.curation.job import OFFLINE_SCORERS, SELF_INFLUENCE
+    from athena_ros.curation.methods import names as method_names
 
     means = study.get("methods", {})
     athena = means.get("athena", {})
@@ -266,7 +267,7 @@ def _signal_targets(study: dict[str, Any]) -> list[dict[str, Any]]:
             "met": athena["auc_strata"] >= 0.80 and worst >= 0.65}]
     key = f"auc_strata/{CLEAN_LOOKING}"
     if athena.get(key) is not None:
-        offline = {m: means[m][key] for m in (*OFFLINE_SCORERS, SELF_INFLUENCE)
+        offline = {m: means[m][key] for m in method_names("offline")
                    if means.get(m, {}).get(key) is not None}
         out.append({"target": f"on the clean-looking kind ({CLEAN_LOOKING}) ATHENA's AUC >= 0.75, "
                               "each offline scorer's <= 0.60",

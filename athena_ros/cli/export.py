@@ -20,7 +20,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bags", type=Path, default=None,
                         help="the source dataset (default: the one the result names)")
     parser.add_argument("--mapping", default=None,
-                        help="topic mapping to read the source with (as for curate)")
+                        help="topic mapping to read the source with (default: the one the "
+                        "curation read it with, which the result names; another is refused)")
     parser.add_argument("--rollouts", action="store_true",
                         help="also export the labeled rollouts the curation used")
     parser.add_argument("--cameras", default=None,
@@ -31,12 +32,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from athena_ros.curation.export import ExportError, export
     from athena_ros.episodes.errors import EpisodeError
-    from athena_ros.episodes.mapping import load_mapping
 
     cameras = None if args.cameras is None else [c for c in args.cameras.split(",") if c]
     try:
         summary = export(args.result, args.to, args.format, args.bags,
-                         load_mapping(args.mapping), args.rollouts, cameras)
+                         args.mapping, args.rollouts, cameras)
     except (ExportError, EpisodeError, ValueError, OSError) as exc:
         print(f"athena-ros export: {exc}; nothing was exported")
         return 1

@@ -12,6 +12,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from athena_ros.curation import methods
+
+#: Training budgets: fine-tuning from the base, and from scratch (the quality study's).
+FROM_BASE_STEPS, SCRATCH_STEPS = 2000, 6000
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bags", type=Path, default=Path("bags"), help="bag root")
@@ -23,18 +28,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "quality study's pool: config/sim_tasks_harmful.yaml)")
     parser.add_argument("--rollouts", type=int, default=20,
                         help="rollouts per task and round (the same seeds in both rounds)")
-    parser.add_argument("--method", default="athena_outlier",
-                        help="curation method (default: the best ranking on the study's "
-                        "development seeds)")
+    parser.add_argument("--method", default=methods.DEFAULT_METHOD, choices=methods.names(),
+                        help="curation method (default: the one every door uses, the "
+                        "pre-registered evaluation's best curation)")
     parser.add_argument("--ratio", type=float, default=None,
                         help="fraction of demos removed (default: the method's ratio in "
                         "--rho-file)")
     parser.add_argument("--rho-file", default=None,
                         help="pre-registered ratios per method (default config/quality_rho.yaml)")
-    parser.add_argument("--preset", default="small", help="policy size: tiny, small, large")
-    parser.add_argument("--train-steps", type=int, default=6000)
-    parser.add_argument("--finetune-steps", type=int, default=6000,
-                        help="steps of the curated policy, from scratch: the same budget")
+    parser.add_argument("--preset", default="small",
+                        help="policy size from scratch: tiny, small, large")
+    parser.add_argument("--init", default="base",
+                        help="where both policies start: base (the pretrained base of "
+                        "config/pretrain.yaml, built first when not cached), a recipe YAML, a "
+                        "checkpoint directory, or scratch")
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="where bases are cached (default ~/.cache/athena_ros/bases)")
+    parser.add_argument("--train-steps", type=int, default=None,
+                        help=f"steps of the initial policy (default {FROM_BASE_STEPS} from a "
+                        f"base, {SCRATCH_STEPS} from scratch)")
+    parser.add_argument("--finetune-steps", type=int, default=None,
+                        help="steps of the curated policy, from the same start: the same "
+                        "budget by default")
     parser.add_argument("--batch-size", type=int, default=128,
                         help="batch of the initial training and the fine-tuning (smaller "
                         "keeps a vision round short)")
@@ -55,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import shutil
 
-    from athena_ros.bench import preregister
+    from athena_ros.curation.methods.registry import ratio_of
     from athena_ros.nodes.loop import LoopConfig, run_loop
 
     dataset = args.bags / args.dataset
@@ -66,14 +81,15 @@ def run(args: argparse.Namespace) -> int:
     elif dataset.exists() and any(dataset.iterdir()):
         print(f"{dataset} already holds episodes; pass --fresh to start over")
         return 1
+    steps = args.train_steps or (SCRATCH_STEPS if args.init == "scratch" else FROM_BASE_STEPS)
     cfg = LoopConfig(
         bag_root=args.bags, dataset=args.dataset, tasks=tuple(args.tasks),
         demos_per_task=args.demos, rollouts_per_task=args.rollouts, method=args.method,
         ratio=(args.ratio if args.ratio is not None
-               else preregister.method_ratio(args.method, args.rho_file)),
-        mix=args.mix, preset=args.preset,
-        train_steps=args.train_steps,
-        finetune_steps=args.finetune_steps, batch_size=args.batch_size, seed=args.seed,
+               else ratio_of(args.method, args.rho_file)),
+        mix=args.mix, preset=args.preset, init=args.init, cache_dir=args.cache_dir,
+        train_steps=steps, finetune_steps=args.finetune_steps or steps,
+        batch_size=args.batch_size, seed=args.seed,
         clock=args.clock,
         log_dir=Path("build/loop_logs"), obs=args.obs,
         image_size=tuple(int(v) for v in args.image_size.lower().split("x")),

@@ -202,7 +202,7 @@ def _target(to: Path, source: Path, replace: bool) -> None:
 
 
 def export(result_path: Path, to: Path, fmt: str, bags: Path | None = None,
-           mapping: Any = None, rollouts: bool = False,
+           mapping: str | Path | None = None, rollouts: bool = False,
            cameras: Sequence[str] | None = None) -> dict[str, Any]:
     """Export the kept episodes (with ``rollouts`` also the rollouts used) of the result at
     ``result_path`` to ``to``."""
@@ -213,29 +213,40 @@ def export(result_path: Path, to: Path, fmt: str, bags: Path | None = None,
     return export_result(result, to, fmt, bags, mapping, rollouts, cameras)
 
 
-def export_outcome(outcome: Any, fmt: str, to: Path, mapping: str | None = None) -> Path:
-    """The curator's export of a fresh outcome: its kept demos, replacing a previous export
-    at ``to``."""
-    from athena_ros.episodes.mapping import load_mapping
-
-    summary = export_result(outcome.to_dict(), Path(to), fmt, None, load_mapping(mapping),
-                            replace=True)
+def export_outcome(outcome: Any, fmt: str, to: Path) -> Path:
+    """The curator's export of a fresh outcome: its kept demos, read with the mapping that
+    scored them, replacing a previous export at ``to``."""
+    summary = export_result(outcome.to_dict(), Path(to), fmt, None, None, replace=True)
     return Path(summary["to"])
 
 
+def reading_mapping(result: dict[str, Any], mapping: str | Path | None) -> Any:
+    """The mapping to read the result's episodes with: the one that read them for curation
+    (its ``source_reading``), refused when ``mapping`` asks for another
+    (:func:`athena_ros.episodes.source.mapping_for_reading`)."""
+    from athena_ros.episodes.source import SourceReading, mapping_for_reading
+
+    reading = SourceReading.from_dict(result.get("source_reading"))
+    try:
+        return mapping_for_reading(reading, mapping, f"result of {result.get('source')}")
+    except EpisodeError as exc:
+        raise ExportError(str(exc)) from None
+
+
 def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None = None,
-                  mapping: Any = None, rollouts: bool = False,
+                  mapping: str | Path | None = None, rollouts: bool = False,
                   cameras: Sequence[str] | None = None, replace: bool = False
                   ) -> dict[str, Any]:
-    """:func:`export` of a result already read; ``replace`` swaps out a previous export."""
-    from athena_ros.episodes.mapping import ATHENA
-
+    """:func:`export` of a result already read; ``mapping`` (a spec, as ``--mapping``)
+    must agree with the one the result was read with; ``replace`` swaps out a previous
+    export."""
     if fmt not in FORMATS:
         raise ExportError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
     source = Path(bags or result.get("source") or "")
     if not str(source) or not source.is_dir():
         raise ExportError(f"no dataset directory (the result names {result.get('source')!r});"
                           " pass --bags DIR")
+    topic_mapping = reading_mapping(result, mapping)
     to = Path(to)
     _target(to, source, replace)
     infos = _catalog(source, _selection(result, rollouts))
@@ -244,11 +255,11 @@ def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None 
     old = to.parent / f"{tmp.name}.old"
     try:
         if fmt == "rosbag2":
-            summary = export_rosbag2(infos, tmp, mapping or ATHENA, cameras)
+            summary = export_rosbag2(infos, tmp, topic_mapping, cameras)
         elif fmt == "list":
             summary = export_list(infos, tmp)
         else:
-            summary = export_lerobot(infos, tmp, to, mapping or ATHENA, cameras)
+            summary = export_lerobot(infos, tmp, to, topic_mapping, cameras)
         summary = {"to": str(to), "format": fmt, "source": str(source), **summary}
         (tmp / MARKER).write_text(json.dumps(summary) + "\n", encoding="utf8")
         if to.exists():

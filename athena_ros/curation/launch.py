@@ -85,8 +85,7 @@ def run_curation(request: CurationRequest, config: InfluenceConfig) -> CurationR
         from athena_ros.curation.export import export_outcome
 
         report["export"] = export_outcome(outcome, request.export, request.export_to or
-                                          request.report_dir() / f"export_{request.export}",
-                                          request.mapping)
+                                          request.report_dir() / f"export_{request.export}")
     if request.out is not None and request.out.suffix == ".json":
         out = request.out
         write_files(out.with_name(f".{out.name}.lock"),
@@ -97,12 +96,14 @@ def run_curation(request: CurationRequest, config: InfluenceConfig) -> CurationR
 
 def _curate(request: CurationRequest, config: InfluenceConfig,
             reducer: distributed.Reducer = distributed.LOCAL) -> CurationOutcome:
-    from athena_ros.episodes.mapping import load_mapping
+    from athena_ros.episodes.source import resolve_mapping
 
     r = request
+    mapping, spec = resolve_mapping(r.bags, r.mapping)
     return curate(r.bags, r.method, r.ratio, r.checkpoint, config, r.min_rollouts,
-                  load_mapping(r.mapping), r.task, r.adapter, exclude_flagged=r.exclude_flagged,
-                  reducer=reducer, report=r.report_dir(), cache_dir=r.cache_dir)
+                  mapping, r.task, r.adapter, exclude_flagged=r.exclude_flagged,
+                  reducer=reducer, report=r.report_dir(), cache_dir=r.cache_dir,
+                  mapping_spec=spec)
 
 
 def rank_job(request: CurationRequest, config: InfluenceConfig) -> dict:

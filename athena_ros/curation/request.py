@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from athena_ros.curation.job import METHODS, check_request
+from athena_ros.curation import methods
 from athena_ros.curation.job import report_dir as default_report_dir
 from athena_ros.curation.usable import CurationError
 
@@ -38,12 +38,12 @@ class CurationRequest:
     bags: Path = field(metadata={
         "help": "dataset directory: one episode per entry (rosbag2 directory, ALOHA .hdf5)",
         "node": "the node curates <bag_root>/<dataset>, the dataset named per request"})
-    method: str = _arg(
-        "athena", "athena (MII), global (no MII), cupid (per-task influence), demo_score "
-        "(rollout-state classifier), athena_outlier (athena screened by the action-outlier "
-        "score), an offline scorer (jerk, sparc, outlier, self_influence) or an App. B.3 "
-        "baseline", choices=METHODS)
-    ratio: float = _arg(0.25, "filtering ratio rho: fraction of demos REMOVED, in [0, 1)")
+    method: str = _arg(methods.DEFAULT_METHOD, methods.registry.help_text(),
+                       choices=methods.names())
+    ratio: float | None = _arg(
+        None, "filtering ratio rho: fraction of demos REMOVED, in [0, 1) (default: the "
+        "method's pre-registered ratio, config/quality_rho.yaml)",
+        node_default=-1.0, node_help="; the node's -1: the method's pre-registered ratio")
     checkpoint: Path | None = _arg(
         None, "policy checkpoint directory (needed by athena, global, cupid, athena_outlier "
         "and self_influence)",
@@ -83,10 +83,14 @@ class CurationRequest:
 
     def check(self) -> None:
         """Refuse a request no curation can run, with the reason (:class:`CurationError`)."""
-        check_request(self.method, self.ratio)
+        methods.resolve_ratio(self.method, self.ratio)
         if self.launcher not in LAUNCHERS or self.nproc < 1:
             raise CurationError(f"launcher must be one of {', '.join(LAUNCHERS)} and nproc >= 1,"
                                 f" got {self.launcher!r}, {self.nproc}")
+
+    def resolved(self) -> CurationRequest:
+        """The request with its ratio filled in (the method's pre-registered one when None)."""
+        return dataclasses.replace(self, ratio=methods.resolve_ratio(self.method, self.ratio))
 
     def report_dir(self) -> Path:
         """Where the report goes: ``out`` (the directory of ``out`` when it names a JSON file),
@@ -115,8 +119,10 @@ class CurationRequest:
     @classmethod
     def from_parameters(cls, values: dict[str, Any], bags: Path | str) -> CurationRequest:
         """The request of the node's parameter values (``""`` is None) for dataset ``bags``."""
-        return cls.from_dict({**{k: None if v == "" else v for k, v in values.items()},
-                              "bags": bags})
+        values = {k: None if v == "" else v for k, v in values.items()}
+        if values.get("ratio") is not None and values["ratio"] < 0:  # ROS has no None
+            values["ratio"] = None
+        return cls.from_dict({**values, "bags": bags})
 
 
 def _types() -> dict[str, Any]:
@@ -171,5 +177,6 @@ def node_parameters() -> dict[str, tuple[Any, str]]:
     out = {}
     for f in node_fields():
         default = f.metadata.get("node_default", f.default)
-        out[f.name] = ("" if default is None else _plain(default), f.metadata["help"])
+        out[f.name] = ("" if default is None else _plain(default),
+                       f.metadata["help"] + f.metadata.get("node_help", ""))
     return out

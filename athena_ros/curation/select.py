@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from athena_ros.curation.methods.registry import check_ratio
+
 
 @dataclass
 class Selection:
@@ -26,11 +28,11 @@ class Selection:
 def select(
     episode_ids: Sequence[str], scores: np.ndarray, tasks: Sequence[str], rho: float
 ) -> Selection:
-    """Keep the top ``(1 - rho)`` of demos by ``scores`` (higher is better)."""
+    """Keep the top ``(1 - rho)`` of demos by ``scores`` (higher is better); ``rho`` in [0, 1)
+    (:func:`~athena_ros.curation.methods.registry.check_ratio`)."""
     ids = [str(e) for e in episode_ids]
     sc = np.asarray(scores, dtype=np.float64)
-    if not 0.0 <= rho <= 1.0:
-        raise ValueError(f"filtering ratio rho must be in [0, 1] (fraction removed), got {rho}")
+    check_ratio(rho)
     if sc.shape != (len(ids),) or len(tasks) != len(ids):
         raise ValueError(f"{len(ids)} ids, {sc.shape} scores and {len(tasks)} tasks differ")
     if len(set(ids)) != len(ids):

@@ -178,6 +178,14 @@ def inspect_dataset(path: Path, tolerance_ms: float) -> dict[str, Any]:
             "first_episode": inspect_path(first.path, tolerance_ms) if first else None}
 
 
+def lerobot_joints(meta: Any) -> dict[str, list[str]]:
+    """Vector column -> its entries' names, of a LeRobot dataset's metadata: what a mapping's
+    "topics" and joints are matched against (:func:`mapping_fit`)."""
+    return {k: meta.names(k) for k, f in meta.features.items()
+            if f.get("dtype") in ("float32", "float64") and len(f.get("shape") or ()) == 1
+            and (f.get("shape") or [0])[0] > 1}
+
+
 def inspect_lerobot(root: Path, tolerance_ms: float) -> dict[str, Any]:
     """Columns (dtype, shape, rows, rate), episodes with their facts, the first episode's
     synchronization (its rows' timestamps and each camera's frames against the sample clock)
@@ -200,9 +208,7 @@ def inspect_lerobot(root: Path, tolerance_ms: float) -> dict[str, Any]:
         "episodes": [{"episode_id": i.episode_id, "kind": i.kind, "task": i.task,
                       "label": i.label, "length": i.length, "error": i.error}
                      for i in list_episodes(root)]}
-    joints = {k: meta.names(k) for k, f in meta.features.items()
-              if f.get("dtype") in ("float32", "float64") and len(f.get("shape") or ()) == 1
-              and (f.get("shape") or [0])[0] > 1}
+    joints = lerobot_joints(meta)
     report["mappings"] = [mapping_fit(m, joints, meta.cameras) for m in installed_mappings()]
     if meta.episodes:
         ep = meta.episodes[min(meta.episodes)]

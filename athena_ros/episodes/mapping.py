@@ -108,6 +108,19 @@ class TopicMapping:
                 raise ValueError(f"mapping {self.name!r}: {side} has {width} joints, expected 14")
 
     @property
+    def digest(self) -> str:
+        """Hash of what the mapping reads (groups, joints, normalization, ranges, pose,
+        cameras, gap), not its name or its file's spelling: two files that read a bag alike
+        agree."""
+        import hashlib
+        import json
+        from dataclasses import asdict
+
+        content = json.dumps({k: v for k, v in asdict(self).items() if k != "name"},
+                             sort_keys=True, default=list)
+        return hashlib.sha256(content.encode()).hexdigest()[:16]
+
+    @property
     def topics(self) -> tuple[str, ...]:
         """Topics a bag must contain."""
         return tuple(dict.fromkeys(g.topic for g in self.state + self.action))

@@ -30,7 +30,8 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
-from athena_ros.curation.job import CurationError, CurationOutcome, check_request
+from athena_ros.curation import methods
+from athena_ros.curation.job import CurationError, CurationOutcome
 from athena_ros.curation.jobs import Busy, Cancelled, Job, JobQueue, run_in_child
 from athena_ros.curation.launch import load_config, run_curation
 from athena_ros.curation.request import CurationRequest, node_parameters
@@ -59,6 +60,10 @@ def result_msg(outcome: CurationOutcome, stamp) -> CurationResult:
         tasks=[TaskCount(task=t, total=c["total"], kept=c["kept"])
                for t, c in sorted(outcome.tasks.items())],
         skipped=list(outcome.skipped),
+        source_format=outcome.source_reading.get("format", ""),
+        mapping=outcome.source_reading.get("mapping", ""),
+        mapping_hash=outcome.source_reading.get("mapping_hash", ""),
+        adapter=outcome.adapter.get("spec", ""),
     )
     msg.header.stamp = stamp
     msg.header.frame_id = "curator"
@@ -89,7 +94,7 @@ class Curator(Node):
         self.mapping = self._required("mapping", lambda: load_mapping(request.mapping))
         if request.adapter:
             self._required("adapter", lambda: resolve_factory(request.adapter))
-        self.method, self.ratio = self.request.method, self.request.ratio
+        self.method, self.ratio = request.method, request.resolved().ratio
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(CurationResult, topic, LATCHED)
         self.queue = JobQueue(int(self.declare_parameter("max_queued", 4).value))
@@ -130,9 +135,14 @@ class Curator(Node):
         dataset = request.dataset or self.dataset
         method = request.method or self.method
         response.request_id = request.request_id or new_request_id()
+        # ratio < 0 (the field's default): the node's ratio for its own method, else the
+        # method's pre-registered one
+        ratio = None if request.ratio < 0 else float(request.ratio)
+        if ratio is None and not request.method:
+            ratio = self.ratio
         try:
             validate_name(dataset, "dataset")
-            check_request(method, request.ratio)
+            ratio = methods.resolve_ratio(method, ratio)
             if not (self.bag_root / dataset).is_dir():
                 raise CurationError(f"no dataset {dataset!r} under {self.bag_root}")
         except (CurationError, InvalidNameError) as exc:
@@ -140,7 +150,7 @@ class Curator(Node):
             response.success, response.message = False, str(exc)
             return response
         try:
-            place = self._start(response.request_id, dataset, method, float(request.ratio))
+            place = self._start(response.request_id, dataset, method, ratio)
         except Busy as exc:
             self.refused_busy += 1
             self.get_logger().warning(f"curate {response.request_id}: refused, {exc}")
@@ -148,7 +158,7 @@ class Curator(Node):
             return response
         response.success = True
         response.message = (f"queued {response.request_id} ({place} ahead): curating {dataset} "
-                            f"with {method} at ratio {request.ratio}")
+                            f"with {method} at ratio {ratio}")
         return response
 
     def _on_cancel(self, request: CancelCuration.Request, response: CancelCuration.Response):

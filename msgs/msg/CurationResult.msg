@@ -3,9 +3,14 @@
 
 std_msgs/Header header            # stamp: when curation finished
 string dataset                    # dataset curated (directory under the bag root)
-string method                     # athena | global | random | oracle | tss | distillation
+string method                     # the curation method (athena_ros/curation/methods/)
 float64 ratio                     # filtering ratio rho: fraction of demos removed, in [0, 1)
 string checkpoint_id              # id (content hash) of the policy checkpoint used for influence
+string source_format              # reader(s) of the dataset: rosbag2, lerobot, aloha-hdf5 (+)
+string mapping                    # the topic mapping the demos were read with: an installed
+                                  # name or a YAML path; read the kept demos with exactly it
+string mapping_hash               # content hash of that mapping (TopicMapping.digest)
+string adapter                    # the policy plug-in that scored them ("" our policy)
 DemoScore[] demos                 # every demo of the dataset, kept or not
 TaskCount[] tasks                 # per-task totals and kept counts
 uint32 rollouts_used              # labeled rollouts that entered the influence scores
