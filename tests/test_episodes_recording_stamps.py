@@ -178,3 +178,22 @@ def test_header_stamps_are_read_from_the_cdr_bytes():
     assert has_header(IMAGE_TYPE) and has_header(JOINT_STATE_TYPE)
     assert not has_header("std_msgs/msg/String")
     assert header_stamp_ns(joint_state_cdr(JOINT_NAMES, np.zeros(14), T0 + 123)) == T0 + 123
+
+
+def test_a_publisher_that_blocks_and_catches_up_in_bursts_loses_nothing():
+    # 60 s at 50 Hz; 40 times the publisher's call blocks 1.2 to 6.5 periods (a stock writer
+    # waiting for room) and sends what came due since back to back, as a timer loop does.
+    rng = np.random.default_rng(11)
+    t = _grid(ACT_P, 3000, 0, 12, jitter_ns=1e6).astype(np.float64)
+    for k in rng.choice(np.arange(50, 2950), 40, replace=False):
+        free = t[k] + rng.uniform(1.2, 6.5) * ACT_P
+        j = k
+        while j < len(t) and t[j] < free:
+            t[j] = free + (j - k) * 50_000  # the burst: 50 us apart
+            j += 1
+    t = t.astype(np.int64)
+    kept = np.ones(3000, bool)
+    kept[[700, 1500, 1501, 2222]] = False
+    count = count_from_stamps(t[kept], int(t[0]), int(t[-1]), int(t[0] - ACT_P),
+                              int(t[-1] + ACT_P))
+    assert count is not None and count.lost == 4

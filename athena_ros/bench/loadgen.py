@@ -7,6 +7,12 @@ Publishes pre-serialized messages: 4 cameras (``/cam_high`` ``/cam_low`` ``/cam_
 so the bench can tell from the bag alone which messages were lost and how late each arrived.
 Writes, per topic, how many were published and the publication time of each (JSON, ``--out``).
 
+A camera driver whose writer drops frames itself (before its middleware numbers them) is
+``--drop-frames``: that fraction of each camera's frames, and with ``--drop-from`` every frame
+from then on, is stamped and skipped, not published (their stamps under ``writer_dropped``).
+A publisher that stops when the operator ends the demo is ``--stop-file``: once that file
+exists it publishes ``--linger`` seconds more, then stops.
+
 Its DDS settings are the bench's ``--publishers`` (:func:`publisher_env`): ``stock`` (what a
 camera driver's launch gives it: Jazzy's Fast DDS defaults), ``profile`` (the shipped
 ``config/fastdds_shm.xml``), ``drivers`` (``config/fastdds_drivers.xml``), ``large_data``
@@ -20,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import struct
 import sys
 import time
@@ -121,6 +128,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wait-subscribers", type=int, default=1,
                     help="wait until every topic has this many subscribers")
     ap.add_argument("--out", required=True, help="JSON with what was published")
+    ap.add_argument("--drop-frames", type=float, default=0.0,
+                    help="fraction of camera frames the writer drops itself (not published)")
+    ap.add_argument("--drop-from", type=float, default=0.0,
+                    help="seconds after which the writer drops every camera frame (0: never)")
+    ap.add_argument("--stop-file", default="",
+                    help="stop --linger seconds after this file appears (the stop request)")
+    ap.add_argument("--linger", type=float, default=0.3)
     args = ap.parse_args(argv)
 
     import rclpy
@@ -149,14 +163,21 @@ def main(argv: list[str] | None = None) -> int:
     time.sleep(0.5)  # let matching settle on both sides
     print("publishing", flush=True)
     published = {t: [] for t in pubs}
+    dropped = {t: [] for t in pubs if t in CAMERAS}
+    drops = random.Random(0)
     periods = {t: 1.0 / (args.rate if t in CAMERAS else args.control_hz) for t in pubs}
     start = time.monotonic()
     due = dict.fromkeys(pubs, start)
     end = start + args.seconds
     late = 0.0
+    checked = start
     while True:
         topic = min(due, key=due.get)
         when = due[topic]
+        if args.stop_file and when - checked >= 0.01:  # the operator ended the demo
+            checked = when
+            if end > when + args.linger and os.path.exists(args.stop_file):
+                end = when + args.linger
         if when >= end:
             break
         wait = when - time.monotonic()
@@ -165,13 +186,24 @@ def main(argv: list[str] | None = None) -> int:
         else:
             late = max(late, -wait)
         now_ns = time.time_ns()
-        seq = len(published[topic])
-        pubs[topic].publish(_patch(templates[topic], seq, now_ns))
-        published[topic].append(now_ns)
+        seq = len(published[topic])  # an index into published: the truth reads it back
+        if topic in dropped and (drops.random() < args.drop_frames or (
+                args.drop_from and when - start >= args.drop_from)):
+            dropped[topic].append(now_ns)  # the writer's own drop: never reaches DDS
+        else:
+            pubs[topic].publish(_patch(templates[topic], seq, now_ns))
+            published[topic].append(now_ns)
         due[topic] = when + periods[topic]
-    time.sleep(1.0)  # reliable delivery of the tail
+    # Reliable delivery of the tail: a driver's process outlives the episode, so stay until
+    # every subscriber has acknowledged (a slow transport can be seconds behind).
+    from rclpy.duration import Duration
+
+    time.sleep(1.0)
+    for pub in pubs.values():
+        pub.wait_for_all_acked(Duration(seconds=10))
     with open(args.out, "w", encoding="utf8") as f:
-        json.dump({"published": published, "max_late_s": late, "seconds": args.seconds}, f)
+        json.dump({"published": published, "writer_dropped": dropped, "max_late_s": late,
+                   "seconds": args.seconds}, f)
     node.destroy_node()
     rclpy.try_shutdown()
     return 0

@@ -26,8 +26,8 @@ from athena_ros.episodes.watch import missing_in_span
 
 #: Fewer stamps than this tell no rate.
 MIN_MESSAGES = 10
-#: A step counts as on the grid when it is within this fraction of a period of a whole number
-#: of periods; a steady stream has :data:`MIN_ON_GRID` of its steps so.
+#: A stamp is on time when it is within this fraction of a period of its slot on the grid; a
+#: steady stream has :data:`MIN_ON_GRID` of its stamps so.
 ON_GRID = 0.25
 MIN_ON_GRID = 0.8
 #: Header stamps further than this from the DDS source timestamps are on another clock (a
@@ -85,35 +85,39 @@ def _period(steps: np.ndarray) -> float:
     return period
 
 
-def _slots(t: np.ndarray, period: float) -> np.ndarray:
-    """Each stamp's slot on the grid: steps rounded to whole periods, a step of none allowed
-    (a late message followed by one on time: the two roundings cancel)."""
-    return np.concatenate([[0], np.cumsum(np.rint(np.diff(t) / period))])
-
-
 def fit_grid(stamps: np.ndarray) -> tuple[float, float, np.ndarray] | None:
-    """(origin, period, slot of each stamp) of sorted unique ``stamps`` on a steady grid, or
-    None when they are too few or not steady."""
-    if len(stamps) < MIN_MESSAGES:
+    """(origin, period, slot of each stamp) of sorted unique ``stamps`` on one steady grid, or
+    None when they are too few or not steady.
+
+    Slots come from the grid, never from rounding each step (a publisher that is late and then
+    catches up in a burst would shift every later slot by one): each stamp takes the slot
+    nearest to it on the grid fitted so far, and the stamps on time (within ``ON_GRID`` of a
+    period of their slot) refine the fit by least squares as they come, so the grid is only
+    ever extrapolated to the next stamp. A late stamp can take its successor's slot; counts
+    are taken between the first and the last stamp, where such collisions cancel."""
+    n = len(stamps)
+    if n < MIN_MESSAGES:
         return None
-    steps = np.diff(stamps).astype(np.float64)
-    if not len(steps) or float(np.median(steps)) <= 0:
+    t = (stamps - stamps[0]).astype(np.float64)
+    period = _period(np.diff(t)[:MIN_MESSAGES * 10])
+    if not period > 0:
         return None
-    period = _period(steps)
-    if period <= 0:
+    origin = 0.0
+    k = np.zeros(n, dtype=np.int64)
+    sk = skk = st = skt = 0.0
+    m = 0  # stamps in the fit
+    for i in range(n):
+        slot = round((t[i] - origin) / period)
+        k[i] = slot
+        if abs(t[i] - origin - slot * period) < ON_GRID * period:
+            m += 1
+            sk, skk, st, skt = sk + slot, skk + slot * slot, st + t[i], skt + slot * t[i]
+            den = m * skk - sk * sk
+            if m >= 2 and den > 0 and (period_new := (m * skt - sk * st) / den) > 0:
+                period, origin = period_new, (st - period_new * sk) / m
+    if m < MIN_ON_GRID * n or k[-1] <= k[0]:
         return None
-    for _ in range(2):  # slots from the rounded steps, then the period from all of them
-        k = _slots(stamps, period)
-        if k[-1] <= 0:
-            return None
-        period, origin = np.polyfit(k, stamps.astype(np.float64), 1)
-        if period <= 0:
-            return None
-    ratio = steps / period
-    on_grid = np.abs(ratio - np.rint(ratio)) < ON_GRID
-    if on_grid.mean() < MIN_ON_GRID:
-        return None
-    return float(origin), float(period), _slots(stamps, period)
+    return float(origin + stamps[0]), float(period), k
 
 
 def count_from_stamps(stamps: list[int] | np.ndarray, start_ns: int, stop_ns: int,
@@ -133,27 +137,25 @@ def count_from_stamps(stamps: list[int] | np.ndarray, start_ns: int, stop_ns: in
     grid = fit_grid(t)
     if grid is None:
         return None
-    _, period, k = grid
-    steps = np.diff(k).astype(np.int64)
-    interior = steps - 1  # a step of none (-1) cancels a late message's extra slot
-    lost = int(interior.sum())
-    longest = int(interior.max(initial=0))
+    origin, period, k = grid
+    lost = int(k[-1] - k[0] + 1 - len(t))  # the slots between the first and last stamp
+    longest = int((np.diff(k) - 1).max(initial=0))
     # The first message: what was missing before it, within the span.
     if before_ns and before_ns < t[0]:
-        missing = int(np.rint((t[0] - before_ns) / period)) - 1
+        missing = int(k[0] - round((before_ns - origin) / period)) - 1
         inside = missing_in_span(missing, before_ns, int(t[0]), start_ns, stop_ns)
     else:
-        inside = max(0, int(np.floor((t[0] - start_ns) / period)))
+        inside = max(0, int(k[0] - np.ceil((start_ns - origin) / period)))
         if start_bound is not None:
             inside = min(inside, max(0, start_bound))
     lost += inside
     longest = max(longest, inside)
     # The last message: what was missing after it, within the span.
     if after_ns and after_ns > t[-1]:
-        missing = int(np.rint((after_ns - t[-1]) / period)) - 1
+        missing = int(round((after_ns - origin) / period) - k[-1]) - 1
         tail = missing_in_span(missing, int(t[-1]), after_ns, start_ns, stop_ns)
     else:
-        tail = max(0, int(np.floor((stop_ns - t[-1]) / period)))
+        tail = max(0, int(np.floor((stop_ns - origin) / period) - k[-1]))
     lost += tail
     longest = max(longest, tail)
     return StampCount(period_ns=period, lost=max(0, lost), max_gap_s=longest * period / 1e9,
