@@ -4,6 +4,7 @@ an `athena_ros.adapters` entry point and the curator node's `adapter` parameter.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -147,7 +148,8 @@ def test_plugin_checkpoint_that_is_not_there(lab, tmp_path: Path, capsys) -> Non
     assert cli(["curate", "--bags", str(lab["bags"]), "--mapping", "interbotix_aloha",
                 "--checkpoint", str(tmp_path / "missing"), "--adapter", PLUGIN,
                 "--config", str(lab["config"])]) == 1
-    assert "cannot read" in capsys.readouterr().out
+    said = capsys.readouterr().out  # the plug-in is loaded first: it names the checkpoint
+    assert "could not load checkpoint" in said and "missing" in said
 
 
 @pytest.fixture(scope="module")
@@ -249,3 +251,76 @@ def test_plugin_conv_layers_are_covered_and_exact(lab, caplog) -> None:
         for k, sample in enumerate(samples):
             ref = _autograd_projected(adapter, featurizer, sample, objective, 2, 5)
             torch.testing.assert_close(phi[k].double(), ref, rtol=1e-9, atol=1e-10)
+
+
+ACT = "tests.plugins.act_policy:make_adapter"
+
+
+@pytest.fixture(scope="module")
+def act_lab(tmp_path_factory) -> dict[str, Path]:
+    """Simulator demos; an ACT-style policy trained on them by the user's own script; its own
+    rollouts, run and labeled by `eval --adapter --save-rollouts`."""
+    from tests.plugins import act_policy
+
+    root = tmp_path_factory.mktemp("act")
+    bags, ckpt = root / "bags" / "act_lab", root / "act_ckpt"
+    assert cli(["record-sim", "--tasks", "lift_right", "--episodes", "3", "--out",
+                str(bags)]) == 0
+    assert act_policy.main([str(bags), str(ckpt), "--steps", "40"]) == 0
+    assert cli(["eval", "--checkpoint", str(ckpt), "--adapter", ACT, "--tasks", "lift_right",
+                "--episodes", "2", "--workers", "1", "--save-rollouts", str(bags),
+                "--no-progress"]) == 0
+    return {"bags": bags, "ckpt": ckpt, "root": root}
+
+
+def test_act_rollouts_are_the_plugins_own(act_lab) -> None:
+    rollouts, _ = load_episodes(act_lab["bags"], kind="rollout")
+    assert len(rollouts) == 2 and all(r.success is not None for r in rollouts)
+    assert {r.ground_truth["adapter"] for r in rollouts} == {ACT}
+    # The executed actions are the plug-in's chunks: act on the first state gives them.
+    adapter = load_adapter(ACT, act_lab["ckpt"], None)
+    first = rollouts[0]
+    chunk = adapter.act({"qpos": first.qpos[0], "qvel": first.qvel[0], "task": first.task})
+    np.testing.assert_allclose(first.actions[:10], chunk[:10], rtol=1e-5, atol=1e-5)
+
+
+def test_act_policy_is_curated_with_the_default_config(act_lab, tmp_path: Path) -> None:
+    """No --config: the shipped config/influence.yaml alone. >= 90% of ACT's parameters are
+    projected (attention's packed projections included), and the result and the report say
+    so."""
+    from athena_ros.influence.config import InfluenceConfig
+
+    out = tmp_path / "act.json"
+    assert cli(["curate", "--bags", str(act_lab["bags"]), "--checkpoint", str(act_lab["ckpt"]),
+                "--adapter", ACT, "--method", "athena", "--ratio", "0.34", "--out",
+                str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["rollouts_used"] == 2 and not result["skipped"]
+    assert result["tasks"] == {"lift_right": {"total": 3, "kept": 2}}
+    cov = result["coverage"]
+    assert cov["share"] >= 0.9 and cov["projected"] > 0.9 * 170_000
+    att = cov["by_type"]["MultiheadAttention"]
+    assert att["projected"] == att["total"] > 0.3 * cov["total"]
+    assert set(cov["excluded"]) == {"obs_pos", "queries"}  # one call for the whole batch
+    assert all(name for name in cov["not_projected"])
+    shipped = InfluenceConfig.shipped()
+    assert result["config"]["featurize"] == dataclasses.asdict(shipped.featurize)
+    assert result["config"]["projection"] == dataclasses.asdict(shipped.projection)
+    page = (tmp_path / "index.html").read_text()
+    assert "Policy coverage: " in page and "MultiheadAttention" in page
+
+
+def test_broken_plugin_is_refused_before_the_data_is_read(act_lab, tmp_path: Path,
+                                                          capsys) -> None:
+    """A dataset that cannot be read (no episodes at all) with a plug-in that cannot load:
+    the refusal names the plug-in, so it came first."""
+    empty = tmp_path / "bags" / "empty"
+    empty.mkdir(parents=True)
+    args = ["curate", "--bags", str(empty), "--checkpoint", str(act_lab["ckpt"]),
+            "--method", "athena", "--ratio", "0.34", "--adapter"]
+    assert cli([*args, ACT]) == 1
+    assert "no readable demo episodes" in capsys.readouterr().out  # what reading says
+    assert cli([*args, "tests.test_adapter_plugins:broken_factory"]) == 1
+    said = capsys.readouterr().out
+    assert "could not load checkpoint" in said and "weights do not fit" in said
+    assert "no readable demo" not in said

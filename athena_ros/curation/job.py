@@ -35,6 +35,7 @@ from athena_ros.episodes.mapping import ATHENA, TopicMapping
 from athena_ros.episodes.reader import Episode, load_episodes
 from athena_ros.episodes.snapshot import label_state
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.coverage import coverage_warnings
 from athena_ros.influence.distributed import LOCAL, Reducer
 
 log = logging.getLogger(__name__)
@@ -77,6 +78,9 @@ class CurationOutcome:
     # plug-in asked for, "" for ours), "class" (the adapter's module.class), "checkpoint_id".
     source_reading: dict[str, str] = field(default_factory=dict)
     adapter: dict[str, str] = field(default_factory=dict)
+    # The share of the policy's parameters the influence features cover, by module type, and
+    # what is left out (influence.coverage.coverage_report); {} for methods without features.
+    coverage: dict[str, Any] = field(default_factory=dict)
     # The episodes read (for the report's plots); never serialized.
     episodes: list[Episode] = field(default_factory=list, repr=False, compare=False)
 
@@ -152,9 +156,10 @@ def curate(
     if "checkpoint" in chosen.needs and checkpoint is None:
         raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
     bags = Path(bags)
-    cfg = config or InfluenceConfig()
+    cfg = config or InfluenceConfig.shipped()
     cache = feature_cache(cfg, Path(report) if report else report_dir(bags), cache_dir)
     cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, root=str(cache)))
+    plugin = preload_plugin(adapter, checkpoint, cfg) if "policy" in chosen.needs else None
     spec = None
     if "policy" in chosen.needs and checkpoint is not None and not adapter:
         spec = checkpoint_spec(Path(checkpoint), mapping)  # ours; a plug-in reads its own
@@ -168,7 +173,7 @@ def curate(
     demos = _demos(bags, episodes, len(bad), skipped, exclude_flagged)
     ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
     inp = ScoringInput(bags, episodes, demos, Path(checkpoint) if checkpoint else None, cfg,
-                       adapter, skipped, min_rollouts, reducer)
+                       adapter, skipped, min_rollouts, reducer, plugin=plugin)
     scored = chosen.score(inp)
     demos, labeled = scored.demos, scored.rollouts
     components = inp.details.get("components", {})
@@ -188,7 +193,8 @@ def curate(
         rollouts_used=len(labeled),
         seconds=time.monotonic() - t0,
         skipped=skipped,
-        warnings=[w for e in episodes for w in e.warnings],
+        warnings=[w for e in episodes for w in e.warnings]
+        + coverage_warnings(inp.details.get("coverage", {})),
         featurized=scored.featurized,
         labels={e.episode_id: label_state(e.custom_data) for e in labeled},
         source=str(bags.resolve()),
@@ -196,6 +202,7 @@ def curate(
                   for r in labeled],
         config=dataclasses.asdict(cfg),
         timings={**inp.details.get("timings", {}), "total": time.monotonic() - t0},
+        coverage=inp.details.get("coverage", {}),
         source_reading=reading_of(bags, mapping, mapping_spec or mapping.name).to_dict(),
         adapter={"spec": adapter or "", "class": inp.details.get("adapter", ""),
                  "checkpoint_id": ckpt_id},
@@ -203,6 +210,20 @@ def curate(
     )
     _log_kept(outcome)
     return outcome
+
+
+def preload_plugin(adapter: str | None, checkpoint: Path | str | None,
+                   cfg: InfluenceConfig) -> Any:
+    """The plug-in's adapter, loaded and checked before any episode is read, so a plug-in
+    that cannot work is refused at once (CurationError naming it); None without one."""
+    if not adapter or checkpoint is None:
+        return None
+    from athena_ros.influence.plugins import PluginError, load_adapter
+
+    try:
+        return load_adapter(adapter, checkpoint, cfg)
+    except PluginError as exc:
+        raise CurationError(str(exc)) from None
 
 
 def _log_kept(outcome: CurationOutcome) -> None:

@@ -200,6 +200,24 @@ def _episodes(outcome: Any) -> dict[str, Any]:
     return {e.episode_id: e for e in read}
 
 
+def _coverage(report: Mapping[str, Any]) -> str:
+    """The policy's coverage by the influence features (influence.coverage): the share, each
+    module type's, and what is not projected; '' for a method without features."""
+    if not report:
+        return ""
+    rows = [f"<tr><td>{_e(t)}</td>{_num(r['projected'], '{:.0f}')}{_num(r['total'], '{:.0f}')}"
+            f"{_num(100 * r['projected'] / max(1, r['total']), '{:.1f}')}</tr>"
+            for t, r in report.get("by_type", {}).items()]
+    missing = report.get("not_projected", [])
+    warn = report.get("warning", "")
+    return (f"<h2>Policy coverage: {100 * report.get('share', 0):.2f}% of "
+            f"{report.get('total', 0)} parameters projected</h2>"
+            + (f'<p class="warn"><strong>{_e(warn)}</strong></p>' if warn else "")
+            + _table(["module type", "projected", "parameters", "%"], rows)
+            + f"<p>Not projected ({len(missing)}): "
+            + (_e(", ".join(missing)) if missing else "none") + "</p>")
+
+
 def render(outcome: Any) -> str:
     """The whole report page of ``outcome`` (a :class:`~athena_ros.curation.job.CurationOutcome`
     or one read back from its JSON)."""
@@ -229,6 +247,7 @@ def render(outcome: Any) -> str:
         f"<tr><td>{_e(r.get('episode_id'))}</td><td>{_e(r.get('task'))}</td>"
         f"<td>{_e(r.get('label'))}</td></tr>" for r in rollouts])
         if rollouts else '<p class="muted">none</p>')
+    parts.append(_coverage(getattr(outcome, "coverage", None) or {}))
     for title, items in (("Skipped episodes", outcome.skipped), ("Warnings", outcome.warnings)):
         parts.append(f"<h2>{title} ({len(items)})</h2>")
         parts.append("<ul>" + "".join(f"<li>{_e(s)}</li>" for s in items) + "</ul>"

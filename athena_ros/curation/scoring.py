@@ -47,8 +47,10 @@ class ScoringInput:
     skipped: list[str] = field(default_factory=list)
     min_rollouts: int = 2
     reducer: Reducer = LOCAL
-    # what the report shows beside the scores: "components" (MII terms), "timings", "adapter"
+    # what the report shows beside the scores: "components" (MII terms), "timings", "adapter",
+    # "coverage" (influence.coverage)
     details: dict[str, Any] = field(default_factory=dict)
+    plugin: Any = None  # the plug-in's adapter when loaded before reading (job.preload_plugin)
 
     @property
     def actions(self) -> list[np.ndarray]:
@@ -94,7 +96,7 @@ def policy_adapter(inp: ScoringInput, rollouts: list[Episode]
         from athena_ros.influence.plugins import PluginError, load_adapter
 
         try:
-            model = load_adapter(inp.adapter, checkpoint, inp.config)
+            model = inp.plugin or load_adapter(inp.adapter, checkpoint, inp.config)
         except PluginError as exc:
             raise CurationError(str(exc)) from None
         inp.details["adapter"] = type(model).__module__ + "." + type(model).__qualname__
@@ -184,6 +186,7 @@ def influence_scores(adapter: Any, checkpoint: Path, demos: list[Episode],
                                                 for k, v in terms.items() if v is not None}
                                  for d in demos}
     inp.details["timings"] = dict(result.seconds)
+    inp.details["coverage"] = result.coverage
     featurized = result.featurized
     if ensemble and (cfg.ensemble.checkpoints > 1 or cfg.ensemble.policies):
         from athena_ros.curation.ensemble import checkpoint_ensemble

@@ -89,6 +89,14 @@ def describe(report: Mapping[str, Any]) -> str:
                if report["not_projected"] else ""))
 
 
+def coverage_warnings(report: Mapping[str, Any]) -> list[str]:
+    """The report's warnings as a result lists them: each excluded layer, then the coverage
+    below ``projection.min_coverage``."""
+    out = [f"layer {name} excluded from the projection: {why}"
+           for name, why in (report.get("excluded") or {}).items()]
+    return out + ([report["warning"]] if report.get("warning") else [])
+
+
 def log_report(report: Mapping[str, Any], log: logging.Logger = logger) -> None:
     """The report as an INFO line, its exclusions and its warning as WARNING lines."""
     log.info("%s", describe(report))

@@ -88,7 +88,8 @@ class Curator(Node):
         self.request = request = self._required("request", lambda: CurationRequest.from_parameters(
             values, self.bag_root / self.dataset))
         self._required("launcher/nproc", request.check)
-        # "" is the built-in defaults (the CLI reads config/influence.yaml when present)
+        # "" is the shipped config/influence.yaml (the CLI reads ./config/influence.yaml when
+        # present); a file overlays the shipped one
         self.config = self._required("influence_config",
                                      lambda: load_config(influence_config, fallback=None))
         self.mapping = self._required("mapping", lambda: load_mapping(request.mapping))
@@ -235,6 +236,9 @@ class Curator(Node):
         d.level, d.message = DiagnosticStatus.OK, (
             f"kept {len(outcome.kept_ids)} of {len(outcome.demos)} demos of {dataset}"
         )
+        if warning := (outcome.coverage or {}).get("warning"):  # below projection.min_coverage
+            d.level, d.message = DiagnosticStatus.WARN, f"{d.message}; {warning}"
+            self.get_logger().warning(warning)
         d.values = {"state": "done", "dataset": dataset, "method": method, "ratio": ratio,
                     "report": str(report["json"]), "seconds": f"{outcome.seconds:.1f}",
                     "request_id": job.request_id}
