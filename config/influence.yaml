@@ -42,8 +42,7 @@ mii:
                      # the successes). success + rollout_loss chosen on dev seeds 100 / 101:
                      # jitter AUC 0.95 / 0.44 (mean 0.70) vs paper 0.29 / 0.46; seed-fragile
                      # (RESULTS.md, "Choosing the return weighting")
-curation:
-  rho: 0.1           # fraction of demos removed
+curation:            # the ratio is the request's (--ratio), not a config key
   seed: 0            # Random baseline
   tss_gamma: 1.0
   tss_aggregate: mean

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from athena_ros.episodes.errors import EpisodeError
-    from athena_ros.episodes.mapping import load_mapping
+    from athena_ros.episodes.source import resolve_mapping
     from athena_ros.policy.base import BaseError, resolve_init
     from athena_ros.policy.checkpoint import CheckpointError
     from athena_ros.policy.data import check_demos
@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         if req.init == WARM_START:
             raise ValueError("--init warm_start is the finetuner's; here use --resume, or "
                              "--init CHECKPOINT to fine-tune from a checkpoint's weights")
-        mapping = load_mapping(req.mapping)
+        mapping, _ = resolve_mapping(args.bags, req.mapping)  # a LeRobot dataset's own
         init = resolve_init(req.init, args.cache_dir, progress=not args.no_progress)
         spec = dataclasses.replace(req.spec(mapping, init), tolerance_ms=args.sync_tolerance_ms)
         episodes, bad = _load_demos(args.bags, args.episodes, req, spec, mapping)

@@ -190,11 +190,9 @@ class MIIConfig:
 
 @dataclass
 class CurationConfig:
-    """Selection at a filtering ratio and the baselines of App. B.3."""
+    """The baselines of App. B.3 and the rollout classifier's settings. The filtering ratio is
+    the request's (``--ratio``; default the method's pre-registered one), not a config key."""
 
-    rho: float = field(
-        default=0.1, metadata=_help("Filtering ratio: fraction of demos REMOVED (paper).")
-    )
     seed: int = field(default=0, metadata=_help("Seed of the Random baseline."))
     tss_gamma: float = field(default=1.0, metadata=_help("TSS gripper weight gamma (App. B.3)."))
     tss_aggregate: str = field(
@@ -349,6 +347,10 @@ def _read_yaml(path: str | Path) -> dict[str, Any]:
 def _build(factory: Any, values: dict[str, Any], section: str) -> Any:
     known = {f.name for f in dataclasses.fields(factory)}
     unknown = set(values) - known
+    if section == "curation" and "rho" in unknown:  # read by nothing, so it went
+        raise ValueError("curation.rho is no config key: the ratio is the request's "
+                         "(--ratio, the node's ratio), by default the method's pre-registered "
+                         "one (config/quality_rho.yaml)")
     if unknown:
         raise ValueError(f"unknown key(s) {sorted(unknown)} in config section {section!r}")
     return factory(**values)
