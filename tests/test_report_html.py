@@ -65,6 +65,8 @@ def test_report_is_one_self_contained_file(report: Path) -> None:
     assert page.count("<svg") == 6 and page.count("data:image/png;base64,") == 6
     assert "broken" in page and "non-finite" in page  # the skipped demo with its reason
     assert "lift_left" in page and "lift_right" in page
+    assert re.search(r"Read as <strong>rosbag2</strong> with mapping <code>athena</code> "
+                     r"\(content <code>[0-9a-f]{16}</code>\)", page)
 
 
 def test_report_renders_in_chromium_and_sorts_by_score(report: Path, tmp_path: Path) -> None:

@@ -191,9 +191,12 @@ def _episodes(outcome: Any) -> dict[str, Any]:
     if episodes or not source or not Path(source).is_dir():
         return episodes
     from athena_ros.episodes.reader import load_episodes
+    from athena_ros.episodes.source import SourceReading, mapping_for_reading
 
-    try:
-        read, _ = load_episodes(source, [d.episode_id for d in outcome.demos])
+    try:  # with the mapping that read them for the scores
+        mapping = mapping_for_reading(SourceReading.from_dict(
+            getattr(outcome, "source_reading", None)), None, source)
+        read, _ = load_episodes(source, [d.episode_id for d in outcome.demos], mapping=mapping)
     except Exception as exc:  # the plots are optional; the scores are in the outcome
         log.info("report: cannot read %s again for the plots: %s", source, exc)
         return {}
@@ -218,6 +221,22 @@ def _coverage(report: Mapping[str, Any]) -> str:
             + (_e(", ".join(missing)) if missing else "none") + "</p>")
 
 
+def _provenance(outcome: Any) -> str:
+    """How the data was read and by which policy (the outcome's ``source_reading`` and
+    ``adapter``), as one line."""
+    reading = getattr(outcome, "source_reading", None) or {}
+    adapter = getattr(outcome, "adapter", None) or {}
+    if not reading and not adapter:
+        return ""
+    policy = adapter.get("spec") or "our flow-matching policy"
+    if adapter.get("class"):
+        policy += f" ({adapter['class']})"
+    return (f'<p class="provenance">Read as <strong>{_e(reading.get("format") or "?")}</strong>'
+            f' with mapping <code>{_e(reading.get("mapping") or "?")}</code> (content '
+            f'<code>{_e(reading.get("mapping_hash") or "?")}</code>); policy '
+            f'{_e(policy)}.</p>')
+
+
 def render(outcome: Any) -> str:
     """The whole report page of ``outcome`` (a :class:`~athena_ros.curation.job.CurationOutcome`
     or one read back from its JSON)."""
@@ -231,9 +250,9 @@ def render(outcome: Any) -> str:
              f"<p>Kept {len(outcome.kept_ids)} of {len(outcome.demos)} demos; "
              f"{outcome.rollouts_used} labeled rollouts used; checkpoint "
              f"<code>{_e(outcome.checkpoint_id or 'none')}</code>; {outcome.seconds:.1f} s."
-             "</p><p class=\"muted\">Scores: higher is kept first. MII (Prop. 4.1): score = "
-             "u_local x u_cross, the rank utilities of the local (own task) and cross (other "
-             "tasks) influence. Click a column header to sort.</p>"]
+             f"</p>{_provenance(outcome)}<p class=\"muted\">Scores: higher is kept first. "
+             "MII (Prop. 4.1): score = u_local x u_cross, the rank utilities of the local "
+             "(own task) and cross (other tasks) influence. Click a column header to sort.</p>"]
     for task in sorted(outcome.tasks):
         counts = outcome.tasks[task]
         demos = [d for d in outcome.demos if d.task == task]
