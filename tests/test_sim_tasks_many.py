@@ -311,3 +311,21 @@ def test_cycle_check_can_fail(tmp_path, monkeypatch):
     monkeypatch.setattr(sys.modules[__name__], "SIM_DIR", planted)
     cycle = find_cycle(_sim_import_graph())
     assert cycle is not None and {"tasks", "env"} <= set(cycle)
+
+
+def test_every_task_runs_every_defect(sim):
+    """All 23 tasks (pool strengths, seed 0): the kinds that keep the task succeed, drop
+    always fails, blind nearly always (it succeeds only where the cube lies by chance near
+    the remembered point)."""
+    failed: dict[str, list[str]] = {d: [] for d in DEFECTS}
+    for task in TASKS:
+        params = load_defect_params(POOL_PATH, task)
+        for defect in DEFECTS:
+            e = run_expert(task, 0, defect, sim, params[defect])
+            assert e.ground_truth["defect"] == defect and len(e) <= TASKS[task].max_steps
+            if not e.success:
+                failed[defect].append(task)
+    for defect in ("clean", "jitter", "hesitation", "mode_mix"):
+        assert not failed[defect], (defect, failed[defect])
+    assert sorted(failed["drop"]) == sorted(TASKS)
+    assert len(failed["blind"]) >= len(TASKS) - 2, failed["blind"]
