@@ -30,6 +30,7 @@ from athena_ros.episodes.reader import list_episodes  # noqa: E402
 from athena_ros.episodes.recording import (  # noqa: E402
     KEY_GAP_PREFIX,
     KEY_METHOD_PREFIX,
+    KEY_TAIL_CUT_PREFIX,
     KEY_TAIL_PREFIX,
     lost_key,
 )
@@ -144,8 +145,10 @@ def test_frames_the_publishers_writer_drops_are_counted_tail_included(tmp_path):
 
 def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path):
     # Stock DDS settings with 480x640 frames in the same process: the control topics reach
-    # the recorder a second or more late, in bursts with silence between them.
-    sent, bag = _record(tmp_path, "stock", 8.0)
+    # the recorder a second or more late, in bursts with silence between them. The publisher
+    # stops with the demo and its process ends at once: what was still in flight then never
+    # arrives, leaves no sequence gap, and only the stamps' cadence can count it.
+    sent, bag = _record(tmp_path, "stock", 8.0, "--ack-wait", "-1")
     custom = bag["custom"]
     p99 = {t: json.loads(custom[latency_key(t)])["p99"] for t in CONTROL}
     assert max(p99.values()) >= 1000, f"the transport was not slowed here (p99 {p99} ms)"
@@ -156,8 +159,14 @@ def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path):
               f"{t}: {custom.get(KEY_METHOD_PREFIX + t)}, tail {custom.get(KEY_TAIL_PREFIX + t)},"
               f" last sent {(max(sent['published'][t]) - stop) / 1e6:.0f} ms after the stop"
               for t in truth))
-    assert _counted(bag, truth) == truth, (truth, {t: custom.get(KEY_METHOD_PREFIX + t)
-                                                   for t in truth})
+    # Exact, but for one message where the tail never arrived (counted from the stamps'
+    # cadence, or from the rate where the blocked publisher's stamps kept none): whether the
+    # message due at the stop was published before it or (the publisher was late) after it,
+    # neither it nor a later one is there to tell.
+    counted = _counted(bag, truth)
+    for topic in truth:
+        slack = 1 if {KEY_TAIL_PREFIX + topic, KEY_TAIL_CUT_PREFIX + topic} & set(custom) else 0
+        assert abs(counted[topic] - truth[topic]) <= slack, (topic, truth, counted)
     # The tail is in the bag or counted: nothing published before the stop was dropped
     # silently, and what the recorder counted lost says so in the catalog.
     (info,) = list_episodes(tmp_path / "bags" / DATASET)

@@ -114,6 +114,12 @@ def _patch(template: bytearray, seq: int, now_ns: int) -> bytes:
     return bytes(template)
 
 
+def _write(out: str, published: dict, dropped: dict, late: float, seconds: float) -> None:
+    with open(out, "w", encoding="utf8") as f:
+        json.dump({"published": published, "writer_dropped": dropped, "max_late_s": late,
+                   "seconds": seconds}, f)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=30.0, help="camera rate (Hz)")
@@ -135,6 +141,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stop-file", default="",
                     help="stop --linger seconds after this file appears (the stop request)")
     ap.add_argument("--linger", type=float, default=0.3)
+    ap.add_argument("--ack-wait", type=float, default=10.0,
+                    help="at the end, wait at most this long for every subscriber's "
+                    "acknowledgement (0: exit 1 s after the last message; below 0: exit at "
+                    "once, as a killed process: what is in flight then is lost)")
     args = ap.parse_args(argv)
 
     import rclpy
@@ -198,12 +208,13 @@ def main(argv: list[str] | None = None) -> int:
     # every subscriber has acknowledged (a slow transport can be seconds behind).
     from rclpy.duration import Duration
 
+    if args.ack_wait < 0:
+        _write(args.out, published, dropped, late, args.seconds)
+        os._exit(0)  # no goodbye: the writers' unsent history dies with the process
     time.sleep(1.0)
-    for pub in pubs.values():
-        pub.wait_for_all_acked(Duration(seconds=10))
-    with open(args.out, "w", encoding="utf8") as f:
-        json.dump({"published": published, "writer_dropped": dropped, "max_late_s": late,
-                   "seconds": args.seconds}, f)
+    for pub in pubs.values() if args.ack_wait > 0 else ():
+        pub.wait_for_all_acked(Duration(seconds=args.ack_wait))
+    _write(args.out, published, dropped, late, args.seconds)
     node.destroy_node()
     rclpy.try_shutdown()
     return 0

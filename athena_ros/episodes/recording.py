@@ -260,8 +260,14 @@ class RecordingSession:
         return gaps_so_far(self.stats.topics, self.start_ns, self.images, self.max_camera_gap_s)
 
     def count_stamps(self) -> None:
-        """At the stop: each steady topic's count from its stamps (the larger count wins)."""
+        """At the stop: each steady topic's count from its stamps (the larger count wins). A
+        tail the stop could not wait for is counted by its stamps' cadence, not estimated from
+        the topic's rate (:meth:`cut_tail`): the estimate is withdrawn, and what arrives after
+        the save still corrects the sequence numbers' count."""
         self.tails = apply_stamp_counts(self.stats.topics, self.start_ns, self.cutoff_ns)
+        for topic in [t for t in self.tail_estimates
+                      if self.stats.topic(t).stamp_lost is not None]:
+            self.stats.topic(topic).lost -= self.tail_estimates.pop(topic)
         for topic, n in sorted(self.tails.items()):
             log.warning("episode %s: %d message(s) of %s published before the stop had not "
                         "arrived (counted lost from its stamps)", self.episode_id, n, topic)

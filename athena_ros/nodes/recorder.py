@@ -312,6 +312,7 @@ class Recorder(RecorderStatus, Node):
         waited, behind = self._await_tail(session, cutoff)
         for topic in behind:  # the recorder is behind the robot: say what is cut off
             session.cut_tail(topic)
+        session.count_stamps()  # before the late accounting takes over the estimates
         if not self._take(session):
             response.success, response.message = False, "the episode ended on its own"
             return response
