@@ -203,3 +203,34 @@ def test_a_lerobot_source_exports_as_bags(curated, tmp_path: Path) -> None:
         for cam in s.images:  # frames decoded once from the videos, then stored raw
             assert np.abs(e.images[cam].astype(int) - s.images[cam].astype(int)).max() <= 1
     assert tree_digest(curated["v30"]) == digest
+
+
+def test_cameras_of_different_sizes_export_at_their_own_size(tmp_path: Path) -> None:
+    """A wrist camera smaller than the top camera keeps its size (it was stretched to the
+    largest camera's before): each camera is read at its recorded size."""
+    from tests.lerobot_datasets import make_episodes, write_bags
+
+    episodes = make_episodes(demos=2, rollouts=0, length=20)
+    for e in episodes:
+        e.frames["cam_left_wrist"] = e.frames["cam_left_wrist"][:, :12, :20]
+    bags = write_bags(tmp_path / "bags", "ds", episodes)
+    result = tmp_path / "r.json"
+    assert cli(["curate", "--bags", str(bags), "--method", "random", "--ratio", "0",
+                "--out", str(result)]) == 0
+    to = tmp_path / "lerobot"
+    assert cli(["export", str(result), "--to", str(to), "--format", "lerobot"]) == 0
+    info = json.loads((to / "meta/info.json").read_text())
+    shapes = {k: f["shape"][:2] for k, f in info["features"].items() if f["dtype"] == "video"}
+    assert shapes == {"observation.images.cam_high": list(episodes[0].frames["cam_high"]
+                                                          .shape[1:3]),
+                      "observation.images.cam_left_wrist": [12, 20]}
+    assert lerobot_rules.violations(to) == []
+    read, _ = load_episodes(to, mapping=load_mapping("lerobot_aloha"),
+                            spec=SPEC.__class__(object_pose=False, cameras=("cam_left_wrist",),
+                                                image_size=(12, 20)))
+    by_id = {f"episode_{s.index:06d}": s for s in episodes}
+    assert sorted(e.episode_id for e in read) == sorted(by_id)
+    for e in read:  # h264 of the source frames at their own size
+        diff = np.abs(e.images["cam_left_wrist"].astype(int)
+                      - by_id[e.episode_id].frames["cam_left_wrist"].astype(int))
+        assert diff.mean() < 8, (e.episode_id, diff.mean())  # crf 18 on 12 x 20 frames

@@ -22,6 +22,7 @@ must not lie inside the source.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -141,17 +142,26 @@ def export_lerobot(infos: Sequence[Any], out: Path, final: Path, mapping: Any,
 
 def read_native(info: Any, mapping: Any, cameras: Sequence[str] | None) -> Any:
     """The episode of catalog row ``info`` with its cameras (``cameras``, default the
-    mapping's that it has) at their recorded size."""
+    mapping's that it has), each at its own recorded size: one read per distinct size (a spec
+    has one image size; reading a small wrist camera at a large one's size would stretch it)."""
     from athena_ros.episodes.observation import ObservationSpec, camera_name
     from athena_ros.episodes.reader import read_episode
 
     cams = tuple(cameras) if cameras is not None else tuple(camera_name(t) for t in
                                                             mapping.cameras)
     sizes = {c: s for c in cams if (s := native_size(Path(info.path), c, mapping))}
-    spec = (ObservationSpec(object_pose=False, cameras=tuple(sizes),
-                            image_size=max(sizes.values())) if sizes else None)
+    groups: dict[tuple[int, int], tuple[str, ...]] = {}
+    for cam, size in sizes.items():
+        groups[size] = (*groups.get(size, ()), cam)
     try:
-        return read_episode(info.path, mapping, None, spec)
+        if not groups:
+            return read_episode(info.path, mapping, None, None)
+        episode, images = None, {}
+        for size, group in groups.items():
+            spec = ObservationSpec(object_pose=False, cameras=group, image_size=size)
+            episode = read_episode(info.path, mapping, None, spec)
+            images.update(episode.images)
+        return dataclasses.replace(episode, images={c: images[c] for c in sizes})
     except EpisodeError as exc:
         raise ExportError(str(exc)) from None
 
