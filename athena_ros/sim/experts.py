@@ -25,7 +25,7 @@ OPEN, CLOSED = 1.0, 0.0
 GRASP_Z = 0.012  # grasp site above the cube centre: fingertips 1 cm above the table
 MEET = np.array(tasks.MEET)  # handover point of the transfer task (ACT's meet_xyz)
 MEET_ALT = np.array([0.03, 0.5, 0.33])  # the alternate strategy: a higher handover
-HANDOVER_HOLD = 0.03  # the right arm grips the cube this far along +x from its centre
+HANDOVER_HOLD = 0.03  # the giver grips the cube this far from its centre, away from the receiver
 
 
 @dataclass
