@@ -44,3 +44,19 @@ def test_a_short_run_counts_from_the_bag_and_deletes_it(tmp_path):
     assert run["MB_per_s"] > 30  # 4 x 921,600-byte frames at 10 Hz: 36.9 MB/s
     bags = tmp_path / "work" / "bags"
     assert bags.is_dir() and not any(bags.rglob("*.mcap"))  # read, then deleted
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_stock_publishers_get_the_bags_count_beside_the_truth_for_every_topic(tmp_path):
+    # The publisher stops with the demo (0.3 s after the request), on the stock DDS settings.
+    done = _bench(tmp_path, "--seconds", "5", "--rates", "30", "--publishers", "stock",
+                  "--publisher-stops", "--results", str(tmp_path / "RESULTS.md"))
+    assert done.returncode == 0, done.stdout + done.stderr
+    (run,) = json.loads((tmp_path / "result.json").read_text())["runs"]
+    assert run["publisher_stops"] and len(run["topics"]) == 7
+    for topic, counts in run["topics"].items():
+        assert counts["recorder_method"] in ("exact", "stamps"), topic
+        assert counts["recorder_reported_lost"] == counts["lost_in_span"], (topic, counts)
+    table = (tmp_path / "RESULTS.md").read_text()
+    assert "the bag's count" in table and "counted by" in table and "**no**" not in table

@@ -6,7 +6,9 @@ the recorder node as ``ros2 run`` would (default parameters, the shipped DDS pro
 generator in its own process (:mod:`athena_ros.bench.loadgen`: 4 x 480x640 rgb8 cameras,
 both joint states and ``/action`` at 50 Hz, pre-serialized, sequence-numbered, with the DDS
 settings of ``--publishers``: stock, our profile, LARGE_DATA or a profile file), record one
-episode of ``--seconds`` and stop it while the load keeps coming. Ground truth comes from the
+episode of ``--seconds`` and stop it while the load keeps coming (with ``--publisher-stops``:
+while the publisher stops with it, 0.3 s after the request, as a teleop leader does when the
+operator ends the demo). Ground truth comes from the
 bag itself (read with the mcap library, :mod:`athena_ros.bench.recorder_topics`): a message
 published at least 20 ms before the stop request that is not in the bag is lost; latency is
 header stamp (publication) to reception. Reports per topic published/recorded/lost, latency
@@ -67,6 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(Jazzy's defaults, as a driver's launch leaves them), profile "
                         "(config/fastdds_shm.xml), large_data (FASTDDS_BUILTIN_TRANSPORTS="
                         "LARGE_DATA) or a Fast DDS profile XML file")
+    parser.add_argument("--publisher-stops", action="store_true",
+                        help="the load generator stops 0.3 s after the stop request (a teleop "
+                        "leader ending with the demo) instead of publishing 3 s past it")
     parser.add_argument("--recorder-dds", default="profile",
                         help="the recorder's DDS settings, as --publishers (default: profile, "
                         "what the node loads by itself)")
@@ -167,7 +172,8 @@ def _run_name(rate: float, qos: str, beside: bool, nice: int, publishers: str) -
 def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: dict,
          node, executor, nice: int = 0, beside_opts: tuple[int, str] = (10, "other"),
          publishers: str = "profile", recorder_dds: str = "profile",
-         keep_bags: bool = False, stall: tuple[float, float] | None = None) -> dict:
+         keep_bags: bool = False, stall: tuple[float, float] | None = None,
+         publisher_stops: bool = False) -> dict:
     from ament_index_python.packages import get_package_prefix
     from athena_msgs.srv import StartEpisode, StopEpisode
 
@@ -203,9 +209,13 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         if job is not None:
             time.sleep(3.0)  # let the job get going
         pub_json = work / f"{name}_published.json"
+        stop_file = work / f"{name}_stop"
+        stop_file.unlink(missing_ok=True)
+        ends = (["--seconds", str(seconds + 60.0), "--stop-file", str(stop_file)]
+                if publisher_stops else ["--seconds", str(seconds + 3.0)])
         gen = subprocess.Popen(
             [sys.executable, "-m", "athena_ros.bench.loadgen", "--rate", str(rate), "--qos", qos,
-             "--seconds", str(seconds + 3.0), "--out", str(pub_json)],
+             *ends, "--out", str(pub_json)],
             env=publisher_env(env, publishers), stdout=subprocess.PIPE, text=True,
             start_new_session=True)
         assert gen.stdout is not None
@@ -224,6 +234,8 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
                 raise RuntimeError("the job beside the recorder failed during the run (see "
                                    f"{work / 'beside' / 'beside.log'})")
             threads = _threads_of_group(job.pid)
+        if publisher_stops:  # told once the request is on its way; it stops 0.3 s later
+            threading.Timer(0.05, stop_file.touch).start()
         stopped = _call(node, executor, StopEpisode, "/recorder/stop_episode",
                         StopEpisode.Request(episode_id=started.episode_id), timeout=120)
         stop_s = time.monotonic() - t1
@@ -234,7 +246,8 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
             job.wait(timeout=30)
         if not stopped.success:
             raise RuntimeError(f"stop_episode: {stopped.message}")
-        published = json.loads(pub_json.read_text())["published"]
+        sent = json.loads(pub_json.read_text())
+        published = sent["published"]
         _await_recount(Path(stopped.message), recorder)
         seqs, latency, custom, size = read_bag(Path(stopped.message))
     finally:
@@ -246,10 +259,12 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
         rec_log.close()
         if not keep_bags:
             shutil.rmtree(bags / name, ignore_errors=True)
-    topics = topic_truth(published, seqs, latency, custom, request_ns)
+    topics = topic_truth(published, seqs, latency, custom, request_ns,
+                         sent.get("writer_dropped"))
     return {
         "name": name, "rate_hz": rate, "qos": qos, "beside": beside, "seconds": seconds,
         "recorder_nice": nice, "publishers": publishers, "recorder_dds": recorder_dds,
+        "publisher_stops": publisher_stops,
         "recorder_stalls": list(stall or ()),
         "recorder_warnings": custom.get("athena.warnings", ""),
         "topics": topics, "lost_total": sum(t["lost"] for t in topics.values()),
@@ -356,7 +371,8 @@ def run(args: argparse.Namespace) -> int:
             try:
                 result = _one(rate, qos, beside, args.seconds, work, env, node, executor,
                               args.recorder_nice, (args.beside_nice, args.beside_sched), pubs,
-                              args.recorder_dds, args.keep_bags, stall)
+                              args.recorder_dds, args.keep_bags, stall,
+                              args.publisher_stops)
             except RuntimeError as exc:  # refused for space, a failed service, a dead job
                 failed = f"bench recorder: {what}: {exc}"
                 print(failed, flush=True)

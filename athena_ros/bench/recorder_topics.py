@@ -44,10 +44,13 @@ def read_bag(path: Path) -> tuple[dict[str, list[int]], dict[str, list[int]], di
 
 
 def topic_truth(published: dict[str, list[int]], seqs: dict[str, list[int]],
-                latency: dict[str, list[int]], custom: dict[str, str], request_ns: int) -> dict:
+                latency: dict[str, list[int]], custom: dict[str, str], request_ns: int,
+                writer_dropped: dict[str, list[int]] | None = None) -> dict:
     """Per topic: published before the stop request (less :data:`MARGIN_NS`), recorded, lost;
     lost within the episode's own span (``athena.start_ns`` .. ``athena.stop_ns``, the
-    recorder's clock), which is what its ``athena.lost.<topic>`` counts; latency percentiles."""
+    recorder's clock) with the frames the publisher's writer dropped there (``writer_dropped``),
+    which is what its ``athena.lost.<topic>`` counts (by ``athena.lost_method.<topic>``);
+    latency percentiles."""
     start = int(custom.get("athena.start_ns", "0"))
     stop = int(custom.get("athena.stop_ns", str(request_ns)))
     out = {}
@@ -55,12 +58,15 @@ def topic_truth(published: dict[str, list[int]], seqs: dict[str, list[int]],
         expected = {k for k, t in enumerate(times) if t <= request_ns - MARGIN_NS}
         in_span = {k for k, t in enumerate(times) if start <= t <= stop}
         got = set(seqs.get(topic, []))
+        dropped = sum(start <= t <= stop for t in (writer_dropped or {}).get(topic, []))
         last = max((times[k] for k in got if 0 <= k < len(times)), default=request_ns)
         own = custom.get(f"athena.latency_ms.{topic}")
         out[topic] = {
             "published": len(expected), "recorded": len(got & expected),
-            "lost": len(expected - got), "lost_in_span": len(in_span - got),
+            "lost": len(expected - got), "lost_in_span": len(in_span - got) + dropped,
+            "writer_dropped_in_span": dropped,
             "recorder_reported_lost": int(custom.get(f"athena.lost.{topic}", "0")),
+            "recorder_method": custom.get(f"athena.lost_method.{topic}", "-"),
             "recorded_after_request_ms": round(max(0, last - request_ns) / 1e6, 1),
             "out_of_order": sum(b < a for a, b in zip(seqs.get(topic, []),
                                                       seqs.get(topic, [])[1:], strict=False)),
@@ -71,20 +77,23 @@ def topic_truth(published: dict[str, list[int]], seqs: dict[str, list[int]],
 
 
 def render_topics(runs: list[dict]) -> str:
-    """One row per run and topic: loss (truth and the recorder's count) and latency."""
+    """One row per run and topic: loss (truth and the bag's count beside it, and which
+    method gave the count) and latency."""
     rows = []
     for r in runs:
         for topic, t in r["topics"].items():
             lat, own = t.get("latency_ms") or {}, t.get("recorder_latency_ms") or {}
+            truth = t.get("lost_in_span", "-")
             rows.append([
                 r.get("publishers", "profile"), r["name"], topic, t["published"], t["lost"],
-                t.get("lost_in_span", "-"), t["recorder_reported_lost"],
+                truth, t["recorder_reported_lost"], t.get("recorder_method", "-"),
+                "yes" if truth == t["recorder_reported_lost"] else "**no**",
                 *(lat.get(k, "-") for k in ("p50", "p90", "p99", "max")), own.get("p99", "-"),
             ])
     return common.markdown_table(
         ["publishers", "run", "topic", "published", "lost (truth)", "lost in the episode's span "
-         "(truth)", "recorder's count", "latency p50 (ms)", "p90", "p99", "max",
-         "recorder's own p99 (ms)"], rows)
+         "(truth)", "the bag's count", "counted by", "equal", "latency p50 (ms)", "p90", "p99",
+         "max", "recorder's own p99 (ms)"], rows)
 
 
 def _beside_cell(r: dict) -> str:

@@ -4,7 +4,10 @@ For each topic (``--topics``, else every topic some node other than this one sub
 its publishers (node, QoS: reliability, history depth, durability, from
 ``get_publishers_info_by_topic``), then, measured over ``--seconds`` with the DDS settings our
 nodes use (the shipped profile, as the recorder), the rate, the loss (sequence gaps) and the
-latency (DDS source timestamp to reception) percentiles. rclpy does not tell which transport a
+latency (DDS source timestamp to reception) percentiles, and the frames each publisher dropped
+per second, counted from the header stamps of a steady stream (what its own writer drops gets
+no sequence number: :mod:`~athena_ros.episodes.recording_stamps`, as the recorder counts it).
+rclpy does not tell which transport a
 remote participant uses, but Fast DDS puts the writer's process id in its GUID: for a
 publisher on this machine, :func:`process_dds` reads that process's DDS settings
 (``FASTRTPS_DEFAULT_PROFILES_FILE``, ``FASTDDS_BUILTIN_TRANSPORTS``) and the shared-memory
@@ -23,6 +26,12 @@ import os
 import time
 from dataclasses import dataclass, field
 
+from athena_ros.episodes.recording_stamps import (
+    count_from_stamps,
+    has_header,
+    header_stamp_ns,
+    same_clock,
+)
 from athena_ros.episodes.watch import SequenceTracker, percentiles_ms
 
 #: Messages larger than the stock Fast DDS shared-memory segment (512 KiB) cannot pass whole.
@@ -45,6 +54,17 @@ class TopicCheck:
     lost: int = 0
     first: float = 0.0
     last: float = 0.0
+    stamps: list[int] = field(default_factory=list)  # header stamps (steady streams' drops)
+    offsets: list[int] = field(default_factory=list)  # source timestamp - header stamp
+
+    def drops(self) -> tuple[int, float] | None:
+        """(frames missing between the first and last header stamp, seconds they span), or
+        None where the stamps tell nothing (no header, another clock, not a steady rate)."""
+        if not self.stamps or not same_clock(self.offsets):
+            return None
+        first, last = min(self.stamps), max(self.stamps)
+        count = count_from_stamps(self.stamps, first, last, first, last)
+        return None if count is None else (count.lost, (last - first) / 1e9)
 
     def rate_hz(self) -> float:
         span = self.last - self.first
@@ -60,6 +80,10 @@ class TopicCheck:
         if source and received:
             self.latencies.append(received - source)
         self.sizes.append(len(data))
+        if has_header(self.type_name) and (stamp := header_stamp_ns(data)):
+            self.stamps.append(stamp)
+            if source and len(self.offsets) < 64:
+                self.offsets.append(source - stamp)
 
 
 def diagnose(check: TopicCheck, control: set[str], warn_ms: float,
@@ -76,6 +100,11 @@ def diagnose(check: TopicCheck, control: set[str], warn_ms: float,
         problems.append(f"latency p99 {p99:g} ms > {warn_ms:g} ms")
     if check.lost:
         problems.append(f"{check.lost} lost")
+    if (drops := check.drops()) and drops[0]:
+        nodes = ", ".join(sorted({p.split(" (")[0] for p in check.publishers}))
+        problems.append(f"{nodes} dropped {drops[0] / max(drops[1], 1e-9):.1f} frames/s itself "
+                        f"({drops[0]} missing between the header stamps in {drops[1]:.1f} s; "
+                        "no sequence gap shows them)")
     if check.topic in control and any("best_effort" in p for p in check.publishers):
         problems.append("a control topic published best effort: losses are not retransmitted")
     risky = sorted(set(check.stock) & large_nodes)
@@ -200,7 +229,7 @@ def measure(topics: list[str], wait: float, seconds: float) -> list[TopicCheck]:
         while not any(c.sizes for c in checks.values()) and time.monotonic() < first:
             rclpy.spin_once(node, timeout_sec=0.05)
         for c in checks.values():  # the window starts now
-            c.latencies, c.sizes, c.lost, c.first = [], [], 0, 0.0
+            c.latencies, c.sizes, c.lost, c.first, c.stamps = [], [], 0, 0.0, []
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             rclpy.spin_once(node, timeout_sec=0.05)
@@ -223,6 +252,11 @@ def report(checks: list[TopicCheck], control: set[str], warn_ms: float) -> tuple
                      + (f"p50 {lat['p50']:g} / p99 {lat['p99']:g} / max {lat['max']:g} ms"
                         if lat else "-") + f", {c.lost} lost")
         lines += [f"    published by {p}" for p in c.publishers]
+        drops = c.drops()
+        if drops is not None:
+            lines.append(f"    dropped by its publisher: {drops[0] / max(drops[1], 1e-9):.1f} "
+                         f"frames/s ({drops[0]} missing between the header stamps in "
+                         f"{drops[1]:.1f} s)")
         lines += [f"    process of {p}" for p in c.processes]
         problems = diagnose(c, control, warn_ms, large)
         bad += bool(problems)
