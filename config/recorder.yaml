@@ -16,10 +16,15 @@ recorder:
     min_free_mb: 1024.0          # start_episode refuses with less free space under bag_root
     # A message belongs to the episode when it was published between the start and stop
     # requests; stop_episode waits for those still in flight (a publisher behind a slow
-    # transport can be seconds late) until every topic has sent a message from after the stop
-    # or been quiet stop_settle_s, at most stop_timeout_s; the rest is counted as lost.
+    # transport can be seconds late) until every topic has sent a message from after the stop,
+    # or the latency it showed (its p99 or its last message's, x1.5 + 0.2 s) has passed since
+    # the stop and it has been quiet stop_settle_s; at most stop_timeout_s. What had not come
+    # by then is counted lost from the stamps' cadence, and the episode is flagged.
     stop_settle_s: 0.3
     stop_timeout_s: 10.0
+    # A camera that lost more than this in one stretch (from its header stamps) is a WARN on
+    # /diagnostics during the episode and flags it (athena.max_gap_s.<topic>, athena.warnings)
+    max_camera_gap_s: 0.5
     # A control topic whose latency (publication to reception) p99 passes this, or any loss,
     # is a WARN on /diagnostics and flags the episode (athena.warnings), as does a topic
     # silent before the stop (longer than 1 s and 5 of its periods)
