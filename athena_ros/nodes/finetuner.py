@@ -1,12 +1,19 @@
 """finetuner: trains the policy on the retained demos of each ``CurationResult``.
 
-Every kept id must be a demo of the result's dataset under ``bag_root``, or the result is
-refused (logged, on ``/diagnostics``) and nothing is trained. Training runs on a worker thread
-(:func:`athena_ros.policy.train.train_policy`), from scratch or warm-started from
-``base_checkpoint`` (its weights and optimizer state, for ``steps`` more steps); the checkpoint
-is announced on ``/athena/policy_updates``. Bags of other recording tools are read through
-the ``mapping`` parameter (``task`` for bags that name none); the policy observes ``obs``
-(as ``athena-ros train --obs``), by default what ``base_checkpoint`` observes.
+Every kept id must be a demo of the result's dataset under ``bag_root``, and the result's
+mapping (``CurationResult.mapping_hash``, what the curator read the demos with) must be the
+finetuner's own ``mapping``, or the result is refused (logged, on ``/diagnostics``) and
+nothing is trained. Training runs on a worker thread
+(:func:`athena_ros.policy.train.train_policy`) as the node's parameters ask: the fields of
+:class:`athena_ros.policy.request.TrainRequest` (what ``athena-ros train`` and ``loop`` fill),
+``init`` saying where it starts: ``scratch``, ``base`` (the default pretraining recipe's base,
+built first when not cached), a base key, a recipe YAML, a checkpoint directory, or
+``warm_start`` (continue ``base_checkpoint`` with its optimizer state for ``steps`` more
+steps). With ``trainer`` set, the retained list goes to the user's own trainer instead (a
+command or ``module:function``, :mod:`athena_ros.policy.external`). Either way the checkpoint
+is announced on ``/athena/policy_updates``. Bags of other recording tools are read through the
+``mapping`` parameter (``task`` for bags that name none); the policy observes ``obs`` (as
+``athena-ros train --obs``), by default what its start checkpoint observes.
 """
 
 from __future__ import annotations
@@ -25,9 +32,9 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 from athena_ros.episodes.mapping import load_mapping
-from athena_ros.episodes.observation import ObservationSpec, default_spec
 from athena_ros.episodes.reader import list_episodes, load_episodes
 from athena_ros.nodes.common import LATCHED, Diagnostics, bound_work, run
+from athena_ros.policy.request import WARM_START, TrainRequest, node_parameters
 
 
 class Finetuner(Node):
@@ -37,27 +44,22 @@ class Finetuner(Node):
         self.checkpoint_root = Path(
             self.declare_parameter("checkpoint_root", "bags/checkpoints").value
         )
-        self.init = self.declare_parameter("init", "scratch").value
+        values = {name: self.declare_parameter(name, default).value
+                  for name, (default, _help) in node_parameters().items()}
         self.base_checkpoint = self.declare_parameter("base_checkpoint", "").value
-        self.preset = self.declare_parameter("preset", "small").value
-        self.steps = int(self.declare_parameter("steps", 6000).value)
-        self.batch_size = int(self.declare_parameter("batch_size", 256).value)
-        self.seed = int(self.declare_parameter("seed", 0).value)
-        mapping = self.declare_parameter("mapping", "").value  # "": our own topics
-        self.task = self.declare_parameter("task", "").value or None
-        self.obs = self.declare_parameter("obs", "").value  # "": base_checkpoint's, else state
-        self.image_size = self.declare_parameter("image_size", "24x32").value
-        try:
-            self.mapping = load_mapping(mapping)
-        except ValueError as exc:  # a mapping that cannot be found stops the node here
-            self.get_logger().fatal(f"parameter mapping: {exc}")
-            raise SystemExit(2) from None
+        cache = self.declare_parameter("cache_dir", "").value  # "": ~/.cache/athena_ros/bases
+        self.cache_dir = Path(cache) if cache else None
+        self.trainer = self.declare_parameter("trainer", "").value  # "": ours
         result_topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         update_topic = self.declare_parameter("update_topic", "/athena/policy_updates").value
-        if self.init not in ("scratch", "warm_start"):
-            raise ValueError(f"init must be scratch or warm_start, got {self.init!r}")
-        if self.init == "warm_start" and not self.base_checkpoint:
-            raise ValueError("init warm_start needs base_checkpoint")
+        try:  # a request no training can run, or a mapping not found, stops the node here
+            self.request = TrainRequest.from_parameters(values)
+            self.mapping = load_mapping(self.request.mapping)
+            if self.request.init == WARM_START and not self.base_checkpoint:
+                raise ValueError("init warm_start needs base_checkpoint")
+        except ValueError as exc:
+            self.get_logger().fatal(f"parameters: {exc}")
+            raise SystemExit(2) from None
         self.diagnostics = Diagnostics(self)
         self.diagnostics.values = {"state": "idle"}
         self.updates = self.create_publisher(PolicyUpdate, update_topic, LATCHED)
@@ -66,7 +68,9 @@ class Finetuner(Node):
         self._pending: CurationResult | None = None
         self._lock = threading.Lock()
         self.threads, self.nice = bound_work(self)  # threads, nice (imports torch)
-        self.get_logger().info(f"fine-tuning on {result_topic} ({self.init}, {self.steps} steps)")
+        how = f"trainer {self.trainer!r}" if self.trainer else (
+            f"init {self.request.init}, {self.request.steps} steps")
+        self.get_logger().info(f"fine-tuning on {result_topic} ({how})")
 
     def _on_result(self, msg: CurationResult) -> None:
         try:
@@ -83,6 +87,12 @@ class Finetuner(Node):
             self._worker.start()
 
     def _validate(self, msg: CurationResult) -> None:
+        if msg.mapping_hash and msg.mapping_hash != self.mapping.digest:
+            # read with another layout, the kept ids would train on other columns than scored
+            raise ValueError(
+                f"the curator read these demos with mapping {msg.mapping!r} (content "
+                f"{msg.mapping_hash}); this finetuner reads with {self.mapping.name!r} (content "
+                f"{self.mapping.digest}): set its mapping parameter to {msg.mapping!r}")
         dataset = self.bag_root / validate_name(msg.dataset, "dataset")
         kept = [d.episode_id for d in msg.demos if d.kept]
         if not kept:
@@ -95,18 +105,6 @@ class Finetuner(Node):
         if not_demos:
             raise ValueError(f"kept ids that are not demos: {not_demos[:5]}")
 
-    def _spec(self) -> ObservationSpec:
-        """What a policy trained from scratch observes (parameters ``obs``, ``image_size``)."""
-        if self.obs:
-            h, w = (int(v) for v in self.image_size.lower().split("x"))
-            return ObservationSpec.parse(self.obs, self.mapping.cameras,
-                                         bool(self.mapping.object_pose), (h, w))
-        if self.base_checkpoint:
-            from athena_ros.policy.checkpoint import read_spec
-
-            return read_spec(self.base_checkpoint)
-        return default_spec(bool(self.mapping.object_pose))
-
     def _work(self, msg: CurationResult) -> None:
         while msg is not None:
             self._train(msg)
@@ -114,9 +112,9 @@ class Finetuner(Node):
                 msg, self._pending = self._pending, None
 
     def _train(self, msg: CurationResult) -> None:
-        from athena_ros.policy.checkpoint import read_config, read_policy_config
-        from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
-        from athena_ros.policy.train import train_policy
+        from athena_ros.policy.base import BaseError
+        from athena_ros.policy.checkpoint import CheckpointError
+        from athena_ros.policy.external import TrainerError, checkpoint_summary
 
         kept = [d.episode_id for d in msg.demos if d.kept]
         d = self.diagnostics
@@ -128,35 +126,64 @@ class Finetuner(Node):
             f"{msg.dataset}-{msg.method}-r{msg.ratio:g}-{time.strftime('%Y%m%dT%H%M%S')}"
         )
         try:
-            steps = self.steps
-            if self.init == "warm_start":
-                shutil.copytree(self.base_checkpoint, out)
-                steps += int(read_config(out)["step"])
-                policy_cfg = read_policy_config(out)
+            if self.trainer:
+                out = self._train_external(msg, kept, out)
             else:
-                policy_cfg = PolicyConfig(**PRESETS[self.preset], observation=self._spec())
-            episodes, bad = load_episodes(self.bag_root / msg.dataset, kept, kind=F.KIND_DEMO,
-                                          mapping=self.mapping, task=self.task,
-                                          spec=policy_cfg.observation)
-            if bad:
-                raise EpisodeError(f"unreadable retained demos: {[b.error for b in bad][:3]}")
-            train_cfg = TrainConfig(
-                steps=steps, batch_size=self.batch_size, seed=self.seed, threads=self.threads
-            )
-            train_policy(episodes, out, policy_cfg, train_cfg,
-                         resume=self.init == "warm_start", progress=False)
-            config = read_config(out)
-        except (EpisodeError, OSError, ValueError, KeyError, RuntimeError) as exc:
+                self._train_ours(msg, kept, out)
+            steps, loss = checkpoint_summary(out)
+        except (EpisodeError, OSError, ValueError, KeyError, RuntimeError, BaseError,
+                CheckpointError, TrainerError) as exc:
             d.level, d.message = DiagnosticStatus.ERROR, f"training failed: {exc}"
             d.values = {"state": "failed", "dataset": msg.dataset}
             d.publish()
             self.get_logger().error(d.message)
             return
+        self._announce(msg, kept, out, steps, loss)
+
+    def _train_ours(self, msg: CurationResult, kept: list[str], out: Path) -> None:
+        """Train with our trainer as :attr:`request` asks, into ``out``."""
+        from athena_ros.policy.base import resolve_init
+        from athena_ros.policy.checkpoint import read_config, read_policy_config
+        from athena_ros.policy.train import train_policy
+
+        req, steps = self.request, self.request.steps
+        if req.init == WARM_START:  # continue base_checkpoint, optimizer state included
+            shutil.copytree(self.base_checkpoint, out)
+            steps += int(read_config(out)["step"])
+            init = None
+            spec = req.spec(self.mapping, out)
+        else:
+            init = resolve_init(req.init, self.cache_dir, progress=False)
+            spec = req.spec(self.mapping, init or self.base_checkpoint or None)
+        episodes, bad = load_episodes(self.bag_root / msg.dataset, kept, kind=F.KIND_DEMO,
+                                      mapping=self.mapping, task=req.task, spec=spec)
+        if bad:
+            raise EpisodeError(f"unreadable retained demos: {[b.error for b in bad][:3]}")
+        policy_cfg = (read_policy_config(out) if req.init == WARM_START
+                      else req.policy_config(spec))
+        train_policy(episodes, out, policy_cfg, req.train_config(self.threads, steps),
+                     resume=req.init == WARM_START, progress=False, init=init)
+
+    def _train_external(self, msg: CurationResult, kept: list[str], out: Path) -> Path:
+        """Hand the retained list to the user's ``trainer``; the checkpoint it wrote."""
+        from athena_ros.policy.external import retained_document, run_trainer
+
+        document = retained_document(
+            self.bag_root / msg.dataset, kept, out,
+            {"dataset": msg.dataset, "method": msg.method, "ratio": msg.ratio,
+             "mapping": self.request.mapping, "task": self.request.task,
+             "request": self.request.to_dict()})
+        self.get_logger().info(f"handing {len(kept)} retained demos to {self.trainer!r}")
+        return run_trainer(self.trainer, document, out.with_name(out.name + "-request"))
+
+    def _announce(self, msg: CurationResult, kept: list[str], out: Path, steps: int,
+                  loss: float) -> None:
+        """Publish the new checkpoint on the update topic and say so on /diagnostics."""
+        d = self.diagnostics
         update = PolicyUpdate(
             checkpoint_path=str(out.resolve()), checkpoint_id=checkpoint_id(out),
             dataset=msg.dataset, trained_on_all=False, retained_ids=sorted(kept),
-            curation_method=msg.method, steps=int(config["step"]),
-            final_loss=float(config["loss_ema"]),
+            curation_method=msg.method, steps=steps, final_loss=loss,
         )
         update.header.stamp = self.get_clock().now().to_msg()
         self.updates.publish(update)

@@ -34,6 +34,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
+from athena_ros.curation import methods
 from athena_ros.nodes.common import CONTROL, LATCHED, call_service, events_qos, param_args
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
@@ -78,13 +79,19 @@ class LoopConfig:
     tasks: tuple[str, ...] = ("lift_right", "lift_left")
     demos_per_task: int = 6
     rollouts_per_task: int = 4
-    method: str = "athena"
-    ratio: float = 0.25
+    method: str = methods.DEFAULT_METHOD
+    ratio: float | None = None  # None: the method's pre-registered ratio (curation.methods)
     preset: str = "small"
     train_steps: int = 1500
     finetune_steps: int = 1500
     batch_size: int = 128  # of the initial training and the fine-tuning (10-min make demo)
-    finetune_init: str = "scratch"  # or warm_start: continue from the initial checkpoint
+    # where the initial policy starts (TrainRequest.init): scratch, base (the default
+    # pretraining recipe's base, built first when not cached), a recipe YAML or a checkpoint
+    init: str = "scratch"
+    # where the curated policy starts: None the same as the initial one; warm_start: continue
+    # the initial checkpoint; scratch
+    finetune_init: str | None = None
+    cache_dir: Path | None = None  # where bases are cached (None: ~/.cache/athena_ros/bases)
     real_time_factor: float = 20.0
     clock: str = "lockstep"  # or realtime: sim_robot and policy_runner on the wall clock
     seed: int = 0
@@ -93,12 +100,28 @@ class LoopConfig:
     image_size: tuple[int, int] = (24, 32)  # the policy's image size (rendered at twice that)
     mix: str | None = None  # defect mix YAML of the demos; None: config/sim_tasks.yaml
 
+    def train_request(self, curated: bool = False):
+        """The :class:`~athena_ros.policy.request.TrainRequest` of the initial policy, or with
+        ``curated`` of the curated one (the finetuner's parameters)."""
+        from athena_ros.policy.request import TrainRequest
+
+        init = self.init if not curated or self.finetune_init is None else self.finetune_init
+        return TrainRequest.from_dict({
+            "init": init, "preset": self.preset, "seed": self.seed,
+            "steps": self.finetune_steps if curated else self.train_steps,
+            "batch_size": self.batch_size, "obs": self.obs,
+            "image_size": "x".join(str(v) for v in self.image_size)})
+
     def spec(self):
         """The observation spec of ``obs`` over our topic layout."""
         from athena_ros.episodes.mapping import ATHENA
         from athena_ros.episodes.observation import ObservationSpec
 
         return ObservationSpec.parse(self.obs, ATHENA.cameras, True, self.image_size)
+
+    def rho(self) -> float:
+        """The curation ratio: ``ratio``, else the method's pre-registered one."""
+        return methods.resolve_ratio(self.method, self.ratio)
 
 
 class CurationLoop:
@@ -114,6 +137,7 @@ class CurationLoop:
         self.sim_values: dict[str, str] = {}  # sim_robot's latest /diagnostics values
         self.checkpoint = cfg.bag_root / f"{cfg.dataset}_policy"
         self.defects: dict[str, str] = {}  # demo id -> scripted defect (ground truth)
+        self.start_point: Path | None = None  # where training starts (resolve_start)
 
     # ---- processes -------------------------------------------------------------------
     def start(self, name: str, **params) -> None:
@@ -271,28 +295,40 @@ class CurationLoop:
 
     def train_initial(self) -> Path:
         from athena_ros.episodes import load_episodes
-        from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
+        from athena_ros.policy.base import resolve_init
+        from athena_ros.policy.checkpoint import read_spec
         from athena_ros.policy.train import train_policy
 
-        spec = self.cfg.spec()
+        req, spec = self.cfg.train_request(), self.cfg.spec()
+        # a base that is not cached is built first; the loop says so and what it cost
+        self.start_point = start = resolve_init(req.init, self.cfg.cache_dir, progress=False,
+                                                say=lambda text: self.say(f"[loop] {text}"))
+        if start is not None and read_spec(start) != spec:
+            raise ValueError(f"{start} observes {read_spec(start).describe()}, the loop "
+                             f"{spec.describe()}: choose another base or --init scratch")
         episodes, _ = load_episodes(self.cfg.bag_root / self.cfg.dataset, kind="demo", spec=spec)
         self.say(f"[loop] training the initial policy on all {len(episodes)} demos "
-                 f"({self.cfg.train_steps} steps, observing {spec.describe()})")
+                 f"({req.steps} steps from {start or 'scratch'}, observing {spec.describe()})")
         shutil.rmtree(self.checkpoint, ignore_errors=True)
-        train_policy(episodes, self.checkpoint,
-                     PolicyConfig(**PRESETS[self.cfg.preset], observation=spec),
-                     TrainConfig(steps=self.cfg.train_steps, batch_size=self.cfg.batch_size,
-                                 seed=self.cfg.seed))
+        train_policy(episodes, self.checkpoint, req.policy_config(spec), req.train_config(),
+                     init=start)
         return self.checkpoint
+
+    def finetuner_parameters(self) -> dict:
+        """The finetuner's parameters: the curated policy's training request (its start
+        resolved to the initial one's checkpoint), where it writes, what it warm-starts."""
+        values = self.cfg.train_request(curated=True).node_values()
+        if values["init"] == self.cfg.init and self.start_point is not None:
+            values["init"] = str(self.start_point)  # the very base the initial policy used
+        return {**values, "checkpoint_root": str(self.cfg.bag_root / "checkpoints"),
+                "base_checkpoint": str(self.checkpoint), "bag_root": str(self.cfg.bag_root),
+                "cache_dir": str(self.cfg.cache_dir or "")}
 
     def start_curation_nodes(self) -> None:
         common = {"bag_root": str(self.cfg.bag_root)}
         self.start("curator", dataset=self.cfg.dataset, checkpoint=str(self.checkpoint),
-                   method=self.cfg.method, ratio=self.cfg.ratio, curate_on_start=False, **common)
-        self.start("finetuner", checkpoint_root=str(self.cfg.bag_root / "checkpoints"),
-                   preset=self.cfg.preset, steps=self.cfg.finetune_steps, seed=self.cfg.seed,
-                   batch_size=self.cfg.batch_size,
-                   init=self.cfg.finetune_init, base_checkpoint=str(self.checkpoint), **common)
+                   method=self.cfg.method, ratio=self.cfg.rho(), curate_on_start=False, **common)
+        self.start("finetuner", **self.finetuner_parameters())
         self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
                    rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed,
                    clock=self.cfg.clock)
@@ -316,7 +352,7 @@ class CurationLoop:
 
     def curate_and_finetune(self) -> tuple[CurationResult, PolicyUpdate]:
         answer = self.call(Curate, "/curator/curate", Curate.Request(
-            dataset=self.cfg.dataset, method=self.cfg.method, ratio=self.cfg.ratio))
+            dataset=self.cfg.dataset, method=self.cfg.method, ratio=self.cfg.rho()))
         if not answer.success:
             raise RuntimeError(answer.message)
         self.say(f"[loop] {answer.message}")
