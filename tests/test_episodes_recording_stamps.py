@@ -197,3 +197,15 @@ def test_a_publisher_that_blocks_and_catches_up_in_bursts_loses_nothing():
     count = count_from_stamps(t[kept], int(t[0]), int(t[-1]), int(t[0] - ACT_P),
                               int(t[-1] + ACT_P))
     assert count is not None and count.lost == 4
+
+
+def test_a_camera_hole_is_seen_during_the_episode():
+    from athena_ros.episodes.recording_stamps import gaps_so_far
+    from athena_ros.episodes.recording_stats import TopicStats
+
+    t = _grid(CAM_P, 200, 0, 13)
+    st = TopicStats(stamps=[int(x) for x in np.delete(t, np.arange(80, 110))],
+                    offsets=[100_000] * 10)
+    ok = TopicStats(stamps=[int(x) for x in t], offsets=[100_000] * 10)
+    gaps = gaps_so_far({CAM: st, "/cam_low": ok}, {CAM, "/cam_low"}, 0.5)
+    assert gaps == {CAM: pytest.approx(1.0, abs=0.01)}

@@ -316,9 +316,11 @@ def _ceilings(work: Path, megabytes: int) -> dict:
             "megabytes": megabytes}
 
 
-def subheading(seconds: float, qoses: list[str], publishers: list[str] = ("profile",)) -> str:
+def subheading(seconds: float, qoses: list[str], publishers: list[str] = ("profile",),
+               publisher_stops: bool = False) -> str:
     pubs = "" if list(publishers) == ["profile"] else f", publishers {', '.join(publishers)}"
-    return f"{seconds:g} s per run, camera QoS {', '.join(qoses)}{pubs}"
+    stops = ", the publisher stops with the demo" if publisher_stops else ""
+    return f"{seconds:g} s per run, camera QoS {', '.join(qoses)}{pubs}{stops}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -397,5 +399,6 @@ def run(args: argparse.Namespace) -> int:
     if args.results:  # one subsection per episode length and QoS set: runs of both stay
         heading = HEADING if publishers == ["profile"] else HEADING_PUBLISHERS
         common.update_subsection(args.results, heading,
-                                 subheading(args.seconds, qoses, publishers), render(payload))
+                                 subheading(args.seconds, qoses, publishers,
+                                            args.publisher_stops), render(payload))
     return 0

@@ -257,7 +257,7 @@ class RecordingSession:
     def camera_gaps(self) -> dict[str, float]:
         """Cameras that lost more than ``max_camera_gap_s`` in one stretch so far (their
         stamps): topic -> seconds."""
-        return gaps_so_far(self.stats.topics, self.start_ns, self.images, self.max_camera_gap_s)
+        return gaps_so_far(self.stats.topics, self.images, self.max_camera_gap_s)
 
     def count_stamps(self) -> None:
         """At the stop: each steady topic's count from its stamps (the larger count wins). A

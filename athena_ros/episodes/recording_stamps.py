@@ -189,13 +189,24 @@ def apply_stamp_counts(topics: dict, start_ns: int, stop_ns: int | None) -> dict
     return tails
 
 
-def gaps_so_far(topics: dict, start_ns: int, watched: set[str], limit_s: float
+def gaps_so_far(topics: dict, watched: set[str], limit_s: float
                 ) -> dict[str, float]:
-    """Topics of ``watched`` that lost more than ``limit_s`` seconds in one stretch so far
-    (their stamps up to the last one): topic -> that stretch's seconds."""
+    """Topics of ``watched`` that lost more than ``limit_s`` seconds in one stretch so far:
+    topic -> that stretch's seconds. Run every second during the episode, so vectorized: the
+    longest step between consecutive stamps (from the last one before the start), less one
+    period; the stop's full count (:func:`count_from_stamps`) is exact."""
     out = {}
     for topic in sorted(watched & set(topics)):
-        count = _count_topic(topics[topic], start_ns, None)
-        if count is not None and count.max_gap_s > limit_s:
-            out[topic] = round(count.max_gap_s, 3)
+        st = topics[topic]
+        if len(st.stamps) < MIN_MESSAGES or not same_clock(st.offsets):
+            continue
+        t = np.unique(np.asarray([*([st.before_ns] if st.before_ns else []), *st.stamps],
+                                 dtype=np.int64))
+        steps = np.diff(t).astype(np.float64)
+        period = _period(steps)
+        if not period > 0:
+            continue
+        gap_s = (np.rint(steps.max() / period) - 1) * period / 1e9
+        if gap_s > limit_s:
+            out[topic] = round(float(gap_s), 3)
     return out
