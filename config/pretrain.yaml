@@ -4,13 +4,10 @@
 # new base under ~/.cache/athena_ros/bases/<key> ($ATHENA_ROS_CACHE/bases), never a stale one.
 name: sim_multitask
 corpus:
-  # every sim task, clean demos only (the benchmark pools hold the defects)
-  tasks: [lift_left, lift_right, place_on_target, transfer_cube]
-  episodes_per_task: 40
-  # plan seed of the corpus: episode seeds 1_000_000 + 10_000 * 900 + i, which no benchmark
-  # pool (seeds 0-2000 of bench quality and loop) plans, so no task instance is shared
-  seed: 900
-  mix: clean
+  # the simulator's pretraining corpus: clean, successful demos of 10 task variants that the
+  # benchmark pool (config/sim_pool_multitask.yaml) does not hold, 100 each. Or inline:
+  # {tasks: [...], episodes_per_task: N, seed: S, mix: clean}
+  recipe: sim_pretrain.yaml
 vocabulary: []           # the policy's task vocabulary; [] every sim task (athena_ros.sim.tasks)
 policy:
   preset: small

@@ -149,3 +149,28 @@ def test_fine_tuning_on_a_task_outside_the_vocabulary_is_refused(base: Path, cor
     with pytest.raises(ValueError, match="lift_left.*not in the vocabulary"):
         train_policy(renamed, tmp_path / "out", PolicyConfig(tasks=("x",)), TrainConfig(steps=1),
                      progress=False, init=narrow)
+
+
+SIM_RECIPE = """kind: pretrain
+seed: 3
+episodes_per_task: 1
+only_successful: false
+harmful: []
+tasks:
+  lift_left_centre: {clean: 1.0}
+defect_params: {}
+"""
+
+
+def test_a_simulator_recipe_is_a_corpus_and_its_content_is_in_the_key(tmp_path: Path) -> None:
+    sim = tmp_path / "corpus.yaml"
+    sim.write_text(SIM_RECIPE)
+    recipe = _recipe(tmp_path, corpus={"recipe": str(sim)}, vocabulary=["lift_left_centre"])
+    built = build_base(load_recipe(recipe), tmp_path / "cache", progress=False)
+    assert built.info["episodes"] == 1
+    (corpus,) = (tmp_path / "cache" / "corpora").iterdir()
+    assert [p.name for p in corpus.iterdir() if p.is_dir()] == ["demo-lift_left_centre-0000"]
+    sim.write_text(SIM_RECIPE.replace("seed: 3", "seed: 4"))  # another corpus, another base
+    assert load_recipe(recipe).key() != built.key
+    with pytest.raises(BaseError, match="no other keys"):
+        load_recipe(_recipe(tmp_path, corpus={"recipe": str(sim), "seed": 1}))

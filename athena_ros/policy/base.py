@@ -1,7 +1,9 @@
 """Pretrained multitask bases: built from a recipe, content-keyed, cached, reproducible.
 
-A recipe (``config/pretrain.yaml``) names the pretraining corpus (tasks, demos per task, the
-plan seed of its episodes, clean demos) and the policy and optimizer settings. Its base is the
+A recipe (``config/pretrain.yaml``) names the pretraining corpus and the policy and optimizer
+settings. The corpus is a simulator recipe (``corpus: {recipe: sim_pretrain.yaml}``,
+:mod:`athena_ros.sim.recipes`: clean demos of task variants the benchmark pool does not hold),
+or spelled inline (``tasks``, ``episodes_per_task``, the plan ``seed``, ``mix``). Its base is the
 checkpoint directory ``<cache>/<key>``, where ``key`` hashes the resolved recipe, the policy
 and training configs it implies, the simulator's task config, the torch version and
 :data:`BASE_VERSION` (bumped when code changes what a recipe builds): a changed input is a
@@ -9,8 +11,10 @@ new base, never a stale one. The build runs on one torch thread with fixed seeds
 of one recipe write identical ``weights.pt`` bytes (:func:`build_base`; ``base.json`` beside it
 holds the recipe, the SHA-256 and what the build cost).
 
-The corpus shares no task instance with a benchmark pool: its episodes' seeds come from its
-own plan seed (``athena_ros.sim.dataset.plan_dataset``: ``1_000_000 + 10_000 * seed + i``).
+The corpus shares no task instance with a benchmark pool: the simulator's pretraining recipe
+holds other task variants (tests/test_sim_tasks_many.py); an inline corpus's episode seeds come
+from its own plan seed (``athena_ros.sim.dataset.plan_dataset``: ``1_000_000 + 10_000 * seed
++ i``).
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ RECIPE_NAME = "pretrain.yaml"
 BASE_JSON = "base.json"
 #: What a first build of the default recipe cost, measured (README, RESULTS.md).
 FIRST_BUILD_COST = "about N min on one core"
-_CORPUS_KEYS = {"tasks", "episodes_per_task", "seed", "mix"}
+_CORPUS_KEYS = {"tasks", "episodes_per_task", "seed", "mix"}  # an inline corpus; or "recipe"
 _RECIPE_KEYS = {"name", "corpus", "vocabulary", "policy", "train"}
 
 
@@ -124,17 +128,31 @@ def load_recipe(path: Path | str | None = None) -> Recipe:
         raise BaseError(f"{path}: {exc}") from exc
 
 
+def _resolve_corpus(corpus: dict[str, Any]) -> dict[str, Any]:
+    """An inline corpus with its defaults, or a simulator recipe's: its name, content digest
+    (a changed recipe is a new base) and what it plans."""
+    if "recipe" in corpus:
+        from athena_ros.sim import recipes
+
+        if unknown := set(corpus) - {"recipe"}:
+            raise ValueError(f"a corpus recipe takes no other keys, got {sorted(unknown)}")
+        sim = recipes.load_recipe(str(corpus["recipe"]))
+        return {"recipe": str(corpus["recipe"]), "digest": _file_digest(Path(sim.path)),
+                "tasks": sim.tasks, "episodes_per_task": sim.episodes_per_task,
+                "seed": sim.seed}
+    if unknown := set(corpus) - _CORPUS_KEYS:
+        raise ValueError(f"unknown corpus keys {sorted(unknown)}")
+    return {"mix": "clean", **corpus, "tasks": list(corpus["tasks"]),
+            "episodes_per_task": int(corpus["episodes_per_task"]), "seed": int(corpus["seed"])}
+
+
 def resolve(data: dict[str, Any]) -> dict[str, Any]:
     """The recipe with its defaults filled in and checked."""
     from athena_ros.sim.tasks import TASKS
 
     if unknown := set(data) - _RECIPE_KEYS:
         raise ValueError(f"unknown recipe keys {sorted(unknown)}")
-    corpus = dict(data["corpus"])
-    if unknown := set(corpus) - _CORPUS_KEYS:
-        raise ValueError(f"unknown corpus keys {sorted(unknown)}")
-    corpus = {"mix": "clean", **corpus, "tasks": list(corpus["tasks"]),
-              "episodes_per_task": int(corpus["episodes_per_task"]), "seed": int(corpus["seed"])}
+    corpus = _resolve_corpus(dict(data["corpus"]))
     vocabulary = list(data.get("vocabulary") or sorted(TASKS))
     if unknown := [t for t in {*corpus["tasks"], *vocabulary} if t not in TASKS]:
         raise ValueError(f"unknown task(s) {sorted(unknown)}; known: {sorted(TASKS)}")
@@ -184,13 +202,16 @@ def corpus_episodes(recipe: Recipe, root: Path) -> list:
     """The corpus's episodes, recorded as bags under ``root/<corpus key>`` on first use."""
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
-    from athena_ros.sim.record import record_dataset
+    from athena_ros.sim.record import record_dataset, record_recipe
 
     c = recipe.corpus
     text = json.dumps({"version": BASE_VERSION, **c}, sort_keys=True)
     out = root / hashlib.sha256(text.encode()).hexdigest()[:16]
-    mix = None if c["mix"] == "clean" else c["mix"]
-    record_dataset(out, c["tasks"], c["episodes_per_task"], mix=mix, seed=c["seed"])
+    if "recipe" in c:
+        record_recipe(out, c["recipe"])
+    else:
+        record_dataset(out, c["tasks"], c["episodes_per_task"],
+                       mix=None if c["mix"] == "clean" else c["mix"], seed=c["seed"])
     episodes, bad = load_episodes(out, kind=KIND_DEMO, spec=recipe.policy_config().observation)
     if bad:
         raise BaseError(f"{out}: unreadable corpus episodes {[b.error for b in bad][:3]}")
