@@ -99,7 +99,10 @@ $(STAMPS)/browser: $(STAMPS)/venv
 test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
+# The loop fine-tunes from the pretrained base (config/pretrain.yaml); `pretrain` builds it on
+# the first run (about 4 CPU-minutes and a 1000-demo corpus, README) and finds it cached after.
 demo: setup
+	$(VENV)/bin/athena-ros pretrain --no-progress
 	$(VENV)/bin/athena-ros loop --fresh
 
 # Not part of `make test`: tens of minutes (each mutant reruns its tests in a scratch copy).
