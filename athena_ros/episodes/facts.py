@@ -10,7 +10,10 @@ values (label history, simulator ground truth) are JSON. Keys:
 - ``athena.sim_ground_truth``: JSON written by the simulator (defect kind, seed, ...);
   curation never reads it, only evaluation of curation does.
 - ``athena.lost.<topic>``: messages of the topic the recorder lost (never received, dropped,
-  not written); ``athena.incomplete``: the recording ended by a crash or a write error.
+  not written), the larger of the sequence numbers' count and, on a steady stream, its header
+  stamps' (``athena.lost_method.<topic>``: exact | stamps); ``athena.max_gap_s.<topic>``: a
+  camera's longest stretch lost (past the recorder's ``max_camera_gap_s`` it is in
+  ``athena.warnings``); ``athena.incomplete``: the recording ended by a crash or a write error.
 - ``athena.latency_ms.<topic>``: JSON latency percentiles (publication to reception, ms);
   ``athena.warnings``: what the recorder warned of (losses, control topics arriving late:
   latency p99 past its ``latency_warn_ms``); ``athena.start_ns`` / ``athena.stop_ns``: the span.
