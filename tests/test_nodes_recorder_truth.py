@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -22,6 +23,7 @@ require("rclpy")
 
 import rclpy  # noqa: E402
 from athena_msgs.srv import StartEpisode, StopEpisode  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
 from athena_ros.bench.loadgen import CAMERAS, CONTROL, publisher_env  # noqa: E402
@@ -67,14 +69,20 @@ def _stop_with_the_publisher(node, executor, episode_id: str, stop_file: Path):
         node.destroy_client(client)
 
 
-def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str) -> tuple[dict, dict]:
+def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str
+            ) -> tuple[dict, dict, list]:
     """One episode of about ``seconds`` from a load generator with ``publishers``' DDS settings
-    (``loadgen``: its extra arguments): (what it published and dropped, the bag)."""
+    (``loadgen``: its extra arguments): (what it published and dropped, the bag, the
+    recorder's /diagnostics statuses)."""
     out, stop_file = tmp_path / "published.json", tmp_path / "stop"
+    statuses: list[DiagnosticStatus] = []
     with ros_context() as context:
         node = rclpy.create_node("truth_client", context=context)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
+        node.create_subscription(
+            DiagnosticArray, "/diagnostics",
+            lambda a: statuses.extend(s for s in a.status if "recorder" in s.name), 100)
         recorder = NodeProcess("recorder", tmp_path, _params(tmp_path / "bags"))
         gen = None
         try:
@@ -104,7 +112,8 @@ def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str) -> t
             recorder.stop()
             executor.shutdown()
     seqs, latency, custom, _ = read_bag(Path(stopped.message))
-    return json.loads(out.read_text()), {"seqs": seqs, "latency": latency, "custom": custom}
+    bag = {"seqs": seqs, "latency": latency, "custom": custom}
+    return json.loads(out.read_text()), bag, statuses
 
 
 def _truth(sent: dict, bag: dict) -> dict[str, int]:
@@ -126,13 +135,15 @@ def _counted(bag: dict, topics) -> dict[str, int]:
 
 def test_frames_the_publishers_writer_drops_are_counted_tail_included(tmp_path):
     # The documented drivers' step: the transport loses nothing, the writer drops 5% of the
-    # frames and, from 5 s on, every frame up to the stop (a camera that hangs at the end).
-    sent, bag = _record(tmp_path, "drivers", 6.5, "--height", "240", "--width", "320",
-                        "--drop-frames", "0.05", "--drop-from", "5.0")
+    # frames, every frame for 1.2 s in the middle and, from 5.5 s on, every frame up to the
+    # stop (a camera that hangs at the end).
+    sent, bag, statuses = _record(tmp_path, "drivers", 6.5, "--height", "240", "--width", "320",
+                                  "--drop-frames", "0.05", "--drop-window", "3.0:4.2",
+                                  "--drop-window", "5.5:")
     truth = _truth(sent, bag)
     print(f"writer drops: lost (truth) {truth}")
     cams = CAMERAS[:N_CAMERAS]
-    assert all(truth[c] > 30 for c in cams), truth  # the tail alone is over a second
+    assert all(truth[c] > 60 for c in cams), truth  # the two stretches alone: 2 s
     assert _counted(bag, truth) == truth
     custom = bag["custom"]
     for cam in cams:  # no sequence gap shows them: the stamps gave the count
@@ -141,6 +152,10 @@ def test_frames_the_publishers_writer_drops_are_counted_tail_included(tmp_path):
         assert float(custom[KEY_GAP_PREFIX + cam]) > 1.0
     (info,) = list_episodes(tmp_path / "bags" / DATASET)
     assert info.flagged and "max_camera_gap_s" in info.flagged, info.flagged
+    # The middle stretch was warned of while recording.
+    warns = [s.message for s in statuses if s.level == DiagnosticStatus.WARN]
+    assert any(re.search(r"/cam_\w+ lost 1\.\d+ s in one stretch > max_camera_gap_s", m)
+               for m in warns), warns[-3:]
 
 
 def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path):
@@ -148,7 +163,7 @@ def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path):
     # the recorder a second or more late, in bursts with silence between them. The publisher
     # stops with the demo and its process ends at once: what was still in flight then never
     # arrives, leaves no sequence gap, and only the stamps' cadence can count it.
-    sent, bag = _record(tmp_path, "stock", 8.0, "--ack-wait", "-1")
+    sent, bag, _ = _record(tmp_path, "stock", 8.0, "--ack-wait", "-1")
     custom = bag["custom"]
     p99 = {t: json.loads(custom[latency_key(t)])["p99"] for t in CONTROL}
     assert max(p99.values()) >= 1000, f"the transport was not slowed here (p99 {p99} ms)"

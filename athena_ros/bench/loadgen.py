@@ -8,8 +8,9 @@ so the bench can tell from the bag alone which messages were lost and how late e
 Writes, per topic, how many were published and the publication time of each (JSON, ``--out``).
 
 A camera driver whose writer drops frames itself (before its middleware numbers them) is
-``--drop-frames``: that fraction of each camera's frames, and with ``--drop-from`` every frame
-from then on, is stamped and skipped, not published (their stamps under ``writer_dropped``).
+``--drop-frames``: that fraction of each camera's frames, and every frame within each
+``--drop-window``, is stamped and skipped, not published (their stamps under
+``writer_dropped``).
 A publisher that stops when the operator ends the demo is ``--stop-file``: once that file
 exists it publishes ``--linger`` seconds more, then stops.
 
@@ -136,8 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="JSON with what was published")
     ap.add_argument("--drop-frames", type=float, default=0.0,
                     help="fraction of camera frames the writer drops itself (not published)")
-    ap.add_argument("--drop-from", type=float, default=0.0,
-                    help="seconds after which the writer drops every camera frame (0: never)")
+    ap.add_argument("--drop-window", action="append", default=[],
+                    help="FROM:TO seconds (TO empty: to the end) in which the writer drops "
+                    "every camera frame; repeatable")
     ap.add_argument("--stop-file", default="",
                     help="stop --linger seconds after this file appears (the stop request)")
     ap.add_argument("--linger", type=float, default=0.3)
@@ -175,6 +177,8 @@ def main(argv: list[str] | None = None) -> int:
     published = {t: [] for t in pubs}
     dropped = {t: [] for t in pubs if t in CAMERAS}
     drops = random.Random(0)
+    windows = [(float(a), float(b) if b else float("inf"))
+               for a, b in (w.split(":") for w in args.drop_window)]
     periods = {t: 1.0 / (args.rate if t in CAMERAS else args.control_hz) for t in pubs}
     start = time.monotonic()
     due = dict.fromkeys(pubs, start)
@@ -197,8 +201,8 @@ def main(argv: list[str] | None = None) -> int:
             late = max(late, -wait)
         now_ns = time.time_ns()
         seq = len(published[topic])  # an index into published: the truth reads it back
-        if topic in dropped and (drops.random() < args.drop_frames or (
-                args.drop_from and when - start >= args.drop_from)):
+        if topic in dropped and (drops.random() < args.drop_frames or any(
+                a <= when - start < b for a, b in windows)):
             dropped[topic].append(now_ns)  # the writer's own drop: never reaches DDS
         else:
             pubs[topic].publish(_patch(templates[topic], seq, now_ns))
