@@ -186,7 +186,8 @@ def test_curator_node_adapter_parameter_matches_the_cli(own_layout, tmp_path: Pa
     bags, ckpt, config = own_layout["bags"], own_layout["ckpt"], own_layout["config"]
     out = tmp_path / "offline.json"
     assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--adapter", PLUGIN,
-                "--ratio", "0.25", "--config", str(config), "--out", str(out)]) == 0
+                "--method", "athena", "--ratio", "0.25", "--config", str(config), "--out",
+                str(out)]) == 0
     offline = json.loads(out.read_text())
     monkeypatch.setenv("PYTHONPATH", str(REPO))  # where the user's plug-in module lives
     params = {"bag_root": str(bags.parent), "dataset": bags.name, "checkpoint": str(ckpt),
@@ -324,3 +325,65 @@ def test_broken_plugin_is_refused_before_the_data_is_read(act_lab, tmp_path: Pat
     said = capsys.readouterr().out
     assert "could not load checkpoint" in said and "weights do not fit" in said
     assert "no readable demo" not in said
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_act_policy_through_the_curator_node_and_policy_runner(act_lab, tmp_path: Path,
+                                                               monkeypatch) -> None:
+    """The curator node, given only the adapter (no influence config: the shipped one),
+    publishes the CLI's scores; policy_runner's ``adapter`` drives the robot with the plug-in's
+    ``act``, and the recorder records that rollout."""
+    require("rclpy")
+    from tests.nodes_harness import NodeProcess, first_curation_result, wait_for
+
+    bags, ckpt = act_lab["bags"], act_lab["ckpt"]
+    out = tmp_path / "offline.json"
+    assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--adapter", ACT,
+                "--method", "athena", "--ratio", "0.34", "--out", str(out)]) == 0
+    offline = json.loads(out.read_text())
+    monkeypatch.setenv("PYTHONPATH", str(REPO))  # where the user's plug-in module lives
+    curator = NodeProcess("curator", tmp_path, {
+        "bag_root": str(bags.parent), "dataset": bags.name, "checkpoint": str(ckpt),
+        "method": "athena", "ratio": 0.34, "adapter": ACT})
+    live = first_curation_result(curator)
+    assert live.rollouts_used == 2
+    by_id = {d["episode_id"]: d["score"] for d in offline["demos"]}
+    for d in live.demos:
+        assert d.score == pytest.approx(by_id[d.episode_id], rel=1e-5)
+
+    import rclpy
+    from athena_msgs.msg import EpisodeEvent
+
+    from athena_ros.episodes.reader import read_episode
+    from athena_ros.nodes.common import events_qos
+    from tests.rosgraph import ros_context
+
+    procs = [NodeProcess("sim_robot", tmp_path),
+             NodeProcess("recorder", tmp_path, {"bag_root": str(tmp_path / "live"),
+                                                "dataset": "act", "min_free_mb": 1.0}),
+             NodeProcess("policy_runner", tmp_path, {
+                 "checkpoint": str(ckpt), "adapter": ACT, "tasks": ["lift_right"],
+                 "rollouts_per_task": 1, "max_steps": 25, "run_on_start": True})]
+    events: list = []
+    try:
+        with ros_context() as context:
+            from rclpy.executors import SingleThreadedExecutor
+
+            node = rclpy.create_node("act_client", context=context)
+            node.create_subscription(EpisodeEvent, "/athena/episodes", events.append,
+                                     events_qos())
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            wait_for(executor, lambda: any(e.event == EpisodeEvent.EVENT_SAVED for e in events),
+                     "the plug-in's saved rollout", 180, procs)
+            executor.shutdown()
+    finally:
+        for p in procs:
+            p.stop()
+    ep = read_episode(next(e for e in events if e.event == EpisodeEvent.EVENT_SAVED).path)
+    assert ep.kind == "rollout" and ep.length >= 20
+    # The runner acted with the plug-in (the recorded samples are aligned by receipt time, so
+    # the state each chunk was computed from is not exactly a recorded one).
+    said = procs[2].log_path.read_text()
+    assert f"(plug-in {ACT}, ACTAdapter.act); observing qpos+qvel (28-D)" in said
