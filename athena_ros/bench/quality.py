@@ -81,8 +81,10 @@ MODES: dict[str, dict[str, Any]] = {
              "state_noise": None, "ema": None, "retrain": True, "secondary_methods": None,
              "retrain_methods": None},
 }
+for _mode_settings in MODES.values():
+    _mode_settings.setdefault("init", "scratch")  # every policy from scratch unless --init
 _FLAGS = ("tasks", "demos", "rollouts", "eval_episodes", "seeds", "rhos", "preset", "steps",
-          "batch_size", "state_noise", "ema", "secondary_methods", "retrain_methods")
+          "batch_size", "state_noise", "ema", "secondary_methods", "retrain_methods", "init")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -109,6 +111,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None,
                         help="Training steps of every policy (the same budget for all).")
     parser.add_argument("--batch-size", type=int, default=None, help="Training batch size.")
+    parser.add_argument("--init", default=None,
+                        help="Where every policy starts (TrainRequest.init): scratch (the "
+                             "default), base (the pretrained base of config/pretrain.yaml, "
+                             "built first when not cached), a recipe YAML or a checkpoint; "
+                             "--steps then counts the fine-tuning steps.")
     parser.add_argument("--state-noise", type=float, default=None,
                         help="Training arm-state noise (rad); default TrainConfig's.")
     parser.add_argument("--ema", type=float, default=None,
@@ -313,7 +320,7 @@ def write_preregistration(path: str, s: dict[str, Any], payload: dict[str, Any])
 
 #: Settings that shape the stored datasets, checkpoints and evaluations of a work directory.
 _STORED = ("tasks", "demos", "rollouts", "eval_episodes", "preset", "steps", "batch_size",
-           "state_noise", "ema", "mix", "influence", "influence_sha", "dataset", "truth")
+           "state_noise", "ema", "mix", "influence", "influence_sha", "dataset", "truth", "init")
 
 
 def check_work(work: Path, s: dict[str, Any]) -> None:
@@ -329,7 +336,7 @@ def check_work(work: Path, s: dict[str, Any]) -> None:
             return os.path.realpath(value)
         return value
 
-    defaults = {"ema": 0.0}  # work directories from before the setting existed
+    defaults = {"ema": 0.0, "init": "scratch"}  # work directories from before the setting
     diff = {k: (old.get(k, defaults.get(k)), s[k]) for k in _STORED
             if norm(k, old.get(k, defaults.get(k))) != norm(k, s[k])}
     if diff:

@@ -126,6 +126,7 @@ def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any],
     checkpoints; returns train seconds."""
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
+    from athena_ros.policy.base import resolve_init
     from athena_ros.policy.checkpoint import read_config
     from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
     from athena_ros.policy.train import train_policy
@@ -143,7 +144,8 @@ def _train(data: Path, ids: list[str] | None, out: Path, s: dict[str, Any],
     every = {"keep_checkpoints": keep, "checkpoint_every": spacing} if keep > 1 else {}
     train_cfg = TrainConfig(steps=s["steps"], batch_size=s["batch_size"], seed=s["seed"],
                             state_noise=s["state_noise"], ema=s["ema"], threads=1, **every)
-    train_policy(episodes, out, policy_cfg, train_cfg, resume=True, progress=False)
+    init = resolve_init(s.get("init", "scratch"), progress=False)  # the base: built once
+    train_policy(episodes, out, policy_cfg, train_cfg, resume=True, progress=False, init=init)
     return float(read_config(out)["train_seconds"])
 
 
