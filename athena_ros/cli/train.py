@@ -53,8 +53,8 @@ def run(args: argparse.Namespace) -> int:
     from athena_ros.policy.base import BaseError, resolve_init
     from athena_ros.policy.checkpoint import CheckpointError
     from athena_ros.policy.data import check_demos
+    from athena_ros.policy.ensemble import train_members
     from athena_ros.policy.request import WARM_START, TrainRequest
-    from athena_ros.policy.train import train_policy
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
@@ -81,8 +81,9 @@ def run(args: argparse.Namespace) -> int:
         return 2
     logging.getLogger(__name__).info("observation: %s", spec.describe())
     try:
-        train_policy(episodes, args.out, req.policy_config(spec), req.train_config(),
-                     resume=args.resume, progress=not args.no_progress, init=init)
+        members = train_members(episodes, args.out, req.policy_config(spec), req.train_config(),
+                                req.members, init=init, resume=args.resume,
+                                progress=not args.no_progress)
     except (ValueError, CheckpointError) as exc:
         print(f"athena-ros train: {exc}")
         return 2
@@ -91,5 +92,7 @@ def run(args: argparse.Namespace) -> int:
             "num_parameters", "lineage")
     print(json.dumps({k: config[k] for k in keys}
                      | {"checkpoint": str(args.out), "episodes": len(episodes),
-                        "bad_episodes": len(bad)}, indent=2))
+                        "bad_episodes": len(bad)}
+                     | ({"members": [str(p) for p in members]} if len(members) > 1 else {}),
+                     indent=2))
     return 0

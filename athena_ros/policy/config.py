@@ -91,6 +91,13 @@ class TrainConfig:
     # <out>/history/step_NNNNNN, the members of a checkpoint ensemble (policy.history)
     keep_checkpoints: int = 1
     threads: int = 1  # torch intra-op threads (1: the machine's other work keeps a core)
+    # fnmatch patterns over parameter names (model.named_parameters()) that training updates,
+    # the rest frozen; () trains them all. ("blocks.2.*", "out.*"): a last-layers head on a
+    # base, a cheap ensemble member (policy.ensemble)
+    trainable: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "trainable", tuple(self.trainable))
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        return {**asdict(self), "trainable": list(self.trainable)}

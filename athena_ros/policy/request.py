@@ -72,6 +72,13 @@ class TrainRequest:
         "OUT/history, for ensembles (influence.yaml ensemble.checkpoints)", node=_CLI_ONLY)
     checkpoint_every: int | None = _arg(None, "steps between checkpoints (default 1000)",
                                         node=_CLI_ONLY)
+    trainable: str | None = _arg(
+        None, "comma-separated fnmatch patterns of the parameters trained, the rest frozen "
+        "(blocks.2.*,out.*: a last-layers head on a base); default all", node=_CLI_ONLY)
+    members: int = _arg(
+        1, "K > 1: a cheap ensemble of K fine-tunes from the same start (training seeds seed, "
+        "seed + 1, ...; OUT/members/), with OUT/ensemble.yaml for `curate --config` "
+        "(policy.ensemble)", node=_CLI_ONLY)
 
     # ---- validation, once ------------------------------------------------------------
     def check(self) -> None:
@@ -84,7 +91,7 @@ class TrainRequest:
             raise ValueError("init must be scratch, base, warm_start, a checkpoint directory "
                              "or a recipe YAML")
         for name in ("steps", "batch_size", "threads", "horizon", "execute", "hidden",
-                     "blocks", "keep_checkpoints", "checkpoint_every"):
+                     "blocks", "keep_checkpoints", "checkpoint_every", "members"):
             value = getattr(self, name)
             low = 0 if name in ("steps", "threads") else 1
             if value is not None and value < low:
@@ -133,8 +140,10 @@ class TrainRequest:
 
         knobs = {k: v for k in ("batch_size", "lr", "state_noise", "ema", "keep_checkpoints",
                                 "checkpoint_every") if (v := getattr(self, k)) is not None}
+        patterns = tuple(p.strip() for p in (self.trainable or "").split(",") if p.strip())
         return TrainConfig(steps=self.steps if steps is None else steps, seed=self.seed,
-                           threads=self.threads if threads is None else threads, **knobs)
+                           threads=self.threads if threads is None else threads,
+                           trainable=patterns, **knobs)
 
     # ---- doors -----------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

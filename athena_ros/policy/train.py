@@ -10,6 +10,7 @@ trained ones (decay ``min(ema, (1 + k) / (10 + k))`` at step k); the trained wei
 from __future__ import annotations
 
 import copy
+import fnmatch
 import logging
 import math
 import time
@@ -183,6 +184,22 @@ def _start(episodes: Sequence[Episode], policy_cfg: PolicyConfig, init: Path | N
     return model, data
 
 
+def trainable_parameters(model: torch.nn.Module, patterns: Sequence[str]) -> list:
+    """The parameters whose names match one of ``patterns`` (all when empty); the others
+    are frozen (``requires_grad`` False, so backward stops before them)."""
+    if not patterns:
+        return list(model.parameters())
+    chosen = []
+    for name, param in model.named_parameters():
+        param.requires_grad_(any(fnmatch.fnmatchcase(name, p) for p in patterns))
+        if param.requires_grad:
+            chosen.append(param)
+    if not chosen:
+        names = [n for n, _ in model.named_parameters()]
+        raise ValueError(f"trainable {list(patterns)} matches no parameter of {names[:4]}...")
+    return chosen
+
+
 def train_policy(
     episodes: Sequence[Episode],
     out: Path | str,
@@ -210,7 +227,8 @@ def train_policy(
     policy_cfg = model.config
     lineage = lineage_of(init)
     optimizer = torch.optim.Adam(
-        model.parameters(), lr=train_cfg.lr, weight_decay=train_cfg.weight_decay
+        trainable_parameters(model, train_cfg.trainable), lr=train_cfg.lr,
+        weight_decay=train_cfg.weight_decay
     )
     generator = torch.Generator().manual_seed(train_cfg.seed)
     run = _Run(out, model, copy.deepcopy(model) if train_cfg.ema > 0 else None, optimizer,
