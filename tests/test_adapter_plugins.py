@@ -387,3 +387,33 @@ def test_act_policy_through_the_curator_node_and_policy_runner(act_lab, tmp_path
     # the state each chunk was computed from is not exactly a recorded one).
     said = procs[2].log_path.read_text()
     assert f"(plug-in {ACT}, ACTAdapter.act); observing qpos+qvel (28-D)" in said
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_loop_runs_curates_and_retrains_the_plugin_policy(tmp_path: Path, monkeypatch) -> None:
+    """`loop --adapter --trainer`: the plug-in's own training makes the initial policy, its
+    act makes the rollouts, the curator scores with it, and the finetuner hands the retained
+    demos to its trainer."""
+    require("rclpy")
+    from athena_ros.nodes.loop import CurationLoop, LoopConfig
+
+    monkeypatch.setenv("PYTHONPATH", str(REPO))
+    cfg = LoopConfig(bag_root=tmp_path / "bags", dataset="act_loop", tasks=("lift_right",),
+                     demos_per_task=3, rollouts_per_task=2, method="athena", ratio=0.34,
+                     real_time_factor=50.0, log_dir=tmp_path / "logs", adapter=ACT,
+                     trainer="tests.plugins.act_policy:fit")
+    with CurationLoop(cfg, say=lambda _: None) as loop:
+        demo_ids = loop.record_demos()
+        assert (loop.train_initial() / "act.json").is_file()
+        loop.start_curation_nodes()
+        outcomes = loop.run_rollouts()
+        assert sum(len(v) for v in outcomes.values()) == 2
+        result, update = loop.curate_and_finetune()
+    assert {d.episode_id for d in result.demos} == set(demo_ids)
+    assert result.rollouts_used == 2 and result.adapter == ACT
+    kept = {d.episode_id for d in result.demos if d.kept}
+    assert set(update.retained_ids) == kept and len(kept) == 2
+    assert (Path(update.checkpoint_path) / "act.json").is_file()  # the plug-in's trainer wrote it
+    runner_log = (cfg.log_dir / "policy_runner.log").read_text()
+    assert f"(plug-in {ACT}, ACTAdapter.act)" in runner_log

@@ -63,6 +63,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "sim_robot, recorded, and read by a conv encoder)")
     parser.add_argument("--image-size", default="24x32",
                         help="HxW of the vision policy's images (with --obs images)")
+    parser.add_argument("--adapter", default="",
+                        help="run, curate with and train a plug-in policy instead of ours "
+                        "(package.module:factory or an athena_ros.adapters entry point; its "
+                        "act drives the robot); needs --trainer")
+    parser.add_argument("--trainer", default="",
+                        help="the plug-in policy's training: a command with {retained} / "
+                        "{out} / {dataset}, or package.module:function(retained, out) "
+                        "(athena_ros.policy.external); the initial and the curated policy")
     parser.add_argument("--fresh", action="store_true",
                         help="delete the dataset first (the demo always starts fresh)")
 
@@ -93,7 +101,11 @@ def run(args: argparse.Namespace) -> int:
         clock=args.clock,
         log_dir=Path("build/loop_logs"), obs=args.obs,
         image_size=tuple(int(v) for v in args.image_size.lower().split("x")),
+        adapter=args.adapter, trainer=args.trainer,
     )
+    if args.adapter and not args.trainer:
+        print("athena-ros loop: --adapter needs --trainer (the plug-in policy's training)")
+        return 1
     try:
         run_loop(cfg)
     except KeyboardInterrupt as exc:  # SIGINT, SIGTERM or SIGHUP: every node was stopped

@@ -165,6 +165,16 @@ def make_adapter(checkpoint: Path, config: Any) -> ACTAdapter:
     return ACTAdapter(model, cfg)
 
 
+def fit(retained: dict[str, Any], out: Path) -> Path:
+    """The trainer the loop and the finetuner hand the retained list to
+    (``--trainer tests.plugins.act_policy:fit``, athena_ros.policy.external): train on the
+    ``kept`` demos of ``dataset_dir``, read with athena_ros's public reader."""
+    from athena_ros.episodes import load_episodes
+
+    demos, _ = load_episodes(retained["dataset_dir"], retained["kept"], kind="demo")
+    return train(demos, Path(out), steps=int(retained.get("steps", 40) or 40))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m tests.plugins.act_policy BAGS OUT [--steps N]``: train on the demos of a
     dataset (read with athena_ros's public reader), as a user's script would."""
