@@ -174,3 +174,13 @@ def test_a_simulator_recipe_is_a_corpus_and_its_content_is_in_the_key(tmp_path: 
     assert load_recipe(recipe).key() != built.key
     with pytest.raises(BaseError, match="no other keys"):
         load_recipe(_recipe(tmp_path, corpus={"recipe": str(sim), "seed": 1}))
+
+
+def test_fine_tuning_observes_what_the_base_observes(base: Path, corpus: Path, tmp_path: Path,
+                                                     capsys) -> None:
+    out = tmp_path / "other_obs"
+    assert main(["train", "--bags", str(corpus), "--out", str(out), "--init", str(base),
+                 "--obs", "proprio", "--steps", "1", "--no-progress"]) == 2
+    assert "is not what" in capsys.readouterr().out and not out.exists()
+    assert main(["train", "--bags", str(corpus), "--out", str(out), "--init", str(base),
+                 "--obs", "state", "--steps", "1", "--batch-size", "4", "--no-progress"]) == 0

@@ -153,7 +153,8 @@ class Finetuner(Node):
             init = None
             spec = req.spec(self.mapping, out)
         else:
-            init = resolve_init(req.init, self.cache_dir, progress=False)
+            init = resolve_init(req.init, self.cache_dir, progress=False,
+                                say=self.get_logger().warning)  # a first base build: its cost
             spec = req.spec(self.mapping, init or self.base_checkpoint or None)
         episodes, bad = load_episodes(self.bag_root / msg.dataset, kept, kind=F.KIND_DEMO,
                                       mapping=self.mapping, task=req.task, spec=spec)

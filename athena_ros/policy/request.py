@@ -118,7 +118,15 @@ class TrainRequest:
 
         has_pose = bool(mapping.object_pose)
         if self.obs:
-            return ObservationSpec.parse(self.obs, mapping.cameras, has_pose, self.image_hw())
+            spec = ObservationSpec.parse(self.obs, mapping.cameras, has_pose, self.image_hw())
+            if start is not None and not self.from_scratch:
+                from athena_ros.policy.checkpoint import read_spec
+
+                if (theirs := read_spec(start)).describe() != spec.describe():
+                    raise ValueError(f"obs {self.obs!r} ({spec.describe()}) is not what {start} "
+                                     f"observes ({theirs.describe()}); leave obs unset to "
+                                     "observe as it does, or train from scratch")
+            return spec
         if start is not None:
             from athena_ros.policy.checkpoint import read_spec
 
