@@ -344,9 +344,11 @@ class CurationLoop:
         values = self.cfg.train_request(curated=True).node_values()
         if values["init"] == self.cfg.init and self.start_point is not None:
             values["init"] = str(self.start_point)  # the very base the initial policy used
-        return {**values, "checkpoint_root": str(self.cfg.bag_root / "checkpoints"),
-                "base_checkpoint": str(self.checkpoint), "bag_root": str(self.cfg.bag_root),
-                "cache_dir": str(self.cfg.cache_dir or "")}
+        values |= {"checkpoint_root": str(self.cfg.bag_root / "checkpoints"),
+                   "base_checkpoint": str(self.checkpoint), "bag_root": str(self.cfg.bag_root),
+                   "cache_dir": str(self.cfg.cache_dir or "")}
+        # "" is every such parameter's default, and `-p name:=` cannot say it
+        return {k: v for k, v in values.items() if v != ""}
 
     def start_curation_nodes(self) -> None:
         common = {"bag_root": str(self.cfg.bag_root)}
