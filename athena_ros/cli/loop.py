@@ -2,9 +2,12 @@
 
 Its defaults are the quality study's (RESULTS.md, "Pre-registered ratios"): the method with the
 best ranking on the development seeds at its pre-registered ratio (config/quality_rho.yaml),
-and ``bench quality``'s curation rollouts and training budget. The demos follow the default
-mix (config/sim_tasks.yaml): on the study's harmful pool a policy of the demo's size wins
-none of its rollouts (0/80, RESULTS.md), and leaves curation no success to learn from.
+and ``bench quality``'s curation rollouts. The demos follow the default mix
+(config/sim_tasks.yaml): on the study's harmful pool a policy of the demo's size wins none of
+its rollouts (0/80, RESULTS.md), and leaves curation no success to learn from. Both policies
+are fine-tuned from the pretrained base (``--init base``, config/pretrain.yaml; built first
+when it is not cached, which the loop says with its cost), ``--init scratch`` trains them from
+scratch with the study's 6000-step budget.
 """
 
 from __future__ import annotations
