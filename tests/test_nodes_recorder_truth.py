@@ -133,6 +133,17 @@ def _counted(bag: dict, topics) -> dict[str, int]:
     return {t: int(bag["custom"].get(lost_key(t), "0")) for t in topics}
 
 
+def _assert_counted(truth: dict[str, int], counted: dict[str, int], custom: dict) -> None:
+    """The bag's count is the truth on every topic; where the tail never arrived (counted from
+    the stamps' cadence, or from the rate where a blocked publisher's stamps kept none) within
+    one message: whether the message due at the stop was stamped before it or (its publisher
+    a few ms late) after it, neither it nor a later one is there to tell."""
+    for topic in truth:
+        slack = 1 if {KEY_TAIL_PREFIX + topic, KEY_TAIL_CUT_PREFIX + topic} & set(custom) else 0
+        assert abs(counted[topic] - truth[topic]) <= slack, (topic, truth, counted, {
+            k: v for k, v in custom.items() if k.startswith(("athena.lost", "athena.tail"))})
+
+
 def test_frames_the_publishers_writer_drops_are_counted_tail_included(tmp_path):
     # The documented drivers' step: the transport loses nothing, the writer drops 5% of the
     # frames, every frame for 1.2 s in the middle and, from 5.5 s on, every frame up to the
@@ -144,8 +155,8 @@ def test_frames_the_publishers_writer_drops_are_counted_tail_included(tmp_path):
     print(f"writer drops: lost (truth) {truth}")
     cams = CAMERAS[:N_CAMERAS]
     assert all(truth[c] > 60 for c in cams), truth  # the two stretches alone: 2 s
-    assert _counted(bag, truth) == truth
     custom = bag["custom"]
+    _assert_counted(truth, _counted(bag, truth), custom)
     for cam in cams:  # no sequence gap shows them: the stamps gave the count
         assert custom[KEY_METHOD_PREFIX + cam] == "stamps"
         assert int(custom[KEY_TAIL_PREFIX + cam]) >= 30
@@ -174,14 +185,7 @@ def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path):
               f"{t}: {custom.get(KEY_METHOD_PREFIX + t)}, tail {custom.get(KEY_TAIL_PREFIX + t)},"
               f" last sent {(max(sent['published'][t]) - stop) / 1e6:.0f} ms after the stop"
               for t in truth))
-    # Exact, but for one message where the tail never arrived (counted from the stamps'
-    # cadence, or from the rate where the blocked publisher's stamps kept none): whether the
-    # message due at the stop was published before it or (the publisher was late) after it,
-    # neither it nor a later one is there to tell.
-    counted = _counted(bag, truth)
-    for topic in truth:
-        slack = 1 if {KEY_TAIL_PREFIX + topic, KEY_TAIL_CUT_PREFIX + topic} & set(custom) else 0
-        assert abs(counted[topic] - truth[topic]) <= slack, (topic, truth, counted)
+    _assert_counted(truth, _counted(bag, truth), custom)
     # The tail is in the bag or counted: nothing published before the stop was dropped
     # silently, and what the recorder counted lost says so in the catalog.
     (info,) = list_episodes(tmp_path / "bags" / DATASET)

@@ -117,6 +117,12 @@ def fit_grid(stamps: np.ndarray) -> tuple[float, float, np.ndarray] | None:
                 period, origin = period_new, (st - period_new * sk) / m
     if m < MIN_ON_GRID * n or k[-1] <= k[0]:
         return None
+    # The least-squares origin is the stamps' mean delay behind their slots; a publisher's
+    # delays are skewed (late, seldom early), so place each slot at the median stamp instead:
+    # whether a slot without a message fell before the stop is judged by when its message
+    # would most likely have been stamped.
+    residual = t - origin - k * period
+    origin += float(np.median(residual[np.abs(residual) < ON_GRID * period]))
     return float(origin + stamps[0]), float(period), k
 
 
