@@ -43,7 +43,7 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import episode_dir
 from athena_ros.episodes.mcap_bag import TopicInfo, bag_metadata, mcap_path, write_metadata_yaml
 from athena_ros.episodes.mcap_repair import RepairError, repair
-from athena_ros.episodes.recording_stamps import apply_stamp_counts, gaps_so_far
+from athena_ros.episodes.recording_stamps import apply_stamp_counts, gaps_so_far, membership_ns
 from athena_ros.episodes.recording_stats import OFFSETS_KEPT, RecordingStats
 from athena_ros.episodes.topics import ACTION, reliable_qos, sensor_data_qos
 from athena_ros.episodes.watch import KEY_WARNINGS, LatencyWatch, warnings_text
@@ -166,10 +166,11 @@ class RecordingSession:
     ) -> bool:
         """Queue one serialized message received at ``stamp_ns``, published at ``publish_ns``
         (0: unknown, the reception time stands for it), with ``header_ns`` its header stamp (0:
-        none; counted by :mod:`~athena_ros.episodes.recording_stamps`); False if it is not
+        none; counted by :mod:`~athena_ros.episodes.recording_stamps`, and the message's time
+        where earlier on the same clock: ``membership_ns``); False if it is not
         recorded (published before the start or after the stop time: not counted; queue full
         or writing failed: counted dropped)."""
-        when = publish_ns or stamp_ns
+        when = membership_ns(publish_ns or stamp_ns, header_ns)
         if not self.in_span(when):
             if header_ns:  # a neighbour of the span: places the losses across its ends
                 st = self.stats.topic(topic)

@@ -73,6 +73,16 @@ def same_clock(offsets_ns: list[int]) -> bool:
     return bool(offsets_ns) and abs(float(np.median(offsets_ns))) < MAX_CLOCK_OFFSET_NS
 
 
+def membership_ns(publish_ns: int, header_ns: int) -> int:
+    """When a message belongs in time, which decides its episode: its publication (the DDS
+    source timestamp), or its header stamp where that is earlier on the same clock (a frame
+    captured before the stop belongs to the episode even when writing 900 KiB took its
+    publisher past the stop; and the stamps' count then judges the same span)."""
+    if header_ns and abs(publish_ns - header_ns) < MAX_CLOCK_OFFSET_NS:
+        return min(publish_ns, header_ns)
+    return publish_ns
+
+
 def _period(steps: np.ndarray) -> float:
     """The smallest period the steps are multiples of: a lossy stream's median step can be
     two periods, so a median over steps well below it replaces it while those are common."""

@@ -50,7 +50,7 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
 from athena_ros.episodes.recording import RecordingSession
-from athena_ros.episodes.recording_stamps import has_header, header_stamp_ns
+from athena_ros.episodes.recording_stamps import has_header, header_stamp_ns, membership_ns
 from athena_ros.episodes.recovery import recover_interrupted
 from athena_ros.episodes.watch import ClosedSpan, SequenceTracker, missing_in_span
 from athena_ros.influence.store_budget import MIN_FREE_MB
@@ -184,10 +184,11 @@ class Recorder(RecorderStatus, Node):
     def _on_message(self, topic: str, msgtype: str, data: bytes, info: dict) -> None:
         stamp = int(info.get("received_timestamp") or 0) or self.get_clock().now().nanoseconds
         source = int(info.get("source_timestamp") or 0)
-        when = source or stamp  # publication time: what decides the episode it belongs to
         sequence = int(info.get("publication_sequence_number", 0))
         header = header_stamp_ns(data) if has_header(msgtype) else 0
         self._last_header[topic] = header
+        # publication time (or an earlier header stamp): what decides the episode it belongs to
+        when = membership_ns(source or stamp, header)
         gap, prev, new_run = self.sequences.observe_span(topic, sequence, when)
         self._last_rx[topic] = self._last_any_rx = time.monotonic()
         self._last_stamp[topic] = when
