@@ -32,8 +32,9 @@ from tests.test_bad_input import tiny_checkpoint  # noqa: F401 (fixture)
 
 METHOD = "athena"
 EPISODES = 8  # 4 demos + 4 rollouts
+# min_free_mb 0: the full-disk tests fill a 1 MiB disk, below the recorder's reserve
 CONFIG = ("projection: {k_in: 4, k_out: 4}\nfeaturize: {num_draws: 1}\n"
-          "hessian: {rank: 8, oversampling: 4}\n")
+          "hessian: {rank: 8, oversampling: 4}\nstore: {min_free_mb: 0}\n")
 
 
 @pytest.fixture(scope="module")

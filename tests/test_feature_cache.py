@@ -86,3 +86,39 @@ def test_default_cache_is_under_the_report_dir_not_the_cwd(dataset: Path, tmp_pa
     assert cli([*args, "--cache-dir", str(tmp_path / "cache")]) == 0
     assert len(list((tmp_path / "cache").glob("*/manifest.json"))) == 2
     assert list(work.iterdir()) == []
+
+
+def test_a_curation_evicts_the_least_recently_used_keys_to_stay_under_max_gb(
+        dataset: Path, tmp_path: Path, tiny_checkpoint: Path) -> None:  # noqa: F811
+    """Three curations with other noise seeds (other keys) into one store capped at about two
+    curations' features: the oldest keys go whole, the rest still answer from the store."""
+    import dataclasses
+
+    from athena_ros.influence.store_budget import keys, usage
+
+    cache = tmp_path / "cache"
+    base = small_config(tmp_path / "unused")
+
+    def config(seed: int, max_gb: float | None):
+        return dataclasses.replace(
+            base, featurize=dataclasses.replace(base.featurize, seed=seed),
+            store=dataclasses.replace(base.store, max_gb=max_gb, min_free_mb=0))
+
+    first = curate(dataset, "global", 0.5, tiny_checkpoint, config(0, None), cache_dir=cache)
+    one = usage(cache)
+    cap = 2.5 * one / 1e9
+    curate(dataset, "global", 0.5, tiny_checkpoint, config(1, cap), cache_dir=cache)
+    seeds = sorted(k.key["noise"]["seed"] for k in keys(cache))
+    assert seeds == [0, 0, 1, 1]  # training loss and rollout objective per seed: both fit
+    curate(dataset, "global", 0.5, tiny_checkpoint, config(2, cap), cache_dir=cache)
+    seeds = sorted(k.key["noise"]["seed"] for k in keys(cache))
+    assert seeds[-4:] == [1, 1, 2, 2] and seeds.count(0) < 2  # seed 0's keys went first
+    assert usage(cache) <= cap * 1e9
+    again = curate(dataset, "global", 0.5, tiny_checkpoint, config(1, cap), cache_dir=cache)
+    assert again.featurized == 0  # seed 1 was kept whole: nothing featurized again
+    redo = curate(dataset, "global", 0.5, tiny_checkpoint, config(0, cap), cache_dir=cache)
+    assert redo.featurized == 4 * (2 - seeds.count(0))  # 4 episodes per evicted key
+    assert _scores(redo) == pytest.approx(_scores(first), rel=1e-6)
+    seeds = sorted(k.key["noise"]["seed"] for k in keys(cache))
+    assert seeds[:4] == [0, 0, 1, 1] and seeds.count(2) < 2  # seed 1 was used after seed 2
+    assert usage(cache) <= cap * 1e9

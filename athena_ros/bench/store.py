@@ -40,12 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--influence", type=Path, default=Path("config/influence.yaml"),
                         help="influence config the curations start from")
     parser.add_argument("--tasks", nargs="+", default=["lift_right", "lift_left"])
-    parser.add_argument("--demos", type=int, default=20, help="demos per task")
-    parser.add_argument("--rollouts", type=int, default=5, help="labeled rollouts per task")
+    parser.add_argument("--demos", type=int, default=50, help="demos per task")
+    parser.add_argument("--rollouts", type=int, default=10, help="labeled rollouts per task")
     parser.add_argument("--mix", default="config/sim_tasks_harmful.yaml",
                         help="defect mix of the demos")
     parser.add_argument("--preset", default="small", help="policy preset")
-    parser.add_argument("--steps", type=int, default=400, help="policy training steps")
+    parser.add_argument("--steps", type=int, default=6000, help="policy training steps")
+    parser.add_argument("--batch-size", type=int, default=128, help="policy training batch")
     parser.add_argument("--method", default="athena")
     parser.add_argument("--ratio", type=float, default=0.3, help="fraction of demos removed")
     parser.add_argument("--min-spearman", type=float, default=0.99,
@@ -62,7 +63,9 @@ def _prepare(args: argparse.Namespace) -> tuple[Path, Path]:
     from athena_ros.sim.record import record_dataset
 
     data, ckpt, marker = args.work / "data", args.work / "policy", args.work / "prepared.json"
-    if marker.exists():
+    settings = {k: getattr(args, k) for k in ("tasks", "demos", "rollouts", "mix", "preset",
+                                              "steps", "batch_size")}
+    if marker.exists() and json.loads(marker.read_text()).get("settings") == settings:
         return data, ckpt
     shutil.rmtree(args.work, ignore_errors=True)
     record_dataset(data, args.tasks, args.demos, args.mix, seed=0)
@@ -70,10 +73,10 @@ def _prepare(args: argparse.Namespace) -> tuple[Path, Path]:
     if bad:
         raise RuntimeError(f"bench store: unreadable demos {[b.error for b in bad][:3]}")
     train_policy(demos, ckpt, PolicyConfig(**PRESETS[args.preset], tasks=tuple(args.tasks)),
-                 TrainConfig(steps=args.steps, batch_size=64, seed=0, threads=1),
+                 TrainConfig(steps=args.steps, batch_size=args.batch_size, seed=0, threads=1),
                  progress=False)
     evaluate(ckpt, args.tasks, args.rollouts, workers=1, save_rollouts=data, progress=False)
-    common.write_json(marker, {"demos": len(demos)})
+    common.write_json(marker, {"demos": len(demos), "settings": settings})
     return data, ckpt
 
 
@@ -117,22 +120,26 @@ def compare(ref: dict[str, Any], other: dict[str, Any]) -> dict[str, float]:
 def render(payload: dict[str, Any]) -> str:
     runs, cmp_ = payload["runs"], payload["compare"]
     rows = []
-    for name, run in runs.items():
-        c = cmp_.get(name)
+    for name in sorted(runs, key=["plain", "float16", "noise"].index):  # the JSON sorts keys
+        run, c = runs[name], cmp_.get(name)
         rows.append([f"`{name}`", run["form"], run["featurize_seed"],
                      f"{run['store_bytes'] / 1e6:.1f} MB", f"{run['seconds']:.0f} s",
                      "reference" if c is None else f"{c['spearman']:.5f}",
                      "" if c is None else f"{c['removed_overlap']:.3f}",
-                     "" if c is None else f"{c['max_change_sd']:.4f}"])
+                     "" if c is None else f"{c['max_change_sd']:.2g}"])
     v = payload["verdict"]
     return "\n".join([
         f"`{payload['command']}` ({payload['machine']}, {payload['date']}): "
         f"{payload['demos']} demos ({payload['tasks']}, defect mix `{payload['mix']}`), "
-        f"{payload['rollouts']} labeled rollouts, a `{payload['preset']}` policy of "
-        f"{payload['steps']} steps, `{payload['method']}` at ratio {payload['ratio']}; each run "
+        f"{payload['rollouts']} labeled rollouts ({payload.get('successes', '?')} successes), a "
+        f"`{payload['preset']}` policy of {payload['steps']} steps (batch "
+        f"{payload.get('batch_size', 64)}), `{payload['method']}` at ratio {payload['ratio']}; "
+        "each run "
         "featurizes into a fresh store. Spearman's rho, the removed demos' overlap and the "
         "largest score change (in standard deviations of the reference scores) are against "
-        "`plain`; `noise` is plain with another featurize.seed, the method's own randomness.",
+        "`plain`; `noise` is plain with another featurize.seed, the method's own randomness. "
+        "MII's scores (Prop. 4.1) sum rank utilities, so a score moves only when the order of "
+        "two influences flips: a change of 0 means that none did.",
         "",
         common.markdown_table(["run", "store.form", "featurize.seed", "store size", "time",
                                "Spearman", "removed overlap", "max change (sd)"], rows),
@@ -143,7 +150,19 @@ def render(payload: dict[str, Any]) -> str:
            if v["within_tolerance"] else
            "**not** within tolerance (it moves the ranking more than the noise draw does, or "
            f"its Spearman's rho is below {payload['min_spearman']})."),
+        "",
+        "`config/influence.yaml` ships `store.form: float16` on this measurement (issue 36). The "
+        "store's budget (`store.max_gb`, the recorder's `min_free_mb`, a kill mid-eviction) is "
+        "tested by `tests/test_influence_store_budget.py`; `athena-ros cache du|prune` lists and "
+        "removes keys.",
     ])
+
+
+def _successes(data: Path) -> int:
+    from athena_ros.episodes import load_episodes
+    from athena_ros.episodes.facts import KIND_ROLLOUT
+
+    return sum(bool(e.success) for e in load_episodes(data, kind=KIND_ROLLOUT)[0])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -152,7 +171,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.quick:  # seconds: a smoke test of the benchmark, not a measurement
-        args.demos, args.rollouts, args.preset, args.steps = 3, 1, "tiny", 30
+        args.demos, args.rollouts, args.preset, args.steps, args.batch_size = 3, 1, "tiny", 30, 32
     args.work = args.work or Path("build/bench/store_work" + ("_quick" if args.quick else ""))
     data, ckpt = _prepare(args)
     runs = {"plain": _curate(args, data, ckpt, "plain", "plain", 0),
@@ -169,7 +188,8 @@ def run(args: argparse.Namespace) -> int:
     payload = {**common.header(common.command_line()), "runs": runs, "compare": cmp_,
                "verdict": verdict, "demos": len(runs["plain"]["scores"]),
                "tasks": ", ".join(args.tasks), "mix": Path(args.mix).name,
-               "rollouts": args.rollouts * len(args.tasks), "preset": args.preset,
+               "rollouts": args.rollouts * len(args.tasks), "successes": _successes(data),
+               "preset": args.preset, "batch_size": args.batch_size,
                "steps": args.steps, "method": args.method, "ratio": args.ratio,
                "min_spearman": args.min_spearman}
     out = Path(args.out)

@@ -19,17 +19,14 @@ shape, dtype and checksum; anything else (torn, truncated, overwritten) is logge
 as missing, so the episode is featurized again. A full disk raises :class:`StoreFullError`,
 naming the store, with every complete entry kept.
 
-Budget (:mod:`.store_budget`). Every write (a new key's directory, an entry) first makes room
-under the root's ``budget.lock`` for the bytes it is about to write: ``store.max_gb`` caps the
-root, and the recorder's ``min_free_mb`` stays free on the disk; least recently used keys that
-no live process holds open are evicted whole, else :class:`StoreFullError` says why. A store
-holds its key open (a shared ``flock`` on ``use.lock``) from its creation to :meth:`close`
-(or its collection, or its process's death).
+Budget (:mod:`.store_budget`: ``store.max_gb``, the recorder's ``min_free_mb``). Every write
+makes room first, evicting unused keys. A store holds its key open (``use.lock``, so it is not
+evicted) from its opening, or for a new key from its first write (its directory and manifest
+are made then, off the budget), to :meth:`close`, its collection or its process's death.
 
-Forms (``store.form``). ``plain`` keeps the rows as ``featurize.dtype``; ``float16`` keeps
-each entry as float16 scaled by a power of two (``scale_exp`` in the sidecar, so the largest
-value is near 2^15 and nothing overflows), half of float32's bytes, and reads it back as
-``featurize.dtype``. The form is part of the key (``plain`` keys keep their digests).
+Forms (``store.form``, part of the key). ``plain``: the rows as ``featurize.dtype``;
+``float16``: each entry scaled by a power of two (``scale_exp`` in the sidecar: nothing
+overflows), half of float32's bytes, read back as ``featurize.dtype``.
 
 Sharing. Several processes (two curations, the curator node and a CLI run, torchrun ranks)
 may use one store at once. Shared without a lock: reading entries (a reader sees complete
@@ -75,7 +72,6 @@ from .store_budget import (
 logger = logging.getLogger(__name__)
 _FULL = (errno.ENOSPC, errno.EDQUOT)
 FORMS = ("plain", "float16")
-__all__ = ["FORMS", "FeatureStore", "StoreFullError", "checkpoint_hash", "episode_versions"]
 
 
 class _Writes:
@@ -153,16 +149,32 @@ class FeatureStore:
         self._verified: dict[str, tuple[Any, ...]] = {}  # episode id -> file state checked
         self._held: set[str] = set()  # entries whose lock this store holds
         self._use_fd: int | None = None
+        # An existing key is held open now; a new one is created by its first write, under the
+        # budget: by then the caller's other stores hold their keys, so making room for this
+        # one never evicts a key the same curation is about to read.
+        self._hold(create=False)
+
+    def _hold(self, create: bool) -> None:
+        """Hold the key open (evictions skip it), checking its manifest; ``create``: make it,
+        its directory, manifest and marks off the budget, if it does not exist."""
+        if self._use_fd is not None:
+            return
         try:
-            with budget_lock(self.root):
-                if not (self.path / "manifest.json").exists():  # directory, manifest, marks
-                    make_room(self.root, 3 * BLOCK, self.budget, f"the new key {self.path.name}")
-                self._use_fd = hold_key(self.path)
-                for tmp in clean_temporaries(self.path):
-                    logger.info("removed %s, left by a writer that died", tmp)
-                with locked(self.path / "manifest.lock"):
-                    self._check_manifest()
-                touch_used(self.path)
+            if not create:
+                self._use_fd = hold_key(self.path, create=False)
+            else:
+                with budget_lock(self.root):
+                    if not (self.path / "manifest.json").exists():
+                        make_room(self.root, 3 * BLOCK, self.budget,
+                                  f"the new key {self.path.name}")
+                    self._use_fd = hold_key(self.path)
+            if self._use_fd is None:
+                return
+            for tmp in clean_temporaries(self.path):
+                logger.info("removed %s, left by a writer that died", tmp)
+            with locked(self.path / "manifest.lock"):
+                self._check_manifest()
+            touch_used(self.path)
         except OSError as exc:
             self.close()
             self._raise_full(exc, "its manifest")
@@ -223,6 +235,7 @@ class FeatureStore:
 
     def _entry(self, episode_id: str) -> tuple[dict[str, Any], np.ndarray] | None:
         """The checked (sidecar, memory-mapped rows) of a complete entry, else None."""
+        self._hold(create=False)  # a key another run created meanwhile: not evicted under us
         meta_path, npy = self._file(episode_id, ".json"), self._file(episode_id, ".npy")
         try:
             meta = json.loads(meta_path.read_bytes())
@@ -262,6 +275,7 @@ class FeatureStore:
     def writing(self, episode_id: str) -> Iterator[bool]:
         """Hold the entry's lock (wait for another writer of it); yield whether it is complete
         now, e.g. written by another run meanwhile. :meth:`put` inside the block."""
+        self._hold(create=True)
         with locked(self._file(episode_id, ".lock")):
             self._held.add(episode_id)
             try:

@@ -188,13 +188,19 @@ def _try_exclusive(path: Path) -> Iterator[bool]:
         os.close(fd)
 
 
-def hold_key(path: Path) -> int:
-    """Open the key at ``path`` for use (create its directory if missing): a shared lock on
-    its ``use.lock`` that keeps it from eviction until the descriptor is closed. Retried when
-    an eviction renamed the directory between opening and locking."""
+def hold_key(path: Path, create: bool = True) -> int | None:
+    """Open the key at ``path`` for use: a shared lock on its ``use.lock`` that keeps it from
+    eviction until the descriptor is closed; its directory is made when missing (``create``),
+    else None is returned. Retried when an eviction renamed the directory meanwhile."""
     while True:
-        path.mkdir(parents=True, exist_ok=True)
-        fd = os.open(path / "use.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        if create:
+            path.mkdir(parents=True, exist_ok=True)
+        elif not (path / "manifest.json").exists():
+            return None
+        try:
+            fd = os.open(path / "use.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        except FileNotFoundError:  # evicted meanwhile
+            continue
         fcntl.flock(fd, fcntl.LOCK_SH)
         try:
             if os.fstat(fd).st_ino == (path / "use.lock").stat().st_ino:
@@ -276,17 +282,18 @@ def budget_lock(root: Path) -> Iterator[None]:
         yield
 
 
-def _short(root: Path, need: int, budget: StoreBudget) -> str | None:
-    """Why ``need`` more bytes do not fit now, None when they do."""
+def _short(root: Path, need: int, budget: StoreBudget) -> tuple[str, str] | None:
+    """(which limit, why) ``need`` more bytes do not fit now; None when they do."""
     if budget.max_bytes is not None:
         used = usage(root)
         if used + need > budget.max_bytes:
-            return (f"the store holds {used / 1e6:.1f} MB and store.max_gb is "
-                    f"{budget.max_bytes / 1e9:g}")
+            return "cap", (f"the store holds {used / 1e6:.1f} MB and store.max_gb is "
+                           f"{budget.max_bytes / 1e9:g}")
     free = shutil.disk_usage(root).free
     if free - need < budget.reserve_bytes:
-        return (f"its disk has {free / 1e6:.1f} MB free and {budget.reserve_bytes / 1e6:g} MB "
-                "are kept free for recording (the recorder's min_free_mb; store.min_free_mb)")
+        return "disk", (f"its disk has {free / 1e6:.1f} MB free and "
+                        f"{budget.reserve_bytes / 1e6:g} MB are kept free for recording (the "
+                        "recorder's min_free_mb; store.min_free_mb)")
     return None
 
 
@@ -295,8 +302,8 @@ def make_room(root: Path, need: int, budget: StoreBudget, what: str) -> list[Pat
     evicted. Call under :func:`budget_lock`. :class:`StoreFullError` when they cannot fit."""
     finish_evictions(root)
     evicted: list[Path] = []
-    why = _short(root, need, budget)
-    if why is None:
+    short = _short(root, need, budget)
+    if short is None:
         return evicted
     if budget.max_bytes is not None and need > budget.max_bytes:
         raise StoreFullError(errno.ENOSPC, (
@@ -305,14 +312,17 @@ def make_room(root: Path, need: int, budget: StoreBudget, what: str) -> list[Pat
     for info in keys(root):
         if not info.in_use and evict(info.path):
             evicted.append(info.path)
-            if (why := _short(root, need, budget)) is None:
+            if (short := _short(root, need, budget)) is None:
                 return evicted
-    held = [k.digest for k in keys(root)]
+    limit, why = short
+    held = ", ".join(k.digest for k in keys(root)) or "none"
+    way_out = ("raise store.max_gb" if limit == "cap" else "free space and run again")
+    head = ("no room within store.max_gb" if limit == "cap"
+            else "no space left on the device (less its reserve)")
     raise StoreFullError(errno.ENOSPC, (
-        f"feature store {root}: no room for {what} ({need / 1e6:.1f} MB): {why}; "
-        f"evicted {len(evicted)} unused key(s), the rest are in use ({', '.join(held) or 'none'})"
-        ": free space on the disk, raise store.max_gb or prune with `athena-ros cache prune`; "
-        "complete entries are kept"))
+        f"feature store {root}: {head} for {what} ({need / 1e6:.1f} MB): {why}; evicted "
+        f"{len(evicted)} unused key(s), the rest are in use ({held}); complete entries are "
+        f"kept: {way_out}, or remove keys with `athena-ros cache prune`"))
 
 
 @dataclass
