@@ -23,7 +23,7 @@ store:
   block_rows: 8192   # rows of G per streamed block
   max_gb: 50         # cap of the store root; least recently used keys are evicted whole
   min_free_mb: null  # kept free on its disk; null: the recorder's min_free_mb (recorder.yaml)
-  form: plain        # plain (featurize.dtype) or float16 (half the bytes; RESULTS.md)
+  form: float16      # float16 (half the bytes, same ranking: RESULTS.md, bench store) or plain
 hessian:
   method: rta        # rta (Eq. 6) or dense (Eq. 3)
   rank: 128          # r
