@@ -327,6 +327,38 @@ def test_broken_plugin_is_refused_before_the_data_is_read(act_lab, tmp_path: Pat
     assert "no readable demo" not in said
 
 
+def _result_and_warning(curator, wait_for) -> tuple[object, str]:
+    """The curator's first CurationResult and its /diagnostics WARN message; stops it."""
+    import rclpy
+    from athena_msgs.msg import CurationResult
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from rclpy.executors import SingleThreadedExecutor
+
+    from athena_ros.nodes.common import LATCHED
+    from tests.rosgraph import ros_context
+
+    results, warnings = [], []
+
+    def on_diagnostics(array) -> None:
+        warnings.extend(s.message for s in array.status
+                        if s.name.endswith("curator") and s.level == DiagnosticStatus.WARN)
+
+    try:
+        with ros_context() as context:
+            node = rclpy.create_node("listener", context=context)
+            node.create_subscription(CurationResult, "/athena/retained_demos", results.append,
+                                     LATCHED)
+            node.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 50)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            wait_for(executor, lambda: bool(results) and bool(warnings),
+                     "CurationResult and the coverage warning", 300, [curator])
+            executor.shutdown()
+    finally:
+        curator.stop()
+    return results[0], warnings[0]
+
+
 @pytest.mark.ros
 @pytest.mark.slow
 def test_act_policy_through_the_curator_node_and_policy_runner(act_lab, tmp_path: Path,
@@ -335,7 +367,7 @@ def test_act_policy_through_the_curator_node_and_policy_runner(act_lab, tmp_path
     publishes the CLI's scores; policy_runner's ``adapter`` drives the robot with the plug-in's
     ``act``, and the recorder records that rollout."""
     require("rclpy")
-    from tests.nodes_harness import NodeProcess, first_curation_result, wait_for
+    from tests.nodes_harness import NodeProcess, wait_for
 
     bags, ckpt = act_lab["bags"], act_lab["ckpt"]
     out = tmp_path / "offline.json"
@@ -343,15 +375,17 @@ def test_act_policy_through_the_curator_node_and_policy_runner(act_lab, tmp_path
                 "--method", "athena", "--ratio", "0.34", "--out", str(out)]) == 0
     offline = json.loads(out.read_text())
     monkeypatch.setenv("PYTHONPATH", str(REPO))  # where the user's plug-in module lives
+    strict = tmp_path / "strict.yaml"  # a guard above ACT's 98.7%: not a feature key
+    strict.write_text(yaml.safe_dump({"projection": {"min_coverage": 0.995}}))
     curator = NodeProcess("curator", tmp_path, {
         "bag_root": str(bags.parent), "dataset": bags.name, "checkpoint": str(ckpt),
-        "method": "athena", "ratio": 0.34, "adapter": ACT})
-    live = first_curation_result(curator)
+        "method": "athena", "ratio": 0.34, "adapter": ACT, "influence_config": str(strict)})
+    live, warned = _result_and_warning(curator, wait_for)
+    assert "below projection.min_coverage 100%" in warned  # 99.5% printed as 100%
     assert live.rollouts_used == 2
     by_id = {d["episode_id"]: d["score"] for d in offline["demos"]}
     for d in live.demos:
         assert d.score == pytest.approx(by_id[d.episode_id], rel=1e-5)
-
     import rclpy
     from athena_msgs.msg import EpisodeEvent
 
@@ -417,3 +451,22 @@ def test_loop_runs_curates_and_retrains_the_plugin_policy(tmp_path: Path, monkey
     assert (Path(update.checkpoint_path) / "act.json").is_file()  # the plug-in's trainer wrote it
     runner_log = (cfg.log_dir / "policy_runner.log").read_text()
     assert f"(plug-in {ACT}, ACTAdapter.act)" in runner_log
+
+
+def test_low_coverage_is_a_warning_in_the_result_and_the_report(act_lab, tmp_path: Path) -> None:
+    """Attention left out by the user's config: the run goes on, and the result, its warnings
+    and the report say how little is projected and what is not."""
+    config = tmp_path / "no_attention.yaml"
+    config.write_text(yaml.safe_dump({"projection": {"exclude": ["*_proj"]}}))
+    out = tmp_path / "low.json"
+    assert cli(["curate", "--bags", str(act_lab["bags"]), "--checkpoint", str(act_lab["ckpt"]),
+                "--adapter", ACT, "--method", "athena", "--ratio", "0.34", "--config",
+                str(config), "--out", str(out)]) == 0
+    result = json.loads(out.read_text())
+    cov = result["coverage"]
+    assert cov["share"] < 0.9 and cov["by_type"]["MultiheadAttention"]["projected"] == 0
+    assert "encoder.layers.0.self_attn.in_proj_weight" in cov["not_projected"]
+    assert cov["warning"] in result["warnings"]
+    assert "below projection.min_coverage 90%" in cov["warning"]
+    page = (tmp_path / "index.html").read_text()
+    assert "below projection.min_coverage 90%" in page

@@ -52,7 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # a vision checkpoint renders headless cameras
-    from athena_ros.influence.plugins import PluginError
+    from athena_ros.influence.plugins import PluginError, load_actor
     from athena_ros.policy.evaluate import evaluate
 
     logging.basicConfig(level=logging.WARNING)
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("eval: --batch > 1 does not save rollouts; drop --save-rollouts or "
                          "use --batch 1")
     try:
-        result = _evaluate(evaluate, args)
+        result = _evaluate(evaluate, args, load_actor)
     except PluginError as exc:
         print(f"athena-ros eval: {exc}")
         return 1
@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _evaluate(evaluate, args: argparse.Namespace) -> dict:
+def _evaluate(evaluate, args: argparse.Namespace, loader) -> dict:
     return evaluate(
         args.checkpoint,
         args.tasks,
@@ -84,4 +84,5 @@ def _evaluate(evaluate, args: argparse.Namespace) -> dict:
         execute=args.execute,
         batch=args.batch,
         adapter=args.adapter,
+        loader=loader if args.adapter else None,
     )

@@ -103,9 +103,14 @@ def load_adapter(spec: str, checkpoint: Path | str, config: Any) -> InfluenceAda
     return check_adapter(adapter, spec)
 
 
-def load_actor(spec: str, checkpoint: Path | str, config: Any) -> InfluenceAdapter:
+def load_actor(spec: str, checkpoint: Path | str, config: Any = None) -> InfluenceAdapter:
     """:func:`load_adapter`, for rollouts: the adapter must offer ``act(observation) -> action
-    chunk`` (:mod:`athena_ros.influence.adapter`), else PluginError."""
+    chunk`` (:mod:`athena_ros.influence.adapter`), else PluginError. ``config`` None: the
+    shipped influence config."""
+    if config is None:
+        from .config import InfluenceConfig
+
+        config = InfluenceConfig.shipped()
     adapter = load_adapter(spec, checkpoint, config)
     if not callable(getattr(adapter, "act", None)):
         raise PluginError(

@@ -99,9 +99,8 @@ class LoopConfig:
     obs: str = "state"  # what the policy observes (as train --obs); images: the sim's cameras
     image_size: tuple[int, int] = (24, 32)  # the policy's image size (rendered at twice that)
     mix: str | None = None  # defect mix YAML of the demos; None: config/sim_tasks.yaml
-    # A plug-in policy (influence.plugins) instead of ours: policy_runner runs its act, the
-    # curator scores with it, and ``trainer`` (policy.external: a command or module:function)
-    # trains it, the initial policy on every demo and the curated one on the retained ones.
+    # a plug-in policy instead of ours (its act runs, the curator scores with it), trained by
+    # ``trainer`` (policy.external), the initial policy on every demo, the curated on the kept
     adapter: str = ""
     trainer: str = ""
 
@@ -299,8 +298,16 @@ class CurationLoop:
                 and not s.teleop_active)
 
     def train_initial(self) -> Path:
-        if self.cfg.trainer:
-            return self._train_initial_external()
+        if self.cfg.trainer:  # the plug-in policy's own training, handed every demo
+            from athena_ros.episodes import list_episodes
+            from athena_ros.policy.external import retained_document, run_trainer
+
+            data = self.cfg.bag_root / self.cfg.dataset
+            demos = [i.episode_id for i in list_episodes(data) if i.kind == "demo"]
+            shutil.rmtree(self.checkpoint, ignore_errors=True)
+            self.checkpoint = run_trainer(self.cfg.trainer, retained_document(
+                data, demos, self.checkpoint, {"initial": True}), self.cfg.bag_root / "initial")
+            return self.checkpoint
         if self.cfg.adapter:
             raise ValueError("loop --adapter needs --trainer: the plug-in policy's own training")
         from athena_ros.episodes import load_episodes
@@ -323,21 +330,6 @@ class CurationLoop:
                      init=start)
         return self.checkpoint
 
-    def _train_initial_external(self) -> Path:
-        """The initial policy from the user's ``trainer``, handed every demo."""
-        from athena_ros.episodes import list_episodes
-        from athena_ros.policy.external import retained_document, run_trainer
-
-        dataset = self.cfg.bag_root / self.cfg.dataset
-        demos = [i.episode_id for i in list_episodes(dataset) if i.kind == "demo"]
-        self.say(f"[loop] training the initial policy on all {len(demos)} demos with "
-                 f"{self.cfg.trainer!r}")
-        shutil.rmtree(self.checkpoint, ignore_errors=True)
-        document = retained_document(dataset, demos, self.checkpoint, {"initial": True})
-        self.checkpoint = run_trainer(self.cfg.trainer, document,
-                                      self.cfg.bag_root / "initial-request")
-        return self.checkpoint
-
     def finetuner_parameters(self) -> dict:
         """The finetuner's parameters: the curated policy's training request (its start
         resolved to the initial one's checkpoint), where it writes, what it warm-starts."""
@@ -352,11 +344,11 @@ class CurationLoop:
 
     def start_curation_nodes(self) -> None:
         common = {"bag_root": str(self.cfg.bag_root)}
-        plugin = {"adapter": self.cfg.adapter} if self.cfg.adapter else {}
+        plugin, trainer = ({k: v} if v else {} for k, v in (("adapter", self.cfg.adapter),
+                                                               ("trainer", self.cfg.trainer)))
         self.start("curator", dataset=self.cfg.dataset, checkpoint=str(self.checkpoint),
                    method=self.cfg.method, ratio=self.cfg.rho(), curate_on_start=False,
                    **common, **plugin)
-        trainer = {"trainer": self.cfg.trainer} if self.cfg.trainer else {}
         self.start("finetuner", **{**self.finetuner_parameters(), **trainer})
         self.start("policy_runner", checkpoint=str(self.checkpoint), tasks=list(self.cfg.tasks),
                    rollouts_per_task=self.cfg.rollouts_per_task, seed=500 + 100 * self.cfg.seed,

@@ -18,13 +18,8 @@ action per wall-clock tick at ``control_hz`` from the current chunk while the ne
 sampled on another thread from the latest state (:meth:`ChunkExecutor.sample`),
 ``lead_ticks`` before the current one runs out (inference off the control path). A tick
 without a fresh action repeats the last one and counts as missed; inference latency and
-missed/late ticks go to /diagnostics and the log.
-
-``adapter`` (a plug-in, ``package.module:factory`` or an ``athena_ros.adapters`` entry point)
-runs the user's own policy for ``checkpoint`` instead of ours: its adapter's
-``act(observation) -> action chunk`` (:class:`athena_ros.policy.rollout.AdapterExecutor`)
-observes the joints and their velocities (and the cameras it names), so its rollouts are
-recorded and labeled like ours and ATHENA scores the demos against them.
+missed/late ticks go to /diagnostics and the log. ``adapter`` (a plug-in) runs the user's
+policy instead of ours through its ``act`` (:class:`athena_ros.policy.rollout.AdapterExecutor`).
 """
 
 from __future__ import annotations
@@ -93,7 +88,7 @@ class PolicyRunner(Node):
         self.control_hz = float(self.declare_parameter("control_hz", 50.0).value)
         self.lead_ticks = int(self.declare_parameter("lead_ticks", 4).value)
         self.threads = int(self.declare_parameter("threads", 1).value)
-        self.adapter = str(self.declare_parameter("adapter", "").value)
+        self.adapter = str(self.declare_parameter("adapter", "").value)  # "": our policy
         if self.adapter:  # a plug-in that cannot be found stops the node here
             from athena_ros.influence.plugins import resolve_factory
 
@@ -278,15 +273,13 @@ class PolicyRunner(Node):
 
     def _load(self) -> tuple[Any, ObservationSpec]:
         """The policy of ``checkpoint`` (ours, or the plug-in's adapter) and what it observes."""
-        if self.adapter:
-            from athena_ros.influence.config import InfluenceConfig
-            from athena_ros.influence.plugins import load_actor
-            from athena_ros.policy.rollout import adapter_spec
-
-            actor = load_actor(self.adapter, self.checkpoint, InfluenceConfig.shipped())
-            return actor, adapter_spec(actor)
+        from athena_ros.influence.plugins import load_actor
         from athena_ros.policy.checkpoint import load_policy
+        from athena_ros.policy.rollout import adapter_spec
 
+        if self.adapter:
+            actor = load_actor(self.adapter, self.checkpoint)
+            return actor, adapter_spec(actor)
         policy = load_policy(Path(self.checkpoint))
         return policy, policy.config.observation
 
@@ -304,10 +297,9 @@ class PolicyRunner(Node):
                 raise RuntimeError(f"the policy observes camera(s) {missing}; camera_topics "
                                    f"has {sorted(self._cameras)}")
             self.policy, self.spec = policy, spec
-            self.get_logger().info(
-                f"loaded policy {self.checkpoint}"
-                + (f" (plug-in {self.adapter}, {type(policy).__name__}.act)" if self.adapter
-                   else "") + f"; observing {spec.describe()}")
+            plugin = f" (plug-in {self.adapter}, {type(policy).__name__}.act)" * bool(self.adapter)
+            self.get_logger().info(f"loaded policy {self.checkpoint}{plugin}; observing "
+                                   f"{spec.describe()}")
         started = self._call(self.start_client, StartEpisode.Request(task=task, kind="rollout"))
         if not started.success:
             raise RuntimeError(f"recorder refused the rollout: {started.message}")
@@ -317,8 +309,7 @@ class PolicyRunner(Node):
         reset = self._call(self.reset_client, ResetSim.Request(task=task, seed=seed))
         if not reset.success:
             raise RuntimeError(f"sim refused the reset: {reset.message}")
-        executor = (AdapterExecutor if self.adapter else ChunkExecutor)(self.policy, task,
-                                                                       seed=seed)
+        executor = (AdapterExecutor if self.adapter else ChunkExecutor)(self.policy, task, seed)
         steps = self.max_steps or TASKS[task].max_steps
         if self.clock == "realtime":
             # The robot's state after the last action before the episode stops: else an
@@ -346,7 +337,6 @@ class PolicyRunner(Node):
             f"rollout {started.episode_id} ({task}, seed {seed}): "
             + ("success" if success else "failure")
         )
-
 
     def _drive_realtime(self, executor, steps: int) -> int:
         """``steps`` wall-clock ticks; chunks sampled on a thread from the latest state.

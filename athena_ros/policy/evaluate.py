@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing as mp
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
@@ -62,17 +62,8 @@ def paired_difference_interval(before: Sequence[bool], after: Sequence[bool],
             d + math.sqrt(up_a ** 2 - 2 * phi * up_a * down_b + down_b ** 2))
 
 
-def load_actor(adapter: str, checkpoint: Path | str) -> Any:
-    """The plug-in ``adapter``'s policy for ``checkpoint``, with its ``act`` (given the shipped
-    influence config); PluginError naming what is missing."""
-    from athena_ros.influence.config import InfluenceConfig
-    from athena_ros.influence.plugins import load_actor as load
-
-    return load(adapter, checkpoint, InfluenceConfig.shipped())
-
-
 def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: int | None,
-                 adapter: str | None = None) -> None:
+                 adapter: str | None = None, loader: Callable[..., Any] | None = None) -> None:
     import torch
 
     from athena_ros.lifetime import die_with_parent
@@ -83,7 +74,7 @@ def _init_worker(checkpoint: str, save_dir: str | None, threads: int, execute: i
         die_with_parent()
     torch.set_num_threads(threads)
     _worker.update(
-        policy=load_actor(adapter, checkpoint) if adapter else load_policy(checkpoint),
+        policy=loader(adapter, checkpoint) if adapter else load_policy(checkpoint),
         adapter=adapter,
         sim=AlohaSim(render=False),
         sims=[],
@@ -156,27 +147,31 @@ def evaluate(
     execute: int | None = None,
     batch: int = 1,
     adapter: str | None = None,
+    loader: Callable[..., Any] | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` rollouts per task; return per-task and mean success as a JSON dict.
 
     ``execute`` overrides the checkpoint's execution horizon. ``batch`` > 1 runs that many
     episodes of a task in lockstep (not with ``save_rollouts``). ``adapter``: a plug-in
-    (``package.module:factory`` or an entry point, :mod:`athena_ros.influence.plugins`) whose
-    ``act`` runs the policy of ``checkpoint`` instead of ours; it is loaded here first, so a
-    plug-in that cannot act is refused before any rollout.
+    (``package.module:factory`` or an entry point) whose ``act`` runs the policy of
+    ``checkpoint`` instead of ours, made by ``loader(adapter, checkpoint)``
+    (:func:`athena_ros.influence.plugins.load_actor`, picklable: every worker loads it); it is
+    loaded here first, so a plug-in that cannot act is refused before any rollout.
     """
     if batch > 1 and save_rollouts is not None:
         raise ValueError("batched evaluation does not save rollouts; use batch=1")
     if adapter and batch > 1:
         raise ValueError("a plug-in policy runs its episodes one by one; use batch=1")
-    actor = load_actor(adapter, checkpoint) if adapter else None
+    if adapter and loader is None:
+        raise ValueError("evaluating a plug-in policy needs its loader")
+    actor = loader(adapter, checkpoint) if adapter else None
     if batch > 1:
         jobs = [(_run_batch, task, [seed + i for i in range(k, min(k + batch, episodes))])
                 for task in tasks for k in range(0, episodes, batch)]
     else:
         jobs = [(_run_one, task, seed + i, i) for task in tasks for i in range(episodes)]
     init = (str(checkpoint), None if save_rollouts is None else str(save_rollouts), 1, execute,
-            adapter)
+            adapter, loader)
     results: list[dict[str, Any]] = []
     bar = P.bar(total=len(tasks) * episodes, desc="eval", disable=not progress)
 
