@@ -209,3 +209,24 @@ def test_a_camera_hole_is_seen_during_the_episode():
     ok = TopicStats(stamps=[int(x) for x in t], offsets=[100_000] * 10)
     gaps = gaps_so_far({CAM: st, "/cam_low": ok}, {CAM, "/cam_low"}, 0.5)
     assert gaps == {CAM: pytest.approx(1.0, abs=0.01)}
+
+
+def test_a_tail_counted_at_the_save_is_recounted_from_what_comes_after_it():
+    from athena_ros.episodes.recording_stamps import TailRecount, add_stamp_corrections
+
+    stop = T0 + 10**9
+    # /action: its last message 11 ms before the stop; the next one, due 9 ms after it, was
+    # published 30 ms late: at the save the stamps counted one slot before the stop empty.
+    # /cam: 3 frames due before the stop, one of them arrives late after the save.
+    recount = TailRecount(T0, stop, {ACTION: (stop - 11_000_000, ACT_P, 1),
+                                     CAM: (int(stop - 3.5 * CAM_P), CAM_P, 3)})
+    recount.observe(CAM, int(stop - 1.5 * CAM_P), int(stop - 1.5 * CAM_P))  # late, in the span
+    recount.observe(ACTION, stop + 29_700_000, stop + 29_700_000)
+    assert recount.due() == {ACTION: -1}  # the camera's first message after the stop: not yet
+    recount.observe(CAM, int(stop + 0.5 * CAM_P), int(stop + 0.5 * CAM_P))
+    assert recount.due() == {} and recount.tails == {}  # 3 counted, 3 lost (one of them late)
+    custom = {lost_key(ACTION): "1", KEY_EXACT_PREFIX + ACTION: "0",
+              KEY_STAMPS_PREFIX + ACTION: "1", KEY_TAIL_PREFIX + ACTION: "1"}
+    out = add_stamp_corrections(custom, {ACTION: -1})
+    assert out[lost_key(ACTION)] == "0" and out[KEY_METHOD_PREFIX + ACTION] == "exact"
+    assert out[KEY_TAIL_PREFIX + ACTION] == "0"

@@ -43,7 +43,12 @@ from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import episode_dir
 from athena_ros.episodes.mcap_bag import TopicInfo, bag_metadata, mcap_path, write_metadata_yaml
 from athena_ros.episodes.mcap_repair import RepairError, repair
-from athena_ros.episodes.recording_stamps import apply_stamp_counts, gaps_so_far, membership_ns
+from athena_ros.episodes.recording_stamps import (
+    StampCount,
+    apply_stamp_counts,
+    gaps_so_far,
+    membership_ns,
+)
 from athena_ros.episodes.recording_stats import OFFSETS_KEPT, RecordingStats
 from athena_ros.episodes.topics import ACTION, reliable_qos, sensor_data_qos
 from athena_ros.episodes.watch import KEY_WARNINGS, LatencyWatch, warnings_text
@@ -135,7 +140,8 @@ class RecordingSession:
         self.watch = LatencyWatch(self.control, self.latency_warn_ms)
         self.tail_estimates: dict[str, int] = {}  # topic -> lost estimated by cut_tail
         self.images: set[str] = set()  # camera topics (their gaps are watched)
-        self.tails: dict[str, int] = {}  # topic -> missing after its last message at the stop
+        self.tails: dict[str, StampCount] = {}  # topics missing messages after their last one
+        self.stamps_counted = False
         self.gaps_seen: dict[str, float] = {}  # camera -> longest stretch lost, once past the limit
         for topic, stamp in self.stamps_before.items():
             self.stats.topic(topic).before_ns = stamp
@@ -265,13 +271,20 @@ class RecordingSession:
         tail the stop could not wait for is counted by its stamps' cadence, not estimated from
         the topic's rate (:meth:`cut_tail`): the estimate is withdrawn, and what arrives after
         the save still corrects the sequence numbers' count."""
+        self.stamps_counted = True
         self.tails = apply_stamp_counts(self.stats.topics, self.start_ns, self.cutoff_ns)
         for topic in [t for t in self.tail_estimates
                       if self.stats.topic(t).stamp_lost is not None]:
             self.stats.topic(topic).lost -= self.tail_estimates.pop(topic)
-        for topic, n in sorted(self.tails.items()):
+        for topic, count in sorted(self.tails.items()):
             log.warning("episode %s: %d message(s) of %s published before the stop had not "
-                        "arrived (counted lost from its stamps)", self.episode_id, n, topic)
+                        "arrived (counted lost from its stamps)", self.episode_id,
+                        count.tail_lost, topic)
+
+    def stamp_tails(self) -> dict[str, tuple[int, float, int]]:
+        """Per topic whose tail was counted from its stamps: (its last stamp, its period, the
+        count), for recounting once its stream's first message after the stop arrives."""
+        return {t: (c.last_ns, c.period_ns, c.tail_lost) for t, c in self.tails.items()}
 
     @property
     def queued_bytes(self) -> int:
@@ -285,7 +298,8 @@ class RecordingSession:
         if the bag could not be finished (it stays, marked, for :func:`recover_interrupted`).
         """
         self._finish_thread()
-        self.count_stamps()
+        if not self.stamps_counted:
+            self.count_stamps()
         for topic, stats in sorted(self.stats.topics.items()):
             self._writer.set_fact(lost_key(topic), str(stats.missing))
             self._writer.set_fact(KEY_METHOD_PREFIX + topic, stats.method)
@@ -296,7 +310,7 @@ class RecordingSession:
                 if topic in self.images:
                     self._writer.set_fact(KEY_GAP_PREFIX + topic, f"{stats.max_gap_s:.3f}")
             if topic in self.tails:
-                self._writer.set_fact(KEY_TAIL_PREFIX + topic, str(self.tails[topic]))
+                self._writer.set_fact(KEY_TAIL_PREFIX + topic, str(self.tails[topic].tail_lost))
             if stats.reported_surplus:
                 self._writer.set_fact(KEY_REPORTED_PREFIX + topic, str(stats.reported_lost))
         for topic, quiet_s in self.silent_topics().items():
@@ -338,8 +352,8 @@ class RecordingSession:
         gaps = [f"{t}: {v.max_gap_s:.2f} s lost in one stretch > max_camera_gap_s "
                 f"{self.max_camera_gap_s:g} s" for t, v in sorted(self.stats.topics.items())
                 if t in self.images and v.max_gap_s > self.max_camera_gap_s]
-        tails = [f"{t}: {n} published before the stop never arrived"
-                 for t, n in sorted(self.tails.items())]
+        tails = [f"{t}: {c.tail_lost} published before the stop had not arrived"
+                 for t, c in sorted(self.tails.items())]
         text = "; ".join(filter(None, [text, *gaps, *tails]))
         if text:
             facts[KEY_WARNINGS] = text

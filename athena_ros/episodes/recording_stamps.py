@@ -43,6 +43,7 @@ class StampCount:
     lost: int  # slots inside the span without a message (never received)
     max_gap_s: float  # the longest stretch lost in one piece (missing slots x period)
     tail_lost: int  # of ``lost``, those after the last message (none arrived after it)
+    last_ns: int = 0  # the last stamp in the span
 
 
 @functools.lru_cache(maxsize=256)
@@ -175,7 +176,7 @@ def count_from_stamps(stamps: list[int] | np.ndarray, start_ns: int, stop_ns: in
     lost += tail
     longest = max(longest, tail)
     return StampCount(period_ns=period, lost=max(0, lost), max_gap_s=longest * period / 1e9,
-                      tail_lost=tail)
+                      tail_lost=tail, last_ns=int(t[-1]))
 
 
 def _count_topic(st, start_ns: int, stop_ns: int | None) -> StampCount | None:
@@ -191,9 +192,11 @@ def _count_topic(st, start_ns: int, stop_ns: int | None) -> StampCount | None:
                              st.after_ns if stop_ns is not None else 0, bound)
 
 
-def apply_stamp_counts(topics: dict, start_ns: int, stop_ns: int | None) -> dict[str, int]:
+def apply_stamp_counts(topics: dict, start_ns: int, stop_ns: int | None
+                       ) -> dict[str, StampCount]:
     """Set each topic's ``stamp_lost`` and ``max_gap_s`` from its stamps at the stop; returns
-    per topic the messages missing after its last one (the tail that never arrived)."""
+    the counts of the topics with messages missing after their last one (a tail that had not
+    arrived)."""
     tails = {}
     for topic, st in topics.items():
         count = _count_topic(st, start_ns, stop_ns)
@@ -201,8 +204,22 @@ def apply_stamp_counts(topics: dict, start_ns: int, stop_ns: int | None) -> dict
             continue
         st.stamp_lost, st.max_gap_s = count.lost, count.max_gap_s
         if count.tail_lost:
-            tails[topic] = count.tail_lost
+            tails[topic] = count
     return tails
+
+
+def recount_tail(last_ns: int, late_ns: list[int], after_ns: int, period_ns: float,
+                 start_ns: int, stop_ns: int) -> int:
+    """A tail counted at the save (slots after the stamp ``last_ns`` up to the stop), counted
+    again once the stream's first message after the stop (``after_ns``) has come: the late
+    messages of the span (``late_ns``, not in the bag: lost) and the slots still empty between
+    them, placed by their neighbours."""
+    inside = sorted(t for t in late_ns if last_ns < t <= stop_ns)
+    chain = [last_ns, *inside, after_ns]
+    lost = len(inside)
+    for a, b in zip(chain, chain[1:], strict=False):
+        lost += missing_in_span(int(round((b - a) / period_ns)) - 1, a, b, start_ns, stop_ns)
+    return lost
 
 
 def gaps_so_far(topics: dict, watched: set[str], limit_s: float
@@ -226,3 +243,54 @@ def gaps_so_far(topics: dict, watched: set[str], limit_s: float
         if gap_s > limit_s:
             out[topic] = round(float(gap_s), 3)
     return out
+
+
+class TailRecount:
+    """The tails counted from the stamps at the save (``tails``: topic -> (last stamp, period,
+    count), :meth:`~athena_ros.episodes.recording.RecordingSession.stamp_tails`), counted
+    again from what comes after it: a tail can be on its way still, late, when the stop ends
+    its wait, and a message due at the stop may have been stamped after it (its publisher
+    late) or before. ``observe`` every message taken after the save; :meth:`due` gives the
+    corrections, once per topic, when its stream's first message after the stop has come."""
+
+    def __init__(self, start_ns: int, stop_ns: int, tails: dict[str, tuple[int, float, int]]
+                 ) -> None:
+        self.start_ns, self.stop_ns = start_ns, stop_ns
+        self.tails = dict(tails)
+        self.late: dict[str, list[int]] = {}
+        self.after: dict[str, int] = {}
+
+    def observe(self, topic: str, header_ns: int, when_ns: int) -> None:
+        if topic not in self.tails or not header_ns or topic in self.after:
+            return
+        if when_ns > self.stop_ns:
+            self.after[topic] = header_ns
+        elif when_ns >= self.start_ns:
+            self.late.setdefault(topic, []).append(header_ns)
+
+    def due(self) -> dict[str, int]:
+        """Per topic, the recount less the count at the save (for its ``athena.lost_stamps.``
+        and ``athena.lost_tail.``)."""
+        out = {}
+        for topic in [t for t in self.tails if t in self.after]:
+            last, period, counted = self.tails.pop(topic)
+            recount = recount_tail(last, self.late.pop(topic, []), self.after[topic], period,
+                                   self.start_ns, self.stop_ns)
+            if recount != counted:
+                out[topic] = recount - counted
+        return out
+
+
+def add_stamp_corrections(custom: dict[str, str], corrections: dict[str, int]
+                          ) -> dict[str, str]:
+    """``custom_data`` of a saved episode with its stamps' tail counts corrected
+    (:meth:`TailRecount.due`); the larger count stays the topic's ``athena.lost.``."""
+    for topic, n in corrections.items():
+        stamps_key, exact_key = "athena.lost_stamps." + topic, "athena.lost_exact." + topic
+        tail_key = "athena.lost_tail." + topic
+        stamps = max(0, int(custom.get(stamps_key, "0")) + n)
+        exact = int(custom.get(exact_key, "0"))
+        custom[stamps_key], custom["athena.lost." + topic] = str(stamps), str(max(exact, stamps))
+        custom[tail_key] = str(max(0, int(custom.get(tail_key, "0")) + n))
+        custom["athena.lost_method." + topic] = "stamps" if stamps > exact else "exact"
+    return custom

@@ -50,7 +50,12 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, new_episode_id, validate_name
 from athena_ros.episodes.recording import RecordingSession
-from athena_ros.episodes.recording_stamps import has_header, header_stamp_ns, membership_ns
+from athena_ros.episodes.recording_stamps import (
+    TailRecount,
+    has_header,
+    header_stamp_ns,
+    membership_ns,
+)
 from athena_ros.episodes.recovery import recover_interrupted
 from athena_ros.episodes.watch import ClosedSpan, SequenceTracker, missing_in_span
 from athena_ros.influence.store_budget import MIN_FREE_MB
@@ -120,6 +125,7 @@ class Recorder(RecorderStatus, Node):
         # The episode ended last: messages of its span taken only after it ended (the recorder
         # was behind) are added to the bag's athena.lost.<topic> by the timer once it is saved.
         self._closed: ClosedSpan | None = None
+        self._closed_tails = TailRecount(0, 0, {})  # its tails counted from the stamps
         self._late_lock = threading.Lock()
         self.qos = dict(zip(topics, qos, strict=True))
         self.topics_node = Node("recorder_topics", context=self.context)
@@ -209,6 +215,7 @@ class Recorder(RecorderStatus, Node):
         with self._late_lock:
             if self._closed is not None:  # lost or late messages of the episode just ended
                 inside = self._closed.observe(topic, gap, prev, when)
+                self._closed_tails.observe(topic, header, when)
         self.lost_outside += gap - inside
 
     # ---- services --------------------------------------------------------------------
@@ -291,7 +298,10 @@ class Recorder(RecorderStatus, Node):
         with self._lock:
             if self.session is not session:
                 return False
+            session.count_stamps()  # before the late accounting takes over the estimates
+            stop_ns = session.cutoff_ns if session.cutoff_ns is not None else NEVER
             with self._late_lock:  # from now on, its messages count as late
+                self._closed_tails = TailRecount(session.start_ns, stop_ns, session.stamp_tails())
                 self._closed = ClosedSpan(
                     session.episode_id, session.path, session.start_ns,
                     session.cutoff_ns if session.cutoff_ns is not None else NEVER,
@@ -313,7 +323,6 @@ class Recorder(RecorderStatus, Node):
         waited, behind = self._await_tail(session, cutoff)
         for topic in behind:  # the recorder is behind the robot: say what is cut off
             session.cut_tail(topic)
-        session.count_stamps()  # before the late accounting takes over the estimates
         if not self._take(session):
             response.success, response.message = False, "the episode ended on its own"
             return response

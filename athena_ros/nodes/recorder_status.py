@@ -7,13 +7,12 @@ its state (``session``, ``diagnostics``, ``last_episode``, ``lost_outside``, ``_
 
 from __future__ import annotations
 
-import functools
-
 from diagnostic_msgs.msg import DiagnosticStatus
 
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.labels import update_custom_data
 from athena_ros.episodes.recording import RecordingSession
+from athena_ros.episodes.recording_stamps import add_stamp_corrections
 from athena_ros.episodes.watch import add_late_losses, status_problems
 
 DOCTOR_HINT = ("publishers' DDS transport? run `athena-ros doctor`; README 'Recording an "
@@ -29,18 +28,23 @@ class RecorderStatus:
             if self._closed is None or not self._closed.saved:  # not saved yet: keep counting
                 return
             late = self._closed.due()
+            tails = self._closed_tails.due()
             episode_id, path = self._closed.episode_id, self._closed.path
-        if not late:
+        if not late and not tails:
             return
 
+        def correct(custom: dict[str, str]) -> dict[str, str]:
+            return add_late_losses(add_stamp_corrections(custom, tails), late)
+
         try:
-            update_custom_data(path, functools.partial(add_late_losses, late=late))
+            update_custom_data(path, correct)
         except (OSError, EpisodeError, ValueError) as exc:
             self.get_logger().error(f"cannot update the losses of {episode_id}: {exc}")
             return
         self.get_logger().warning(
             f"episode {episode_id}: losses corrected by {late} message(s) from before its stop "
-            "that arrived after it was saved (the recorder was behind)"
+            f"that arrived after it was saved (the recorder was behind); tails counted from "
+            f"the stamps recounted by {tails}"
         )
         for topic, n in late.items():
             key = f"last_lost {topic}"
