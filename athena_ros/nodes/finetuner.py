@@ -21,6 +21,7 @@ from __future__ import annotations
 import shutil
 import threading
 import time
+import traceback
 from pathlib import Path
 
 from athena_msgs.msg import CurationResult, PolicyUpdate
@@ -131,8 +132,12 @@ class Finetuner(Node):
             else:
                 self._train_ours(msg, kept, out)
             steps, loss = checkpoint_summary(out)
-        except (EpisodeError, OSError, ValueError, KeyError, RuntimeError, BaseError,
-                CheckpointError, TrainerError) as exc:
+        except Exception as exc:  # noqa: BLE001 -- the worker thread must report, not vanish
+            expected = (EpisodeError, OSError, ValueError, KeyError, RuntimeError, BaseError,
+                        CheckpointError, TrainerError)
+            if not isinstance(exc, expected):
+                self.get_logger().error(f"training failed unexpectedly:\n"
+                                        f"{traceback.format_exc()}")
             d.level, d.message = DiagnosticStatus.ERROR, f"training failed: {exc}"
             d.values = {"state": "failed", "dataset": msg.dataset}
             d.publish()
