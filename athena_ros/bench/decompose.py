@@ -12,6 +12,10 @@ recomputed with one noise source changed at a time, everything else held fixed:
   the same rollouts;
 * checkpoint: the last K checkpoints of the training run (every E steps), same rollouts.
 
+The paper's regime (``bench.decompose_regime``): ``--recipe`` takes the pool from a recipe
+(a per-task subset of ``--demos`` at each seed) and ``--init scratch base`` trains every policy
+from scratch and fine-tuned from the pretrained base, side by side under ``WORK/<init>/``.
+
 Per source, ``bench.decompose_stats`` gives the Spearman correlation of the scores between
 members and the spread of the harmful-demo AUC with length controlled; then the
 noise-removing options (more draws, more rollouts, checkpoint and seed ensembles) per seed.
@@ -82,6 +86,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Influence config (its projection, RTA and MII options).")
     parser.add_argument("--report-only", action="store_true",
                         help="Only aggregate what the work directory holds.")
+    parser.add_argument("--recipe", default=None,
+                        help="Pool recipe (e.g. config/sim_pool_multitask.yaml): its tasks, "
+                             "defect mix and harmful kinds; --demos per task are planned at "
+                             "each development seed.")
+    parser.add_argument("--init", nargs="+", default=None, metavar="INIT",
+                        help="Where every training starts: scratch, base (the --base-recipe's "
+                             "base, built into the cache when absent), a recipe YAML, a base "
+                             "key or a checkpoint directory; several run one after the other, "
+                             "each under WORK/<init>/, and are reported side by side.")
+    parser.add_argument("--base-recipe", default=None,
+                        help="Pretraining recipe that --init base means (default "
+                             "config/pretrain.yaml).")
 
 
 def settings(args: argparse.Namespace) -> dict[str, Any]:
@@ -96,6 +112,10 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
     s.update(seeds=list(args.dev_seeds), influence=str(args.influence),
              mix=str(default_config_path()),
              work=str(args.work or f"build/bench/decompose{'_tiny' if args.tiny else ''}"))
+    if getattr(args, "recipe", None):
+        from .decompose_regime import recipe_settings
+
+        s.update(recipe_settings(args.recipe, args.tasks))
     return s
 
 
@@ -103,17 +123,19 @@ def _train(data: Path, out: Path, s: dict[str, Any], seed: int, keep: int) -> fl
     """Train one policy on every demo of ``data``, keeping its last ``keep`` checkpoints."""
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
-    from athena_ros.policy.checkpoint import read_config
+    from athena_ros.policy.checkpoint import read_config, read_spec
     from athena_ros.policy.config import PRESETS, PolicyConfig, TrainConfig
     from athena_ros.policy.train import train_policy
 
     if (out / "config.json").exists() and read_config(out).get("step") == s["steps"]:
         return float(read_config(out)["train_seconds"])
-    episodes, _ = load_episodes(data, kind=KIND_DEMO)
+    init = s.get("init_path")  # fine-tuning: the base's architecture, spec and vocabulary
+    spec = {"spec": read_spec(init)} if init else {}
+    episodes, _ = load_episodes(data, kind=KIND_DEMO, **spec)
     train_policy(episodes, out, PolicyConfig(**PRESETS[s["preset"]], tasks=tuple(s["tasks"])),
                  TrainConfig(steps=s["steps"], batch_size=s["batch_size"], seed=seed, threads=1,
                              checkpoint_every=s["checkpoint_every"], keep_checkpoints=keep),
-                 resume=True, progress=False)
+                 resume=True, progress=False, init=init)
     return float(read_config(out)["train_seconds"])
 
 
@@ -152,10 +174,10 @@ def models(seed_dir: Path, s: dict[str, Any]) -> dict[str, tuple[Path, list[int]
 
     full = seed_dir / "ckpt" / "full"
     out = {"full": (full, list(range(s["draw_sets"])))}
+    for k in range(1, s["train_seeds"]):  # before the checkpoints: the first figure asked
+        out[f"seed{k}"] = (seed_dir / "ckpt" / f"seed{k}", [0])
     for path in history(full, s["checkpoints"])[:-1]:  # the newest copy is ``full`` itself
         out[path.name] = (path, [0])
-    for k in range(1, s["train_seeds"]):
-        out[f"seed{k}"] = (seed_dir / "ckpt" / f"seed{k}", [0])
     return out
 
 
@@ -195,6 +217,10 @@ def run_seed(work: Path, s: dict[str, Any], seed: int) -> dict[str, Any]:
         score_matrices(seed_dir, s, name, ckpt, sets)
         logger.info("seed %d: model %s scored in %.0f s", seed, name, time.monotonic() - t0)
     result = {"seed": seed, "prepare_seconds": times, **seed_study(seed_dir, s, seed)}
+    if s.get("recipe") or s.get("init"):
+        from .decompose_regime import seed_extras
+
+        result["regime"] = seed_extras(seed_dir, s)
     common.write_json(result_path, result)
     return result
 
@@ -202,12 +228,32 @@ def run_seed(work: Path, s: dict[str, Any], seed: int) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from .decompose_stats import aggregate, markdown
+    from .decompose_regime import init_settings, side_by_side
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
                         "%(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
     s = settings(args)
+    if not args.init:
+        return _run_one(args, init_settings(s, None, None), args.out, args.results)
+    payloads = {}
+    for init in args.init:
+        one = init_settings(s, init, args.base_recipe, resolve=not args.report_only)
+        out = Path(one["work"]) / "decompose.json"
+        _run_one(args, one, out, "")
+        payloads[Path(one["work"]).name] = json.loads(out.read_text())
+    data, text = side_by_side(payloads)
+    common.write_json(args.out, {**common.header(common.command_line()), "settings": s,
+                                 "inits": list(payloads), "side_by_side": data})
+    print(text)
+    if args.results:
+        common.update_section(args.results, "The paper's regime: side by side", text)
+    return 0
+
+
+def _run_one(args: argparse.Namespace, s: dict[str, Any], out: str | Path, results: str) -> int:
+    from .decompose_stats import aggregate, markdown
+
     work = Path(s["work"])
     work.mkdir(parents=True, exist_ok=True)
     stored = work / "decompose_settings.json"
@@ -215,6 +261,8 @@ def run(args: argparse.Namespace) -> int:
     # the stored ones
     free = ("seeds", "draw_sets", "bootstrap", "train_seeds")
     old = json.loads(stored.read_text()) if stored.exists() else {}
+    if s.get("init_path") == "stored":  # a report: the base the study was run with
+        s = {**s, **{k: old.get(k) for k in ("init_path", "init_from", "base_key")}}
     if diff := {k: (old.get(k), s[k]) for k in s if old and k not in free and old.get(k) != s[k]}:
         raise SystemExit(f"{work} holds a study with other settings {diff}; choose another "
                          "--work or delete it")
@@ -228,6 +276,10 @@ def run(args: argparse.Namespace) -> int:
 
             if (work / f"seed{seed}" / "S" / "full_d0.npz").exists():
                 per_seed[seed] = {"seed": seed, **seed_study(work / f"seed{seed}", s, seed)}
+                if s.get("recipe") or s.get("init"):
+                    from .decompose_regime import seed_extras
+
+                    per_seed[seed]["regime"] = seed_extras(work / f"seed{seed}", s)
             elif path.exists():
                 per_seed[seed] = json.loads(path.read_text())
             continue
@@ -241,11 +293,11 @@ def run(args: argparse.Namespace) -> int:
                "draw_costs": json.loads(costs.read_text()) if costs.exists() else None,
                "wall_seconds": time.monotonic() - t0, "per_seed": per_seed,
                **aggregate(per_seed)}
-    common.write_json(args.out, payload)
+    common.write_json(out, payload)
     text = markdown(payload)
     print(text)
-    if args.results:
-        common.update_section(args.results, "Where the noise comes from", text)
+    if results:
+        common.update_section(results, "Where the noise comes from", text)
     return 0
 
 

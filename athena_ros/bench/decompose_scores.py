@@ -104,7 +104,7 @@ def featurized_s(seed_dir: Path, s: dict[str, Any], ckpt: Path, draw_seed: int, 
 
     def store(obj: str, episodes: list[Any]) -> FeatureStore:
         return FeatureStore(cfg.store.root, ckpt_id, obj, cfg.projection, cfg.featurize, dim,
-                            {e.episode_id: e.content_digest for e in episodes})
+                            {e.episode_id: e.content_digest for e in episodes}, cfg.store)
 
     train, test = store("training_loss", demos), store(objective, rollouts)
     complete = all(train.has(d.episode_id) for d in demos) and all(

@@ -100,8 +100,10 @@ def seed_study(seed_dir: Path, s: dict[str, Any], seed: int) -> dict[str, Any]:
     rid, rtasks = full["rollout_ids"], full["rollout_tasks"]
     a, b, ab = (rollout_set(rid, s["rollouts"], w) for w in ("A", "B", "AB"))
 
+    harmful = {"harmful": tuple(s["harmful"])} if s.get("harmful") else {}  # a recipe's
+
     def quality(x: np.ndarray) -> dict[str, Any]:
-        return ranking_quality(x, defects, lengths, tasks)
+        return ranking_quality(x, defects, lengths, tasks, **harmful)
 
     draws = [k for k in mats if k.startswith("full_d") and len(k) == len("full_d0")]
     ckpts = ["full_d0"] + sorted(k for k in mats if k.startswith("step_"))[::-1]
