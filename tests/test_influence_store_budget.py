@@ -24,6 +24,7 @@ from athena_ros.influence.config import FeaturizeConfig, ProjectionConfig, Store
 from athena_ros.influence.store import FeatureStore, StoreFullError
 from athena_ros.influence.store_budget import (
     EVICTING,
+    MIN_FREE_MB,
     StoreBudget,
     keys,
     recorder_min_free_mb,
@@ -83,7 +84,8 @@ def test_least_recently_used_keys_are_evicted_whole_to_stay_under_max_gb(tmp_pat
     held = _store(root, "mid")
     os.utime(held.path / "used", (0, 0))
     big = _rows(0, n=int(0.8 * key_mb * 1e6 / 8 / DIM))
-    with pytest.raises(StoreFullError, match="no room for episode 'big'.*store.max_gb.*in use"):
+    with pytest.raises(StoreFullError,
+                       match="no room within store.max_gb for episode 'big'.*in use"):
         store.put("big", [f"b:{i}" for i in range(len(big))], big)
     assert not store.has("big") and held.has("mid-ep0")
     held.close()
@@ -228,5 +230,6 @@ def test_the_reserve_is_the_recorders_own(tmp_path: Path, monkeypatch):
     params.write_text("recorder:\n  ros__parameters:\n    min_free_mb: 300.0\n")
     assert recorder_min_free_mb(params) == 300.0
     shipped = recorder_min_free_mb(REPO / "config" / "recorder.yaml")
+    assert shipped == MIN_FREE_MB  # the recorder node's parameter default: one value
     assert StoreBudget.from_config(StoreConfig()).reserve_bytes == int(shipped * 1e6)
     assert StoreBudget.from_config(StoreConfig(min_free_mb=5)).reserve_bytes == 5_000_000

@@ -64,11 +64,11 @@ class StoreFullError(OSError):
 
 
 def _params_files() -> list[Path]:
-    """Where the recorder's parameters are: the working directory's ``config/``, then the
-    installed package's share directory (the venv's, then each ament prefix's)."""
+    """Where the recorder's parameters are: the working directory's ``config/``, the source
+    tree's, then the installed package's share directory (the venv's, each ament prefix's)."""
     prefixes = [sys.prefix, *filter(None, os.environ.get("AMENT_PREFIX_PATH", "").split(":"))]
-    return [RECORDER_PARAMS] + [Path(p) / "share" / "athena_ros" / RECORDER_PARAMS
-                                for p in prefixes]
+    return [RECORDER_PARAMS, Path(__file__).resolve().parents[2] / RECORDER_PARAMS] + [
+        Path(p) / "share" / "athena_ros" / RECORDER_PARAMS for p in prefixes]
 
 
 def recorder_min_free_mb(params: Path | str | None = None) -> float:
