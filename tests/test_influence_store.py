@@ -117,7 +117,8 @@ def test_a_full_disk_under_a_large_entry_is_named_full(tmpfs):
                          config=StoreConfig(min_free_mb=0))
     store.put("small", ["small:0"], np.ones((1, 1000)))
     (tmpfs / "filler").write_bytes(b"\0" * (shutil.disk_usage(tmpfs).free - 100_000))
-    with pytest.raises(StoreFullError, match="no room for episode 'big'.*disk has 0.1 MB free"):
+    with pytest.raises(StoreFullError,
+                       match="no space left on the device .* for episode 'big'.*0.1 MB free"):
         store.put("big", [f"big:{i}" for i in range(50)], np.ones((50, 1000)))  # 400 kB
     assert store.rows("small").shape == (1, 1000)  # complete entries are kept
     assert not store.has("big") and not list(store.path.glob(".*.tmp"))
