@@ -28,38 +28,42 @@ within that span, however late it arrives.
 from __future__ import annotations
 
 import collections
-import json
 import logging
-import os
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
-from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import episode_dir
-from athena_ros.episodes.mcap_bag import TopicInfo, bag_metadata, mcap_path, write_metadata_yaml
-from athena_ros.episodes.mcap_repair import RepairError, repair
-from athena_ros.episodes.recording_stamps import (
+from athena_ros.episodes.mcap_repair import RepairError
+from athena_ros.episodes.recording_repair import (  # noqa: F401 - recovery imports them here
+    KEY_INCOMPLETE,
+    KEY_RECOVERED_FROM,
+    MARKER,
+)
+from athena_ros.episodes.recording_repair import finish_repaired as _finish_repaired
+from athena_ros.episodes.recording_repair import write_marker as _write_marker
+from athena_ros.episodes.recording_stamps import (  # noqa: F401 - the keys, re-exported
+    KEY_EXACT_PREFIX,
+    KEY_GAP_PREFIX,
+    KEY_METHOD_PREFIX,
+    KEY_STAMPS_PREFIX,
+    KEY_TAIL_PREFIX,
     StampCount,
     apply_stamp_counts,
     gaps_so_far,
     membership_ns,
+    stamp_facts,
 )
 from athena_ros.episodes.recording_stats import OFFSETS_KEPT, RecordingStats
-from athena_ros.episodes.topics import ACTION, reliable_qos, sensor_data_qos
+from athena_ros.episodes.topics import reliable_qos, sensor_data_qos
 from athena_ros.episodes.watch import KEY_WARNINGS, LatencyWatch, warnings_text
-from athena_ros.episodes.writer import TYPESTORE, EpisodeWriter
+from athena_ros.episodes.writer import EpisodeWriter
 
 log = logging.getLogger(__name__)
 
-MARKER = ".recording"
 INCOMPLETE_DIR = ".incomplete"
-KEY_INCOMPLETE = F.KEY_INCOMPLETE
-KEY_RECOVERED_FROM = "athena.recovered_from"
 KEY_WRITE_ERROR = "athena.write_error"
 KEY_LOST_PREFIX = "athena.lost."
 #: Seconds of a topic's messages before the stop time that the recorder never took (it was
@@ -77,20 +81,6 @@ KEY_REPORTED_PREFIX = "athena.lost_reported."
 KEY_SILENT_PREFIX = "athena.silent_s."
 SILENT_MIN_S = 1.0
 SILENT_PERIODS = 5
-#: Which count ``athena.lost.<topic>`` is: ``exact`` (sequence numbers, the recorder's own
-#: drops, the middleware's reports) or ``stamps`` (slots of a steady stream's header stamps
-#: without a message: frames a publisher's writer dropped before numbering them, or a tail
-#: that never arrived); the larger of the two is the count. Where the stamps were counted, both
-#: counts are kept: ``athena.lost_exact.<topic>`` and ``athena.lost_stamps.<topic>``.
-KEY_METHOD_PREFIX = "athena.lost_method."
-KEY_EXACT_PREFIX = "athena.lost_exact."
-KEY_STAMPS_PREFIX = "athena.lost_stamps."
-#: Seconds of a camera's frames lost in one stretch (the longest), from its stamps; more than
-#: ``max_camera_gap_s`` flags the episode.
-KEY_GAP_PREFIX = "athena.max_gap_s."
-#: Messages of a topic published before the stop that had not arrived when the stop ended
-#: its wait (counted from the stamps' cadence, in ``athena.lost.``).
-KEY_TAIL_PREFIX = "athena.lost_tail."
 KEY_START_NS = "athena.start_ns"
 KEY_STOP_NS = "athena.stop_ns"
 
@@ -302,15 +292,9 @@ class RecordingSession:
             self.count_stamps()
         for topic, stats in sorted(self.stats.topics.items()):
             self._writer.set_fact(lost_key(topic), str(stats.missing))
-            self._writer.set_fact(KEY_METHOD_PREFIX + topic, stats.method)
-            if stats.stamp_lost is not None:
-                self._writer.set_fact(KEY_EXACT_PREFIX + topic, str(stats.exact_missing))
-                self._writer.set_fact(KEY_STAMPS_PREFIX + topic,
-                                      str(stats.dropped + stats.stamp_lost))
-                if topic in self.images:
-                    self._writer.set_fact(KEY_GAP_PREFIX + topic, f"{stats.max_gap_s:.3f}")
-            if topic in self.tails:
-                self._writer.set_fact(KEY_TAIL_PREFIX + topic, str(self.tails[topic].tail_lost))
+            for key, value in stamp_facts(topic, stats, topic in self.images,
+                                          self.tails.get(topic)).items():
+                self._writer.set_fact(key, value)
             if stats.reported_surplus:
                 self._writer.set_fact(KEY_REPORTED_PREFIX + topic, str(stats.reported_lost))
         for topic, quiet_s in self.silent_topics().items():
@@ -425,37 +409,3 @@ class RecordingSession:
         self.stats.last_error = reason
         self.failed = reason
         log.error("episode %s: write error, recording ends: %s", self.episode_id, reason)
-
-
-def _write_marker(path: Path, dataset: str, episode_id: str, kind: str, task: str) -> None:
-    marker = {"dataset": dataset, "episode_id": episode_id, "kind": kind, "task": task}
-    tmp = path / (MARKER + ".tmp")
-    tmp.write_text(json.dumps(marker), encoding="utf8")
-    os.replace(tmp, path / MARKER)
-
-
-def _finish_repaired(path: Path, facts: dict[str, str], why: str) -> Path:
-    """Repair the episode's MCAP in place and write metadata.yaml marked incomplete.
-
-    Raises :class:`EpisodeError` (nothing changed beyond the repair) if no ``/action`` message
-    survived; OSError/RepairError if the disk refuses (safe to retry).
-    """
-    done = repair(mcap_path(path))
-    schemas = {s.id: s.name for s in done.schemas.values()}
-    topics = []
-    for cid, channel in sorted(done.channels.items()):
-        msgtype = schemas.get(channel.schema_id, "")
-        qos = channel.metadata.get("offered_qos_profiles", "")
-        rihs01 = TYPESTORE.hash_rihs01(msgtype) if msgtype in TYPESTORE.types else ""
-        topics.append(TopicInfo(channel.topic, msgtype, yaml.safe_load(qos) or [], rihs01,
-                                done.counts.get(cid, 0)))
-    length = sum(t.count for t in topics if t.name == ACTION)
-    if length == 0:
-        raise EpisodeError(f"{path}: no {ACTION} message reached the disk")
-    facts = {**facts, F.KEY_LENGTH: str(length), KEY_INCOMPLETE: "true", KEY_RECOVERED_FROM: why}
-    write_metadata_yaml(path, bag_metadata(mcap_path(path).name, topics, done.start_ns,
-                                           done.end_ns, facts))
-    (path / MARKER).unlink(missing_ok=True)
-    log.warning("episode %s saved incomplete (%s): %d samples, %d bytes cut off", path, why,
-                length, done.dropped_bytes)
-    return path

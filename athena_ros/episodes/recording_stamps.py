@@ -35,6 +35,21 @@ MIN_ON_GRID = 0.8
 MAX_CLOCK_OFFSET_NS = 1_000_000_000
 
 
+#: Which count ``athena.lost.<topic>`` is: ``exact`` (sequence numbers, the recorder's own
+#: drops, the middleware's reports) or ``stamps`` (slots of a steady stream's header stamps
+#: without a message: frames a publisher's writer dropped before numbering them, or a tail
+#: that never arrived); the larger of the two is the count. Where the stamps were counted, both
+#: counts are kept: ``athena.lost_exact.<topic>`` and ``athena.lost_stamps.<topic>``.
+KEY_METHOD_PREFIX = "athena.lost_method."
+KEY_EXACT_PREFIX = "athena.lost_exact."
+KEY_STAMPS_PREFIX = "athena.lost_stamps."
+#: Seconds of a camera's frames lost in one stretch (the longest), from its stamps; more than
+#: ``max_camera_gap_s`` flags the episode.
+KEY_GAP_PREFIX = "athena.max_gap_s."
+#: Messages of a topic published before the stop that had not arrived when the stop ended
+#: its wait (counted from the stamps' cadence, in ``athena.lost.``).
+KEY_TAIL_PREFIX = "athena.lost_tail."
+
 @dataclass(frozen=True)
 class StampCount:
     """What the stamps of one topic in one episode say."""
@@ -294,3 +309,18 @@ def add_stamp_corrections(custom: dict[str, str], corrections: dict[str, int]
         custom[tail_key] = str(max(0, int(custom.get(tail_key, "0")) + n))
         custom["athena.lost_method." + topic] = "stamps" if stamps > exact else "exact"
     return custom
+
+
+def stamp_facts(topic: str, stats, camera: bool, tail: StampCount | None) -> dict[str, str]:
+    """The ``custom_data`` entries of one topic's count
+    (:class:`~athena_ros.episodes.recording_stats.TopicStats`): its method and, where the
+    stamps were counted, both counts, a camera's longest stretch lost and the tail."""
+    facts = {KEY_METHOD_PREFIX + topic: stats.method}
+    if stats.stamp_lost is not None:
+        facts[KEY_EXACT_PREFIX + topic] = str(stats.exact_missing)
+        facts[KEY_STAMPS_PREFIX + topic] = str(stats.dropped + stats.stamp_lost)
+        if camera:
+            facts[KEY_GAP_PREFIX + topic] = f"{stats.max_gap_s:.3f}"
+    if tail is not None:
+        facts[KEY_TAIL_PREFIX + topic] = str(tail.tail_lost)
+    return facts
