@@ -49,3 +49,26 @@ def test_the_table_has_a_row_per_variant_and_a_column_per_seed() -> None:
     text = markdown(results)
     assert f"| {SHIPPED} | 0.70 / 0.70 | 0.60 / 0.60 | 0.50 / 0.50 |" in text
     assert text.count("\n") == 3
+
+
+def test_one_fit_per_rank_serves_every_damping_and_the_complement() -> None:
+    from types import SimpleNamespace
+
+    from athena_ros.bench.curvature import _hessian
+    from athena_ros.influence.config import InfluenceConfig
+
+    rng = np.random.default_rng(2)
+    g = rng.normal(size=(80, 24)).astype(np.float32)
+    train = SimpleNamespace(feature_dim=24,
+                            iter_blocks=lambda ids, rows: iter([g[:40], g[40:]]))
+    feats = SimpleNamespace(train=train, demo_ids=["a"])
+    cfg = InfluenceConfig()
+    fits: dict = {}
+    te = rng.normal(size=(2, 24))
+    for scale, compl in ((0.1, False), (1.0, True), (0.01, False)):
+        over = {"method": "rta", "rank": 8, "damping_scale": scale, "complement": compl}
+        shared = _hessian(cfg, over, feats, fits)
+        fresh = _hessian(cfg, over, feats, {})
+        assert shared.damping == pytest.approx(fresh.damping)
+        assert np.allclose(shared.score(te, g[:5]), fresh.score(te, g[:5]), rtol=1e-5)
+    assert list(fits) == [8]

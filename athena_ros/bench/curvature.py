@@ -56,11 +56,32 @@ def variants(ranks: list[int], dampings: list[float], dense: bool) -> dict[str, 
     return out
 
 
-def _matrix(seed_dir: Path, s: dict[str, Any], name: str, over: dict[str, Any], feats: Any
-            ) -> Path:
+def _hessian(cfg: Any, over: dict[str, Any], feats: Any, fits: dict[int, Any]) -> Any:
+    """The variant's inverse-Hessian step. RTA's V_r and S_r do not depend on the damping, so
+    one fit per rank serves every damping scale and the complement (``fits``, by rank)."""
+    from athena_ros.influence.rta import fit_hessian
+
+    if over["method"] == "identity":
+        return Identity()
+
+    def fit(hcfg: Any) -> Any:
+        return fit_hessian(lambda: feats.train.iter_blocks(feats.demo_ids, cfg.store.block_rows),
+                           hcfg, dim=feats.train.feature_dim)
+
+    hcfg = dataclasses.replace(cfg.hessian, **over)
+    if over["method"] != "rta" or hcfg.damping is not None:
+        return fit(hcfg)
+    if hcfg.rank not in fits:
+        fits[hcfg.rank] = (fit(dataclasses.replace(hcfg, complement=False)), hcfg.damping_scale)
+    base, scale = fits[hcfg.rank]
+    return dataclasses.replace(base, damping=base.damping * hcfg.damping_scale / scale,
+                               complement=hcfg.complement)
+
+
+def _matrix(seed_dir: Path, s: dict[str, Any], name: str, over: dict[str, Any], feats: Any,
+            fits: dict[int, Any]) -> Path:
     """S of one variant from the kept features (saved once)."""
     from athena_ros.influence.config import InfluenceConfig
-    from athena_ros.influence.rta import fit_hessian
     from athena_ros.influence.score import episode_scores
 
     from .decompose_scores import _episodes, _save
@@ -70,13 +91,7 @@ def _matrix(seed_dir: Path, s: dict[str, Any], name: str, over: dict[str, Any], 
         return out
     cfg = InfluenceConfig.from_yaml(s["influence"])
     t0, c0 = time.monotonic(), time.process_time()
-    if over["method"] == "identity":
-        hessian: Any = Identity()
-    else:
-        hcfg = dataclasses.replace(cfg.hessian, **over)
-        hessian = fit_hessian(lambda: feats.train.iter_blocks(feats.demo_ids,
-                                                              cfg.store.block_rows),
-                              hcfg, dim=feats.train.feature_dim)
+    hessian = _hessian(cfg, over, feats, fits)
     sign = 1.0 if cfg.featurize.test_quantity == "rollout_loss" else -1.0
     s_matrix = sign * episode_scores(hessian, feats.test.summed(feats.rollout_ids),
                                      feats.train.summed(feats.demo_ids))
@@ -104,8 +119,9 @@ def study(seed_dir: Path, ranks: list[int], dampings: list[float], dense: bool,
     if not all((seed_dir / "curvature" / f"{n}.npz").exists() for n in todo):
         feats = featurized_s(seed_dir, s, seed_dir / "ckpt" / "full", 0, root,
                              seed_dir / "curvature" / "features_s.npz")
+        fits: dict[int, Any] = {}
         for name, over in todo.items():
-            _matrix(seed_dir, s, name, over, feats)
+            _matrix(seed_dir, s, name, over, feats, fits)
             logger.info("curvature %s: %s done", seed_dir, name)
     if not keep_features:
         shutil.rmtree(root, ignore_errors=True)
@@ -172,14 +188,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("seed_dirs", nargs="+", type=Path)
     parser.add_argument("--ranks", type=int, nargs="+", default=[32, 128, 512])
     parser.add_argument("--dampings", type=float, nargs="+", default=[0.01, 0.1, 1.0])
-    parser.add_argument("--no-dense", action="store_true", help="Skip the dense inverse.")
+    parser.add_argument("--dense", action="store_true",
+                        help="Also the dense inverse (O(N P^2) per damping: slow at P > 10^4).")
     parser.add_argument("--keep-features", action="store_true")
     parser.add_argument("--out", default="build/bench/curvature.json")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
                         "%(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
-    results = [study(d, args.ranks, args.dampings, not args.no_dense, args.keep_features)
+    results = [study(d, args.ranks, args.dampings, args.dense, args.keep_features)
                for d in args.seed_dirs]
     from .common import write_json
 
