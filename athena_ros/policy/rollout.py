@@ -89,11 +89,12 @@ class ChunkExecutor:
 
 
 def adapter_spec(adapter: Any) -> ObservationSpec:
-    """What an adapter's ``act`` observes: the joints and their velocities, and the cameras it
-    names (``adapter.cameras``, at ``adapter.image_size``, default 24 x 32); no object pose."""
+    """What an adapter's ``act`` observes: the joints and their velocities, the cameras it
+    names (``adapter.cameras``, at ``adapter.image_size``, default 24 x 32), and the object pose
+    only when it asks (``adapter.object_pose``; the simulator's, a robot may have none)."""
     from athena_ros.episodes.observation import ObservationSpec
 
-    return ObservationSpec(qvel=True, object_pose=False,
+    return ObservationSpec(qvel=True, object_pose=bool(getattr(adapter, "object_pose", False)),
                            cameras=tuple(getattr(adapter, "cameras", ()) or ()),
                            image_size=tuple(getattr(adapter, "image_size", (24, 32))))
 
@@ -102,10 +103,10 @@ class AdapterExecutor:
     """Receding-horizon control with a plug-in's ``act``: the interface of
     :class:`ChunkExecutor` (``replans``, ``sample``, ``act``, ``execute``).
 
-    ``act`` gets ``{"qpos": (14,), "qvel": (14,), "task": str}`` and, for an adapter with
-    cameras, ``"images": {camera: (H, W, 3) uint8}``; it returns an ``(H, 14)`` chunk of joint
-    targets, of which the first ``execute`` rows run (default ``adapter.execute``, else the
-    whole chunk)."""
+    ``act`` gets ``{"qpos": (14,), "qvel": (14,), "task": str}``, ``"object_pose": (7,)`` when
+    it asks, and with cameras ``"images": {camera: (H, W, 3) uint8}``; it returns an
+    ``(H, 14)`` chunk of joint targets, of which the first ``execute`` rows run (default
+    ``adapter.execute``, else the whole chunk)."""
 
     def __init__(self, adapter: Any, task: str, seed: int = 0, execute: int | None = None
                  ) -> None:
@@ -133,6 +134,8 @@ class AdapterExecutor:
         observation: dict[str, Any] = {"qpos": np.asarray(obs[:14], dtype=np.float64),
                                        "qvel": np.asarray(obs[14:28], dtype=np.float64),
                                        "task": self.task}
+        if self.spec.object_pose:
+            observation["object_pose"] = np.asarray(obs[28:35], dtype=np.float64)
         if images is not None:
             observation["images"] = {c: np.ascontiguousarray(images[i].transpose(1, 2, 0))
                                      for i, c in enumerate(self.spec.cameras)}
@@ -172,7 +175,7 @@ def run_adapter_rollout(adapter: Any, sim, task: str, seed: int, execute: int | 
         if spec.cameras and executor.replans:
             images = np.stack([resize(sim.render(c), spec.image_size) for c in spec.cameras]
                               ).transpose(0, 3, 1, 2)
-        state = state_vector(obs.qpos, obs.qvel, None, spec, "sim")
+        state = state_vector(obs.qpos, obs.qvel, obs.object_pose, spec, "sim")
         action = executor.act(state, images)
         obs = sim.step(action)
         observations.append(obs)

@@ -36,11 +36,12 @@ class ACTPolicy(nn.Module):
     attend to it in the decoder -> a (20, 14) chunk."""
 
     def __init__(self, width: int = 64, heads: int = 4, ff: int = 256, enc_layers: int = 2,
-                 dec_layers: int = 1, dropout: float = 0.1) -> None:
+                 dec_layers: int = 1, dropout: float = 0.1, pose: bool = False) -> None:
         super().__init__()
         self.qpos_in = nn.Linear(ARM, width)
         self.qvel_in = nn.Linear(ARM, width)
-        self.obs_pos = nn.Embedding(2, width)
+        self.pose_in = nn.Linear(7, width) if pose else None  # the simulator's object pose
+        self.obs_pos = nn.Embedding(2 + pose, width)
         self.encoder = nn.TransformerEncoder(
             nn.TransformerEncoderLayer(width, heads, ff, dropout, batch_first=True),
             enc_layers, enable_nested_tensor=False)
@@ -49,10 +50,14 @@ class ACTPolicy(nn.Module):
         self.queries = nn.Embedding(QUERIES, width)
         self.head = nn.Linear(width, ARM)
 
-    def forward(self, qpos: torch.Tensor, qvel: torch.Tensor) -> torch.Tensor:
+    def forward(self, qpos: torch.Tensor, qvel: torch.Tensor,
+                pose: torch.Tensor | None = None) -> torch.Tensor:
         n = qpos.shape[0]
-        ids = torch.arange(2, device=qpos.device)
-        tokens = torch.stack([self.qpos_in(qpos), self.qvel_in(qvel)], dim=1) + self.obs_pos(ids)
+        parts = [self.qpos_in(qpos), self.qvel_in(qvel)]
+        if self.pose_in is not None:
+            parts.append(self.pose_in(pose))
+        ids = torch.arange(len(parts), device=qpos.device)
+        tokens = torch.stack(parts, dim=1) + self.obs_pos(ids)
         memory = self.encoder(tokens)
         q = self.queries(torch.arange(QUERIES, device=qpos.device)).expand(n, -1, -1)
         return self.head(self.decoder(q, memory))  # (N, 20, 14)
@@ -64,13 +69,16 @@ class Sample:
     qpos: np.ndarray  # (14,)
     qvel: np.ndarray  # (14,)
     chunk: np.ndarray  # (20, 14) the next 20 actions, the last repeated past the end
+    pose: np.ndarray  # (7,) the object pose (zeros when the episode has none)
 
 
 def episode_samples(episode: Any) -> list[Sample]:
     """One sample per step of an ``Episode`` (athena_ros.episodes)."""
     acts = np.concatenate([episode.actions, np.repeat(episode.actions[-1:], CHUNK, 0)])
+    pose = getattr(episode, "object_pose", None)
+    pose = np.zeros((episode.length, 7)) if pose is None else pose
     return [Sample(f"{episode.episode_id}:{t}", episode.qpos[t], episode.qvel[t],
-                   acts[t:t + CHUNK]) for t in range(episode.length)]
+                   acts[t:t + CHUNK], pose[t]) for t in range(episode.length)]
 
 
 class ACTAdapter:
@@ -82,6 +90,7 @@ class ACTAdapter:
 
     def __init__(self, model: ACTPolicy, config: dict[str, Any]) -> None:
         self.model = model
+        self.object_pose = model.pose_in is not None  # act is then given the object pose
         self.stats = {k: torch.tensor(v, dtype=torch.float32) for k, v in config["stats"].items()}
 
     def episode_samples(self, episode: Any) -> list[Sample]:
@@ -93,21 +102,24 @@ class ACTAdapter:
     def collate(self, samples: Sequence[Sample]) -> dict[str, torch.Tensor]:
         dtype = next(self.model.parameters()).dtype
         stack = {k: torch.from_numpy(np.stack([getattr(s, k) for s in samples])).to(dtype)
-                 for k in ("qpos", "qvel", "chunk")}
+                 for k in ("qpos", "qvel", "chunk", "pose")}
         return {"qpos": self._norm("qpos", stack["qpos"]),
                 "qvel": self._norm("qvel", stack["qvel"]),
-                "chunk": self._norm("act", stack["chunk"])}
+                "chunk": self._norm("act", stack["chunk"]), "pose": stack["pose"]}
+
+    def _predict(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.model(batch["qpos"], batch["qvel"], batch["pose"])
 
     def training_loss(self, batch: dict[str, torch.Tensor], tau: torch.Tensor,
                       eps: torch.Tensor) -> torch.Tensor:
         """Per-sample L1 chunk loss (tau, eps: (B, 0), unused)."""
-        pred = self.model(batch["qpos"], batch["qvel"])
+        pred = self._predict(batch)
         return (pred - batch["chunk"]).abs().mean((1, 2))
 
     def test_quantity(self, batch: dict[str, torch.Tensor], tau: torch.Tensor,
                       eps: torch.Tensor) -> torch.Tensor:
         """Per-sample squared norm of the predicted chunk (the square-flow analogue)."""
-        return self.model(batch["qpos"], batch["qvel"]).pow(2).mean((1, 2))
+        return self._predict(batch).pow(2).mean((1, 2))
 
     def act(self, observation: dict[str, Any]) -> np.ndarray:
         """The (20, 14) chunk of joint targets for ``{"qpos": (14,), "qvel": (14,), ...}``."""
@@ -115,8 +127,10 @@ class ACTAdapter:
         dtype = next(self.model.parameters()).dtype
         qpos = torch.as_tensor(np.asarray(observation["qpos"])[None], dtype=dtype)
         qvel = torch.as_tensor(np.asarray(observation["qvel"])[None], dtype=dtype)
+        pose = torch.as_tensor(np.asarray(observation.get("object_pose", np.zeros(7)))[None],
+                               dtype=dtype)
         with torch.no_grad():
-            pred = self.model(self._norm("qpos", qpos), self._norm("qvel", qvel))[0]
+            pred = self.model(self._norm("qpos", qpos), self._norm("qvel", qvel), pose)[0]
         s = self.stats
         return (pred * s["act_std"].to(dtype) + s["act_mean"].to(dtype)).double().numpy()
 

@@ -72,26 +72,32 @@ def cost(batch: int = 64, repeats: int = 5, seed: int = 0) -> dict:
 
 
 def signal(work: Path, tasks: Sequence[str], demos: int, steps: int, rollouts: int,
-           mix: str, seed: int = 0) -> dict:
-    """The signal study of the ACT-style policy on a pool recorded from ``mix``."""
+           mix: str, seed: int = 0, pose: bool = False, ours: bool = False) -> dict:
+    """The signal study of the ACT-style policy (``ours``: of our flow-matching policy, preset
+    small, batch 32, the same steps) on a pool recorded from ``mix``."""
     from athena_ros.bench.quality_defs import HARMFUL
     from athena_ros.bench.signal import ranking_quality
     from athena_ros.cli import main as cli
     from athena_ros.episodes import load_episodes
 
-    bags, ckpt = work / "bags" / "pool", work / "act_ckpt"
+    bags, ckpt = work / "bags" / "pool", work / ("ours_ckpt" if ours else "act_ckpt")
+    plugin = [] if ours else ["--adapter", ACT]
     if not bags.exists():
         assert cli(["record-sim", "--tasks", *tasks, "--episodes", str(demos), "--mix", mix,
                     "--seed", str(seed), "--out", str(bags)]) == 0
     pool, _ = load_episodes(bags, kind="demo")
-    if not (ckpt / act_policy.CONFIG).is_file():
-        act_policy.train(pool, ckpt, steps=steps, seed=seed)
+    if ours and not ckpt.is_dir():
+        assert cli(["train", "--bags", str(bags), "--out", str(ckpt), "--init", "scratch",
+                    "--preset", "small", "--steps", str(steps), "--batch-size", "32",
+                    "--seed", str(seed), "--no-progress"]) == 0
+    elif not ours and not (ckpt / act_policy.CONFIG).is_file():
+        act_policy.train(pool, ckpt, steps=steps, seed=seed, pose=pose)
     if not load_episodes(bags, kind="rollout")[0]:
-        assert cli(["eval", "--checkpoint", str(ckpt), "--adapter", ACT, "--tasks", *tasks,
+        assert cli(["eval", "--checkpoint", str(ckpt), *plugin, "--tasks", *tasks,
                     "--episodes", str(rollouts), "--workers", "1", "--save-rollouts",
                     str(bags), "--no-progress", "--json", str(work / "eval.json")]) == 0
     out = work / "athena.json"
-    assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), "--adapter", ACT,
+    assert cli(["curate", "--bags", str(bags), "--checkpoint", str(ckpt), *plugin,
                 "--method", "athena", "--ratio", "0.1", "--out", str(out)]) == 0
     result = json.loads(out.read_text())
     truth = {e.episode_id: (e.ground_truth.get("defect", "clean"), e.length, e.task)
@@ -119,12 +125,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     s.add_argument("--rollouts", type=int, default=10, help="rollouts per task")
     s.add_argument("--mix", default="config/sim_tasks_harmful.yaml")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--pose", action="store_true",
+                   help="ACT also observes the object pose (as our state policy does)")
+    s.add_argument("--ours", action="store_true", help="our policy instead of ACT")
     args = parser.parse_args(argv)
     if args.what == "cost":
         out = cost(args.batch)
     else:
         out = signal(args.work, args.tasks, args.demos, args.steps, args.rollouts, args.mix,
-                     args.seed)
+                     args.seed, args.pose, args.ours)
     print(json.dumps(out, indent=2))
     return 0
 
