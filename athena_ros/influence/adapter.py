@@ -47,8 +47,9 @@ Contract for the featurizer's hooks (``featurize.KroneckerFeaturizer``):
 Optional: ``act(observation) -> action chunk`` lets the engine's rollouts run the policy
 (``athena-ros eval --adapter``, the ``policy_runner`` node's ``adapter`` parameter, ``loop
 --adapter``): observation is a dict of numpy arrays (``qpos`` (14,), ``qvel`` (14,) and, with
-cameras, ``images`` name -> (H, W, 3) uint8), the chunk an array ``(H, 14)`` of joint targets,
-executed from its first row.
+cameras, ``images`` name -> (H, W, 3) uint8; with ``object_pose = True`` the simulator's
+``object_pose`` (7,)), the chunk an array ``(H, 14)`` of joint targets, executed from its first
+row (``execute`` rows, default the whole chunk).
 """
 
 from __future__ import annotations
