@@ -27,8 +27,11 @@ from tests.plugins import act_policy
 ACT = "tests.plugins.act_policy:make_adapter"
 
 
-def cost(batch: int = 64, repeats: int = 5, seed: int = 0) -> dict:
-    """Seconds per batch: featurization (shipped projection) and forward + backward."""
+def cost(batch: int = 64, repeats: int = 5, seed: int = 0, k: int | None = None) -> dict:
+    """Seconds per batch: featurization (shipped projection; ``k``: k_in = k_out instead) and
+    forward + backward, timed interleaved, median of ``repeats``."""
+    import dataclasses
+    import os
     from types import SimpleNamespace
 
     from athena_ros.influence.config import InfluenceConfig
@@ -45,6 +48,9 @@ def cost(batch: int = 64, repeats: int = 5, seed: int = 0) -> dict:
     adapter = act_policy.ACTAdapter(act_policy.ACTPolicy().eval(), {"stats": stats})
     samples = adapter.episode_samples(ep)
     cfg = InfluenceConfig.shipped()
+    if k:
+        cfg = dataclasses.replace(cfg, projection=dataclasses.replace(cfg.projection, k_in=k,
+                                                                      k_out=k))
     feat = KroneckerFeaturizer(adapter.model, cfg.projection)
     feat.check(adapter, samples[:4], cfg.featurize.num_draws, cfg.featurize.seed)
     empty = torch.zeros(batch, 0)
@@ -56,16 +62,16 @@ def cost(batch: int = 64, repeats: int = 5, seed: int = 0) -> dict:
     def featurize() -> None:
         feat.features(adapter, samples, "training_loss", cfg.featurize.num_draws, 0)
 
-    times = {}
-    for name, fn in (("forward_backward", fwd_bwd), ("featurize", featurize)):
-        fn()  # warm-up
-        runs = []
-        for _ in range(repeats):
+    runs: dict[str, list[float]] = {"forward_backward": [], "featurize": []}
+    fwd_bwd(), featurize()  # warm-up
+    for _ in range(repeats):  # interleaved
+        for name, fn in (("forward_backward", fwd_bwd), ("featurize", featurize)):
             t = time.perf_counter()
             fn()
-            runs.append(time.perf_counter() - t)
-        times[name] = statistics.median(runs)
-    return {"batch": batch, "parameters": feat.report["total"],
+            runs[name].append(time.perf_counter() - t)
+    times = {name: statistics.median(r) for name, r in runs.items()}
+    return {"batch": batch, "k": cfg.projection.k_in, "load_avg_1min": os.getloadavg()[0],
+            "parameters": feat.report["total"],
             "coverage": feat.report["share"], "layers": len(feat.layers),
             "feature_dim": feat.feature_dim, "seconds": times,
             "ratio": times["featurize"] / times["forward_backward"]}
@@ -117,6 +123,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="what", required=True)
     c = sub.add_parser("cost")
     c.add_argument("--batch", type=int, default=64)
+    c.add_argument("--k", type=int, default=None, help="k_in = k_out (default: the shipped)")
+    c.add_argument("--repeats", type=int, default=9)
     s = sub.add_parser("signal")
     s.add_argument("work", type=Path)
     s.add_argument("--tasks", nargs="+", default=["lift_right", "lift_left"])
@@ -130,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     s.add_argument("--ours", action="store_true", help="our policy instead of ACT")
     args = parser.parse_args(argv)
     if args.what == "cost":
-        out = cost(args.batch)
+        out = cost(args.batch, args.repeats, k=args.k)
     else:
         out = signal(args.work, args.tasks, args.demos, args.steps, args.rollouts, args.mix,
                      args.seed, args.pose, args.ours)
