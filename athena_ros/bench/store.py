@@ -1,7 +1,7 @@
 """``athena-ros bench store``: the feature store's size under each on-disk form, and what the
 smaller form does to the ranking, on a real curation of a simulated dataset.
 
-One dataset (scripted demos with the harmful defect mix, a policy trained on them, its
+One dataset (scripted demos with `make demo`'s defect mix, a policy trained on them, its
 labeled rollouts; made once per ``--work``), then three curations, each into a fresh store:
 
 - ``plain``: the features as ``featurize.dtype`` (float32), the reference;
@@ -42,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tasks", nargs="+", default=["lift_right", "lift_left"])
     parser.add_argument("--demos", type=int, default=50, help="demos per task")
     parser.add_argument("--rollouts", type=int, default=10, help="labeled rollouts per task")
-    parser.add_argument("--mix", default="config/sim_tasks_harmful.yaml",
+    parser.add_argument("--mix", default="config/sim_tasks.yaml",
                         help="defect mix of the demos")
     parser.add_argument("--preset", default="small", help="policy preset")
     parser.add_argument("--steps", type=int, default=6000, help="policy training steps")
