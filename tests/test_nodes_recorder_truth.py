@@ -177,7 +177,9 @@ def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path):
     sent, bag, _ = _record(tmp_path, "stock", 8.0, "--ack-wait", "-1")
     custom = bag["custom"]
     p99 = {t: json.loads(custom[latency_key(t)])["p99"] for t in CONTROL}
-    assert max(p99.values()) >= 1000, f"the transport was not slowed here (p99 {p99} ms)"
+    if max(p99.values()) < 1000:  # an idle machine keeps up with two stock cameras
+        pytest.skip(f"the stock transport delayed control by a p99 of only "
+                    f"{max(p99.values()):.0f} ms here: the slow-transport case needs >= 1 s")
     truth = _truth(sent, bag)
     stop = int(custom["athena.stop_ns"])
     print(f"slow transport: control p99 {p99} ms; lost (truth) {truth}; counted "
