@@ -470,3 +470,12 @@ def test_low_coverage_is_a_warning_in_the_result_and_the_report(act_lab, tmp_pat
     assert "below projection.min_coverage 90%" in cov["warning"]
     page = (tmp_path / "index.html").read_text()
     assert "below projection.min_coverage 90%" in page
+
+
+def test_self_influence_reports_the_coverage_too(act_lab, tmp_path: Path) -> None:
+    out = tmp_path / "si.json"
+    assert cli(["curate", "--bags", str(act_lab["bags"]), "--checkpoint", str(act_lab["ckpt"]),
+                "--adapter", ACT, "--method", "self_influence", "--ratio", "0.34", "--out",
+                str(out)]) == 0
+    cov = json.loads(out.read_text())["coverage"]
+    assert cov["share"] >= 0.9 and set(cov["excluded"]) == {"obs_pos", "queries"}

@@ -58,6 +58,7 @@ class SelfInfluenceResult:
     skipped: dict[str, str] = field(default_factory=dict)  # episode id -> why left out
     featurized: int = 0  # demos featurized by this call (the others came from the store)
     seconds: dict[str, float] = field(default_factory=dict)
+    coverage: dict = field(default_factory=dict)  # influence.coverage.coverage_report
 
 
 def compute_self_influence(
@@ -89,4 +90,5 @@ def compute_self_influence(
     values = quadratic_diagonal(hessian, store.summed(ids) / lengths[:, None])
     logger.info("self-influence of %d demos (%d featurized)", len(ids), len(done))
     return SelfInfluenceResult(ids, values, lengths, skipped, len(done),
-                               {"featurize": t1 - t0, "hessian": time.perf_counter() - t1})
+                               {"featurize": t1 - t0, "hessian": time.perf_counter() - t1},
+                               featurizer.report)

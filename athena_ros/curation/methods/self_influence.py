@@ -27,6 +27,7 @@ def score(inp: ScoringInput) -> Scored:
                                         checkpoint=checkpoint_id(checkpoint))
     except ValueError as exc:  # nothing featurizable
         raise CurationError(f"{checkpoint}: {exc}") from None
+    inp.details["coverage"] = result.coverage
     paths = {e.episode_id: e.path for e in demos}
     for eid, reason in result.skipped.items():
         inp.skipped.append(f"{paths[eid]}: {reason}")
