@@ -16,7 +16,6 @@ import contextlib
 import ctypes
 import json
 import os
-import shutil
 import signal
 import subprocess
 import time
@@ -35,7 +34,9 @@ from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import Trigger
 
 from athena_ros.curation import methods
+from athena_ros.nodes import loop_training
 from athena_ros.nodes.common import CONTROL, LATCHED, call_service, events_qos, param_args
+from athena_ros.nodes.loop_summary import success_change, summary, tally  # noqa: F401 (its API)
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
@@ -298,49 +299,16 @@ class CurationLoop:
                 and not s.teleop_active)
 
     def train_initial(self) -> Path:
-        if self.cfg.trainer:  # the plug-in policy's own training, handed every demo
-            from athena_ros.episodes import list_episodes
-            from athena_ros.policy.external import retained_document, run_trainer
-
-            data = self.cfg.bag_root / self.cfg.dataset
-            demos = [i.episode_id for i in list_episodes(data) if i.kind == "demo"]
-            shutil.rmtree(self.checkpoint, ignore_errors=True)
-            self.checkpoint = run_trainer(self.cfg.trainer, retained_document(
-                data, demos, self.checkpoint, {"initial": True}), self.cfg.bag_root / "initial")
-            return self.checkpoint
-        if self.cfg.adapter:
-            raise ValueError("loop --adapter needs --trainer: the plug-in policy's own training")
-        from athena_ros.episodes import load_episodes
-        from athena_ros.policy.base import resolve_init
-        from athena_ros.policy.checkpoint import read_spec
-        from athena_ros.policy.train import train_policy
-
-        req, spec = self.cfg.train_request(), self.cfg.spec()
-        # a base that is not cached is built first; the loop says so and what it cost
-        self.start_point = start = resolve_init(req.init, self.cfg.cache_dir, progress=False,
-                                                say=lambda text: self.say(f"[loop] {text}"))
-        if start is not None and read_spec(start) != spec:
-            raise ValueError(f"{start} observes {read_spec(start).describe()}, the loop "
-                             f"{spec.describe()}: choose another base or --init scratch")
-        episodes, _ = load_episodes(self.cfg.bag_root / self.cfg.dataset, kind="demo", spec=spec)
-        self.say(f"[loop] training the initial policy on all {len(episodes)} demos "
-                 f"({req.steps} steps from {start or 'scratch'}, observing {spec.describe()})")
-        shutil.rmtree(self.checkpoint, ignore_errors=True)
-        train_policy(episodes, self.checkpoint, req.policy_config(spec), req.train_config(),
-                     init=start)
+        """The initial policy, on every demo (:func:`~athena_ros.nodes.loop_training.
+        train_initial`: our trainer from the request's start, or the plug-in's own)."""
+        self.checkpoint, self.start_point = loop_training.train_initial(
+            self.cfg, self.checkpoint, self.say)
         return self.checkpoint
 
     def finetuner_parameters(self) -> dict:
-        """The finetuner's parameters: the curated policy's training request (its start
-        resolved to the initial one's checkpoint), where it writes, what it warm-starts."""
-        values = self.cfg.train_request(curated=True).node_values()
-        if values["init"] == self.cfg.init and self.start_point is not None:
-            values["init"] = str(self.start_point)  # the very base the initial policy used
-        values |= {"checkpoint_root": str(self.cfg.bag_root / "checkpoints"),
-                   "base_checkpoint": str(self.checkpoint), "bag_root": str(self.cfg.bag_root),
-                   "cache_dir": str(self.cfg.cache_dir or "")}
-        # "" is every such parameter's default, and `-p name:=` cannot say it
-        return {k: v for k, v in values.items() if v != ""}
+        """The finetuner's parameters (:func:`~athena_ros.nodes.loop_training.
+        finetuner_parameters`)."""
+        return loop_training.finetuner_parameters(self.cfg, self.checkpoint, self.start_point)
 
     def start_curation_nodes(self) -> None:
         common = {"bag_root": str(self.cfg.bag_root)}
@@ -398,48 +366,3 @@ def run_loop(cfg: LoopConfig) -> dict:
     out = summary(cfg, loop.defects, loop.checkpoint, result, update, before, after)
     print(json.dumps(out, indent=2))
     return out
-
-
-def tally(outcomes: dict[str, list[bool]]) -> dict[str, str]:
-    """``"successes/rollouts"`` per task."""
-    return {t: f"{sum(v)}/{len(v)}" for t, v in outcomes.items()}
-
-
-def success_change(before: dict[str, list[bool]], after: dict[str, list[bool]]) -> str:
-    """Pooled successes before -> after, the change in points and its paired 95% interval
-    (Newcombe's, over the episodes both rounds ran: rollout k of a task on the same seed)."""
-    from athena_ros.policy.evaluate import paired_difference_interval
-
-    # a task's rollouts beyond the shorter round have no pair
-    pairs = [pair for task in before
-             for pair in zip(before[task], after.get(task, []), strict=False)]
-    k1, k2, n = sum(b for b, _ in pairs), sum(a for _, a in pairs), len(pairs)
-    if not n:
-        return "no rollout ran in both rounds"
-    lo, hi = paired_difference_interval([b for b, _ in pairs], [a for _, a in pairs])
-    return (f"{k1}/{n} -> {k2}/{n}: {100 * (k2 - k1) / n:+.1f} points, paired 95% interval "
-            f"[{100 * lo:+.1f}, {100 * hi:+.1f}]")
-
-
-def summary(cfg: LoopConfig, defects: dict[str, str], checkpoint: Path, result: CurationResult,
-            update: PolicyUpdate, before: dict[str, list[bool]],
-            after: dict[str, list[bool]]) -> dict:
-    """What the round did: demos kept per task, the scripted defects of the removed demos
-    (ground truth the curator never sees), success before and after, where things are."""
-    removed = {d.episode_id for d in result.demos if not d.kept}
-    by_defect: dict[str, list[int]] = {}
-    for episode_id, defect in defects.items():
-        counts = by_defect.setdefault(defect, [0, 0])
-        counts[0] += episode_id in removed
-        counts[1] += 1
-    return {
-        "dataset": str(cfg.bag_root / cfg.dataset),
-        "mix": Path(cfg.mix).name if cfg.mix else "sim_tasks.yaml",
-        "method": result.method, "ratio": result.ratio,
-        "kept_per_task": {t.task: f"{t.kept}/{t.total}" for t in result.tasks},
-        "removed_per_defect": {d: f"{r}/{n}" for d, (r, n) in sorted(by_defect.items())},
-        "success_before": tally(before), "success_after": tally(after),
-        "success_change": success_change(before, after),
-        "initial_checkpoint": str(checkpoint), "curated_checkpoint": update.checkpoint_path,
-        "report": str(cfg.bag_root / f"{cfg.dataset}_report"), "logs": str(cfg.log_dir),
-    }
