@@ -100,7 +100,7 @@ test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 # The loop fine-tunes from the pretrained base (config/pretrain.yaml); `pretrain` builds it on
-# the first run (about 5 CPU-minutes, a 1000-demo corpus and 6000 steps) and finds it cached after.
+# the first run (about 7 CPU-minutes: a 1000-demo corpus and 6000 steps) and finds it cached after.
 demo: setup
 	$(VENV)/bin/athena-ros pretrain --no-progress
 	$(VENV)/bin/athena-ros loop --fresh

@@ -39,10 +39,11 @@ log = logging.getLogger(__name__)
 BASE_VERSION = 1
 RECIPE_NAME = "pretrain.yaml"
 BASE_JSON = "base.json"
-#: What a first build of the default recipe cost, measured: 288 s of CPU (the 1000-demo corpus
-#: recorded, then 6000 steps on one thread), 12.9 min wall on 2 cores beside four other jobs
-#: (`athena-ros pretrain`, 2026-12-24).
-FIRST_BUILD_COST = "about 5 CPU-minutes; 13 min on a busy 2-core machine"
+#: What a first build of the default recipe cost, measured from an empty cache: 421 s of CPU
+#: (the 1000-demo corpus recorded, 288 MB, then 6000 steps on one thread), 17.6 min wall on 2
+#: cores beside four other jobs (`athena-ros pretrain --cache-dir EMPTY`, 2026-12-24); with the
+#: corpus already recorded 288 s of CPU.
+FIRST_BUILD_COST = "about 7 CPU-minutes and 300 MB; 18 min on a busy 2-core machine"
 _CORPUS_KEYS = {"tasks", "episodes_per_task", "seed", "mix"}  # an inline corpus; or "recipe"
 _RECIPE_KEYS = {"name", "corpus", "vocabulary", "policy", "train"}
 
