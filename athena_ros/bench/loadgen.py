@@ -121,7 +121,8 @@ def _write(out: str, published: dict, dropped: dict, late: float, seconds: float
                    "seconds": seconds}, f)
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
+    """The load generator's command line."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rate", type=float, default=30.0, help="camera rate (Hz)")
     ap.add_argument("--control-hz", type=float, default=50.0, help="joint states and /action")
@@ -147,7 +148,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="at the end, wait at most this long for every subscriber's "
                     "acknowledgement (0: exit 1 s after the last message; below 0: exit at "
                     "once, as a killed process: what is in flight then is lost)")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
 
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data

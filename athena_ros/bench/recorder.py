@@ -14,7 +14,8 @@ published at least 20 ms before the stop request that is not in the bag is lost;
 header stamp (publication) to reception. Reports per topic published/recorded/lost, latency
 percentiles, what the recorder itself reported (``athena.lost.<topic>``,
 ``athena.latency_ms.<topic>``), MB/s kept, the recorder's CPU, the stop latency, and in the
-same run the ceilings: the mcap writer in-process and the disk.
+same run the ceilings: the mcap writer in-process and the disk
+(:mod:`athena_ros.bench.recorder_ceilings`).
 Each run's bag is deleted once read; a run that would not fit on the disk is refused.
 """
 
@@ -30,9 +31,11 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TextIO
 
 from . import beside as beside_job
 from . import common
+from .recorder_ceilings import measure_ceilings
 from .recorder_topics import read_bag, render, topic_truth
 
 HEADING = "Recorder capacity (`athena-ros bench recorder`)"
@@ -163,6 +166,31 @@ def _call(node, executor, srv_type, name: str, request, timeout: float = 30.0):
                             spin=lambda s: executor.spin_once(timeout_sec=s))
     finally:
         node.destroy_client(client)
+
+
+def _start_recorder(log: Path, params: list[str], env: dict) -> tuple[subprocess.Popen, TextIO]:
+    """The installed recorder node with ``params``, as ``ros2 run`` starts it, in a session of
+    its own, its output into ``log``: the process and the open log."""
+    from ament_index_python.packages import get_package_prefix
+
+    exe = Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / "recorder"
+    rec_log = open(log, "w")  # noqa: SIM115
+    recorder = subprocess.Popen([str(exe), "--ros-args", *params], env=env, stdout=rec_log,
+                                stderr=subprocess.STDOUT, start_new_session=True)
+    return recorder, rec_log
+
+
+def _start_beside(work: Path, env: dict, beside_opts: tuple[int, str]) -> subprocess.Popen:
+    """The curate + fine-tune job beside the recorder (niceness, scheduling policy), once it
+    has run 5 s; RuntimeError if it ended by then."""
+    job = beside_job.start(work / "beside", env, *beside_opts)
+    time.sleep(5.0)
+    if job.poll() is not None:
+        raise RuntimeError("the curate + fine-tune job beside the recorder did not start "
+                           f"(see {work / 'beside' / 'beside.log'})")
+    return job
+
+
 def _run_name(rate: float, qos: str, beside: bool, nice: int, publishers: str) -> str:
     pubs = "" if publishers == "profile" else "_" + Path(publishers).stem
     return (f"r{rate:g}_{qos}_{'beside' if beside else 'alone'}" + (f"_nice{nice}" if nice else "")
@@ -174,7 +202,6 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
          publishers: str = "profile", recorder_dds: str = "profile",
          keep_bags: bool = False, stall: tuple[float, float] | None = None,
          publisher_stops: bool = False) -> dict:
-    from ament_index_python.packages import get_package_prefix
     from athena_msgs.srv import StartEpisode, StopEpisode
 
     from .loadgen import publisher_env
@@ -186,18 +213,10 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
     shutil.rmtree(bags, ignore_errors=True)  # a killed earlier run's bags
     bags.mkdir(parents=True)
     check_free_space(bags, _bytes_per_run(rate, seconds), f"the {name} run")
-    exe = Path(get_package_prefix("athena_ros")) / "lib" / "athena_ros" / "recorder"
-    rec_log = open(logs / f"{name}_recorder.log", "w")  # noqa: SIM115
-    recorder = subprocess.Popen([str(exe), "--ros-args", *_recorder_params(bags, name, qos, nice)],
-                                env=publisher_env(env, recorder_dds), stdout=rec_log,
-                                stderr=subprocess.STDOUT,
-                                start_new_session=True)
-    job = beside_job.start(work / "beside", env, *beside_opts) if beside else None
-    if job is not None:
-        time.sleep(5.0)
-        if job.poll() is not None:
-            raise RuntimeError("the curate + fine-tune job beside the recorder did not start "
-                               f"(see {work / 'beside' / 'beside.log'})")
+    recorder, rec_log = _start_recorder(logs / f"{name}_recorder.log",
+                                        _recorder_params(bags, name, qos, nice),
+                                        publisher_env(env, recorder_dds))
+    job = _start_beside(work, env, beside_opts) if beside else None
     threads = None
     gen = None
     stalls = threading.Event()
@@ -276,46 +295,6 @@ def _one(rate: float, qos: str, beside: bool, seconds: float, work: Path, env: d
     }
 
 
-def _ceilings(work: Path, megabytes: int) -> dict:
-    """MB/s of the recorder's writer (BagFile, flushed every 0.2 s) in-process, and of the disk
-    (8 MiB writes + fsync), for ``megabytes`` of camera-sized messages."""
-    from athena_ros.episodes.mcap_bag import BagFile
-    from athena_ros.episodes.topics import reliable_qos
-    from athena_ros.episodes.writer import TYPESTORE
-
-    frame = os.urandom(480 * 640 * 3 + 64)
-    n = max(1, megabytes * 1_000_000 // len(frame))
-    path = work / "ceiling_bag"
-    shutil.rmtree(path, ignore_errors=True)
-    bag = BagFile(path, TYPESTORE)
-    bag.open()
-    index = bag.add_topic("/cam_high", "sensor_msgs/msg/Image", [reliable_qos()])
-    t0 = last = time.monotonic()
-    for k in range(n):
-        bag.write(index, k, frame)
-        if time.monotonic() - last > 0.2:
-            bag.flush()
-            last = time.monotonic()
-    written = n * len(frame) / 1e6
-    writer = written / (time.monotonic() - t0)  # into the page cache
-    bag.finish({})  # fsync: through to the disk
-    writer_fsync = written / (time.monotonic() - t0)
-    shutil.rmtree(path)
-    block = os.urandom(8 << 20)
-    target = work / "ceiling_disk"
-    t0 = time.monotonic()
-    with open(target, "wb") as f:
-        for _ in range(max(1, megabytes // 8)):
-            f.write(block)
-        f.flush()
-        os.fsync(f.fileno())
-    disk = max(1, megabytes // 8) * len(block) / 1e6 / (time.monotonic() - t0)
-    target.unlink()
-    return {"mcap_writer_MB_per_s": round(writer), "mcap_writer_fsync_MB_per_s":
-            round(writer_fsync), "disk_MB_per_s": round(disk),
-            "megabytes": megabytes}
-
-
 def subheading(seconds: float, qoses: list[str], publishers: list[str] = ("profile",),
                publisher_stops: bool = False) -> str:
     pubs = "" if list(publishers) == ["profile"] else f", publishers {', '.join(publishers)}"
@@ -389,7 +368,7 @@ def run(args: argparse.Namespace) -> int:
     ceilings = None
     if not (args.no_ceilings or failed):
         check_free_space(work, megabytes * 1_000_000, "the ceilings")
-        ceilings = _ceilings(work, megabytes)
+        ceilings = measure_ceilings(work, megabytes)
     payload = {**common.header(common.command_line()), "seconds": args.seconds, "runs": runs,
                "ceilings": ceilings,
                "note": f"machine shared with other jobs: load average {os.getloadavg()[0]:.1f}"}

@@ -18,11 +18,12 @@ usable moves to ``<dataset>/.incomplete/``, which no catalog lists.
 
 Loss accounting: ``lose(topic, n)`` counts messages a publisher sent that never arrived
 (sequence gaps, :class:`~athena_ros.episodes.watch.SequenceTracker`). The bag's
-``custom_data`` holds per topic everything lost or dropped (``athena.lost.<topic>``) and the
-latency percentiles (``athena.latency_ms.<topic>``), losses and late control topics
-(``athena.warnings``) and the span (``athena.start_ns`` / ``athena.stop_ns``). A message
-belongs to the episode when it was published (DDS source timestamp, else its reception time)
-within that span, however late it arrives.
+``custom_data`` (:mod:`~athena_ros.episodes.recording_facts`) holds per topic everything
+lost or dropped (``athena.lost.<topic>``) and the latency percentiles
+(``athena.latency_ms.<topic>``), losses and late control topics (``athena.warnings``) and the
+span (``athena.start_ns`` / ``athena.stop_ns``). A message belongs to the episode when it was
+published (DDS source timestamp, else its reception time) within that span, however late it
+arrives.
 """
 
 from __future__ import annotations
@@ -37,6 +38,19 @@ from pathlib import Path
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import episode_dir
 from athena_ros.episodes.mcap_repair import RepairError
+from athena_ros.episodes.recording_facts import (  # noqa: F401 - the keys, re-exported
+    KEY_LOST_PREFIX,
+    KEY_REPORTED_PREFIX,
+    KEY_SILENT_PREFIX,
+    KEY_START_NS,
+    KEY_STOP_NS,
+    KEY_TAIL_CUT_PREFIX,
+    SILENT_MIN_S,
+    SILENT_PERIODS,
+    loss_facts,
+    lost_key,
+    silent_before_stop,
+)
 from athena_ros.episodes.recording_repair import (  # noqa: F401 - recovery imports them here
     KEY_INCOMPLETE,
     KEY_RECOVERED_FROM,
@@ -54,7 +68,6 @@ from athena_ros.episodes.recording_stamps import (  # noqa: F401 - the keys, re-
     apply_stamp_counts,
     gaps_so_far,
     membership_ns,
-    stamp_facts,
 )
 from athena_ros.episodes.recording_stats import OFFSETS_KEPT, RecordingStats
 from athena_ros.episodes.topics import reliable_qos, sensor_data_qos
@@ -65,31 +78,7 @@ log = logging.getLogger(__name__)
 
 INCOMPLETE_DIR = ".incomplete"
 KEY_WRITE_ERROR = "athena.write_error"
-KEY_LOST_PREFIX = "athena.lost."
-#: Seconds of a topic's messages before the stop time that the recorder never took (it was
-#: behind when ``stop_timeout_s`` ran out); their estimated count is in ``athena.lost.``.
-KEY_TAIL_CUT_PREFIX = "athena.tail_cut."
-#: Messages of a topic that the middleware reported lost where no later message showed the gap
-#: (a camera that delivered nothing, or nothing more): ``athena.lost.`` is then this count, an
-#: estimate (reports carry no publication time; those of the last frames before the stop come
-#: after it).
-KEY_REPORTED_PREFIX = "athena.lost_reported."
-#: Seconds before the stop in which nothing the topic published reached the recorder, where
-#: that is longer than the topic's own pauses (:data:`SILENT_MIN_S`, :data:`SILENT_PERIODS`):
-#: what it published then and never delivered leaves no gap to count, so ``athena.lost.`` is a
-#: floor. A configured topic that delivered nothing is silent for the whole episode.
-KEY_SILENT_PREFIX = "athena.silent_s."
-SILENT_MIN_S = 1.0
-SILENT_PERIODS = 5
-KEY_START_NS = "athena.start_ns"
-KEY_STOP_NS = "athena.stop_ns"
-
 QOS_PRESETS = {"reliable": reliable_qos, "sensor_data": sensor_data_qos}
-
-
-def lost_key(topic: str) -> str:
-    """``custom_data`` key of the messages of ``topic`` lost in an episode."""
-    return KEY_LOST_PREFIX + topic
 
 
 @dataclass
@@ -223,19 +212,8 @@ class RecordingSession:
         """Per topic (configured, or seen), the seconds before the stop without a message
         published in them, where longer than ``SILENT_PERIODS`` of its own periods and
         ``SILENT_MIN_S``; a topic whose tail was cut is behind, not silent."""
-        if self.cutoff_ns is None:
-            return {}
-        silent = {}
-        for topic in sorted(set(self.qos) | set(self.stats.topics)):
-            st = self.stats.topics.get(topic)
-            if topic in self.tail_estimates:
-                continue
-            last = st.last_ns if st is not None and st.last_ns else self.start_ns
-            rate = st.rate_hz() if st is not None else 0.0
-            quiet_s = (self.cutoff_ns - last) / 1e9
-            if quiet_s > max(SILENT_MIN_S, SILENT_PERIODS / rate if rate else 0.0):
-                silent[topic] = quiet_s
-        return silent
+        return silent_before_stop(self.stats.topics, self.qos, self.tail_estimates,
+                                  self.start_ns, self.cutoff_ns)
 
     def cut_tail(self, topic: str) -> int:
         """The stop could not wait for ``topic`` to catch up with the stop time: count the
@@ -290,13 +268,8 @@ class RecordingSession:
         self._finish_thread()
         if not self.stamps_counted:
             self.count_stamps()
-        for topic, stats in sorted(self.stats.topics.items()):
-            self._writer.set_fact(lost_key(topic), str(stats.missing))
-            for key, value in stamp_facts(topic, stats, topic in self.images,
-                                          self.tails.get(topic)).items():
-                self._writer.set_fact(key, value)
-            if stats.reported_surplus:
-                self._writer.set_fact(KEY_REPORTED_PREFIX + topic, str(stats.reported_lost))
+        for key, value in loss_facts(self.stats.topics, self.images, self.tails).items():
+            self._writer.set_fact(key, value)
         for topic, quiet_s in self.silent_topics().items():
             self._writer.set_fact(KEY_SILENT_PREFIX + topic, f"{quiet_s:.3f}")
             log.warning("episode %s: nothing of %s published in the last %.2f s before the stop "
