@@ -130,8 +130,8 @@ class KroneckerFeaturizer:
                 batch = self._accumulate(p, len(samples))
                 for i, layer in enumerate(self.layers):
                     ref = torch.cat([one[i] for one in singles])
-                    if layer.name not in bad and (layer.name in p.errors or not torch.allclose(
-                            batch[i], ref, rtol=1e-3, atol=1e-6 * float(ref.abs().max()))):
+                    if layer.name not in bad and (layer.name in p.errors or not _close(
+                            batch[i], ref)):
                         bad[layer.name] = (
                             f"in a batch its {objective} features differ from each sample's "
                             "alone: its input is shared by the batch (e.g. learned queries or "
@@ -274,6 +274,14 @@ class KroneckerFeaturizer:
                    if not ok]
             raise FloatingPointError(f"non-finite {objective} features for samples {bad[:5]}")
         return out
+
+
+def _close(ours: torch.Tensor, ref: torch.Tensor, rtol: float = 1e-3) -> bool:
+    """Equal up to float rounding: ``||ours - ref|| <= rtol (||ours|| + ||ref||)``, per sample
+    (a token assigned to another sample changes its sample's block by its own size)."""
+    err = (ours - ref).flatten(1).norm(dim=1)
+    scale = ours.flatten(1).norm(dim=1) + ref.flatten(1).norm(dim=1)
+    return bool((err <= rtol * scale + 1e-30).all())
 
 
 def _zeros_for(layer: ProjectedLayer, grads: dict[int, torch.Tensor]) -> dict[int, torch.Tensor]:
