@@ -168,8 +168,10 @@ def test_bad_inputs_are_named_skips_or_refusals(data, tmp_path: Path, capsys) ->
                 "tss", "--out", str(tmp_path / "u.json")]) == 1
     assert "unknown LeRobot codebase_version 'v9.9'" in capsys.readouterr().out
     assert cli(["curate", "--bags", str(v21), "--method", "tss", "--out",
-                str(tmp_path / "a.json")]) == 1  # our bag topics: the mapping is named
-    assert "--mapping lerobot_aloha" in capsys.readouterr().out
+                str(tmp_path / "a.json")]) == 0  # no --mapping: the installed one that fits
+    reading = json.loads((tmp_path / "a.json").read_text())["source_reading"]
+    assert reading["mapping"] == "lerobot_aloha" and reading["format"] == "lerobot"
+    assert "episode_000001.parquet: missing column(s) action" in capsys.readouterr().out
     for ds in (v21, v30):  # inspect reports on broken datasets too
         assert cli(["inspect", str(ds)]) == 0
     (v21.parent / "ds.athena.json").write_text(json.dumps(

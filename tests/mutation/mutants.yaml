@@ -54,7 +54,7 @@
     chunk is never ended, so a SIGKILL leaves nothing on disk to recover.
 
 - id: recovered-not-marked-incomplete
-  file: athena_ros/episodes/recording.py
+  file: athena_ros/episodes/recording_repair.py
   original: 'KEY_INCOMPLETE: "true", KEY_RECOVERED_FROM: why}'
   replacement: 'KEY_RECOVERED_FROM: why}'
   tests: [tests/test_nodes_recording.py::test_sigkill_after_n_written_steps_recovers_them]
