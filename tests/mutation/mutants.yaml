@@ -4,7 +4,7 @@
 # replacement, tests (pytest paths or node ids, run with -x), description.
 
 - id: returns-flipped
-  file: athena_ros/curation/job.py
+  file: athena_ros/curation/scoring.py
   original: "{e.episode_id: 1 if e.success else -1 for e in rollouts}"
   replacement: "{e.episode_id: -1 if e.success else 1 for e in rollouts}"
   tests: [tests/test_curation_direction.py]
@@ -80,16 +80,16 @@
     file names, other contents.
 
 - id: oracle-is-random
-  file: athena_ros/curation/job.py
-  original: return baselines.oracle_scores(actions)
-  replacement: return baselines.random_scores(len(demos), c.seed)
+  file: athena_ros/curation/methods/oracle.py
+  original: return baselines.oracle_scores(inp.actions)
+  replacement: return baselines.random_scores(len(inp.demos), inp.config.curation.seed)
   tests: [tests/test_curate_offline.py::test_curate_baselines_and_bad_inputs]
   description: "--method oracle routed to random scores."
 
 - id: tss-is-oracle
-  file: athena_ros/curation/job.py
-  original: return baselines.tss_scores(actions, c.tss_gamma, c.tss_aggregate)
-  replacement: return baselines.oracle_scores(actions)
+  file: athena_ros/curation/methods/tss.py
+  original: return baselines.tss_scores(inp.actions, c.tss_gamma, c.tss_aggregate)
+  replacement: return baselines.oracle_scores(inp.actions)
   tests: [tests/test_curate_offline.py::test_curate_baselines_and_bad_inputs]
   description: "--method tss routed to Oracle's scores."
 
@@ -123,15 +123,15 @@
 
 - id: full-target-margin-dropped
   file: athena_ros/bench/quality_stats.py
-  original: '"met": a5["mean"] >= full["mean"] + 0.05})'
-  replacement: '"met": a5["mean"] >= full["mean"]})'
+  original: '"met": a["mean"] >= b["mean"] + 0.05 and bool(ci) and ci[0] > 0}'
+  replacement: '"met": a["mean"] >= b["mean"] and bool(ci) and ci[0] > 0}'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
   description: "'ATHENA >= full data + 5 points' met without the 5 points."
 
 - id: random-target-interval-ignored
   file: athena_ros/bench/quality_stats.py
-  original: '"met": a5["mean"] >= r5["mean"] + 0.05 and bool(ci) and ci[0] > 0})'
-  replacement: '"met": a5["mean"] >= r5["mean"] + 0.05})'
+  original: '"met": a["mean"] >= b["mean"] + 0.05 and bool(ci) and ci[0] > 0}'
+  replacement: '"met": a["mean"] >= b["mean"] + 0.05}'
   tests: [tests/test_bench_quality_speed.py::test_target_verdicts_by_hand]
   description: The Random target met on the mean alone, its paired interval ignored.
 
