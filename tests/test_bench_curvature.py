@@ -47,7 +47,7 @@ def test_the_table_has_a_row_per_variant_and_a_column_per_seed() -> None:
            "meta": {"cpu": 2.0}, f"spearman_vs_{SHIPPED}": 1.0}
     results = [{"variants": {SHIPPED: row, "identity": row}}] * 2
     text = markdown(results)
-    assert f"| {SHIPPED} | 0.70 / 0.70 | 0.60 / 0.60 | 0.50 / 0.50 |" in text
+    assert f"| {SHIPPED} | 0.70 / 0.70 (mean 0.70, worst 0.70) | 0.60 / 0.60 (mean 0.60" in text
     assert text.count("\n") == 3
 
 
@@ -72,3 +72,12 @@ def test_one_fit_per_rank_serves_every_damping_and_the_complement() -> None:
         assert shared.damping == pytest.approx(fresh.damping)
         assert np.allclose(shared.score(te, g[:5]), fresh.score(te, g[:5]), rtol=1e-5)
     assert list(fits) == [8]
+
+
+def test_several_seeds_add_the_mean_and_the_worst() -> None:
+    def row(x: float) -> dict:
+        return {"athena": {"all": x, "blind": x}, "global": {"all": x, "blind": x},
+                "meta": {"cpu": 1.0}}
+
+    text = markdown([{"variants": {"identity": row(0.6)}}, {"variants": {"identity": row(0.8)}}])
+    assert "0.60 / 0.80 (mean 0.70, worst 0.60)" in text

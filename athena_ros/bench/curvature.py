@@ -172,7 +172,9 @@ def markdown(results: list[dict[str, Any]]) -> str:
         for method in ("athena", "global"):
             for kind in ("all", "blind"):
                 vals = [p[method].get(kind) for p in per]
-                cells.append(" / ".join(f(v) for v in vals))
+                got = [v for v in vals if v is not None]
+                cells.append(" / ".join(f(v) for v in vals) + (
+                    f" (mean {np.mean(got):.2f}, worst {min(got):.2f})" if len(got) > 1 else ""))
         cells.append(" / ".join(f(p.get(f"spearman_vs_{SHIPPED}")) for p in per))
         cells.append(" / ".join(f(p["meta"].get("cpu")) for p in per))
         rows.append(cells)
