@@ -84,8 +84,11 @@ def test_a_method_without_what_it_needs_is_refused_by_name(tmp_path: Path) -> No
 
     with pytest.raises(CurationError, match="needs --checkpoint"):
         curate(tmp_path, "athena", 0.3)
-    with pytest.raises(CurationError, match="unknown method 'nope'; choose one of athena"):
-        curate(tmp_path, "nope", 0.3)
+    for request in (lambda: curate(tmp_path, "nope", 0.3),
+                    lambda: CurationRequest(bags=tmp_path, method="nope", ratio=0.3).check(),
+                    lambda: methods.resolve_ratio("nope", 0.3)):
+        with pytest.raises(CurationError, match="unknown method 'nope'; choose one of athena"):
+            request()
     with pytest.raises(ValueError, match="registered twice"):
         methods.register(registry.Method("jerk", "again", lambda inp: None))
 

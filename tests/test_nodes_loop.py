@@ -18,6 +18,7 @@ from athena_msgs.srv import Curate  # noqa: E402
 from rcl_interfaces.srv import ListParameters  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
+from athena_ros.curation.methods import DEFAULT_METHOD  # noqa: E402
 from athena_ros.episodes import facts as F  # noqa: E402
 from athena_ros.episodes.reader import list_episodes, read_episode  # noqa: E402
 from athena_ros.nodes.loop import CurationLoop, LoopConfig  # noqa: E402
@@ -98,7 +99,7 @@ def test_whole_loop_on_a_real_graph(tmp_path: Path) -> None:
     assert relabeled.success is (not first.success)
     assert relabeled.custom_data[F.KEY_LABEL_SOURCE] == "operator"
 
-    assert result.dataset == cfg.dataset and result.method == "athena"
+    assert result.dataset == cfg.dataset and result.method == DEFAULT_METHOD
     assert {d.episode_id for d in result.demos} == demos
     kept = {d.episode_id for d in result.demos if d.kept}
     assert len(kept) == 3  # ratio 0.5 of 6 demos removed
@@ -110,7 +111,7 @@ def test_whole_loop_on_a_real_graph(tmp_path: Path) -> None:
     trained = read_config(update.checkpoint_path)
     assert set(trained["episodes"]) == kept  # the checkpoint saw exactly the kept demos
     assert update.steps == 60 + 40  # warm start: the initial 60 steps, then 40 on the kept
-    assert (cfg.bag_root / f"{cfg.dataset}_report" / "curation_athena.json").is_file()
+    assert (cfg.bag_root / f"{cfg.dataset}_report" / f"curation_{DEFAULT_METHOD}.json").is_file()
 
 
 def test_every_node_starts_from_its_parameter_file(tmp_path: Path) -> None:

@@ -117,8 +117,10 @@ def check_ratio(ratio: float) -> None:
 
 
 def resolve_ratio(method: str, ratio: float | None) -> float:
-    """``ratio`` checked, or the method's pre-registered one when None."""
-    value = get(method).rho if ratio is None else float(ratio)
+    """``ratio`` checked, or the method's pre-registered one when None; an unknown
+    ``method`` is refused either way."""
+    known = get(method)
+    value = known.rho if ratio is None else float(ratio)
     check_ratio(value)
     return value
 
