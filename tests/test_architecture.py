@@ -42,7 +42,7 @@ NO_CLI = (*CORE, "nodes")
 
 
 # Top-level modules every package may import: small helpers that import nothing of the project.
-LEAVES = ("atomic", "config_files", "lifetime", "progress")
+LEAVES = ("atomic", "config_files", "lifetime", "progress", "request_fields")
 
 
 def _module_name(path: Path, root: Path) -> list[str]:

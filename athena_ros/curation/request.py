@@ -15,20 +15,19 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from athena_ros import request_fields as fields
 from athena_ros.curation import methods
 from athena_ros.curation.job import report_dir as default_report_dir
 from athena_ros.curation.usable import CurationError
+from athena_ros.request_fields import arg, field_types, plain, typed
 
 LAUNCHERS = ("none", "torchrun")
 
 
-def _arg(default: Any, help: str, **extra: Any) -> Any:  # noqa: A002 (Kronfluence's name)
-    return field(default=default, metadata={"help": help, **extra})
 
 
 @dataclass(frozen=True)
@@ -38,46 +37,46 @@ class CurationRequest:
     bags: Path = field(metadata={
         "help": "dataset directory: one episode per entry (rosbag2 directory, ALOHA .hdf5)",
         "node": "the node curates <bag_root>/<dataset>, the dataset named per request"})
-    method: str = _arg(methods.DEFAULT_METHOD, methods.registry.help_text(),
+    method: str = arg(methods.DEFAULT_METHOD, methods.registry.help_text(),
                        choices=methods.names())
-    ratio: float | None = _arg(
+    ratio: float | None = arg(
         None, "filtering ratio rho: fraction of demos REMOVED, in [0, 1) (default: the "
         "method's pre-registered ratio, config/quality_rho.yaml)",
         node_default=-1.0, node_help="; the node's -1: the method's pre-registered ratio")
-    checkpoint: Path | None = _arg(
+    checkpoint: Path | None = arg(
         None, "policy checkpoint directory (needed by athena, global, cupid, athena_outlier "
         "and self_influence)",
         node_default="bags/sim_demo_policy")
-    mapping: str | None = _arg(
+    mapping: str | None = arg(
         None, "topic mapping for bags recorded by other tools: an installed mapping's name "
         "(interbotix_aloha) or a YAML file (default: our topics)")
-    task: str | None = _arg(None, "task of bags that do not name one in their custom_data")
-    adapter: str | None = _arg(
+    task: str | None = arg(None, "task of bags that do not name one in their custom_data")
+    adapter: str | None = arg(
         None, "your own policy: a plug-in `package.module:factory` or the name of an "
         "`athena_ros.adapters` entry point; factory(checkpoint, config) returns the "
         "InfluenceAdapter for the checkpoint (default: our policy)", metavar="MODULE:FACTORY")
-    exclude_flagged: bool = _arg(
+    exclude_flagged: bool = arg(
         False, "leave out demos the recorder flagged (lost /action messages, incomplete "
         "recording)")
-    min_rollouts: int = _arg(2, "refuse influence curation with fewer labeled rollouts")
-    launcher: str = _arg(
+    min_rollouts: int = arg(2, "refuse influence curation with fewer labeled rollouts")
+    launcher: str = arg(
         "none", "torchrun: run the job as nproc ranks (torch.distributed; episodes sharded, "
         "Hessian sketch all-reduced)", choices=LAUNCHERS)
-    nproc: int = _arg(2, "ranks (processes) with launcher torchrun")
-    device: str | None = _arg(
+    nproc: int = arg(2, "ranks (processes) with launcher torchrun")
+    device: str | None = arg(
         None, "cpu | cuda | cuda:N for the featurizer, RTA products and S (default: the "
         "config's runtime.device)")
-    out: Path | None = _arg(
+    out: Path | None = arg(
         None, "where every output goes: a report directory, or a result JSON FILE.json with "
         "the plots and the feature cache beside it (default: <bags>_report/)")
-    cache_dir: Path | None = _arg(
+    cache_dir: Path | None = arg(
         None, "feature cache directory (default: the config's store.root, else features/ in "
         "the report directory); reused while episodes, checkpoint and config are unchanged")
-    export: str | None = _arg(
+    export: str | None = arg(
         None, "also export the kept episodes (athena-ros export): rosbag2 (hard-linked bags), "
         "lerobot (a LeRobot v3.0 dataset) or list (their ids)",
         choices=("rosbag2", "lerobot", "list"))
-    export_to: Path | None = _arg(
+    export_to: Path | None = arg(
         None, "where the export goes, replaced by each curation (default: "
         "<report>/export_<format>)")
 
@@ -101,7 +100,7 @@ class CurationRequest:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready values (paths as strings)."""
-        return {f.name: _plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        return {f.name: plain(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> CurationRequest:
@@ -109,7 +108,7 @@ class CurationRequest:
         types = _types()
         if unknown := set(data) - set(types):
             raise ValueError(f"unknown curation request field(s) {sorted(unknown)}")
-        return cls(**{k: _typed(v, types[k]) for k, v in data.items()})
+        return cls(**{k: typed(v, types[k]) for k, v in data.items()})
 
     @classmethod
     def from_namespace(cls, args: argparse.Namespace) -> CurationRequest:
@@ -126,57 +125,19 @@ class CurationRequest:
 
 
 def _types() -> dict[str, Any]:
-    """Field name -> its type, None removed (``Path | None`` -> Path)."""
-    hints = typing.get_type_hints(CurationRequest)
-    out = {}
-    for f in dataclasses.fields(CurationRequest):
-        args = [a for a in typing.get_args(hints[f.name]) if a is not type(None)]
-        out[f.name] = args[0] if args else hints[f.name]
-    return out
-
-
-def _plain(value: Any) -> Any:
-    return str(value) if isinstance(value, Path) else value
-
-
-def _typed(value: Any, kind: Any) -> Any:
-    if value is None:
-        return None
-    if kind is bool:
-        if not isinstance(value, bool):
-            raise ValueError(f"expected true or false, got {value!r}")
-        return value
-    return kind(value)
+    return field_types(CurationRequest)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """One ``--flag`` per request field, with its help, choices and default."""
-    types = _types()
-    for f in dataclasses.fields(CurationRequest):
-        meta, kind = f.metadata, types[f.name]
-        flag = "--" + f.name.replace("_", "-")
-        if kind is bool:
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
-                                help=meta["help"])
-            continue
-        extra = {k: meta[k] for k in ("choices", "metavar") if k in meta}
-        if f.default is dataclasses.MISSING:
-            extra["required"] = True
-        else:
-            extra["default"] = f.default
-        parser.add_argument(flag, type=kind, help=meta["help"], **extra)
+    fields.add_arguments(parser, CurationRequest)
 
 
 def node_fields() -> list[dataclasses.Field]:
     """The request fields the curator node declares as parameters of the same name."""
-    return [f for f in dataclasses.fields(CurationRequest) if f.metadata.get("node", True) is True]
+    return fields.node_fields(CurationRequest)
 
 
 def node_parameters() -> dict[str, tuple[Any, str]]:
     """Parameter name -> (default, help) for the node (ROS parameters have no None: ``""``)."""
-    out = {}
-    for f in node_fields():
-        default = f.metadata.get("node_default", f.default)
-        out[f.name] = ("" if default is None else _plain(default),
-                       f.metadata["help"] + f.metadata.get("node_help", ""))
-    return out
+    return fields.node_parameters(CurationRequest)

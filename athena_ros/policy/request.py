@@ -16,17 +16,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import typing
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
+
+from athena_ros import request_fields as fields
+from athena_ros.request_fields import arg, field_types
 
 #: ``init`` values with a meaning of their own; anything else is a checkpoint directory or a
 #: pretraining recipe (``*.yaml``), see :func:`athena_ros.policy.base.resolve_init`.
 SCRATCH, BASE, WARM_START = "scratch", "base", "warm_start"
 
 
-def _arg(default: Any, help: str, **extra: Any) -> Any:  # noqa: A002 (Kronfluence's name)
-    return field(default=default, metadata={"help": help, **extra})
 
 
 _CLI_ONLY = "a training knob of `athena-ros train` only; the node trains with its defaults"
@@ -36,46 +36,46 @@ _CLI_ONLY = "a training knob of `athena-ros train` only; the node trains with it
 class TrainRequest:
     """How to train one policy: where it starts, its size, budget, seed and observation."""
 
-    init: str = _arg(
+    init: str = arg(
         SCRATCH, "where training starts: scratch (random weights); base (the base of the "
         "default pretraining recipe, built first when it is not cached); a checkpoint "
         "directory, e.g. a base built by `athena-ros pretrain` (its exact weights, a fresh "
         "optimizer); or a recipe YAML (its base). The finetuner also takes warm_start: continue "
         "base_checkpoint with its optimizer state", metavar="INIT")
-    preset: str = _arg("small", "policy size from scratch: tiny | small | large (a base "
+    preset: str = arg("small", "policy size from scratch: tiny | small | large (a base "
                        "fixes its own)")
-    steps: int = _arg(6000, "optimizer steps (from the start point)")
-    batch_size: int = _arg(256, "samples per optimizer step")
-    seed: int = _arg(0, "training seed (weights from scratch, batches, noise draws)")
-    obs: str | None = _arg(
+    steps: int = arg(6000, "optimizer steps (from the start point)")
+    batch_size: int = arg(256, "samples per optimizer step")
+    seed: int = arg(0, "training seed (weights from scratch, batches, noise draws)")
+    obs: str | None = arg(
         None, "what the policy observes: proprio (joint positions and velocities), state "
         "(proprio + object pose), images (proprio + the mapping's cameras), joined with + "
         "(images+state); default: the start checkpoint's, else state where the mapping has an "
         "object pose topic, else proprio")
-    image_size: str = _arg("24x32", "HxW every camera image is resized to (with obs images)")
-    mapping: str | None = _arg(
+    image_size: str = arg("24x32", "HxW every camera image is resized to (with obs images)")
+    mapping: str | None = arg(
         None, "topic mapping of bags recorded by other tools: an installed mapping's name "
         "(interbotix_aloha) or a YAML file; default our topics")
-    task: str | None = _arg(None, "task of bags that do not name one in their custom_data")
-    threads: int = _arg(1, "torch threads", node="the node's threads parameter "
+    task: str | None = arg(None, "task of bags that do not name one in their custom_data")
+    threads: int = arg(1, "torch threads", node="the node's threads parameter "
                         "(nodes.common.bound_work: 0 is the free cores' share)")
-    lr: float | None = _arg(None, "learning rate", node=_CLI_ONLY)
-    state_noise: float | None = _arg(None, "std (rad) of arm-state noise", node=_CLI_ONLY)
-    ema: float | None = _arg(None, "decay of the weights' moving average used for rollouts "
+    lr: float | None = arg(None, "learning rate", node=_CLI_ONLY)
+    state_noise: float | None = arg(None, "std (rad) of arm-state noise", node=_CLI_ONLY)
+    ema: float | None = arg(None, "decay of the weights' moving average used for rollouts "
                              "(0: off)", node=_CLI_ONLY)
-    horizon: int | None = _arg(None, "action chunk length H (from scratch)", node=_CLI_ONLY)
-    execute: int | None = _arg(None, "actions executed per chunk (from scratch)", node=_CLI_ONLY)
-    hidden: int | None = _arg(None, "override the preset's width", node=_CLI_ONLY)
-    blocks: int | None = _arg(None, "override the preset's depth", node=_CLI_ONLY)
-    keep_checkpoints: int | None = _arg(
+    horizon: int | None = arg(None, "action chunk length H (from scratch)", node=_CLI_ONLY)
+    execute: int | None = arg(None, "actions executed per chunk (from scratch)", node=_CLI_ONLY)
+    hidden: int | None = arg(None, "override the preset's width", node=_CLI_ONLY)
+    blocks: int | None = arg(None, "override the preset's depth", node=_CLI_ONLY)
+    keep_checkpoints: int | None = arg(
         None, "K: also keep the last K checkpoints (one each checkpoint_every steps) under "
         "OUT/history, for ensembles (influence.yaml ensemble.checkpoints)", node=_CLI_ONLY)
-    checkpoint_every: int | None = _arg(None, "steps between checkpoints (default 1000)",
+    checkpoint_every: int | None = arg(None, "steps between checkpoints (default 1000)",
                                         node=_CLI_ONLY)
-    trainable: str | None = _arg(
+    trainable: str | None = arg(
         None, "comma-separated fnmatch patterns of the parameters trained, the rest frozen "
         "(blocks.2.*,out.*: a last-layers head on a base); default all", node=_CLI_ONLY)
-    members: int = _arg(
+    members: int = arg(
         1, "K > 1: a cheap ensemble of K fine-tunes from the same start (training seeds seed, "
         "seed + 1, ...; OUT/members/), with OUT/ensemble.yaml for `curate --config` "
         "(policy.ensemble)", node=_CLI_ONLY)
@@ -186,35 +186,19 @@ class TrainRequest:
 
 
 def _types() -> dict[str, Any]:
-    """Field name -> its type, None removed (``int | None`` -> int)."""
-    hints = typing.get_type_hints(TrainRequest)
-    out = {}
-    for f in dataclasses.fields(TrainRequest):
-        args = [a for a in typing.get_args(hints[f.name]) if a is not type(None)]
-        out[f.name] = args[0] if args else hints[f.name]
-    return out
+    return field_types(TrainRequest)
 
 
 def add_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
     """One ``--flag`` per request field (except ``skip``), with its help and default."""
-    types = _types()
-    for f in dataclasses.fields(TrainRequest):
-        if f.name in skip:
-            continue
-        extra = {k: f.metadata[k] for k in ("metavar",) if k in f.metadata}
-        parser.add_argument("--" + f.name.replace("_", "-"), type=types[f.name],
-                            default=f.default, help=f.metadata["help"], **extra)
+    fields.add_arguments(parser, TrainRequest, skip)
 
 
 def node_fields() -> list[dataclasses.Field]:
     """The request fields the finetuner declares as parameters of the same name."""
-    return [f for f in dataclasses.fields(TrainRequest) if f.metadata.get("node", True) is True]
+    return fields.node_fields(TrainRequest)
 
 
 def node_parameters() -> dict[str, tuple[Any, str]]:
     """Parameter name -> (default, help) for the node (ROS parameters have no None: ``""``)."""
-    out = {}
-    for f in node_fields():
-        default = f.metadata.get("node_default", f.default)
-        out[f.name] = ("" if default is None else default, f.metadata["help"])
-    return out
+    return fields.node_parameters(TrainRequest)
