@@ -181,7 +181,8 @@ def side_by_side(payloads: dict[str, dict[str, Any]]) -> tuple[dict[str, Any], s
             lambda r: r["sources"]["athena"]["training seed"]["spearman"],
         "Spearman, two training seeds (Global)":
             lambda r: r["sources"]["global"]["training seed"]["spearman"],
-        "Spearman, checkpoints (ATHENA)": lambda r: r["sources"]["athena"]["checkpoint"]["spearman"],
+        "Spearman, checkpoints (ATHENA)":
+            lambda r: r["sources"]["athena"]["checkpoint"]["spearman"],
         "Spearman, two rollout sets (ATHENA)":
             lambda r: r["sources"]["athena"]["rollouts (two disjoint sets)"]["spearman"],
         "curation rollouts' success": lambda r: r["regime"]["rollout_success"],
