@@ -115,19 +115,26 @@ class KroneckerFeaturizer:
         (not so when its weights are applied functionally, shared or tied); in a batch, its
         features must equal each sample's alone (not so when its input is shared by the
         batch, such as learned queries computed once for all samples). Returns layer ->
-        reason of those excluded; the coverage ``report`` is updated and logged. ValueError
-        when no layer is left."""
+        reason of those excluded; the coverage ``report`` is updated and logged. A sample
+        whose features are not finite judges nothing (FloatingPointError when none is
+        finite); ValueError when no layer is left."""
         bad: dict[str, str] = {}
         for objective in OBJECTIVES:
-            singles = []
+            finite, singles = [], []
             for sample in samples:
                 p = self._pass(adapter, [sample], objective, num_draws, seed, None, verify=True)
+                one = self._accumulate(p, 1)
+                if not all(bool(torch.isfinite(a).all()) for a in one):
+                    continue  # overflowing gradients judge no layer; that episode fails, named
                 for name, why in self._mismatches(p, objective).items():
                     bad.setdefault(name, why)
-                singles.append(self._accumulate(p, 1))
-            if len(samples) > 1:
-                p = self._pass(adapter, samples, objective, num_draws, seed, None, verify=True)
-                batch = self._accumulate(p, len(samples))
+                finite.append(sample)
+                singles.append(one)
+            if not finite:
+                raise FloatingPointError(f"no probe sample has finite {objective} features")
+            if len(finite) > 1:
+                p = self._pass(adapter, finite, objective, num_draws, seed, None, verify=True)
+                batch = self._accumulate(p, len(finite))
                 for i, layer in enumerate(self.layers):
                     ref = torch.cat([one[i] for one in singles])
                     if layer.name not in bad and (layer.name in p.errors or not _close(
