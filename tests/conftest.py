@@ -4,7 +4,8 @@ Set before anything imports rclpy (README "Stack notes": DDS discovery multicast
 network by default): ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST keeps discovery on loopback,
 ROS_DOMAIN_ID is unique per test session (derived from the pid, so two sessions on one machine
 do not see each other), ROS_LOG_DIR lives in the build tree, and the venv is the ament prefix.
-Shared fixture: ``tmpfs``, a 1 MiB disk for the full-disk tests.
+Shared fixtures: ``tmpfs_factory`` (a tmpfs of a given size, unmounted after the test) and
+``tmpfs``, a 1 MiB disk for the full-disk tests.
 """
 
 from __future__ import annotations
@@ -29,15 +30,30 @@ Path(os.environ["ROS_LOG_DIR"]).mkdir(parents=True, exist_ok=True)
 
 
 @pytest.fixture()
-def tmpfs(tmp_path: Path):
-    """A 1 MiB tmpfs: a disk that fills up."""
-    small = tmp_path / "small"
-    small.mkdir()
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(small)],
-                          capture_output=True, text=True)
-    if proc.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs (needs root and mount rights): {proc.stderr.strip()}")
+def tmpfs_factory(tmp_path: Path):
+    """``make(name, size)``: a tmpfs of ``size`` (mount's ``size=``, e.g. ``1m``) mounted at
+    ``tmp_path / name``, unmounted after the test; the test skips where it cannot mount."""
+    mounted: list[Path] = []
+
+    def make(name: str, size: str) -> Path:
+        path = tmp_path / name
+        path.mkdir()
+        proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                              capture_output=True, text=True)
+        if proc.returncode != 0:
+            pytest.skip("cannot mount a tmpfs (needs root and mount rights): "
+                        f"{proc.stderr.strip()}")
+        mounted.append(path)
+        return path
+
     try:
-        yield small
+        yield make
     finally:
-        subprocess.run(["umount", "-l", str(small)], check=False)
+        for path in mounted:
+            subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+@pytest.fixture()
+def tmpfs(tmpfs_factory):
+    """A 1 MiB tmpfs: a disk that fills up."""
+    return tmpfs_factory("small", "1m")

@@ -176,18 +176,9 @@ def test_two_writers_share_one_root_and_its_budget(tmp_path: Path):
 
 
 @pytest.fixture()
-def disk(tmp_path: Path):
+def disk(tmpfs_factory) -> Path:
     """A 6 MiB tmpfs, shared by a recording and the store."""
-    path = tmp_path / "disk"
-    path.mkdir()
-    proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=6m", "tmpfs", str(path)],
-                          capture_output=True, text=True)
-    if proc.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs (needs root and mount rights): {proc.stderr.strip()}")
-    try:
-        yield path
-    finally:
-        subprocess.run(["umount", "-l", str(path)], check=False)
+    return tmpfs_factory("disk", "6m")
 
 
 def _record(bag: EpisodeWriter, step: int, n: int) -> None:
