@@ -110,24 +110,21 @@ class KroneckerFeaturizer:
     def check(self, adapter: InfluenceAdapter, samples: Sequence[Sample], num_draws: int,
               seed: int) -> dict[str, str]:
         """Exclude the layers that cannot be projected, judged on ``samples`` for both
-        objectives against the exact counterparts: each sample alone, a layer must be called
-        as a module and its features must equal ``P_out^T G P_in`` of its autograd gradient G
-        (not so when its weights are applied functionally, shared or tied); in a batch, its
-        features must equal each sample's alone (not so when its input is shared by the
-        batch, such as learned queries computed once for all samples). Returns layer ->
-        reason of those excluded; the coverage ``report`` is updated and logged. A sample
-        whose features are not finite judges nothing (FloatingPointError when none is
-        finite); ValueError when no layer is left."""
+        objectives against the exact counterparts: each sample alone, a layer must be called as
+        a module and its features must equal ``P_out^T G P_in`` of its autograd gradient G (not
+        so when its weights are applied functionally, shared or tied); in a batch, each
+        sample's alone (not so when the batch shares its input, such as learned queries).
+        Returns layer -> reason of those excluded (the report updated, logged). A sample with
+        non-finite features judges none (none finite: FloatingPointError; none left: ValueError)."""
         bad: dict[str, str] = {}
         for objective in OBJECTIVES:
-            finite, singles = [], []
+            finite, singles = [], []  # the samples that judge, and their one-sample features
             for sample in samples:
                 p = self._pass(adapter, [sample], objective, num_draws, seed, None, verify=True)
                 one = self._accumulate(p, 1)
                 if not all(bool(torch.isfinite(a).all()) for a in one):
                     continue  # overflowing gradients judge no layer; that episode fails, named
-                for name, why in self._mismatches(p, objective).items():
-                    bad.setdefault(name, why)
+                bad = {**self._mismatches(p, objective), **bad}  # the first reason stays
                 finite.append(sample)
                 singles.append(one)
             if not finite:
