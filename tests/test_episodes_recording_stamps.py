@@ -76,7 +76,9 @@ def _record(tmp_path: Path, streams: dict[str, tuple[str, np.ndarray, np.ndarray
 def test_planted_holes_at_the_start_middle_and_end_are_counted_in_the_bag(tmp_path):
     cam = _grid(CAM_P, 300, 0.0, 1)           # 10 s of camera
     act = _grid(ACT_P, 500, 5e6, 2)            # 10 s of /action
-    start, stop = int(T0 - 1e6), int(T0 + 299 * CAM_P + 10e6)
+    # the stop a period and 10 ms after the last frame was due (a slot due within a period of
+    # the stop is not counted: the publisher may have ended before it)
+    start, stop = int(T0 - 1e6), int(T0 + 300 * CAM_P + 10e6)
     cam_kept = np.ones(300, bool)
     cam_kept[:4] = False                       # the start: the first 4 frames
     cam_kept[100:136] = False                  # the middle: 1.2 s in one stretch
@@ -97,7 +99,7 @@ def test_planted_holes_at_the_start_middle_and_end_are_counted_in_the_bag(tmp_pa
     # The writer's drops left no sequence gap: the stamps gave both counts.
     assert custom[KEY_METHOD_PREFIX + CAM] == custom[KEY_METHOD_PREFIX + ACTION] == "stamps"
     assert custom[KEY_EXACT_PREFIX + CAM] == "0" and custom[KEY_STAMPS_PREFIX + CAM] == "50"
-    assert custom[KEY_TAIL_PREFIX + CAM] == "6" and custom[KEY_TAIL_PREFIX + ACTION] == "1"
+    assert custom[KEY_TAIL_PREFIX + CAM] == "6" and custom[KEY_TAIL_PREFIX + ACTION] == "2"
     assert float(custom[KEY_GAP_PREFIX + CAM]) == pytest.approx(36 / 30, abs=0.01)
     # 1.2 s in one stretch passes max_camera_gap_s: the catalog flags the demo for it.
     assert "lost in one stretch > max_camera_gap_s 0.5 s" in custom["athena.warnings"]
@@ -230,3 +232,15 @@ def test_a_tail_counted_at_the_save_is_recounted_from_what_comes_after_it():
     out = add_stamp_corrections(custom, {ACTION: -1})
     assert out[lost_key(ACTION)] == "0" and out[KEY_METHOD_PREFIX + ACTION] == "exact"
     assert out[KEY_TAIL_PREFIX + ACTION] == "0"
+
+
+def test_a_publisher_that_ends_before_it_asks_for_the_stop_lost_nothing():
+    """A policy runner sends its last action, waits for the robot's state, then asks for the
+    stop: the slot due after its last action was never sent, so it is not counted; three
+    actions that never came before that are."""
+    t = (T0 + np.arange(100) * ACT_P).astype(np.int64)
+    stop = int(t[-1] + 1.5 * ACT_P)
+    whole = count_from_stamps(t, int(t[0]) - 1, stop)
+    assert whole.lost == 0 and whole.tail_lost == 0
+    cut = count_from_stamps(t[:-3], int(t[0]) - 1, stop)
+    assert cut.lost == 3 and cut.tail_lost == 3

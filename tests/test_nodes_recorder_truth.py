@@ -159,7 +159,7 @@ def test_frames_the_publishers_writer_drops_are_counted_tail_included(tmp_path):
     _assert_counted(truth, _counted(bag, truth), custom)
     for cam in cams:  # no sequence gap shows them: the stamps gave the count
         assert custom[KEY_METHOD_PREFIX + cam] == "stamps"
-        assert int(custom[KEY_TAIL_PREFIX + cam]) >= 30
+        assert int(custom[KEY_TAIL_PREFIX + cam]) >= 28  # 5.5 s to the stop at 6.5 s: ~30
         assert float(custom[KEY_GAP_PREFIX + cam]) > 1.0
     (info,) = list_episodes(tmp_path / "bags" / DATASET)
     assert info.flagged and "max_camera_gap_s" in info.flagged, info.flagged

@@ -163,8 +163,9 @@ def count_from_stamps(stamps: list[int] | np.ndarray, start_ns: int, stop_ns: in
     span's ends. Without a message before, the slots from the start to the first stamp count,
     at most ``start_bound`` (the publisher's own count of what it sent before: a publisher
     that started during the episode lost nothing before its first message). Without a message
-    after, the slots from the last stamp to the stop count (the publisher stopped at the stop
-    request, or what it sent before it never came). None when the stream is not steady."""
+    after, the slots from the last stamp to a period before the stop count (the publisher
+    stopped at the stop request, or what it sent before it never came). None when the stream
+    is not steady."""
     t = np.unique(np.asarray(stamps, dtype=np.int64))
     grid = fit_grid(t)
     if grid is None:
@@ -186,8 +187,10 @@ def count_from_stamps(stamps: list[int] | np.ndarray, start_ns: int, stop_ns: in
     if after_ns and after_ns > t[-1]:
         missing = int(round((after_ns - origin) / period) - k[-1]) - 1
         tail = missing_in_span(missing, int(t[-1]), after_ns, start_ns, stop_ns)
-    else:
-        tail = max(0, int(np.floor((stop_ns - origin) / period) - k[-1]))
+    else:  # the slot due within a period of the stop is not counted: a publisher that ends
+        # its episode (a policy runner done with its steps, a leader stopped by the operator)
+        # and then asks for the stop never sent it
+        tail = max(0, int(np.floor((stop_ns - origin) / period) - 1 - k[-1]))
     lost += tail
     longest = max(longest, tail)
     return StampCount(period_ns=period, lost=max(0, lost), max_gap_s=longest * period / 1e9,
