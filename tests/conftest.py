@@ -5,7 +5,8 @@ network by default): ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST keeps discovery on 
 ROS_DOMAIN_ID is unique per test session (derived from the pid, so two sessions on one machine
 do not see each other), ROS_LOG_DIR lives in the build tree, and the venv is the ament prefix.
 Shared fixtures: ``tmpfs_factory`` (a tmpfs of a given size, unmounted after the test) and
-``tmpfs``, a 1 MiB disk for the full-disk tests.
+``tmpfs``, a 1 MiB disk for the full-disk tests; before every test the Fast DDS segments that
+killed nodes left in /dev/shm (mapped or held by no process) are removed.
 """
 
 from __future__ import annotations
@@ -57,3 +58,32 @@ def tmpfs_factory(tmp_path: Path):
 def tmpfs(tmpfs_factory):
     """A 1 MiB tmpfs: a disk that fills up."""
     return tmpfs_factory("small", "1m")
+
+
+def stale_dds_segments() -> list[Path]:
+    """Fast DDS shared-memory files in /dev/shm that no live process maps or holds open:
+    what a killed node left behind (README "Stack notes")."""
+    shm = Path("/dev/shm")
+    files = [p for p in shm.glob("*fastrtps_*")] if shm.is_dir() else []
+    if not files:
+        return []
+    used: set[str] = set()
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            used.update(line.split(None, 5)[5].strip() for line in
+                        (proc / "maps").read_text().splitlines() if "/dev/shm/" in line)
+            used.update(os.readlink(fd) for fd in (proc / "fd").iterdir())
+        except (OSError, IndexError):  # a process that ended meanwhile, or not ours to read
+            continue
+    return [p for p in files if str(p) not in used]
+
+
+@pytest.fixture(autouse=True)
+def _no_stale_dds_segments():
+    """Before each test, remove the segments killed nodes left: piled up over the suite they
+    slowed nodes' start and shutdown until a node outlived its killed parent."""
+    for path in stale_dds_segments():
+        path.unlink(missing_ok=True)
+    yield
