@@ -81,6 +81,13 @@ class CurationOutcome:
     # The share of the policy's parameters the influence features cover, by module type, and
     # what is left out (influence.coverage.coverage_report); {} for methods without features.
     coverage: dict[str, Any] = field(default_factory=dict)
+    # Curation inside a demonstration (curation.stretches): "demo" keeps or removes whole
+    # demos; "segment" and "weights" list every scored demo's DemoFrames.to_dict() in
+    # ``frames``, and ``timesteps`` names the file beside the result that holds each demo's
+    # per-timestep local and cross contributions ("" when none was written).
+    granularity: str = "demo"
+    frames: list[dict[str, Any]] = field(default_factory=list)
+    timesteps: str = ""
     # The episodes read (for the report's plots); never serialized.
     episodes: list[Episode] = field(default_factory=list, repr=False, compare=False)
 
