@@ -37,3 +37,14 @@ def test_mask_time_range_and_round_trip():
     assert whole("e", 5, False).kept_mask().sum() == 0
     with pytest.raises(ValueError, match="malformed"):
         DemoFrames.from_dict({"episode_id": "d"})
+
+
+def test_timesteps_file_round_trip(tmp_path):
+    from athena_ros.curation.stretches import Timesteps
+
+    t = Timesteps(["a", "b"], np.array([0, 2, 5]), np.arange(5.0), -np.arange(5.0))
+    t.save(tmp_path / "t.npz")
+    back = Timesteps.load(tmp_path / "t.npz")
+    assert back.ids == ["a", "b"]
+    local, cross = back.of("b")
+    assert local.tolist() == [2.0, 3.0, 4.0] and cross.tolist() == [-2.0, -3.0, -4.0]
