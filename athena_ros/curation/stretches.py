@@ -19,6 +19,13 @@ from typing import Any
 
 import numpy as np
 
+# Every demo's per-timestep local and cross contributions (the file beside a result): the
+# influence engine makes them, so the class lives there; readers of a result take it here.
+from athena_ros.influence.timesteps import Timesteps
+
+__all__ = ["GRANULARITIES", "DemoFrames", "Stretch", "Timesteps", "check_cover", "frame_map",
+           "stretch", "whole"]
+
 GRANULARITIES = ("demo", "segment", "weights")
 
 
@@ -129,39 +136,3 @@ def frame_map(entries: Sequence[dict[str, Any]] | None) -> dict[str, DemoFrames]
         frames = DemoFrames.from_dict(entry)
         out[frames.episode_id] = frames
     return out
-
-
-@dataclass
-class Timesteps:
-    """Every scored demo's per-timestep contributions to its local and cross influence.
-
-    Demo ``ids[k]``'s frame ``t`` contributes ``local[offsets[k] + t]`` to its local influence
-    (Alg. 1 line 4, already divided by H_i), so that the contributions of a demo sum to
-    ``DemoScores.local`` (and ``cross`` to ``DemoScores.cross``; zeros with one task). Written
-    beside the result as ``curation_<method>_timesteps.npz`` (:meth:`save`)."""
-
-    ids: list[str]
-    offsets: np.ndarray  # (n + 1,) int64
-    local: np.ndarray  # (offsets[-1],) float64
-    cross: np.ndarray  # (offsets[-1],) float64
-
-    def of(self, episode_id: str) -> tuple[np.ndarray, np.ndarray]:
-        """(local, cross) per-timestep contributions of one demo."""
-        k = self.ids.index(episode_id)
-        a, b = int(self.offsets[k]), int(self.offsets[k + 1])
-        return self.local[a:b], self.cross[a:b]
-
-    def save(self, path: Any) -> None:
-        np.savez(path, ids=np.asarray(self.ids, dtype=str), offsets=self.offsets,
-                 local=self.local, cross=self.cross)
-
-    @classmethod
-    def load(cls, path: Any) -> Timesteps:
-        with np.load(path, allow_pickle=False) as z:
-            out = cls([str(i) for i in z["ids"]], z["offsets"].astype(np.int64),
-                      z["local"].astype(np.float64), z["cross"].astype(np.float64))
-        n = len(out.ids)
-        if out.offsets.shape != (n + 1,) or out.local.shape != (int(out.offsets[-1]),) \
-                or out.cross.shape != out.local.shape:
-            raise ValueError(f"{path}: inconsistent per-timestep contributions")
-        return out

@@ -126,11 +126,7 @@ def demo_scores(
     CUPID-style: no rank normalization); returns weighted by ``cfg.returns``. ``success``
     with no successful rollout at all carries no information (every weight 0): the paper's
     ``R = +-1`` is used instead, with a warning."""
-    weighting = cfg.returns
-    if weighting == "success" and not (check_returns(returns) > 0).any():
-        logger.warning("mii.returns = success but no rollout succeeded: scoring with the "
-                       "paper's R = +-1 (Eq. 2) instead")
-        weighting = "paper"
+    weighting = effective_weighting(cfg.returns, returns, warn=True)
     local, cross = split_influence(s, returns, lengths, demo_tasks, rollout_tasks, weighting)
     if cfg.method == "mii":
         return mii_scores(local, cross, demo_tasks, cfg.epsilon)
@@ -140,3 +136,15 @@ def demo_scores(
     if cfg.method == "local":
         return DemoScores(local.copy(), local, cross, None, None)
     raise ValueError(f"unknown scoring method {cfg.method!r}; expected 'mii', 'global', 'local'")
+
+
+def effective_weighting(weighting: str, returns: np.ndarray, warn: bool = False) -> str:
+    """The return weighting :func:`demo_scores` uses: ``weighting``, except ``success`` with
+    no successful rollout at all, which carries no information (every weight 0) and falls
+    back to the paper's ``R = +-1`` (logged when ``warn``)."""
+    if weighting == "success" and not (check_returns(returns) > 0).any():
+        if warn:
+            logger.warning("mii.returns = success but no rollout succeeded: scoring with the "
+                           "paper's R = +-1 (Eq. 2) instead")
+        return "paper"
+    return weighting

@@ -27,10 +27,11 @@ from .distributed import (
     summed_features,
 )
 from .featurize import EpisodeSource, KroneckerFeaturizer, featurize_episodes, probe_samples
-from .mii import DemoScores, demo_scores
+from .mii import DemoScores, demo_scores, effective_weighting
 from .rta import RTA, DenseInverse, fit_hessian
 from .score import episode_scores
 from .store import FeatureStore, checkpoint_hash, episode_versions
+from .timesteps import Timesteps, timestep_contributions
 
 logger = logging.getLogger(__name__)
 
@@ -47,6 +48,8 @@ class InfluenceResult:
     featurized: int = 0  # episodes featurized by this call (the others came from the store)
     seconds: dict[str, float] = field(default_factory=dict)  # stage -> wall time (this rank)
     coverage: dict = field(default_factory=dict)  # influence.coverage.coverage_report
+    # every demo's per-timestep contributions to scores.local / scores.cross (.timesteps)
+    timesteps: Timesteps | None = None
 
 
 def compute_influence(
@@ -115,19 +118,18 @@ def compute_influence(
     sign = 1.0 if rollout_loss else -1.0
     s = sign * episode_scores(hessian, phi_te, phi_tr, dev)
     lengths = np.array([train.rows(e).shape[0] for e in demo_ids], dtype=np.float64)
-    scores = demo_scores(
-        s,
-        np.array([returns[e] for e in rollout_ids], dtype=np.float64),
-        lengths,
-        [demo_tasks[e] for e in demo_ids],
-        [rollout_tasks[e] for e in rollout_ids],
-        cfg.mii,
-    )
+    r = np.array([returns[e] for e in rollout_ids], dtype=np.float64)
+    dtasks, rtasks = [demo_tasks[e] for e in demo_ids], [rollout_tasks[e] for e in rollout_ids]
+    scores = demo_scores(s, r, lengths, dtasks, rtasks, cfg.mii)
+    # Eq. 2 before its sum over the demo's samples: from the same rows and M, no second pass
+    timesteps = timestep_contributions(hessian, phi_te, train, demo_ids, lengths, r, dtasks,
+                                       rtasks, effective_weighting(cfg.mii.returns, r), sign,
+                                       own_demos, reducer)
     seconds = {"featurize": t1 - t0, "hessian_and_scores": time.perf_counter() - t1}
     logger.info("scored %d demos against %d rollouts (%s)", len(demo_ids), len(rollout_ids),
                 cfg.mii.method)
     return InfluenceResult(demo_ids, rollout_ids, s, lengths, scores, hessian, f.skipped,
-                           f.featurized, seconds, featurizer.report)
+                           f.featurized, seconds, featurizer.report, timesteps)
 
 
 def checked(featurizer: KroneckerFeaturizer, adapter: InfluenceAdapter, demos: EpisodeSource,
