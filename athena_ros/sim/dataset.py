@@ -114,17 +114,19 @@ def run_expert(
         raise ValueError(f"unknown task {task!r}; known: {sorted(TASKS)}")
     defects.check_defect(defect)
     params = load_defect_params(task=task)[defect] if defect_params is None else defect_params
+    params = defects.effective_params(defect, params)
     sim = sim or AlohaSim()
     obs = sim.reset(task, seed)
     rng = np.random.default_rng([int(seed), TASKS[task].seed_salt, defects.DEFECTS.index(defect)])
     options, truth = defects.plan_options(defect, params, rng, TASKS[task])
     segments = build_plan(task, sim, options)
-    segments, more = defects.edit_segments(defect, segments, params, rng, TASKS[task].max_steps)
+    segments, more = defects.edit_segments(defect, segments, params, rng, TASKS[task].max_steps,
+                                           obs.qpos)
     truth.update(more)
     actions = interpolate(obs.qpos, segments)
     actions, more = defects.edit_actions(defect, actions, params, rng)
     truth.update(more)
-    labels, more = defects.edit_labels(defect, actions, params, rng)
+    labels, more = defects.edit_labels(defect, actions, params, rng, truth.get("defect_frames"))
     truth.update(more)
     observations, frames = [], []
     for a in actions:

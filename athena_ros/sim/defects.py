@@ -26,6 +26,9 @@ Each defect edits one stage of the expert and records what it did as ground trut
   cube's observed pose) tells them apart.
 - ``drop``: the operator lets go too early: the holding gripper opens during the motion after
   the grasp (the lift, or the carry of the handover), so the cube falls and the episode fails.
+
+The kinds local in time (``pause``, ``jitter_burst``, ``regrasp``, ``idle_ends``) are in
+:mod:`athena_ros.sim.local_defects`; they record their defective frames as ground truth.
 """
 
 from __future__ import annotations
@@ -34,18 +37,27 @@ from typing import Any
 
 import numpy as np
 
+from athena_ros.sim import local_defects
 from athena_ros.sim.experts import OPEN, PlanOptions, Segment
+from athena_ros.sim.local_defects import LOCAL_DEFECTS, ar1_noise
 from athena_ros.sim.tasks import TaskSpec
 
 GRIPPERS = (6, 13)  # action dims of the left and right gripper
 
 # new kinds are appended: a defect's index seeds its episodes' random draws
-DEFECTS = ("clean", "jitter", "hesitation", "sloppy", "mode_mix", "blind", "drop")
+DEFECTS = ("clean", "jitter", "hesitation", "sloppy", "mode_mix", "blind", "drop",
+           *LOCAL_DEFECTS)
 
 
 def check_defect(defect: str) -> None:
     if defect not in DEFECTS:
         raise ValueError(f"unknown defect {defect!r}; known: {list(DEFECTS)}")
+
+
+def effective_params(defect: str, params: dict[str, Any]) -> dict[str, Any]:
+    """The strengths a defect runs with: a local kind's defaults under ``params``; the
+    other kinds' ``params`` as given (they have no defaults)."""
+    return local_defects.with_defaults(defect, params) if defect in LOCAL_DEFECTS else params
 
 
 def plan_options(
@@ -55,6 +67,8 @@ def plan_options(
     """Planner options for ``defect`` and the ground truth they imply. ``task`` is needed
     where a strength is relative to the task's cube range (blind's ``range_fraction``)."""
     check_defect(defect)
+    if defect in LOCAL_DEFECTS:
+        return local_defects.plan_options(defect, params, rng)
     if defect == "sloppy":
         radius = rng.uniform(*params["offset"])
         spread = np.deg2rad(float(params.get("direction_spread_deg", 180.0)))
@@ -85,9 +99,13 @@ def edit_segments(
     params: dict[str, Any],
     rng: np.random.Generator,
     max_steps: int,
+    start: np.ndarray | None = None,
 ) -> tuple[list[Segment], dict[str, Any]]:
     """Hesitation: pauses after random segments and slowed segments, within ``max_steps``;
-    drop: the holding gripper opens from the first motion after the grasp on."""
+    drop: the holding gripper opens from the first motion after the grasp on; the local
+    kinds: :func:`athena_ros.sim.local_defects.edit_segments` (``start``: the pose at reset)."""
+    if defect in LOCAL_DEFECTS:
+        return local_defects.edit_segments(defect, segments, params, rng, max_steps, start)
     if defect == "drop":
         return _drop(segments)
     if defect != "hesitation":
@@ -133,25 +151,24 @@ def edit_actions(
 
 
 def edit_labels(
-    defect: str, actions: np.ndarray, params: dict[str, Any], rng: np.random.Generator
+    defect: str, actions: np.ndarray, params: dict[str, Any], rng: np.random.Generator,
+    frames: list[list[int]] | None = None,
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """The recorded action labels for executed targets ``actions``.
 
     Jitter: ``a_t + s b + n_t``: ``b`` the station's calibration offset (``offset``, rad per
     arm joint, both arms; ``s`` uniform in ``offset_scale``), ``n_t = c n_{t-1} +
     sqrt(1 - c^2) sigma w_t`` (stationary std sigma per joint; grippers use ``gripper_std`` and
-    stay in [0, 1]).
+    stay in [0, 1]). jitter_burst: the same noise on its ``frames`` only
+    (:func:`athena_ros.sim.local_defects.burst_labels`).
     """
+    if defect == "jitter_burst":
+        return local_defects.burst_labels(actions, params, rng, frames or [])
     if defect != "jitter":
         return actions, {}
-    c = float(params["correlation"])
     sigma = np.full(14, float(params["std"]))
     sigma[[6, 13]] = float(params["gripper_std"])
-    white = rng.standard_normal(actions.shape) * sigma
-    noise = np.empty_like(actions)
-    noise[0] = white[0]
-    for t in range(1, len(actions)):
-        noise[t] = c * noise[t - 1] + np.sqrt(1.0 - c * c) * white[t]
+    noise = ar1_noise(rng, actions.shape, sigma, float(params["correlation"]))
     arm_offset = np.asarray(params.get("offset", [0.0] * 6), dtype=np.float64)
     scale = float(rng.uniform(*params.get("offset_scale", [1.0, 1.0])))
     offset = np.concatenate([arm_offset, [0.0], arm_offset, [0.0]]) * scale

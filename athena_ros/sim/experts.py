@@ -46,6 +46,8 @@ class PlanOptions:
     close_lead: int = 0  # steps the gripper closes before the descent ends (sloppy)
     blind: bool = False  # plan for the centre of the task's cube range, not the cube (blind)
     blind_offset: np.ndarray = field(default_factory=lambda: np.zeros(2))  # xy from the centre
+    # regrasp: the first close this far (m) above the grasp point, on air; None: no miss
+    miss_height: float | None = None
 
 
 class Kinematics:
@@ -171,9 +173,21 @@ class Planner:
             )
         self.grip("open", 10, **{arm: OPEN})
         self.move("approach", 35, **{arm: (grasp + [0, 0, above], rot)})
+        if self.opt.miss_height is not None:
+            self.missed_grasp(arm, grasp, above, rot)
         self.move("descend", 25, **{arm: (grasp, rot)})
         self.grip("close", 15, **{arm: CLOSED})
         return rot
+
+    def missed_grasp(self, arm: str, grasp: np.ndarray, above: float, rot: np.ndarray) -> None:
+        """A first grasp that closes on air above the cube (``miss_height`` over the grasp
+        point, fingertips clear of its top), rises as if holding it, and opens again above the
+        cube: the regrasp defect. Every phase is named ``miss_*`` so the defect's frames can be
+        found in the plan (:mod:`athena_ros.sim.local_defects`)."""
+        self.move("miss_descend", 20, **{arm: (grasp + [0, 0, self.opt.miss_height], rot)})
+        self.grip("miss_close", 15, **{arm: CLOSED})
+        self.move("miss_lift", 20, **{arm: (grasp + [0, 0, above], rot)})
+        self.grip("miss_open", 10, **{arm: OPEN})
 
     def lift(self, arm: str) -> None:
         cube = self.cube
