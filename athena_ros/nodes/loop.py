@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import rclpy
 from ament_index_python.packages import get_package_prefix
@@ -356,13 +357,26 @@ def run_loop(cfg: LoopConfig) -> dict:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("MUJOCO_GL", "egl")  # sim_robot renders its cameras headless
     os.environ.setdefault("ROS_LOG_DIR", str(Path("build/ros_log").resolve()))
+    seconds: dict[str, float] = {}
+
+    def phase(name: str, work: Callable[[], Any]) -> Any:
+        # Each phase's wall time goes in the summary: where a round's minutes go.
+        t0 = time.monotonic()
+        out = work()
+        seconds[name] = round(time.monotonic() - t0, 1)
+        print(f"[loop] {name}: {seconds[name]:.0f} s", flush=True)
+        return out
+
+    start = time.monotonic()
     with stop_signals_interrupt(), CurationLoop(cfg) as loop:
-        loop.record_demos()
-        loop.train_initial()
-        loop.start_curation_nodes()
-        before = loop.run_rollouts()
-        result, update = loop.curate_and_finetune()
-        after = loop.run_rollouts()
+        phase("record_demos", loop.record_demos)
+        phase("train_initial", loop.train_initial)
+        phase("start_curation_nodes", loop.start_curation_nodes)
+        before = phase("rollouts_before", loop.run_rollouts)
+        result, update = phase("curate_and_finetune", loop.curate_and_finetune)
+        after = phase("rollouts_after", loop.run_rollouts)
+    seconds["total"] = round(time.monotonic() - start, 1)
     out = summary(cfg, loop.defects, loop.checkpoint, result, update, before, after)
+    out["seconds"] = seconds
     print(json.dumps(out, indent=2))
     return out
