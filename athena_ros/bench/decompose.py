@@ -119,8 +119,11 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
     return s
 
 
-def _train(data: Path, out: Path, s: dict[str, Any], seed: int, keep: int) -> float:
-    """Train one policy on every demo of ``data``, keeping its last ``keep`` checkpoints."""
+def _train(data: Path, out: Path, s: dict[str, Any], seed: int, keep: int,
+           episodes: list[Any] | None = None) -> float:
+    """Train one policy on every demo of ``data``, keeping its last ``keep`` checkpoints
+    (only the parameters matching ``s["trainable"]`` when given: ``bench.ensembles``' heads;
+    ``episodes``: the demos of ``data`` already loaded with the start's spec)."""
     from athena_ros.episodes import load_episodes
     from athena_ros.episodes.facts import KIND_DEMO
     from athena_ros.policy.checkpoint import read_config, read_spec
@@ -131,10 +134,12 @@ def _train(data: Path, out: Path, s: dict[str, Any], seed: int, keep: int) -> fl
         return float(read_config(out)["train_seconds"])
     init = s.get("init_path")  # fine-tuning: the base's architecture, spec and vocabulary
     spec = {"spec": read_spec(init)} if init else {}
-    episodes, _ = load_episodes(data, kind=KIND_DEMO, **spec)
+    if episodes is None:
+        episodes, _ = load_episodes(data, kind=KIND_DEMO, **spec)
     train_policy(episodes, out, PolicyConfig(**PRESETS[s["preset"]], tasks=tuple(s["tasks"])),
                  TrainConfig(steps=s["steps"], batch_size=s["batch_size"], seed=seed, threads=1,
-                             checkpoint_every=s["checkpoint_every"], keep_checkpoints=keep),
+                             checkpoint_every=s["checkpoint_every"], keep_checkpoints=keep,
+                             trainable=tuple(s.get("trainable") or ())),
                  resume=True, progress=False, init=init)
     return float(read_config(out)["train_seconds"])
 
