@@ -19,6 +19,7 @@ import pytest
 from athena_ros.cli import main
 from athena_ros.sim import DEFECTS, TASKS, AlohaSim, run_expert
 from athena_ros.sim.dataset import load_defect_params
+from athena_ros.sim.local_defects import LOCAL_DEFECTS
 from athena_ros.sim.recipes import (
     POOL,
     PRETRAIN,
@@ -177,7 +178,8 @@ def test_pool_recipe(pool):
     assert set(task_families(pool.tasks)) == set(FAMILIES)
     assert 0.3 <= pool.harmful_share() <= 0.4
     assert "blind" in pool.harmful
-    assert {s.defect for s in plan} == set(DEFECTS)
+    # every kind but those local in time (config/sim_pool_segments.yaml's, fraction 0 here)
+    assert {s.defect for s in plan} == set(DEFECTS) - set(LOCAL_DEFECTS)
     for task in pool.tasks:
         assert load_defect_params(pool.path, task)["blind"]["range_fraction"] == 1.0
     assert pool.plan() == plan  # deterministic
@@ -325,7 +327,7 @@ def test_every_task_runs_every_defect(sim):
             assert e.ground_truth["defect"] == defect and len(e) <= TASKS[task].max_steps
             if not e.success:
                 failed[defect].append(task)
-    for defect in ("clean", "jitter", "hesitation", "mode_mix"):
+    for defect in ("clean", "jitter", "hesitation", "mode_mix", *LOCAL_DEFECTS):
         assert not failed[defect], (defect, failed[defect])
     assert sorted(failed["drop"]) == sorted(TASKS)
     assert len(failed["blind"]) >= len(TASKS) - 2, failed["blind"]
