@@ -4,11 +4,20 @@ Chunks that run past the end of an episode are padded by repeating the episode's
 (the robot holds its final target), so every step t of an episode yields one sample. The
 observation is what the policy's spec (``config.observation``) names: the state vector and,
 with cameras, the step's images (uint8, channels first).
+
+A curation inside a demonstration (``curate --granularity segment|weights``) reaches the
+training set as :class:`KeptFrames` per episode: the kept ranges of frames and, for weights,
+a weight per frame. Each kept range is chunked as an episode of its own (its chunks are padded
+with the range's last action, never built across a removed stretch's cut), so training on a
+demo's kept stretches in place gives exactly the samples of training on the trimmed export
+(``athena-ros export``, one episode per kept stretch). A frame of weight 0 is absent: it
+yields no sample (its action still ends the chunks of the frames before it inside its range:
+a weight removes a sample, a stretch removes frames).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,33 +90,84 @@ def collate(model: FlowMatchingPolicy, samples: Sequence[PolicySample]) -> dict[
     return batch
 
 
+@dataclass(frozen=True)
+class KeptFrames:
+    """What training takes of one episode: the frames ``[start, stop)`` of each kept range
+    (in order, not overlapping) and, when weighted, a weight in [0, 1] per frame of the
+    episode (``frames`` of them)."""
+
+    frames: int  # the episode's length these ranges index
+    ranges: tuple[tuple[int, int], ...]
+    weights: np.ndarray | None = None  # (frames,) float64
+
+    def __post_init__(self) -> None:
+        at = 0
+        for start, stop in self.ranges:
+            if start < at or stop <= start or stop > self.frames:
+                raise ValueError(f"kept ranges must be ordered, non-empty and inside "
+                                 f"[0, {self.frames}); got {list(self.ranges)}")
+            at = stop
+        if self.weights is not None and np.shape(self.weights) != (self.frames,):
+            raise ValueError(f"{np.shape(self.weights)} weights for {self.frames} frames")
+
+
+def _pieces(e: Episode, spec: ObservationSpec, horizon: int, kept: KeptFrames | None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """(obs, chunks, images or None, weights) of one episode's samples: every frame, or
+    the kept ranges of ``kept`` each chunked on its own, without the frames of weight 0."""
+    obs = e.state(spec)
+    images = e.image_stack(spec) if spec.cameras else None
+    if kept is None:
+        return obs, action_chunks(e.actions, horizon), images, np.ones(e.length)
+    if kept.frames != e.length:
+        raise ValueError(f"{e.episode_id}: the curation counts {kept.frames} frames, the "
+                         f"episode read has {e.length}; read it as the curation did")
+    weights = np.ones(e.length) if kept.weights is None else np.asarray(kept.weights, float)
+    rows = np.concatenate([np.arange(a, b) for a, b in kept.ranges] or [np.zeros(0, int)])
+    chunks = np.concatenate([action_chunks(e.actions[a:b], horizon) for a, b in kept.ranges]
+                            or [np.zeros((0, horizon, e.actions.shape[1]))])
+    take = weights[rows] > 0
+    rows = rows[take]
+    return (obs[rows], chunks[take], None if images is None else images[rows],
+            weights[rows])
+
+
 @dataclass
 class TrainingSet:
     """All samples of a set of episodes as raw tensors (N, D), (N, H, A), task names and,
-    with cameras, images (N, n_cam, 3, H, W) uint8."""
+    with cameras, images (N, n_cam, 3, H, W) uint8; ``weights`` (N,) the samples' weights
+    in the loss, None when all are 1 (the plain mean, as without a curation)."""
 
     obs: torch.Tensor
     actions: torch.Tensor
     tasks: list[str]
     images: torch.Tensor | None = None
+    weights: torch.Tensor | None = None
 
     @classmethod
     def from_episodes(
-        cls, episodes: Sequence[Episode], horizon: int, spec: ObservationSpec | None = None
+        cls, episodes: Sequence[Episode], horizon: int, spec: ObservationSpec | None = None,
+        kept: Mapping[str, KeptFrames] | None = None,
     ) -> TrainingSet:
+        """The samples of ``episodes``; an episode named in ``kept`` gives only the samples
+        of its kept ranges (module docstring), with their weights."""
         if not episodes:
             raise ValueError("no episodes to train on")
         spec = spec or ObservationSpec()
-        obs = np.concatenate([e.state(spec) for e in episodes])
-        chunks = np.concatenate([action_chunks(e.actions, horizon) for e in episodes])
-        tasks = [e.task for e in episodes for _ in range(e.length)]
-        images = (torch.as_tensor(np.concatenate([e.image_stack(spec) for e in episodes]))
+        kept = kept or {}
+        parts = [_pieces(e, spec, horizon, kept.get(e.episode_id)) for e in episodes]
+        weights = np.concatenate([p[3] for p in parts])
+        if not len(weights):
+            raise ValueError("the curation keeps no frame of these episodes to train on")
+        tasks = [e.task for e, p in zip(episodes, parts, strict=True) for _ in range(len(p[0]))]
+        images = (torch.as_tensor(np.concatenate([p[2] for p in parts]))
                   if spec.cameras else None)
         return cls(
-            torch.as_tensor(obs, dtype=torch.float32),
-            torch.as_tensor(chunks, dtype=torch.float32),
+            torch.as_tensor(np.concatenate([p[0] for p in parts]), dtype=torch.float32),
+            torch.as_tensor(np.concatenate([p[1] for p in parts]), dtype=torch.float32),
             tasks,
             images,
+            None if (weights == 1).all() else torch.as_tensor(weights, dtype=torch.float32),
         )
 
     def __len__(self) -> int:

@@ -37,9 +37,11 @@ def member_paths(out: Path | str, seed: int, members: int) -> list[Path]:
 
 def train_members(episodes: Sequence[Any], out: Path | str, policy_cfg: Any, train_cfg: Any,
                   members: int, init: Path | None = None, resume: bool = False,
-                  progress: bool = True) -> list[Path]:
+                  progress: bool = True, meta: dict | None = None,
+                  kept: dict[str, Any] | None = None) -> list[Path]:
     """Train ``members`` policies from the same start, one training seed each; the member
-    checkpoints, ``out`` first, and ``out/ensemble.yaml`` naming the others."""
+    checkpoints, ``out`` first, and ``out/ensemble.yaml`` naming the others. ``meta`` and
+    ``kept`` (the frames to train on) go to every member's :func:`train_policy`."""
     from athena_ros.policy.train import train_policy
 
     if members < 1:
@@ -50,8 +52,7 @@ def train_members(episodes: Sequence[Any], out: Path | str, policy_cfg: Any, tra
                  path)
         train_policy(episodes, path, policy_cfg,
                      dataclasses.replace(train_cfg, seed=train_cfg.seed + k),
-                     resume=resume,
-                     progress=progress, init=init)
+                     resume=resume, progress=progress, init=init, meta=meta, kept=kept)
     if members > 1:
         text = yaml.safe_dump({"ensemble": {"policies": [str(p.resolve()) for p in paths[1:]]}})
         (Path(out) / ENSEMBLE_YAML).write_text(

@@ -57,6 +57,14 @@ class TrainRequest:
         None, "topic mapping of bags recorded by other tools: an installed mapping's name "
         "(interbotix_aloha) or a YAML file; default our topics")
     task: str | None = arg(None, "task of bags that do not name one in their custom_data")
+    curation: str | None = arg(
+        None, "a curation result JSON (curate --out, or <report>/curation_<method>.json): "
+        "train on the demos it keeps and, for a segment or weights result, only on their kept "
+        "stretches (each chunked as an episode of its own; one shorter than the chunk H is "
+        "dropped), each sample weighted by its frame's weight; read with the mapping the "
+        "curation read with", metavar="RESULT.json",
+        node="the finetuner trains on the result it is handed (and the report file of it, "
+        "its curation_report parameter)")
     threads: int = arg(1, "torch threads", node="the node's threads parameter "
                         "(nodes.common.bound_work: 0 is the free cores' share)")
     lr: float | None = arg(None, "learning rate", node=_CLI_ONLY)
@@ -141,6 +149,16 @@ class TrainRequest:
                      if (v := getattr(self, k)) is not None}
         return PolicyConfig(**{**PRESETS[self.preset], **overrides}, observation=spec,
                             tasks=tuple(tasks))
+
+    def chunk_length(self, spec: Any, init: Any = None) -> int:
+        """The chunk length H the policy trains with: the start checkpoint's (``init``, a
+        directory), else this request's from scratch (a curation's kept stretches shorter
+        than it are not trained on)."""
+        if init is not None:
+            from athena_ros.policy.checkpoint import read_policy_config
+
+            return read_policy_config(init).horizon
+        return self.policy_config(spec).horizon
 
     def train_config(self, threads: int | None = None, steps: int | None = None) -> Any:
         """The :class:`TrainConfig` (``threads``/``steps`` replace the request's when given)."""

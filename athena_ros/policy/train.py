@@ -1,7 +1,11 @@
 """Training the policy on demonstration episodes: seeded, resumable, with a progress bar.
 
 Objective: ``flow_matching_loss`` (App. A.1) with one (tau, eps) draw per sample, averaged over
-the batch and divided by ``H * A`` (a constant, so the gradient clip is per element). With
+the batch and divided by ``H * A`` (a constant, so the gradient clip is per element). A
+training set with sample weights (a ``weights`` curation, :class:`~athena_ros.policy.data.
+KeptFrames`) takes the weighted mean ``sum_b w_b L_b / sum_b w_b`` over the batch instead
+(:func:`batch_loss`); the batch is still drawn uniformly from the samples, those of weight 0
+being absent from the set. With
 ``TrainConfig.ema`` > 0 the checkpoint's weights are an exponential moving average of the
 trained ones (decay ``min(ema, (1 + k) / (10 + k))`` at step k); the trained weights travel in
 ``train_state.pt`` so a resumed run continues both.
@@ -14,7 +18,7 @@ import fnmatch
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +34,7 @@ from athena_ros.policy.checkpoint import (
     save_checkpoint,
 )
 from athena_ros.policy.config import PolicyConfig, TrainConfig
-from athena_ros.policy.data import TrainingSet
+from athena_ros.policy.data import KeptFrames, TrainingSet
 from athena_ros.policy.flow import flow_matching_loss
 from athena_ros.policy.history import keep_history
 from athena_ros.policy.model import FlowMatchingPolicy
@@ -54,6 +58,14 @@ def update_ema(average: torch.nn.Module, model: torch.nn.Module, decay: float, s
     d = min(decay, (1.0 + step) / (10.0 + step))
     for pa, pm in zip(average.parameters(), model.parameters(), strict=True):
         pa.lerp_(pm, 1.0 - d)
+
+
+def batch_loss(per_sample: torch.Tensor, weights: torch.Tensor | None) -> torch.Tensor:
+    """The batch's loss: the mean of the per-sample losses (B,), or with ``weights`` (B,)
+    their weighted mean (self-normalized, so a batch's scale does not follow its weights)."""
+    if weights is None:
+        return per_sample.mean()
+    return (weights * per_sample).sum() / weights.sum()
 
 
 ARM_DIMS = [*range(0, 6), *range(7, 13)]  # ALOHA order: left arm, left gripper, right arm, ...
@@ -148,7 +160,8 @@ class _Run:
             batch = {k: v[idx] for k, v in full.items()}
         tau = torch.rand(cfg.batch_size, 1, generator=generator)
         eps = torch.randn(cfg.batch_size, 1, h, a, generator=generator)
-        loss = flow_matching_loss(model, batch, tau, eps).mean() / (h * a)
+        weights = None if data.weights is None else data.weights[idx]
+        loss = batch_loss(flow_matching_loss(model, batch, tau, eps), weights) / (h * a)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if cfg.grad_clip > 0:
@@ -160,7 +173,8 @@ class _Run:
 
 
 def _start(episodes: Sequence[Episode], policy_cfg: PolicyConfig, init: Path | None,
-           seed: int) -> tuple[FlowMatchingPolicy, TrainingSet]:
+           seed: int, kept: Mapping[str, KeptFrames] | None = None
+           ) -> tuple[FlowMatchingPolicy, TrainingSet]:
     """The model training starts from and its data: random weights (seed ``seed``) with the
     data's normalization, or exactly the weights of checkpoint ``init`` (its architecture,
     task vocabulary, observation spec and normalization; ``policy_cfg`` is not used)."""
@@ -174,7 +188,7 @@ def _start(episodes: Sequence[Episode], policy_cfg: PolicyConfig, init: Path | N
         policy_cfg = PolicyConfig(
             **{**policy_cfg.to_dict(), "tasks": sorted({e.task for e in episodes})}
         )
-    data = TrainingSet.from_episodes(episodes, policy_cfg.horizon, policy_cfg.observation)
+    data = TrainingSet.from_episodes(episodes, policy_cfg.horizon, policy_cfg.observation, kept)
     torch.manual_seed(seed)
     model = FlowMatchingPolicy(policy_cfg)
     if init is None:
@@ -209,6 +223,7 @@ def train_policy(
     progress: bool = True,
     init: Path | str | None = None,
     meta: dict | None = None,
+    kept: Mapping[str, KeptFrames] | None = None,
 ) -> FlowMatchingPolicy:
     """Train on ``episodes`` and write the checkpoint directory ``out``.
 
@@ -218,12 +233,14 @@ def train_policy(
     With ``init`` (a checkpoint directory, e.g. a base of :mod:`athena_ros.policy.base`) the
     policy starts from exactly its weights with a fresh optimizer (fine-tuning); the
     checkpoint's ``lineage`` names the base and counts the steps from it. ``meta`` joins the
-    checkpoint's config.json.
+    checkpoint's config.json. ``kept``: episode id -> the frames of it to train on and their
+    weights (a curation inside demonstrations, :mod:`athena_ros.policy.data`); the others
+    train whole.
     """
     out = Path(out)
     init = None if init is None else Path(init)
     torch.set_num_threads(train_cfg.threads)
-    model, data = _start(episodes, policy_cfg, init, train_cfg.seed)
+    model, data = _start(episodes, policy_cfg, init, train_cfg.seed, kept)
     policy_cfg = model.config
     lineage = lineage_of(init)
     optimizer = torch.optim.Adam(
@@ -241,6 +258,8 @@ def train_policy(
         "episodes": [e.episode_id for e in episodes],
         "datasets": sorted({str(e.path.parent) for e in episodes}),
         "num_samples": len(data),
+        "trimmed_episodes": sorted(set(kept or {}) & {e.episode_id for e in episodes}),
+        "weighted": data.weights is not None,
         "num_parameters": sum(p.numel() for p in model.parameters()),
     }
     log.info(
