@@ -36,7 +36,7 @@ PACKAGE_SOURCES := pyproject.toml setup.py package.xml $(shell find athena_ros c
 	\( -name '*.py' -o -name '*.yaml' -o -name '*.xml' -o -path '*/ros_layout/*' \) -not -path '*/__pycache__/*' 2>/dev/null)
 MSG_SOURCES := $(wildcard msgs/*.xml msgs/CMakeLists.txt msgs/msg/*.msg msgs/srv/*.srv)
 
-.PHONY: help setup test demo lint clean mutate lerobot-check
+.PHONY: help setup test demo lint clean mutate lerobot-check peers
 
 help:
 	@echo "make demo   set up, then run one round of the curation loop in simulation"
@@ -46,7 +46,7 @@ help:
 	@echo "make mutate plant the bugs of tests/mutation/mutants.yaml one at a time; 0 survivors"
 	@echo "make lerobot-check  load a small LeRobot export with lerobot itself (side venv)"
 
-setup: $(STAMPS)/athena_ros $(STAMPS)/browser
+setup: $(STAMPS)/athena_ros $(STAMPS)/browser $(STAMPS)/peers
 
 $(STAMPS)/venv:
 	@mkdir -p $(BUILD) $(STAMPS)
@@ -67,6 +67,20 @@ $(STAMPS)/ros_wheels: $(STAMPS)/torch
 $(STAMPS)/python_deps: $(STAMPS)/ros_wheels pyproject.toml
 	$(call step,python_deps,$(PIP) install ".[test]" && $(PIP) install --no-deps gym-aloha)
 	@touch $@
+
+# Kronfluence, the peer `bench speed --peers kronfluence` times (the 'peers' extra, about 10 MB):
+# kronfluence itself --no-deps (its torchvision requirement would replace the CPU torch; it
+# never imports torchvision), and the top-level `tests` package its wheel ships removed, since
+# it would shadow this repository's tests/ (`from tests.policy_helpers import ...`).
+$(STAMPS)/peers: $(STAMPS)/python_deps pyproject.toml
+	$(call step,peers,$(PIP) install ".[peers]" && $(PIP) install --no-deps kronfluence==1.0.1 \
+		&& sp=$$($(PY) -c 'import sysconfig; print(sysconfig.get_path("purelib"))') \
+		&& if grep -q '^tests/__init__.py' "$$sp"/kronfluence-1.0.1.dist-info/RECORD; then \
+			rm -rf "$$sp/tests"; fi \
+		&& $(PY) -c 'import kronfluence.analyzer' && $(PY) -c 'import tests.policy_helpers')
+	@touch $@
+
+peers: $(STAMPS)/peers
 
 $(STAMPS)/cmake_exports: $(STAMPS)/ros_wheels
 	$(call step,cmake_exports,$(PY) athena_ros/ros_layout/fix_cmake_exports.py $(VENV))

@@ -19,7 +19,7 @@ from athena_ros.bench import peers_kronfluence as pk
 from athena_ros.influence.adapter import draw_noise
 from athena_ros.policy.adapter import FlowMatchingAdapter
 from athena_ros.policy.model import FlowMatchingPolicy
-from policy_helpers import synthetic_episode, tiny_config
+from tests.policy_helpers import synthetic_episode, tiny_config
 
 HAVE_KRONFLUENCE = importlib.util.find_spec("kronfluence") is not None
 needs_kronfluence = pytest.mark.skipif(

@@ -70,6 +70,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-steps", type=int, default=50,
                         help="Steps of the (timing-only) policy checkpoint; costs do not "
                              "depend on the weights.")
+    parser.add_argument("--peers", nargs="+", choices=("kronfluence",), default=[],
+                        help="Also time these peers beside ATHENA at the largest K, on the same "
+                             "policy, samples and draws (bench.peers; the 'peers' extra).")
+    parser.add_argument("--peers-only", action="store_true",
+                        help="Run only the peer leg (no unaccelerated comparison).")
+    parser.add_argument("--peer-strategies", nargs="+", default=None,
+                        help="Kronfluence strategies (default: ekfac kfac diagonal identity).")
+    parser.add_argument("--peer-rollouts", type=int, default=2,
+                        help="Rollouts of the checkpoint per task: the peer leg's queries.")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="Timed repeats of each peer-leg process (medians).")
 
 
 def _mode(args: argparse.Namespace) -> str:
@@ -95,7 +106,12 @@ def run(args: argparse.Namespace) -> int:
     s.update(mode=mode, work=str(work), influence=str(args.influence), threads=args.threads,
              mix=os.path.relpath(args.mix or default_config_path()), train_steps=args.train_steps)
     tasks = list(ALL_TASKS[: max(s["task_counts"])])
-    data, ckpt = work / "data", work / f"ckpt_{s['preset']}"
+    if args.peers:
+        from .peers_kronfluence import require_kronfluence
+
+        require_kronfluence()  # a clear error before anything is recorded or trained
+    steps = "" if args.train_steps == 50 else f"_s{args.train_steps}"
+    data, ckpt = work / "data", work / f"ckpt_{s['preset']}{steps}"
     record_dataset(data, tasks, s["demos"], s["mix"], seed=0)
     if not (ckpt / "config.json").exists():
         episodes, _ = load_episodes(data, kind=KIND_DEMO)
@@ -103,6 +119,12 @@ def run(args: argparse.Namespace) -> int:
                      TrainConfig(steps=args.train_steps, threads=args.threads), progress=False)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[var] = str(args.threads)  # inherited by the measured processes
+    if args.peers:
+        from .peers import from_speed
+
+        from_speed(args, s, tasks[: max(s["task_counts"])], data, ckpt)
+        if args.peers_only:
+            return 0
     rows: list[dict[str, Any]] = []
     summary: list[dict[str, Any]] = []
     for k in s["task_counts"]:
