@@ -2,8 +2,10 @@
 numbers cannot tell: a camera driver whose writer drops frames itself, and a stop that comes
 behind a backlog. The load generator (athena_ros.bench.loadgen) is the driver, in its own
 process with a driver's DDS settings; it stops when the operator ends the demo (a fraction of
-a second after the stop request, as a teleop leader does), and writes down every message it
-published or dropped. The recorder runs as `ros2 run` starts it."""
+a second after the stop request, or at it, as a teleop leader does), and writes down every
+message it published or dropped. The recorder runs as `ros2 run` starts it. A slowed or frozen
+transport is a relay process between them (tests/slow_transport.py): it carries control topics
+a fixed delay late, their DDS publication times kept, and can be frozen with SIGSTOP."""
 
 from __future__ import annotations
 
@@ -39,41 +41,55 @@ from athena_ros.episodes.recording import (  # noqa: E402
 from athena_ros.episodes.watch import latency_key  # noqa: E402
 from tests.nodes_harness import NodeProcess, call, wait_for  # noqa: E402
 from tests.rosgraph import ros_context  # noqa: E402
+from tests.slow_transport import DelayRelay, Freezes, remaps  # noqa: E402
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 DATASET = "truth"
 N_CAMERAS = 2
 
 
-def _params(bags: Path) -> dict:
-    cams = list(CAMERAS[:N_CAMERAS])
+def _params(bags: Path, cameras: int = N_CAMERAS) -> dict:
+    cams = list(CAMERAS[:cameras])
     return {"bag_root": str(bags), "dataset": DATASET, "topics": [*CONTROL, *cams],
             "types": ["sensor_msgs/msg/JointState"] * 3 + ["sensor_msgs/msg/Image"] * len(cams),
             "qos": ["reliable"] * (3 + len(cams)), "min_free_mb": 1.0}
 
 
-def _stop_with_the_publisher(node, executor, episode_id: str, stop_file: Path):
+def _stop_with_the_publisher(node, executor, episode_id: str, stop_file: Path, tick,
+                             on_stop=None):
     """Request the stop, then tell the publisher (it stops --linger seconds later); the
-    response, once the recorder has waited for what was in flight."""
+    response, once the recorder has waited for what was in flight, and the wall-clock times
+    (ns) of the request and the response. ``tick``: called while waiting; ``on_stop``: once
+    the request is sent."""
     client = node.create_client(StopEpisode, "/recorder/stop_episode")
     try:
         assert client.wait_for_service(timeout_sec=30)
+        requested = time.time_ns()
         future = client.call_async(StopEpisode.Request(episode_id=episode_id))
         stop_file.touch()  # the operator ended the demo: the teleop leader stops too
+        if on_stop is not None:
+            on_stop()
         deadline = time.monotonic() + 60
         while not future.done() and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
+            executor.spin_once(timeout_sec=0.02)
+            tick()
         assert future.done(), "stop_episode did not answer"
-        return future.result()
+        return future.result(), requested, time.time_ns()
     finally:
         node.destroy_client(client)
 
 
-def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str
+def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str,
+            cameras: int = N_CAMERAS, params: dict | None = None, delayed=(),
+            delay_s: float = 0.0, freezes=(), relay_dies: bool = False
             ) -> tuple[dict, dict, list]:
-    """One episode of about ``seconds`` from a load generator with ``publishers``' DDS settings
-    (``loadgen``: its extra arguments): (what it published and dropped, the bag, the
-    recorder's /diagnostics statuses)."""
+    """One episode of about ``seconds`` from a load generator with ``publishers'`` DDS settings
+    (``loadgen``: its extra arguments; ``cameras``: how many publish; ``params``: the
+    recorder's, besides the topics): (what it published and dropped, the bag with the stop's
+    request and response times, the recorder's /diagnostics statuses). ``delayed`` topics
+    reach the recorder through the relay, ``delay_s`` late, the relay frozen within each of
+    ``freezes`` (seconds from the first message: (from, to)), killed at the stop request where
+    ``relay_dies`` (what it holds then is lost); the stop is at ``seconds``."""
     out, stop_file = tmp_path / "published.json", tmp_path / "stop"
     statuses: list[DiagnosticStatus] = []
     with ros_context() as context:
@@ -83,36 +99,50 @@ def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str
         node.create_subscription(
             DiagnosticArray, "/diagnostics",
             lambda a: statuses.extend(s for s in a.status if "recorder" in s.name), 100)
-        recorder = NodeProcess("recorder", tmp_path, _params(tmp_path / "bags"))
-        gen = None
+        recorder = NodeProcess("recorder", tmp_path, {**_params(tmp_path / "bags", cameras),
+                                                      **(params or {})})
+        gen = relay = None
         try:
-            wait_for(executor, lambda: "recording 5 topics" in recorder.output(), "recorder",
-                     60, [recorder])
+            wait_for(executor, lambda: f"recording {3 + cameras} topics" in recorder.output(),
+                     "recorder", 60, [recorder])
+            if delayed:
+                relay = DelayRelay(dict.fromkeys(delayed, "sensor_msgs/msg/JointState"), delay_s,
+                                   tmp_path / "relay.log")
+                relay.wait_ready()
+            frozen = Freezes(relay, freezes)
             time.sleep(1.0)  # discovery settles: the first response is matched
             started = call(node, executor, StartEpisode, "/recorder/start_episode",
                            StartEpisode.Request(task="truth", kind="demo"))
             assert started.success, started.message
             gen = subprocess.Popen(
                 [sys.executable, "-m", "athena_ros.bench.loadgen", "--rate", "30",
-                 "--cameras", str(N_CAMERAS), "--seconds", str(seconds + 30), "--stop-file",
-                 str(stop_file), "--out", str(out), *loadgen],
+                 "--cameras", str(cameras), "--seconds", str(seconds + 30), "--stop-file",
+                 str(stop_file), "--out", str(out), *remaps(delayed), *loadgen],
                 stdout=subprocess.PIPE, text=True,
                 env=publisher_env(dict(os.environ), publishers))
             assert gen.stdout.readline().strip() == "publishing", "load generator did not start"
+            frozen.begin()
             end = time.monotonic() + seconds
             while time.monotonic() < end:
-                executor.spin_once(timeout_sec=0.05)
-            stopped = _stop_with_the_publisher(node, executor, started.episode_id, stop_file)
+                executor.spin_once(timeout_sec=0.02)
+                frozen.tick()
+            stopped, requested, answered = _stop_with_the_publisher(
+                node, executor, started.episode_id, stop_file, frozen.tick,
+                relay.kill if relay_dies else None)
             assert stopped.success, stopped.message
+            frozen.finish()  # a freeze across the stop runs its course
             assert gen.wait(timeout=60) == 0
             time.sleep(1.5)  # the recorder's 1 Hz timer adds what came after the save
         finally:
             if gen is not None and gen.poll() is None:
                 gen.kill()
+            if relay is not None:
+                relay.stop()
             recorder.stop()
             executor.shutdown()
     seqs, latency, custom, _ = read_bag(Path(stopped.message))
-    bag = {"seqs": seqs, "latency": latency, "custom": custom}
+    bag = {"seqs": seqs, "latency": latency, "custom": custom, "requested_ns": requested,
+           "answered_ns": answered}
     return json.loads(out.read_text()), bag, statuses
 
 
@@ -169,27 +199,92 @@ def test_frames_the_publishers_writer_drops_are_counted_tail_included(tmp_path):
                for m in warns), warns[-3:]
 
 
-def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path):
-    # Stock DDS settings with 480x640 frames in the same process: the control topics reach
-    # the recorder a second or more late, in bursts with silence between them. The publisher
-    # stops with the demo and its process ends at once: what was still in flight then never
-    # arrives, leaves no sequence gap, and only the stamps' cadence can count it.
-    sent, bag, _ = _record(tmp_path, "stock", 8.0, "--ack-wait", "-1")
-    custom = bag["custom"]
-    p99 = {t: json.loads(custom[latency_key(t)])["p99"] for t in CONTROL}
-    if max(p99.values()) < 1000:  # an idle machine keeps up with two stock cameras
-        pytest.skip(f"the stock transport delayed control by a p99 of only "
-                    f"{max(p99.values()):.0f} ms here: the slow-transport case needs >= 1 s")
+#: The control topics the relay carries late; /follower_right/joint_states comes on time.
+SLOW = ("/action", "/follower_left/joint_states")
+DELAY_S = 1.2  # the slowed transport's delay
+EPISODE_S = 6.0
+
+
+def _through_the_relay(tmp_path: Path, delay_s: float, freezes=(), relay_dies=False,
+                       **params):
+    """An episode of the control topics alone (a leader's /action and both arms' joint states
+    at 50 Hz, the drivers' DDS settings) with :data:`SLOW` through the relay; the publisher
+    stops at the stop request. (sent, bag, truth, counted)."""
+    sent, bag, _ = _record(tmp_path, "drivers", EPISODE_S, "--linger", "0",
+                           *(["--ack-wait", "0"] if relay_dies else []), cameras=0,
+                           params=params, delayed=SLOW, delay_s=delay_s, freezes=freezes,
+                           relay_dies=relay_dies)
     truth = _truth(sent, bag)
+    counted = _counted(bag, truth)
+    stop = int(bag["custom"]["athena.stop_ns"])
+    in_span = {t: sum(int(bag["custom"]["athena.start_ns"]) <= p <= stop for p in times)
+               for t, times in sent["published"].items()}
+    print(f"published in the span {in_span}; lost (truth) {truth}; counted {counted}; stop "
+          f"time {(stop - bag['requested_ns']) / 1e6:.0f} ms and answer "
+          f"{(bag['answered_ns'] - bag['requested_ns']) / 1e9:.2f} s after the request; "
+          + "; ".join(f"{t}: p99 {json.loads(bag['custom'][latency_key(t)])['p99']:.0f} ms, "
+                      f"{bag['custom'].get(KEY_METHOD_PREFIX + t)}, tail "
+                      f"{bag['custom'].get(KEY_TAIL_PREFIX + t)}" for t in CONTROL))
+    assert all(n > 40 * (EPISODE_S - 1) for n in in_span.values()), in_span
+    # Every message published in the span is in the bag or counted in athena.lost.<topic>.
+    _assert_counted(truth, counted, bag["custom"])
+    assert truth["/follower_right/joint_states"] == 0  # the topic on time lost nothing
+    return sent, bag, truth, counted
+
+
+def _p99_ms(bag: dict, topic: str) -> float:
+    return json.loads(bag["custom"][latency_key(topic)])["p99"]
+
+
+@pytest.mark.parametrize(("stop_timeout_s", "relay_dies"),
+                         [(10.0, False), (0.5, False), (4.0, True)],
+                         ids=["kept", "counted_late", "counted_never_arrived"])
+def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path, stop_timeout_s,
+                                                                relay_dies):
+    # /action and the left arm reach the recorder 1.2 s after their publication. The leader
+    # stops at the stop request: its last 1.2 s are still in flight, and no message after the
+    # stop will come to show it. With the default stop_timeout_s the stop waits them out.
+    # With 0.5 s it cannot: what had not come is counted from the stamps' cadence (and, as it
+    # comes after the save, from the sequence numbers). Where the transport dies with its
+    # backlog at the stop request (the relay killed), it never comes: only the stamps count it
+    # (the stop waits out stop_timeout_s then: a control topic silent since a second before the
+    # stop may be a stalled publisher, and nothing tells the two apart).
+    sent, bag, truth, counted = _through_the_relay(tmp_path, DELAY_S, relay_dies=relay_dies,
+                                                   stop_timeout_s=stop_timeout_s)
+    custom = bag["custom"]
+    for topic in SLOW:  # the recorder saw a transport a second and more late
+        assert _p99_ms(bag, topic) >= 1000 * DELAY_S - 50, (topic, _p99_ms(bag, topic))
+    # The stop's time is the request's, not the end of its wait.
     stop = int(custom["athena.stop_ns"])
-    print(f"slow transport: control p99 {p99} ms; lost (truth) {truth}; counted "
-          f"{_counted(bag, truth)}; " + "; ".join(
-              f"{t}: {custom.get(KEY_METHOD_PREFIX + t)}, tail {custom.get(KEY_TAIL_PREFIX + t)},"
-              f" last sent {(max(sent['published'][t]) - stop) / 1e6:.0f} ms after the stop"
-              for t in truth))
-    _assert_counted(truth, _counted(bag, truth), custom)
-    # The tail is in the bag or counted: nothing published before the stop was dropped
-    # silently, and what the recorder counted lost says so in the catalog.
+    assert 0 <= stop - bag["requested_ns"] < 0.5e9, (stop - bag["requested_ns"]) / 1e9
+    waited_s = (bag["answered_ns"] - bag["requested_ns"]) / 1e9
+    assert waited_s < stop_timeout_s + 1.0, waited_s  # bounded by stop_timeout_s
     (info,) = list_episodes(tmp_path / "bags" / DATASET)
-    if any(truth.values()):
-        assert info.flagged, truth
+    if stop_timeout_s > DELAY_S:
+        assert waited_s >= DELAY_S, waited_s  # it waited for the backlog it had seen
+    else:
+        assert waited_s < DELAY_S, waited_s
+    if stop_timeout_s > DELAY_S and not relay_dies:
+        assert truth == dict.fromkeys(CONTROL, 0) and counted == truth, (truth, counted)
+        assert "messages lost" not in (info.flagged or ""), info.flagged
+        return
+    # What was in flight at the stop's end: ~0.7 s (counted_late) or 1.2 s of 50 Hz.
+    expected = 50 * (DELAY_S - (0 if relay_dies else stop_timeout_s))
+    for topic in SLOW:
+        assert abs(truth[topic] - expected) <= 10, (truth, expected)
+        assert {KEY_TAIL_PREFIX + topic, KEY_TAIL_CUT_PREFIX + topic} & set(custom), topic
+        if relay_dies:  # no sequence gap shows them
+            assert custom[KEY_METHOD_PREFIX + topic] == "stamps", topic
+    assert info.flagged and "/action messages lost" in info.flagged, info.flagged
+
+
+def test_a_frozen_transport_keeps_the_tail(tmp_path):
+    # The relay carries the slow topics at once, and is frozen (SIGSTOP) for 1.5 s in the
+    # middle of the episode and again from 1.5 s before the stop request to 1 s after it:
+    # nothing of them comes meanwhile, then the backlog at once.
+    freezes = [(2.0, 3.5), (EPISODE_S - 1.5, EPISODE_S + 1.0)]
+    sent, bag, truth, counted = _through_the_relay(tmp_path, 0.0, freezes)
+    for topic in SLOW:
+        assert _p99_ms(bag, topic) >= 1000, (topic, _p99_ms(bag, topic))
+    # The stop waited for the stalled topics (default stop_timeout_s): all of it is kept.
+    assert truth == dict.fromkeys(CONTROL, 0) and counted == truth, (truth, counted)

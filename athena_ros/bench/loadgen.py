@@ -12,7 +12,8 @@ A camera driver whose writer drops frames itself (before its middleware numbers 
 ``--drop-window``, is stamped and skipped, not published (their stamps under
 ``writer_dropped``).
 A publisher that stops when the operator ends the demo is ``--stop-file``: once that file
-exists it publishes ``--linger`` seconds more, then stops.
+exists it publishes ``--linger`` seconds more, then stops. ``--remap FROM:=TO`` publishes a
+topic under another name (ROS remapping; the output file keeps FROM), for a relay to carry it.
 
 Its DDS settings are the bench's ``--publishers`` (:func:`publisher_env`): ``stock`` (what a
 camera driver's launch gives it: Jazzy's Fast DDS defaults), ``profile`` (the shipped
@@ -144,6 +145,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--stop-file", default="",
                     help="stop --linger seconds after this file appears (the stop request)")
     ap.add_argument("--linger", type=float, default=0.3)
+    ap.add_argument("--remap", action="append", default=[], metavar="FROM:=TO",
+                    help="publish topic FROM as TO (ROS remapping); repeatable")
     ap.add_argument("--ack-wait", type=float, default=10.0,
                     help="at the end, wait at most this long for every subscriber's "
                     "acknowledgement (0: exit 1 s after the last message; below 0: exit at "
@@ -161,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     from athena_ros.nodes.common import use_dds_profile
 
     use_dds_profile()
-    rclpy.init(args=[])
+    rclpy.init(args=["--ros-args", *(a for r in args.remap for a in ("-r", r))])
     node = rclpy.create_node("athena_loadgen")
     cam_qos = (QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
                if args.qos == "reliable" else qos_profile_sensor_data)
