@@ -43,10 +43,10 @@ DEFAULTS: dict[str, Any] = {
     "tasks": ["lift_right", "lift_left", "place_on_target", "transfer_cube"],
     "subsets": 32, "alpha": 0.5, "steps": 400, "batch_size": 128, "preset": "small",
     "rollouts": 10, "seed": 100, "subset_seed": 0, "draws": 4, "checkpoint_every": 100,
-    "init": "base", "influence": "config/influence.yaml",
+    "init": "base", "influence": "config/influence.yaml", "retest": 16,
 }
 #: Settings that do not change the stored outputs (more subsets only add to them).
-FREE = ("subsets", "ranks", "dampings", "dense", "jobs", "bootstrap")
+FREE = ("subsets", "retest", "ranks", "dampings", "dense", "jobs", "bootstrap")
 REFERENCE = "same_task"
 
 
@@ -132,20 +132,27 @@ def train(work: Path, s: dict[str, Any], out: Path, demo_ids: list[str]) -> None
                  resume=True, progress=False, init=init)
 
 
-def subset_job(work: Path, s: dict[str, Any], k: int, demo_ids: list[str]) -> float:
-    """Train subset ``k`` and save its rollouts' losses (``losses/k<k>.json``); seconds."""
+def _name(k: int, retest: bool) -> str:
+    return f"k{k:03d}" + ("_seed1" if retest else "")
+
+
+def subset_job(work: Path, s: dict[str, Any], k: int, demo_ids: list[str],
+               retest: bool = False) -> float:
+    """Train subset ``k`` and save its rollouts' losses (``losses/k<k>.json``); seconds.
+    ``retest``: the same subset with another training seed (``_seed1``), the output's noise."""
     import torch
 
     from .common import write_json
+    from .decompose import TRAIN_SEED_OFFSET
     from .decompose_scores import _episodes
 
-    out = work / "losses" / f"k{k:03d}.json"
+    out = work / "losses" / f"{_name(k, retest)}.json"
     if out.exists():
         return 0.0
     torch.set_num_threads(1)
     t0 = time.monotonic()
-    ckpt = work / "subsets" / f"k{k:03d}"
-    train(work, s, ckpt, demo_ids)
+    ckpt = work / "subsets" / _name(k, retest)
+    train(work, {**s, "seed": s["seed"] + TRAIN_SEED_OFFSET * retest}, ckpt, demo_ids)
     _, rollouts = _episodes(str(work / "data"))
     loss = rollout_losses(ckpt, rollouts, s["draws"], 0)
     write_json(out, {"subset": k, "demo_ids": demo_ids, "seconds": time.monotonic() - t0,
@@ -227,25 +234,13 @@ def study(work: Path, s: dict[str, Any], todo: dict[str, dict[str, Any]], jobs: 
     demos, rollouts = _episodes(str(work / "data"))
     ids = [d.episode_id for d in demos]
     subsets = draw_subsets(len(ids), s["subsets"], s["alpha"], s["subset_seed"])
-    pending = [k for k in range(len(subsets)) if not (work / "losses" / f"k{k:03d}.json").exists()]
-    args = [(work, s, k, [ids[i] for i in subsets[k]]) for k in pending]
-    if jobs > 1 and len(args) > 1:
-        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
-            for k, sec in zip(pending, pool.map(subset_job, *zip(*args, strict=True)),
-                              strict=True):
-                logger.info("lds: subset %d done in %.0f s", k, sec)
-    else:
-        for a in args:
-            logger.info("lds: subset %d done in %.0f s", a[2], subset_job(*a))
+    todo_jobs = [(k, False) for k in range(len(subsets))]
+    todo_jobs += [(k, True) for k in range(min(s["retest"], len(subsets)))]
+    _run_jobs(work, s, [(k, r, [ids[i] for i in subsets[k]]) for k, r in todo_jobs], jobs)
     masks = np.zeros((len(subsets), len(ids)))
-    measured = np.zeros((len(subsets), len(rollouts)))
     for k, sub in enumerate(subsets):
-        got = json.loads((work / "losses" / f"k{k:03d}.json").read_text())
-        if got["demo_ids"] != [ids[i] for i in sub] or got["rollout_ids"] != [
-                r.episode_id for r in rollouts]:
-            raise RuntimeError(f"{work}: subset {k}'s saved losses are of other episodes")
         masks[k, sub] = 1.0
-        measured[k] = -np.asarray(got["loss"])  # the output: -loss, what S predicts
+    measured = _measured(work, range(len(subsets)), False, subsets, ids, rollouts)
     scores = attributions(work, s, todo)
     per_j = {name: lds(predicted(sm, masks), measured) for name, sm in scores.items()}
     ref = per_j.get(SHIPPED)
@@ -257,7 +252,50 @@ def study(work: Path, s: dict[str, Any], todo: dict[str, dict[str, Any]], jobs: 
     spread = measured.std(axis=0) / np.abs(measured.mean(axis=0))
     return {"times": times, "subsets": len(subsets), "demos": len(ids),
             "rollouts": len(rollouts), "successes": int(sum(bool(r.success) for r in rollouts)),
-            "measured_relative_spread": float(np.median(spread)), "variants": rows}
+            "measured_relative_spread": float(np.median(spread)), "variants": rows,
+            "retest": _retest(work, s, subsets, ids, rollouts, measured, n_boot)}
+
+
+def _run_jobs(work: Path, s: dict[str, Any], todo: list[tuple[int, bool, list[str]]],
+              jobs: int) -> None:
+    """Every (subset, retest, demo ids) not yet saved, in ``jobs`` processes."""
+    pending = [(work, s, k, d, r) for k, r, d in todo
+               if not (work / "losses" / f"{_name(k, r)}.json").exists()]
+    if jobs > 1 and len(pending) > 1:
+        with ProcessPoolExecutor(jobs, mp_context=get_context("spawn")) as pool:
+            done = pool.map(subset_job, *zip(*pending, strict=True))
+            for a, sec in zip(pending, done, strict=True):
+                logger.info("lds: subset %s done in %.0f s", _name(a[2], a[4]), sec)
+    else:
+        for a in pending:
+            logger.info("lds: subset %s done in %.0f s", _name(a[2], a[4]), subset_job(*a))
+
+
+def _measured(work: Path, ks: Any, retest: bool, subsets: list[list[int]], ids: list[str],
+              rollouts: list[Any]) -> np.ndarray:
+    """(K, J) the measured output ``-loss`` of the saved subsets ``ks``, checked."""
+    rows = []
+    for k in ks:
+        got = json.loads((work / "losses" / f"{_name(k, retest)}.json").read_text())
+        if got["demo_ids"] != [ids[i] for i in subsets[k]] or got["rollout_ids"] != [
+                r.episode_id for r in rollouts]:
+            raise RuntimeError(f"{work}: subset {k}'s saved losses are of other episodes")
+        rows.append(-np.asarray(got["loss"]))  # the output: -loss, what S predicts
+    return np.array(rows)
+
+
+def _retest(work: Path, s: dict[str, Any], subsets: list[list[int]], ids: list[str],
+            rollouts: list[Any], measured: np.ndarray, n_boot: int) -> dict[str, Any] | None:
+    """The output's training-seed noise on the first ``s['retest']`` subsets: the Spearman
+    over those subsets of the two seeds' outputs (a ceiling of sorts for any attribution's
+    LDS on them), and the seed variance over the variance across subsets, per rollout."""
+    m = min(s["retest"], len(subsets))
+    if m < 3:
+        return None
+    other = _measured(work, range(m), True, subsets, ids, rollouts)
+    ratio = (0.5 * ((other - measured[:m]) ** 2).mean(axis=0)) / measured.var(axis=0)
+    return {"subsets": m, "spearman": bootstrap(lds(measured[:m], other), n=n_boot),
+            "seed_over_subset_variance": float(np.median(ratio))}
 
 
 def markdown(result: dict[str, Any]) -> str:
@@ -274,8 +312,14 @@ def markdown(result: dict[str, Any]) -> str:
         rows.append([name + (" (shipped)" if name == SHIPPED else "")
                      + (" (reference)" if name == REFERENCE else ""), iv(row["lds"]),
                      "-" if diff is None else iv(diff, "+")])
-    return markdown_table(["variant", "LDS mean [95% CI over rollouts]",
+    text = markdown_table(["variant", "LDS mean [95% CI over rollouts]",
                            f"minus {SHIPPED} (paired) [95% CI]"], rows)
+    if r := result.get("retest"):
+        text += (f"\n\nRetest (the first {r['subsets']} subsets trained again with another "
+                 f"seed): Spearman of the two seeds' outputs {iv(r['spearman'])}; seed "
+                 f"variance / variance across subsets, median over rollouts "
+                 f"{r['seed_over_subset_variance']:.2f}.")
+    return text
 
 
 def settings(args: argparse.Namespace, work: Path) -> dict[str, Any]:
@@ -314,7 +358,9 @@ def main(argv: list[str] | None = None) -> int:
                             help=f"default {value}")
     parser.add_argument("--ranks", type=int, nargs="+", default=[32, 128, 512])
     parser.add_argument("--dampings", type=float, nargs="+", default=[0.01, 0.1, 1.0])
-    parser.add_argument("--dense", action="store_true", help="Also the dense inverse.")
+    parser.add_argument("--dense", type=float, nargs="*", default=[],
+                        help="Damping scales of the dense inverse also scored (each one "
+                             "accumulates G^T G: O(N P^2)).")
     parser.add_argument("--jobs", type=int, default=1, help="Subset trainings at once.")
     parser.add_argument("--bootstrap", type=int, default=2000)
     parser.add_argument("--out", default="build/bench/lds.json")
@@ -323,8 +369,9 @@ def main(argv: list[str] | None = None) -> int:
                         "%(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
     s = settings(args, args.work)
-    result = study(args.work, s, variants(args.ranks, args.dampings, args.dense), args.jobs,
-                   args.bootstrap)
+    todo = variants(args.ranks, args.dampings, False)
+    todo.update({f"dense_d{x:g}": {"method": "dense", "damping_scale": x} for x in args.dense})
+    result = study(args.work, s, todo, args.jobs, args.bootstrap)
     write_json(args.out, {**header(command_line()), "settings": s, **result})
     print(markdown(result))
     return 0
