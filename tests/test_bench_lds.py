@@ -83,7 +83,9 @@ def test_each_subset_is_fine_tuned_from_the_base_on_its_demos_and_resumes(
             "--preset", "tiny", "--rollouts", "1", "--draws", "2", "--checkpoint-every", "3",
             "--ranks", "4", "--dampings", "0.1", "--bootstrap", "50", "--retest", "3",
             "--out", str(out)]
-    assert mod.main(argv) == 0
+    from athena_ros.cli import main
+
+    assert main(["bench", "lds", *argv]) == 0  # the verb
     result = json.loads(out.read_text())
     assert result["demos"] == 6 and result["rollouts"] == 2 and result["subsets"] == 3
     assert set(result["variants"]) == {"identity", "rta_r4_d0.1", "rta+compl_r4_d0.1",

@@ -19,7 +19,8 @@ the test rollouts.
   ``same_task`` (1 for a demo of the rollout's task) is a reference, not a candidate.
 
 Every stage is saved in ``--work`` and skipped when present (each subset's checkpoint, its
-losses, each variant's S), so a killed run resumes. ``python -m athena_ros.bench.lds``.
+losses, each variant's S), so a killed run resumes. ``athena-ros bench lds`` (or
+``python -m athena_ros.bench.lds``).
 """
 
 from __future__ import annotations
@@ -343,13 +344,7 @@ def settings(args: argparse.Namespace, work: Path) -> dict[str, Any]:
     return s
 
 
-def main(argv: list[str] | None = None) -> int:
-    import torch
-
-    from .common import command_line, header, write_json
-    from .curvature import variants
-
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--work", type=Path, default=Path("build/bench/lds"))
     for key, value in DEFAULTS.items():
         kind = type(value[0]) if isinstance(value, list) else type(value)
@@ -364,7 +359,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jobs", type=int, default=1, help="Subset trainings at once.")
     parser.add_argument("--bootstrap", type=int, default=2000)
     parser.add_argument("--out", default="build/bench/lds.json")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from .common import command_line, header, write_json
+    from .curvature import variants
+
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
                         "%(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
@@ -375,6 +377,12 @@ def main(argv: list[str] | None = None) -> int:
     write_json(args.out, {**header(command_line()), "settings": s, **result})
     print(markdown(result))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -28,6 +28,10 @@ BENCHES: dict[str, tuple[str, str]] = {
         "athena_ros.bench.hessian",
         "RTA (Eq. 6) vs the dense damped inverse (Eq. 3): time, memory, selection agreement.",
     ),
+    "lds": (
+        "athena_ros.bench.lds",
+        "Linear datamodeling score of the curvature variants on subset fine-tunes from a base.",
+    ),
     "quality": ("athena_ros.bench.quality", "Curated subsets vs full data in sim (Fig. 4, 9)."),
     "scale": (
         "athena_ros.bench.scale",
