@@ -25,5 +25,9 @@ finetuner:
     # your own trainer instead of ours: a command ({retained}: the retained list's JSON,
     # {out}: the checkpoint to write, {dataset}: the dataset directory) or module:function
     trainer: ""
+    # where the curator's result files are (a report directory, or one result JSON): a segment
+    # or weights result there that is the one handed trains on its kept stretches and weights;
+    # "": the curator's default, <bag_root>/<dataset>_report
+    curation_report: ""
     result_topic: /athena/retained_demos
     update_topic: /athena/policy_updates

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import shlex
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -59,15 +60,18 @@ def _result(kept: list[str], dropped: list[str]) -> CurationResult:
     return msg
 
 
-def _update_for(node: NodeProcess, msg: CurationResult, timeout: float = 240.0) -> PolicyUpdate:
-    """Publish ``msg`` to the running finetuner; the PolicyUpdate it announces."""
+def _update_for(node: NodeProcess, msg: CurationResult, timeout: float = 240.0,
+                after: str = "") -> PolicyUpdate:
+    """Publish ``msg`` to the running finetuner; the PolicyUpdate it announces (with
+    ``after``, the first whose checkpoint is not that one: the update topic is latched)."""
     import rclpy
 
     updates: list[PolicyUpdate] = []
     with ros_context() as context:
         client = rclpy.create_node("finetuner_test", context=context)
-        client.create_subscription(PolicyUpdate, "/athena/policy_updates", updates.append,
-                                   LATCHED)
+        client.create_subscription(
+            PolicyUpdate, "/athena/policy_updates",
+            lambda u: updates.append(u) if u.checkpoint_path != after else None, LATCHED)
         publisher = client.create_publisher(CurationResult, "/athena/retained_demos", LATCHED)
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(client)
@@ -117,3 +121,46 @@ def test_the_finetuner_fine_tunes_from_a_base(bags: Path, tmp_path: Path) -> Non
     assert config["lineage"]["base"] == base.key and config["lineage"]["steps_from_base"] == 4
     assert config["episodes"] == ["demo-lift_right-0001"] and update.steps == 4
     assert config["policy"] == read_config(base.path)["policy"]
+
+
+def test_a_segment_result_in_the_report_trains_on_its_kept_stretches(bags: Path,
+                                                                     tmp_path: Path) -> None:
+    """The curator's result file of the message handed (its report beside the dataset) is a
+    segment curation: the finetuner trains on the kept stretches only, through the request's
+    curation field; a message that is not that file's result trains its kept demos whole."""
+    from athena_ros.curation.job import CurationOutcome, DemoResult
+    from athena_ros.curation.stretches import DemoFrames, Stretch
+    from athena_ros.episodes.reader import load_episodes
+
+    episodes, _ = load_episodes(bags / "ds")
+    ids = [e.episode_id for e in episodes]
+    n, ts = episodes[0].length, episodes[0].timestamps_ns
+    cut = [(0, 40, True), (40, 60, False), (60, n, True)]
+    frames = DemoFrames(ids[0], n, [Stretch(a, b, k, 0.0, int(ts[a]), int(ts[b - 1]))
+                                    for a, b, k in cut])
+    msg = _result([ids[0], ids[2]], [ids[1]])
+    outcome = CurationOutcome(
+        dataset="ds", method="athena", ratio=0.34, checkpoint_id="", tasks={}, rollouts_used=0,
+        demos=[DemoResult(d.episode_id, d.task, d.score, d.kept) for d in msg.demos],
+        granularity="segment", frames=[frames.to_dict()])
+    report = bags / "ds_report"
+    report.mkdir(exist_ok=True)
+    (report / "curation_athena.json").write_text(json.dumps(outcome.to_dict()))
+    node = NodeProcess("finetuner", tmp_path, {
+        "bag_root": str(bags), "checkpoint_root": str(tmp_path / "ckpt"), "preset": "tiny",
+        "steps": 2, "batch_size": 8})
+    try:
+        first = _update_for(node, msg).checkpoint_path
+        trimmed = read_config(first)
+        other = _result([ids[0], ids[2]], [ids[1]])
+        other.demos[0].score = 0.5  # another curation than the file's
+        time.sleep(1.1)  # checkpoint directories are named to the second
+        whole = read_config(_update_for(node, other, after=first).checkpoint_path)
+    finally:
+        node.stop()
+    lengths = {e.episode_id: e.length for e in episodes}
+    assert trimmed["episodes"] == whole["episodes"] == [ids[0], ids[2]]
+    assert trimmed["num_samples"] == (n - 20) + lengths[ids[2]]
+    assert trimmed["curation"]["granularity"] == "segment"
+    assert trimmed["trimmed_episodes"] == [ids[0]]
+    assert whole["num_samples"] == n + lengths[ids[2]] and "curation" not in whole

@@ -14,10 +14,20 @@ command or ``module:function``, :mod:`athena_ros.policy.external`). Either way t
 is announced on ``/athena/policy_updates``. Bags of other recording tools are read through the
 ``mapping`` parameter (``task`` for bags that name none); the policy observes ``obs`` (as
 ``athena-ros train --obs``), by default what its start checkpoint observes.
+
+A curation inside demonstrations (``segment`` or ``weights``) travels in the curator's report,
+not in the message: the finetuner reads the result file of the message it is handed
+(``curation_report``: the report directory, by default the curator's ``<bag_root>/<dataset>_
+report``, or the result JSON itself) when that file is this very result (dataset, method,
+ratio, checkpoint, mapping and every demo's score and kept flag equal), and then trains as
+``athena-ros train --curation FILE`` does, through the same request field
+(:mod:`athena_ros.curation.trim`: the kept stretches, each chunked on its own, and the frame
+weights). Without such a file the kept demos train whole, as for a ``demo`` result.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import threading
 import time
@@ -29,6 +39,7 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from rclpy.node import Node
 
 from athena_ros.curation.job import checkpoint_id
+from athena_ros.curation.trim import kept_frames, read_result, selection, summary
 from athena_ros.episodes import facts as F
 from athena_ros.episodes.errors import EpisodeError
 from athena_ros.episodes.ids import InvalidNameError, validate_name
@@ -51,6 +62,8 @@ class Finetuner(Node):
         cache = self.declare_parameter("cache_dir", "").value  # "": ~/.cache/athena_ros/bases
         self.cache_dir = Path(cache) if cache else None
         self.trainer = self.declare_parameter("trainer", "").value  # "": ours
+        # where the curator's result files are: "" its default <bag_root>/<dataset>_report
+        self.curation_report = self.declare_parameter("curation_report", "").value
         result_topic = self.declare_parameter("result_topic", "/athena/retained_demos").value
         update_topic = self.declare_parameter("update_topic", "/athena/policy_updates").value
         try:  # a request no training can run, or a mapping not found, stops the node here
@@ -95,7 +108,7 @@ class Finetuner(Node):
                 f"{msg.mapping_hash}); this finetuner reads with {self.mapping.name!r} (content "
                 f"{self.mapping.digest}): set its mapping parameter to {msg.mapping!r}")
         dataset = self.bag_root / validate_name(msg.dataset, "dataset")
-        kept = [d.episode_id for d in msg.demos if d.kept]
+        kept, _ = self._selected(msg)
         if not kept:
             raise ValueError("no demo is kept")
         catalog = {i.episode_id: i for i in list_episodes(dataset)}
@@ -105,6 +118,39 @@ class Finetuner(Node):
             raise ValueError(f"kept ids not in {dataset}: {unknown[:5]}")
         if not_demos:
             raise ValueError(f"kept ids that are not demos: {not_demos[:5]}")
+
+    def _result_file(self, msg: CurationResult) -> Path | None:
+        """The curator's result file of ``msg`` when there is one and it is this result."""
+        where = Path(self.curation_report) if self.curation_report else (
+            self.bag_root / f"{msg.dataset}_report")
+        path = where if where.suffix == ".json" else where / f"curation_{msg.method}.json"
+        if not path.is_file():
+            return None
+        try:
+            result = read_result(path)
+        except ValueError as exc:
+            self.get_logger().warning(f"{exc}; training on the kept demos whole")
+            return None
+        same = (result.get("dataset") == msg.dataset and result.get("method") == msg.method
+                and result.get("ratio") == msg.ratio
+                and result.get("checkpoint_id", "") == msg.checkpoint_id
+                and (result.get("source_reading") or {}).get("mapping_hash", "")
+                == msg.mapping_hash
+                and [(d.get("episode_id"), d.get("kept"), d.get("score"))
+                     for d in result["demos"]]
+                == [(d.episode_id, d.kept, d.score) for d in msg.demos])
+        if not same:
+            self.get_logger().info(f"{path} is another curation than the one handed; training "
+                                   "on its kept demos whole")
+        return path if same else None
+
+    def _selected(self, msg: CurationResult) -> tuple[list[str], Path | None]:
+        """The demos to train on and the result file that curates them frame by frame (None:
+        the message's kept demos, whole)."""
+        path = self._result_file(msg)
+        if path is None or read_result(path).get("granularity", "demo") == "demo":
+            return [d.episode_id for d in msg.demos if d.kept], None
+        return selection(read_result(path), 1).demos, path
 
     def _work(self, msg: CurationResult) -> None:
         while msg is not None:
@@ -117,7 +163,7 @@ class Finetuner(Node):
         from athena_ros.policy.checkpoint import CheckpointError
         from athena_ros.policy.external import TrainerError, checkpoint_summary
 
-        kept = [d.episode_id for d in msg.demos if d.kept]
+        kept, curation = self._selected(msg)
         d = self.diagnostics
         d.values = {"state": "training", "dataset": msg.dataset, "demos": len(kept)}
         d.message = f"training on {len(kept)} retained demos of {msg.dataset}"
@@ -127,10 +173,11 @@ class Finetuner(Node):
             f"{msg.dataset}-{msg.method}-r{msg.ratio:g}-{time.strftime('%Y%m%dT%H%M%S')}"
         )
         try:
+            request = dataclasses.replace(self.request, curation=curation and str(curation))
             if self.trainer:
-                out = self._train_external(msg, kept, out)
+                out = self._train_external(msg, kept, out, request)
             else:
-                self._train_ours(msg, kept, out)
+                kept = self._train_ours(msg, kept, out, request)
             steps, loss = checkpoint_summary(out)
         except Exception as exc:  # noqa: BLE001 -- the worker thread must report, not vanish
             expected = (EpisodeError, OSError, ValueError, KeyError, RuntimeError, BaseError,
@@ -145,13 +192,14 @@ class Finetuner(Node):
             return
         self._announce(msg, kept, out, steps, loss)
 
-    def _train_ours(self, msg: CurationResult, kept: list[str], out: Path) -> None:
-        """Train with our trainer as :attr:`request` asks, into ``out``."""
+    def _train_ours(self, msg: CurationResult, kept: list[str], out: Path,
+                    req: TrainRequest) -> list[str]:
+        """Train with our trainer as ``req`` asks, into ``out``; the demos trained on."""
         from athena_ros.policy.base import resolve_init
         from athena_ros.policy.checkpoint import read_config, read_policy_config
         from athena_ros.policy.train import train_policy
 
-        req, steps = self.request, self.request.steps
+        steps = req.steps
         if req.init == WARM_START:  # continue base_checkpoint, optimizer state included
             shutil.copytree(self.base_checkpoint, out)
             steps += int(read_config(out)["step"])
@@ -161,24 +209,42 @@ class Finetuner(Node):
             init = resolve_init(req.init, self.cache_dir, progress=False,
                                 say=self.get_logger().warning)  # a first base build: its cost
             spec = req.spec(self.mapping, init or self.base_checkpoint or None)
+        policy_cfg = (read_policy_config(out) if req.init == WARM_START
+                      else req.policy_config(spec))
+        chosen = None
+        if req.curation:  # the kept stretches of the demos, as `athena-ros train --curation`
+            horizon = policy_cfg.horizon if init is None else req.chunk_length(spec, init)
+            chosen = selection(read_result(req.curation), horizon)
+            kept = chosen.demos
         episodes, bad = load_episodes(self.bag_root / msg.dataset, kept, kind=F.KIND_DEMO,
                                       mapping=self.mapping, task=req.task, spec=spec)
         if bad:
             raise EpisodeError(f"unreadable retained demos: {[b.error for b in bad][:3]}")
-        policy_cfg = (read_policy_config(out) if req.init == WARM_START
-                      else req.policy_config(spec))
+        frames = kept_frames(chosen, episodes) if chosen is not None else {}
+        meta = ({"curation": {"result": req.curation, **summary(chosen, frames)}}
+                if chosen is not None else None)
+        for note in chosen.notes if chosen is not None else []:
+            self.get_logger().warning(note)
         train_policy(episodes, out, policy_cfg, req.train_config(self.threads, steps),
-                     resume=req.init == WARM_START, progress=False, init=init)
+                     resume=req.init == WARM_START, progress=False, init=init, meta=meta,
+                     kept=frames)
+        return kept
 
-    def _train_external(self, msg: CurationResult, kept: list[str], out: Path) -> Path:
-        """Hand the retained list to the user's ``trainer``; the checkpoint it wrote."""
+    def _train_external(self, msg: CurationResult, kept: list[str], out: Path,
+                        req: TrainRequest) -> Path:
+        """Hand the retained list to the user's ``trainer``; the checkpoint it wrote. A
+        result curated frame by frame goes along: its file, granularity and ``frames``."""
         from athena_ros.policy.external import retained_document, run_trainer
 
+        frames = {}
+        if req.curation:
+            result = read_result(req.curation)
+            frames = {"curation_result": str(Path(req.curation).resolve()),
+                      "granularity": result.get("granularity"), "frames": result["frames"]}
         document = retained_document(
             self.bag_root / msg.dataset, kept, out,
             {"dataset": msg.dataset, "method": msg.method, "ratio": msg.ratio,
-             "mapping": self.request.mapping, "task": self.request.task,
-             "request": self.request.to_dict()})
+             "mapping": req.mapping, "task": req.task, "request": req.to_dict(), **frames})
         self.get_logger().info(f"handing {len(kept)} retained demos to {self.trainer!r}")
         return run_trainer(self.trainer, document, out.with_name(out.name + "-request"))
 
