@@ -200,12 +200,20 @@ def markdown(p: dict[str, Any]) -> str:
 
 
 def _load(spec: dict[str, Any]):
+    """``bench speed``'s influence config (k override), checkpoint and demos of the tasks,
+    the rollouts, their samples and the scores' labels."""
     from athena_ros.episodes import load_episodes
-    from athena_ros.episodes.facts import KIND_ROLLOUT
+    from athena_ros.episodes.facts import KIND_DEMO, KIND_ROLLOUT
+    from athena_ros.influence.config import InfluenceConfig
+    from athena_ros.policy.adapter import FlowMatchingAdapter
 
-    from .speed import _load as load_demos
-
-    cfg, adapter, demos = load_demos(spec)
+    cfg = InfluenceConfig.from_yaml(spec["influence"])
+    if spec["k"]:
+        cfg = dataclasses.replace(cfg, projection=dataclasses.replace(
+            cfg.projection, k_in=spec["k"], k_out=spec["k"]))
+    adapter = FlowMatchingAdapter.from_checkpoint(spec["ckpt"])
+    demos, _ = load_episodes(spec["data"], kind=KIND_DEMO)
+    demos = sorted((e for e in demos if e.task in spec["tasks"]), key=lambda e: e.episode_id)
     rollouts, _ = load_episodes(spec["rollouts"], kind=KIND_ROLLOUT)
     rollouts = sorted(rollouts, key=lambda e: e.episode_id)
     per_demo = [adapter.episode_samples(e) for e in demos]
