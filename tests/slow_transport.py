@@ -41,7 +41,9 @@ def relay_binary() -> Path:
     """The relay's executable, compiled (about 10 s) once per source and venv."""
     prefix = Path(sys.prefix)
     libs = Path(sysconfig.get_paths()["purelib"]) / "ros_fastrtps.libs"
-    key = hashlib.sha256(SOURCE.read_bytes() + str(prefix).encode()).hexdigest()[:16]
+    fastdds = (prefix / "lib" / "libfastrtps.so").stat()  # a reinstalled Fast DDS: rebuild
+    key = hashlib.sha256(SOURCE.read_bytes() + f"{prefix}:{fastdds.st_size}:"
+                         f"{fastdds.st_mtime_ns}".encode()).hexdigest()[:16]
     binary = Path(tempfile.gettempdir()) / f"athena_delay_relay-{key}"
     if binary.exists():
         return binary
@@ -106,11 +108,13 @@ class DelayRelay:
 
 
 class Freezes:
-    """Freezes of ``relay`` at given seconds (``[(from, to), ...]``) after ``begin()``;
-    :meth:`tick` from the test's spin loop applies them."""
+    """Freezes of ``relay`` at given seconds (``[(from, to), ...]``) after ``begin()``, and its
+    death at ``kill_at`` seconds (None: none); :meth:`tick` from the test's spin loop applies
+    them."""
 
-    def __init__(self, relay: DelayRelay | None, spans: list[tuple[float, float]]) -> None:
-        self.relay, self.spans, self.t0 = relay, list(spans), None
+    def __init__(self, relay: DelayRelay | None, spans: list[tuple[float, float]],
+                 kill_at: float | None = None) -> None:
+        self.relay, self.spans, self.kill_at, self.t0 = relay, list(spans), kill_at, None
 
     def begin(self) -> None:
         self.t0 = time.monotonic()
@@ -119,7 +123,9 @@ class Freezes:
         if self.relay is None or self.t0 is None:
             return
         now = time.monotonic() - self.t0
-        if any(a <= now < b for a, b in self.spans):
+        if self.kill_at is not None and now >= self.kill_at:
+            self.relay.kill()
+        elif any(a <= now < b for a, b in self.spans):
             self.relay.freeze()
         else:
             self.relay.thaw()
@@ -128,7 +134,7 @@ class Freezes:
         """Let the freezes still to come or under way run their course, then thaw."""
         if self.relay is None or self.t0 is None:
             return
-        end = self.t0 + max((b for _, b in self.spans), default=0.0)
+        end = self.t0 + max([b for _, b in self.spans] + [self.kill_at or 0.0])
         while time.monotonic() < end:
             self.tick()
             time.sleep(0.01)

@@ -244,3 +244,22 @@ def test_a_publisher_that_ends_before_it_asks_for_the_stop_lost_nothing():
     assert whole.lost == 0 and whole.tail_lost == 0
     cut = count_from_stamps(t[:-3], int(t[0]) - 1, stop)
     assert cut.lost == 3 and cut.tail_lost == 3
+
+
+def test_a_late_last_message_before_the_stop_is_not_a_hole():
+    """A publisher late by 0.6 periods for its last message before the stop, its next one
+    (after the stop) on time: the late one rounds into its successor's slot. Inside the span
+    the slot it left looks empty and the successor that would cancel it is outside: nothing
+    was lost (seen on a loaded machine in tests/test_nodes_recorder_truth.py)."""
+    t = _grid(ACT_P, 100, 0, 21, jitter_ns=1e6)
+    t[98] += int(0.6 * ACT_P)
+    stop = int(t[98] + 2e6)  # t[99], on time, comes after the stop
+    count = count_from_stamps(t[:99], int(t[0]) - 1, stop, 0, int(t[99]))
+    assert count is not None and count.lost == 0 and count.tail_lost == 0
+    # Where the slot before the last one is not empty, the successor was early, not the last
+    # late: a hole elsewhere still counts.
+    t = _grid(ACT_P, 100, 0, 22, jitter_ns=1e6)
+    after = int(t[99] - 0.6 * ACT_P)
+    stop = int(t[98] + 2e6)
+    lost = count_from_stamps(np.delete(t[:99], [50]), int(t[0]) - 1, stop, 0, after)
+    assert lost is not None and lost.lost == 1

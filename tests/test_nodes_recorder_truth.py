@@ -55,20 +55,16 @@ def _params(bags: Path, cameras: int = N_CAMERAS) -> dict:
             "qos": ["reliable"] * (3 + len(cams)), "min_free_mb": 1.0}
 
 
-def _stop_with_the_publisher(node, executor, episode_id: str, stop_file: Path, tick,
-                             on_stop=None):
+def _stop_with_the_publisher(node, executor, episode_id: str, stop_file: Path, tick):
     """Request the stop, then tell the publisher (it stops --linger seconds later); the
     response, once the recorder has waited for what was in flight, and the wall-clock times
-    (ns) of the request and the response. ``tick``: called while waiting; ``on_stop``: once
-    the request is sent."""
+    (ns) of the request and the response. ``tick``: called while waiting."""
     client = node.create_client(StopEpisode, "/recorder/stop_episode")
     try:
         assert client.wait_for_service(timeout_sec=30)
         requested = time.time_ns()
         future = client.call_async(StopEpisode.Request(episode_id=episode_id))
         stop_file.touch()  # the operator ended the demo: the teleop leader stops too
-        if on_stop is not None:
-            on_stop()
         deadline = time.monotonic() + 60
         while not future.done() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.02)
@@ -88,8 +84,8 @@ def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str,
     recorder's, besides the topics): (what it published and dropped, the bag with the stop's
     request and response times, the recorder's /diagnostics statuses). ``delayed`` topics
     reach the recorder through the relay, ``delay_s`` late, the relay frozen within each of
-    ``freezes`` (seconds from the first message: (from, to)), killed at the stop request where
-    ``relay_dies`` (what it holds then is lost); the stop is at ``seconds``."""
+    ``freezes`` (seconds from the first message: (from, to)), killed 0.3 s after the stop
+    request where ``relay_dies`` (what it holds then is lost); the stop is at ``seconds``."""
     out, stop_file = tmp_path / "published.json", tmp_path / "stop"
     statuses: list[DiagnosticStatus] = []
     with ros_context() as context:
@@ -109,7 +105,7 @@ def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str,
                 relay = DelayRelay(dict.fromkeys(delayed, "sensor_msgs/msg/JointState"), delay_s,
                                    tmp_path / "relay.log")
                 relay.wait_ready()
-            frozen = Freezes(relay, freezes)
+            frozen = Freezes(relay, freezes, seconds + 0.3 if relay_dies else None)
             time.sleep(1.0)  # discovery settles: the first response is matched
             started = call(node, executor, StartEpisode, "/recorder/start_episode",
                            StartEpisode.Request(task="truth", kind="demo"))
@@ -127,8 +123,7 @@ def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str,
                 executor.spin_once(timeout_sec=0.02)
                 frozen.tick()
             stopped, requested, answered = _stop_with_the_publisher(
-                node, executor, started.episode_id, stop_file, frozen.tick,
-                relay.kill if relay_dies else None)
+                node, executor, started.episode_id, stop_file, frozen.tick)
             assert stopped.success, stopped.message
             frozen.finish()  # a freeze across the stop runs its course
             assert gen.wait(timeout=60) == 0
@@ -246,7 +241,8 @@ def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path, stop_
     # stop will come to show it. With the default stop_timeout_s the stop waits them out.
     # With 0.5 s it cannot: what had not come is counted from the stamps' cadence (and, as it
     # comes after the save, from the sequence numbers). Where the transport dies with its
-    # backlog at the stop request (the relay killed), it never comes: only the stamps count it
+    # backlog (the relay killed 0.3 s after the stop request), it never comes: only the
+    # stamps count it
     # (the stop waits out stop_timeout_s then: a control topic silent since a second before the
     # stop may be a stalled publisher, and nothing tells the two apart).
     sent, bag, truth, counted = _through_the_relay(tmp_path, DELAY_S, relay_dies=relay_dies,
@@ -268,8 +264,9 @@ def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path, stop_
         assert truth == dict.fromkeys(CONTROL, 0) and counted == truth, (truth, counted)
         assert "messages lost" not in (info.flagged or ""), info.flagged
         return
-    # What was in flight at the stop's end: ~0.7 s (counted_late) or 1.2 s of 50 Hz.
-    expected = 50 * (DELAY_S - (0 if relay_dies else stop_timeout_s))
+    # What was in flight at the stop's end (counted_late) or the relay's death: ~0.7 s of 50 Hz
+    # or ~0.9 s.
+    expected = 50 * (DELAY_S - (0.3 if relay_dies else stop_timeout_s))
     for topic in SLOW:
         assert abs(truth[topic] - expected) <= 10, (truth, expected)
         assert {KEY_TAIL_PREFIX + topic, KEY_TAIL_CUT_PREFIX + topic} & set(custom), topic

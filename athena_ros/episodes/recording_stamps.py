@@ -187,6 +187,10 @@ def count_from_stamps(stamps: list[int] | np.ndarray, start_ns: int, stop_ns: in
     if after_ns and after_ns > t[-1]:
         missing = int(round((after_ns - origin) / period) - k[-1]) - 1
         tail = missing_in_span(missing, int(t[-1]), after_ns, start_ns, stop_ns)
+        if missing < 0 and len(k) > 1 and k[-2] < k[-1] - 1:
+            # The last stamp shares its successor's slot, the one before it empty: it was
+            # late for that one (its successor, outside the span, cannot cancel the collision)
+            lost -= 1
     else:  # the slot due within a period of the stop is not counted: a publisher that ends
         # its episode (a policy runner done with its steps, a leader stopped by the operator)
         # and then asks for the stop never sent it
