@@ -9,7 +9,7 @@ curator:
     dataset: sim_demo
     checkpoint: bags/sim_demo_policy     # policy checkpoint directory used for influence
     method: athena_outlier               # athena | global | cupid | demo_score | random | oracle | tss | distillation | jerk | sparc | outlier | self_influence | athena_outlier: curation/methods/
-    ratio: -1.0                          # fraction of demos removed; -1: the method's pre-registered ratio
+    ratio: -1.0                          # fraction of demos (segment: frames) removed; -1: the method's pre-registered ratio
     mapping: ""                          # other tools' bags: mapping name or YAML; "": ours
     task: ""                             # task of bags that name none in their custom_data
     adapter: ""                          # your policy: package.module:factory or an entry point
@@ -21,6 +21,11 @@ curator:
     device: ""                           # cpu | cuda | cuda:N; "" = influence_config's runtime.device
     out: ""                              # report directory or FILE.json; "" = <bag_root>/<dataset>_report
     cache_dir: ""                        # feature cache; "" = store.root, else features/ in the report dir
+    granularity: demo                    # demo | segment | weights: whole demos, harmful stretches, frame weights
+    smooth_frames: 5                     # segment, weights: moving-average window of per-frame influence
+    min_stretch: 0                       # segment: shortest stretch in frames; 0 = the policy's chunk (never less)
+    merge_gap: 0                         # segment: kept gaps shorter than this between removed stretches go too
+    weight_ramp: 1.0                     # weights: ramp width from weight 1 to 0 (frame-utility units)
     export: ""                           # rosbag2 | lerobot | list: export the kept episodes too ("" none)
     export_to: ""                        # the export directory; "" = <report>/export_<format>
     influence_config: config/influence.yaml  # "" = the built-in defaults

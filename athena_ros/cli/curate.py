@@ -55,10 +55,28 @@ def run(args: argparse.Namespace) -> int:
     for d in (d for d in outcome.demos if d.flagged):
         print(f"flagged {d.episode_id} ({'kept' if d.kept else 'removed'}): {d.flagged} "
               "(--exclude-flagged leaves it out)")
+    if outcome.frames:
+        print(frames_summary(outcome.granularity, outcome.frames))
     print(f"result: {report['json']}\nplots: {report['scores_png']}, {report['kept_png']}")
+    if "timesteps" in report:
+        print(f"per-timestep influence: {report['timesteps']}")
     if args.publish:
         from athena_ros.nodes.publish import publish_result
 
-        publish_result(outcome)
+        publish_result(outcome, result_file=str(report["json"]))
         print("published on /athena/retained_demos")
     return 0
+
+
+def frames_summary(granularity: str, frames: list[dict]) -> str:
+    """One line: the frames (or the frame weight) a segment (weights) curation took away."""
+    from athena_ros.curation.stretches import frame_map
+
+    demos = frame_map(frames).values()
+    total = sum(f.frames for f in demos)
+    if granularity == "weights":
+        taken = sum(float((1 - f.frame_weights()).sum()) for f in demos)
+        return f"weights: {taken:.1f} of {total} frames' weight taken away"
+    removed = [s for f in demos for s in f.removed()]
+    return (f"segment: removed {sum(s.length for s in removed)} of {total} frames in "
+            f"{len(removed)} stretches of {sum(1 for f in demos if f.removed())} demos")

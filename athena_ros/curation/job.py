@@ -27,6 +27,7 @@ from typing import Any
 
 from athena_ros.curation import methods
 from athena_ros.curation.checkpoints import checkpoint_id, checkpoint_spec
+from athena_ros.curation.segment import SegmentParams, curate_frames
 from athena_ros.curation.select import select
 from athena_ros.curation.usable import CurationError
 from athena_ros.episodes import facts as F
@@ -37,6 +38,7 @@ from athena_ros.episodes.snapshot import label_state
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.influence.coverage import coverage_warnings
 from athena_ros.influence.distributed import LOCAL, Reducer
+from athena_ros.influence.timesteps import Timesteps
 
 log = logging.getLogger(__name__)
 
@@ -88,16 +90,18 @@ class CurationOutcome:
     granularity: str = "demo"
     frames: list[dict[str, Any]] = field(default_factory=list)
     timesteps: str = ""
-    # The episodes read (for the report's plots); never serialized.
+    # The episodes read (for the report's plots) and the per-timestep contributions that
+    # ``timesteps`` names (written by report_files.write_report); never serialized.
     episodes: list[Episode] = field(default_factory=list, repr=False, compare=False)
+    timestep_data: Timesteps | None = field(default=None, repr=False, compare=False)
 
     @property
     def kept_ids(self) -> list[str]:
         return [d.episode_id for d in self.demos if d.kept]
 
     def to_dict(self) -> dict[str, Any]:
-        out = dataclasses.asdict(dataclasses.replace(self, episodes=[]))
-        del out["episodes"]
+        out = dataclasses.asdict(dataclasses.replace(self, episodes=[], timestep_data=None))
+        del out["episodes"], out["timestep_data"]
         return out
 
     @classmethod
@@ -135,6 +139,8 @@ def curate(
     cache_dir: Path | str | None = None,
     reducer: Reducer = LOCAL,
     mapping_spec: str | None = None,
+    granularity: str = "demo",
+    segment: SegmentParams | None = None,
 ) -> CurationOutcome:
     """Score and select the demos of the dataset ``bags`` with ``method`` (a name of
     :mod:`athena_ros.curation.methods`) at ``ratio`` (None: the method's pre-registered one).
@@ -153,6 +159,11 @@ def curate(
     Features are cached in :func:`feature_cache` of ``report`` (default :func:`report_dir`)
     and ``cache_dir``. ``reducer``: the ranks of a torchrun job (``influence.distributed``);
     every rank returns the outcome.
+
+    ``granularity`` (``curation.stretches.GRANULARITIES``): ``demo`` keeps or removes whole
+    demos; ``segment`` removes each demo's harmful stretches and ``weights`` weights its
+    frames (:mod:`athena_ros.curation.segment` with ``segment``'s parameters), ``ratio`` then
+    the share of frames (of weight) removed; both need a method with per-timestep influence.
     """
     from athena_ros.curation.scoring import ScoringInput
     from athena_ros.episodes.source import reading_of
@@ -160,6 +171,7 @@ def curate(
     t0 = time.monotonic()
     chosen = methods.get(method)
     ratio = methods.resolve_ratio(method, ratio)
+    methods.check_granularity(method, granularity)
     if "checkpoint" in chosen.needs and checkpoint is None:
         raise CurationError(f"method {method} needs --checkpoint (a policy checkpoint dir)")
     bags = Path(bags)
@@ -170,23 +182,15 @@ def curate(
     spec = None
     if "policy" in chosen.needs and checkpoint is not None and not adapter:
         spec = checkpoint_spec(Path(checkpoint), mapping)  # ours; a plug-in reads its own
-    try:
-        episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task, spec=spec)
-    except EpisodeError as exc:
-        raise CurationError(str(exc)) from None
-    skipped = [str(b.error) for b in bad]
-    for reason in skipped:
-        log.warning("skipping %s", reason)
-    demos = _demos(bags, episodes, len(bad), skipped, exclude_flagged)
+    episodes, skipped, demos = _read(bags, loaded, mapping, task, spec, exclude_flagged)
     ckpt_id = checkpoint_id(Path(checkpoint)) if checkpoint else ""
     inp = ScoringInput(bags, episodes, demos, Path(checkpoint) if checkpoint else None, cfg,
                        adapter, skipped, min_rollouts, reducer, plugin=plugin)
     scored = chosen.score(inp)
     demos, labeled = scored.demos, scored.rollouts
     components = inp.details.get("components", {})
-    selection = select([d.episode_id for d in demos], scored.scores, [d.task for d in demos],
-                       ratio)
-    kept = set(selection.kept)
+    kept, tasks, frames, frame_warnings = _selected(scored, ratio, granularity,
+                                                    segment or SegmentParams(), inp.details)
     outcome = CurationOutcome(
         dataset=bags.name,
         method=method,
@@ -195,13 +199,12 @@ def curate(
         demos=[DemoResult(d.episode_id, d.task, float(s), d.episode_id in kept,
                           components.get(d.episode_id, {}), d.flagged or "")
                for d, s in zip(demos, scored.scores, strict=True)],
-        tasks={t: {"total": selection.per_task_total[t], "kept": selection.per_task_kept[t]}
-               for t in selection.per_task_total},
+        tasks=tasks,
         rollouts_used=len(labeled),
         seconds=time.monotonic() - t0,
         skipped=skipped,
         warnings=[w for e in episodes for w in e.warnings]
-        + coverage_warnings(inp.details.get("coverage", {})),
+        + coverage_warnings(inp.details.get("coverage", {})) + frame_warnings,
         featurized=scored.featurized,
         labels={e.episode_id: label_state(e.custom_data) for e in labeled},
         source=str(bags.resolve()),
@@ -213,10 +216,51 @@ def curate(
         source_reading=reading_of(bags, mapping, mapping_spec or mapping.name).to_dict(),
         adapter={"spec": adapter or "", "class": inp.details.get("adapter", ""),
                  "checkpoint_id": ckpt_id},
+        granularity=granularity,
+        frames=frames,
         episodes=demos,
+        timestep_data=scored.timesteps,
     )
     _log_kept(outcome)
     return outcome
+
+
+def _selected(scored: Any, ratio: float, granularity: str, segment: SegmentParams,
+              details: dict[str, Any]
+              ) -> tuple[set[str], dict[str, dict[str, int]], list[dict[str, Any]], list[str]]:
+    """The kept demo ids, the per-task counts, the ``frames`` entries (in the order of
+    ``scored.demos``; none for ``demo``) and warnings. A demo counts as kept when it keeps a
+    stretch (``segment``) or a frame of positive weight (``weights``)."""
+    demos = scored.demos
+    if granularity == "demo":
+        selection = select([d.episode_id for d in demos], scored.scores,
+                           [d.task for d in demos], ratio)
+        return set(selection.kept), {
+            t: {"total": selection.per_task_total[t], "kept": selection.per_task_kept[t]}
+            for t in selection.per_task_total}, [], []
+    by_demo, warnings = curate_frames(scored, granularity, ratio, segment, details.get("chunk"))
+    kept = {e for e, f in by_demo.items() if f.frame_weights().max(initial=0.0) > 0}
+    tasks: dict[str, dict[str, int]] = {}
+    for d in sorted(demos, key=lambda d: d.task):
+        counts = tasks.setdefault(d.task, {"total": 0, "kept": 0})
+        counts["total"] += 1
+        counts["kept"] += d.episode_id in kept
+    return kept, tasks, [by_demo[d.episode_id].to_dict() for d in demos], warnings
+
+
+def _read(bags: Path, loaded: tuple[list[Episode], list[Any]] | None, mapping: TopicMapping,
+          task: str | None, spec: Any, exclude_flagged: bool
+          ) -> tuple[list[Episode], list[str], list[Episode]]:
+    """The episodes of ``bags`` (or ``loaded``), the unreadable ones' reasons and the demos
+    to score (:func:`_demos`)."""
+    try:
+        episodes, bad = loaded or load_episodes(bags, mapping=mapping, task=task, spec=spec)
+    except EpisodeError as exc:
+        raise CurationError(str(exc)) from None
+    skipped = [str(b.error) for b in bad]
+    for reason in skipped:
+        log.warning("skipping %s", reason)
+    return episodes, skipped, _demos(bags, episodes, len(bad), skipped, exclude_flagged)
 
 
 def preload_plugin(adapter: str | None, checkpoint: Path | str | None,

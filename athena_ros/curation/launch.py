@@ -28,6 +28,7 @@ from athena_ros.curation.report_files import write_files, write_report
 from athena_ros.curation.request import CurationRequest
 from athena_ros.influence import distributed
 from athena_ros.influence.config import InfluenceConfig
+from athena_ros.influence.timesteps import Timesteps
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +104,7 @@ def _curate(request: CurationRequest, config: InfluenceConfig,
     return curate(r.bags, r.method, r.ratio, r.checkpoint, config, r.min_rollouts,
                   mapping, r.task, r.adapter, exclude_flagged=r.exclude_flagged,
                   reducer=reducer, report=r.report_dir(), cache_dir=r.cache_dir,
-                  mapping_spec=spec)
+                  mapping_spec=spec, granularity=r.granularity, segment=r.segment_params())
 
 
 def rank_job(request: CurationRequest, config: InfluenceConfig) -> dict:
@@ -132,7 +133,10 @@ def curate_torchrun(request: CurationRequest, config: InfluenceConfig) -> Curati
                 f"torchrun curation with {nproc} ranks failed (exit {proc.returncode}); the "
                 "ranks' messages are above")
         try:
-            return CurationOutcome.from_dict(json.loads(out.read_text(encoding="utf8")))
+            outcome = CurationOutcome.from_dict(json.loads(out.read_text(encoding="utf8")))
+            if _timesteps_file(out).is_file():  # arrays beside the JSON, as rank 0 wrote them
+                outcome.timestep_data = Timesteps.load(_timesteps_file(out))
+            return outcome
         except (OSError, ValueError, TypeError) as exc:
             raise CurationError(f"torchrun curation wrote no readable outcome {out}: {exc}"
                                 ) from None
@@ -159,7 +163,14 @@ def rank_main(job_path: str, out_path: str) -> int:
         distributed.finish()
     if reducer.rank == 0:
         Path(out_path).write_text(json.dumps(outcome.to_dict()), encoding="utf8")
+        if outcome.timestep_data is not None:
+            outcome.timestep_data.save(_timesteps_file(Path(out_path)))
     return 0
+
+
+def _timesteps_file(outcome_json: Path) -> Path:
+    """Where a rank hands the per-timestep contributions beside its outcome JSON."""
+    return outcome_json.with_name(outcome_json.stem + "_timesteps.npz")
 
 
 if __name__ == "__main__":

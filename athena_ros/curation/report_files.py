@@ -54,8 +54,10 @@ def write_files(lock_file: Path, files: Sequence[tuple[Path, str | bytes]]) -> N
 
 
 def write_report(outcome: CurationOutcome, out_dir: Path | str) -> dict[str, Path]:
-    """``curation_<method>.json`` plus PNG plots of scores per task and demos kept per task,
-    each replaced atomically, under a lock, the JSON last (:func:`write_files`)."""
+    """``curation_<method>.json`` plus PNG plots of scores per task and demos kept per task
+    and, when the method gave them, every demo's per-timestep contributions
+    (``curation_<method>_timesteps.npz``, named in the result's ``timesteps``), each replaced
+    atomically, under a lock, the JSON last (:func:`write_files`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -91,8 +93,14 @@ def write_report(outcome: CurationOutcome, out_dir: Path | str) -> dict[str, Pat
     fig.tight_layout()
     paths["kept_png"] = out_dir / f"{stem}_kept.png"
     paths["html"] = out_dir / "index.html"
+    files = [(paths["scores_png"], scores_png), (paths["kept_png"], figure_bytes(fig))]
+    if outcome.timestep_data is not None:  # every demo's per-timestep contributions
+        paths["timesteps"] = out_dir / f"{stem}_timesteps.npz"
+        outcome.timesteps = paths["timesteps"].name  # beside the result, named by it
+        buf = io.BytesIO()
+        outcome.timestep_data.save(buf)
+        files.append((paths["timesteps"], buf.getvalue()))
     write_files(out_dir / f".{stem}.lock", [
-        (paths["scores_png"], scores_png), (paths["kept_png"], figure_bytes(fig)),
-        (paths["html"], render_html(outcome)),
+        *files, (paths["html"], render_html(outcome)),
         (paths["json"], json.dumps(outcome.to_dict(), indent=2))])  # the result last
     return paths

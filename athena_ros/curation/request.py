@@ -22,6 +22,8 @@ from typing import Any
 from athena_ros import request_fields as fields
 from athena_ros.curation import methods
 from athena_ros.curation.job import report_dir as default_report_dir
+from athena_ros.curation.segment import SegmentParams
+from athena_ros.curation.stretches import GRANULARITIES
 from athena_ros.curation.usable import CurationError
 from athena_ros.request_fields import arg, field_types, plain, typed
 
@@ -40,8 +42,9 @@ class CurationRequest:
     method: str = arg(methods.DEFAULT_METHOD, methods.registry.help_text(),
                        choices=methods.names())
     ratio: float | None = arg(
-        None, "filtering ratio rho: fraction of demos REMOVED, in [0, 1) (default: the "
-        "method's pre-registered ratio, config/quality_rho.yaml)",
+        None, "filtering ratio rho: fraction of demos REMOVED (granularity segment: of "
+        "frames; weights: of frame weight), in [0, 1) (default: the method's pre-registered "
+        "ratio, config/quality_rho.yaml)",
         node_default=-1.0, node_help="; the node's -1: the method's pre-registered ratio")
     checkpoint: Path | None = arg(
         None, "policy checkpoint directory (needed by athena, global, cupid, athena_outlier "
@@ -72,6 +75,22 @@ class CurationRequest:
     cache_dir: Path | None = arg(
         None, "feature cache directory (default: the config's store.root, else features/ in "
         "the report directory); reused while episodes, checkpoint and config are unchanged")
+    granularity: str = arg(
+        "demo", "what is removed: whole demos, each demo's harmful stretches (segment) or "
+        "frame weight (weights: a weight in [0, 1] per frame); segment and weights need "
+        f"per-timestep influence: method {' | '.join(methods.per_timestep_names())}",
+        choices=GRANULARITIES)
+    smooth_frames: int = arg(
+        5, "segment, weights: moving-average window of the per-frame influence, in frames")
+    min_stretch: int = arg(
+        0, "segment: shortest stretch kept or removed, in frames (0: the policy's chunk, "
+        "never less)")
+    merge_gap: int = arg(
+        0, "segment: a kept gap of fewer frames between removed stretches is removed too "
+        "(0: none)")
+    weight_ramp: float = arg(
+        1.0, "weights: width of the ramp from weight 1 to 0, in units of the frame utility "
+        "(its terms have RMS 1)")
     export: str | None = arg(
         None, "also export the kept episodes (athena-ros export): rosbag2 (hard-linked bags), "
         "lerobot (a LeRobot v3.0 dataset) or list (their ids)",
@@ -83,9 +102,23 @@ class CurationRequest:
     def check(self) -> None:
         """Refuse a request no curation can run, with the reason (:class:`CurationError`)."""
         methods.resolve_ratio(self.method, self.ratio)
+        methods.check_granularity(self.method, self.granularity)
         if self.launcher not in LAUNCHERS or self.nproc < 1:
             raise CurationError(f"launcher must be one of {', '.join(LAUNCHERS)} and nproc >= 1,"
                                 f" got {self.launcher!r}, {self.nproc}")
+        if self.min_stretch < 0:
+            raise CurationError(f"min_stretch must be >= 0 (0: the policy's chunk), got "
+                                f"{self.min_stretch}")
+        try:
+            self.segment_params()
+        except ValueError as exc:
+            raise CurationError(str(exc)) from None
+
+    def segment_params(self) -> SegmentParams:
+        """The segmenter's parameters (:mod:`athena_ros.curation.segment`); the minimum
+        length is raised to the policy's chunk by the job."""
+        return SegmentParams(smooth=self.smooth_frames, min_length=max(1, self.min_stretch),
+                             merge_gap=self.merge_gap, weight_ramp=self.weight_ramp)
 
     def resolved(self) -> CurationRequest:
         """The request with its ratio filled in (the method's pre-registered one when None)."""

@@ -30,6 +30,7 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.reader import Episode
 from athena_ros.influence.config import InfluenceConfig
 from athena_ros.influence.distributed import LOCAL, Reducer
+from athena_ros.influence.timesteps import Timesteps
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,11 @@ class Scored:
     demos: list[Episode]
     rollouts: list[Episode] = field(default_factory=list)  # the labeled rollouts used
     featurized: int = 0  # episodes featurized by this job (others came from the cache)
+    # Influence scorers: every scored demo's per-timestep local and cross contributions
+    # (influence.timesteps; the checkpoint's own, not an ensemble's) and the mii.method
+    # that combined them (curation.segment.frame_utility's rule); None for other methods.
+    timesteps: Timesteps | None = None
+    frame_rule: str = ""
 
 
 def demo_scorer(score: Callable[[ScoringInput], np.ndarray]) -> Callable[[ScoringInput], Scored]:
@@ -187,10 +193,23 @@ def influence_scores(adapter: Any, checkpoint: Path, demos: list[Episode],
                                  for d in demos}
     inp.details["timings"] = dict(result.seconds)
     inp.details["coverage"] = result.coverage
+    inp.details["chunk"] = chunk_of(adapter)
     featurized = result.featurized
     if ensemble and (cfg.ensemble.checkpoints > 1 or cfg.ensemble.policies):
         from athena_ros.curation.ensemble import checkpoint_ensemble
 
         scores, more = checkpoint_ensemble(scores, checkpoint, demos, rollouts, cfg, run)
         featurized += more
-    return Scored(scores, demos, rollouts, featurized)
+    return Scored(scores, demos, rollouts, featurized, result.timesteps, cfg.mii.method)
+
+
+def chunk_of(adapter: Any) -> int | None:
+    """The policy's action chunk in frames (the shortest episode it trains on): our policy's
+    ``horizon``, a plug-in's ``chunk`` attribute, else the first axis of a flow or diffusion
+    policy's ``noise_shape`` (H, action_dim); None when the adapter does not tell."""
+    config = getattr(getattr(adapter, "model", None), "config", None)
+    for value in (getattr(adapter, "chunk", None), getattr(config, "horizon", None)):
+        if isinstance(value, int) and value > 0:
+            return value
+    shape = tuple(getattr(adapter, "noise_shape", ()) or ())
+    return int(shape[0]) if len(shape) >= 2 and int(shape[0]) > 0 else None

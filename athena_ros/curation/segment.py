@@ -32,14 +32,20 @@ ramp of width ``weight_ramp`` between), with ``tau`` solved so that
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from athena_ros.curation.methods.registry import check_ratio
 from athena_ros.curation.stretches import DemoFrames, Timesteps, stretch
+from athena_ros.curation.usable import CurationError
+
+if TYPE_CHECKING:
+    from athena_ros.curation.scoring import Scored
 
 FRAME_RULES = ("mii", "global", "local")
 
@@ -272,3 +278,38 @@ def weigh(utilities: Mapping[str, np.ndarray], ratio: float, params: SegmentPara
                     float(u.mean()) if len(u) else 0.0, times.get(eid))
         out[eid] = DemoFrames(eid, len(u), [s], w.tolist(), [])
     return out
+
+
+def curate_frames(scored: Scored, granularity: str, ratio: float, params: SegmentParams,
+                  chunk: int | None) -> tuple[dict[str, DemoFrames], list[str]]:
+    """The ``segment`` or ``weights`` curation of an influence scorer's demos: demo id ->
+    :class:`DemoFrames`, and warnings. Stretches are at least the policy's ``chunk`` long
+    (``params.min_length`` when longer; a shorter one given is raised to it, with a warning).
+    Refused (:class:`CurationError`) when the scorer gave no per-timestep influence or a
+    demo's contributions are not one per frame (a plug-in whose samples are not its frames)."""
+    if scored.timesteps is None:
+        raise CurationError(f"granularity {granularity} needs per-timestep influence; the "
+                            "method's scorer gave none")
+    warnings: list[str] = []
+    if chunk is None:
+        warnings.append(f"the policy does not tell its action chunk: stretches are at least "
+                        f"{params.min_length} frames (min_stretch)")
+    elif params.min_length < chunk:
+        if params.min_length > 1:
+            warnings.append(f"min_stretch {params.min_length} is below the policy's chunk "
+                            f"({chunk} frames): stretches are at least {chunk} frames")
+        params = dataclasses.replace(params, min_length=chunk)
+    for d in scored.demos:
+        have = len(scored.timesteps.of(d.episode_id)[0])
+        if have != d.length:
+            raise CurationError(
+                f"{d.path}: {have} per-timestep contributions for {d.length} frames (the "
+                "policy's samples are not the demo's frames); curate with --granularity demo")
+    ids = [d.episode_id for d in scored.demos]
+    utilities = frame_utility(scored.timesteps, ids, scored.frame_rule)
+    times = {d.episode_id: d.timestamps_ns for d in scored.demos}
+    if granularity == "segment":
+        return segment(utilities, ratio, params, times, warnings), warnings
+    if granularity == "weights":
+        return weigh(utilities, ratio, params, times), warnings
+    raise CurationError(f"granularity {granularity!r} is not a curation inside demos")

@@ -50,10 +50,11 @@ from athena_ros.nodes.common import (
 T = TypeVar("T")
 
 
-def result_msg(outcome: CurationOutcome, stamp) -> CurationResult:
-    """The ``CurationResult`` message of a curation outcome."""
+def result_msg(outcome: CurationOutcome, stamp, result_file: str = "") -> CurationResult:
+    """The ``CurationResult`` message of a curation outcome (``result_file``: its JSON)."""
     msg = CurationResult(
         dataset=outcome.dataset, method=outcome.method, ratio=outcome.ratio,
+        granularity=outcome.granularity, result_file=str(result_file),
         checkpoint_id=outcome.checkpoint_id, rollouts_used=outcome.rollouts_used,
         demos=[DemoScore(episode_id=d.episode_id, task=d.task, score=d.score, kept=d.kept)
                for d in outcome.demos],
@@ -96,6 +97,7 @@ class Curator(Node):
         if request.adapter:
             self._required("adapter", lambda: resolve_factory(request.adapter))
         self.method, self.ratio = request.method, request.resolved().ratio
+        self.granularity = request.granularity
         self.diagnostics = Diagnostics(self)
         self.publisher = self.create_publisher(CurationResult, topic, LATCHED)
         self.queue = JobQueue(int(self.declare_parameter("max_queued", 4).value))
@@ -118,7 +120,8 @@ class Curator(Node):
         )
         if self.curate_on_start:
             if (self.bag_root / self.dataset).is_dir():
-                self._start(new_request_id(), self.dataset, self.method, self.ratio)
+                self._start(new_request_id(), self.dataset, self.method, self.ratio,
+                            self.granularity)
             else:
                 self.get_logger().warning(
                     f"no dataset at {self.bag_root / self.dataset}; waiting for ~/curate"
@@ -141,9 +144,11 @@ class Curator(Node):
         ratio = None if request.ratio < 0 else float(request.ratio)
         if ratio is None and not request.method:
             ratio = self.ratio
+        granularity = request.granularity or self.granularity  # "": the node's
         try:
             validate_name(dataset, "dataset")
             ratio = methods.resolve_ratio(method, ratio)
+            methods.check_granularity(method, granularity)
             if not (self.bag_root / dataset).is_dir():
                 raise CurationError(f"no dataset {dataset!r} under {self.bag_root}")
         except (CurationError, InvalidNameError) as exc:
@@ -151,7 +156,7 @@ class Curator(Node):
             response.success, response.message = False, str(exc)
             return response
         try:
-            place = self._start(response.request_id, dataset, method, ratio)
+            place = self._start(response.request_id, dataset, method, ratio, granularity)
         except Busy as exc:
             self.refused_busy += 1
             self.get_logger().warning(f"curate {response.request_id}: refused, {exc}")
@@ -159,7 +164,8 @@ class Curator(Node):
             return response
         response.success = True
         response.message = (f"queued {response.request_id} ({place} ahead): curating {dataset} "
-                            f"with {method} at ratio {ratio}")
+                            f"with {method} at ratio {ratio}" + (
+                                f", granularity {granularity}" if granularity != "demo" else ""))
         return response
 
     def _on_cancel(self, request: CancelCuration.Request, response: CancelCuration.Response):
@@ -176,10 +182,12 @@ class Curator(Node):
         self._status()
         return response
 
-    def _start(self, request_id: str, dataset: str, method: str, ratio: float) -> int:
+    def _start(self, request_id: str, dataset: str, method: str, ratio: float,
+               granularity: str) -> int:
         """Queue a curation; the number of requests ahead of it. :class:`Busy` if full."""
-        job = Job(request_id, f"{dataset} ({method}, ratio {ratio})",
-                  {"dataset": dataset, "method": method, "ratio": ratio})
+        job = Job(request_id, f"{dataset} ({method}, ratio {ratio}, {granularity})",
+                  {"dataset": dataset, "method": method, "ratio": ratio,
+                   "granularity": granularity})
         place = self.queue.submit(job) + (self.queue.running is not None)
         self._status()
         return place
@@ -212,7 +220,8 @@ class Curator(Node):
         self.get_logger().info(f"{d.message} [{job.request_id}]")
         try:
             request = dataclasses.replace(self.request, bags=self.bag_root / dataset,
-                                          method=method, ratio=ratio)
+                                          method=method, ratio=ratio,
+                                          granularity=job.payload["granularity"])
             done = run_in_child(job, run_curation, request, self.config, threads=self.threads)
             outcome, report = done.outcome, done.report
         except Cancelled:
@@ -232,7 +241,7 @@ class Curator(Node):
         for demo in (d for d in outcome.demos if d.flagged):
             self.get_logger().warning(f"flagged {demo.episode_id}: {demo.flagged}")
         self._publish(lambda: self.publisher.publish(
-            result_msg(outcome, self.get_clock().now().to_msg())))
+            result_msg(outcome, self.get_clock().now().to_msg(), report["json"])))
         d.level, d.message = DiagnosticStatus.OK, (
             f"kept {len(outcome.kept_ids)} of {len(outcome.demos)} demos of {dataset}"
         )

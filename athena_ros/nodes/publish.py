@@ -34,6 +34,8 @@ def _publish_once(msg_type, topic: str, msg, qos, wait_s: float, hold_s: float) 
         rclpy.shutdown()
 
 
-def publish_result(outcome: CurationOutcome, topic: str = "/athena/retained_demos") -> int:
-    return _publish_once(CurationResult, topic, result_msg(outcome, None), LATCHED, 5.0, 2.0)
+def publish_result(outcome: CurationOutcome, topic: str = "/athena/retained_demos",
+                   result_file: str = "") -> int:
+    return _publish_once(CurationResult, topic, result_msg(outcome, None, result_file),
+                         LATCHED, 5.0, 2.0)
 

@@ -10,13 +10,15 @@ registry.
 from athena_ros.curation.methods.registry import (
     DEFAULT_METHOD,
     Method,
+    check_granularity,
     check_ratio,
     get,
     methods,
     names,
+    per_timestep_names,
     register,
     resolve_ratio,
 )
 
-__all__ = ["DEFAULT_METHOD", "Method", "check_ratio", "get", "methods", "names", "register",
-           "resolve_ratio"]
+__all__ = ["DEFAULT_METHOD", "Method", "check_granularity", "check_ratio", "get", "methods",
+           "names", "per_timestep_names", "register", "resolve_ratio"]

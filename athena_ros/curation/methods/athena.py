@@ -6,5 +6,5 @@ from athena_ros.curation.scoring import influence_scorer
 
 METHOD = register(Method(
     "athena", "ATHENA: influence on the rollouts' returns balanced across tasks (MII)",
-    influence_scorer("mii"), family="influence", needs=INFLUENCE_NEEDS,
+    influence_scorer("mii"), family="influence", needs=INFLUENCE_NEEDS, per_timestep=True,
     order=0))

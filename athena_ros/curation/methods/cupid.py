@@ -7,4 +7,4 @@ from athena_ros.curation.scoring import influence_scorer
 METHOD = register(Method(
     "cupid", "CUPID-style per-task influence (own task's rollouts, their loss, R = +-1)",
     influence_scorer("local", cupid=True), family="influence", needs=INFLUENCE_NEEDS,
-    order=2))
+    per_timestep=True, order=2))

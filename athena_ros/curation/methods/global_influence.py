@@ -6,5 +6,5 @@ from athena_ros.curation.scoring import influence_scorer
 
 METHOD = register(Method(
     "global", "performance influence over all rollouts, no MII (Eq. 2)",
-    influence_scorer("global"), family="influence", needs=INFLUENCE_NEEDS,
+    influence_scorer("global"), family="influence", needs=INFLUENCE_NEEDS, per_timestep=True,
     order=1))

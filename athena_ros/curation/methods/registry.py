@@ -58,6 +58,9 @@ class Method:
     needs: frozenset[str] = frozenset()
     order: int = 100  # place in listings (help, benchmark tables)
     fallback_rho: float = 0.25  # the ratio without a pre-registered one
+    # Its scorer gives every demo's per-timestep influence (Scored.timesteps), so it can curate
+    # inside demos: granularity segment or weights (curation.segment).
+    per_timestep: bool = False
 
     def __post_init__(self) -> None:
         if not self.name.isidentifier():
@@ -108,6 +111,25 @@ def get(name: str) -> Method:
     if found is None:
         raise CurationError(f"unknown method {name!r}; choose one of {', '.join(names())}")
     return found
+
+
+def check_granularity(method: str, granularity: str) -> None:
+    """Curation inside demos (``segment``, ``weights``) needs a method with per-timestep
+    influence; :class:`CurationError` naming them otherwise (and for an unknown granularity)."""
+    from athena_ros.curation.stretches import GRANULARITIES
+
+    if granularity not in GRANULARITIES:
+        raise CurationError(f"unknown granularity {granularity!r}; choose one of "
+                            f"{', '.join(GRANULARITIES)}")
+    if granularity != "demo" and not get(method).per_timestep:
+        raise CurationError(
+            f"granularity {granularity} needs per-timestep influence, which method {method} "
+            f"does not give; use one of {', '.join(per_timestep_names())}")
+
+
+def per_timestep_names() -> tuple[str, ...]:
+    """The methods that can curate inside demos (granularity segment or weights)."""
+    return tuple(m.name for m in methods().values() if m.per_timestep)
 
 
 def check_ratio(ratio: float) -> None:
