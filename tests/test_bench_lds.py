@@ -115,3 +115,23 @@ def test_each_subset_is_fine_tuned_from_the_base_on_its_demos_and_resumes(
     assert (work / "losses" / "k002.json").exists()
     with pytest.raises(SystemExit, match="other settings"):
         mod.main([*argv, "--steps", "7"])
+
+
+def test_the_table_applies_the_rule() -> None:
+    from athena_ros.bench.curvature import SHIPPED
+    from athena_ros.bench.lds import markdown
+
+    def b(mean: float, lo: float, hi: float) -> dict:
+        return {"mean": mean, "lo": lo, "hi": hi, "n": 40}
+
+    result = {"variants": {
+        SHIPPED: {"lds": b(0.2, 0.1, 0.3)},
+        "identity": {"lds": b(0.3, 0.2, 0.4), "vs_shipped": b(0.1, 0.02, 0.18)},
+        "rta_r32_d0.1": {"lds": b(0.3, 0.2, 0.4), "vs_shipped": b(0.1, -0.01, 0.2)},
+        "rta_r512_d0.1": {"lds": b(0.24, 0.2, 0.3), "vs_shipped": b(0.04, 0.01, 0.07)},
+        "same_task": {"lds": b(0.5, 0.4, 0.6), "vs_shipped": b(0.3, 0.2, 0.4)}}}
+    lines = markdown(result).splitlines()
+    assert lines[2].startswith(f"| {SHIPPED} (shipped) | 0.200 [0.100, 0.300] | - | - |")
+    assert lines[3].endswith("| +0.100 [+0.020, +0.180] | yes |")
+    assert lines[4].endswith("| no |") and lines[5].endswith("| no |")  # CI, margin
+    assert lines[6].endswith("| - |")  # the reference is no candidate

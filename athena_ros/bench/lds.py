@@ -49,6 +49,9 @@ DEFAULTS: dict[str, Any] = {
 #: Settings that do not change the stored outputs (more subsets only add to them).
 FREE = ("subsets", "retest", "ranks", "dampings", "dense", "jobs", "bootstrap")
 REFERENCE = "same_task"
+#: The pre-registered rule: a variant replaces the shipped RTA if its LDS is higher by at least
+#: this much and the paired 95% interval of the difference excludes 0.
+MARGIN = 0.05
 
 
 def lds(predicted: np.ndarray, measured: np.ndarray) -> np.ndarray:
@@ -310,11 +313,14 @@ def markdown(result: dict[str, Any]) -> str:
     rows = []
     for name, row in result["variants"].items():
         diff = row.get("vs_shipped")
+        passes = "-" if diff is None or name == REFERENCE else (
+            "yes" if diff["mean"] >= MARGIN and diff["lo"] > 0 else "no")
         rows.append([name + (" (shipped)" if name == SHIPPED else "")
                      + (" (reference)" if name == REFERENCE else ""), iv(row["lds"]),
-                     "-" if diff is None else iv(diff, "+")])
+                     "-" if diff is None else iv(diff, "+"), passes])
     text = markdown_table(["variant", "LDS mean [95% CI over rollouts]",
-                           f"minus {SHIPPED} (paired) [95% CI]"], rows)
+                           f"minus {SHIPPED} (paired) [95% CI]",
+                           f"replaces it (>= +{MARGIN}, CI > 0)"], rows)
     if r := result.get("retest"):
         text += (f"\n\nRetest (the first {r['subsets']} subsets trained again with another "
                  f"seed): Spearman of the two seeds' outputs {iv(r['spearman'])}; seed "
