@@ -15,7 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="only the tasks of this family")
     parser.add_argument("--seeds", type=int, default=50, help="seeds 0..N-1 per task")
     parser.add_argument("--defect", default="clean",
-                        help="clean|jitter|hesitation|sloppy|mode_mix|blind|drop")
+                        help="the defect every demo gets: clean, or one of sim/defects.py's "
+                        "DEFECTS (jitter, hesitation, sloppy, mode_mix, blind, drop, and the "
+                        "local ones pause, jitter_burst, regrasp, idle_ends)")
     parser.add_argument("--config", default=None, help="defect strengths (config/sim_tasks.yaml)")
     parser.add_argument("--json", default=None, metavar="OUT", help="also write results as JSON")
 
@@ -37,9 +39,11 @@ def _tasks_and_rates(args: argparse.Namespace) -> tuple[list[str], dict[str, flo
 
 
 def run(args: argparse.Namespace) -> int:
+    from athena_ros.sim.defects import check_defect
     from athena_ros.sim.survey import expert_success
 
     try:
+        check_defect(args.defect)
         tasks, rates, config = _tasks_and_rates(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"error: {err}")
