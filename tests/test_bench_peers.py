@@ -90,3 +90,26 @@ def test_missing_extra_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "kronfluence", None)  # import kronfluence -> ImportError
     with pytest.raises(RuntimeError, match=r"optional 'peers' extra.*no-deps kronfluence"):
         pk.require_kronfluence()
+
+
+def test_summary_ratios_are_medians_and_spearman_compares_the_same_scores():
+    from athena_ros.bench import peers
+
+    rng = np.random.default_rng(0)
+    s = rng.standard_normal((4, 6))
+    meta = {"returns": [1, -1, -1, 1], "lengths": [5, 6, 7, 5, 6, 7],
+            "demo_tasks": ["a", "b"] * 3, "rollout_tasks": ["a", "b", "a", "b"],
+            "mii": {"method": "mii", "epsilon": 1e-3, "returns": "paper"}, "N": 36}
+    athena = {"featurize_s": [1.0, 9.0, 2.0], "fit_s": [0.5, 0.5, 0.5],
+              "score_s": [0.0, 0.0, 0.0], "s": s.tolist(), "s_identity": (-s).tolist(),
+              "meta": meta, "loadavg_1min": 1.0, "peak_rss_mb": 1.0}
+    legs = {"athena": athena,
+            "ekfac": {"fit_s": [10.0, 30.0, 20.0], "score_s": [5.0, 5.0, 5.0], "s": s.tolist(),
+                      "loadavg_1min": 1.0, "peak_rss_mb": 1.0}}
+    out = peers.summarize(legs, ["ekfac"])
+    assert out["athena"]["total_s"] == 2.5  # median of 1.5, 9.5, 2.5
+    row = out["kronfluence"][0]
+    assert row["total_s"] == 25.0 and row["ratio_to_athena"] == 10.0
+    assert all(v == pytest.approx(1.0) for v in row["spearman_vs_athena_rta"].values())
+    assert row["spearman_vs_athena_identity"]["global"] == pytest.approx(-1.0)
+    assert out["rollouts"] == 4 and out["successes"] == 2
