@@ -1,5 +1,6 @@
 """``athena-ros export RESULT.json --to DIR --format rosbag2|lerobot|list``: the curated subset
-in the form a user's trainer reads (:mod:`athena_ros.curation.export`)."""
+in the form a user's trainer reads (:mod:`athena_ros.curation.export`); of a segment or weights
+result, each kept stretch as a new episode and the frame weights beside them."""
 
 from __future__ import annotations
 
@@ -24,20 +25,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "curation read it with, which the result names; another is refused)")
     parser.add_argument("--rollouts", action="store_true",
                         help="also export the labeled rollouts the curation used")
+    parser.add_argument("--min-frames", type=int, default=None,
+                        help="segment/weights results: the shortest kept stretch exported, a "
+                        "shorter one is dropped with a note (default: the chunk H of "
+                        "--checkpoint's policy, else of the default policy, 20)")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="the policy checkpoint whose chunk H is --min-frames' default")
     parser.add_argument("--cameras", default=None,
                         help="lerobot: comma-separated cameras to export (default: every "
                         "camera of the mapping the episodes have; '' for none)")
 
 
 def run(args: argparse.Namespace) -> int:
-    from athena_ros.curation.export import ExportError, export
+    from athena_ros.curation.export import ExportError, default_min_frames, export
     from athena_ros.episodes.errors import EpisodeError
+    from athena_ros.policy.checkpoint import CheckpointError
 
     cameras = None if args.cameras is None else [c for c in args.cameras.split(",") if c]
     try:
+        min_frames = args.min_frames
+        if min_frames is None and args.checkpoint is not None:
+            min_frames = default_min_frames(args.checkpoint)
         summary = export(args.result, args.to, args.format, args.bags,
-                         args.mapping, args.rollouts, cameras)
-    except (ExportError, EpisodeError, ValueError, OSError) as exc:
+                         args.mapping, args.rollouts, cameras, min_frames)
+    except (ExportError, EpisodeError, ValueError, OSError, CheckpointError) as exc:
         print(f"athena-ros export: {exc}; nothing was exported")
         return 1
     print(json.dumps(summary))

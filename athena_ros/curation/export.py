@@ -14,6 +14,18 @@ moved or deleted.
 * ``list``: ``DIR/episodes.txt`` (one kept id a line) and ``DIR/episodes.json`` with the ids
   and, for a LeRobot source, their ``episode_index`` values (LeRobot's ``--dataset.episodes``).
 
+A ``segment`` or ``weights`` result (a curation inside demonstrations,
+:mod:`athena_ros.curation.trim`) exports each kept stretch of a demo as a new episode
+``<id>_s<k>`` with its frames re-indexed from 0: for ``rosbag2`` a time-ranged copy of the bag,
+its source and range in ``custom_data`` (:mod:`athena_ros.curation.export_frames`); for
+``lerobot`` an episode of its own (one per stretch, so a cut never joins two frames that were
+apart); ``list`` adds each episode's range (``episodes.json`` ``ranges``, ``ranges.csv``). A
+demo kept whole exports as before. A stretch shorter than ``min_frames`` (the policy's chunk H:
+``--checkpoint``'s, else :class:`~athena_ros.policy.config.PolicyConfig`'s default) is dropped,
+logged and listed in the summary's ``dropped``. Frame weights go in a ``sample_weight`` column
+(``lerobot``) and, for every format, in ``sample_weights.csv`` / ``.parquet`` (episode, frame,
+weight) in ``DIR``.
+
 ``--rollouts`` adds the labeled rollouts the curation used, so the export can be curated
 again. Everything is written into a hidden temporary directory beside ``DIR`` and renamed into
 place at the end: an export is complete or absent. ``DIR`` must not exist (or be empty) and
@@ -40,8 +52,20 @@ class ExportError(ValueError):
     """An export that cannot be made, with the reason."""
 
 
-def _selection(result: dict[str, Any], rollouts: bool) -> list[str]:
-    ids = [d["episode_id"] for d in result.get("demos", []) if d.get("kept")]
+def default_min_frames(checkpoint: Path | str | None = None) -> int:
+    """The shortest stretch exported: the chunk H of ``checkpoint``'s policy, else the
+    default policy's."""
+    from athena_ros.policy.config import PolicyConfig
+
+    if checkpoint is None:
+        return PolicyConfig.__dataclass_fields__["horizon"].default
+    from athena_ros.policy.checkpoint import read_policy_config
+
+    return read_policy_config(Path(checkpoint)).horizon
+
+
+def _selection(result: dict[str, Any], rollouts: bool, sel: Any) -> list[str]:
+    ids = list(sel.demos)  # kept demos; with frames, those with a kept stretch (trim)
     if rollouts:
         ids += [r["episode_id"] for r in result.get("rollouts", [])]
     if not ids:
@@ -78,15 +102,46 @@ def _link_tree(src: Path, dst: Path) -> tuple[int, int]:
     return linked, copied
 
 
+def _cut(info: Any, out: Path, mapping: Any, cameras: Sequence[str] | None,
+         pieces: Sequence[Any]) -> None:
+    """The kept stretches of one episode as new episodes in ``out``: time-ranged copies of a
+    bag, bags of our topics for other formats."""
+    from athena_ros.curation import export_frames as EF
+    from athena_ros.episodes.reader import read_episode
+
+    path = Path(info.path)
+    try:
+        if (path / "metadata.yaml").is_file():
+            samples = read_episode(path, mapping, None, None).timestamps_ns
+            EF.copy_bag_pieces(path, out, pieces, samples, mapping.action[0].topic)
+        else:
+            EF.write_piece_bags(read_native(info, mapping, cameras), pieces, out)
+    except (EpisodeError, ValueError) as exc:
+        raise ExportError(str(exc)) from None
+
+
 def export_rosbag2(infos: Sequence[Any], out: Path, mapping: Any,
-                   cameras: Sequence[str] | None) -> dict[str, Any]:
-    """Bags and HDF5 files hard-linked; LeRobot episodes written as bags (our topics)."""
+                   cameras: Sequence[str] | None, sel: Any = None) -> dict[str, Any]:
+    """Bags and HDF5 files hard-linked; LeRobot episodes written as bags (our topics); the
+    kept stretches of ``sel`` (a curation inside demos) as new episodes, weights beside."""
+    from athena_ros.curation import export_frames as EF
     from athena_ros.episodes import write_episode
     from athena_ros.episodes.readers.lerobot import read as lerobot
 
-    linked = copied = written = 0
+    linked = copied = written = cut = 0
+    weights = []
     for info in infos:
         path = Path(info.path)
+        pieces = sel.cut(info.episode_id) if sel is not None else None
+        if pieces:
+            _cut(info, out, mapping, cameras, pieces)
+            cut += len(pieces)
+            weights += [(p.episode_id, EF.weights_of([p], p.length)) for p in pieces]
+            continue
+        if sel is not None and sel.weighted:
+            length = info.length or read_native(info, mapping, ()).length
+            weights.append((info.episode_id, EF.weights_of(sel.pieces.get(info.episode_id),
+                                                           length)))
         if lerobot.LeRobotReader().recognizes(path):
             e = read_native(info, mapping, cameras)
             bag = write_episode(out, "bags", e.episode_id, kind=e.kind, task=e.task,
@@ -101,13 +156,20 @@ def export_rosbag2(infos: Sequence[Any], out: Path, mapping: Any,
         for p in parts:
             n_link, n_copy = _link_tree(p, out / p.name)
             linked, copied = linked + n_link, copied + n_copy
-    if written:
+    if (out / "bags").is_dir():
         (out / "bags").rmdir()
-    return {"episodes": len(infos), "files_linked": linked, "files_copied": copied,
-            "bags_written": written}
+    summary = {"episodes": len(infos) + cut - sum(1 for i in infos if sel is not None
+                                                  and sel.cut(i.episode_id)),
+               "files_linked": linked, "files_copied": copied, "bags_written": written}
+    if sel is not None and sel.pieces:
+        summary["stretches_cut"] = cut
+    if weights:
+        summary["weights"] = EF.write_weights(out, weights)
+    return summary
 
 
-def export_list(infos: Sequence[Any], out: Path) -> dict[str, Any]:
+def export_list(infos: Sequence[Any], out: Path, sel: Any = None) -> dict[str, Any]:
+    from athena_ros.curation import export_frames as EF
     from athena_ros.episodes.readers.lerobot import meta as lerobot_meta
 
     ids = [i.episode_id for i in infos]
@@ -117,27 +179,54 @@ def export_list(infos: Sequence[Any], out: Path) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "episodes.txt").write_text("".join(f"{i}\n" for i in ids), encoding="utf8")
     data = {"episode_ids": ids, "episode_indices": indices if len(indices) == len(ids) else None}
+    summary: dict[str, Any] = {"episodes": len(ids)}
+    if sel is not None and sel.pieces:  # each exported episode's range of its source
+        data["ranges"] = EF.range_rows(sel, infos)
+        lines = ["episode_id,source_episode_id,start,stop,start_ns,end_ns"] + [
+            ",".join(str(v) for v in (r["episode_id"], r["source_episode_id"],
+                                      *(r["frames"] or ("", "")), *(r["time_ns"] or ("", ""))))
+            for r in data["ranges"]]
+        (out / "ranges.csv").write_text("\n".join(lines) + "\n", encoding="utf8")
+        summary["ranges"] = len(data["ranges"])
+    if sel is not None and sel.weighted:
+        summary["weights"] = EF.write_weights(out, [
+            (p.episode_id, EF.weights_of([p], p.length))
+            for i in infos for p in sel.pieces.get(i.episode_id, [])])
     (out / "episodes.json").write_text(json.dumps(data, indent=1) + "\n", encoding="utf8")
-    return {"episodes": len(ids)}
+    return summary
 
 
 def export_lerobot(infos: Sequence[Any], out: Path, final: Path, mapping: Any,
-                   cameras: Sequence[str] | None) -> dict[str, Any]:
-    """Read the kept episodes (with their cameras at the recorded size) and write them."""
+                   cameras: Sequence[str] | None, sel: Any = None) -> dict[str, Any]:
+    """Read the kept episodes (with their cameras at the recorded size) and write them; a
+    demo cut into stretches (``sel``) as one episode per kept stretch, with its weights."""
     from athena_ros.atomic import write_atomic
+    from athena_ros.curation import export_frames as EF
     from athena_ros.episodes.readers.lerobot.meta import sidecar_path
     from athena_ros.episodes.readers.lerobot.write import write_lerobot
 
-    episodes, frames = [], {}
+    episodes, frames, weights = [], {}, []
     for info in infos:
         e = read_native(info, mapping, cameras)
-        episodes.append(e)
-        for c, v in e.images.items():
-            frames.setdefault(c, []).append(v)
+        pieces = sel.cut(info.episode_id) if sel is not None else None
+        try:
+            parts = [(EF.slice_episode(e, p), [p]) for p in pieces] if pieces else [
+                (e, sel.pieces.get(e.episode_id) if sel is not None else None)]
+        except ValueError as exc:
+            raise ExportError(str(exc)) from None
+        for part, of in parts:
+            episodes.append(part)
+            weights.append(EF.weights_of(of, part.length))
+            for c, v in part.images.items():
+                frames.setdefault(c, []).append(v)
     frames = {c: v for c, v in frames.items() if len(v) == len(episodes)}
-    sidecar = write_lerobot(out, episodes, frames)
+    weighted = sel is not None and sel.weighted
+    sidecar = write_lerobot(out, episodes, frames, weights if weighted else None)
     write_atomic(sidecar_path(final), json.dumps(sidecar, indent=1, sort_keys=True) + "\n")
-    return {"episodes": len(episodes), "cameras": sorted(frames), "layout": "LeRobot v3.0"}
+    summary = {"episodes": len(episodes), "cameras": sorted(frames), "layout": "LeRobot v3.0"}
+    if weighted:
+        summary["weights"] = EF.write_weights(out, list(enumerate(weights)))
+    return summary
 
 
 def read_native(info: Any, mapping: Any, cameras: Sequence[str] | None) -> Any:
@@ -213,20 +302,32 @@ def _target(to: Path, source: Path, replace: bool) -> None:
 
 def export(result_path: Path, to: Path, fmt: str, bags: Path | None = None,
            mapping: str | Path | None = None, rollouts: bool = False,
-           cameras: Sequence[str] | None = None) -> dict[str, Any]:
+           cameras: Sequence[str] | None = None, min_frames: int | None = None
+           ) -> dict[str, Any]:
     """Export the kept episodes (with ``rollouts`` also the rollouts used) of the result at
-    ``result_path`` to ``to``."""
+    ``result_path`` to ``to``; ``min_frames``: the shortest stretch exported (None:
+    :func:`default_min_frames`)."""
     try:
         result = json.loads(Path(result_path).read_text(encoding="utf8"))
     except (OSError, ValueError) as exc:
         raise ExportError(f"{result_path}: unreadable result ({exc})") from None
-    return export_result(result, to, fmt, bags, mapping, rollouts, cameras)
+    return export_result(result, to, fmt, bags, mapping, rollouts, cameras,
+                         min_frames=min_frames)
 
 
-def export_outcome(outcome: Any, fmt: str, to: Path) -> Path:
+def export_outcome(outcome: Any, fmt: str, to: Path,
+                   checkpoint: Path | str | None = None) -> Path:
     """The curator's export of a fresh outcome: its kept demos, read with the mapping that
-    scored them, replacing a previous export at ``to``."""
-    summary = export_result(outcome.to_dict(), Path(to), fmt, None, None, replace=True)
+    scored them, replacing a previous export at ``to``; no stretch shorter than the chunk
+    of ``checkpoint``'s policy (the one that scored them)."""
+    from athena_ros.policy.checkpoint import CheckpointError
+
+    try:
+        min_frames = default_min_frames(checkpoint)
+    except (CheckpointError, OSError, ValueError, KeyError):  # a plug-in's: not our config
+        min_frames = default_min_frames()
+    summary = export_result(outcome.to_dict(), Path(to), fmt, None, None, replace=True,
+                            min_frames=min_frames)
     return Path(summary["to"])
 
 
@@ -245,11 +346,13 @@ def reading_mapping(result: dict[str, Any], mapping: str | Path | None) -> Any:
 
 def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None = None,
                   mapping: str | Path | None = None, rollouts: bool = False,
-                  cameras: Sequence[str] | None = None, replace: bool = False
-                  ) -> dict[str, Any]:
+                  cameras: Sequence[str] | None = None, replace: bool = False,
+                  min_frames: int | None = None) -> dict[str, Any]:
     """:func:`export` of a result already read; ``mapping`` (a spec, as ``--mapping``)
     must agree with the one the result was read with; ``replace`` swaps out a previous
     export."""
+    from athena_ros.curation import trim
+
     if fmt not in FORMATS:
         raise ExportError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
     source = Path(bags or result.get("source") or "")
@@ -259,18 +362,28 @@ def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None 
     topic_mapping = reading_mapping(result, mapping)
     to = Path(to)
     _target(to, source, replace)
-    infos = _catalog(source, _selection(result, rollouts))
+    min_frames = default_min_frames() if min_frames is None else min_frames
+    try:
+        sel = trim.selection(result, min_frames)
+    except ValueError as exc:
+        raise ExportError(str(exc)) from None
+    infos = _catalog(source, _selection(result, rollouts, sel))
+    if not result.get("frames"):
+        sel = None  # a demo result: exported exactly as before
     to.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{to.name}.", dir=to.parent))
     old = to.parent / f"{tmp.name}.old"
     try:
         if fmt == "rosbag2":
-            summary = export_rosbag2(infos, tmp, topic_mapping, cameras)
+            summary = export_rosbag2(infos, tmp, topic_mapping, cameras, sel)
         elif fmt == "list":
-            summary = export_list(infos, tmp)
+            summary = export_list(infos, tmp, sel)
         else:
-            summary = export_lerobot(infos, tmp, to, topic_mapping, cameras)
+            summary = export_lerobot(infos, tmp, to, topic_mapping, cameras, sel)
         summary = {"to": str(to), "format": fmt, "source": str(source), **summary}
+        if sel is not None:
+            summary |= {"granularity": sel.granularity, "min_frames": min_frames,
+                        "dropped": sel.notes}
         (tmp / MARKER).write_text(json.dumps(summary) + "\n", encoding="utf8")
         if to.exists():
             os.replace(to, old)  # an empty directory, or a previous export (replace)

@@ -86,7 +86,8 @@ def run_curation(request: CurationRequest, config: InfluenceConfig) -> CurationR
         from athena_ros.curation.export import export_outcome
 
         report["export"] = export_outcome(outcome, request.export, request.export_to or
-                                          request.report_dir() / f"export_{request.export}")
+                                          request.report_dir() / f"export_{request.export}",
+                                          request.checkpoint)
     if request.out is not None and request.out.suffix == ".json":
         out = request.out
         write_files(out.with_name(f".{out.name}.lock"),

@@ -32,13 +32,13 @@ from typing import Any
 import numpy as np
 
 from athena_ros.curation.stretches import GRANULARITIES, DemoFrames, frame_map
+from athena_ros.episodes import facts as F
 from athena_ros.episodes.ids import InvalidNameError, validate_name
 
 log = logging.getLogger(__name__)
 
 #: custom_data keys of an exported stretch: the source episode and the range it was cut from.
-KEY_SOURCE_ID = "athena.source_episode_id"
-KEY_SOURCE_RANGE = "athena.source_range"  # JSON: frames [start, stop), time_ns [first, last]
+KEY_SOURCE_ID, KEY_SOURCE_RANGE = F.KEY_SOURCE_EPISODE_ID, F.KEY_SOURCE_RANGE
 
 
 @dataclass(frozen=True)
@@ -144,9 +144,11 @@ class Selection:
             return None
         return ps
 
-    def pieces_for(self, episode_id: str) -> list[Piece] | None:
-        """The pieces of a demo listed in ``frames`` (weighted whole ones too), else None."""
-        return self.pieces.get(episode_id)
+    def cut(self, episode_id: str) -> list[Piece] | None:
+        """The pieces of a demo cut into stretches, None for one used whole (weighted or
+        not): what export writes as new episodes."""
+        ps = self.pieces.get(episode_id)
+        return None if ps is None or (len(ps) == 1 and ps[0].whole) else ps
 
 
 def selection(result: Mapping[str, Any], min_frames: int) -> Selection:

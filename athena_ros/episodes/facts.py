@@ -17,6 +17,10 @@ values (label history, simulator ground truth) are JSON. Keys:
 - ``athena.latency_ms.<topic>``: JSON latency percentiles (publication to reception, ms);
   ``athena.warnings``: what the recorder warned of (losses, control topics arriving late:
   latency p99 past its ``latency_warn_ms``); ``athena.start_ns`` / ``athena.stop_ns``: the span.
+- ``athena.source_episode_id``, ``athena.source_range``: an episode ``export`` cut from a kept
+  stretch of another (``athena_ros.curation.trim``): the source's id, and JSON of the range
+  (``frames`` [start, stop) of the source as curated, ``time_ns`` [first, last] sample's bag
+  time, ``stretch``: its index among the demo's kept stretches, ``score``).
 """
 
 from __future__ import annotations
@@ -30,6 +34,9 @@ KEY_LABEL = "athena.label"
 KEY_LABEL_SOURCE = "athena.label_source"
 KEY_LABEL_HISTORY = "athena.label_history"
 KEY_SIM_GROUND_TRUTH = "athena.sim_ground_truth"
+
+KEY_SOURCE_EPISODE_ID = "athena.source_episode_id"
+KEY_SOURCE_RANGE = "athena.source_range"
 
 KEY_LOST_ACTION = "athena.lost./action"
 KEY_INCOMPLETE = "athena.incomplete"

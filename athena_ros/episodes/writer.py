@@ -307,6 +307,7 @@ def write_episode(
     ground_truth: Mapping[str, Any] | None = None,
     success: bool | None = None,
     images: Mapping[str, ArrayLike] | None = None,
+    facts: Mapping[str, str] | None = None,
 ) -> Path:
     """Write a whole episode from arrays: ``qpos``/``qvel`` (T or T+1, 14), ``actions`` (T, 14),
     ``object_pose`` (T or T+1, 7, xyz + quat wxyz). Step t is stamped ``timestamps_ns[t]``
@@ -314,6 +315,7 @@ def write_episode(
     ``success`` labels a rollout (source auto). ``images`` maps a camera name to its frames
     (T or T+1, H, W, 3) uint8, written as rgb8 ``sensor_msgs/Image`` on
     ``/<camera>/camera/color/image_rect_raw`` with the step's stamp (frame before state).
+    ``facts``: further ``custom_data`` entries (e.g. an exported stretch's source).
     """
     actions = np.asarray(actions, dtype=np.float64)
     qpos = np.asarray(qpos, dtype=np.float64)
@@ -334,6 +336,8 @@ def write_episode(
     writer = EpisodeWriter(
         bag_root, dataset, episode_id, kind=kind, task=task, ground_truth=ground_truth
     )
+    for key, value in (facts or {}).items():
+        writer.set_fact(key, value)
     writer.open()
     try:
         for t in range(n_obs):

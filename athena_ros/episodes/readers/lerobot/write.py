@@ -14,7 +14,9 @@ columns; ``meta/tasks.parquet`` (index ``task``: the text; column ``task_index``
 feature, and of each camera per channel in [0, 1] with shape (3, 1, 1), as LeRobot computes
 image stats); ``meta/info.json`` with the totals. The episodes' athena facts (source id,
 kind, label) go to the sidecar beside the dataset, as for any LeRobot dataset, so reading the
-export back gives the source's ids.
+export back gives the source's ids (an exported stretch's: its own, with its source and range).
+With ``weights`` (a ``weights`` curation) every row also has a ``sample_weight`` (float32, in
+[0, 1]), a feature with its stats like the others.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ DATA = M.V3_DATA.format(**CHUNK)
 EPISODES = M.V3_EPISODES.format(**CHUNK)
 NUMERIC = ("observation.state", "action", "timestamp", "frame_index", "episode_index", "index",
            "task_index")
+WEIGHT = "sample_weight"  # the frame's weight of a ``weights`` curation, when exported with one
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 #: Frames per episode and camera that image stats are computed from (LeRobot samples too).
 IMAGE_SAMPLES = 100
@@ -89,7 +92,8 @@ def image_stats(frames: np.ndarray) -> dict[str, list]:
     return {k: ([[[x]] for x in v] if k != "count" else [len(pick)]) for k, v in flat.items()}
 
 
-def _features(cameras: Mapping[str, tuple[int, int]], fps: int) -> dict[str, Any]:
+def _features(cameras: Mapping[str, tuple[int, int]], fps: int, weighted: bool = False
+              ) -> dict[str, Any]:
     vec = {"dtype": "float32", "shape": [len(JOINT_NAMES)], "names": list(JOINT_NAMES)}
     scalar = {"shape": [1], "names": None}
     return {
@@ -104,12 +108,17 @@ def _features(cameras: Mapping[str, tuple[int, int]], fps: int) -> dict[str, Any
         "timestamp": {"dtype": "float32", **scalar},
         **{k: {"dtype": "int64", **scalar}
            for k in ("frame_index", "episode_index", "index", "task_index")},
+        **({WEIGHT: {"dtype": "float32", **scalar}} if weighted else {}),
     }
 
 
-def _columns(episodes: Sequence[Any], tasks: list[str]) -> dict[str, np.ndarray]:
-    """The data file's columns, all episodes' rows concatenated."""
+def _columns(episodes: Sequence[Any], tasks: list[str],
+             weights: Sequence[np.ndarray] | None = None) -> dict[str, np.ndarray]:
+    """The data file's columns, all episodes' rows concatenated (``sample_weight`` too when
+    ``weights`` gives each episode's)."""
     cols: dict[str, list[np.ndarray]] = {k: [] for k in NUMERIC}
+    if weights is not None:
+        cols[WEIGHT] = [np.asarray(w, dtype=np.float32) for w in weights]
     start = 0
     for i, e in enumerate(episodes):
         n = e.length
@@ -141,7 +150,7 @@ def _episode_rows(episodes: Sequence[Any], cols: dict[str, np.ndarray],
             key = f"videos/{video_key(cam)}"
             row |= {f"{key}/chunk_index": 0, f"{key}/file_index": 0,
                     f"{key}/from_timestamp": t0, f"{key}/to_timestamp": t0 + n / fps}
-        for k in NUMERIC:
+        for k in cols:
             row |= {f"stats/{k}/{s}": v for s, v in stats(cols[k][start:start + n]).items()}
         for cam, per_episode in frames.items():
             row |= {f"stats/{video_key(cam)}/{s}": v
@@ -153,10 +162,12 @@ def _episode_rows(episodes: Sequence[Any], cols: dict[str, np.ndarray],
 
 
 def write_lerobot(root: Path, episodes: Sequence[Any],
-                  frames: Mapping[str, Sequence[np.ndarray]] | None = None) -> dict[str, Any]:
+                  frames: Mapping[str, Sequence[np.ndarray]] | None = None,
+                  weights: Sequence[np.ndarray] | None = None) -> dict[str, Any]:
     """Write ``episodes`` (:class:`~athena_ros.episodes.Episode`) as a v3.0 dataset at
-    ``root`` (created); ``frames``: camera -> one (T, H, W, 3) array per episode. Returns the
-    sidecar facts by new episode name (the caller writes them beside ``root``)."""
+    ``root`` (created); ``frames``: camera -> one (T, H, W, 3) array per episode;
+    ``weights``: one (T,) array of sample weights per episode (the ``sample_weight`` column).
+    Returns the sidecar facts by new episode name (the caller writes them beside ``root``)."""
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -164,14 +175,15 @@ def write_lerobot(root: Path, episodes: Sequence[Any],
     frames = frames or {}
     fps = fps_of(episodes)
     tasks = sorted({e.task for e in episodes})
-    cols = _columns(episodes, tasks)
+    cols = _columns(episodes, tasks, weights)
     vec = pa.list_(pa.float32())
     table = pa.table({
         "observation.state": pa.array(list(cols["observation.state"]), type=vec),
         "action": pa.array(list(cols["action"]), type=vec),
         "timestamp": pa.array(cols["timestamp"], type=pa.float32()),
         **{k: pa.array(cols[k], type=pa.int64())
-           for k in ("frame_index", "episode_index", "index", "task_index")}})
+           for k in ("frame_index", "episode_index", "index", "task_index")},
+        **({WEIGHT: pa.array(cols[WEIGHT], type=pa.float32())} if WEIGHT in cols else {})})
     for rel in (DATA, EPISODES):
         (root / rel).parent.mkdir(parents=True)
     pq.write_table(table, root / DATA)
@@ -184,7 +196,7 @@ def write_lerobot(root: Path, episodes: Sequence[Any],
         video = np.concatenate(list(per_episode))
         sizes[cam] = tuple(int(s) + int(s) % 2 for s in video.shape[1:3])  # as encoded
         write_mp4(root / M.V3_VIDEO.format(video_key=video_key(cam), **CHUNK), video, fps)
-    all_stats = {k: stats(cols[k]) for k in NUMERIC}
+    all_stats = {k: stats(cols[k]) for k in cols}
     all_stats |= {video_key(c): image_stats(np.concatenate(list(v))) for c, v in frames.items()}
     (root / M.STATS).write_text(json.dumps(all_stats, indent=1), encoding="utf8")
     n_frames = int(len(cols["index"]))
@@ -194,7 +206,7 @@ def write_lerobot(root: Path, episodes: Sequence[Any],
         "chunks_size": 1000, "data_files_size_in_mb": 100, "video_files_size_in_mb": 500,
         "splits": {"train": f"0:{len(episodes)}"},
         "data_path": M.V3_DATA, "video_path": M.V3_VIDEO if frames else None,
-        "features": _features(sizes, fps),
+        "features": _features(sizes, fps, WEIGHT in cols),
     }
     (root / M.INFO).write_text(json.dumps(info, indent=4), encoding="utf8")
     return {f"episode_{i:06d}": _facts(e) for i, e in enumerate(episodes)}
@@ -204,4 +216,7 @@ def _facts(e: Any) -> dict[str, str]:
     facts = {F.KEY_EPISODE_ID: e.episode_id, F.KEY_KIND: e.kind, F.KEY_TASK: e.task}
     if e.label:
         facts[F.KEY_LABEL] = e.label
+    for key in (F.KEY_SOURCE_EPISODE_ID, F.KEY_SOURCE_RANGE):  # an exported stretch's origin
+        if key in e.custom_data:
+            facts[key] = e.custom_data[key]
     return facts
