@@ -23,6 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from athena_ros.curation.report_frames import CSS as FRAMES_CSS
+from athena_ros.curation.report_frames import frames_section
+
 log = logging.getLogger(__name__)
 
 #: Columns of the MII terms, in the order of Prop. 4.1.
@@ -260,6 +263,9 @@ def render(outcome: Any) -> str:
                      f'{counts["total"]}</h2>')
         parts.append(_table(headers, _demo_rows(demos, episodes, components)).replace(
             '<table class="sortable">', f'<table class="sortable demos" data-task="{_e(task)}">'))
+    # segment / weights: each demo's influence over time ("" for a demo curation)
+    inside = frames_section(outcome, episodes, png_data_uri)
+    parts.append(inside)
     rollouts = getattr(outcome, "rollouts", None) or []
     parts.append(f"<h2>Rollouts used ({len(rollouts) or outcome.rollouts_used})</h2>")
     parts.append(_table(["rollout", "task", "label"], [
@@ -280,6 +286,7 @@ def render(outcome: Any) -> str:
               "influence": getattr(outcome, "config", None) or {}}
     parts.append("<h2>Configuration</h2><pre>" + _e(json.dumps(config, indent=1, default=str))
                  + "</pre>")
+    css = CSS + (FRAMES_CSS if inside else "")  # a demo curation's page as it always was
     return ("<!DOCTYPE html><html lang=\"en\"><head><meta charset=\"utf-8\">"
-            f"<title>athena_ros curation: {_e(outcome.dataset)}</title><style>{CSS}</style>"
+            f"<title>athena_ros curation: {_e(outcome.dataset)}</title><style>{css}</style>"
             f"</head><body>{''.join(parts)}<script>{JS}</script></body></html>\n")
