@@ -126,3 +126,28 @@ def test_the_rule_asks_a_higher_mean_and_a_worst_seed_no_lower() -> None:
     assert not rule["full + 4 heads (exploratory)"]["passes"]  # not under the rule
     results[0]["options"]["4 heads"]["auc"]["all"] = 0.49  # a worse worst seed fails
     assert not ensembles.decide(results)["4 heads"]["passes"]
+
+
+def _seed(seed: int, ref: float, heads: float) -> dict:
+    costs = {"full": {"train_cpu": 30.0, "influence_cpu": 70.0},
+             "head0": {"train_cpu": 20.0, "influence_cpu": 30.0},
+             "head1": {"train_cpu": 20.0, "influence_cpu": 30.0}}
+    return {"seed_dir": f"w/seed{seed}", "harmful": ["blind"], "member_costs": costs,
+            "options": {"one full fine-tune": {"members": ["full"], "cpu": 100.0,
+                                               "vs_one": 1.0,
+                                               "auc": {"all": ref, "blind": ref}},
+                        "2 heads": {"members": ["head0", "head1"], "cpu": 100.0,
+                                    "vs_one": 1.0, "auc": {"all": heads, "blind": None}}},
+            "spearman_heads": {"head0-head1": 0.9}, "heads_alone_auc": [0.5, 0.6]}
+
+
+def test_merged_runs_make_one_table(tmp_path: Path, capsys) -> None:
+    for seed, (ref, heads) in {100: (0.6, 0.7), 101: (0.5, 0.6)}.items():
+        (tmp_path / f"{seed}.json").write_text(json.dumps({"results": [_seed(seed, ref, heads)]}))
+    out = tmp_path / "merged.json"
+    assert ensembles.main(["--merge", str(tmp_path / "100.json"), str(tmp_path / "101.json"),
+                           "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "| 2 heads | 2 | 0.65 / 0.60 (0.70 / 0.60) | - | 20 | 30 | 100 | 1.00 | passes |" in text
+    assert "| seed101 | 0.90 | 0.90 |" in text
+    assert json.loads(out.read_text())["decision"]["2 heads"]["passes"]

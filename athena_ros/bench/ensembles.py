@@ -281,7 +281,10 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("seed_dirs", nargs="+", type=Path)
+    parser.add_argument("seed_dirs", nargs="*", type=Path)
+    parser.add_argument("--merge", nargs="+", type=Path, default=[],
+                        help="Results of earlier runs (their --out JSON, e.g. one per seed run "
+                             "side by side): their seeds join the table; nothing recomputed.")
     parser.add_argument("--heads", type=int, default=4, help="K: heads per seed.")
     parser.add_argument("--trainable", default="last",
                         help="Comma-separated parameter patterns a head trains; 'last': the "
@@ -293,7 +296,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
                         "%(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
-    results = [study(d, args.heads, args.trainable, args.steps) for d in args.seed_dirs]
+    results = [r for path in args.merge for r in json.loads(path.read_text())["results"]]
+    results += [study(d, args.heads, args.trainable, args.steps) for d in args.seed_dirs]
+    if not results:
+        parser.error("name seed directories or --merge results")
     from .common import command_line, header, write_json
 
     write_json(args.out, {**header(command_line()), "results": results,
