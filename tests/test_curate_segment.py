@@ -178,3 +178,25 @@ def test_the_curate_service_takes_a_granularity(dataset, tmp_path) -> None:
     assert sum(s.length for f in frames.values() for s in f.removed()) == n_removed(total, 0.25)
     assert [(d.episode_id, d.kept) for d in msg.demos] == [
         (d["episode_id"], bool(frames[d["episode_id"]].kept())) for d in result["demos"]]
+
+
+@pytest.mark.slow
+def test_torchrun_ranks_give_the_same_per_timestep_influence(dataset, tmp_path,
+                                                              monkeypatch) -> None:
+    """Each rank computes its shard's demos; the all-reduced contributions, handed back beside
+    the ranks' outcome, equal the one-process run's."""
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])  # ranks run `-m athena_ros...`
+    flags = ("--method", "global", "--ratio", "0.2", "--granularity", "segment")
+    one = _curate(dataset, tmp_path / "one" / "r.json", *flags)
+    two = _curate(dataset, tmp_path / "two" / "r.json", *flags, "--launcher", "torchrun",
+                  "--nproc", "2")
+    a, b = (Timesteps.load(tmp_path / d / r["timesteps"])
+            for d, r in (("one", one), ("two", two)))
+    assert a.ids == b.ids and np.array_equal(a.offsets, b.offsets)
+    scale = np.abs(a.local).max() + np.abs(a.cross).max()
+    np.testing.assert_allclose(b.local, a.local, rtol=1e-4, atol=1e-5 * scale)
+    np.testing.assert_allclose(b.cross, a.cross, rtol=1e-4, atol=1e-5 * scale)
+    assert (a.local != 0).all()  # every rank's demos arrived, none left at the zeros
+    removed = [sum(s["stop"] - s["start"] for f in r["frames"] for s in f["stretches"]
+                   if not s["kept"]) for r in (one, two)]
+    assert removed[0] == removed[1] > 0
