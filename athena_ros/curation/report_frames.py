@@ -46,7 +46,8 @@ THUMB_SIZE = (96, 128)  # (H, W) decoded from a bag, as the report's thumbnails
 _METHOD_RULES = {"global": "global", "cupid": "local"}
 
 CSS = """
-section.demo-frames{margin:1em 0 1.4em}section.demo-frames h3{font-size:1em;margin:.3em 0}
+section.demo-frames{margin:1em 0 1.4em;width:fit-content}
+section.demo-frames h3{font-size:1em;margin:.3em 0}
 svg.influence{background:#fafafa;border:1px solid #ddd}svg.influence rect.removed{fill:#f4b4ae}
 .boundaries{display:flex;flex-wrap:wrap;gap:.8em;margin:.4em 0}
 figure.stretch{margin:0;padding:.3em;border:1px solid #eee}figure.stretch img{margin-right:.2em;
@@ -125,7 +126,9 @@ def influence_svg(frames: DemoFrames, utility: np.ndarray | None,
                      f'y2="{zero:.1f}" stroke="#aaa" stroke-dasharray="3,3"/>')
         parts.append(_polyline(idx, u[idx], lo, hi, total, "utility", "#1f5fa8"))
         parts.append(f'<text x="{PAD_L - 4}" y="{top + 9}" text-anchor="end">{hi:.2g}</text>'
-                     f'<text x="{PAD_L - 4}" y="{bottom}" text-anchor="end">{lo:.2g}</text>')
+                     f'<text x="{PAD_L - 4}" y="{bottom}" text-anchor="end">{lo:.2g}</text>'
+                     f'<text x="{PAD_L - 4}" y="{(top + bottom) / 2 + 3:.0f}" '
+                     'text-anchor="end" fill="#1f5fa8">infl.</text>')
     else:
         parts.append(f'<text x="{PAD_L + 6}" y="{top + 14}" fill="#777">per-frame influence '
                      "not at hand (the result's timesteps file was not loaded)</text>")
@@ -232,11 +235,11 @@ def _boundaries(frames: DemoFrames, episode: Any, thumb: Callable[[np.ndarray], 
     for s in removed:
         imgs = "".join(
             f'<img class="boundary" data-edge="{edge}" data-frame="{f}" alt="frame {f}" '
-            f'width="{THUMB_SIZE[1]}" src="{thumb(images[f])}">'
+            f'title="{edge}: frame {f}" width="{THUMB_SIZE[1]}" src="{thumb(images[f])}">'
             for edge, f in (("start", s.start), ("end", s.stop - 1)) if f in images)
         figures.append(f'<figure class="stretch" data-start="{s.start}" data-stop="{s.stop}">'
-                       f"{imgs}<figcaption>{_e(_range_text(s, stamps))} removed: first and "
-                       "last frame</figcaption></figure>")
+                       f"{imgs}<figcaption>{_e(_range_text(s, stamps))} removed: its first "
+                       "(left) and last (right) frame</figcaption></figure>")
     more = len(frames.removed()) - len(removed)
     return (f'<div class="boundaries">{"".join(figures)}</div>'
             + (f'<p class="muted">{more} more removed stretches</p>' if more > 0 else ""))
