@@ -263,3 +263,17 @@ def test_a_late_last_message_before_the_stop_is_not_a_hole():
     stop = int(t[98] + 2e6)
     lost = count_from_stamps(np.delete(t[:99], [50]), int(t[0]) - 1, stop, 0, after)
     assert lost is not None and lost.lost == 1
+
+
+def test_a_publisher_a_few_ms_late_keeps_its_stamp_count():
+    """A Python publisher loop on a loaded machine: each 50 Hz message 2.5 ms late on average
+    (up to 10 ms). A slope fitted over the first few stamps followed their jitter and the grid
+    drifted off the stream: a third of such streams had no stamp count, so a tail that never
+    arrived was counted by nothing (tests/test_nodes_recorder_truth.py, the relay killed)."""
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        t = (T0 + np.arange(300) * ACT_P + rng.exponential(2.5e6, 300).clip(0, 10e6))
+        t = t.astype(np.int64)
+        count = count_from_stamps(np.delete(t, [100, 200, 250]), int(t[0]), int(t[-1]),
+                                  int(t[0] - ACT_P), int(t[-1] + ACT_P))
+        assert count is not None and count.lost == 3, seed

@@ -30,6 +30,9 @@ MIN_MESSAGES = 10
 #: steady stream has :data:`MIN_ON_GRID` of its stamps so.
 ON_GRID = 0.25
 MIN_ON_GRID = 0.8
+#: Slots the stamps in the fit must span before it learns the period from them (a shorter
+#: span keeps the median step's).
+FIT_SLOTS = 16
 #: Header stamps further than this from the DDS source timestamps are on another clock (a
 #: simulator's time): the episode's span cannot be placed among them.
 MAX_CLOCK_OFFSET_NS = 1_000_000_000
@@ -118,9 +121,10 @@ def fit_grid(stamps: np.ndarray) -> tuple[float, float, np.ndarray] | None:
     Slots come from the grid, never from rounding each step (a publisher that is late and then
     catches up in a burst would shift every later slot by one): each stamp takes the slot
     nearest to it on the grid fitted so far, and the stamps on time (within ``ON_GRID`` of a
-    period of their slot) refine the fit by least squares as they come, so the grid is only
-    ever extrapolated to the next stamp. A late stamp can take its successor's slot; counts
-    are taken between the first and the last stamp, where such collisions cancel."""
+    period of their slot) refine the fit by least squares as they come (its period once they
+    span :data:`FIT_SLOTS` slots), so the grid is only ever extrapolated to the next stamp.
+    A late stamp can take its successor's slot; counts are taken between the first and the
+    last stamp, where such collisions cancel."""
     n = len(stamps)
     if n < MIN_MESSAGES:
         return None
@@ -139,8 +143,14 @@ def fit_grid(stamps: np.ndarray) -> tuple[float, float, np.ndarray] | None:
             m += 1
             sk, skk, st, skt = sk + slot, skk + slot * slot, st + t[i], skt + slot * t[i]
             den = m * skk - sk * sk
-            if m >= 2 and den > 0 and (period_new := (m * skt - sk * st) / den) > 0:
+            # A slope fitted over a few slots follows their jitter (a few ms late here or
+            # there moves it by percents, and the grid drifts off the stream): until the
+            # fitted stamps span FIT_SLOTS slots only the origin moves, on the median's period.
+            if slot - k[0] >= FIT_SLOTS and den > 0 and (
+                    period_new := (m * skt - sk * st) / den) > 0:
                 period, origin = period_new, (st - period_new * sk) / m
+            else:
+                origin = (st - period * sk) / m
     if m < MIN_ON_GRID * n or k[-1] <= k[0]:
         return None
     # The least-squares origin is the stamps' mean delay behind their slots; a publisher's
