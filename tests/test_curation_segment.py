@@ -50,14 +50,16 @@ def test_a_kept_gap_shorter_than_the_chunk_is_merged_into_the_removed_stretches(
     p = SegmentParams(smooth=1, min_length=5)
     out = segment({"d": u}, 23 / 40, p)["d"]  # the blocks and the gap: 23 frames
     assert _spans(out, kept=False) == [(5, 28)]
-    assert out.notes == ["kept stretch [15, 18) shorter than the minimum 5 frames: merged "
-                         "into its neighbours"]
+    assert out.notes == ["kept stretch [15, 18) shorter than the minimum 5 frames: removed "
+                         "with the frames beside"]
     # with a chunk of 1 the gap stays kept: the merge is the chunk rule's doing
     one = segment({"d": u}, 20 / 40, SegmentParams(smooth=1, min_length=1))["d"]
     assert _spans(one, kept=False) == [(5, 15), (18, 28)] and one.notes == []
     # merge_gap merges a gap the chunk allows
     gap = segment({"d": u}, 23 / 40, SegmentParams(smooth=1, min_length=2, merge_gap=4))["d"]
-    assert _spans(gap, kept=False) == [(5, 28)] and "merge_gap 4" in gap.notes[0]
+    assert _spans(gap, kept=False) == [(5, 28)]
+    assert gap.notes == ["kept gap [15, 18) shorter than merge_gap 4: removed with the "
+                         "stretches beside"]
 
 
 def test_a_removed_stretch_shorter_than_the_chunk_is_dropped_with_a_note() -> None:
@@ -66,8 +68,8 @@ def test_a_removed_stretch_shorter_than_the_chunk_is_dropped_with_a_note() -> No
     out = segment({"d": u}, 10 / 40, SegmentParams(smooth=1, min_length=5))["d"]
     assert _spans(out, kept=False) == [(25, 35)]
     assert _spans(out, kept=True) == [(0, 25), (35, 40)]
-    assert out.notes == ["removed stretch [10, 13) shorter than the minimum 5 frames: merged "
-                         "into its neighbours"]
+    assert out.notes == ["removed stretch [10, 13) shorter than the minimum 5 frames: kept "
+                         "with the frames beside"]
 
 
 def test_a_demo_shorter_than_the_chunk_is_one_stretch() -> None:
@@ -90,6 +92,7 @@ def test_rho_is_the_share_of_frames_removed_exactly(ratio: float) -> None:
     for f in out.values():
         assert f.frames == len(util[f.episode_id])
         assert len(f.stretches) == 1 or all(s.length >= 8 for s in f.stretches)
+        assert len(f.notes) <= 3  # one line per kind of merge, however many stretches
 
 
 def test_without_smoothing_or_a_chunk_the_lowest_frames_are_removed() -> None:

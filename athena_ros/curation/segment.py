@@ -133,14 +133,15 @@ def _clean(mask: np.ndarray, p: SegmentParams, notes: list[str] | None = None) -
                          f"({p.min_length}): {'removed' if removed else 'kept'} whole")
         out[:] = removed
         return out
-    if p.merge_gap > 0:
-        for a, b, removed in _runs(out):
-            if not removed and 0 < a and b < h and b - a < p.merge_gap:
-                out[a:b] = True
-                if notes is not None:
-                    notes.append(f"kept gap [{a}, {b}) shorter than merge_gap {p.merge_gap}: "
-                                 "removed with the stretches beside it")
+    gaps = [(a, b) for a, b, removed in _runs(out)
+            if not removed and 0 < a and b < h and b - a < p.merge_gap]
+    for a, b in gaps:
+        out[a:b] = True
+    if gaps and notes is not None:
+        notes.append(f"kept gap{'s' if len(gaps) > 1 else ''} {_spans(gaps)} shorter than "
+                     f"merge_gap {p.merge_gap}: removed with the stretches beside")
     runs = _runs(out)
+    merged: dict[bool, list[tuple[int, int]]] = {True: [], False: []}  # by kind: was removed
     while len(runs) > 1:
         q = min(range(len(runs)), key=lambda i: (runs[i][1] - runs[i][0], runs[i][0]))
         a, b, removed = runs[q]
@@ -148,12 +149,27 @@ def _clean(mask: np.ndarray, p: SegmentParams, notes: list[str] | None = None) -
             break
         lo, hi = max(q - 1, 0), min(q + 1, len(runs) - 1)
         runs[lo:hi + 1] = [[runs[lo][0], runs[hi][1], not removed]]  # joins its neighbours
-        if notes is not None:
-            notes.append(f"{'removed' if removed else 'kept'} stretch [{a}, {b}) shorter than "
-                         f"the minimum {p.min_length} frames: merged into its neighbours")
+        merged[removed].append((a, b))
     for a, b, removed in runs:
         out[a:b] = removed
+    if notes is not None:
+        for removed, spans in merged.items():
+            if spans:
+                notes.append(_merge_note(spans, removed, p.min_length))
     return out
+
+
+def _merge_note(spans: list[tuple[int, int]], removed: bool, min_length: int) -> str:
+    """One note for the stretches of one kind merged into their neighbours."""
+    kind, now = ("removed", "kept") if removed else ("kept", "removed")
+    return (f"{kind} stretch{'es' if len(spans) > 1 else ''} {_spans(spans)} shorter than the "
+            f"minimum {min_length} frames: {now} with the frames beside")
+
+
+def _spans(spans: list[tuple[int, int]], show: int = 6) -> str:
+    """``[a, b), [c, d)``: the first ``show`` frame ranges, then how many in all."""
+    listed = ", ".join(f"[{a}, {b})" for a, b in sorted(spans)[:show])
+    return listed + (f", ... ({len(spans)} in all)" if len(spans) > show else "")
 
 
 def _marked(order: np.ndarray, k: int, sizes: Sequence[int], p: SegmentParams
