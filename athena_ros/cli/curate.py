@@ -56,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"flagged {d.episode_id} ({'kept' if d.kept else 'removed'}): {d.flagged} "
               "(--exclude-flagged leaves it out)")
     if outcome.frames:
-        print(frames_summary(outcome.granularity, outcome.frames))
+        print(_frames_summary(outcome.granularity, outcome.frames))
     print(f"result: {report['json']}\nplots: {report['scores_png']}, {report['kept_png']}")
     if "timesteps" in report:
         print(f"per-timestep influence: {report['timesteps']}")
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def frames_summary(granularity: str, frames: list[dict]) -> str:
+def _frames_summary(granularity: str, frames: list[dict]) -> str:
     """One line: the frames (or the frame weight) a segment (weights) curation took away."""
     from athena_ros.curation.stretches import frame_map
 
