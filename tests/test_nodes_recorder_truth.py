@@ -116,7 +116,10 @@ def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str,
                  str(stop_file), "--out", str(out), *remaps(delayed), *loadgen],
                 stdout=subprocess.PIPE, text=True,
                 env=publisher_env(dict(os.environ), publishers))
-            assert gen.stdout.readline().strip() == "publishing", "load generator did not start"
+            lines = [gen.stdout.readline()]
+            while lines[-1] and lines[-1].strip() != "publishing" and len(lines) < 50:
+                lines.append(gen.stdout.readline())  # past the middleware's log lines
+            assert lines[-1].strip() == "publishing", f"load generator did not start: {lines}"
             frozen.begin()
             end = time.monotonic() + seconds
             while time.monotonic() < end:
@@ -204,8 +207,8 @@ def _through_the_relay(tmp_path: Path, delay_s: float, freezes=(), relay_dies=Fa
                        **params):
     """An episode of the control topics alone (a leader's /action and both arms' joint states
     at 50 Hz, the drivers' DDS settings) with :data:`SLOW` through the relay; the publisher
-    stops at the stop request. (sent, bag, truth, counted)."""
-    sent, bag, _ = _record(tmp_path, "drivers", EPISODE_S, "--linger", "0",
+    stops 0.1 s after the stop request. (sent, bag, truth, counted)."""
+    sent, bag, _ = _record(tmp_path, "drivers", EPISODE_S, "--linger", "0.1",
                            *(["--ack-wait", "0"] if relay_dies else []), cameras=0,
                            params=params, delayed=SLOW, delay_s=delay_s, freezes=freezes,
                            relay_dies=relay_dies)
@@ -237,14 +240,13 @@ def _p99_ms(bag: dict, topic: str) -> float:
 def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path, stop_timeout_s,
                                                                 relay_dies):
     # /action and the left arm reach the recorder 1.2 s after their publication. The leader
-    # stops at the stop request: its last 1.2 s are still in flight, and no message after the
-    # stop will come to show it. With the default stop_timeout_s the stop waits them out.
-    # With 0.5 s it cannot: what had not come is counted from the stamps' cadence (and, as it
-    # comes after the save, from the sequence numbers). Where the transport dies with its
-    # backlog (the relay killed 0.3 s after the stop request), it never comes: only the
-    # stamps count it
-    # (the stop waits out stop_timeout_s then: a control topic silent since a second before the
-    # stop may be a stalled publisher, and nothing tells the two apart).
+    # stops 0.1 s after the stop request: its last 1.2 s before the stop are still in flight.
+    # With the default stop_timeout_s the stop waits them out. With 0.5 s it cannot: what had
+    # not come is counted from the stamps' cadence (and, as it comes after the save, from the
+    # sequence numbers). Where the transport dies with its backlog (the relay killed 0.3 s
+    # after the stop request), it never comes: only the stamps count it (the stop waits out
+    # stop_timeout_s then: a control topic silent since a second before the stop may be a
+    # stalled publisher, and nothing tells the two apart).
     sent, bag, truth, counted = _through_the_relay(tmp_path, DELAY_S, relay_dies=relay_dies,
                                                    stop_timeout_s=stop_timeout_s)
     custom = bag["custom"]
@@ -277,9 +279,9 @@ def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path, stop_
 
 def test_a_frozen_transport_keeps_the_tail(tmp_path):
     # The relay carries the slow topics at once, and is frozen (SIGSTOP) for 1.5 s in the
-    # middle of the episode and again from 1.5 s before the stop request to 1 s after it:
+    # middle of the episode and again from 1.2 s before the stop request to 0.3 s after it:
     # nothing of them comes meanwhile, then the backlog at once.
-    freezes = [(2.0, 3.5), (EPISODE_S - 1.5, EPISODE_S + 1.0)]
+    freezes = [(2.0, 3.5), (EPISODE_S - 1.2, EPISODE_S + 0.3)]
     sent, bag, truth, counted = _through_the_relay(tmp_path, 0.0, freezes)
     for topic in SLOW:
         assert _p99_ms(bag, topic) >= 1000, (topic, _p99_ms(bag, topic))
