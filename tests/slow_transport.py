@@ -17,6 +17,7 @@ import subprocess
 import sys
 import sysconfig
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -76,6 +77,8 @@ class DelayRelay:
         line = self.proc.stdout.readline().strip()
         assert line == "relaying", f"delay relay did not start: {line!r}\n" + (
             self.log_path.read_text()[-2000:])
+        # the middleware's log lines on its stdout from now on: drained, never a full pipe
+        threading.Thread(target=self.proc.stdout.read, daemon=True).start()
 
     def freeze(self) -> None:
         if self._frozen_at is None:
