@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from athena_ros.curation.export import ExportError, default_min_frames, export
+    from athena_ros.curation.export import ExportError, export
+    from athena_ros.curation.trim import default_min_frames
     from athena_ros.episodes.errors import EpisodeError
     from athena_ros.policy.checkpoint import CheckpointError
 

@@ -43,6 +43,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from athena_ros.curation import trim
 from athena_ros.episodes.errors import EpisodeError
 
 FORMATS = ("rosbag2", "lerobot", "list")
@@ -50,18 +51,6 @@ FORMATS = ("rosbag2", "lerobot", "list")
 
 class ExportError(ValueError):
     """An export that cannot be made, with the reason."""
-
-
-def default_min_frames(checkpoint: Path | str | None = None) -> int:
-    """The shortest stretch exported: the chunk H of ``checkpoint``'s policy, else the
-    default policy's."""
-    from athena_ros.policy.config import PolicyConfig
-
-    if checkpoint is None:
-        return PolicyConfig.__dataclass_fields__["horizon"].default
-    from athena_ros.policy.checkpoint import read_policy_config
-
-    return read_policy_config(Path(checkpoint)).horizon
 
 
 def _selection(result: dict[str, Any], rollouts: bool, sel: Any) -> list[str]:
@@ -323,9 +312,9 @@ def export_outcome(outcome: Any, fmt: str, to: Path,
     from athena_ros.policy.checkpoint import CheckpointError
 
     try:
-        min_frames = default_min_frames(checkpoint)
+        min_frames = trim.default_min_frames(checkpoint)
     except (CheckpointError, OSError, ValueError, KeyError):  # a plug-in's: not our config
-        min_frames = default_min_frames()
+        min_frames = trim.default_min_frames()
     summary = export_result(outcome.to_dict(), Path(to), fmt, None, None, replace=True,
                             min_frames=min_frames)
     return Path(summary["to"])
@@ -351,8 +340,6 @@ def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None 
     """:func:`export` of a result already read; ``mapping`` (a spec, as ``--mapping``)
     must agree with the one the result was read with; ``replace`` swaps out a previous
     export."""
-    from athena_ros.curation import trim
-
     if fmt not in FORMATS:
         raise ExportError(f"unknown format {fmt!r}; choose one of {', '.join(FORMATS)}")
     source = Path(bags or result.get("source") or "")
@@ -362,7 +349,7 @@ def export_result(result: dict[str, Any], to: Path, fmt: str, bags: Path | None 
     topic_mapping = reading_mapping(result, mapping)
     to = Path(to)
     _target(to, source, replace)
-    min_frames = default_min_frames() if min_frames is None else min_frames
+    min_frames = trim.default_min_frames() if min_frames is None else min_frames
     try:
         sel = trim.selection(result, min_frames)
     except ValueError as exc:

@@ -104,6 +104,18 @@ class Piece:
         return a, b
 
 
+def default_min_frames(checkpoint: Path | str | None = None) -> int:
+    """The shortest stretch exported: the chunk H of ``checkpoint``'s policy, else the
+    default policy's."""
+    from athena_ros.policy.config import PolicyConfig
+
+    if checkpoint is None:
+        return PolicyConfig.__dataclass_fields__["horizon"].default
+    from athena_ros.policy.checkpoint import read_policy_config
+
+    return read_policy_config(Path(checkpoint)).horizon
+
+
 def pieces_of(frames: DemoFrames, min_frames: int) -> tuple[list[Piece], list[str]]:
     """The kept stretches of one demo as pieces, and a note for each shorter than
     ``min_frames`` (dropped; also logged)."""
