@@ -119,8 +119,9 @@ class Finetuner(Node):
         if not_demos:
             raise ValueError(f"kept ids that are not demos: {not_demos[:5]}")
 
-    def _result_file(self, msg: CurationResult) -> Path | None:
-        """The curator's result file of ``msg`` when there is one and it is this result."""
+    def _result_file(self, msg: CurationResult) -> tuple[Path, dict] | None:
+        """The curator's result file of ``msg`` and its content, when there is one and it is
+        this result."""
         where = Path(self.curation_report) if self.curation_report else (
             self.bag_root / f"{msg.dataset}_report")
         path = where if where.suffix == ".json" else where / f"curation_{msg.method}.json"
@@ -142,15 +143,15 @@ class Finetuner(Node):
         if not same:
             self.get_logger().info(f"{path} is another curation than the one handed; training "
                                    "on its kept demos whole")
-        return path if same else None
+        return (path, result) if same else None
 
     def _selected(self, msg: CurationResult) -> tuple[list[str], Path | None]:
         """The demos to train on and the result file that curates them frame by frame (None:
         the message's kept demos, whole)."""
-        path = self._result_file(msg)
-        if path is None or read_result(path).get("granularity", "demo") == "demo":
+        found = self._result_file(msg)
+        if found is None or found[1].get("granularity", "demo") == "demo":
             return [d.episode_id for d in msg.demos if d.kept], None
-        return selection(read_result(path), 1).demos, path
+        return selection(found[1], 1).demos, found[0]
 
     def _work(self, msg: CurationResult) -> None:
         while msg is not None:
