@@ -155,9 +155,25 @@ def test_a_segment_result_in_the_report_trains_on_its_kept_stretches(bags: Path,
         other = _result([ids[0], ids[2]], [ids[1]])
         other.demos[0].score = 0.5  # another curation than the file's
         time.sleep(1.1)  # checkpoint directories are named to the second
-        whole = read_config(_update_for(node, other, after=first).checkpoint_path)
+        whole_update = _update_for(node, other, after=first).checkpoint_path
+        whole = read_config(whole_update)
+        # The message names its result file (a curator writing elsewhere): read when it lies
+        # under the bag root, never when it lies outside.
+        (report / "curation_athena.json").rename(moved := bags / "moved.json")
+        named = _result([ids[0], ids[2]], [ids[1]])
+        named.granularity, named.result_file = "segment", str(moved)
+        time.sleep(1.1)
+        by_name = _update_for(node, named, after=whole_update).checkpoint_path
+        outside = tmp_path / "outside.json"
+        outside.write_text(moved.read_text())
+        named.result_file = str(outside)
+        time.sleep(1.1)
+        not_read = read_config(_update_for(node, named, after=by_name).checkpoint_path)
+        by_name = read_config(by_name)
     finally:
         node.stop()
+    assert by_name["num_samples"] == trimmed["num_samples"] and "curation" in by_name
+    assert "curation" not in not_read
     lengths = {e.episode_id: e.length for e in episodes}
     assert trimmed["episodes"] == whole["episodes"] == [ids[0], ids[2]]
     assert trimmed["num_samples"] == (n - 20) + lengths[ids[2]]

@@ -15,10 +15,11 @@ is announced on ``/athena/policy_updates``. Bags of other recording tools are re
 ``mapping`` parameter (``task`` for bags that name none); the policy observes ``obs`` (as
 ``athena-ros train --obs``), by default what its start checkpoint observes.
 
-A curation inside demonstrations (``segment`` or ``weights``) travels in the curator's report,
-not in the message: the finetuner reads the result file of the message it is handed
-(``curation_report``: the report directory, by default the curator's ``<bag_root>/<dataset>_
-report``, or the result JSON itself) when that file is this very result (dataset, method,
+A curation inside demonstrations (``segment`` or ``weights``) travels in the curator's result
+file, which the message names (``result_file``): the finetuner reads it (or
+``curation_report`` when set: a report directory or the result JSON; without either the
+curator's default ``<bag_root>/<dataset>_report``; a ``result_file`` outside the bag root is
+not read) when that file is this very result (dataset, method,
 ratio, checkpoint, mapping and every demo's score and kept flag equal), and then trains as
 ``athena-ros train --curation FILE`` does, through the same request field
 (:mod:`athena_ros.curation.trim`: the kept stretches, each chunked on its own, and the frame
@@ -122,10 +123,12 @@ class Finetuner(Node):
     def _result_file(self, msg: CurationResult) -> tuple[Path, dict] | None:
         """The curator's result file of ``msg`` and its content, when there is one and it is
         this result."""
-        where = Path(self.curation_report) if self.curation_report else (
-            self.bag_root / f"{msg.dataset}_report")
-        path = where if where.suffix == ".json" else where / f"curation_{msg.method}.json"
-        if not path.is_file():
+        path = self._result_path(msg)
+        if path is None or not path.is_file():
+            if msg.granularity not in ("", "demo"):
+                self.get_logger().warning(
+                    f"a {msg.granularity} curation of {msg.dataset} without its result file "
+                    f"({path or msg.result_file}): training on the kept demos whole")
             return None
         try:
             result = read_result(path)
@@ -144,6 +147,24 @@ class Finetuner(Node):
             self.get_logger().info(f"{path} is another curation than the one handed; training "
                                    "on its kept demos whole")
         return (path, result) if same else None
+
+    def _result_path(self, msg: CurationResult) -> Path | None:
+        """``curation_report`` when set, else the message's ``result_file`` when it lies under
+        the bag root (a path from a message never leads outside it), else the curator's
+        default report directory."""
+        if self.curation_report:
+            where = Path(self.curation_report)
+        elif msg.result_file:
+            where = Path(msg.result_file)
+            root = self.bag_root.resolve()
+            if not where.resolve().is_relative_to(root):
+                self.get_logger().warning(
+                    f"result_file {msg.result_file!r} lies outside the bag root {root}: not "
+                    "read")
+                return None
+        else:
+            where = self.bag_root / f"{msg.dataset}_report"
+        return where if where.suffix == ".json" else where / f"curation_{msg.method}.json"
 
     def _selected(self, msg: CurationResult) -> tuple[list[str], Path | None]:
         """The demos to train on and the result file that curates them frame by frame (None:
