@@ -207,8 +207,9 @@ def _through_the_relay(tmp_path: Path, delay_s: float, freezes=(), relay_dies=Fa
                        **params):
     """An episode of the control topics alone (a leader's /action and both arms' joint states
     at 50 Hz, the drivers' DDS settings) with :data:`SLOW` through the relay; the publisher
-    stops 0.1 s after the stop request. (sent, bag, truth, counted)."""
-    sent, bag, _ = _record(tmp_path, "drivers", EPISODE_S, "--linger", "0.1",
+    stops 0.3 s after the stop request (the recorder's stop time can be ~0.1 s after the
+    request on a loaded machine: its service callback's). (sent, bag, truth, counted)."""
+    sent, bag, _ = _record(tmp_path, "drivers", EPISODE_S, "--linger", "0.3",
                            *(["--ack-wait", "0"] if relay_dies else []), cameras=0,
                            params=params, delayed=SLOW, delay_s=delay_s, freezes=freezes,
                            relay_dies=relay_dies)
@@ -240,7 +241,7 @@ def _p99_ms(bag: dict, topic: str) -> float:
 def test_a_stop_behind_a_slow_transport_keeps_or_counts_the_tail(tmp_path, stop_timeout_s,
                                                                 relay_dies):
     # /action and the left arm reach the recorder 1.2 s after their publication. The leader
-    # stops 0.1 s after the stop request: its last 1.2 s before the stop are still in flight.
+    # stops 0.3 s after the stop request: its last 1.2 s before the stop are still in flight.
     # With the default stop_timeout_s the stop waits them out. With 0.5 s it cannot: what had
     # not come is counted from the stamps' cadence (and, as it comes after the save, from the
     # sequence numbers). Where the transport dies with its backlog (the relay killed 0.3 s
