@@ -130,7 +130,9 @@ def _record(tmp_path: Path, publishers: str, seconds: float, *loadgen: str,
             assert stopped.success, stopped.message
             frozen.finish()  # a freeze across the stop runs its course
             assert gen.wait(timeout=60) == 0
-            time.sleep(1.5)  # the recorder's 1 Hz timer adds what came after the save
+            # the recorder's 1 Hz timer adds what came after the save (the relay's last
+            # messages come delay_s after the publisher's)
+            time.sleep(1.5 + delay_s)
         finally:
             if gen is not None and gen.poll() is None:
                 gen.kill()

@@ -199,18 +199,19 @@ class Recorder(RecorderStatus, Node):
         self._last_rx[topic] = self._last_any_rx = time.monotonic()
         self._last_stamp[topic] = when
         self._lag_s[topic] = (time.time_ns() - when) / 1e9  # how far behind the publisher
-        session = self.session
-        if new_run:  # a publisher's first messages: lost only if it started in the episode
-            gap = gap if session is not None and session.in_span(when) and (
-                gap <= (when - session.start_ns) * NEW_PUBLISHER_HZ / 1e9) else 0
-        if session is not None:
-            inside = missing_in_span(gap, prev, when, session.start_ns,
-                                     session.cutoff_ns if session.cutoff_ns is not None else NEVER)
-            if inside:
-                session.lose(topic, inside)
-            self.lost_outside += gap - inside
-            session.offer(topic, msgtype, data, stamp, source, sequence, header)
-            return
+        with self._lock:  # not beside _take: in the bag before its stamps' count, or late after
+            session = self.session
+            if new_run:  # a publisher's first messages: lost only if it started in the episode
+                gap = gap if session is not None and session.in_span(when) and (
+                    gap <= (when - session.start_ns) * NEW_PUBLISHER_HZ / 1e9) else 0
+            if session is not None:
+                inside = missing_in_span(gap, prev, when, session.start_ns, NEVER
+                                         if session.cutoff_ns is None else session.cutoff_ns)
+                if inside:
+                    session.lose(topic, inside)
+                self.lost_outside += gap - inside
+                session.offer(topic, msgtype, data, stamp, source, sequence, header)
+                return
         inside = 0
         with self._late_lock:
             if self._closed is not None:  # lost or late messages of the episode just ended
