@@ -83,8 +83,9 @@ def seed_of(seed_dir: Path) -> int:
 
 
 def make_heads(seed_dir: Path, s: dict[str, Any], heads: int, trainable: str,
-               steps: int | None) -> list[str]:
-    """Train and score the heads (each skipped when done); their member names."""
+               steps: int | None, full_last: bool = False) -> list[str]:
+    """Train and score the heads (each skipped when done); their member names. With
+    ``full_last``, also the full fine-tune scored over the heads' layers only (``full_last``)."""
     from .decompose import _train
     from .decompose_scores import featurized_s
 
@@ -110,6 +111,13 @@ def make_heads(seed_dir: Path, s: dict[str, Any], heads: int, trainable: str,
             shutil.rmtree(root, ignore_errors=True)
         logger.info("ensembles %s: %s trained and scored", seed_dir, name)
         names.append(name)
+    if full_last:  # the full fine-tune's influence over the same layers as a head's
+        out = seed_dir / "ensembles" / "S" / "full_last.npz"
+        if not out.exists():
+            root = seed_dir / "ensembles" / "features" / "full_last"
+            featurized_s(seed_dir, hs, seed_dir / "ckpt" / "full", 0, root, out)
+            shutil.rmtree(root, ignore_errors=True)
+        names.append("full_last")
     return names
 
 
@@ -127,8 +135,9 @@ def members(seed_dir: Path, heads: list[str]) -> dict[str, tuple[dict[str, Any],
         if (path := seed_dir / "S" / f"{name}_d0.npz").exists():
             out[name] = (_entry(path), seed_dir / "ckpt" / name)
     for name in heads:
-        out[name] = (_entry(seed_dir / "ensembles" / "S" / f"{name}.npz"),
-                     seed_dir / "ensembles" / "ckpt" / name)
+        ckpt = seed_dir / "ckpt" / "full" if name == "full_last" else (
+            seed_dir / "ensembles" / "ckpt" / name)
+        out[name] = (_entry(seed_dir / "ensembles" / "S" / f"{name}.npz"), ckpt)
     return out
 
 
@@ -145,6 +154,8 @@ def options(names: list[str], heads: int) -> dict[str, list[str]]:
             out[f"{k} heads"] = hs[:k]
     if heads >= 1:
         out[f"full + {heads} heads (exploratory)"] = ["full", *hs]
+    if "full_last" in names:
+        out["full fine-tune, heads' layers only (exploratory)"] = ["full_last"]
     return out
 
 
@@ -155,8 +166,8 @@ def member_cost(entry: dict[str, Any], ckpt: Path) -> dict[str, float]:
             "influence_cpu": float(entry["meta"].get("cpu", float("nan")))}
 
 
-def study(seed_dir: Path, heads: int, trainable: str = "last", steps: int | None = None
-          ) -> dict[str, Any]:
+def study(seed_dir: Path, heads: int, trainable: str = "last", steps: int | None = None,
+          full_last: bool = False) -> dict[str, Any]:
     """One seed: the heads made, every option's AUC per kind and cost, the heads' Spearman."""
     from scipy.stats import spearmanr
 
@@ -170,7 +181,7 @@ def study(seed_dir: Path, heads: int, trainable: str = "last", steps: int | None
     s = json.loads((seed_dir.parent / "decompose_settings.json").read_text())
     if not s.get("init_path"):
         raise SystemExit(f"bench ensembles: {seed_dir.parent} was not fine-tuned from a base")
-    mem = members(seed_dir, make_heads(seed_dir, s, heads, trainable, steps))
+    mem = members(seed_dir, make_heads(seed_dir, s, heads, trainable, steps, full_last))
     full = mem["full"][0]
     demos, _ = _episodes(str(seed_dir / "data"))
     by_id = {d.episode_id: d for d in demos}
@@ -197,6 +208,9 @@ def study(seed_dir: Path, heads: int, trainable: str = "last", steps: int | None
         out["options"][opt] = {"members": names, "auc": _kinds(z, facts, harmful),
                                "cpu": total, "vs_one": total / one, "scores": z.tolist()}
     hs = [n for n in x if n.startswith("head")]
+    if "full_last" in x:
+        out["spearman_full_full_last"] = float(spearmanr(x["full"], x["full_last"]).statistic)
+        out["spearman_full_last_head0"] = float(spearmanr(x["full_last"], x["head0"]).statistic)
     out["heads_alone_auc"] = [_kinds(x[n], facts, harmful)["all"] for n in hs]
     rho = {f"{a}-{b}": float(spearmanr(x[a], x[b]).statistic)
            for a, b in itertools.combinations(hs, 2)}
@@ -216,7 +230,9 @@ def decide(results: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 
     ref = aucs(REFERENCE)
     out = {}
-    for opt in results[0]["options"]:
+    first = results[0]["options"]
+    for opt in sorted(first, key=lambda o: (o != REFERENCE, "exploratory" in o, "head" in o,
+                                             len(first[o].get("members", ())))):
         if not all(opt in r["options"] for r in results):
             continue
         a = aucs(opt)
@@ -270,10 +286,12 @@ def markdown(results: list[dict[str, Any]]) -> str:
         srows.append([Path(r["seed_dir"]).name, _f(rho.get("head0-head1")),
                       _f(np.mean(list(rho.values())) if rho else None),
                       _f(r.get("spearman_full_seed1")), _f(r.get("spearman_full_head0")),
-                      " / ".join(_f(a) for a in r["heads_alone_auc"])])
+                      " / ".join(_f(a) for a in r["heads_alone_auc"]),
+                      _f(r.get("spearman_full_full_last")), _f(r.get("spearman_full_last_head0"))])
     text += "\n\n" + markdown_table(
         ["seed", "Spearman head0 vs head1", "heads: mean over pairs", "full vs seed1",
-         "full vs head0", "AUC all of each head alone"], srows)
+         "full vs head0", "AUC all of each head alone", "full vs full on the heads' layers",
+         "full on the heads' layers vs head0"], srows)
     return text
 
 
@@ -291,13 +309,17 @@ def main(argv: list[str] | None = None) -> int:
                              "base's last block and output layer.")
     parser.add_argument("--steps", type=int, default=None,
                         help="A head's training steps (default: the study's).")
+    parser.add_argument("--full-last-layers", action="store_true",
+                        help="Also score the full fine-tune over the heads' layers only "
+                             "(a diagnostic: the layers or the heads' training).")
     parser.add_argument("--out", default="build/bench/ensembles.json")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
                         "%(message)s", datefmt="%H:%M:%S")
     torch.set_num_threads(1)
     results = [r for path in args.merge for r in json.loads(path.read_text())["results"]]
-    results += [study(d, args.heads, args.trainable, args.steps) for d in args.seed_dirs]
+    results += [study(d, args.heads, args.trainable, args.steps, args.full_last_layers)
+                for d in args.seed_dirs]
     if not results:
         parser.error("name seed directories or --merge results")
     from .common import command_line, header, write_json
