@@ -97,8 +97,13 @@ def test_the_bench_at_a_tiny_size(tmp_path: Path) -> None:
     config = tmp_path / "small.yaml"
     config.write_text(SMALL)
     work = tmp_path / "work"
-    assert segments.main(["--tiny", "--seeds", "100", "--retrain", "--rho", "0.1", "--work",
-                          str(work), "--influence", str(config)]) == 0
+    common = ["--tiny", "--seeds", "100", "--retrain", "--rho", "0.1", "--work", str(work),
+              "--influence", str(config)]
+    assert segments.main([*common, "--arms", "full", "segment"]) == 0  # one process's share
+    assert not (work / "seed100" / "segments_retrain_0.1.json").exists()
+    assert sorted(p.name for p in (work / "seed100" / "eval").iterdir()) == [
+        "full.json", "segment_0.1.json"]
+    assert segments.main(common) == 0  # the others; full and segment are not redone
     row = json.loads((work / "seed100" / "segments_retrain_0.1.json").read_text())
     assert row["local_demos"] > 0 and 0 < row["defective_share"] < 0.5
     for name in ("athena", "athena_raw", "jerk", "deviation"):

@@ -64,6 +64,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--results", default="", help="RESULTS.md to write the tables into.")
     parser.add_argument("--retrain", action="store_true",
                         help="Also retrain and evaluate the four training sets.")
+    parser.add_argument("--arms", nargs="+", choices=ARMS, default=list(ARMS),
+                        help="With --retrain: the arms this process trains and evaluates "
+                             "(several processes side by side; the seed's row is written "
+                             "once every arm's evaluation exists).")
     parser.add_argument("--tiny", action="store_true", help="Smoke-test sizes.")
     parser.add_argument("--report-only", action="store_true",
                         help="Only aggregate the seeds the work directory holds.")
@@ -89,6 +93,7 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit(f"bench segments: tasks {unknown} are not in {r.path}")
     return {**s, "tasks": tasks, "mix": r.path, "harmful": list(r.harmful),
             "seeds": list(args.seeds), "retrain": bool(args.retrain),
+            "arms": list(getattr(args, "arms", None) or ARMS),
             "work": str(args.work or f"build/bench/segments{'_tiny' if args.tiny else ''}"),
             # decompose.prepare's names: two rollout halves, one checkpoint kept
             "prep_rollouts": math.ceil(s["rollouts"] / 2), "checkpoints": 1,
@@ -225,6 +230,9 @@ def retrain(seed_dir: Path, s: dict[str, Any], seed: int, result: dict, timestep
         common.write_json(seed_dir / "arms" / f"{name}.json", arms[arm])
         out["share_removed"][arm] = removed_share(arms[arm], lengths)
         path = seed_dir / "eval" / f"{name}.json"
+        if not path.exists() and arm not in s["arms"]:
+            out["missing"] = [*out.get("missing", []), arm]  # another process's arm
+            continue
         if not path.exists():
             t0, c0 = time.monotonic(), cpu_seconds()
             if arm != "full":
@@ -260,6 +268,10 @@ def run_seed(s: dict[str, Any], seed: int) -> dict[str, Any]:
     if s["retrain"]:
         row["retrain"] = retrain(seed_dir, s, seed, result, timesteps, demos)
     row["wall_s"], row["cpu_s"] = time.monotonic() - t0, cpu_seconds() - c0
+    if "missing" in row.get("retrain", {}):
+        logger.info("seed %d: arms %s not evaluated yet: no row written", seed,
+                    row["retrain"]["missing"])
+        return row
     common.write_json(path, row)
     return row
 
@@ -306,6 +318,11 @@ def markdown(per_seed: dict[int, dict[str, Any]]) -> str:
                 for k, v in t["paired"].items() if v]
         text += "\n\n" + common.markdown_table(["paired difference", "seeds", "mean",
                                                 "95% t-interval"], rows)
+        cost = {k: sum((v.get("cpu") or 0) for v in per_seed[k]["retrain"]["seconds"].values())
+                for k in evals}
+        text += ("\n\nrho " + " / ".join(f"{per_seed[k]['retrain']['rho']:g}" for k in evals)
+                 + "; CPU min of the arms' training + evaluation per seed "
+                 + " / ".join(f"{v / 60:.0f}" for v in cost.values()) + ".")
     return text
 
 
