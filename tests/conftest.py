@@ -2,8 +2,9 @@
 
 Set before anything imports rclpy (README "Stack notes": DDS discovery multicasts on the
 network by default): ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST keeps discovery on loopback,
-ROS_DOMAIN_ID is unique per test session (derived from the pid, so two sessions on one machine
-do not see each other), ROS_LOG_DIR lives in the build tree, and the venv is the ament prefix.
+ROS_DOMAIN_ID is unique per test session (a domain no other session on this machine holds, so
+two sessions do not see each other), ROS_LOG_DIR lives in the build tree, and the venv is the
+ament prefix.
 Shared fixtures: ``tmpfs_factory`` (a tmpfs of a given size, unmounted after the test) and
 ``tmpfs``, a 1 MiB disk for the full-disk tests; before every test the Fast DDS segments that
 killed nodes left in /dev/shm (mapped or held by no process) are removed.
@@ -22,7 +23,32 @@ REPO = Path(__file__).resolve().parents[1]
 VENV = Path(sys.prefix)
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+
+
+def _claim_domain() -> int:
+    """A ROS domain (1-101, never the default 0 a robot's graph runs on) that no other test
+    session on this machine holds: each session keeps an flock on its domain's file for its
+    lifetime (the kernel frees it when the session dies); the pid only picks where to start."""
+    import fcntl
+
+    locks = Path(os.environ.get("TMPDIR", "/tmp")) / "athena_ros_test_domains"
+    locks.mkdir(exist_ok=True)
+    start = os.getpid() % 101
+    for k in range(101):
+        domain = 1 + (start + k) % 101
+        fh = open(locks / f"{domain}.lock", "w")  # noqa: SIM115 (held for the session)
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            continue
+        _DOMAIN_LOCK.append(fh)
+        return domain
+    return 1 + start  # every domain held: share one, as before
+
+
+_DOMAIN_LOCK: list = []
+os.environ["ROS_DOMAIN_ID"] = str(_claim_domain())
 os.environ["ROS_LOG_DIR"] = str(REPO / "build" / "ros_log")
 os.environ.setdefault("AMENT_PREFIX_PATH", str(VENV))
 os.environ.setdefault("MUJOCO_GL", "egl")
