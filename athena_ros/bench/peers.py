@@ -142,6 +142,7 @@ def summarize(legs: dict[str, dict[str, Any]], strategies: list[str]) -> dict[st
             "spearman_s_entries_vs_athena_rta": _spearman(np.ravel(k["s"]), np.ravel(a["s"])),
             "spearman_s_entries_vs_athena_identity": _spearman(np.ravel(k["s"]),
                                                                np.ravel(a["s_identity"])),
+            "s": k["s"],
         })
     return {"meta": {k: v for k, v in meta.items() if k not in ("demo_tasks", "rollout_tasks",
                                                                "lengths", "returns")},
@@ -149,7 +150,8 @@ def summarize(legs: dict[str, dict[str, Any]], strategies: list[str]) -> dict[st
                                                                    meta["returns"])),
             "athena": {**athena_s, "total_s": athena_total, "runs_featurize_s": a["featurize_s"],
                        "runs_fit_s": a["fit_s"], "runs_score_s": a["score_s"],
-                       "loadavg_1min": a["loadavg_1min"], "peak_rss_mb": a["peak_rss_mb"]},
+                       "loadavg_1min": a["loadavg_1min"], "peak_rss_mb": a["peak_rss_mb"],
+                       "s": a["s"], "s_identity": a["s_identity"]},
             "spearman_athena_identity_vs_rta": {n: _spearman(ours["identity"][n],
                                                              ours["rta"][n]) for n in SCORES},
             "kronfluence": rows}
