@@ -71,7 +71,8 @@ $(STAMPS)/python_deps: $(STAMPS)/ros_wheels pyproject.toml
 # Kronfluence, the peer `bench speed --peers kronfluence` times (the 'peers' extra, about 10 MB):
 # kronfluence itself --no-deps (its torchvision requirement would replace the CPU torch; it
 # never imports torchvision), and the top-level `tests` package its wheel ships removed, since
-# it would shadow this repository's tests/ (`from tests.policy_helpers import ...`).
+# it would shadow this repository's tests/ (`from tests.policy_helpers import ...`). Before the
+# athena_ros step, whose install (--no-deps, the venv's build tools) must be the last of ours.
 $(STAMPS)/peers: $(STAMPS)/python_deps pyproject.toml
 	$(call step,peers,$(PIP) install ".[peers]" && $(PIP) install --no-deps kronfluence==1.0.1 \
 		&& sp=$$($(PY) -c 'import sysconfig; print(sysconfig.get_path("purelib"))') \
@@ -94,7 +95,7 @@ $(STAMPS)/athena_msgs: $(STAMPS)/cmake_exports $(MSG_SOURCES)
 		&& $(PY) -c 'import athena_msgs.msg; import athena_msgs.srv')
 	@touch $@
 
-$(STAMPS)/athena_ros: $(STAMPS)/athena_msgs $(STAMPS)/python_deps $(PACKAGE_SOURCES)
+$(STAMPS)/athena_ros: $(STAMPS)/athena_msgs $(STAMPS)/python_deps $(STAMPS)/peers $(PACKAGE_SOURCES)
 	$(call step,athena_ros,$(PIP) install --no-deps --no-build-isolation . \
 		&& test -x $(VENV)/lib/athena_ros/curator \
 		&& $(PY) -c "from ament_index_python import get_package_prefix as g; assert g('athena_ros') == '$(VENV)'")
