@@ -85,7 +85,8 @@ def seed_of(seed_dir: Path) -> int:
 def make_heads(seed_dir: Path, s: dict[str, Any], heads: int, trainable: str,
                steps: int | None, full_last: bool = False) -> list[str]:
     """Train and score the heads (each skipped when done); their member names. With
-    ``full_last``, also the full fine-tune scored over the heads' layers only (``full_last``)."""
+    ``full_last``, also the full fine-tunes (``ckpt/full``, ``ckpt/seed1``) scored over the heads'
+    layers only (``full_last``, ``seed1_last``)."""
     from .decompose import _train
     from .decompose_scores import featurized_s
 
@@ -111,13 +112,14 @@ def make_heads(seed_dir: Path, s: dict[str, Any], heads: int, trainable: str,
             shutil.rmtree(root, ignore_errors=True)
         logger.info("ensembles %s: %s trained and scored", seed_dir, name)
         names.append(name)
-    if full_last:  # the full fine-tune's influence over the same layers as a head's
-        out = seed_dir / "ensembles" / "S" / "full_last.npz"
-        if not out.exists():
-            root = seed_dir / "ensembles" / "features" / "full_last"
-            featurized_s(seed_dir, hs, seed_dir / "ckpt" / "full", 0, root, out)
+    for model in ("full", "seed1") if full_last else ():  # over the same layers as a head's
+        out = seed_dir / "ensembles" / "S" / f"{model}_last.npz"
+        if (seed_dir / "ckpt" / model).exists() and not out.exists():
+            root = seed_dir / "ensembles" / "features" / f"{model}_last"
+            featurized_s(seed_dir, hs, seed_dir / "ckpt" / model, 0, root, out)
             shutil.rmtree(root, ignore_errors=True)
-        names.append("full_last")
+        if out.exists():
+            names.append(f"{model}_last")
     return names
 
 
@@ -135,7 +137,7 @@ def members(seed_dir: Path, heads: list[str]) -> dict[str, tuple[dict[str, Any],
         if (path := seed_dir / "S" / f"{name}_d0.npz").exists():
             out[name] = (_entry(path), seed_dir / "ckpt" / name)
     for name in heads:
-        ckpt = seed_dir / "ckpt" / "full" if name == "full_last" else (
+        ckpt = seed_dir / "ckpt" / name.removesuffix("_last") if name.endswith("_last") else (
             seed_dir / "ensembles" / "ckpt" / name)
         out[name] = (_entry(seed_dir / "ensembles" / "S" / f"{name}.npz"), ckpt)
     return out
@@ -156,6 +158,8 @@ def options(names: list[str], heads: int) -> dict[str, list[str]]:
         out[f"full + {heads} heads (exploratory)"] = ["full", *hs]
     if "full_last" in names:
         out["full fine-tune, heads' layers only (exploratory)"] = ["full_last"]
+    if "seed1_last" in names:
+        out["2 full fine-tunes, heads' layers only (exploratory)"] = ["full_last", "seed1_last"]
     return out
 
 
@@ -211,6 +215,9 @@ def study(seed_dir: Path, heads: int, trainable: str = "last", steps: int | None
     if "full_last" in x:
         out["spearman_full_full_last"] = float(spearmanr(x["full"], x["full_last"]).statistic)
         out["spearman_full_last_head0"] = float(spearmanr(x["full_last"], x["head0"]).statistic)
+    if "seed1_last" in x:
+        out["spearman_full_seed1_last"] = float(spearmanr(x["full_last"],
+                                                          x["seed1_last"]).statistic)
     out["heads_alone_auc"] = [_kinds(x[n], facts, harmful)["all"] for n in hs]
     rho = {f"{a}-{b}": float(spearmanr(x[a], x[b]).statistic)
            for a, b in itertools.combinations(hs, 2)}
@@ -287,11 +294,13 @@ def markdown(results: list[dict[str, Any]]) -> str:
                       _f(np.mean(list(rho.values())) if rho else None),
                       _f(r.get("spearman_full_seed1")), _f(r.get("spearman_full_head0")),
                       " / ".join(_f(a) for a in r["heads_alone_auc"]),
-                      _f(r.get("spearman_full_full_last")), _f(r.get("spearman_full_last_head0"))])
+                      _f(r.get("spearman_full_full_last")), _f(r.get("spearman_full_last_head0")),
+                      _f(r.get("spearman_full_seed1_last"))])
     text += "\n\n" + markdown_table(
         ["seed", "Spearman head0 vs head1", "heads: mean over pairs", "full vs seed1",
          "full vs head0", "AUC all of each head alone", "full vs full on the heads' layers",
-         "full on the heads' layers vs head0"], srows)
+         "full on the heads' layers vs head0", "full vs seed1, both on the heads' layers"],
+        srows)
     return text
 
 
@@ -310,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=None,
                         help="A head's training steps (default: the study's).")
     parser.add_argument("--full-last-layers", action="store_true",
-                        help="Also score the full fine-tune over the heads' layers only "
+                        help="Also score the full fine-tunes over the heads' layers only "
                              "(a diagnostic: the layers or the heads' training).")
     parser.add_argument("--out", default="build/bench/ensembles.json")
     args = parser.parse_args(argv)
