@@ -109,6 +109,8 @@ def test_the_bench_at_a_tiny_size(tmp_path: Path) -> None:
     for name in ("athena", "athena_raw", "jerk", "deviation"):
         assert 0.0 <= row["location"][name]["auc"] <= 1.0
         assert not row["location"][name]["missing"]
+        per_task = row["location_per_task"][name]
+        assert set(per_task) <= {"lift_right", "transfer_cube"} and per_task
     shares = row["retrain"]["share_removed"]
     assert shares["full"] == 0 and shares["weights"] == pytest.approx(0.1, abs=1e-6)
     assert shares["segment"] == pytest.approx(0.1, abs=0.02)

@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="With --retrain: the arms this process trains and evaluates "
                              "(several processes side by side; the seed's row is written "
                              "once every arm's evaluation exists).")
+    parser.add_argument("--relocate", action="store_true",
+                        help="With --report-only: recompute each finished seed's location "
+                             "AUC from its stored curation (the demos are read again).")
     parser.add_argument("--tiny", action="store_true", help="Smoke-test sizes.")
     parser.add_argument("--report-only", action="store_true",
                         help="Only aggregate the seeds the work directory holds.")
@@ -171,7 +174,13 @@ def locate(demos: list[Any], result: dict, timesteps: Any, s: dict[str, Any]) ->
                           {e: by_id[e].task for e in ids})
     frames = sum(by_id[e].length for e in ids)
     bad = sum(b - a for r in truth.values() for a, b in r)
-    return {"location": location(scores, truth, kinds), "frames": frames,
+    loc = location(scores, truth, kinds)
+    per_task: dict[str, dict[str, float]] = {}
+    for name, v in loc.items():
+        for task in sorted({by_id[e].task for e in v["per_demo"]}):
+            got = [a for e, a in v["per_demo"].items() if by_id[e].task == task]
+            per_task.setdefault(name, {})[task] = float(np.mean(got))
+    return {"location": loc, "location_per_task": per_task, "frames": frames,
             "defective_share": bad / frames, "local_demos": len(truth)}
 
 
@@ -249,6 +258,13 @@ def retrain(seed_dir: Path, s: dict[str, Any], seed: int, result: dict, timestep
     return out
 
 
+def rollout_success(seed_dir: Path) -> dict[str, Any]:
+    """The curation rollouts' success: mean and per task."""
+    got = json.loads((seed_dir / "rollouts.json").read_text())
+    return {"rollout_success": got.get("mean_success"), "rollout_success_per_task": {
+        t: v["success_rate"] for t, v in got.get("tasks", {}).items()}}
+
+
 def run_seed(s: dict[str, Any], seed: int) -> dict[str, Any]:
     from .decompose import prepare
 
@@ -262,8 +278,7 @@ def run_seed(s: dict[str, Any], seed: int) -> dict[str, Any]:
     result, timesteps = curate_segment(seed_dir, s, seed)
     demos = demos_of(seed_dir)
     row = {"seed": seed, "prepare_seconds": times, "curation_seconds": result.get("seconds"),
-           "rollout_success": json.loads((seed_dir / "rollouts.json").read_text())
-           .get("mean_success"), **locate(demos, result, timesteps, s)}
+           **rollout_success(seed_dir), **locate(demos, result, timesteps, s)}
     row["prep_wall_s"], row["prep_cpu_s"] = time.monotonic() - t0, cpu_seconds() - c0
     if s["retrain"]:
         row["retrain"] = retrain(seed_dir, s, seed, result, timesteps, demos)
@@ -304,6 +319,7 @@ def markdown(per_seed: dict[int, dict[str, Any]]) -> str:
              + "; per seed wall / CPU min "
              + " / ".join(f"{per_seed[k]['wall_s'] / 60:.0f}/{per_seed[k]['cpu_s'] / 60:.0f}"
                           for k in seeds) + ".")
+    text += per_task_table(per_seed, cell)
     evals = {k: r["retrain"]["success"] for k, r in per_seed.items() if "retrain" in r}
     if evals:
         t = paired_table(evals)
@@ -326,6 +342,21 @@ def markdown(per_seed: dict[int, dict[str, Any]]) -> str:
     return text
 
 
+def per_task_table(per_seed: dict[int, dict[str, Any]], cell: Any) -> str:
+    """Each score's location AUC per task (all kinds' demos), beside the curation
+    rollouts' success on the task; empty for rows made before it was recorded."""
+    seeds = [k for k in sorted(per_seed) if "location_per_task" in per_seed[k]]
+    if not seeds:
+        return ""
+    tasks = sorted({t for k in seeds for t in per_seed[k]["location_per_task"]["athena"]})
+    rows = [[name, *[cell([per_seed[k]["location_per_task"][name].get(t) for k in seeds])
+                     for t in tasks]] for name in SCORES]
+    rows.append(["curation rollouts' success", *[cell([per_seed[k].get(
+        "rollout_success_per_task", {}).get(t) for k in seeds]) for t in tasks]])
+    return ("\n\nPer task (mean over the task's local-defect demos, all kinds):\n\n"
+            + common.markdown_table(["per-frame score", *tasks], rows))
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -344,6 +375,10 @@ def run(args: argparse.Namespace) -> int:
             for name in (f"segments_retrain_{s['rho']:g}.json", "segments.json"):
                 if (d / name).exists():
                     per_seed[seed] = json.loads((d / name).read_text())
+                    if args.relocate:
+                        per_seed[seed].update(locate(demos_of(d), *curate_segment(d, s, seed),
+                                                     s), **rollout_success(d))
+                        common.write_json(d / name, per_seed[seed])
                     break
             continue
         per_seed[seed] = run_seed(s, seed)

@@ -99,7 +99,8 @@ def location(scores: Mapping[str, Mapping[str, np.ndarray]], truth: Mapping[str,
     out = {}
     for name, per in scores.items():
         got = location_auc(Frames(per), truth, kinds, score=lambda local, cross: local)
-        out[name] = {k: got[k] for k in ("auc", "demo_mean", "per_kind", "skipped", "missing")}
+        out[name] = {k: got[k] for k in ("auc", "demo_mean", "per_kind", "per_demo", "skipped",
+                                         "missing")}
     return out
 
 
