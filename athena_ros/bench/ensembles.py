@@ -13,6 +13,10 @@ second training seed ``ckpt/seed1`` and score matrices ``S/``; the study's
 * ``S/head<k>.npz``: its score matrix, the influence taken over its trained layers only
   (``projection.layers``; the rest of the study's influence config unchanged).
 
+With ``--full-last-layers`` the full fine-tunes are also scored over the heads' layers only
+(``S/full_last.npz``, ``S/seed1_last.npz``: a diagnostic, the layers against the heads'
+training). ``--merge`` makes one table from the JSON of runs made side by side (one per seed).
+
 Each stage is skipped when its output exists (a killed run resumes). An ensemble's demo scores
 are its members' MII scores standardized within task and averaged
 (:func:`athena_ros.influence.ensemble.ensemble_scores`); the AUC within strata per harmful kind
