@@ -26,7 +26,7 @@ tasks:
   place_right_to_left: *mix
   transfer_cube:       *mix
 
-defect_params:           # as config/sim_tasks.yaml
+defect_params:           # sim/local_defects.py's defaults, spelled out
   pause:
     steps: [25, 75]
   jitter_burst:

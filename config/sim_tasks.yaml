@@ -30,20 +30,6 @@ defect_params:
   blind:                 # moves to where the cube usually is (centre of the task's range)
     spread: 0.01         # m, per-episode uniform spread of the memorized point in x and y
   drop: {}               # the holding gripper opens during the motion after the grasp
-  # Defects local in time (athena_ros.sim.local_defects): no mix above uses them; each records
-  # its defective frames as ground truth (defect_frames, half-open sample ranges).
-  pause:
-    steps: [25, 75]      # one held pose between two motions, 0.5-1.5 s at 50 Hz
-  jitter_burst:          # jitter's noisy leader (labels only) during one phase
-    phases: [approach, lift, carry]  # drawn among those the task's plan has
-    std: 0.04            # rad, stationary std of the label noise on each arm joint
-    gripper_std: 0.1     # normalized gripper units
-    correlation: 0.9     # AR(1) coefficient per 20 ms step
-  regrasp:               # the first close on air above the cube, rise, open, then the grasp
-    miss_height: [0.045, 0.065]  # m above the grasp point (fingertips clear the cube's top)
-  idle_ends:             # the robot holds still before and/or after the task
-    steps: [20, 45]      # held frames at each idle end
-    ends: [start, end, both]  # drawn uniformly
 
 # Per-task updates of defect_params.
 task_defect_params:

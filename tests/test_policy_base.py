@@ -184,3 +184,18 @@ def test_fine_tuning_observes_what_the_base_observes(base: Path, corpus: Path, t
     assert "is not what" in capsys.readouterr().out and not out.exists()
     assert main(["train", "--bags", str(corpus), "--out", str(out), "--init", str(base),
                  "--obs", "state", "--steps", "1", "--batch-size", "4", "--no-progress"]) == 0
+
+
+def test_the_default_base_keeps_its_key():
+    """The shipped recipe's key is the one RESULTS.md's regime runs used. Any input it digests
+    (config/pretrain.yaml, config/sim_tasks.yaml, the policy and train defaults, the torch
+    version) changes it, and then every user's first `make demo` rebuilds the base (about 17
+    minutes on 2 cores): change those deliberately, and this key with them."""
+    import torch
+
+    from athena_ros.policy.base import load_recipe
+
+    if torch.__version__.split("+")[0] != "2.13.0":
+        pytest.skip(f"the key digests the torch version; shipped for 2.13.0, not "
+                    f"{torch.__version__}")
+    assert load_recipe().key() == "6c364fb04fb84e8a"

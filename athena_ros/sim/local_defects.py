@@ -22,7 +22,9 @@ All of them are recoverable: the task still gets done.
   added idle ones (a clean demo already ends with a short hold; it is not counted).
 
 Lengths are cut to the task's ``max_steps`` (what is recorded is what the truth says).
-The defaults below apply to any strength a config leaves out.
+The defaults below apply to any strength a config leaves out. They live here, not in
+config/sim_tasks.yaml: that file's digest keys every pretrained base
+(``policy.base.Recipe.key``), so listing them there rebuilt the shipped base for nothing.
 """
 
 from __future__ import annotations
