@@ -316,7 +316,7 @@ def markdown(per_seed: dict[int, dict[str, Any]]) -> str:
              + " / ".join(f"{per_seed[k]['defective_share']:.3f}" for k in seeds)
              + "; curation rollouts' success "
              + " / ".join(f"{per_seed[k]['rollout_success']:.2f}" for k in seeds)
-             + "; per seed wall / CPU min "
+             + "; wall / CPU min of the process that wrote each seed's row "
              + " / ".join(f"{per_seed[k]['wall_s'] / 60:.0f}/{per_seed[k]['cpu_s'] / 60:.0f}"
                           for k in seeds) + ".")
     text += per_task_table(per_seed, cell)
