@@ -29,7 +29,6 @@ import dataclasses
 import json
 import logging
 import math
-import resource
 import shutil
 import time
 from pathlib import Path
@@ -101,12 +100,6 @@ def settings(args: argparse.Namespace) -> dict[str, Any]:
             # decompose.prepare's names: two rollout halves, one checkpoint kept
             "prep_rollouts": math.ceil(s["rollouts"] / 2), "checkpoints": 1,
             "checkpoint_every": s["steps"]}
-
-
-def cpu_seconds() -> float:
-    """CPU seconds of this process and its finished children."""
-    own, kids = (resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def _init_path(s: dict[str, Any]) -> str | None:
@@ -243,13 +236,13 @@ def retrain(seed_dir: Path, s: dict[str, Any], seed: int, result: dict, timestep
             out["missing"] = [*out.get("missing", []), arm]  # another process's arm
             continue
         if not path.exists():
-            t0, c0 = time.monotonic(), cpu_seconds()
+            t0, c0 = time.monotonic(), common.cpu_seconds()
             if arm != "full":
                 train_arm(seed_dir, s, seed, name, arms[arm], demos)
             ev = evaluate(seed_dir / "ckpt" / name, s["tasks"], s["eval_episodes"],
                           seed=EVAL_SEED, workers=1, progress=False,
                           batch=min(EVAL_BATCH, s["eval_episodes"]))
-            ev.update(seconds=time.monotonic() - t0, cpu_seconds=cpu_seconds() - c0)
+            ev.update(seconds=time.monotonic() - t0, cpu_seconds=common.cpu_seconds() - c0)
             common.write_json(path, ev)
         ev = json.loads(path.read_text())
         out["success"][arm] = ev["mean_success"]
@@ -273,16 +266,16 @@ def run_seed(s: dict[str, Any], seed: int) -> dict[str, Any]:
                        else "segments.json")
     if path.exists():
         return json.loads(path.read_text())
-    t0, c0 = time.monotonic(), cpu_seconds()
+    t0, c0 = time.monotonic(), common.cpu_seconds()
     times = prepare(seed_dir, {**s, "rollouts": s["prep_rollouts"]}, seed)
     result, timesteps = curate_segment(seed_dir, s, seed)
     demos = demos_of(seed_dir)
     row = {"seed": seed, "prepare_seconds": times, "curation_seconds": result.get("seconds"),
            **rollout_success(seed_dir), **locate(demos, result, timesteps, s)}
-    row["prep_wall_s"], row["prep_cpu_s"] = time.monotonic() - t0, cpu_seconds() - c0
+    row["prep_wall_s"], row["prep_cpu_s"] = time.monotonic() - t0, common.cpu_seconds() - c0
     if s["retrain"]:
         row["retrain"] = retrain(seed_dir, s, seed, result, timesteps, demos)
-    row["wall_s"], row["cpu_s"] = time.monotonic() - t0, cpu_seconds() - c0
+    row["wall_s"], row["cpu_s"] = time.monotonic() - t0, common.cpu_seconds() - c0
     if "missing" in row.get("retrain", {}):
         logger.info("seed %d: arms %s not evaluated yet: no row written", seed,
                     row["retrain"]["missing"])
