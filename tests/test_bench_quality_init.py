@@ -52,3 +52,17 @@ def test_bench_quality_fine_tunes_every_policy_from_the_base(tmp_path: Path) -> 
               str(truth), "--work", str(work), "--out", str(tmp_path / "q2.json"),
               "--results", str(tmp_path / "RESULTS.md"), "--methods", "athena", "random",
               "--rhos", "0.5"])
+
+
+@pytest.mark.parametrize(("flags", "init"), [([], "base"), (["--quick"], "base"),
+                                              (["--tiny"], "scratch"),
+                                              (["--quick", "--init", "scratch"], "scratch")])
+def test_full_and_quick_mode_fine_tune_from_the_base_unless_told(flags: list[str],
+                                                                 init: str) -> None:
+    import argparse
+
+    from athena_ros.bench import quality
+
+    parser = argparse.ArgumentParser()
+    quality.add_arguments(parser)
+    assert quality.settings(parser.parse_args(flags))["init"] == init
