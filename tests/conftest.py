@@ -5,9 +5,10 @@ network by default): ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST keeps discovery on 
 ROS_DOMAIN_ID is unique per test session (a domain no other session on this machine holds, so
 two sessions do not see each other), ROS_LOG_DIR lives in the build tree, and the venv is the
 ament prefix.
-Shared fixtures: ``tmpfs_factory`` (a tmpfs of a given size, unmounted after the test) and
-``tmpfs``, a 1 MiB disk for the full-disk tests; before every test the Fast DDS segments that
-killed nodes left in /dev/shm (mapped or held by no process) are removed.
+Shared fixtures: ``sim_dataset`` (the plugin tests/sim_fixtures.py), ``tmpfs_factory`` (a
+tmpfs of a given size, unmounted after the test) and ``tmpfs``, a 1 MiB disk for the full-disk
+tests; before every test the Fast DDS segments that killed nodes left in /dev/shm (mapped or
+held by no process) are removed.
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ REPO = Path(__file__).resolve().parents[1]
 VENV = Path(sys.prefix)
 
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+#: Fixtures shared between modules (a plugin each, not recipes copied between tests).
+pytest_plugins = ["tests.sim_fixtures"]
 
 
 def _claim_domain() -> int:

@@ -31,16 +31,9 @@ TASKS = ["lift_right", "lift_left"]
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> tuple[Path, Path]:
+def dataset(sim_dataset) -> tuple[Path, Path]:
     """Demos recorded in simulation, a tiny policy, and its labeled rollouts in one dataset."""
-    root = tmp_path_factory.mktemp("offline")
-    bags, ckpt = root / "bags" / "tiny", root / "tiny_policy"
-    assert cli(["record-sim", "--tasks", *TASKS, "--episodes", "3", "--out", str(bags)]) == 0
-    assert cli(["train", "--bags", str(bags), "--out", str(ckpt), "--preset", "tiny",
-                "--steps", "40", "--no-progress"]) == 0
-    assert cli(["eval", "--checkpoint", str(ckpt), "--tasks", *TASKS, "--episodes", "2",
-                "--workers", "1", "--save-rollouts", str(bags), "--no-progress"]) == 0
-    return bags, ckpt
+    return sim_dataset
 
 
 def _flag_one_demo(bags: Path, into: Path) -> tuple[Path, str]:

@@ -29,18 +29,11 @@ HORIZON = 20  # the trained policy's chunk (PolicyConfig.horizon): the shortest 
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> tuple[Path, Path, Path]:
+def dataset(sim_dataset, tmp_path_factory) -> tuple[Path, Path, Path]:
     """Demos recorded in simulation, a tiny policy, its labeled rollouts, a small config."""
-    root = tmp_path_factory.mktemp("segment")
-    bags, ckpt = root / "bags" / "tiny", root / "tiny_policy"
-    assert cli(["record-sim", "--tasks", *TASKS, "--episodes", "3", "--out", str(bags)]) == 0
-    assert cli(["train", "--bags", str(bags), "--out", str(ckpt), "--preset", "tiny",
-                "--steps", "40", "--no-progress"]) == 0
-    assert cli(["eval", "--checkpoint", str(ckpt), "--tasks", *TASKS, "--episodes", "2",
-                "--workers", "1", "--save-rollouts", str(bags), "--no-progress"]) == 0
-    config = root / "small.yaml"
+    config = tmp_path_factory.mktemp("segment") / "small.yaml"
     config.write_text(SMALL)
-    return bags, ckpt, config
+    return (*sim_dataset, config)
 
 
 def _curate(dataset, out: Path, *flags: str) -> dict:

@@ -7,8 +7,6 @@ first-order effect of upweighting them, ``-d f_te / d eps``, computed by re-solv
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
 import scipy.stats
@@ -18,35 +16,9 @@ from athena_ros.influence.config import FeaturizeConfig, HessianConfig, Projecti
 from athena_ros.influence.featurize import KroneckerFeaturizer, featurize_episodes
 from athena_ros.influence.rta import fit_hessian
 from athena_ros.influence.store import FeatureStore
+from tests.influence_helpers import Point, SquaredLossAdapter
 
 ALPHA = 1.0  # ridge penalty (alpha / 2) ||w||^2
-
-
-@dataclass(frozen=True)
-class Point:
-    sample_id: str
-    x: torch.Tensor
-    y: torch.Tensor
-
-
-class RidgeAdapter:
-    """Squared loss of a linear model; the (tau, eps) draws are unused by this objective."""
-
-    noise_shape = (1,)
-
-    def __init__(self, model):
-        self.model = model
-
-    def episode_samples(self, episode):
-        return episode
-
-    def collate(self, samples):
-        return {"x": torch.stack([s.x for s in samples]), "y": torch.stack([s.y for s in samples])}
-
-    def training_loss(self, batch, tau, eps):
-        return 0.5 * (self.model(batch["x"])[:, 0] - batch["y"]) ** 2
-
-    test_quantity = training_loss
 
 
 @pytest.mark.parametrize("method", ["dense", "rta"])
@@ -70,7 +42,7 @@ def test_influence_ranks_match_retraining(tmp_path, method):
     model = torch.nn.Linear(d, 1, bias=False).double()
     with torch.no_grad():
         model.weight.copy_(torch.from_numpy(w_star)[None])
-    adapter = RidgeAdapter(model)
+    adapter = SquaredLossAdapter(model)
     pts = [Point(f"tr:{i}", torch.from_numpy(x[i]), torch.tensor(y[i])) for i in range(n)]
     proj = ProjectionConfig(k_in=d, k_out=1, seed=2)
     feat_cfg = FeaturizeConfig(num_draws=1, batch_size=64, dtype="float64")

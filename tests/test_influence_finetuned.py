@@ -11,7 +11,6 @@ Hessian, they do not.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -23,35 +22,9 @@ from athena_ros.influence.config import FeaturizeConfig, HessianConfig, Projecti
 from athena_ros.influence.featurize import KroneckerFeaturizer, featurize_episodes
 from athena_ros.influence.rta import fit_hessian
 from athena_ros.influence.store import FeatureStore
+from tests.influence_helpers import Point, SquaredLossAdapter
 
 D = 2  # inputs and hidden units: every layer is D x D or D x 1, projected without loss
-
-
-@dataclass(frozen=True)
-class Point:
-    sample_id: str
-    x: torch.Tensor
-    y: torch.Tensor
-
-
-class SquaredLossAdapter:
-    """Squared loss of the network; the (tau, eps) draws are unused by this objective."""
-
-    noise_shape = (1,)
-
-    def __init__(self, model: torch.nn.Module) -> None:
-        self.model = model
-
-    def episode_samples(self, episode):
-        return episode
-
-    def collate(self, samples):
-        return {"x": torch.stack([s.x for s in samples]), "y": torch.stack([s.y for s in samples])}
-
-    def training_loss(self, batch, tau, eps):
-        return 0.5 * (self.model(batch["x"])[:, 0] - batch["y"]) ** 2
-
-    test_quantity = training_loss
 
 
 class Problem:
