@@ -54,11 +54,12 @@ def test_bench_quality_fine_tunes_every_policy_from_the_base(tmp_path: Path) -> 
               "--rhos", "0.5"])
 
 
-@pytest.mark.parametrize(("flags", "init"), [([], "base"), (["--quick"], "base"),
+@pytest.mark.parametrize(("flags", "init"), [([], "scratch"), (["--quick"], "scratch"),
                                               (["--tiny"], "scratch"),
-                                              (["--quick", "--init", "scratch"], "scratch")])
-def test_full_and_quick_mode_fine_tune_from_the_base_unless_told(flags: list[str],
-                                                                 init: str) -> None:
+                                              (["--quick", "--init", "base"], "base")])
+def test_every_mode_trains_from_scratch_unless_told(flags: list[str], init: str) -> None:
+    """The start the development seeds chose (RESULTS.md, "`bench quality` fine-tuned from the
+    base"); --init overrides it."""
     import argparse
 
     from athena_ros.bench import quality

@@ -2,8 +2,8 @@
 
 Per seed: record the defect mix (full and quick mode: ``config/sim_tasks_harmful.yaml``, 100
 demos per task, 35% harmful; ``--mix`` another) or copy the demos of ``--dataset``, train the
-full-data multi-task policy (full and quick mode: fine-tuned from the pretrained base, ``--init``
-another start), run labeled rollouts of it (the simulator's success check),
+full-data multi-task policy (from scratch; ``--init base`` fine-tunes it from the pretrained
+base), run labeled rollouts of it (the simulator's success check),
 curate with every method of ``curation.job`` (ATHENA = MII, Global = Eq. 2 without MII,
 CUPID-style per-task influence, Demo-SCORE, the offline scorers and the App. B.3 baselines) at
 each filtering ratio rho (fraction removed), then
@@ -82,11 +82,12 @@ MODES: dict[str, dict[str, Any]] = {
              "state_noise": None, "ema": None, "retrain": True, "secondary_methods": None,
              "retrain_methods": None},
 }
-# Full and quick mode fine-tune every policy from the pretrained base (config/pretrain.yaml),
-# as every other door does (the start-point rule of RESULTS.md "The paper's regime" kept it);
-# tiny trains from scratch, since building a base takes minutes the smoke test has not.
-for _mode_name, _mode_settings in MODES.items():
-    _mode_settings.setdefault("init", "scratch" if _mode_name == "tiny" else "base")
+# Every policy trains from scratch unless --init: on this pool, fine-tuning from the shipped base
+# cost ATHENA its signal (harmful AUC 0.71 -> 0.52, blind 0.80 -> 0.44 over the development
+# seeds), so the pre-registered start-point rule kept scratch (RESULTS.md, "The paper's regime:
+# `bench quality` fine-tuned from the base").
+for _mode_settings in MODES.values():
+    _mode_settings.setdefault("init", "scratch")
 _FLAGS = ("tasks", "demos", "rollouts", "eval_episodes", "seeds", "rhos", "preset", "steps",
           "batch_size", "state_noise", "ema", "secondary_methods", "retrain_methods", "init")
 
@@ -116,11 +117,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Training steps of every policy (the same budget for all).")
     parser.add_argument("--batch-size", type=int, default=None, help="Training batch size.")
     parser.add_argument("--init", default=None,
-                        help="Where every policy starts (TrainRequest.init): base (the "
-                             "default of full and quick mode: the pretrained base of "
-                             "config/pretrain.yaml, built first when not cached), scratch "
-                             "(tiny mode's), a recipe YAML or a checkpoint; --steps counts "
-                             "the steps from that start.")
+                        help="Where every policy starts (TrainRequest.init): scratch (the "
+                             "default, chosen on the development seeds), base (the pretrained "
+                             "base of config/pretrain.yaml, built first when not cached), a "
+                             "recipe YAML or a checkpoint; --steps counts the steps from that "
+                             "start.")
     parser.add_argument("--state-noise", type=float, default=None,
                         help="Training arm-state noise (rad); default TrainConfig's.")
     parser.add_argument("--ema", type=float, default=None,
