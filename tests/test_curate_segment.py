@@ -22,7 +22,6 @@ from athena_ros.episodes import facts as F
 from athena_ros.episodes.reader import load_episodes
 from tests.ros_required import require
 
-TASKS = ["lift_right", "lift_left"]
 SMALL = ("projection: {k_in: 8, k_out: 8}\nfeaturize: {num_draws: 1}\n"
          "hessian: {rank: 8, oversampling: 4}\n")
 HORIZON = 20  # the trained policy's chunk (PolicyConfig.horizon): the shortest stretch
