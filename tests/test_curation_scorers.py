@@ -20,7 +20,7 @@ from athena_ros.influence.dense import dense_features
 from athena_ros.influence.featurize import KroneckerFeaturizer
 from athena_ros.influence.self_influence import compute_self_influence
 from athena_ros.sim.experts import Segment, interpolate
-from tests.test_influence_bruteforce import Point, RidgeAdapter
+from tests.influence_helpers import Point, SquaredLossAdapter
 
 
 def _demos(n: int, seed: int, dims: int = 14) -> list[np.ndarray]:
@@ -132,7 +132,7 @@ def test_self_influence_equals_the_dense_computation(tmp_path, hessian):
     cfg = InfluenceConfig(projection=proj,
                           featurize=FeaturizeConfig(num_draws=1, batch_size=4, dtype="float64"),
                           store=StoreConfig(root=str(tmp_path)), hessian=hessian)
-    adapter = RidgeAdapter(model)
+    adapter = SquaredLossAdapter(model)
     result = compute_self_influence(adapter, demos, cfg, checkpoint="ridge")
     # reference: explicit per-sample gradients, projected by the dense Omega (Eq. 4)
     layers = KroneckerFeaturizer(model, proj).layers
