@@ -355,6 +355,14 @@ class NodeLogHandler(logging.Handler):
             self.handleError(record)
 
 
+def _shutdown_from_a_thread(*_) -> None:
+    """SIGTERM's handler: shut rclpy down from another thread. The handler runs in the main
+    thread between two bytecodes of whatever it was doing, which may hold the context's lock
+    (``Context.ok()`` takes it on every turn of the executor's loop); shutting down there
+    waited forever for that lock, and a node outlived the loop that started it."""
+    threading.Thread(target=rclpy.try_shutdown, name="sigterm_shutdown", daemon=True).start()
+
+
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
     spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
@@ -364,7 +372,7 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     progress.enable(False)  # a node reports through its logger, not bars on stderr
     use_dds_profile()
     rclpy.init(args=sys.argv)
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+    signal.signal(signal.SIGTERM, _shutdown_from_a_thread)
     try:
         node = node_factory()
     except (ValueError, ParameterException) as exc:  # bad parameters: one line, no traceback
