@@ -357,9 +357,11 @@ class NodeLogHandler(logging.Handler):
 
 def _shutdown_from_a_thread(*_) -> None:
     """SIGTERM's handler: shut rclpy down from another thread. The handler runs in the main
-    thread between two bytecodes of whatever it was doing, which may hold the context's lock
-    (``Context.ok()`` takes it on every turn of the executor's loop); shutting down there
-    waited forever for that lock, and a node outlived the loop that started it."""
+    thread between two bytecodes of whatever it was doing, which may hold a lock that shutdown
+    takes too (``Context.ok()`` takes the context's on every turn of the executor's loop).
+    Shutting down inside the handler left a labeler stuck in a futex wait, SIGTERM caught and
+    not pending, after the loop that started it was killed (3 of 6 runs of
+    test_nodes_exit_when_the_loop_is_killed; 0 of 12 from a thread)."""
     threading.Thread(target=rclpy.try_shutdown, name="sigterm_shutdown", daemon=True).start()
 
 
