@@ -355,16 +355,6 @@ class NodeLogHandler(logging.Handler):
             self.handleError(record)
 
 
-def _shutdown_from_a_thread(*_) -> None:
-    """SIGTERM's handler: shut rclpy down from another thread. The handler runs in the main
-    thread between two bytecodes of whatever it was doing, which may hold a lock that shutdown
-    takes too (``Context.ok()`` takes the context's on every turn of the executor's loop).
-    Shutting down inside the handler left a labeler stuck in a futex wait, SIGTERM caught and
-    not pending, after the loop that started it was killed (3 of 6 runs of
-    test_nodes_exit_when_the_loop_is_killed; 0 of 12 from a thread)."""
-    threading.Thread(target=rclpy.try_shutdown, name="sigterm_shutdown", daemon=True).start()
-
-
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
     spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
@@ -374,7 +364,7 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     progress.enable(False)  # a node reports through its logger, not bars on stderr
     use_dds_profile()
     rclpy.init(args=sys.argv)
-    signal.signal(signal.SIGTERM, _shutdown_from_a_thread)
+    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     try:
         node = node_factory()
     except (ValueError, ParameterException) as exc:  # bad parameters: one line, no traceback
