@@ -10,18 +10,11 @@ import pytest
 
 from athena_ros.cli import main as cli
 
-TASKS = ["lift_right", "lift_left"]
-
 
 @pytest.mark.slow
-def test_torchrun_curation_equals_one_process(tmp_path: Path, monkeypatch) -> None:
+def test_torchrun_curation_equals_one_process(sim_dataset, tmp_path: Path, monkeypatch) -> None:
     monkeypatch.chdir(Path(__file__).resolve().parents[1])  # ranks run `-m athena_ros.cli`
-    bags, ckpt = tmp_path / "bags" / "tiny", tmp_path / "tiny_policy"
-    assert cli(["record-sim", "--tasks", *TASKS, "--episodes", "3", "--out", str(bags)]) == 0
-    assert cli(["train", "--bags", str(bags), "--out", str(ckpt), "--preset", "tiny",
-                "--steps", "20", "--no-progress"]) == 0
-    assert cli(["eval", "--checkpoint", str(ckpt), "--tasks", *TASKS, "--episodes", "2",
-                "--workers", "1", "--save-rollouts", str(bags), "--no-progress"]) == 0
+    bags, ckpt = sim_dataset
     results, stores = {}, {}
     for name, extra in (("one", []), ("two", ["--launcher", "torchrun", "--nproc", "2"])):
         stores[name] = tmp_path / f"store_{name}"
