@@ -115,3 +115,33 @@ def test_nodes_exit_when_the_loop_is_killed(tmp_path: Path) -> None:
         assert not survivors, f"nodes outlived the killed loop: {survivors}"
     finally:
         _cleanup(children)
+
+
+READY = {"sim_robot": "simulating", "recorder": "recording", "labeler": "labeling"}
+
+
+@pytest.mark.parametrize("name", NODES)
+def test_a_node_stops_on_sigterm_alone_on_the_graph(tmp_path: Path, name: str) -> None:
+    """SIGTERM (the parent-death signal) stops a node with nobody else on the graph: nothing
+    but rclpy's own handler wakes its executor then. Repeated, since a handler that waits on
+    what the interrupted main thread holds hangs only some of the time."""
+    from tests.nodes_harness import NodeProcess
+
+    for attempt in range(3):
+        node = NodeProcess(name, tmp_path, {"bag_root": str(tmp_path / "bags")}, cwd=tmp_path)
+        try:
+            deadline = time.monotonic() + 60.0
+            while time.monotonic() < deadline and READY[name] not in node.output():
+                assert node.alive(), node.output()
+                time.sleep(0.2)
+            time.sleep(0.5 * attempt)  # signal it at different points of its spin
+            node.proc.send_signal(signal.SIGTERM)
+            try:
+                code = node.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                raise AssertionError(f"{name} outlived SIGTERM (try {attempt}):\n"
+                                     f"{node.output()}") from None
+            assert code == 0, node.output()
+            assert "Traceback" not in node.output(), node.output()
+        finally:
+            node.kill()

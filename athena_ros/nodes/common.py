@@ -5,7 +5,6 @@ from __future__ import annotations
 import importlib
 import logging
 import os
-import signal
 import sys
 import threading
 import time
@@ -363,8 +362,11 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
     progress.enable(False)  # a node reports through its logger, not bars on stderr
     use_dds_profile()
+    # rclpy's own SIGINT/SIGTERM handlers (SignalHandlerOptions.ALL) wake the executor through
+    # its guard condition; a Python-level handler runs only once the main thread is back in
+    # bytecode, so a node with no timer or traffic (the labeler after its loop was SIGKILLed)
+    # would sleep in rcl_wait with the signal pending forever
     rclpy.init(args=sys.argv)
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
     try:
         node = node_factory()
     except (ValueError, ParameterException) as exc:  # bad parameters: one line, no traceback
@@ -383,7 +385,7 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        # SIGTERM's shutdown can invalidate the context while spin builds its wait set
+        # a signal's shutdown can invalidate the context while spin builds its wait set
         # (RCLError "the given context is not valid"): that is the shutdown, not a fault
         if rclpy.ok():
             raise
