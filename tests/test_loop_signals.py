@@ -17,6 +17,8 @@ from tests.ros_required import require
 
 require("rclpy")
 
+from tests.nodes_harness import NodeProcess  # noqa: E402
+
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 NODES = ("sim_robot", "recorder", "labeler")
 
@@ -120,13 +122,14 @@ def test_nodes_exit_when_the_loop_is_killed(tmp_path: Path) -> None:
 READY = {"sim_robot": "simulating", "recorder": "recording", "labeler": "labeling"}
 
 
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
 @pytest.mark.parametrize("name", NODES)
-def test_a_node_stops_on_sigterm_alone_on_the_graph(tmp_path: Path, name: str) -> None:
-    """SIGTERM (the parent-death signal) stops a node with nobody else on the graph: nothing
-    but rclpy's own handler wakes its executor then. Repeated, since a handler that waits on
-    what the interrupted main thread holds hangs only some of the time."""
-    from tests.nodes_harness import NodeProcess
-
+def test_a_node_stops_on_a_signal_alone_on_the_graph(tmp_path: Path, name: str, sig: int) -> None:
+    """SIGTERM (the parent-death signal) or SIGINT stops a node soon after it started, with
+    nobody else on the graph, and it exits 0: no hang in rcl_wait, no abort at exit (the
+    recorder's topic thread once outlived its node: "terminate called without an active
+    exception"). Three tries each, at different points of the spin: both failures came only
+    some of the time."""
     for attempt in range(3):
         node = NodeProcess(name, tmp_path, {"bag_root": str(tmp_path / "bags")}, cwd=tmp_path)
         try:
@@ -135,11 +138,11 @@ def test_a_node_stops_on_sigterm_alone_on_the_graph(tmp_path: Path, name: str) -
                 assert node.alive(), node.output()
                 time.sleep(0.2)
             time.sleep(0.5 * attempt)  # signal it at different points of its spin
-            node.proc.send_signal(signal.SIGTERM)
+            node.proc.send_signal(sig)
             try:
                 code = node.proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
-                raise AssertionError(f"{name} outlived SIGTERM (try {attempt}):\n"
+                raise AssertionError(f"{name} outlived {sig.name} (try {attempt}):\n"
                                      f"{node.output()}") from None
             assert code == 0, node.output()
             assert "Traceback" not in node.output(), node.output()

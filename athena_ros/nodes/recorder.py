@@ -143,7 +143,9 @@ class Recorder(RecorderStatus, Node):
             )
         self._topics_executor = SingleThreadedExecutor(context=self.context)
         self._topics_executor.add_node(self.topics_node)
-        threading.Thread(target=self._spin_topics, name="recorder-topics", daemon=True).start()
+        self._topics_thread = threading.Thread(target=self._spin_topics, name="recorder-topics",
+                                               daemon=True)
+        self._topics_thread.start()
         if nice:
             set_nice(self, nice)
         services = MutuallyExclusiveCallbackGroup()
@@ -386,6 +388,9 @@ class Recorder(RecorderStatus, Node):
             except EpisodeError as exc:
                 self.get_logger().error(str(exc))
         self._topics_executor.shutdown(timeout_sec=1.0)
+        # joined before its node goes: a thread still inside rcl_wait when the interpreter
+        # exits aborted the process ("terminate called without an active exception")
+        self._topics_thread.join(timeout=5.0)
         self.topics_node.destroy_node()
 
 
