@@ -356,8 +356,7 @@ class NodeLogHandler(logging.Handler):
             self.handleError(record)
 
 
-#: How often the spin loop of :func:`run` looks for a stop request (seconds).
-_STOP_POLL_S = 0.25
+_STOP_POLL_S = 0.25  # how often run()'s spin loop looks for a stop request (seconds)
 
 
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
@@ -365,12 +364,9 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
     shut down cleanly on SIGINT or SIGTERM. A node that refuses its parameters (ValueError,
     rclpy's ParameterException) exits with status 2 and one line on stderr, no traceback.
-
-    SIGTERM (``kill``, systemd, the loop's parent-death signal) only records the request; the
-    main thread, which wakes every ``_STOP_POLL_S``, then shuts down as for SIGINT. Shutting
-    down inside the handler could wait forever on a lock the interrupted main thread held, and
-    rclpy's own SIGTERM handler, which shuts down from its thread, aborted the recorder at
-    exit ("terminate called without an active exception") in 14 of 25 tries."""
+    SIGTERM (``kill``, systemd, the loop's parent-death signal) only records the request, seen
+    by the main thread within ``_STOP_POLL_S``: a shutdown inside the handler could wait
+    forever on a lock the interrupted main thread held."""
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
     progress.enable(False)  # a node reports through its logger, not bars on stderr
     use_dds_profile()

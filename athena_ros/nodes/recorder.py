@@ -26,13 +26,13 @@ plus a margin) has passed since the stop and it has been quiet ``stop_settle_s``
 messages around it are placed in time by their neighbours'. What had not arrived by then is
 counted from the stamps' cadence (``athena.lost_tail.<topic>``); a topic still behind has its
 tail estimated (``athena.tail_cut.<topic>``), recounted exactly from what arrives after the
-save. A write
-error (full disk) ends the episode, keeping what was written; start refuses below
+save. A write error (full disk) ends the episode, keeping what was written; start refuses below
 ``min_free_mb``. On start-up (and before each start) crashed episodes are recovered.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import shutil
 import threading
@@ -143,8 +143,7 @@ class Recorder(RecorderStatus, Node):
             )
         self._topics_executor = SingleThreadedExecutor(context=self.context)
         self._topics_executor.add_node(self.topics_node)
-        self._topics_thread = threading.Thread(target=self._spin_topics, name="recorder-topics",
-                                               daemon=True)
+        self._topics_thread = threading.Thread(target=self._spin_topics, daemon=True)
         self._topics_thread.start()
         if nice:
             set_nice(self, nice)
@@ -167,10 +166,8 @@ class Recorder(RecorderStatus, Node):
         )
 
     def _spin_topics(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # shutdown of the context ends the spin
             self._topics_executor.spin()
-        except Exception:  # noqa: BLE001 - shutdown of the context ends the spin
-            pass
 
     def _recover(self) -> None:
         for path, outcome in recover_interrupted(self.bag_root, self.dataset):
@@ -388,8 +385,7 @@ class Recorder(RecorderStatus, Node):
             except EpisodeError as exc:
                 self.get_logger().error(str(exc))
         self._topics_executor.shutdown(timeout_sec=1.0)
-        # joined before its node goes: a thread still inside rcl_wait when the interpreter
-        # exits aborted the process ("terminate called without an active exception")
+        # a thread still in rcl_wait at exit aborts ("terminate called without an active ...")
         self._topics_thread.join(timeout=5.0)
         self.topics_node.destroy_node()
 
