@@ -356,17 +356,14 @@ class NodeLogHandler(logging.Handler):
             self.handleError(record)
 
 
-_STOP_POLL_S = 0.25  # how often run()'s spin loop looks for a stop request (seconds)
-
-
 def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     """Entry point of a node executable: init from ``sys.argv`` (``--ros-args`` included),
     spin (``threads`` > 1: a multi-threaded executor; 1: this thread, which created the node),
     shut down cleanly on SIGINT or SIGTERM. A node that refuses its parameters (ValueError,
     rclpy's ParameterException) exits with status 2 and one line on stderr, no traceback.
     SIGTERM (``kill``, systemd, the loop's parent-death signal) only records the request, seen
-    by the main thread within ``_STOP_POLL_S``: a shutdown inside the handler could wait
-    forever on a lock the interrupted main thread held."""
+    by the main thread within 0.25 s: a shutdown inside the handler could wait forever on a
+    lock the interrupted main thread held."""
     logging.basicConfig(level=logging.INFO, format="[%(levelname)s] [%(name)s]: %(message)s")
     progress.enable(False)  # a node reports through its logger, not bars on stderr
     use_dds_profile()
@@ -388,9 +385,12 @@ def run(node_factory: Callable[[], Node], threads: int = 4) -> None:
     executor.add_node(node)
     try:
         while not stop and rclpy.ok():
-            executor.spin_once(timeout_sec=_STOP_POLL_S)
+            executor.spin_once(timeout_sec=0.25)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():  # else a shutdown beside the spin (SIGINT's) invalidated its wait set
+            raise
     finally:
         close = getattr(node, "close", None)
         if close is not None:
